@@ -1,0 +1,178 @@
+//! PIE's reward terms (MOVE reuses them), one function per term.
+//!
+//! Each term is computed unweighted here; [`RewardWeights`] holds the weights (PIE Table I
+//! as transcribed in `shared/reference/rl/FACTS.md` §1b) and the env multiplies by weight
+//! and dt, logs every term, then sums (clipped at 0 when `only_positive`, legged_gym's rule).
+use serde::{Deserialize, Serialize};
+
+/// What the terms read at one policy step of one robot (body-frame quantities).
+#[derive(Debug, Clone, Copy)]
+pub struct RewardInputs<'a> {
+    /// Command (v_x, v_y, yaw rate).
+    pub command: [f32; 3],
+    /// Base linear velocity in the body frame.
+    pub lin_vel_b: [f32; 3],
+    /// Base angular velocity in the body frame.
+    pub ang_vel_b: [f32; 3],
+    /// Gravity in the body frame.
+    pub gravity_b: [f32; 3],
+    /// Joint accelerations over the last policy step.
+    pub joint_acc: &'a [f32; 12],
+    /// Joint velocities.
+    pub joint_vel: &'a [f32; 12],
+    /// Joint torques.
+    pub torques: &'a [f32; 12],
+    /// Actions a_t, a_{t-1}, a_{t-2}.
+    pub actions: [&'a [f32; 12]; 3],
+    /// Number of non-foot bodies touching the ground.
+    pub collisions: u32,
+}
+
+/// `[env.rewards]`: the weight of each term (0 disables it).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RewardWeights {
+    /// exp(-4 |cmd_xy - v_xy|^2). Default 1.5.
+    pub tracking_lin_vel: f32,
+    /// exp(-4 (cmd_yaw - ω_z)^2). Default 0.5.
+    pub tracking_ang_vel: f32,
+    /// v_z^2. Default -1.
+    pub lin_vel_z: f32,
+    /// |ω_xy|^2. Default -0.05.
+    pub ang_vel_xy: f32,
+    /// |g_xy|^2. Default -1.
+    pub orientation: f32,
+    /// |q̈|^2. Default -2.5e-7.
+    pub joint_acc: f32,
+    /// Σ |τ| |q̇|. Default -2e-5.
+    pub joint_power: f32,
+    /// Count of non-foot contacts. Default -10.
+    pub collision: f32,
+    /// |a_t - a_{t-1}|^2. Default -0.01.
+    pub action_rate: f32,
+    /// |a_t - 2 a_{t-1} + a_{t-2}|^2. Default -0.01.
+    pub smoothness: f32,
+}
+
+impl Default for RewardWeights {
+    fn default() -> Self {
+        Self {
+            tracking_lin_vel: 1.5,
+            tracking_ang_vel: 0.5,
+            lin_vel_z: -1.0,
+            ang_vel_xy: -0.05,
+            orientation: -1.0,
+            joint_acc: -2.5e-7,
+            joint_power: -2e-5,
+            collision: -10.0,
+            action_rate: -0.01,
+            smoothness: -0.01,
+        }
+    }
+}
+
+/// Term names, in the order [`terms`] returns them.
+pub const TERM_NAMES: [&str; 10] = [
+    "tracking_lin_vel",
+    "tracking_ang_vel",
+    "lin_vel_z",
+    "ang_vel_xy",
+    "orientation",
+    "joint_acc",
+    "joint_power",
+    "collision",
+    "action_rate",
+    "smoothness",
+];
+
+/// The tracking error's sharpness: exp(-err^2 / σ) with σ = 0.25.
+pub const TRACKING_SIGMA: f32 = 0.25;
+
+fn sq(x: f32) -> f32 {
+    x * x
+}
+
+/// Linear velocity tracking in the horizontal plane.
+pub fn tracking_lin_vel(i: &RewardInputs) -> f32 {
+    (-(sq(i.command[0] - i.lin_vel_b[0]) + sq(i.command[1] - i.lin_vel_b[1])) / TRACKING_SIGMA).exp()
+}
+/// Yaw rate tracking.
+pub fn tracking_ang_vel(i: &RewardInputs) -> f32 {
+    (-sq(i.command[2] - i.ang_vel_b[2]) / TRACKING_SIGMA).exp()
+}
+/// Vertical base velocity.
+pub fn lin_vel_z(i: &RewardInputs) -> f32 {
+    sq(i.lin_vel_b[2])
+}
+/// Roll and pitch rates.
+pub fn ang_vel_xy(i: &RewardInputs) -> f32 {
+    sq(i.ang_vel_b[0]) + sq(i.ang_vel_b[1])
+}
+/// Non-flat base orientation.
+pub fn orientation(i: &RewardInputs) -> f32 {
+    sq(i.gravity_b[0]) + sq(i.gravity_b[1])
+}
+/// Joint accelerations.
+pub fn joint_acc(i: &RewardInputs) -> f32 {
+    i.joint_acc.iter().map(|a| a * a).sum()
+}
+/// Mechanical power.
+pub fn joint_power(i: &RewardInputs) -> f32 {
+    i.torques.iter().zip(i.joint_vel).map(|(t, v)| (t * v).abs()).sum()
+}
+/// Non-foot contacts.
+pub fn collision(i: &RewardInputs) -> f32 {
+    i.collisions as f32
+}
+/// First difference of the actions.
+pub fn action_rate(i: &RewardInputs) -> f32 {
+    i.actions[0].iter().zip(i.actions[1]).map(|(a, b)| sq(a - b)).sum()
+}
+/// Second difference of the actions.
+pub fn smoothness(i: &RewardInputs) -> f32 {
+    (0..12).map(|k| sq(i.actions[0][k] - 2.0 * i.actions[1][k] + i.actions[2][k])).sum()
+}
+
+/// Every term, already multiplied by its weight and `dt`, in [`TERM_NAMES`] order.
+pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 10] {
+    [
+        w.tracking_lin_vel * tracking_lin_vel(i),
+        w.tracking_ang_vel * tracking_ang_vel(i),
+        w.lin_vel_z * lin_vel_z(i),
+        w.ang_vel_xy * ang_vel_xy(i),
+        w.orientation * orientation(i),
+        w.joint_acc * joint_acc(i),
+        w.joint_power * joint_power(i),
+        w.collision * collision(i),
+        w.action_rate * action_rate(i),
+        w.smoothness * smoothness(i),
+    ]
+    .map(|t| t * dt)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn perfect_tracking_earns_the_maximum() {
+        let z = [0.0; 12];
+        let i = RewardInputs {
+            command: [1.0, 0.0, 0.5],
+            lin_vel_b: [1.0, 0.0, 0.0],
+            ang_vel_b: [0.0, 0.0, 0.5],
+            gravity_b: [0.0, 0.0, -1.0],
+            joint_acc: &z,
+            joint_vel: &z,
+            torques: &z,
+            actions: [&z, &z, &z],
+            collisions: 0,
+        };
+        let t = terms(&i, &RewardWeights::default(), 0.02);
+        assert!((t[0] - 1.5 * 0.02).abs() < 1e-6);
+        assert!((t[1] - 0.5 * 0.02).abs() < 1e-6);
+        assert!(t[2..].iter().all(|&x| x == 0.0));
+        let slow = RewardInputs { lin_vel_b: [0.5, 0.0, 0.0], ..i };
+        assert!((tracking_lin_vel(&slow) - (-1.0f32).exp()).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,130 @@
+//! Rollout: runs a policy snapshot over the env and cuts T x N trajectory chunks.
+//!
+//! Actions are sampled from the snapshot's Gaussian (means from the ONNX graph, its
+//! log-std output) and their log-probabilities recorded as the behaviour log-probs. The
+//! recurrent state at the chunk start goes into the chunk; a done robot's state is zeroed.
+use crate::env::{EnvLog, StepOut, VecEnv};
+use gallop_deploy::policy::{Policy, PolicyError};
+use gallop_proto::codec::{f32_tensor, u8_tensor};
+use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
+use gallop_proto::pb::{EpisodeStats, TrajectoryChunk};
+use rand::{SeedableRng, rngs::StdRng};
+use rand_distr::{Distribution, StandardNormal};
+
+/// Log-density of a diagonal Gaussian at `a` (summed over the 12 joints).
+pub fn gaussian_log_prob(a: &[f32], mean: &[f32], log_std: &[f32]) -> f32 {
+    const HALF_LOG_2PI: f32 = 0.918_938_5;
+    a.iter()
+        .zip(mean)
+        .zip(log_std)
+        .map(|((a, m), ls)| {
+            let z = (a - m) / ls.exp();
+            -0.5 * z * z - ls - HALF_LOG_2PI
+        })
+        .sum()
+}
+
+/// Rolls one env forward chunk by chunk.
+pub struct Rollout {
+    /// The environment.
+    pub env: VecEnv,
+    last: StepOut,
+    state: Vec<f32>,
+    rng: StdRng,
+    actor_id: String,
+    seq: u64,
+}
+
+impl Rollout {
+    /// Starts a rollout over `env`; `actor_id` is new per process start.
+    pub fn new(env: VecEnv, actor_id: String, seed: u64) -> Self {
+        let last = env.observe();
+        Self { env, last, state: Vec::new(), rng: StdRng::seed_from_u64(seed), actor_id, seq: 0 }
+    }
+
+    /// Collects `steps` policy steps with `policy` (version `version`) into one chunk.
+    pub fn collect(&mut self, policy: &Policy, version: u64, steps: usize) -> Result<TrajectoryChunk, PolicyError> {
+        let n = self.env.num_envs();
+        let sd = policy.state_dim();
+        if self.state.len() != n * sd {
+            self.state = vec![0.0; n * sd];
+        }
+        let start_state = self.state.clone();
+        let mut obs = Vec::with_capacity(steps * n * POLICY_OBS_DIM);
+        let mut privileged = Vec::with_capacity(steps * n * PRIVILEGED_OBS_DIM);
+        let mut actions = Vec::with_capacity(steps * n * NUM_JOINTS);
+        let (mut logp, mut rewards, mut dones, mut timeouts) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..steps {
+            let out = policy.run(&self.last.obs, &self.state)?;
+            let mut a = vec![0.0f32; n * NUM_JOINTS];
+            for r in 0..n {
+                let m = &out.actions[r * NUM_JOINTS..(r + 1) * NUM_JOINTS];
+                for j in 0..NUM_JOINTS {
+                    let eps: f32 = StandardNormal.sample(&mut self.rng);
+                    a[r * NUM_JOINTS + j] = m[j] + out.log_std[j].exp() * eps;
+                }
+                logp.push(gaussian_log_prob(&a[r * NUM_JOINTS..(r + 1) * NUM_JOINTS], m, &out.log_std));
+            }
+            obs.extend_from_slice(&self.last.obs);
+            privileged.extend_from_slice(&self.last.privileged);
+            actions.extend_from_slice(&a);
+            let next = self.env.step(&a);
+            self.state = out.state;
+            for r in 0..n {
+                if next.dones[r] == 1 {
+                    self.state[r * sd..(r + 1) * sd].fill(0.0);
+                }
+            }
+            rewards.extend_from_slice(&next.rewards);
+            dones.extend_from_slice(&next.dones);
+            timeouts.extend_from_slice(&next.timeouts);
+            self.last = next;
+        }
+        let log = self.env.take_log();
+        let chunk = TrajectoryChunk {
+            actor_id: self.actor_id.clone(),
+            chunk_seq: self.seq,
+            policy_version: version,
+            num_steps: steps as u32,
+            num_envs: n as u32,
+            observations: Some(f32_tensor(&obs, &[steps, n, POLICY_OBS_DIM])),
+            privileged_observations: Some(f32_tensor(&privileged, &[steps, n, PRIVILEGED_OBS_DIM])),
+            actions: Some(f32_tensor(&actions, &[steps, n, NUM_JOINTS])),
+            log_probs: Some(f32_tensor(&logp, &[steps, n])),
+            rewards: Some(f32_tensor(&rewards, &[steps, n])),
+            dones: Some(u8_tensor(&dones, &[steps, n])),
+            timeouts: Some(u8_tensor(&timeouts, &[steps, n])),
+            recurrent_state: Some(f32_tensor(&start_state, &[n, sd])),
+            last_observations: Some(f32_tensor(&self.last.obs, &[n, POLICY_OBS_DIM])),
+            last_privileged_observations: Some(f32_tensor(&self.last.privileged, &[n, PRIVILEGED_OBS_DIM])),
+            episodes: Some(episode_stats(log)),
+        };
+        self.seq += 1;
+        Ok(chunk)
+    }
+}
+
+fn episode_stats(log: EnvLog) -> EpisodeStats {
+    EpisodeStats {
+        count: log.episodes,
+        return_sum: log.return_sum,
+        length_sum: log.length_sum,
+        reward_terms: log.reward_terms.into_iter().collect(),
+        terminations: log.terminations.into_iter().collect(),
+        sums: log.sums.into_iter().collect(),
+        steps: log.steps,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn log_prob_of_the_mean() {
+        let lp = gaussian_log_prob(&[0.0; 12], &[0.0; 12], &[0.0; 12]);
+        assert!((lp - 12.0 * -0.918_938_5).abs() < 1e-4);
+        let lp2 = gaussian_log_prob(&[1.0; 12], &[0.0; 12], &[0.0; 12]);
+        assert!((lp2 - (lp - 6.0)).abs() < 1e-4);
+    }
+}

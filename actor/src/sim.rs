@@ -1,0 +1,329 @@
+//! The physics world: N Lite3 robots on flat ground in one rapier world.
+//!
+//! Plain data stepped by the caller (rapier's habit): a [`World`] owns every set and the
+//! per-robot handles; [`World::step`] applies joint targets through force-based joint motors
+//! (τ = kp (q* - q) - kd q̇, clamped to the URDF effort, solved implicitly so kp 30 / kd 1
+//! stays stable at dt 0.005) and advances `decimation` physics steps. No globals.
+use crate::robot::{RobotModel, Shape};
+use gallop_proto::obs_spec::NUM_JOINTS;
+use rapier3d::prelude::*;
+use rapier3d::math::{Pose, Rotation, Vector};
+use serde::{Deserialize, Serialize};
+
+/// `[sim]`: physics settings.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SimConfig {
+    /// Physics step in seconds. Default 0.005.
+    pub dt: f32,
+    /// Physics steps per policy step. Default 4 (50 Hz policy).
+    pub decimation: u32,
+    /// Joint stiffness kp (N m / rad). Default 30.
+    pub kp: f32,
+    /// Joint damping kd (N m s / rad). Default 1.
+    pub kd: f32,
+    /// Solver iterations per physics step. Default 4.
+    pub solver_iterations: usize,
+    /// Ground friction coefficient. Default 1.0.
+    pub friction: f32,
+    /// Spacing between robots on the ground plane (m). Default 3.
+    pub spacing: f32,
+    /// Robot description file; empty uses the embedded `configs/robots/lite3.urdf`.
+    pub urdf: String,
+}
+
+impl Default for SimConfig {
+    fn default() -> Self {
+        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 4, friction: 1.0, spacing: 3.0, urdf: String::new() }
+    }
+}
+
+/// Bodies: 0 is the torso, then per leg (hip, thigh, shank) in FL, FR, HL, HR order.
+pub const NUM_BODIES: usize = 1 + NUM_JOINTS;
+
+/// Handles of one robot.
+#[derive(Debug, Clone)]
+pub struct RobotHandles {
+    /// Torso then hip, thigh, shank per leg.
+    pub bodies: [RigidBodyHandle; NUM_BODIES],
+    /// Revolute joints in the official order; joint j connects `parent_of[j]` to body j + 1.
+    pub joints: [ImpulseJointHandle; NUM_JOINTS],
+    /// Foot sphere colliders (FL, FR, HL, HR).
+    pub feet: [ColliderHandle; 4],
+    /// Torso colliders.
+    pub torso: Vec<ColliderHandle>,
+    /// Hip, thigh and shank colliders (non-foot contacts).
+    pub limbs: Vec<ColliderHandle>,
+    /// Where this robot spawns on the ground plane.
+    pub origin: Vector,
+}
+
+/// Per-joint data resolved from the model.
+#[derive(Debug, Clone)]
+pub struct JointSpec {
+    /// Index of the parent body (0 torso, else 1 + joint index).
+    pub parent: usize,
+    /// Joint origin in the parent body frame.
+    pub origin: Vector,
+    /// Axis in the joint frame.
+    pub axis: Vector,
+    /// Position limits.
+    pub lower: f32,
+    /// Upper limit.
+    pub upper: f32,
+    /// Torque limit (N m).
+    pub effort: f32,
+}
+
+/// The world with every robot.
+pub struct World {
+    /// rapier's bundle of sets and pipelines.
+    pub physics: PhysicsWorld,
+    /// One entry per robot.
+    pub robots: Vec<RobotHandles>,
+    /// The ground collider.
+    pub ground: ColliderHandle,
+    /// Joint data in the official order.
+    pub joints: Vec<JointSpec>,
+    /// Settings.
+    pub cfg: SimConfig,
+}
+
+/// Kinematic state of one robot.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RobotState {
+    /// Base position (world).
+    pub pos: Vector,
+    /// Base orientation (body to world).
+    pub rot: Rotation,
+    /// Base linear velocity (world).
+    pub linvel: Vector,
+    /// Base angular velocity (world).
+    pub angvel: Vector,
+    /// Joint angles.
+    pub q: [f32; NUM_JOINTS],
+    /// Joint velocities.
+    pub dq: [f32; NUM_JOINTS],
+}
+
+const GROUP_ROBOT: Group = Group::GROUP_1;
+const GROUP_GROUND: Group = Group::GROUP_2;
+
+/// A collider for a URDF shape at `pose` in its body frame.
+fn collider_for(shape: &Shape, pose: Pose) -> ColliderBuilder {
+    match *shape {
+        Shape::Box(s) => ColliderBuilder::cuboid(s.x / 2.0, s.y / 2.0, s.z / 2.0).position(pose),
+        // rapier cylinders run along local y, URDF ones along z: turn y onto z.
+        Shape::Cylinder { radius, length } => ColliderBuilder::cylinder(length / 2.0, radius)
+            .position(pose * Pose::from_rotation(Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2))),
+        Shape::Sphere(r) => ColliderBuilder::ball(r).position(pose),
+    }
+}
+
+impl World {
+    /// Builds `num_robots` robots on a flat ground plane.
+    pub fn new(model: &RobotModel, num_robots: usize, cfg: &SimConfig) -> Self {
+        let mut physics = PhysicsWorld::new();
+        physics.gravity = Vector::new(0.0, 0.0, -9.81);
+        physics.integration_parameters.dt = cfg.dt;
+        physics.integration_parameters.num_solver_iterations = cfg.solver_iterations;
+        let ground = physics.insert(
+            RigidBodyBuilder::fixed(),
+            ColliderBuilder::cuboid(1000.0, 1000.0, 0.5)
+                .translation(Vector::new(0.0, 0.0, -0.5))
+                .friction(cfg.friction)
+                .collision_groups(InteractionGroups::new(GROUP_GROUND, GROUP_ROBOT, InteractionTestMode::And)),
+        ).1;
+        // Resolve the 13-body tree: torso, then per actuated joint its child link (with any
+        // fixed-joint children merged in).
+        let actuated: Vec<usize> = (0..model.joints.len()).filter(|&j| model.joints[j].axis.is_some()).collect();
+        assert_eq!(actuated.len(), NUM_JOINTS, "the robot must have 12 actuated joints");
+        let root = 0usize;
+        let body_of_link = |link: usize| -> usize {
+            if link == root { 0 } else { 1 + actuated.iter().position(|&j| model.joints[j].child == link).expect("link is a joint child") }
+        };
+        let joints: Vec<JointSpec> = actuated
+            .iter()
+            .map(|&j| {
+                let jt = &model.joints[j];
+                JointSpec { parent: body_of_link(jt.parent), origin: jt.origin, axis: jt.axis.unwrap(), lower: jt.lower, upper: jt.upper, effort: jt.effort }
+            })
+            .collect();
+        let side = (num_robots as f32).sqrt().ceil() as usize;
+        let mut robots = Vec::with_capacity(num_robots);
+        for r in 0..num_robots {
+            let origin = Vector::new((r % side) as f32 * cfg.spacing, (r / side) as f32 * cfg.spacing, 0.0);
+            robots.push(Self::add_robot(&mut physics, model, &actuated, &joints, origin, cfg));
+        }
+        Self { physics, robots, ground, joints, cfg: cfg.clone() }
+    }
+
+    fn add_robot(physics: &mut PhysicsWorld, model: &RobotModel, actuated: &[usize], joints: &[JointSpec], origin: Vector, cfg: &SimConfig) -> RobotHandles {
+        let groups = InteractionGroups::new(GROUP_ROBOT, GROUP_GROUND, InteractionTestMode::And);
+        let mut bodies = Vec::with_capacity(NUM_BODIES);
+        let (mut feet, mut torso, mut limbs) = (Vec::new(), Vec::new(), Vec::new());
+        let links: Vec<usize> = std::iter::once(0).chain(actuated.iter().map(|&j| model.joints[j].child)).collect();
+        for (b, &li) in links.iter().enumerate() {
+            let link = &model.links[li];
+            let mut mprops = MassProperties::new(link.com, link.mass, link.inertia);
+            let mut geoms: Vec<(Pose, &Shape, bool)> = link.geoms.iter().map(|g| (Pose::from_parts(g.xyz, g.rot), &g.shape, false)).collect();
+            for fj in model.joints.iter().filter(|j| j.axis.is_none() && j.parent == li) {
+                let f = &model.links[fj.child];
+                let at = Pose::from_parts(fj.origin, fj.origin_rot);
+                mprops += MassProperties::new(f.com, f.mass, f.inertia).transform_by(&at);
+                for g in &f.geoms {
+                    geoms.push((at * Pose::from_parts(g.xyz, g.rot), &g.shape, true));
+                }
+            }
+            let rb = RigidBodyBuilder::dynamic()
+                .translation(origin + Vector::new(0.0, 0.0, 0.4))
+                .additional_mass_properties(mprops)
+                .can_sleep(false);
+            let h = physics.insert_body(rb);
+            for (pose, shape, is_foot) in geoms {
+                let c = collider_for(shape, pose).density(0.0).friction(cfg.friction).collision_groups(groups);
+                let ch = physics.insert_collider(c, Some(h));
+                if is_foot {
+                    feet.push(ch);
+                } else if b == 0 {
+                    torso.push(ch);
+                } else {
+                    limbs.push(ch);
+                }
+            }
+            bodies.push(h);
+        }
+        let mut jh = Vec::with_capacity(NUM_JOINTS);
+        for (j, spec) in joints.iter().enumerate() {
+            let joint = RevoluteJointBuilder::new(spec.axis)
+                .local_anchor1(spec.origin)
+                .local_anchor2(Vector::ZERO)
+                .limits([spec.lower, spec.upper])
+                .motor_model(MotorModel::ForceBased)
+                .motor_position(0.0, cfg.kp, cfg.kd)
+                .motor_max_force(spec.effort)
+                .contacts_enabled(false);
+            jh.push(physics.insert_impulse_joint(bodies[spec.parent], bodies[j + 1], joint));
+        }
+        RobotHandles {
+            bodies: bodies.try_into().unwrap(),
+            joints: jh.try_into().unwrap(),
+            feet: feet.try_into().expect("four feet"),
+            torso,
+            limbs,
+            origin,
+        }
+    }
+
+    /// Sets every joint's PD target (and gains) of robot `r`.
+    pub fn set_targets(&mut self, r: usize, q_des: &[f32; NUM_JOINTS], kp: &[f32; NUM_JOINTS], kd: &[f32; NUM_JOINTS], strength: f32) {
+        for j in 0..NUM_JOINTS {
+            let h = self.robots[r].joints[j];
+            if let Some(joint) = self.physics.impulse_joints.get_mut(h, false) {
+                joint.data.set_motor_position(JointAxis::AngX, q_des[j], kp[j], kd[j]);
+                joint.data.set_motor_max_force(JointAxis::AngX, self.joints[j].effort * strength);
+            }
+        }
+    }
+
+    /// One physics step.
+    pub fn step_physics(&mut self) {
+        self.physics.step();
+    }
+
+    /// Reads robot `r`'s base and joint state.
+    pub fn state(&self, r: usize) -> RobotState {
+        let rb = &self.physics.bodies;
+        let h = &self.robots[r];
+        let torso = &rb[h.bodies[0]];
+        let mut s = RobotState { pos: torso.translation(), rot: *torso.rotation(), linvel: torso.linvel(), angvel: torso.angvel(), ..Default::default() };
+        for j in 0..NUM_JOINTS {
+            let parent = &rb[h.bodies[self.joints[j].parent]];
+            let child = &rb[h.bodies[j + 1]];
+            let axis_w = *parent.rotation() * self.joints[j].axis;
+            s.q[j] = revolute_angle(parent.rotation(), child.rotation(), self.joints[j].axis);
+            s.dq[j] = (child.angvel() - parent.angvel()).dot(axis_w);
+        }
+        s
+    }
+
+    /// Places robot `r` with base pose (`pos`, `rot`), joint angles `q`, and base velocities.
+    pub fn teleport(&mut self, r: usize, pos: Vector, rot: Rotation, q: &[f32; NUM_JOINTS], linvel: Vector, angvel: Vector) {
+        let poses = self.forward_kinematics(Pose::from_parts(pos, rot), q);
+        let h = self.robots[r].bodies;
+        for (b, pose) in poses.iter().enumerate() {
+            let body = &mut self.physics.bodies[h[b]];
+            body.set_position(*pose, false);
+            body.set_linvel(linvel, false);
+            body.set_angvel(angvel, false);
+            body.reset_forces(false);
+            body.reset_torques(false);
+        }
+    }
+
+    /// World pose of each of the 13 bodies for base pose `base` and joint angles `q`.
+    pub fn forward_kinematics(&self, base: Pose, q: &[f32; NUM_JOINTS]) -> [Pose; NUM_BODIES] {
+        let mut poses = [base; NUM_BODIES];
+        for j in 0..NUM_JOINTS {
+            let spec = &self.joints[j];
+            let parent = poses[spec.parent];
+            poses[j + 1] = parent * Pose::from_parts(spec.origin, Rotation::from_axis_angle(spec.axis, q[j]));
+        }
+        poses
+    }
+
+    /// Whether collider `c` touches the ground.
+    pub fn touches_ground(&self, c: ColliderHandle) -> bool {
+        self.physics.narrow_phase.contact_pair(c, self.ground).is_some_and(|p| p.has_any_active_contact())
+    }
+
+    /// Magnitude of the contact force on collider `c` from the ground in the last step (N).
+    pub fn ground_force(&self, c: ColliderHandle) -> f32 {
+        self.physics
+            .narrow_phase
+            .contact_pair(c, self.ground)
+            .map(|p| p.total_impulse_magnitude() / self.cfg.dt)
+            .unwrap_or(0.0)
+    }
+}
+
+/// Angle of a revolute joint about `axis` (in the parent frame) from the two body rotations.
+pub fn revolute_angle(parent: &Rotation, child: &Rotation, axis: Vector) -> f32 {
+    let rel = parent.inverse() * *child;
+    let rel = if rel.w < 0.0 { -rel } else { rel };
+    let s = Vector::new(rel.x, rel.y, rel.z).dot(axis);
+    2.0 * s.atan2(rel.w)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn standing_robot_holds_pose_and_reads_joints() {
+        let model = RobotModel::lite3();
+        let cfg = SimConfig::default();
+        let mut w = World::new(&model, 1, &cfg);
+        let q0 = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
+        w.teleport(0, Vector::new(0.0, 0.0, 0.36), Rotation::IDENTITY, &q0, Vector::ZERO, Vector::ZERO);
+        let s = w.state(0);
+        for j in 0..12 {
+            assert!((s.q[j] - q0[j]).abs() < 1e-4, "joint {j}: {} vs {}", s.q[j], q0[j]);
+        }
+        w.set_targets(0, &q0, &[30.0; 12], &[1.0; 12], 1.0);
+        for _ in 0..400 {
+            w.step_physics();
+        }
+        let s = w.state(0);
+        // Stands: base near the nominal 0.33-0.35 m, level, joints near the targets.
+        assert!(s.pos.z > 0.25 && s.pos.z < 0.40, "base z {}", s.pos.z);
+        let g = gallop_deploy::obs::gravity_in_body([s.rot.x, s.rot.y, s.rot.z, s.rot.w]);
+        assert!(g[2] < -0.95, "tilted: {g:?}");
+        for j in 0..12 {
+            assert!((s.q[j] - q0[j]).abs() < 0.25, "joint {j}: {} vs {}", s.q[j], q0[j]);
+        }
+        for f in w.robots[0].feet {
+            assert!(w.touches_ground(f));
+        }
+    }
+}

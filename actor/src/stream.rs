@@ -1,0 +1,186 @@
+//! The actor process: watch the policy, roll out, stream chunks to the broker.
+//!
+//! Stateless by design: a new actor id per start, nothing on disk. The rollout runs on its
+//! own thread (simulation is CPU-bound); finished chunks go through a small channel to the
+//! gRPC ingest stream. On shutdown the chunk in progress is dropped, never sent half-full.
+use crate::env::{EnvConfig, VecEnv};
+use crate::robot::{RobotError, RobotModel};
+use crate::rollout::Rollout;
+use crate::sim::SimConfig;
+use gallop_deploy::policy::Policy;
+use gallop_proto::MAX_MESSAGE_BYTES;
+use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
+use gallop_proto::pb::trajectories_client::TrajectoriesClient;
+use gallop_proto::pb::{PolicySnapshot, TrajectoryChunk, WatchRequest};
+use serde::{Deserialize, Serialize};
+use std::future::Future;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+
+/// `[actor]`: rollout and streaming settings.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorConfig {
+    /// Policy steps per chunk (T). Default 24.
+    pub chunk_steps: usize,
+    /// Actor processes (threads in single-node mode). Default 2.
+    pub num_actors: usize,
+    /// Delay before reconnecting to the broker (ms). Default 500.
+    pub reconnect_ms: u64,
+    /// Policy tag to follow. Default "latest".
+    pub tag: String,
+}
+
+impl Default for ActorConfig {
+    fn default() -> Self {
+        Self { chunk_steps: 24, num_actors: 2, reconnect_ms: 500, tag: "latest".into() }
+    }
+}
+
+/// Everything an actor needs.
+#[derive(Debug, Clone)]
+pub struct ActorSettings {
+    /// Physics.
+    pub sim: SimConfig,
+    /// Task.
+    pub env: EnvConfig,
+    /// Streaming.
+    pub actor: ActorConfig,
+    /// Seed of this actor's env and sampling.
+    pub seed: u64,
+}
+
+/// Why an actor stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ActorError {
+    /// The robot description did not load.
+    #[error(transparent)]
+    Robot(#[from] RobotError),
+    /// The rollout thread failed.
+    #[error("rollout: {0}")]
+    Rollout(String),
+}
+
+/// A fresh id per process start.
+pub fn new_actor_id(seed: u64) -> String {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    format!("actor-{:x}-{:x}-{}", t.as_nanos() as u64, std::process::id(), seed)
+}
+
+/// Loads the robot model named by the config (or the embedded Lite3).
+pub fn load_model(sim: &SimConfig) -> Result<RobotModel, RobotError> {
+    if sim.urdf.is_empty() {
+        Ok(RobotModel::lite3())
+    } else {
+        let text = std::fs::read_to_string(&sim.urdf).map_err(|e| RobotError::Invalid { what: format!("{}: {e}", sim.urdf) })?;
+        RobotModel::from_urdf(&text)
+    }
+}
+
+async fn watch_policies(url: String, tag: String, reconnect: Duration, tx: watch::Sender<Option<Arc<PolicySnapshot>>>) {
+    loop {
+        if let Ok(mut client) = PolicyFetchClient::connect(url.clone()).await {
+            client = client.max_decoding_message_size(MAX_MESSAGE_BYTES);
+            let after = tx.borrow().as_ref().map(|s| s.version).unwrap_or(0);
+            if let Ok(resp) = client.watch(WatchRequest { tag: tag.clone(), after_version: after }).await {
+                let mut stream = resp.into_inner();
+                while let Ok(Some(snap)) = stream.message().await {
+                    if tx.send(Some(Arc::new(snap))).is_err() {
+                        return;
+                    }
+                }
+            }
+        }
+        if tx.is_closed() {
+            return;
+        }
+        tokio::time::sleep(reconnect).await;
+    }
+}
+
+async fn ingest(url: String, reconnect: Duration, mut rx: mpsc::Receiver<TrajectoryChunk>) {
+    while !rx.is_closed() || !rx.is_empty() {
+        let mut client = match TrajectoriesClient::connect(url.clone()).await {
+            Ok(c) => c.max_encoding_message_size(MAX_MESSAGE_BYTES),
+            Err(e) => {
+                tracing::debug!("actor: broker unreachable: {e}");
+                tokio::time::sleep(reconnect).await;
+                continue;
+            }
+        };
+        // Each call streams until the rollout ends or the broker ends the call.
+        let (tx, inner_rx) = mpsc::channel(1);
+        let call = tokio::spawn(async move { client.ingest(ReceiverStream::new(inner_rx)).await });
+        while let Some(chunk) = rx.recv().await {
+            if tx.send(chunk).await.is_err() {
+                break;
+            }
+        }
+        drop(tx);
+        match call.await {
+            Ok(Ok(_)) => return,
+            Ok(Err(status)) => {
+                tracing::warn!("actor: ingest ended: {} {}", status.code(), status.message());
+                tokio::time::sleep(reconnect).await;
+            }
+            Err(_) => return,
+        }
+    }
+}
+
+/// Runs one actor against the broker at `url` until `shutdown` resolves.
+pub async fn run(url: String, settings: ActorSettings, shutdown: impl Future<Output = ()>) -> Result<(), ActorError> {
+    let model = load_model(&settings.sim)?;
+    let reconnect = Duration::from_millis(settings.actor.reconnect_ms);
+    let (policy_tx, mut policy_rx) = watch::channel::<Option<Arc<PolicySnapshot>>>(None);
+    let watcher = tokio::spawn(watch_policies(url.clone(), settings.actor.tag.clone(), reconnect, policy_tx));
+    let (chunk_tx, chunk_rx) = mpsc::channel::<TrajectoryChunk>(2);
+    let sender = tokio::spawn(ingest(url, reconnect, chunk_rx));
+    let stop = Arc::new(AtomicBool::new(false));
+    let stop2 = stop.clone();
+    let id = new_actor_id(settings.seed);
+    tracing::info!("{id}: started ({} envs, T = {})", settings.env.num_envs, settings.actor.chunk_steps);
+    let worker = tokio::task::spawn_blocking(move || -> Result<(), ActorError> {
+        let env = VecEnv::new(&model, &settings.sim, &settings.env, settings.seed);
+        let mut rollout = Rollout::new(env, id, settings.seed ^ 0x9e37_79b9);
+        let mut loaded: Option<(u64, Policy)> = None;
+        while !stop2.load(Ordering::Relaxed) {
+            let snap = policy_rx.borrow_and_update().clone();
+            let Some(snap) = snap else {
+                std::thread::sleep(Duration::from_millis(20));
+                continue;
+            };
+            if loaded.as_ref().map(|(v, _)| *v) != Some(snap.version) {
+                match Policy::load_verified(&snap.onnx, &snap.sha256, rollout.env.num_envs()) {
+                    Ok(p) => loaded = Some((snap.version, p)),
+                    Err(e) => {
+                        tracing::warn!("actor: snapshot {} refused: {e}", snap.version);
+                        std::thread::sleep(Duration::from_millis(200));
+                        continue;
+                    }
+                }
+            }
+            let (version, policy) = loaded.as_ref().expect("loaded above");
+            let chunk = rollout.collect(policy, *version, settings.actor.chunk_steps).map_err(|e| ActorError::Rollout(e.to_string()))?;
+            if stop2.load(Ordering::Relaxed) || chunk_tx.blocking_send(chunk).is_err() {
+                break;
+            }
+        }
+        Ok(())
+    });
+    tokio::pin!(shutdown);
+    let mut worker = worker;
+    let result = tokio::select! {
+        r = &mut worker => r,
+        _ = &mut shutdown => {
+            stop.store(true, Ordering::Relaxed);
+            (&mut worker).await
+        }
+    };
+    watcher.abort();
+    let _ = sender.await;
+    result.map_err(|e| ActorError::Rollout(e.to_string()))?
+}

@@ -1,0 +1,242 @@
+//! tonic adapters for the `Trajectories` and `PolicyFetch` services.
+//!
+//! This is the only code that builds a `tonic::Status`: [`BrokerError::status`] maps each
+//! domain error exhaustively (validation -> InvalidArgument with the field, unknown version
+//! or tag -> NotFound, shutting down -> Unavailable, I/O -> Internal, logged here).
+use crate::ingest::{self, ValidationError};
+use crate::queue::Queue;
+use crate::registry::{Registry, RegistryError};
+use crate::BrokerConfig;
+use gallop_proto::code::Code;
+use gallop_proto::pb::policy_fetch_server::PolicyFetch;
+use gallop_proto::pb::trajectories_server::Trajectories;
+use gallop_proto::pb::{
+    get_policy_request, BrokerStats, GetPolicyRequest, IngestReply, ListReply, ListRequest, PolicyInfo, PolicySnapshot,
+    PullRequest, SetTagRequest, StatsRequest, TrajectoryChunk, WatchRequest,
+};
+use std::collections::BTreeMap;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::{Request, Response, Status, Streaming};
+
+/// Every error the broker reports to a client.
+#[derive(Debug, thiserror::Error)]
+pub enum BrokerError {
+    /// A chunk failed validation.
+    #[error(transparent)]
+    Invalid(#[from] ValidationError),
+    /// Registry failure.
+    #[error(transparent)]
+    Registry(#[from] RegistryError),
+    /// The request itself is malformed.
+    #[error("bad request: {0}")]
+    BadRequest(String),
+    /// Shutting down.
+    #[error("broker is shutting down")]
+    ShuttingDown,
+}
+
+impl BrokerError {
+    /// The status sent to the client.
+    pub fn status(&self) -> Status {
+        match self {
+            BrokerError::Invalid(e) => Code::InvalidArgument.status(e.to_string()),
+            BrokerError::BadRequest(m) => Code::InvalidArgument.status(m.clone()),
+            BrokerError::Registry(RegistryError::NotFound(m)) => Code::NotFound.status(m.clone()),
+            BrokerError::Registry(RegistryError::Invalid(m)) => Code::InvalidArgument.status(m.clone()),
+            BrokerError::Registry(e @ RegistryError::Io { .. }) => {
+                tracing::error!("broker: {e}");
+                Code::Internal.status("registry i/o failure")
+            }
+            BrokerError::ShuttingDown => Code::Unavailable.status("broker is shutting down"),
+        }
+    }
+}
+
+/// State shared by both services.
+pub struct Shared {
+    /// The chunk queue.
+    pub queue: Queue,
+    /// The registry.
+    pub registry: Mutex<Registry>,
+    /// Bumped on every registry change, so watchers wake.
+    pub registry_changed: watch::Sender<u64>,
+    /// Settings.
+    pub cfg: BrokerConfig,
+    /// Chunks accepted.
+    pub accepted: AtomicU64,
+    /// Chunks rejected, by reason.
+    pub rejected: Mutex<BTreeMap<String, u64>>,
+    /// Recurrent state size of the latest policy (from its manifest).
+    pub state_dim: Mutex<Option<usize>>,
+}
+
+impl Shared {
+    /// Shared state over an opened registry.
+    pub fn new(cfg: BrokerConfig, registry: Registry) -> Arc<Self> {
+        let latest = registry.latest_version();
+        let state_dim = registry.get(latest).ok().and_then(|s| s.manifest).map(|m| m.recurrent_state_shape.iter().product::<u32>() as usize);
+        Arc::new(Self {
+            queue: Queue::new(cfg.queue_bytes, cfg.max_policy_lag),
+            registry: Mutex::new(registry),
+            registry_changed: watch::channel(latest).0,
+            cfg,
+            accepted: AtomicU64::new(0),
+            rejected: Mutex::new(BTreeMap::new()),
+            state_dim: Mutex::new(state_dim),
+        })
+    }
+
+    fn latest(&self) -> u64 {
+        self.registry.lock().unwrap().latest_version()
+    }
+
+    /// Validates and enqueues one chunk; a rejection is counted by reason.
+    pub async fn accept(&self, chunk: TrajectoryChunk) -> Result<(), BrokerError> {
+        let state_dim = *self.state_dim.lock().unwrap();
+        if let Err(e) = ingest::validate(&chunk, self.cfg.max_transitions, state_dim) {
+            *self.rejected.lock().unwrap().entry(format!("{}:{}", e.field, e.kind())).or_default() += 1;
+            tracing::warn!("broker: rejected chunk {} of {}: {e}", chunk.chunk_seq, chunk.actor_id);
+            return Err(e.into());
+        }
+        let size = ingest::chunk_bytes(&chunk);
+        self.queue.push(chunk, size).await;
+        self.accepted.fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> BrokerStats {
+        let rejected = self.rejected.lock().unwrap().clone();
+        BrokerStats {
+            chunks_accepted: self.accepted.load(Ordering::Relaxed),
+            chunks_rejected: rejected.values().sum(),
+            chunks_stale: self.queue.stale.load(Ordering::Relaxed),
+            queue_bytes: self.queue.bytes(),
+            queue_chunks: self.queue.len() as u64,
+            latest_version: self.latest(),
+            rejected_by_reason: rejected.into_iter().collect(),
+        }
+    }
+}
+
+/// The `Trajectories` service.
+#[derive(Clone)]
+pub struct TrajectoriesService(pub Arc<Shared>);
+/// The `PolicyFetch` service.
+#[derive(Clone)]
+pub struct PolicyFetchService(pub Arc<Shared>);
+
+type Stream<T> = Pin<Box<dyn tokio_stream::Stream<Item = Result<T, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Trajectories for TrajectoriesService {
+    async fn ingest(&self, req: Request<Streaming<TrajectoryChunk>>) -> Result<Response<IngestReply>, Status> {
+        let mut stream = req.into_inner();
+        let mut accepted = 0;
+        // A broken stream (actor killed mid-message) ends here; its partial chunk never decodes.
+        while let Some(chunk) = stream.message().await? {
+            self.0.accept(chunk).await.map_err(|e| e.status())?;
+            accepted += 1;
+        }
+        Ok(Response::new(IngestReply { accepted }))
+    }
+
+    type PullStream = Stream<TrajectoryChunk>;
+
+    async fn pull(&self, req: Request<PullRequest>) -> Result<Response<Self::PullStream>, Status> {
+        let PullRequest { count, min_policy_version } = req.into_inner();
+        let shared = self.0.clone();
+        let (tx, rx) = mpsc::channel(4);
+        tokio::spawn(async move {
+            for _ in 0..count {
+                let s = shared.clone();
+                let chunk = shared.queue.pop(move || s.latest(), min_policy_version).await;
+                if tx.send(Ok(chunk)).await.is_err() {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn publish(&self, req: Request<PolicySnapshot>) -> Result<Response<PolicyInfo>, Status> {
+        let snap = req.into_inner();
+        let info = self.0.registry.lock().unwrap().publish(&snap).map_err(|e| BrokerError::from(e).status())?;
+        if let Some(m) = &snap.manifest {
+            *self.0.state_dim.lock().unwrap() = Some(m.recurrent_state_shape.iter().product::<u32>() as usize);
+        }
+        self.0.registry_changed.send_replace(info.version);
+        tracing::debug!("broker: published version {}", info.version);
+        Ok(Response::new(info))
+    }
+
+    async fn stats(&self, _: Request<StatsRequest>) -> Result<Response<BrokerStats>, Status> {
+        Ok(Response::new(self.0.stats()))
+    }
+}
+
+#[tonic::async_trait]
+impl PolicyFetch for PolicyFetchService {
+    async fn get(&self, req: Request<GetPolicyRequest>) -> Result<Response<PolicySnapshot>, Status> {
+        let reg = self.0.registry.lock().unwrap();
+        let version = match req.into_inner().selector {
+            Some(get_policy_request::Selector::Version(v)) => v,
+            Some(get_policy_request::Selector::Tag(t)) => {
+                reg.resolve(&t).ok_or_else(|| BrokerError::Registry(RegistryError::NotFound(format!("tag {t}"))).status())?
+            }
+            None => return Err(BrokerError::BadRequest("selector: give a version or a tag".into()).status()),
+        };
+        reg.get(version).map(Response::new).map_err(|e| BrokerError::from(e).status())
+    }
+
+    type WatchStream = Stream<PolicySnapshot>;
+
+    async fn watch(&self, req: Request<WatchRequest>) -> Result<Response<Self::WatchStream>, Status> {
+        let WatchRequest { tag, after_version } = req.into_inner();
+        let shared = self.0.clone();
+        let mut changed = shared.registry_changed.subscribe();
+        let (tx, rx) = mpsc::channel(2);
+        tokio::spawn(async move {
+            let mut sent = after_version;
+            loop {
+                let snap = {
+                    let reg = shared.registry.lock().unwrap();
+                    reg.resolve(&tag).filter(|&v| v > sent).map(|v| reg.get(v))
+                };
+                match snap {
+                    Some(Ok(s)) => {
+                        sent = s.version;
+                        if tx.send(Ok(s)).await.is_err() {
+                            return;
+                        }
+                    }
+                    Some(Err(e)) => {
+                        let _ = tx.send(Err(BrokerError::from(e).status())).await;
+                        return;
+                    }
+                    None => {}
+                }
+                tokio::select! {
+                    r = changed.changed() => if r.is_err() { return },
+                    _ = tx.closed() => return,
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn list(&self, _: Request<ListRequest>) -> Result<Response<ListReply>, Status> {
+        Ok(Response::new(ListReply { policies: self.0.registry.lock().unwrap().list() }))
+    }
+
+    async fn set_tag(&self, req: Request<SetTagRequest>) -> Result<Response<PolicyInfo>, Status> {
+        let SetTagRequest { tag, version } = req.into_inner();
+        let info = self.0.registry.lock().unwrap().set_tag(&tag, version).map_err(|e| BrokerError::from(e).status())?;
+        self.0.registry_changed.send_modify(|v| *v += 0);
+        Ok(Response::new(info))
+    }
+}

@@ -1,0 +1,105 @@
+//! Chunk validation: shape, dtype, finite values, sizes.
+//!
+//! [`validate`] is the gate every chunk passes before the queue; the learner never sees a
+//! chunk that failed it. A [`ValidationError`] names the field and what is wrong.
+use gallop_proto::codec::{self, CodecError};
+use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
+use gallop_proto::pb::TrajectoryChunk;
+
+/// A chunk that failed validation.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("chunk field `{field}`: {reason}")]
+pub struct ValidationError {
+    /// The field path, e.g. `observations`.
+    pub field: &'static str,
+    /// What is wrong.
+    pub reason: String,
+}
+
+impl ValidationError {
+    /// A short reason class for counters (`shape`, `dtype`, `non_finite`, ...).
+    pub fn kind(&self) -> &'static str {
+        if self.reason.starts_with("shape") {
+            "shape"
+        } else if self.reason.starts_with("dtype") {
+            "dtype"
+        } else if self.reason.contains("non-finite") {
+            "non_finite"
+        } else if self.reason.contains("bytes") {
+            "size"
+        } else {
+            "other"
+        }
+    }
+}
+
+fn err(field: &'static str, e: impl ToString) -> ValidationError {
+    ValidationError { field, reason: e.to_string() }
+}
+
+fn finite(field: &'static str, v: &[f32]) -> Result<(), ValidationError> {
+    match v.iter().position(|x| !x.is_finite()) {
+        None => Ok(()),
+        Some(i) => Err(err(field, format!("non-finite value {} at flat index {i}", v[i]))),
+    }
+}
+
+/// Checks a chunk; `state_dim` is the recurrent state size of the current policy (if known).
+pub fn validate(c: &TrajectoryChunk, max_transitions: u64, state_dim: Option<usize>) -> Result<(), ValidationError> {
+    if c.actor_id.is_empty() {
+        return Err(err("actor_id", "empty"));
+    }
+    let (t, n) = (c.num_steps as usize, c.num_envs as usize);
+    if t == 0 || n == 0 {
+        return Err(err("num_steps", format!("T = {t}, N = {n}: both must be positive")));
+    }
+    if (t * n) as u64 > max_transitions {
+        return Err(err("num_steps", format!("T x N = {} exceeds the limit {max_transitions}", t * n)));
+    }
+    let f = |field: &'static str, tensor, shape: &[usize]| -> Result<(), ValidationError> {
+        let v = codec::decode_f32(tensor, shape).map_err(|e: CodecError| err(field, e))?;
+        finite(field, &v)
+    };
+    f("observations", c.observations.as_ref(), &[t, n, POLICY_OBS_DIM])?;
+    f("privileged_observations", c.privileged_observations.as_ref(), &[t, n, PRIVILEGED_OBS_DIM])?;
+    f("actions", c.actions.as_ref(), &[t, n, NUM_JOINTS])?;
+    f("log_probs", c.log_probs.as_ref(), &[t, n])?;
+    f("rewards", c.rewards.as_ref(), &[t, n])?;
+    f("last_observations", c.last_observations.as_ref(), &[n, POLICY_OBS_DIM])?;
+    f("last_privileged_observations", c.last_privileged_observations.as_ref(), &[n, PRIVILEGED_OBS_DIM])?;
+    let shape = codec::shape_of(c.recurrent_state.as_ref());
+    let sd = match state_dim {
+        Some(s) => s,
+        None if shape.len() == 2 => shape[1],
+        None => return Err(err("recurrent_state", format!("shape {shape:?}, expected [N, state_dim]"))),
+    };
+    f("recurrent_state", c.recurrent_state.as_ref(), &[n, sd])?;
+    let dones = codec::decode_u8(c.dones.as_ref(), &[t, n]).map_err(|e| err("dones", e))?;
+    let timeouts = codec::decode_u8(c.timeouts.as_ref(), &[t, n]).map_err(|e| err("timeouts", e))?;
+    if let Some(i) = dones.iter().position(|&d| d > 1) {
+        return Err(err("dones", format!("value {} at flat index {i} is not 0 or 1", dones[i])));
+    }
+    if let Some(i) = timeouts.iter().zip(&dones).position(|(&o, &d)| o > d) {
+        return Err(err("timeouts", format!("time-out without done at flat index {i}")));
+    }
+    Ok(())
+}
+
+/// Payload size of a chunk in bytes (what the queue bound counts).
+pub fn chunk_bytes(c: &TrajectoryChunk) -> u64 {
+    [
+        &c.observations,
+        &c.privileged_observations,
+        &c.actions,
+        &c.log_probs,
+        &c.rewards,
+        &c.dones,
+        &c.timeouts,
+        &c.recurrent_state,
+        &c.last_observations,
+        &c.last_privileged_observations,
+    ]
+    .iter()
+    .map(|t| t.as_ref().map(|t| t.data.len() as u64).unwrap_or(0))
+    .sum()
+}

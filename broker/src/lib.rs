@@ -1,0 +1,45 @@
+//! The broker: the one place trajectories and policies meet.
+//!
+//! Layers, bottom up (mini-redis style):
+//! - [`ingest`]: validation of every chunk, with typed errors naming the field.
+//! - [`queue`]: byte-bounded chunk queue (backpressure) with the policy-lag cap.
+//! - [`registry`]: content-addressed policy snapshots on disk (write, fsync, rename), tags.
+//! - [`grpc`]: tonic adapters; the only code that builds a `tonic::Status`.
+//! - [`server`]: `run(listener, cfg, shutdown)` with health and reflection.
+#![warn(missing_docs)]
+
+pub mod grpc;
+pub mod ingest;
+pub mod queue;
+pub mod registry;
+pub mod server;
+
+use serde::{Deserialize, Serialize};
+
+/// `[broker]`: queue and registry settings.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct BrokerConfig {
+    /// Address to listen on (separate-process mode). Default "127.0.0.1:50051".
+    pub listen: String,
+    /// Queue bound in bytes of chunk payload; ingest waits when full. Default 512 MiB.
+    pub queue_bytes: u64,
+    /// Chunks older than latest - max_policy_lag versions are dropped at pull. Default 4.
+    pub max_policy_lag: u64,
+    /// Largest accepted T x N per chunk. Default 65536.
+    pub max_transitions: u64,
+    /// Registry folder; empty means `<run-dir>/registry`.
+    pub registry_dir: String,
+}
+
+impl Default for BrokerConfig {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:50051".into(),
+            queue_bytes: 512 << 20,
+            max_policy_lag: 4,
+            max_transitions: 65536,
+            registry_dir: String::new(),
+        }
+    }
+}

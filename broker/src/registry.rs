@@ -1,0 +1,189 @@
+//! The policy registry on disk: content-addressed snapshots, versions and tags.
+//!
+//! Layout under the registry folder: `blobs/<sha256>.onnx` (immutable) and `index.json`
+//! (versions, their digests, manifests and the tag map). Every file is written to a temp
+//! name, fsynced, renamed into place and the folder fsynced, so a crash leaves either the
+//! old or the new file, never half of one. The registry survives restarts.
+use gallop_proto::pb::{Manifest, PolicyInfo, PolicySnapshot};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+pub use gallop_proto::durable::write_atomic;
+use std::path::{Path, PathBuf};
+
+/// Registry failures.
+#[derive(Debug, thiserror::Error)]
+pub enum RegistryError {
+    /// Unknown version or tag.
+    #[error("not found: {0}")]
+    NotFound(String),
+    /// The snapshot is not acceptable (digest, empty bytes).
+    #[error("invalid snapshot: {0}")]
+    Invalid(String),
+    /// Disk trouble.
+    #[error("registry i/o at {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Entry {
+    version: u64,
+    sha256: String,
+    size_bytes: u64,
+    iteration: u64,
+    manifest: Option<Manifest>,
+}
+
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
+struct Index {
+    versions: Vec<Entry>,
+    tags: BTreeMap<String, u64>,
+}
+
+/// The registry. Not internally synchronised: the gRPC layer holds it behind a mutex.
+pub struct Registry {
+    dir: PathBuf,
+    index: Index,
+}
+
+impl Registry {
+    /// Opens (or creates) the registry at `dir`.
+    pub fn open(dir: impl Into<PathBuf>) -> Result<Self, RegistryError> {
+        let dir = dir.into();
+        let io = |path: &Path| {
+            let path = path.to_path_buf();
+            move |source| RegistryError::Io { path, source }
+        };
+        std::fs::create_dir_all(dir.join("blobs")).map_err(io(&dir))?;
+        let ip = dir.join("index.json");
+        let index = match std::fs::read(&ip) {
+            Ok(b) => serde_json::from_slice(&b).map_err(|e| RegistryError::Invalid(format!("{}: {e}", ip.display())))?,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Index::default(),
+            Err(e) => return Err(io(&ip)(e)),
+        };
+        Ok(Self { dir, index })
+    }
+
+    fn save_index(&self) -> Result<(), RegistryError> {
+        let p = self.dir.join("index.json");
+        let bytes = serde_json::to_vec_pretty(&self.index).expect("index serialises");
+        write_atomic(&p, &bytes).map_err(|source| RegistryError::Io { path: p, source })
+    }
+
+    fn blob_path(&self, sha: &str) -> PathBuf {
+        self.dir.join("blobs").join(format!("{sha}.onnx"))
+    }
+
+    /// The newest version (0 when empty).
+    pub fn latest_version(&self) -> u64 {
+        self.index.versions.last().map(|e| e.version).unwrap_or(0)
+    }
+
+    /// Stores a snapshot as the next version and tags it `latest`. The digest is checked.
+    pub fn publish(&mut self, snap: &PolicySnapshot) -> Result<PolicyInfo, RegistryError> {
+        if snap.onnx.is_empty() {
+            return Err(RegistryError::Invalid("empty onnx".into()));
+        }
+        let sha = gallop_proto_sha(&snap.onnx);
+        if !snap.sha256.is_empty() && snap.sha256 != sha {
+            return Err(RegistryError::Invalid(format!("sha256 {} does not match the bytes ({sha})", snap.sha256)));
+        }
+        let path = self.blob_path(&sha);
+        if !path.exists() {
+            write_atomic(&path, &snap.onnx).map_err(|source| RegistryError::Io { path: path.clone(), source })?;
+        }
+        let version = self.latest_version().max(snap.version.saturating_sub(1)) + 1;
+        self.index.versions.push(Entry { version, sha256: sha, size_bytes: snap.onnx.len() as u64, iteration: snap.iteration, manifest: snap.manifest.clone() });
+        self.index.tags.insert("latest".into(), version);
+        for t in &snap.tags {
+            self.index.tags.insert(t.clone(), version);
+        }
+        self.save_index()?;
+        Ok(self.info(version).expect("just added"))
+    }
+
+    /// Points `tag` at `version`.
+    pub fn set_tag(&mut self, tag: &str, version: u64) -> Result<PolicyInfo, RegistryError> {
+        if tag.is_empty() {
+            return Err(RegistryError::Invalid("empty tag".into()));
+        }
+        if !self.index.versions.iter().any(|e| e.version == version) {
+            return Err(RegistryError::NotFound(format!("version {version}")));
+        }
+        self.index.tags.insert(tag.into(), version);
+        self.save_index()?;
+        Ok(self.info(version).expect("exists"))
+    }
+
+    /// The version a tag points at.
+    pub fn resolve(&self, tag: &str) -> Option<u64> {
+        self.index.tags.get(if tag.is_empty() { "latest" } else { tag }).copied()
+    }
+
+    fn entry(&self, version: u64) -> Option<&Entry> {
+        self.index.versions.iter().find(|e| e.version == version)
+    }
+
+    fn tags_of(&self, version: u64) -> Vec<String> {
+        self.index.tags.iter().filter(|(_, v)| **v == version).map(|(t, _)| t.clone()).collect()
+    }
+
+    /// Metadata of one version.
+    pub fn info(&self, version: u64) -> Option<PolicyInfo> {
+        self.entry(version).map(|e| PolicyInfo { version, sha256: e.sha256.clone(), size_bytes: e.size_bytes, iteration: e.iteration, tags: self.tags_of(version) })
+    }
+
+    /// Every version, oldest first.
+    pub fn list(&self) -> Vec<PolicyInfo> {
+        self.index.versions.iter().filter_map(|e| self.info(e.version)).collect()
+    }
+
+    /// The full snapshot of one version (bytes read from disk and re-verified).
+    pub fn get(&self, version: u64) -> Result<PolicySnapshot, RegistryError> {
+        let e = self.entry(version).ok_or_else(|| RegistryError::NotFound(format!("version {version}")))?;
+        let path = self.blob_path(&e.sha256);
+        let onnx = std::fs::read(&path).map_err(|source| RegistryError::Io { path: path.clone(), source })?;
+        if gallop_proto_sha(&onnx) != e.sha256 {
+            return Err(RegistryError::Invalid(format!("{} is corrupt", path.display())));
+        }
+        Ok(PolicySnapshot { version, sha256: e.sha256.clone(), onnx, manifest: e.manifest.clone(), iteration: e.iteration, tags: self.tags_of(version) })
+    }
+}
+
+fn gallop_proto_sha(b: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    hex::encode(Sha256::digest(b))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn publish_tag_and_reopen() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut r = Registry::open(dir.path()).unwrap();
+        let snap = PolicySnapshot { onnx: b"model-a".to_vec(), iteration: 3, ..Default::default() };
+        let a = r.publish(&snap).unwrap();
+        assert_eq!(a.version, 1);
+        let b = r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), ..Default::default() }).unwrap();
+        assert_eq!(b.version, 2);
+        r.set_tag("promoted", 1).unwrap();
+        assert!(matches!(r.set_tag("promoted", 9), Err(RegistryError::NotFound(_))));
+        let bad = PolicySnapshot { onnx: b"x".to_vec(), sha256: "00".into(), ..Default::default() };
+        assert!(matches!(r.publish(&bad), Err(RegistryError::Invalid(_))));
+        drop(r);
+        let r = Registry::open(dir.path()).unwrap();
+        assert_eq!(r.resolve("latest"), Some(2));
+        assert_eq!(r.resolve("promoted"), Some(1));
+        assert_eq!(r.get(1).unwrap().onnx, b"model-a");
+        assert_eq!(r.get(1).unwrap().iteration, 3);
+        // No temp files remain.
+        let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp")).collect();
+        assert!(leftovers.is_empty());
+    }
+}

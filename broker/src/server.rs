@@ -1,0 +1,63 @@
+//! The broker server: both services plus grpc.health.v1 and reflection.
+use crate::grpc::{PolicyFetchService, Shared, TrajectoriesService};
+use crate::registry::{Registry, RegistryError};
+use crate::BrokerConfig;
+use gallop_proto::MAX_MESSAGE_BYTES;
+use gallop_proto::pb::policy_fetch_server::PolicyFetchServer;
+use gallop_proto::pb::trajectories_server::TrajectoriesServer;
+use std::future::Future;
+use std::path::Path;
+use std::sync::Arc;
+use tokio::net::TcpListener;
+use tokio_stream::wrappers::TcpListenerStream;
+
+/// Why the server stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// The registry did not open.
+    #[error(transparent)]
+    Registry(#[from] RegistryError),
+    /// Transport failure.
+    #[error("transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// Reflection setup failed.
+    #[error("reflection: {0}")]
+    Reflection(String),
+}
+
+/// Serves the broker on `listener` until `shutdown` resolves; returns the shared state
+/// through `on_ready` first (single-node mode and tests read counters from it).
+pub async fn run(
+    listener: TcpListener,
+    cfg: BrokerConfig,
+    registry_dir: &Path,
+    on_ready: impl FnOnce(Arc<Shared>),
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), ServerError> {
+    let registry = Registry::open(registry_dir)?;
+    let shared = Shared::new(cfg, registry);
+    on_ready(shared.clone());
+    let (health_reporter, health) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<TrajectoriesServer<TrajectoriesService>>().await;
+    health_reporter.set_serving::<PolicyFetchServer<PolicyFetchService>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(gallop_proto::pb::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| ServerError::Reflection(e.to_string()))?;
+    let traj = TrajectoriesServer::new(TrajectoriesService(shared.clone()))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let fetch = PolicyFetchServer::new(PolicyFetchService(shared.clone()))
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    tracing::info!("broker: serving gallop.v1.Trajectories, gallop.v1.PolicyFetch, grpc.health.v1, reflection on {}", listener.local_addr().map(|a| a.to_string()).unwrap_or_default());
+    tonic::transport::Server::builder()
+        .add_service(health)
+        .add_service(reflection)
+        .add_service(traj)
+        .add_service(fetch)
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
+        .await?;
+    Ok(())
+}

@@ -1,0 +1,9 @@
+//! The robot side of Gallop.
+//!
+//! - [`obs`]: the only observation builder; the actor's simulation uses it too, so the
+//!   robot sees exactly what training saw.
+//! - [`policy`]: runs a policy snapshot (ONNX) with tract, recurrent state in and out.
+#![warn(missing_docs)]
+
+pub mod obs;
+pub mod policy;

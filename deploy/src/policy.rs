@@ -1,0 +1,127 @@
+//! Runs a policy snapshot with tract.
+//!
+//! A snapshot is one ONNX file whose inputs are the policy observation `[B, obs_dim]` and the
+//! recurrent state `[B, state_dim]` (state_dim may be 0), and whose outputs are the action
+//! means `[B, 12]`, the new recurrent state and the per-joint log-std `[12]`. The robot
+//! contract (a [`Manifest`]) sits in the ONNX `metadata_props` under [`MANIFEST_KEY`].
+use gallop_proto::pb::Manifest;
+use sha2::{Digest, Sha256};
+use tract_onnx::prelude::*;
+
+/// The metadata_props key holding the manifest as JSON.
+pub const MANIFEST_KEY: &str = "gallop.manifest";
+
+/// Why a snapshot could not be loaded or run.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    /// The ONNX bytes did not parse or optimise.
+    #[error("onnx: {0}")]
+    Onnx(String),
+    /// The digest did not match the bytes.
+    #[error("sha256 mismatch: expected {expected}, got {actual}")]
+    Digest {
+        /// From the snapshot.
+        expected: String,
+        /// Of the bytes.
+        actual: String,
+    },
+    /// An input had the wrong size.
+    #[error("input {name}: {got} values, expected {want}")]
+    Input {
+        /// Tensor name.
+        name: &'static str,
+        /// Found.
+        got: usize,
+        /// Expected.
+        want: usize,
+    },
+}
+
+/// Lower-case hex sha256 of `bytes`.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    hex::encode(Sha256::digest(bytes))
+}
+
+/// A loaded policy for a fixed batch size.
+pub struct Policy {
+    plan: std::sync::Arc<TypedRunnableModel>,
+    batch: usize,
+    obs_dim: usize,
+    state_dim: usize,
+    /// The manifest read from the metadata.
+    pub manifest: Manifest,
+}
+
+/// One forward pass.
+#[derive(Debug, Clone)]
+pub struct PolicyOutput {
+    /// `[B, 12]` action means.
+    pub actions: Vec<f32>,
+    /// `[B, state_dim]` next recurrent state.
+    pub state: Vec<f32>,
+    /// `[12]` log standard deviation of the Gaussian.
+    pub log_std: Vec<f32>,
+}
+
+impl Policy {
+    /// Loads `onnx` for batches of `batch` robots.
+    pub fn load(onnx: &[u8], batch: usize) -> Result<Self, PolicyError> {
+        let err = |e: TractError| PolicyError::Onnx(format!("{e:#}"));
+        let proto = tract_onnx::onnx().proto_model_for_read(&mut &onnx[..]).map_err(err)?;
+        let manifest_json = proto
+            .metadata_props
+            .iter()
+            .find(|p| p.key == MANIFEST_KEY)
+            .map(|p| p.value.clone())
+            .ok_or_else(|| PolicyError::Onnx(format!("metadata_props has no {MANIFEST_KEY}")))?;
+        let manifest: Manifest =
+            serde_json::from_str(&manifest_json).map_err(|e| PolicyError::Onnx(format!("manifest: {e}")))?;
+        let obs_dim = manifest.obs_layout.iter().map(|f| f.size as usize).sum::<usize>() * manifest.history_len as usize;
+        let state_dim = manifest.recurrent_state_shape.iter().product::<u32>() as usize;
+        let model = tract_onnx::onnx()
+            .model_for_proto_model(&proto)
+            .and_then(|m| m.with_input_fact(0, f32::fact([batch, obs_dim]).into()))
+            .and_then(|m| m.with_input_fact(1, f32::fact([batch, state_dim]).into()))
+            .and_then(|m| m.into_optimized())
+            .and_then(|m| m.into_runnable())
+            .map_err(err)?;
+        Ok(Self { plan: model, batch, obs_dim, state_dim, manifest })
+    }
+
+    /// Verifies `sha256` against `onnx`, then loads it.
+    pub fn load_verified(onnx: &[u8], sha256: &str, batch: usize) -> Result<Self, PolicyError> {
+        let actual = sha256_hex(onnx);
+        if actual != sha256 {
+            return Err(PolicyError::Digest { expected: sha256.to_string(), actual });
+        }
+        Self::load(onnx, batch)
+    }
+
+    /// Policy input size per robot.
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim
+    }
+
+    /// Recurrent state size per robot.
+    pub fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+
+    /// Runs the policy on `obs` (`[B, obs_dim]`) and `state` (`[B, state_dim]`).
+    pub fn run(&self, obs: &[f32], state: &[f32]) -> Result<PolicyOutput, PolicyError> {
+        if obs.len() != self.batch * self.obs_dim {
+            return Err(PolicyError::Input { name: "obs", got: obs.len(), want: self.batch * self.obs_dim });
+        }
+        if state.len() != self.batch * self.state_dim {
+            return Err(PolicyError::Input { name: "state", got: state.len(), want: self.batch * self.state_dim });
+        }
+        let err = |e: TractError| PolicyError::Onnx(format!("{e:#}"));
+        let o = tract_ndarray::Array2::from_shape_vec((self.batch, self.obs_dim), obs.to_vec()).expect("checked");
+        let s = tract_ndarray::Array2::from_shape_vec((self.batch, self.state_dim), state.to_vec()).expect("checked");
+        let out = self.plan.run(tvec!(Tensor::from(o).into(), Tensor::from(s).into())).map_err(err)?;
+        let take = |i: usize| -> Result<Vec<f32>, PolicyError> {
+            Ok(out[i].to_plain_array_view::<f32>().map_err(err)?.iter().copied().collect())
+        };
+        Ok(PolicyOutput { actions: take(0)?, state: take(1)?, log_std: take(2)? })
+    }
+}

@@ -1,0 +1,203 @@
+//! Our own ONNX writer for the deployable path (tract_onnx's protobuf types, prost encoding).
+//!
+//! Graph (opset 17), batch dimension symbolic:
+//! `obs [B, obs_dim]` -> Sub(mean) -> Div(std) -> (MatMul, Add, Elu)* -> MatMul, Add -> `actions [B, 12]`;
+//! `state_in [B, S]` -> Identity -> `state_out [B, S]` (S = 0 for the MLP: the state is
+//! explicit even when empty, so the deploy loop never changes shape when the PS-Net lands);
+//! `log_std [12]` as a constant output. The manifest sits in `metadata_props`.
+use crate::model::{ActorCritic, Normalizer};
+use crate::optim::read_params;
+use burn::module::Module;
+use gallop_deploy::policy::MANIFEST_KEY;
+use gallop_proto::pb::Manifest;
+use prost::Message;
+use tract_onnx::pb::tensor_shape_proto::{dimension, Dimension};
+use tract_onnx::pb::{
+    type_proto, AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto, TensorProto,
+    TensorShapeProto, TypeProto, ValueInfoProto,
+};
+
+/// ONNX tensor names of the deployable graph.
+pub mod names {
+    /// Policy observation input.
+    pub const OBS: &str = "obs";
+    /// Recurrent state input.
+    pub const STATE_IN: &str = "state_in";
+    /// Action means output.
+    pub const ACTIONS: &str = "actions";
+    /// Recurrent state output.
+    pub const STATE_OUT: &str = "state_out";
+    /// Log-std output.
+    pub const LOG_STD: &str = "log_std";
+}
+
+const FLOAT: i32 = 1;
+
+fn initializer(name: &str, dims: &[usize], data: &[f32]) -> TensorProto {
+    TensorProto {
+        name: name.into(),
+        dims: dims.iter().map(|&d| d as i64).collect(),
+        data_type: FLOAT,
+        raw_data: data.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        ..Default::default()
+    }
+}
+
+fn value_info(name: &str, dims: &[Option<usize>]) -> ValueInfoProto {
+    let dim = dims
+        .iter()
+        .map(|d| Dimension {
+            value: Some(match d {
+                Some(v) => dimension::Value::DimValue(*v as i64),
+                None => dimension::Value::DimParam("batch".into()),
+            }),
+            ..Default::default()
+        })
+        .collect();
+    ValueInfoProto {
+        name: name.into(),
+        r#type: Some(TypeProto {
+            value: Some(type_proto::Value::TensorType(type_proto::Tensor { elem_type: FLOAT, shape: Some(TensorShapeProto { dim }) })),
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn node(op: &str, inputs: &[&str], output: &str, attrs: Vec<AttributeProto>) -> NodeProto {
+    NodeProto {
+        op_type: op.into(),
+        name: format!("{op}_{output}"),
+        input: inputs.iter().map(|s| s.to_string()).collect(),
+        output: vec![output.into()],
+        attribute: attrs,
+        ..Default::default()
+    }
+}
+
+/// Serialises the deployable policy: normaliser + actor MLP + log-std, with `manifest`.
+pub fn export_onnx(model: &ActorCritic, obs_norm: Option<&Normalizer>, manifest: &Manifest) -> Vec<u8> {
+    let obs_dim = model.actor.layers[0].weight.val().dims()[0];
+    let mut inits = Vec::new();
+    let mut nodes = Vec::new();
+    let mut x = names::OBS.to_string();
+    if let Some(n) = obs_norm {
+        let mean: Vec<f32> = n.mean.iter().map(|&m| m as f32).collect();
+        inits.push(initializer("obs_mean", &[obs_dim], &mean));
+        inits.push(initializer("obs_std", &[obs_dim], &n.std()));
+        nodes.push(node("Sub", &[&x, "obs_mean"], "obs_centred", vec![]));
+        nodes.push(node("Div", &["obs_centred", "obs_std"], "obs_normalised", vec![]));
+        x = "obs_normalised".into();
+    }
+    let params = read_params(&model.actor);
+    let layers = model.actor.layers.len();
+    for l in 0..layers {
+        // Visiting order of a Linear: weight [in, out], then bias [out].
+        let (ws, w) = (&params.shapes[2 * l], &params.values[2 * l]);
+        let (bs, b) = (&params.shapes[2 * l + 1], &params.values[2 * l + 1]);
+        let (wn, bn) = (format!("actor.{l}.weight"), format!("actor.{l}.bias"));
+        inits.push(initializer(&wn, ws, w));
+        inits.push(initializer(&bn, bs, b));
+        let mm = format!("actor.{l}.matmul");
+        nodes.push(node("MatMul", &[&x, &wn], &mm, vec![]));
+        let out = if l + 1 == layers { names::ACTIONS.to_string() } else { format!("actor.{l}.linear") };
+        nodes.push(node("Add", &[&mm, &bn], &out, vec![]));
+        if l + 1 < layers {
+            let act = format!("actor.{l}.elu");
+            let alpha = AttributeProto { name: "alpha".into(), r#type: 1, f: 1.0, ..Default::default() };
+            nodes.push(node("Elu", &[&out], &act, vec![alpha]));
+            x = act;
+        }
+    }
+    let log_std: Vec<f32> = model.log_std.val().into_data().convert::<f32>().as_slice::<f32>().unwrap().to_vec();
+    let na = log_std.len();
+    inits.push(initializer("log_std_value", &[na], &log_std));
+    nodes.push(node("Identity", &["log_std_value"], names::LOG_STD, vec![]));
+    nodes.push(node("Identity", &[names::STATE_IN], names::STATE_OUT, vec![]));
+    let state_dim = manifest.recurrent_state_shape.iter().product::<u32>() as usize;
+    let graph = GraphProto {
+        name: "gallop_policy".into(),
+        node: nodes,
+        initializer: inits,
+        input: vec![value_info(names::OBS, &[None, Some(obs_dim)]), value_info(names::STATE_IN, &[None, Some(state_dim)])],
+        output: vec![
+            value_info(names::ACTIONS, &[None, Some(na)]),
+            value_info(names::STATE_OUT, &[None, Some(state_dim)]),
+            value_info(names::LOG_STD, &[Some(na)]),
+        ],
+        ..Default::default()
+    };
+    let model_proto = ModelProto {
+        ir_version: 8,
+        opset_import: vec![OperatorSetIdProto { domain: String::new(), version: 17 }],
+        producer_name: "gallop".into(),
+        producer_version: env!("CARGO_PKG_VERSION").into(),
+        graph: Some(graph),
+        metadata_props: vec![StringStringEntryProto { key: MANIFEST_KEY.into(), value: serde_json::to_string(manifest).expect("manifest serialises") }],
+        ..Default::default()
+    };
+    model_proto.encode_to_vec()
+}
+
+/// The manifest of the Lite3 policy for the given robot settings.
+pub struct ManifestInputs<'a> {
+    /// Joint names in order.
+    pub joint_names: Vec<String>,
+    /// Default joint pose.
+    pub default_joint_pos: &'a [f32],
+    /// Action scale per joint.
+    pub action_scale: &'a [f32],
+    /// kp per joint.
+    pub kp: &'a [f32],
+    /// kd per joint.
+    pub kd: &'a [f32],
+    /// Torque limit per joint.
+    pub torque_limits: &'a [f32],
+    /// Physics dt.
+    pub sim_dt: f32,
+    /// Decimation.
+    pub decimation: u32,
+    /// Raw action clip.
+    pub action_clip: f32,
+}
+
+/// Builds the robot contract carried by every snapshot.
+pub fn manifest(m: &ManifestInputs, state_shape: Vec<u32>) -> Manifest {
+    use gallop_proto::obs_spec::{frame_layout, DEFAULT_SCALES, HISTORY_LEN};
+    Manifest {
+        robot: "lite3".into(),
+        joint_names: m.joint_names.clone(),
+        default_joint_pos: m.default_joint_pos.to_vec(),
+        action_scale: m.action_scale.to_vec(),
+        kp: m.kp.to_vec(),
+        kd: m.kd.to_vec(),
+        control_dt: m.sim_dt * m.decimation as f32,
+        sim_dt: m.sim_dt,
+        decimation: m.decimation,
+        obs_layout: frame_layout(&DEFAULT_SCALES),
+        history_len: HISTORY_LEN as u32,
+        recurrent_state_shape: state_shape,
+        input_name: names::OBS.into(),
+        state_input_name: names::STATE_IN.into(),
+        output_name: names::ACTIONS.into(),
+        state_output_name: names::STATE_OUT.into(),
+        log_std_name: names::LOG_STD.into(),
+        action_clip: m.action_clip,
+        torque_limits: m.torque_limits.to_vec(),
+    }
+}
+
+/// Host forward of the exported path (normaliser + actor), for tests against tract.
+pub fn reference_forward(model: &ActorCritic, obs_norm: Option<&Normalizer>, obs: &[f32]) -> Vec<f32> {
+    let mut x = obs.to_vec();
+    if let Some(n) = obs_norm {
+        n.apply(&mut x);
+    }
+    let m = model.valid();
+    let device = m.log_std.val().device();
+    let rows = x.len() / m.actor.layers[0].weight.val().dims()[0];
+    let t = burn::tensor::Tensor::<2>::from_data(burn::tensor::TensorData::new(x, [rows, obs.len() / rows]), &device);
+    m.act(t).into_data().convert::<f32>().as_slice::<f32>().unwrap().to_vec()
+}
+
+use burn::module::AutodiffModule;

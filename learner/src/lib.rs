@@ -1,0 +1,23 @@
+//! The learner: PPO on an actor-critic in burn, ONNX export, checkpoints, metrics.
+//!
+//! rsl_rl's split by role:
+//! - [`config`]: `[learner]`, every hyperparameter with its default.
+//! - [`model`]: the networks (MLP actor-critic now; the PS-Net slots in behind the same
+//!   `forward` surface) and the empirical observation normaliser.
+//! - [`storage`]: trajectory chunks -> batch, GAE, minibatch generator.
+//! - [`ppo`]: the update, reading top to bottom; [`ppo::LossStats`] names every term.
+//! - [`optim`]: Adam with a global grad-norm clip over host-side state (checkpointable).
+//! - [`export`]: our own ONNX writer for the deployable path.
+//! - [`checkpoint`]: everything needed to resume exactly.
+//! - [`runner`]: pull batches from the broker, update, publish, checkpoint, log.
+#![warn(missing_docs)]
+
+pub mod checkpoint;
+pub mod config;
+pub mod export;
+pub mod model;
+pub mod optim;
+pub mod ppo;
+pub mod rng;
+pub mod runner;
+pub mod storage;

@@ -1,0 +1,151 @@
+//! Adam with a global gradient-norm clip, over host-side state.
+//!
+//! burn computes the gradients; this module reads them per parameter (in the module's
+//! visiting order, which is fixed), scales them by `min(1, max_norm / ‖g‖)` over *all*
+//! parameters together (burn's clipping is per parameter), and applies Adam. The moment
+//! vectors are plain `Vec<f32>`s so a checkpoint holds them exactly.
+use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
+use burn::optim::GradientsParams;
+use burn::tensor::{Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+/// Adam state and constants.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Adam {
+    /// β1. Default 0.9.
+    pub beta1: f32,
+    /// β2. Default 0.999.
+    pub beta2: f32,
+    /// ε. Default 1e-8.
+    pub eps: f32,
+    /// Steps taken (for bias correction).
+    pub step: u64,
+    /// First moments, one vector per parameter in visiting order.
+    pub m: Vec<Vec<f32>>,
+    /// Second moments.
+    pub v: Vec<Vec<f32>>,
+}
+
+impl Default for Adam {
+    fn default() -> Self {
+        Self { beta1: 0.9, beta2: 0.999, eps: 1e-8, step: 0, m: Vec::new(), v: Vec::new() }
+    }
+}
+
+/// Host copies of every float parameter, in visiting order.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HostParams {
+    /// Shapes.
+    pub shapes: Vec<Vec<usize>>,
+    /// Values, row-major.
+    pub values: Vec<Vec<f32>>,
+}
+
+fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().as_slice::<f32>().expect("f32 data").to_vec()
+}
+
+struct ReadParams(HostParams);
+impl ModuleVisitor for ReadParams {
+    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+        let t = p.val();
+        self.0.shapes.push(t.dims().to_vec());
+        self.0.values.push(host(t));
+    }
+}
+
+/// Every parameter of `m` on the host.
+pub fn read_params<M: Module>(m: &M) -> HostParams {
+    let mut r = ReadParams(HostParams { shapes: Vec::new(), values: Vec::new() });
+    m.visit(&mut r);
+    r.0
+}
+
+struct ReadGrads<'a> {
+    grads: &'a GradientsParams,
+    out: Vec<Option<Vec<f32>>>,
+}
+impl ModuleVisitor for ReadGrads<'_> {
+    fn visit_float<const D: usize>(&mut self, p: &Param<Tensor<D>>) {
+        self.out.push(self.grads.get::<D>(p.id).map(host));
+    }
+}
+
+/// The gradients of `m`'s parameters (None where a parameter got none), in visiting order.
+pub fn read_grads<M: Module>(m: &M, grads: &GradientsParams) -> Vec<Option<Vec<f32>>> {
+    let mut r = ReadGrads { grads, out: Vec::new() };
+    m.visit(&mut r);
+    r.out
+}
+
+/// Global L2 norm over all gradients.
+pub fn global_norm(grads: &[Option<Vec<f32>>]) -> f32 {
+    grads.iter().flatten().flat_map(|g| g.iter()).map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt() as f32
+}
+
+struct Replace<F: FnMut(usize, &mut Vec<f32>)> {
+    idx: usize,
+    f: F,
+}
+impl<F: FnMut(usize, &mut Vec<f32>)> ModuleMapper for Replace<F> {
+    fn map_float<const D: usize>(&mut self, p: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let (id, t, mapper) = p.consume();
+        let device = t.device();
+        let dims = t.dims();
+        let mut values = host(t);
+        (self.f)(self.idx, &mut values);
+        self.idx += 1;
+        let t = Tensor::<D>::from_data(TensorData::new(values, dims), &device).require_grad();
+        Param::from_mapped_value(id, t, mapper)
+    }
+}
+
+/// Overwrites every parameter of `m` from host values (checkpoint loading).
+pub fn write_params<M: Module>(m: M, p: &HostParams) -> M {
+    m.map(&mut Replace {
+        idx: 0,
+        f: |i: usize, v: &mut Vec<f32>| {
+            assert_eq!(v.len(), p.values[i].len(), "parameter {i}: checkpoint shape differs from the model");
+            v.copy_from_slice(&p.values[i]);
+        },
+    })
+}
+
+impl Adam {
+    /// Clips `grads` to `max_norm` globally and takes one Adam step at `lr`.
+    /// Returns the pre-clip global norm.
+    pub fn step<M: Module>(&mut self, m: M, grads: GradientsParams, lr: f64, max_norm: f32) -> (M, f32) {
+        let g = read_grads(&m, &grads);
+        let norm = global_norm(&g);
+        let scale = if norm > max_norm { max_norm / (norm + 1e-6) } else { 1.0 };
+        if self.m.len() != g.len() {
+            self.m = g.iter().map(|_| Vec::new()).collect();
+            self.v = self.m.clone();
+        }
+        self.step += 1;
+        let (b1, b2, eps) = (self.beta1, self.beta2, self.eps);
+        let bc1 = 1.0 - b1.powi(self.step as i32);
+        let bc2 = 1.0 - b2.powi(self.step as i32);
+        let lr = lr as f32;
+        let (ms, vs) = (&mut self.m, &mut self.v);
+        let m = m.map(&mut Replace {
+            idx: 0,
+            f: |i: usize, w: &mut Vec<f32>| {
+                let Some(gi) = &g[i] else { return };
+                if ms[i].len() != w.len() {
+                    ms[i] = vec![0.0; w.len()];
+                    vs[i] = vec![0.0; w.len()];
+                }
+                for k in 0..w.len() {
+                    let gk = gi[k] * scale;
+                    ms[i][k] = b1 * ms[i][k] + (1.0 - b1) * gk;
+                    vs[i][k] = b2 * vs[i][k] + (1.0 - b2) * gk * gk;
+                    let mh = ms[i][k] / bc1;
+                    let vh = vs[i][k] / bc2;
+                    w[k] -= lr * mh / (vh.sqrt() + eps);
+                }
+            },
+        });
+        (m, norm)
+    }
+}

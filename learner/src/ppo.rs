@@ -1,0 +1,277 @@
+//! PPO (rsl_rl's algorithm, CleanRL's legibility).
+//!
+//! [`Ppo::update`] reads top to bottom: normalise inputs; values of the batch; bootstrap
+//! time-outs; GAE; then per epoch and minibatch: recompute log-probs and values, adapt the
+//! learning rate from the KL to the pre-update policy, clipped surrogate + clipped value
+//! loss - entropy bonus (one line, every coefficient visible), global grad clip, Adam.
+use crate::config::LearnerConfig;
+use crate::model::{ActorCritic, Normalizer};
+use crate::optim::Adam;
+use crate::rng::SplitMix64;
+use crate::storage::{self, Batch};
+use burn::module::{AutodiffModule, Module};
+use burn::optim::GradientsParams;
+use burn::tensor::{Device, Tensor, TensorData};
+use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
+use serde::Serialize;
+
+/// ln(2π) / 2.
+pub const HALF_LOG_2PI: f32 = 0.918_938_5;
+
+/// Means of every loss term and diagnostic over one update.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct LossStats {
+    /// Clipped surrogate loss (policy).
+    pub surrogate: f32,
+    /// (Clipped) value loss.
+    pub value: f32,
+    /// Entropy of the action distribution.
+    pub entropy: f32,
+    /// Total loss.
+    pub total: f32,
+    /// Mean KL(old || new) over minibatches.
+    pub kl: f32,
+    /// Fraction of samples with |ratio - 1| > ε.
+    pub clip_fraction: f32,
+    /// 1 - Var[R - V] / Var[R] of the pre-update values.
+    pub explained_variance: f32,
+    /// Mean pre-clip global gradient norm.
+    pub grad_norm: f32,
+    /// Learning rate after the update.
+    pub learning_rate: f64,
+    /// Mean action standard deviation.
+    pub action_std: f32,
+    /// Mean return target.
+    pub mean_return: f32,
+}
+
+/// Learner state: network, optimiser, schedule, normalisers, RNG.
+pub struct Ppo {
+    /// The network (on an autodiff device).
+    pub model: ActorCritic,
+    /// Adam state.
+    pub adam: Adam,
+    /// Current learning rate (adaptive).
+    pub lr: f64,
+    /// Hyperparameters.
+    pub cfg: LearnerConfig,
+    /// Policy-observation statistics.
+    pub obs_norm: Normalizer,
+    /// Privileged-observation statistics.
+    pub priv_norm: Normalizer,
+    /// Minibatch shuffling.
+    pub rng: SplitMix64,
+    /// Updates done.
+    pub iteration: u64,
+    /// The autodiff device.
+    pub device: Device,
+}
+
+fn tensor2(v: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(v, [rows, cols]), device)
+}
+
+fn tensor1(v: Vec<f32>, device: &Device) -> Tensor<1> {
+    let n = v.len();
+    Tensor::from_data(TensorData::new(v, [n]), device)
+}
+
+fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data().convert::<f32>().as_slice::<f32>().expect("f32").to_vec()
+}
+
+fn gather(src: &[f32], dim: usize, idx: &[usize]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(idx.len() * dim);
+    for &i in idx {
+        out.extend_from_slice(&src[i * dim..(i + 1) * dim]);
+    }
+    out
+}
+
+/// The CPU autodiff device (burn's flex backend).
+pub fn default_device() -> Device {
+    Device::flex().autodiff()
+}
+
+impl Ppo {
+    /// A fresh learner.
+    pub fn new(cfg: LearnerConfig, device: Device) -> Self {
+        device.seed(cfg.seed);
+        let model = ActorCritic::new(POLICY_OBS_DIM, PRIVILEGED_OBS_DIM, NUM_JOINTS, &cfg, &device);
+        Self {
+            model,
+            adam: Adam::default(),
+            lr: cfg.learning_rate,
+            rng: SplitMix64::new(cfg.seed),
+            obs_norm: Normalizer::new(POLICY_OBS_DIM),
+            priv_norm: Normalizer::new(PRIVILEGED_OBS_DIM),
+            iteration: 0,
+            device,
+            cfg,
+        }
+    }
+
+    /// Forward without gradients, in chunks: (means `[B, 12]`, values `[B]`).
+    fn evaluate(&self, obs: &[f32], privileged: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        let m = self.model.valid();
+        let device = m.log_std.val().device();
+        let b = privileged.len() / PRIVILEGED_OBS_DIM;
+        let (mut mu, mut v) = (Vec::new(), Vec::new());
+        for s in (0..b).step_by(4096) {
+            let e = (s + 4096).min(b);
+            if !obs.is_empty() {
+                mu.extend(host(m.act(tensor2(obs[s * POLICY_OBS_DIM..e * POLICY_OBS_DIM].to_vec(), e - s, POLICY_OBS_DIM, &device))));
+            }
+            v.extend(host(m.value(tensor2(privileged[s * PRIVILEGED_OBS_DIM..e * PRIVILEGED_OBS_DIM].to_vec(), e - s, PRIVILEGED_OBS_DIM, &device))));
+        }
+        (mu, v)
+    }
+
+    /// One PPO update on `batch`; then the normalisers absorb the batch.
+    pub fn update(&mut self, batch: &Batch) -> LossStats {
+        let cfg = self.cfg.clone();
+        let n = batch.len();
+        // Inputs, normalised with the statistics the behaviour policy used.
+        let mut obs = batch.obs.clone();
+        let mut prv = batch.privileged.clone();
+        let mut last_prv = batch.last_privileged.clone();
+        if cfg.normalize_observations {
+            self.obs_norm.apply(&mut obs);
+            self.priv_norm.apply(&mut prv);
+            self.priv_norm.apply(&mut last_prv);
+        }
+        // Pre-update policy and values (the "old" side of ratio, KL and value clip).
+        let (old_mu, values) = self.evaluate(&obs, &prv);
+        let (_, last_values) = self.evaluate(&[], &last_prv);
+        let old_log_std = host(self.model.log_std());
+        let mut rewards = batch.rewards.clone();
+        storage::bootstrap_timeouts(&mut rewards, &values, &batch.timeouts, cfg.gamma);
+        let (mut adv, returns) = storage::compute_gae(&rewards, &values, &batch.dones, &last_values, batch.t, batch.n, cfg.gamma, cfg.lam);
+        storage::normalize(&mut adv);
+
+        let mut st = LossStats { explained_variance: explained_variance(&values, &returns), mean_return: returns.iter().sum::<f32>() / n as f32, ..Default::default() };
+        let mut count = 0usize;
+        for _epoch in 0..cfg.num_learning_epochs {
+            let perm = self.rng.permutation(n);
+            for mb in storage::minibatches(&perm, cfg.num_mini_batches) {
+                let b = mb.len();
+                let d = &self.device;
+                let obs_t = tensor2(gather(&obs, POLICY_OBS_DIM, mb), b, POLICY_OBS_DIM, d);
+                let prv_t = tensor2(gather(&prv, PRIVILEGED_OBS_DIM, mb), b, PRIVILEGED_OBS_DIM, d);
+                let act_t = tensor2(gather(&batch.actions, NUM_JOINTS, mb), b, NUM_JOINTS, d);
+                let old_logp = tensor1(gather(&batch.log_probs, 1, mb), d);
+                let adv_t = tensor1(gather(&adv, 1, mb), d);
+                let ret_t = tensor1(gather(&returns, 1, mb), d);
+                let old_v = tensor1(gather(&values, 1, mb), d);
+
+                let mu = self.model.act(obs_t);
+                let value = self.model.value(prv_t);
+                let log_std = self.model.log_std();
+
+                // Adaptive learning rate from the analytic KL(old || new).
+                let kl = gaussian_kl(&gather(&old_mu, NUM_JOINTS, mb), &old_log_std, &host(mu.clone().detach()), &host(log_std.clone().detach()));
+                if cfg.schedule == "adaptive" {
+                    if kl > 2.0 * cfg.desired_kl as f32 {
+                        self.lr = (self.lr / 1.5).max(cfg.lr_bounds[0]);
+                    } else if kl > 0.0 && kl < cfg.desired_kl as f32 / 2.0 {
+                        self.lr = (self.lr * 1.5).min(cfg.lr_bounds[1]);
+                    }
+                }
+
+                // log π(a|s) = Σ_j [-(a - μ)² / (2σ²) - log σ - ln(2π)/2]
+                let ls = log_std.clone().unsqueeze::<2>().expand([b, NUM_JOINTS]);
+                let z = (act_t - mu) / ls.clone().exp();
+                let logp = (z.clone() * z * (-0.5) - ls - HALF_LOG_2PI).sum_dim(1).reshape([b]);
+                let ratio = (logp - old_logp).exp();
+                // Clipped surrogate: max(-A r, -A clip(r, 1 ± ε)).
+                let surr = (adv_t.clone().neg() * ratio.clone()).max_pair(adv_t.neg() * ratio.clone().clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)).mean();
+                // Value loss, clipped around the pre-update value.
+                let value_loss = if cfg.use_clipped_value_loss {
+                    let clipped = old_v.clone() + (value.clone() - old_v).clamp(-cfg.clip_param, cfg.clip_param);
+                    let a = (value - ret_t.clone()).powi_scalar(2);
+                    let c = (clipped - ret_t).powi_scalar(2);
+                    a.max_pair(c).mean()
+                } else {
+                    (value - ret_t).powi_scalar(2).mean()
+                };
+                // Entropy of the diagonal Gaussian: Σ_j (log σ_j + 1/2 + ln(2π)/2).
+                let entropy = (log_std + 0.5 + HALF_LOG_2PI).sum();
+
+                let loss = surr.clone() + value_loss.clone() * cfg.value_loss_coef - entropy.clone() * cfg.entropy_coef;
+
+                let grads = GradientsParams::from_grads(loss.backward(), &self.model);
+                let (model, norm) = self.adam.step(self.model.clone(), grads, self.lr, cfg.max_grad_norm);
+                self.model = model;
+
+                let r = host(ratio.detach());
+                st.clip_fraction += r.iter().filter(|x| (*x - 1.0).abs() > cfg.clip_param).count() as f32 / b as f32;
+                st.surrogate += surr.into_scalar::<f32>();
+                st.value += value_loss.into_scalar::<f32>();
+                st.entropy += entropy.into_scalar::<f32>();
+                st.total += loss.into_scalar::<f32>();
+                st.kl += kl;
+                st.grad_norm += norm;
+                count += 1;
+            }
+        }
+        let c = count as f32;
+        st.surrogate /= c;
+        st.value /= c;
+        st.entropy /= c;
+        st.total /= c;
+        st.kl /= c;
+        st.clip_fraction /= c;
+        st.grad_norm /= c;
+        st.learning_rate = self.lr;
+        st.action_std = host(self.model.log_std()).iter().map(|l| l.exp()).sum::<f32>() / NUM_JOINTS as f32;
+        if cfg.normalize_observations {
+            self.obs_norm.update(&batch.obs);
+            self.priv_norm.update(&batch.privileged);
+        }
+        self.iteration += 1;
+        st
+    }
+}
+
+/// Mean over rows of KL(N(μ_old, σ_old) || N(μ, σ)), summed over the 12 joints.
+pub fn gaussian_kl(old_mu: &[f32], old_log_std: &[f32], mu: &[f32], log_std: &[f32]) -> f32 {
+    let rows = mu.len() / NUM_JOINTS;
+    let mut kl = 0.0f64;
+    for r in 0..rows {
+        for j in 0..NUM_JOINTS {
+            let (so, s) = (old_log_std[j].exp(), log_std[j].exp());
+            let dm = old_mu[r * NUM_JOINTS + j] - mu[r * NUM_JOINTS + j];
+            kl += ((log_std[j] - old_log_std[j]) + (so * so + dm * dm) / (2.0 * s * s) - 0.5) as f64;
+        }
+    }
+    (kl / rows.max(1) as f64) as f32
+}
+
+/// 1 - Var[y - ŷ] / Var[y].
+pub fn explained_variance(pred: &[f32], target: &[f32]) -> f32 {
+    let var = |x: &dyn Fn(usize) -> f32| {
+        let n = pred.len() as f64;
+        let m = (0..pred.len()).map(|i| x(i) as f64).sum::<f64>() / n;
+        (0..pred.len()).map(|i| (x(i) as f64 - m).powi(2)).sum::<f64>() / n
+    };
+    let vy = var(&|i| target[i]);
+    if vy <= 0.0 {
+        return 0.0;
+    }
+    (1.0 - var(&|i| target[i] - pred[i]) / vy) as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kl_zero_for_identical_and_known_shift() {
+        let mu = vec![0.3f32; 24];
+        let ls = vec![-0.5f32; 12];
+        assert!(gaussian_kl(&mu, &ls, &mu, &ls).abs() < 1e-6);
+        // Unit std, mean shifted by 1 in every joint: KL = 12 * 1/2.
+        let shifted: Vec<f32> = mu.iter().map(|m| m + 1.0).collect();
+        assert!((gaussian_kl(&mu, &[0.0; 12], &shifted, &[0.0; 12]) - 6.0).abs() < 1e-5);
+    }
+}

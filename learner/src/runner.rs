@@ -1,0 +1,229 @@
+//! The learner loop: pull a batch from the broker, update, export, publish, checkpoint, log.
+//!
+//! Run folder (the caller picks it): `snapshots/policy_<iter>.onnx` (every checkpoint) and
+//! `snapshots/latest.onnx`, `checkpoints/ckpt_<iter>.bin` and `checkpoints/latest.bin`,
+//! `metrics.jsonl` (one JSON object per iteration: every reward term, loss and timing).
+use crate::checkpoint;
+use crate::config::LearnerConfig;
+use crate::export::export_onnx;
+use crate::ppo::{LossStats, Ppo};
+use crate::storage::{Batch, StorageError};
+use gallop_proto::MAX_MESSAGE_BYTES;
+use gallop_proto::pb::trajectories_client::TrajectoriesClient;
+use gallop_proto::pb::{Manifest, PolicySnapshot, PullRequest, StatsRequest};
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+/// Why the learner stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum RunnerError {
+    /// Broker call failed.
+    #[error("broker: {0}")]
+    Broker(String),
+    /// Checkpoint failure.
+    #[error(transparent)]
+    Checkpoint(#[from] checkpoint::CheckpointError),
+    /// Batch assembly failure.
+    #[error(transparent)]
+    Storage(#[from] StorageError),
+    /// Run-folder I/O.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: std::io::Error,
+    },
+    /// Bad configuration.
+    #[error("config: {0}")]
+    Config(String),
+}
+
+/// What one iteration logs (one line of `metrics.jsonl`).
+#[derive(Debug, Clone, Serialize)]
+pub struct IterationLog {
+    /// Updates done (1-based after the first).
+    pub iteration: u64,
+    /// Transitions trained on so far.
+    pub total_steps: u64,
+    /// Transitions in this batch.
+    pub batch_steps: u64,
+    /// Transitions per second of wall time this iteration (collection + learning).
+    pub steps_per_s: f64,
+    /// Seconds waiting for the batch.
+    pub collect_s: f64,
+    /// Seconds in the update.
+    pub learn_s: f64,
+    /// Mean reward per step.
+    pub mean_reward: f64,
+    /// Mean return of the episodes that finished in the batch (None if none did).
+    pub mean_episode_return: Option<f64>,
+    /// Mean length of those episodes in policy steps.
+    pub mean_episode_length: Option<f64>,
+    /// Finished episodes.
+    pub episodes: u32,
+    /// Per reward term: mean per step (weighted, × dt).
+    pub reward: BTreeMap<String, f64>,
+    /// Per termination cause: count.
+    pub terminations: BTreeMap<String, u32>,
+    /// Diagnostics: mean per step.
+    pub diag: BTreeMap<String, f64>,
+    /// Loss terms and PPO diagnostics.
+    pub loss: LossStats,
+    /// Oldest behaviour-policy version in the batch vs the version trained.
+    pub policy_lag: u64,
+    /// Broker counters.
+    pub broker: BTreeMap<String, u64>,
+}
+
+/// What the learner needs to run.
+#[derive(Debug, Clone)]
+pub struct RunnerSettings {
+    /// Hyperparameters.
+    pub learner: LearnerConfig,
+    /// The robot contract for the snapshots.
+    pub manifest: Manifest,
+    /// Run folder.
+    pub run_dir: PathBuf,
+    /// Stop after this many total iterations.
+    pub iterations: u64,
+    /// Resume from this checkpoint file.
+    pub resume: Option<PathBuf>,
+}
+
+/// Opens `run_dir`'s layout.
+pub fn prepare_run_dir(run_dir: &Path) -> Result<(), RunnerError> {
+    for d in ["snapshots", "checkpoints"] {
+        let p = run_dir.join(d);
+        std::fs::create_dir_all(&p).map_err(|source| RunnerError::Io { path: p, source })?;
+    }
+    Ok(())
+}
+
+fn write_snapshot(run_dir: &Path, iteration: u64, onnx: &[u8], keep: bool) -> Result<(), RunnerError> {
+    let io = |path: PathBuf| move |source| RunnerError::Io { path, source };
+    let latest = run_dir.join("snapshots/latest.onnx");
+    gallop_proto::durable::write_atomic(&latest, onnx).map_err(io(latest.clone()))?;
+    if keep {
+        let p = run_dir.join(format!("snapshots/policy_{iteration:06}.onnx"));
+        gallop_proto::durable::write_atomic(&p, onnx).map_err(io(p.clone()))?;
+    }
+    Ok(())
+}
+
+fn save_checkpoint(run_dir: &Path, ppo: &Ppo, total_steps: u64) -> Result<(), RunnerError> {
+    let runner = serde_json::json!({ "total_steps": total_steps });
+    let bytes = checkpoint::to_bytes(ppo, runner);
+    for name in [format!("ckpt_{:06}.bin", ppo.iteration), "latest.bin".to_string()] {
+        let p = run_dir.join("checkpoints").join(name);
+        gallop_proto::durable::write_atomic(&p, &bytes).map_err(|source| RunnerError::Io { path: p, source })?;
+    }
+    Ok(())
+}
+
+/// Runs the learner against the broker at `url` until `iterations` or `stop`.
+/// Blocking: call it from a dedicated thread; it drives gRPC through `rt`.
+pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>, mut progress: impl FnMut(&IterationLog)) -> Result<Ppo, RunnerError> {
+    settings.learner.validate().map_err(RunnerError::Config)?;
+    prepare_run_dir(&settings.run_dir)?;
+    let (mut ppo, mut total_steps) = match &settings.resume {
+        Some(path) => {
+            let (ppo, runner) = checkpoint::load(path, crate::ppo::default_device())?;
+            let steps = runner.get("total_steps").and_then(|v| v.as_u64()).unwrap_or(0);
+            tracing::info!("learner: resumed {} at iteration {} (lr {:.2e})", path.display(), ppo.iteration, ppo.lr);
+            (ppo, steps)
+        }
+        None => (Ppo::new(settings.learner.clone(), crate::ppo::default_device()), 0),
+    };
+    let broker = |e: tonic::Status| RunnerError::Broker(format!("{}: {}", e.code(), e.message()));
+    let mut client = rt
+        .block_on(TrajectoriesClient::connect(url.to_string()))
+        .map_err(|e| RunnerError::Broker(e.to_string()))?
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let publish = |client: &mut TrajectoriesClient<tonic::transport::Channel>, ppo: &Ppo| -> Result<(u64, Vec<u8>), RunnerError> {
+        let norm = ppo.cfg.normalize_observations.then_some(&ppo.obs_norm);
+        let onnx = export_onnx(&ppo.model, norm, &settings.manifest);
+        let snap = PolicySnapshot {
+            version: 0,
+            sha256: gallop_deploy::policy::sha256_hex(&onnx),
+            onnx: onnx.clone(),
+            manifest: Some(settings.manifest.clone()),
+            iteration: ppo.iteration,
+            tags: vec![],
+        };
+        let info = rt.block_on(client.publish(snap)).map_err(broker)?.into_inner();
+        Ok((info.version, onnx))
+    };
+    let (mut version, onnx) = publish(&mut client, &ppo)?;
+    write_snapshot(&settings.run_dir, ppo.iteration, &onnx, true)?;
+    let metrics_path = settings.run_dir.join("metrics.jsonl");
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
+    while ppo.iteration < settings.iterations && !stop.load(Ordering::Relaxed) {
+        let t0 = Instant::now();
+        let chunks = rt.block_on(async {
+            let mut s = client.pull(PullRequest { count: ppo.cfg.chunks_per_update as u32, min_policy_version: 0 }).await?.into_inner();
+            let mut out = Vec::new();
+            while let Some(c) = s.message().await? {
+                out.push(c);
+            }
+            Ok::<_, tonic::Status>(out)
+        });
+        let chunks = chunks.map_err(broker)?;
+        if stop.load(Ordering::Relaxed) || chunks.len() < ppo.cfg.chunks_per_update {
+            break;
+        }
+        let batch = Batch::from_chunks(&chunks)?;
+        let t1 = Instant::now();
+        let loss = ppo.update(&batch);
+        let learn_s = t1.elapsed().as_secs_f64();
+        let (v, onnx) = publish(&mut client, &ppo)?;
+        let keep = ppo.iteration % ppo.cfg.checkpoint_every == 0 || ppo.iteration >= settings.iterations;
+        write_snapshot(&settings.run_dir, ppo.iteration, &onnx, keep)?;
+        total_steps += batch.len() as u64;
+        let st = &batch.stats;
+        let per_step = |x: f64| x / (st.steps.max(1) as f64);
+        let stats = rt.block_on(client.stats(StatsRequest {})).map_err(broker)?.into_inner();
+        let log = IterationLog {
+            iteration: ppo.iteration,
+            total_steps,
+            batch_steps: batch.len() as u64,
+            steps_per_s: batch.len() as f64 / t0.elapsed().as_secs_f64(),
+            collect_s: (t1 - t0).as_secs_f64(),
+            learn_s,
+            mean_reward: batch.rewards.iter().map(|&r| r as f64).sum::<f64>() / batch.len() as f64,
+            mean_episode_return: (st.episodes > 0).then(|| st.return_sum / st.episodes as f64),
+            mean_episode_length: (st.episodes > 0).then(|| st.length_sum / st.episodes as f64),
+            episodes: st.episodes,
+            reward: st.reward_terms.iter().map(|(k, v)| (k.clone(), per_step(*v))).collect(),
+            terminations: st.terminations.clone(),
+            diag: st.sums.iter().map(|(k, v)| (k.clone(), per_step(*v))).collect(),
+            loss,
+            policy_lag: version.saturating_sub(st.versions.0),
+            broker: BTreeMap::from([
+                ("chunks_accepted".into(), stats.chunks_accepted),
+                ("chunks_rejected".into(), stats.chunks_rejected),
+                ("chunks_stale".into(), stats.chunks_stale),
+                ("queue_bytes".into(), stats.queue_bytes),
+            ]),
+        };
+        version = v;
+        let line = serde_json::to_string(&log).expect("log serialises");
+        writeln!(metrics, "{line}").and_then(|_| metrics.flush()).map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
+        if keep {
+            save_checkpoint(&settings.run_dir, &ppo, total_steps)?;
+        }
+        progress(&log);
+    }
+    save_checkpoint(&settings.run_dir, &ppo, total_steps)?;
+    Ok(ppo)
+}

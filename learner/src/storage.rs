@@ -1,0 +1,246 @@
+//! Rollout storage: validated chunks -> one batch, returns and advantages, minibatches.
+//!
+//! Layout: transitions are indexed `t * n + e` (time-major, `n` envs across all chunks of
+//! the batch). Time-outs are bootstrapped here, when the step is stored (rsl_rl's rule:
+//! r += γ V(s_t) on a time-out), not in the update. Recurrent split-and-pad will live here
+//! too, so PPO never asks whether the policy is recurrent.
+use gallop_proto::codec::{decode_f32, decode_u8};
+use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
+use gallop_proto::pb::TrajectoryChunk;
+use std::collections::BTreeMap;
+
+/// Why chunks could not form a batch.
+#[derive(Debug, thiserror::Error)]
+pub enum StorageError {
+    /// Chunks of one batch must share T.
+    #[error("chunk {index}: T = {got}, the batch has T = {want}")]
+    Steps {
+        /// Chunk index in the batch.
+        index: usize,
+        /// Its T.
+        got: usize,
+        /// The batch T.
+        want: usize,
+    },
+    /// A field did not decode (cannot happen after broker validation).
+    #[error("chunk {index}: {field}: {reason}")]
+    Field {
+        /// Chunk index.
+        index: usize,
+        /// Field.
+        field: &'static str,
+        /// What.
+        reason: String,
+    },
+    /// No chunk at all.
+    #[error("empty batch")]
+    Empty,
+}
+
+/// Episode and reward statistics merged over a batch's chunks.
+#[derive(Debug, Clone, Default)]
+pub struct BatchStats {
+    /// Finished episodes.
+    pub episodes: u32,
+    /// Sum of their returns.
+    pub return_sum: f64,
+    /// Sum of their lengths.
+    pub length_sum: f64,
+    /// Per reward term: sum over robot-steps.
+    pub reward_terms: BTreeMap<String, f64>,
+    /// Terminations by cause.
+    pub terminations: BTreeMap<String, u32>,
+    /// Diagnostic sums over robot-steps.
+    pub sums: BTreeMap<String, f64>,
+    /// Robot-steps.
+    pub steps: u64,
+    /// Oldest and newest behaviour policy version.
+    pub versions: (u64, u64),
+}
+
+/// One PPO batch.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    /// Steps per env.
+    pub t: usize,
+    /// Envs (all chunks).
+    pub n: usize,
+    /// `[T*n, POLICY_OBS_DIM]` raw policy observations.
+    pub obs: Vec<f32>,
+    /// `[T*n, PRIVILEGED_OBS_DIM]`.
+    pub privileged: Vec<f32>,
+    /// `[T*n, 12]`.
+    pub actions: Vec<f32>,
+    /// `[T*n]` behaviour log-probs.
+    pub log_probs: Vec<f32>,
+    /// `[T*n]`.
+    pub rewards: Vec<f32>,
+    /// `[T*n]` 1.0 where the episode ended after the step.
+    pub dones: Vec<f32>,
+    /// `[T*n]` 1.0 on time-outs.
+    pub timeouts: Vec<f32>,
+    /// `[n, PRIVILEGED_OBS_DIM]` after the last step.
+    pub last_privileged: Vec<f32>,
+    /// Merged statistics.
+    pub stats: BatchStats,
+}
+
+impl Batch {
+    /// Transitions in the batch.
+    pub fn len(&self) -> usize {
+        self.t * self.n
+    }
+
+    /// Whether the batch is empty.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Builds a batch from chunks that share T.
+    pub fn from_chunks(chunks: &[TrajectoryChunk]) -> Result<Self, StorageError> {
+        let first = chunks.first().ok_or(StorageError::Empty)?;
+        let t = first.num_steps as usize;
+        let n: usize = chunks.iter().map(|c| c.num_envs as usize).sum();
+        let mut b = Batch {
+            t,
+            n,
+            obs: vec![0.0; t * n * POLICY_OBS_DIM],
+            privileged: vec![0.0; t * n * PRIVILEGED_OBS_DIM],
+            actions: vec![0.0; t * n * NUM_JOINTS],
+            log_probs: vec![0.0; t * n],
+            rewards: vec![0.0; t * n],
+            dones: vec![0.0; t * n],
+            timeouts: vec![0.0; t * n],
+            last_privileged: Vec::with_capacity(n * PRIVILEGED_OBS_DIM),
+            stats: BatchStats { versions: (u64::MAX, 0), ..Default::default() },
+        };
+        let mut e0 = 0;
+        for (index, c) in chunks.iter().enumerate() {
+            let ct = c.num_steps as usize;
+            let cn = c.num_envs as usize;
+            if ct != t {
+                return Err(StorageError::Steps { index, got: ct, want: t });
+            }
+            let fe = |field: &'static str| move |e: gallop_proto::codec::CodecError| StorageError::Field { index, field, reason: e.to_string() };
+            let obs = decode_f32(c.observations.as_ref(), &[t, cn, POLICY_OBS_DIM]).map_err(fe("observations"))?;
+            let prv = decode_f32(c.privileged_observations.as_ref(), &[t, cn, PRIVILEGED_OBS_DIM]).map_err(fe("privileged_observations"))?;
+            let act = decode_f32(c.actions.as_ref(), &[t, cn, NUM_JOINTS]).map_err(fe("actions"))?;
+            let lp = decode_f32(c.log_probs.as_ref(), &[t, cn]).map_err(fe("log_probs"))?;
+            let rw = decode_f32(c.rewards.as_ref(), &[t, cn]).map_err(fe("rewards"))?;
+            let dn = decode_u8(c.dones.as_ref(), &[t, cn]).map_err(fe("dones"))?;
+            let to = decode_u8(c.timeouts.as_ref(), &[t, cn]).map_err(fe("timeouts"))?;
+            let lpv = decode_f32(c.last_privileged_observations.as_ref(), &[cn, PRIVILEGED_OBS_DIM]).map_err(fe("last_privileged_observations"))?;
+            for s in 0..t {
+                for e in 0..cn {
+                    let src = s * cn + e;
+                    let dst = s * n + e0 + e;
+                    b.obs[dst * POLICY_OBS_DIM..(dst + 1) * POLICY_OBS_DIM].copy_from_slice(&obs[src * POLICY_OBS_DIM..(src + 1) * POLICY_OBS_DIM]);
+                    b.privileged[dst * PRIVILEGED_OBS_DIM..(dst + 1) * PRIVILEGED_OBS_DIM]
+                        .copy_from_slice(&prv[src * PRIVILEGED_OBS_DIM..(src + 1) * PRIVILEGED_OBS_DIM]);
+                    b.actions[dst * NUM_JOINTS..(dst + 1) * NUM_JOINTS].copy_from_slice(&act[src * NUM_JOINTS..(src + 1) * NUM_JOINTS]);
+                    b.log_probs[dst] = lp[src];
+                    b.rewards[dst] = rw[src];
+                    b.dones[dst] = dn[src] as f32;
+                    b.timeouts[dst] = to[src] as f32;
+                }
+            }
+            b.last_privileged.extend_from_slice(&lpv);
+            e0 += cn;
+            if let Some(ep) = &c.episodes {
+                let st = &mut b.stats;
+                st.episodes += ep.count;
+                st.return_sum += ep.return_sum;
+                st.length_sum += ep.length_sum;
+                st.steps += ep.steps;
+                for (k, v) in &ep.reward_terms {
+                    *st.reward_terms.entry(k.clone()).or_default() += v;
+                }
+                for (k, v) in &ep.terminations {
+                    *st.terminations.entry(k.clone()).or_default() += v;
+                }
+                for (k, v) in &ep.sums {
+                    *st.sums.entry(k.clone()).or_default() += v;
+                }
+            }
+            b.stats.versions = (b.stats.versions.0.min(c.policy_version), b.stats.versions.1.max(c.policy_version));
+        }
+        Ok(b)
+    }
+}
+
+/// Bootstraps time-outs into the rewards: r_t += γ V(s_t) where the episode timed out.
+pub fn bootstrap_timeouts(rewards: &mut [f32], values: &[f32], timeouts: &[f32], gamma: f32) {
+    for ((r, v), to) in rewards.iter_mut().zip(values).zip(timeouts) {
+        *r += gamma * v * to;
+    }
+}
+
+/// GAE over a `[T, n]` batch. Returns `(advantages, returns)`.
+pub fn compute_gae(rewards: &[f32], values: &[f32], dones: &[f32], last_values: &[f32], t: usize, n: usize, gamma: f32, lam: f32) -> (Vec<f32>, Vec<f32>) {
+    let mut adv = vec![0.0f32; t * n];
+    let mut ret = vec![0.0f32; t * n];
+    for e in 0..n {
+        let mut gae = 0.0f32;
+        for s in (0..t).rev() {
+            let i = s * n + e;
+            let next_value = if s == t - 1 { last_values[e] } else { values[i + n] };
+            let not_done = 1.0 - dones[i];
+            // δ_t = r_t + γ V(s_{t+1}) (1 - d_t) - V(s_t)
+            let delta = rewards[i] + not_done * gamma * next_value - values[i];
+            // A_t = δ_t + γ λ (1 - d_t) A_{t+1}
+            gae = delta + not_done * gamma * lam * gae;
+            adv[i] = gae;
+            // R_t = A_t + V(s_t)
+            ret[i] = gae + values[i];
+        }
+    }
+    (adv, ret)
+}
+
+/// Normalises advantages over the whole batch (zero mean, unit std).
+pub fn normalize(adv: &mut [f32]) {
+    let n = adv.len() as f64;
+    let mean = adv.iter().map(|&a| a as f64).sum::<f64>() / n;
+    let var = adv.iter().map(|&a| (a as f64 - mean).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    let std = var.sqrt() + 1e-8;
+    adv.iter_mut().for_each(|a| *a = ((*a as f64 - mean) / std) as f32);
+}
+
+/// Index sets of the minibatches of one epoch: a permutation cut into `k` parts.
+pub fn minibatches(perm: &[usize], k: usize) -> Vec<&[usize]> {
+    let size = perm.len() / k;
+    (0..k).map(|i| &perm[i * size..if i == k - 1 { perm.len() } else { (i + 1) * size }]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gae_by_hand() {
+        // One env, T = 3, γ = 0.5, λ = 0.5, done after step 1.
+        let r = [1.0, 2.0, 3.0];
+        let v = [0.5, 1.0, 2.0];
+        let d = [0.0, 1.0, 0.0];
+        let (a, ret) = compute_gae(&r, &v, &d, &[4.0], 3, 1, 0.5, 0.5);
+        // t=2: δ = 3 + 0.5*4 - 2 = 3; A = 3.
+        // t=1: done, δ = 2 - 1 = 1; A = 1.
+        // t=0: δ = 1 + 0.5*1 - 0.5 = 1; A = 1 + 0.25*1 = 1.25.
+        assert_eq!(a, vec![1.25, 1.0, 3.0]);
+        assert_eq!(ret, vec![1.75, 2.0, 5.0]);
+    }
+
+    #[test]
+    fn timeouts_bootstrap() {
+        let mut r = vec![1.0, 1.0];
+        bootstrap_timeouts(&mut r, &[10.0, 10.0], &[0.0, 1.0], 0.9);
+        assert_eq!(r, vec![1.0, 10.0]);
+    }
+
+    #[test]
+    fn minibatches_cover_everything_once() {
+        let perm: Vec<usize> = (0..10).collect();
+        let mb = minibatches(&perm, 3);
+        assert_eq!(mb.iter().map(|m| m.len()).sum::<usize>(), 10);
+    }
+}

@@ -1,0 +1,17 @@
+//! Generates the gRPC code from `proto/gallop.proto` with protox (no system protoc).
+use std::path::PathBuf;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
+    println!("cargo:rerun-if-changed=proto/gallop.proto");
+    let fds = protox::compile(["proto/gallop.proto"], ["proto"])?;
+    let out = PathBuf::from(std::env::var("OUT_DIR")?);
+    // Kept for gRPC reflection.
+    std::fs::write(out.join("gallop_descriptor.bin"), prost::Message::encode_to_vec(&fds))?;
+    tonic_prost_build::configure()
+        .build_server(std::env::var("CARGO_FEATURE_SERVER").is_ok())
+        .build_client(std::env::var("CARGO_FEATURE_CLIENT").is_ok())
+        .type_attribute("gallop.v1.Manifest", "#[derive(serde::Serialize, serde::Deserialize)]")
+        .type_attribute("gallop.v1.ObsField", "#[derive(serde::Serialize, serde::Deserialize)]")
+        .compile_fds(fds)?;
+    Ok(())
+}

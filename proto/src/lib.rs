@@ -1,0 +1,25 @@
+//! The Gallop wire contract shared by every process.
+//!
+//! - [`pb`]: protobuf messages and gRPC services generated from `proto/gallop.proto`.
+//! - [`codec`]: tensors as bytes + dtype + shape, to and from `Vec<f32>` / `Vec<u8>`.
+//! - [`obs_spec`]: the robot-independent observation layout (o_t fields, history length).
+//! - [`code`]: error codes mapped once onto `tonic::Code`.
+#![warn(missing_docs)]
+
+/// Generated protobuf and gRPC code (package `gallop.v1`).
+#[allow(missing_docs, clippy::all)]
+pub mod pb {
+    tonic::include_proto!("gallop.v1");
+
+    /// Serialized file descriptor set, for gRPC reflection.
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/gallop_descriptor.bin"));
+}
+
+pub mod code;
+pub mod codec;
+pub mod durable;
+pub mod obs_spec;
+
+/// Largest gRPC message any Gallop service accepts or sends (tonic's default is 4 MiB).
+pub const MAX_MESSAGE_BYTES: usize = 256 * 1024 * 1024;
