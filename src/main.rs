@@ -1,1 +1,148 @@
-fn main() {}
+//! `gallop`: the command line. Parses flags, loads the config, wires each crate's `run`,
+//! and passes one ctrl-c future down as the shutdown trigger.
+//!
+//! - `gallop train`: single-node mode — broker, learner and actors in one process, talking
+//!   real gRPC over loopback.
+//! - `gallop broker` / `gallop learner` / `gallop actor`: the same pieces as processes.
+mod bench;
+mod config;
+mod single_node;
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use config::GallopConfig;
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "gallop", version, about = "Distributed actor-learner training of the MOVE policy for the DEEP Robotics Lite3")]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Train in single-node mode (broker + learner + actors in one process).
+    Train {
+        /// Config file (TOML); the embedded configs/train/flat.toml when absent.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run folder (snapshots/, checkpoints/, metrics.jsonl). Default runs/<timestamp>.
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Total learner iterations (overrides run.iterations).
+        #[arg(long)]
+        iterations: Option<u64>,
+        /// Resume the run in this folder (its checkpoints/latest.bin and config.toml).
+        #[arg(long)]
+        resume: Option<PathBuf>,
+    },
+    /// Run the broker (trajectory ingest, policy registry, fetch API).
+    Broker {
+        /// Config file.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Listen address (overrides broker.listen).
+        #[arg(long)]
+        listen: Option<String>,
+        /// Registry folder (overrides broker.registry_dir).
+        #[arg(long, default_value = "registry")]
+        registry: PathBuf,
+    },
+    /// Run the learner against a broker.
+    Learner {
+        /// Broker URL, e.g. http://127.0.0.1:50051.
+        #[arg(long)]
+        broker: String,
+        /// Config file.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Run folder.
+        #[arg(long)]
+        run_dir: Option<PathBuf>,
+        /// Total iterations.
+        #[arg(long)]
+        iterations: Option<u64>,
+        /// Resume the run in this folder.
+        #[arg(long)]
+        resume: Option<PathBuf>,
+    },
+    /// Benchmarks, each side by side with its peer in one run.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCmd,
+    },
+    /// Run one actor against a broker.
+    Actor {
+        /// Broker URL.
+        #[arg(long)]
+        broker: String,
+        /// Config file.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Seed of this actor.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Lite3 env-steps/s per core, flat and box-stairs, next to MuJoCo.
+    Sim {
+        /// Robots per world.
+        #[arg(long, default_value_t = 16)]
+        robots: usize,
+        /// Policy steps per measurement.
+        #[arg(long, default_value_t = 500)]
+        steps: usize,
+        /// Measurements per side (the median is printed).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Skip the MuJoCo peer.
+        #[arg(long)]
+        no_peer: bool,
+    },
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("GALLOP_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
+
+async fn ctrl_c() {
+    let _ = tokio::signal::ctrl_c().await;
+}
+
+fn main() -> Result<()> {
+    init_tracing();
+    let cli = Cli::parse();
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    match cli.cmd {
+        Cmd::Train { config, run_dir, iterations, resume } => {
+            let (cfg, run_dir, resume_ckpt) = single_node::resolve(config.as_deref(), run_dir, iterations, resume)?;
+            rt.block_on(single_node::train(cfg, run_dir, resume_ckpt, ctrl_c()))
+        }
+        Cmd::Broker { config, listen, registry } => {
+            let cfg = GallopConfig::load(config.as_deref())?;
+            let addr = listen.unwrap_or(cfg.broker.listen.clone());
+            rt.block_on(async move {
+                let listener = tokio::net::TcpListener::bind(&addr).await.with_context(|| format!("bind {addr}"))?;
+                eprintln!("gallop broker listening on {}", listener.local_addr()?);
+                gallop_broker::server::run(listener, cfg.broker, &registry, |_| {}, ctrl_c()).await?;
+                Ok(())
+            })
+        }
+        Cmd::Learner { broker, config, run_dir, iterations, resume } => {
+            let (cfg, run_dir, resume_ckpt) = single_node::resolve(config.as_deref(), run_dir, iterations, resume)?;
+            rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, ctrl_c()))
+        }
+        Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer } } => bench::sim(robots, steps, repeats, !no_peer),
+        Cmd::Actor { broker, config, seed } => {
+            let cfg = GallopConfig::load(config.as_deref())?;
+            let settings = single_node::actor_settings(&cfg, seed);
+            rt.block_on(gallop_actor::stream::run(broker, settings, ctrl_c()))?;
+            Ok(())
+        }
+    }
+}

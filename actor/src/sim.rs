@@ -272,18 +272,24 @@ impl World {
         poses
     }
 
-    /// Whether collider `c` touches the ground.
-    pub fn touches_ground(&self, c: ColliderHandle) -> bool {
-        self.physics.narrow_phase.contact_pair(c, self.ground).is_some_and(|p| p.has_any_active_contact())
+    /// Adds a fixed terrain box (centre, half extents) that robots collide with.
+    pub fn add_box(&mut self, center: [f32; 3], half: [f32; 3]) -> ColliderHandle {
+        let c = ColliderBuilder::cuboid(half[0], half[1], half[2])
+            .translation(Vector::from(center))
+            .friction(self.cfg.friction)
+            .collision_groups(InteractionGroups::new(GROUP_GROUND, GROUP_ROBOT, InteractionTestMode::And));
+        self.physics.insert_collider(c, None)
     }
 
-    /// Magnitude of the contact force on collider `c` from the ground in the last step (N).
+    /// Whether robot collider `c` touches the ground or any terrain (robot colliders only
+    /// interact with the terrain group, so any active contact is a terrain contact).
+    pub fn touches_ground(&self, c: ColliderHandle) -> bool {
+        self.physics.narrow_phase.contact_pairs_with(c).any(|p| p.has_any_active_contact())
+    }
+
+    /// Magnitude of the terrain contact force on robot collider `c` in the last step (N).
     pub fn ground_force(&self, c: ColliderHandle) -> f32 {
-        self.physics
-            .narrow_phase
-            .contact_pair(c, self.ground)
-            .map(|p| p.total_impulse_magnitude() / self.cfg.dt)
-            .unwrap_or(0.0)
+        self.physics.narrow_phase.contact_pairs_with(c).map(|p| p.total_impulse_magnitude()).sum::<f32>() / self.cfg.dt
     }
 }
 

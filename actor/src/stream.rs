@@ -176,11 +176,13 @@ pub async fn run(url: String, settings: ActorSettings, shutdown: impl Future<Out
     let result = tokio::select! {
         r = &mut worker => r,
         _ = &mut shutdown => {
+            // Drop the chunk in progress: stop the worker and the stream; nothing half-built is sent.
             stop.store(true, Ordering::Relaxed);
+            sender.abort();
             (&mut worker).await
         }
     };
     watcher.abort();
-    let _ = sender.await;
+    sender.abort();
     result.map_err(|e| ActorError::Rollout(e.to_string()))?
 }

@@ -22,7 +22,8 @@ use serde::{Deserialize, Serialize};
 pub struct BrokerConfig {
     /// Address to listen on (separate-process mode). Default "127.0.0.1:50051".
     pub listen: String,
-    /// Queue bound in bytes of chunk payload; ingest waits when full. Default 512 MiB.
+    /// Queue bound in bytes of chunk payload; ingest waits when full (keeps actors close to
+    /// the learner's policy). Default 64 MiB.
     pub queue_bytes: u64,
     /// Chunks older than latest - max_policy_lag versions are dropped at pull. Default 4.
     pub max_policy_lag: u64,
@@ -36,7 +37,7 @@ impl Default for BrokerConfig {
     fn default() -> Self {
         Self {
             listen: "127.0.0.1:50051".into(),
-            queue_bytes: 512 << 20,
+            queue_bytes: 64 << 20,
             max_policy_lag: 4,
             max_transitions: 65536,
             registry_dir: String::new(),

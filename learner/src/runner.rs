@@ -170,14 +170,26 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
         .map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
     while ppo.iteration < settings.iterations && !stop.load(Ordering::Relaxed) {
         let t0 = Instant::now();
-        let chunks = rt.block_on(async {
+        let pull = async {
             let mut s = client.pull(PullRequest { count: ppo.cfg.chunks_per_update as u32, min_policy_version: 0 }).await?.into_inner();
             let mut out = Vec::new();
             while let Some(c) = s.message().await? {
                 out.push(c);
             }
             Ok::<_, tonic::Status>(out)
+        };
+        let stopped = async {
+            while !stop.load(Ordering::Relaxed) {
+                tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+            }
+        };
+        let chunks = rt.block_on(async {
+            tokio::select! {
+                r = pull => Some(r),
+                _ = stopped => None,
+            }
         });
+        let Some(chunks) = chunks else { break };
         let chunks = chunks.map_err(broker)?;
         if stop.load(Ordering::Relaxed) || chunks.len() < ppo.cfg.chunks_per_update {
             break;

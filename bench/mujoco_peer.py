@@ -1,0 +1,65 @@
+"""MuJoCo peer for `gallop bench sim`.
+
+Loads Gallop's own configs/robots/lite3.urdf, adds a free base, a ground plane, PD
+position actuators (same kp/kd and torque limits), and optionally the same box-stairs tile
+as the Rust side; steps N robots (one MjData each, as separate models share nothing) with
+the same dt and decimation from the default pose plus small random targets, and prints
+env-steps/s on one core as JSON.
+"""
+import json
+import sys
+import time
+
+import mujoco
+import numpy as np
+
+
+def build(urdf, kp, kd, dt, stairs):
+    spec = mujoco.MjSpec.from_file(urdf)
+    spec.option.timestep = dt
+    spec.compiler.discardvisual = True
+    torso = spec.worldbody.first_body()
+    torso.add_freejoint()
+    torso.pos = [0, 0, 0.375]
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[50, 50, 0.1])
+    if stairs:
+        for (cx, cy, cz, hx, hy, hz) in stairs:
+            spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, pos=[cx, cy, cz], size=[hx, hy, hz])
+    joints = [j for j in spec.joints if j.type == mujoco.mjtJoint.mjJNT_HINGE]
+    for j in joints:
+        a = spec.add_actuator()
+        a.target = j.name
+        a.trntype = mujoco.mjtTrn.mjTRN_JOINT
+        a.set_to_position(kp=kp, kv=kd)
+        lim = 36.0 if "Knee" in j.name else 24.0
+        a.forcelimited = True
+        a.forcerange = [-lim, lim]
+    return spec.compile()
+
+
+def main():
+    args = json.loads(sys.argv[1])
+    model = build(args["urdf"], args["kp"], args["kd"], args["dt"], args.get("stairs"))
+    q0 = np.array([0.0, -0.65, 1.3] * 4)
+    rng = np.random.default_rng(0)
+    datas = []
+    for _ in range(args["robots"]):
+        d = mujoco.MjData(model)
+        d.qpos[7:] = q0
+        mujoco.mj_forward(model, d)
+        datas.append(d)
+    steps = args["steps"]
+    dec = args["decimation"]
+    t0 = time.perf_counter()
+    for s in range(steps):
+        for d in datas:
+            d.ctrl[:] = q0 + 0.05 * rng.standard_normal(12)
+            for _ in range(dec):
+                mujoco.mj_step(model, d)
+    dt = time.perf_counter() - t0
+    print(json.dumps({"env_steps_per_s": steps * len(datas) / dt, "mujoco": mujoco.__version__,
+                      "ncon": int(np.mean([d.ncon for d in datas]))}))
+
+
+if __name__ == "__main__":
+    main()

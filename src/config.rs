@@ -1,0 +1,127 @@
+//! The run configuration: one TOML file whose sections each crate owns.
+//!
+//! `[run]` belongs to the binary; `[sim]`, `[env]`, `[actor]` to the actor; `[learner]` to
+//! the learner; `[broker]` to the broker. Unknown keys are errors (a typo never passes
+//! silently), and every error names the file and the key.
+use anyhow::{Context, Result, bail};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// The embedded default (`configs/train/flat.toml`), used when no `--config` is given.
+pub const DEFAULT_CONFIG: &str = include_str!("../configs/train/flat.toml");
+
+/// `[run]`: what the binary itself reads.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Learner iterations (PPO updates). Default 1500.
+    pub iterations: u64,
+    /// Base seed; actor k uses seed + 1000 k. Default 1.
+    pub seed: u64,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self { iterations: 1500, seed: 1 }
+    }
+}
+
+/// The whole file.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct GallopConfig {
+    /// Run settings.
+    pub run: RunConfig,
+    /// Physics.
+    pub sim: gallop_actor::sim::SimConfig,
+    /// Task.
+    pub env: gallop_actor::env::EnvConfig,
+    /// Actors.
+    pub actor: gallop_actor::stream::ActorConfig,
+    /// Learner.
+    pub learner: gallop_learner::config::LearnerConfig,
+    /// Broker.
+    pub broker: gallop_broker::BrokerConfig,
+}
+
+impl GallopConfig {
+    /// Parses `text`; `origin` names the file in errors.
+    pub fn parse(text: &str, origin: &str) -> Result<Self> {
+        let cfg: GallopConfig = toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        cfg.validate().with_context(|| origin.to_string())?;
+        Ok(cfg)
+    }
+
+    /// Loads `path`, or the embedded default.
+    pub fn load(path: Option<&Path>) -> Result<Self> {
+        match path {
+            None => Self::parse(DEFAULT_CONFIG, "embedded configs/train/flat.toml"),
+            Some(p) => {
+                let text = std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?;
+                Self::parse(&text, &p.display().to_string())
+            }
+        }
+    }
+
+    /// Value checks serde cannot express; errors name the key.
+    pub fn validate(&self) -> Result<()> {
+        self.learner.validate().map_err(|e| anyhow::anyhow!(e))?;
+        if self.env.num_envs == 0 {
+            bail!("env.num_envs must be positive");
+        }
+        if self.actor.chunk_steps == 0 {
+            bail!("actor.chunk_steps must be positive");
+        }
+        if self.actor.num_actors == 0 {
+            bail!("actor.num_actors must be positive");
+        }
+        if !(self.sim.dt > 0.0) || self.sim.decimation == 0 {
+            bail!("sim.dt and sim.decimation must be positive");
+        }
+        Ok(())
+    }
+
+    /// The resolved config as TOML (saved to the run folder).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("config serialises")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_preset_parses() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut n = 0;
+        for sub in ["train", "test"] {
+            let Ok(rd) = std::fs::read_dir(dir.join(sub)) else { continue };
+            for e in rd {
+                let p = e.unwrap().path();
+                if p.extension().is_some_and(|x| x == "toml") {
+                    GallopConfig::load(Some(&p)).unwrap();
+                    n += 1;
+                }
+            }
+        }
+        assert!(n >= 2);
+        GallopConfig::load(None).unwrap();
+    }
+
+    #[test]
+    fn errors_name_file_and_key() {
+        let e = GallopConfig::parse("[learner]\nlearnin_rate = 1.0\n", "x.toml").unwrap_err().to_string();
+        assert!(e.contains("x.toml") && e.contains("learnin_rate"), "{e}");
+        let e = GallopConfig::parse("[env]\nnum_envs = \"many\"\n", "y.toml").unwrap_err().to_string();
+        assert!(e.contains("y.toml") && e.contains("num_envs"), "{e}");
+        let e = GallopConfig::parse("[learner]\nschedule = \"cosine\"\n", "z.toml").unwrap_err();
+        assert!(format!("{e:#}").contains("learner.schedule"), "{e:#}");
+    }
+
+    #[test]
+    fn resolved_config_round_trips() {
+        let c = GallopConfig::load(None).unwrap();
+        assert_eq!(GallopConfig::parse(&c.to_toml(), "resolved").unwrap(), c);
+    }
+}

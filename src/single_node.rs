@@ -1,0 +1,159 @@
+//! Wiring: single-node training and the learner process.
+use crate::config::GallopConfig;
+use anyhow::{Context, Result};
+use gallop_actor::robot::RobotModel;
+use gallop_actor::stream::ActorSettings;
+use gallop_learner::export::{ManifestInputs, manifest};
+use gallop_learner::runner::{IterationLog, RunnerSettings};
+use gallop_proto::pb::Manifest;
+use indicatif::{ProgressBar, ProgressStyle};
+use std::future::Future;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Config, run folder and checkpoint from the CLI flags. `--resume DIR` reuses DIR's saved
+/// config (unless `--config` overrides it) and its `checkpoints/latest.bin`.
+pub fn resolve(config: Option<&Path>, run_dir: Option<PathBuf>, iterations: Option<u64>, resume: Option<PathBuf>) -> Result<(GallopConfig, PathBuf, Option<PathBuf>)> {
+    let mut cfg = match (&resume, config) {
+        (_, Some(c)) => GallopConfig::load(Some(c))?,
+        (Some(dir), None) if dir.join("config.toml").exists() => GallopConfig::load(Some(&dir.join("config.toml")))?,
+        _ => GallopConfig::load(None)?,
+    };
+    if let Some(n) = iterations {
+        cfg.run.iterations = n;
+    }
+    let ckpt = match &resume {
+        Some(dir) => {
+            let p = dir.join("checkpoints/latest.bin");
+            anyhow::ensure!(p.exists(), "--resume {}: no checkpoints/latest.bin there", dir.display());
+            Some(p)
+        }
+        None => None,
+    };
+    let run_dir = run_dir.or(resume).unwrap_or_else(|| {
+        let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_secs();
+        PathBuf::from(format!("runs/{t}"))
+    });
+    Ok((cfg, run_dir, ckpt))
+}
+
+/// The snapshot manifest for this config's robot.
+pub fn robot_manifest(cfg: &GallopConfig) -> Result<Manifest> {
+    let model: RobotModel = gallop_actor::stream::load_model(&cfg.sim)?;
+    let joints = model.actuated();
+    Ok(manifest(
+        &ManifestInputs {
+            joint_names: joints.iter().map(|j| j.name.clone()).collect(),
+            default_joint_pos: &cfg.env.default_q(),
+            action_scale: &cfg.env.scales(),
+            kp: &[cfg.sim.kp; 12],
+            kd: &[cfg.sim.kd; 12],
+            torque_limits: &joints.iter().map(|j| j.effort).collect::<Vec<_>>(),
+            sim_dt: cfg.sim.dt,
+            decimation: cfg.sim.decimation,
+            action_clip: cfg.env.action_clip,
+        },
+        vec![0],
+    ))
+}
+
+/// Settings of actor number `k`.
+pub fn actor_settings(cfg: &GallopConfig, k: u64) -> ActorSettings {
+    ActorSettings { sim: cfg.sim.clone(), env: cfg.env.clone(), actor: cfg.actor.clone(), seed: cfg.run.seed + 1000 * k }
+}
+
+fn progress_bar(total: u64, start: u64) -> ProgressBar {
+    let pb = ProgressBar::new(total);
+    pb.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}").unwrap().progress_chars("=> "));
+    pb.set_position(start);
+    pb
+}
+
+fn describe(l: &IterationLog) -> String {
+    format!(
+        "| {:.0} steps/s | reward {:.4} | ep len {} | track {:.3}",
+        l.steps_per_s,
+        l.mean_reward,
+        l.mean_episode_length.map(|x| format!("{x:.0}")).unwrap_or_else(|| "-".into()),
+        l.reward.get("tracking_lin_vel").copied().unwrap_or(0.0)
+    )
+}
+
+fn run_learner_blocking(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, stop: Arc<AtomicBool>) -> Result<tokio::task::JoinHandle<Result<()>>> {
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("create {}", run_dir.display()))?;
+    gallop_proto::durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes()).context("write config.toml")?;
+    let settings = RunnerSettings { learner: cfg.learner.clone(), manifest: robot_manifest(&cfg)?, run_dir: run_dir.clone(), iterations: cfg.run.iterations, resume };
+    let handle = tokio::runtime::Handle::current();
+    Ok(tokio::task::spawn_blocking(move || {
+        let mut pb: Option<ProgressBar> = None;
+        let total = settings.iterations;
+        let ppo = gallop_learner::runner::run(&url, settings, handle, stop, |log| {
+            let bar = pb.get_or_insert_with(|| progress_bar(total, log.iteration.saturating_sub(1)));
+            bar.set_position(log.iteration);
+            bar.set_message(describe(log));
+        })?;
+        if let Some(bar) = pb {
+            bar.finish();
+        }
+        eprintln!("gallop: {} iterations done; run folder {}", ppo.iteration, run_dir.display());
+        Ok(())
+    }))
+}
+
+/// Single-node training: broker, learner and actors in this process over loopback gRPC.
+pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, shutdown: impl Future<Output = ()>) -> Result<()> {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+    let url = format!("http://{}", listener.local_addr()?);
+    let (broker_stop, broker_rx) = tokio::sync::oneshot::channel::<()>();
+    let registry = if cfg.broker.registry_dir.is_empty() { run_dir.join("registry") } else { PathBuf::from(&cfg.broker.registry_dir) };
+    let broker_cfg = cfg.broker.clone();
+    let broker = tokio::spawn(async move {
+        gallop_broker::server::run(listener, broker_cfg, &registry, |_| {}, async {
+            let _ = broker_rx.await;
+        })
+        .await
+    });
+    let (actor_stop, _) = tokio::sync::broadcast::channel::<()>(1);
+    let mut actors = Vec::new();
+    for k in 0..cfg.actor.num_actors {
+        let settings = actor_settings(&cfg, k as u64);
+        let mut rx = actor_stop.subscribe();
+        let url = url.clone();
+        actors.push(tokio::spawn(async move { gallop_actor::stream::run(url, settings, async move { let _ = rx.recv().await; }).await }));
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let learner = run_learner_blocking(url, cfg, run_dir, resume, stop.clone())?;
+    tokio::pin!(learner);
+    tokio::pin!(shutdown);
+    let result = tokio::select! {
+        r = &mut learner => r,
+        _ = &mut shutdown => {
+            eprintln!("gallop: stopping after the current update (checkpointing)...");
+            stop.store(true, Ordering::Relaxed);
+            let _ = actor_stop.send(());
+            (&mut learner).await
+        }
+    };
+    let _ = actor_stop.send(());
+    for a in actors {
+        let _ = a.await;
+    }
+    let _ = broker_stop.send(());
+    let _ = broker.await;
+    result?
+}
+
+/// The learner as its own process.
+pub async fn learner(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, shutdown: impl Future<Output = ()>) -> Result<()> {
+    let stop = Arc::new(AtomicBool::new(false));
+    let handle = run_learner_blocking(url, cfg, run_dir, resume, stop.clone())?;
+    tokio::pin!(handle);
+    tokio::select! {
+        r = &mut handle => r?,
+        _ = shutdown => {
+            stop.store(true, Ordering::Relaxed);
+            handle.await?
+        }
+    }
+}

@@ -1,0 +1,59 @@
+//! `gallop train` end to end: a short single-node run learns, writes its run folder, and
+//! `--resume` continues the iteration count.
+mod common;
+use common::{gallop, metrics, tiny_config};
+
+#[test]
+fn short_run_learns_then_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let iters = 30;
+    let out = gallop()
+        .args(["train", "--config"])
+        .arg(tiny_config())
+        .arg("--run-dir")
+        .arg(&run)
+        .args(["--iterations", &iters.to_string()])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "train failed: {}", String::from_utf8_lossy(&out.stderr));
+    let m = metrics(&run);
+    assert_eq!(m.len(), iters, "one metrics line per iteration");
+    for key in ["tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "collision", "action_rate", "smoothness"] {
+        assert!(m[0]["reward"].get(key).is_some(), "reward term {key} logged");
+    }
+    for key in ["surrogate", "value", "entropy", "kl", "learning_rate", "grad_norm"] {
+        assert!(m[0]["loss"].get(key).is_some(), "loss term {key} logged");
+    }
+    // Learning: the mean step reward of the last iterations is clearly above the first's.
+    let r = |i: usize| m[i]["mean_reward"].as_f64().unwrap();
+    let first = r(0);
+    let last = (iters - 5..iters).map(r).sum::<f64>() / 5.0;
+    assert!(last > first * 1.2 + 1e-3, "mean reward {first:.4} -> {last:.4}");
+    // Run folder layout.
+    assert!(run.join("snapshots/latest.onnx").exists());
+    assert!(run.join("checkpoints/latest.bin").exists());
+    assert!(run.join("config.toml").exists());
+    let snaps = std::fs::read_dir(run.join("snapshots")).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "onnx")).count();
+    assert!(snaps >= 2);
+
+    // Resume: the iteration count continues from the checkpoint.
+    let out = gallop().args(["train", "--resume"]).arg(&run).args(["--iterations", &(iters + 2).to_string()]).output().unwrap();
+    assert!(out.status.success(), "resume failed: {}", String::from_utf8_lossy(&out.stderr));
+    let m2 = metrics(&run);
+    assert_eq!(m2.len(), iters + 2);
+    assert_eq!(m2[iters]["iteration"], (iters + 1) as u64);
+    assert_eq!(m2[iters + 1]["iteration"], (iters + 2) as u64);
+    assert!(m2[iters]["total_steps"].as_u64().unwrap() > m2[iters - 1]["total_steps"].as_u64().unwrap());
+}
+
+#[test]
+fn config_errors_name_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(&bad, "[learner]\nlearning_rat = 0.1\n").unwrap();
+    let out = gallop().args(["train", "--config"]).arg(&bad).arg("--run-dir").arg(dir.path().join("r")).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("bad.toml") && err.contains("learning_rat"), "{err}");
+}
