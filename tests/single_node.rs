@@ -7,7 +7,7 @@ use common::{gallop, metrics, tiny_config};
 fn short_run_learns_then_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let iters = 30;
+    let iters = 120;
     let out = gallop()
         .args(["train", "--config"])
         .arg(tiny_config())
@@ -25,11 +25,13 @@ fn short_run_learns_then_resumes() {
     for key in ["surrogate", "value", "entropy", "kl", "learning_rate", "grad_norm"] {
         assert!(m[0]["loss"].get(key).is_some(), "loss term {key} logged");
     }
-    // Learning: the mean step reward of the last iterations is clearly above the first's.
+    // Learning: the robots stop sitting on their shanks and start tracking. The mean step
+    // reward of the last 20 iterations is clearly above that of the first ones (iterations
+    // 2-11: the very first batch starts from freshly spawned, still standing robots).
     let r = |i: usize| m[i]["mean_reward"].as_f64().unwrap();
-    let first = r(0);
-    let last = (iters - 5..iters).map(r).sum::<f64>() / 5.0;
-    assert!(last > first * 1.2 + 1e-3, "mean reward {first:.4} -> {last:.4}");
+    let early = (1..11).map(r).sum::<f64>() / 10.0;
+    let late = (iters - 20..iters).map(r).sum::<f64>() / 20.0;
+    assert!(late > early + 1.5e-3, "mean reward {early:.5} -> {late:.5}");
     // Run folder layout.
     assert!(run.join("snapshots/latest.onnx").exists());
     assert!(run.join("checkpoints/latest.bin").exists());

@@ -311,12 +311,13 @@ impl VecEnv {
             let g = gravity_in_body([st.rot.x, st.rot.y, st.rot.z, st.rot.w]);
             let s = &self.slots[r];
             let acc: [f32; NUM_JOINTS] = std::array::from_fn(|j| (st.dq[j] - s.dq_prev[j]) / self.control_dt);
-            let torques: [f32; NUM_JOINTS] = std::array::from_fn(|j| {
-                let target = self.default_q[j] + self.scales[j] * s.actions[0][j];
-                (kp[j] * (target - st.q[j]) - kd[j] * st.dq[j]).clamp(-self.world.joints[j].effort, self.world.joints[j].effort)
-            });
+            let torques = self.world.pd_torques(r);
             let h = &self.world.robots[r];
-            let collisions = h.limbs.iter().chain(&h.torso).filter(|&&c| self.world.touches_ground(c)).count() as u32;
+            // Non-foot bodies (not colliders: a shank has two) touching the terrain.
+            let mut touching: Vec<_> = h.limbs.iter().chain(&h.torso).filter(|&&c| self.world.touches_ground(c)).filter_map(|&c| self.world.physics.colliders[c].parent()).collect();
+            touching.sort_unstable_by_key(|h| h.into_raw_parts());
+            touching.dedup();
+            let collisions = touching.len() as u32;
             let base_contact = h.torso.iter().any(|&c| self.world.touches_ground(c));
             let inputs = RewardInputs {
                 command: s.command,
@@ -421,6 +422,7 @@ mod tests {
         let log = e.take_log();
         assert_eq!(log.steps, 300);
         assert!(log.reward_terms.contains_key("tracking_lin_vel"));
+        eprintln!("zero-action log {:?}", log.reward_terms);
     }
 
     #[test]

@@ -1,9 +1,11 @@
 //! The physics world: N Lite3 robots on flat ground in one rapier world.
 //!
 //! Plain data stepped by the caller (rapier's habit): a [`World`] owns every set and the
-//! per-robot handles; [`World::step`] applies joint targets through force-based joint motors
-//! (τ = kp (q* - q) - kd q̇, clamped to the URDF effort, solved implicitly so kp 30 / kd 1
-//! stays stable at dt 0.005) and advances `decimation` physics steps. No globals.
+//! per-robot handles (13 bodies, 12 revolute impulse joints with limits). Joint targets go
+//! in through [`World::set_targets`]; each [`World::step_physics`] applies the drive law of
+//! the real Lite3, τ = kp (q* - q) - kd q̇ clamped to the URDF effort, as torques on both
+//! bodies of every joint ("pd" drive; explicit, stable while kd·dt/I < 2, which holds for
+//! kd ≤ ~1.5 at dt 0.005), or through rapier's force-based motors ("motor" drive). No globals.
 use crate::robot::{RobotModel, Shape};
 use gallop_proto::obs_spec::NUM_JOINTS;
 use rapier3d::prelude::*;
@@ -30,11 +32,16 @@ pub struct SimConfig {
     pub spacing: f32,
     /// Robot description file; empty uses the embedded `configs/robots/lite3.urdf`.
     pub urdf: String,
+    /// Joint drive: "pd" computes τ = kp (q* - q) - kd q̇ every physics step, clamped to the
+    /// effort limit, and applies it to both bodies (the drive law of the real robot);
+    /// "motor" uses rapier's force-based joint motors. Default "pd" (the motors' static
+    /// stiffness at kp 30 let the hind legs fold under the robot's weight).
+    pub drive: String,
 }
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 4, friction: 1.0, spacing: 3.0, urdf: String::new() }
+        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 4, friction: 1.0, spacing: 3.0, urdf: String::new(), drive: "pd".into() }
     }
 }
 
@@ -87,6 +94,17 @@ pub struct World {
     pub joints: Vec<JointSpec>,
     /// Settings.
     pub cfg: SimConfig,
+    /// Per robot: PD targets, kp, kd and torque scale (for the "pd" drive).
+    targets: Vec<Drive>,
+}
+
+/// One robot's PD command.
+#[derive(Debug, Clone, Copy)]
+struct Drive {
+    q_des: [f32; NUM_JOINTS],
+    kp: [f32; NUM_JOINTS],
+    kd: [f32; NUM_JOINTS],
+    strength: f32,
 }
 
 /// Kinematic state of one robot.
@@ -155,7 +173,8 @@ impl World {
             let origin = Vector::new((r % side) as f32 * cfg.spacing, (r / side) as f32 * cfg.spacing, 0.0);
             robots.push(Self::add_robot(&mut physics, model, &actuated, &joints, origin, cfg));
         }
-        Self { physics, robots, ground, joints, cfg: cfg.clone() }
+        let drive = Drive { q_des: [0.0; NUM_JOINTS], kp: [cfg.kp; NUM_JOINTS], kd: [cfg.kd; NUM_JOINTS], strength: 1.0 };
+        Self { physics, robots, ground, joints, cfg: cfg.clone(), targets: vec![drive; num_robots] }
     }
 
     fn add_robot(physics: &mut PhysicsWorld, model: &RobotModel, actuated: &[usize], joints: &[JointSpec], origin: Vector, cfg: &SimConfig) -> RobotHandles {
@@ -195,14 +214,14 @@ impl World {
         }
         let mut jh = Vec::with_capacity(NUM_JOINTS);
         for (j, spec) in joints.iter().enumerate() {
-            let joint = RevoluteJointBuilder::new(spec.axis)
+            let mut joint = RevoluteJointBuilder::new(spec.axis)
                 .local_anchor1(spec.origin)
                 .local_anchor2(Vector::ZERO)
                 .limits([spec.lower, spec.upper])
-                .motor_model(MotorModel::ForceBased)
-                .motor_position(0.0, cfg.kp, cfg.kd)
-                .motor_max_force(spec.effort)
                 .contacts_enabled(false);
+            if cfg.drive == "motor" {
+                joint = joint.motor_model(MotorModel::ForceBased).motor_position(0.0, cfg.kp, cfg.kd).motor_max_force(spec.effort);
+            }
             jh.push(physics.insert_impulse_joint(bodies[spec.parent], bodies[j + 1], joint));
         }
         RobotHandles {
@@ -217,6 +236,10 @@ impl World {
 
     /// Sets every joint's PD target (and gains) of robot `r`.
     pub fn set_targets(&mut self, r: usize, q_des: &[f32; NUM_JOINTS], kp: &[f32; NUM_JOINTS], kd: &[f32; NUM_JOINTS], strength: f32) {
+        self.targets[r] = Drive { q_des: *q_des, kp: *kp, kd: *kd, strength };
+        if self.cfg.drive != "motor" {
+            return;
+        }
         for j in 0..NUM_JOINTS {
             let h = self.robots[r].joints[j];
             if let Some(joint) = self.physics.impulse_joints.get_mut(h, false) {
@@ -226,9 +249,39 @@ impl World {
         }
     }
 
-    /// One physics step.
+    /// One physics step (with the "pd" drive: joint torques from the current state first).
     pub fn step_physics(&mut self) {
+        if self.cfg.drive != "motor" {
+            for r in 0..self.robots.len() {
+                self.apply_pd(r);
+            }
+        }
         self.physics.step();
+    }
+
+    /// The torques the PD drive applies to robot `r` in its current state.
+    pub fn pd_torques(&self, r: usize) -> [f32; NUM_JOINTS] {
+        let s = self.state(r);
+        let d = &self.targets[r];
+        std::array::from_fn(|j| {
+            let lim = self.joints[j].effort * d.strength;
+            (d.kp[j] * (d.q_des[j] - s.q[j]) - d.kd[j] * s.dq[j]).clamp(-lim, lim)
+        })
+    }
+
+    fn apply_pd(&mut self, r: usize) {
+        let tau = self.pd_torques(r);
+        let h = self.robots[r].bodies;
+        for b in h {
+            self.physics.bodies[b].reset_torques(false);
+        }
+        for j in 0..NUM_JOINTS {
+            let parent = h[self.joints[j].parent];
+            let axis_w = *self.physics.bodies[parent].rotation() * self.joints[j].axis;
+            let t = axis_w * tau[j];
+            self.physics.bodies[h[j + 1]].add_torque(t, false);
+            self.physics.bodies[parent].add_torque(-t, false);
+        }
     }
 
     /// Reads robot `r`'s base and joint state.
@@ -321,12 +374,13 @@ mod tests {
             w.step_physics();
         }
         let s = w.state(0);
-        // Stands: base near the nominal 0.33-0.35 m, level, joints near the targets.
-        assert!(s.pos.z > 0.25 && s.pos.z < 0.40, "base z {}", s.pos.z);
+        // Stands: base above 0.28 m (nominal 0.35 m; kp 30 lets the knees give ~0.1-0.25 rad
+        // under the weight), level, joints near the targets.
+        assert!(s.pos.z > 0.28 && s.pos.z < 0.40, "base z {}", s.pos.z);
         let g = gallop_deploy::obs::gravity_in_body([s.rot.x, s.rot.y, s.rot.z, s.rot.w]);
         assert!(g[2] < -0.95, "tilted: {g:?}");
         for j in 0..12 {
-            assert!((s.q[j] - q0[j]).abs() < 0.25, "joint {j}: {} vs {}", s.q[j], q0[j]);
+            assert!((s.q[j] - q0[j]).abs() < 0.3, "joint {j}: {:?} vs {:?} (z {})", s.q, q0, s.pos.z);
         }
         for f in w.robots[0].feet {
             assert!(w.touches_ground(f));

@@ -8,6 +8,7 @@ use gallop_proto::pb::{Manifest, PolicyInfo, PolicySnapshot};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 pub use gallop_proto::durable::write_atomic;
+use gallop_proto::snapshot::sha256_hex;
 use std::path::{Path, PathBuf};
 
 /// Registry failures.
@@ -88,7 +89,7 @@ impl Registry {
         if snap.onnx.is_empty() {
             return Err(RegistryError::Invalid("empty onnx".into()));
         }
-        let sha = gallop_proto_sha(&snap.onnx);
+        let sha = sha256_hex(&snap.onnx);
         if !snap.sha256.is_empty() && snap.sha256 != sha {
             return Err(RegistryError::Invalid(format!("sha256 {} does not match the bytes ({sha})", snap.sha256)));
         }
@@ -147,17 +148,13 @@ impl Registry {
         let e = self.entry(version).ok_or_else(|| RegistryError::NotFound(format!("version {version}")))?;
         let path = self.blob_path(&e.sha256);
         let onnx = std::fs::read(&path).map_err(|source| RegistryError::Io { path: path.clone(), source })?;
-        if gallop_proto_sha(&onnx) != e.sha256 {
+        if sha256_hex(&onnx) != e.sha256 {
             return Err(RegistryError::Invalid(format!("{} is corrupt", path.display())));
         }
         Ok(PolicySnapshot { version, sha256: e.sha256.clone(), onnx, manifest: e.manifest.clone(), iteration: e.iteration, tags: self.tags_of(version) })
     }
 }
 
-fn gallop_proto_sha(b: &[u8]) -> String {
-    use sha2::{Digest, Sha256};
-    hex::encode(Sha256::digest(b))
-}
 
 #[cfg(test)]
 mod tests {

@@ -5,11 +5,8 @@
 //! means `[B, 12]`, the new recurrent state and the per-joint log-std `[12]`. The robot
 //! contract (a [`Manifest`]) sits in the ONNX `metadata_props` under [`MANIFEST_KEY`].
 use gallop_proto::pb::Manifest;
-use sha2::{Digest, Sha256};
+pub use gallop_proto::snapshot::{MANIFEST_KEY, sha256_hex};
 use tract_onnx::prelude::*;
-
-/// The metadata_props key holding the manifest as JSON.
-pub const MANIFEST_KEY: &str = "gallop.manifest";
 
 /// Why a snapshot could not be loaded or run.
 #[derive(Debug, thiserror::Error)]
@@ -35,11 +32,6 @@ pub enum PolicyError {
         /// Expected.
         want: usize,
     },
-}
-
-/// Lower-case hex sha256 of `bytes`.
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    hex::encode(Sha256::digest(bytes))
 }
 
 /// A loaded policy for a fixed batch size.

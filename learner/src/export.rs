@@ -8,7 +8,7 @@
 use crate::model::{ActorCritic, Normalizer};
 use crate::optim::read_params;
 use burn::module::Module;
-use gallop_deploy::policy::MANIFEST_KEY;
+use gallop_proto::snapshot::MANIFEST_KEY;
 use gallop_proto::pb::Manifest;
 use prost::Message;
 use tract_onnx::pb::tensor_shape_proto::{dimension, Dimension};
@@ -200,4 +200,3 @@ pub fn reference_forward(model: &ActorCritic, obs_norm: Option<&Normalizer>, obs
     m.act(t).into_data().convert::<f32>().as_slice::<f32>().unwrap().to_vec()
 }
 
-use burn::module::AutodiffModule;

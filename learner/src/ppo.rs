@@ -9,7 +9,7 @@ use crate::model::{ActorCritic, Normalizer};
 use crate::optim::Adam;
 use crate::rng::SplitMix64;
 use crate::storage::{self, Batch};
-use burn::module::{AutodiffModule, Module};
+use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
@@ -46,6 +46,7 @@ pub struct LossStats {
 }
 
 /// Learner state: network, optimiser, schedule, normalisers, RNG.
+#[derive(Debug)]
 pub struct Ppo {
     /// The network (on an autodiff device).
     pub model: ActorCritic,

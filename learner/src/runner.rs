@@ -151,7 +151,7 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
         let onnx = export_onnx(&ppo.model, norm, &settings.manifest);
         let snap = PolicySnapshot {
             version: 0,
-            sha256: gallop_deploy::policy::sha256_hex(&onnx),
+            sha256: gallop_proto::snapshot::sha256_hex(&onnx),
             onnx: onnx.clone(),
             manifest: Some(settings.manifest.clone()),
             iteration: ppo.iteration,

@@ -20,6 +20,7 @@ pub mod code;
 pub mod codec;
 pub mod durable;
 pub mod obs_spec;
+pub mod snapshot;
 
 /// Largest gRPC message any Gallop service accepts or sends (tonic's default is 4 MiB).
 pub const MAX_MESSAGE_BYTES: usize = 256 * 1024 * 1024;
