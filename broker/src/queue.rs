@@ -68,6 +68,7 @@ impl Queue {
             {
                 let mut q = self.inner.lock().unwrap();
                 let floor = latest().saturating_sub(self.max_lag).max(min_version);
+                let mut dropped = false;
                 while let Some((c, size)) = q.pop_front() {
                     self.bytes.fetch_sub(size, Ordering::Relaxed);
                     if c.policy_version >= floor {
@@ -76,9 +77,14 @@ impl Queue {
                         return c;
                     }
                     self.stale.fetch_add(1, Ordering::Relaxed);
+                    dropped = true;
                 }
                 drop(q);
-                self.changed.notify_waiters();
+                // Wake pushers waiting for room, but only if room was made: notifying here
+                // unconditionally would wake this very loop and spin.
+                if dropped {
+                    self.changed.notify_waiters();
+                }
             }
             notified.await;
         }
