@@ -90,6 +90,8 @@ pub struct World {
     pub robots: Vec<RobotHandles>,
     /// The ground collider.
     pub ground: ColliderHandle,
+    /// The fixed body that carries the ground and every terrain collider.
+    pub ground_body: RigidBodyHandle,
     /// Joint data in the official order.
     pub joints: Vec<JointSpec>,
     /// Settings.
@@ -145,13 +147,13 @@ impl World {
         physics.gravity = Vector::new(0.0, 0.0, -9.81);
         physics.integration_parameters.dt = cfg.dt;
         physics.integration_parameters.num_solver_iterations = cfg.solver_iterations;
-        let ground = physics.insert(
+        let (ground_body, ground) = physics.insert(
             RigidBodyBuilder::fixed(),
             ColliderBuilder::cuboid(1000.0, 1000.0, 0.5)
                 .translation(Vector::new(0.0, 0.0, -0.5))
                 .friction(cfg.friction)
                 .collision_groups(InteractionGroups::new(GROUP_GROUND, GROUP_ROBOT, InteractionTestMode::And)),
-        ).1;
+        );
         // Resolve the 13-body tree: torso, then per actuated joint its child link (with any
         // fixed-joint children merged in).
         let actuated: Vec<usize> = (0..model.joints.len()).filter(|&j| model.joints[j].axis.is_some()).collect();
@@ -174,7 +176,7 @@ impl World {
             robots.push(Self::add_robot(&mut physics, model, &actuated, &joints, origin, cfg));
         }
         let drive = Drive { q_des: [0.0; NUM_JOINTS], kp: [cfg.kp; NUM_JOINTS], kd: [cfg.kd; NUM_JOINTS], strength: 1.0 };
-        Self { physics, robots, ground, joints, cfg: cfg.clone(), targets: vec![drive; num_robots] }
+        Self { physics, robots, ground, ground_body, joints, cfg: cfg.clone(), targets: vec![drive; num_robots] }
     }
 
     fn add_robot(physics: &mut PhysicsWorld, model: &RobotModel, actuated: &[usize], joints: &[JointSpec], origin: Vector, cfg: &SimConfig) -> RobotHandles {
@@ -331,7 +333,7 @@ impl World {
             .translation(Vector::from(center))
             .friction(self.cfg.friction)
             .collision_groups(InteractionGroups::new(GROUP_GROUND, GROUP_ROBOT, InteractionTestMode::And));
-        self.physics.insert_collider(c, None)
+        self.physics.insert_collider(c, Some(self.ground_body))
     }
 
     /// Whether robot collider `c` touches the ground or any terrain (robot colliders only
