@@ -9,7 +9,13 @@ mod config;
 mod single_node;
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand};
+
+/// burn allocates and frees large tensors every step; glibc's malloc hands those to the
+/// kernel (mmap/munmap) each time, mimalloc keeps them (DESIGN §6 measured ~45% of CPU time
+/// in that kernel path).
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+use clap::{Args, Parser, Subcommand};
 use config::GallopConfig;
 use std::path::PathBuf;
 
@@ -23,20 +29,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Cmd {
     /// Train in single-node mode (broker + learner + actors in one process).
-    Train {
-        /// Config file (TOML); the embedded configs/train/flat.toml when absent.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Run folder (snapshots/, checkpoints/, metrics.jsonl). Default runs/<timestamp>.
-        #[arg(long)]
-        run_dir: Option<PathBuf>,
-        /// Total learner iterations (overrides run.iterations).
-        #[arg(long)]
-        iterations: Option<u64>,
-        /// Resume the run in this folder (its checkpoints/latest.bin and config.toml).
-        #[arg(long)]
-        resume: Option<PathBuf>,
-    },
+    Train(RunArgs),
     /// Run the broker (trajectory ingest, policy registry, fetch API).
     Broker {
         /// Config file.
@@ -54,18 +47,8 @@ enum Cmd {
         /// Broker URL, e.g. http://127.0.0.1:50051.
         #[arg(long)]
         broker: String,
-        /// Config file.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Run folder.
-        #[arg(long)]
-        run_dir: Option<PathBuf>,
-        /// Total iterations.
-        #[arg(long)]
-        iterations: Option<u64>,
-        /// Resume the run in this folder.
-        #[arg(long)]
-        resume: Option<PathBuf>,
+        #[command(flatten)]
+        run: RunArgs,
     },
     /// Benchmarks, each side by side with its peer in one run.
     Bench {
@@ -84,6 +67,29 @@ enum Cmd {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+}
+
+/// The flags of a training run (single node or learner process).
+#[derive(Args)]
+struct RunArgs {
+    /// Config file (TOML); the embedded configs/train/flat.toml when absent.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Run folder (snapshots/, checkpoints/, metrics.jsonl). Default runs/<timestamp>.
+    #[arg(long)]
+    run_dir: Option<PathBuf>,
+    /// Total learner iterations (overrides run.iterations).
+    #[arg(long)]
+    iterations: Option<u64>,
+    /// Resume the run in this folder (its checkpoints/latest.bin and config.toml).
+    #[arg(long)]
+    resume: Option<PathBuf>,
+}
+
+impl RunArgs {
+    fn resolve(self) -> Result<(GallopConfig, PathBuf, Option<PathBuf>)> {
+        single_node::resolve(self.config.as_deref(), self.run_dir, self.iterations, self.resume)
+    }
 }
 
 #[derive(Subcommand)]
@@ -119,8 +125,8 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     match cli.cmd {
-        Cmd::Train { config, run_dir, iterations, resume } => {
-            let (cfg, run_dir, resume_ckpt) = single_node::resolve(config.as_deref(), run_dir, iterations, resume)?;
+        Cmd::Train(run) => {
+            let (cfg, run_dir, resume_ckpt) = run.resolve()?;
             rt.block_on(single_node::train(cfg, run_dir, resume_ckpt, ctrl_c()))
         }
         Cmd::Broker { config, listen, registry } => {
@@ -133,8 +139,8 @@ fn main() -> Result<()> {
                 Ok(())
             })
         }
-        Cmd::Learner { broker, config, run_dir, iterations, resume } => {
-            let (cfg, run_dir, resume_ckpt) = single_node::resolve(config.as_deref(), run_dir, iterations, resume)?;
+        Cmd::Learner { broker, run } => {
+            let (cfg, run_dir, resume_ckpt) = run.resolve()?;
             rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, ctrl_c()))
         }
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer } } => bench::sim(robots, steps, repeats, !no_peer),
