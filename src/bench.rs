@@ -23,7 +23,8 @@ pub fn stairs_boxes(origin_x: f32, origin_y: f32) -> Vec<[f32; 6]> {
 }
 
 fn rust_side(robots: usize, steps: usize, stairs: bool) -> f64 {
-    let sim = SimConfig::default();
+    // 5 m between robots: each robot's 2.9 m staircase stays clear of its neighbours.
+    let sim = SimConfig { spacing: 5.0, ..SimConfig::default() };
     let cfg = EnvConfig { num_envs: robots, episode_length_s: 1e6, ..Default::default() };
     let mut env = VecEnv::new(&RobotModel::lite3(), &sim, &cfg, 0);
     if stairs {

@@ -3,7 +3,9 @@
 //! - [`obs`]: the only observation builder; the actor's simulation uses it too, so the
 //!   robot sees exactly what training saw.
 //! - [`policy`]: runs a policy snapshot (ONNX) with tract, recurrent state in and out.
+//! - [`protocol`]: the Lite3 MotionSDK UDP frames (check, parse, encode).
 #![warn(missing_docs)]
 
 pub mod obs;
 pub mod policy;
+pub mod protocol;
