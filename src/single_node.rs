@@ -135,12 +135,14 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
             (&mut learner).await
         }
     };
+    // Actors drop their chunk in progress; the broker ends its streams and drains. Both get
+    // a bounded grace period so a stuck peer cannot hold the process.
     let _ = actor_stop.send(());
     for a in actors {
-        let _ = a.await;
+        let _ = tokio::time::timeout(std::time::Duration::from_secs(5), a).await;
     }
     let _ = broker_stop.send(());
-    let _ = broker.await;
+    let _ = tokio::time::timeout(std::time::Duration::from_secs(5), broker).await;
     result?
 }
 

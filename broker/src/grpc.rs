@@ -72,6 +72,9 @@ pub struct Shared {
     pub rejected: Mutex<BTreeMap<String, u64>>,
     /// Recurrent state size of the latest policy (from its manifest).
     pub state_dim: Mutex<Option<usize>>,
+    /// Set when the server shuts down, so long-lived streams (Watch, Pull) end and the
+    /// graceful shutdown can complete.
+    pub closing: watch::Sender<bool>,
 }
 
 impl Shared {
@@ -87,6 +90,7 @@ impl Shared {
             accepted: AtomicU64::new(0),
             rejected: Mutex::new(BTreeMap::new()),
             state_dim: Mutex::new(state_dim),
+            closing: watch::channel(false).0,
         })
     }
 
@@ -130,6 +134,16 @@ pub struct TrajectoriesService(pub Arc<Shared>);
 #[derive(Clone)]
 pub struct PolicyFetchService(pub Arc<Shared>);
 
+/// Resolves once the server starts shutting down.
+async fn until_closed(rx: &mut watch::Receiver<bool>) {
+    loop {
+        let closed = *rx.borrow_and_update();
+        if closed || rx.changed().await.is_err() {
+            return;
+        }
+    }
+}
+
 type Stream<T> = Pin<Box<dyn tokio_stream::Stream<Item = Result<T, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -150,11 +164,19 @@ impl Trajectories for TrajectoriesService {
     async fn pull(&self, req: Request<PullRequest>) -> Result<Response<Self::PullStream>, Status> {
         let PullRequest { count, min_policy_version } = req.into_inner();
         let shared = self.0.clone();
+        let mut closing = shared.closing.subscribe();
         let (tx, rx) = mpsc::channel(4);
         tokio::spawn(async move {
             for _ in 0..count {
                 let s = shared.clone();
-                let chunk = shared.queue.pop(move || s.latest(), min_policy_version).await;
+                let chunk = tokio::select! {
+                    c = shared.queue.pop(move || s.latest(), min_policy_version) => c,
+                    _ = until_closed(&mut closing) => {
+                        let _ = tx.send(Err(BrokerError::ShuttingDown.status())).await;
+                        return;
+                    }
+                    _ = tx.closed() => return,
+                };
                 if tx.send(Ok(chunk)).await.is_err() {
                     break;
                 }
@@ -199,6 +221,7 @@ impl PolicyFetch for PolicyFetchService {
         let WatchRequest { tag, after_version } = req.into_inner();
         let shared = self.0.clone();
         let mut changed = shared.registry_changed.subscribe();
+        let mut closing = shared.closing.subscribe();
         let (tx, rx) = mpsc::channel(2);
         tokio::spawn(async move {
             let mut sent = after_version;
@@ -223,6 +246,7 @@ impl PolicyFetch for PolicyFetchService {
                 tokio::select! {
                     r = changed.changed() => if r.is_err() { return },
                     _ = tx.closed() => return,
+                    _ = until_closed(&mut closing) => return,
                 }
             }
         });

@@ -52,6 +52,12 @@ pub async fn run(
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     tracing::info!("broker: serving gallop.v1.Trajectories, gallop.v1.PolicyFetch, grpc.health.v1, reflection on {}", listener.local_addr().map(|a| a.to_string()).unwrap_or_default());
+    // On shutdown, end the long-lived streams first so the graceful drain can finish.
+    let closing = shared.clone();
+    let shutdown = async move {
+        shutdown.await;
+        closing.closing.send_replace(true);
+    };
     tonic::transport::Server::builder()
         .add_service(health)
         .add_service(reflection)
