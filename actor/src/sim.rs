@@ -149,8 +149,8 @@ impl World {
         physics.integration_parameters.num_solver_iterations = cfg.solver_iterations;
         let (ground_body, ground) = physics.insert(
             RigidBodyBuilder::fixed(),
-            ColliderBuilder::cuboid(1000.0, 1000.0, 0.5)
-                .translation(Vector::new(0.0, 0.0, -0.5))
+            // A half-space: contacts against it are a single support point per shape.
+            ColliderBuilder::new(SharedShape::halfspace(Vector::Z))
                 .friction(cfg.friction)
                 .collision_groups(InteractionGroups::new(GROUP_GROUND, GROUP_ROBOT, InteractionTestMode::And)),
         );
