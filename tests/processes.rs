@@ -30,7 +30,7 @@ fn killing_an_actor_does_not_stop_training() {
     let addr = line.trim().rsplit(' ').next().unwrap().to_string();
     let url = format!("http://{addr}");
     let run = dir.path().join("run");
-    let iters = 8;
+    let iters = 30;
     let mut learner = Kill(
         gallop()
             .args(["learner", "--broker", &url, "--config"])
