@@ -270,8 +270,7 @@ impl VecEnv {
         let s = &self.slots[r];
         out.obs.extend_from_slice(s.obs.policy_input());
         out.privileged.extend_from_slice(s.obs.latest());
-        let st = self.world.state(r);
-        let v = st.rot.inverse() * st.linvel;
+        let v = self.world.base_lin_vel_body(r);
         out.privileged.extend_from_slice(&[v.x, v.y, v.z]);
     }
 

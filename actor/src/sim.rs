@@ -342,9 +342,10 @@ impl World {
         self.physics.narrow_phase.contact_pairs_with(c).any(|p| p.has_any_active_contact())
     }
 
-    /// Magnitude of the terrain contact force on robot collider `c` in the last step (N).
-    pub fn ground_force(&self, c: ColliderHandle) -> f32 {
-        self.physics.narrow_phase.contact_pairs_with(c).map(|p| p.total_impulse_magnitude()).sum::<f32>() / self.cfg.dt
+    /// Robot `r`'s base linear velocity in its body frame (no joint readout).
+    pub fn base_lin_vel_body(&self, r: usize) -> Vector {
+        let torso = &self.physics.bodies[self.robots[r].bodies[0]];
+        torso.rotation().inverse() * torso.linvel()
     }
 }
 

@@ -260,7 +260,8 @@ impl PolicyFetch for PolicyFetchService {
     async fn set_tag(&self, req: Request<SetTagRequest>) -> Result<Response<PolicyInfo>, Status> {
         let SetTagRequest { tag, version } = req.into_inner();
         let info = self.0.registry.lock().unwrap().set_tag(&tag, version).map_err(|e| BrokerError::from(e).status())?;
-        self.0.registry_changed.send_modify(|v| *v += 0);
+        // Wake watchers: a tag now points elsewhere (the version counter itself is unchanged).
+        self.0.registry_changed.send_modify(|_| ());
         Ok(Response::new(info))
     }
 }

@@ -7,7 +7,7 @@
 use gallop_proto::pb::{Manifest, PolicyInfo, PolicySnapshot};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-pub use gallop_proto::durable::write_atomic;
+use gallop_proto::durable::write_atomic;
 use gallop_proto::snapshot::sha256_hex;
 use std::path::{Path, PathBuf};
 

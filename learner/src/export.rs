@@ -6,7 +6,7 @@
 //! explicit even when empty, so the deploy loop never changes shape when the PS-Net lands);
 //! `log_std [12]` as a constant output. The manifest sits in `metadata_props`.
 use crate::model::{ActorCritic, Normalizer};
-use crate::optim::read_params;
+use crate::optim::{host, read_params};
 use burn::module::Module;
 use gallop_proto::snapshot::MANIFEST_KEY;
 use gallop_proto::pb::Manifest;
@@ -109,7 +109,7 @@ pub fn export_onnx(model: &ActorCritic, obs_norm: Option<&Normalizer>, manifest:
             x = act;
         }
     }
-    let log_std: Vec<f32> = model.log_std.val().into_data().convert::<f32>().as_slice::<f32>().unwrap().to_vec();
+    let log_std = host(model.log_std.val());
     let na = log_std.len();
     inits.push(initializer("log_std_value", &[na], &log_std));
     nodes.push(node("Identity", &["log_std_value"], names::LOG_STD, vec![]));
@@ -197,6 +197,6 @@ pub fn reference_forward(model: &ActorCritic, obs_norm: Option<&Normalizer>, obs
     let device = m.log_std.val().device();
     let rows = x.len() / m.actor.layers[0].weight.val().dims()[0];
     let t = burn::tensor::Tensor::<2>::from_data(burn::tensor::TensorData::new(x, [rows, obs.len() / rows]), &device);
-    m.act(t).into_data().convert::<f32>().as_slice::<f32>().unwrap().to_vec()
+    host(m.act(t))
 }
 

@@ -41,7 +41,8 @@ pub struct HostParams {
     pub values: Vec<Vec<f32>>,
 }
 
-fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+/// A tensor's values on the host, row-major (the one device -> host copy the learner uses).
+pub fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().as_slice::<f32>().expect("f32 data").to_vec()
 }
 

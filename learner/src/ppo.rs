@@ -6,7 +6,7 @@
 //! loss - entropy bonus (one line, every coefficient visible), global grad clip, Adam.
 use crate::config::LearnerConfig;
 use crate::model::{ActorCritic, Normalizer};
-use crate::optim::Adam;
+use crate::optim::{host, Adam};
 use crate::rng::SplitMix64;
 use crate::storage::{self, Batch};
 use burn::module::Module;
@@ -75,10 +75,6 @@ fn tensor2(v: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> 
 fn tensor1(v: Vec<f32>, device: &Device) -> Tensor<1> {
     let n = v.len();
     Tensor::from_data(TensorData::new(v, [n]), device)
-}
-
-fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().as_slice::<f32>().expect("f32").to_vec()
 }
 
 fn gather(src: &[f32], dim: usize, idx: &[usize]) -> Vec<f32> {

@@ -43,7 +43,7 @@ fn tract_matches_learner_forward() {
     assert_eq!(out.actions.len(), want.len());
     let max = out.actions.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(max <= 1e-4, "max abs diff {max}");
-    let ls: Vec<f32> = ppo.model.log_std().into_data().convert::<f32>().as_slice::<f32>().unwrap().to_vec();
+    let ls = gallop_learner::optim::host(ppo.model.log_std());
     assert_eq!(out.log_std, ls);
     assert!(out.state.is_empty(), "empty recurrent state passes through");
 }
