@@ -66,9 +66,7 @@ impl GallopConfig {
     /// Value checks serde cannot express; errors name the key.
     pub fn validate(&self) -> Result<()> {
         self.learner.validate().map_err(|e| anyhow::anyhow!(e))?;
-        if self.env.num_envs == 0 {
-            bail!("env.num_envs must be positive");
-        }
+        self.env.validate().map_err(|e| anyhow::anyhow!(e))?;
         if self.actor.chunk_steps == 0 {
             bail!("actor.chunk_steps must be positive");
         }

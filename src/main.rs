@@ -4,6 +4,8 @@
 //! - `gallop train`: single-node mode — broker, learner and actors in one process, talking
 //!   real gRPC over loopback.
 //! - `gallop broker` / `gallop learner` / `gallop actor`: the same pieces as processes.
+//! - `gallop render-sensors`: one robot's depth image, cube map and the tile's top view as PNG.
+//! - `gallop bench ...`: benchmarks next to their peers.
 mod bench;
 mod config;
 mod single_node;
@@ -54,6 +56,21 @@ enum Cmd {
     Bench {
         #[command(subcommand)]
         what: BenchCmd,
+    },
+    /// Write one robot's sensors on one terrain tile as PNG (depth.png, cube_*.png, top.png).
+    RenderSensors {
+        /// Terrain type: flat, rough, stairs_up, stairs_down, platform, gap, overhang, mixed.
+        #[arg(long)]
+        terrain: String,
+        /// Difficulty (0 easiest, 1 the hardest preset level).
+        #[arg(long, default_value_t = 0.5)]
+        difficulty: f32,
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// Config file for the sensor and terrain settings (default: the embedded one).
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// Run one actor against a broker.
     Actor {
@@ -144,6 +161,14 @@ fn main() -> Result<()> {
             rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, ctrl_c()))
         }
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer } } => bench::sim(robots, steps, repeats, !no_peer),
+        Cmd::RenderSensors { terrain, difficulty, out, config } => {
+            let cfg = GallopConfig::load(config.as_deref())?;
+            let files = gallop_actor::render::render_sensors(&cfg.env, &cfg.sim, &terrain, difficulty, &out).map_err(anyhow::Error::msg)?;
+            for f in files {
+                println!("{}", f.display());
+            }
+            Ok(())
+        }
         Cmd::Actor { broker, config, seed } => {
             let cfg = GallopConfig::load(config.as_deref())?;
             let settings = single_node::actor_settings(&cfg, seed);

@@ -5,10 +5,20 @@
 //! and time-outs; finished robots are reset inside the step, so the returned observation of
 //! a done robot is the first one of its next episode. Observations come from
 //! `gallop_deploy::obs`, the builder the robot uses. Logged per step: every reward term,
-//! terminations by cause, finished-episode returns and lengths.
+//! terminations by cause, finished-episode returns and lengths, curriculum levels.
+//!
+//! With `[env.terrain]` on, each robot lives on a tile of the curriculum grid (its column
+//! fixed, its row its level), gets its skill's command (jumps forward; stairs and crawl
+//! forward, lateral or backward, turned so the command points across the obstacle; walking
+//! omnidirectional), and moves a level up or down at each episode end (legged_gym's rule,
+//! judged by whether it crossed the obstacle). `[env.domain_rand]` draws PIE's dynamics
+//! randomisation per episode; `[env.sensors]` renders the front depth camera (10 Hz, with
+//! latency and noise), the cube map and the foot depth into [`StepOut`].
 use crate::reward::{self, RewardInputs, RewardWeights, TERM_NAMES};
 use crate::robot::RobotModel;
+use crate::sensors::{self, CameraRig, SensorConfig};
 use crate::sim::{SimConfig, World};
+use crate::terrain::{Feature, Terrain, TerrainConfig};
 use gallop_deploy::obs::{ObsBuilder, Proprio, gravity_in_body};
 use gallop_proto::obs_spec::{DEFAULT_SCALES, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use rand::{Rng, SeedableRng, rngs::StdRng};
@@ -56,6 +66,91 @@ pub struct EnvConfig {
     pub only_positive_rewards: bool,
     /// Reward weights.
     pub rewards: RewardWeights,
+    /// The curriculum terrain (off: flat ground).
+    pub terrain: TerrainConfig,
+    /// Per-skill commands on terrain tiles.
+    pub skills: SkillConfig,
+    /// Dynamics randomisation.
+    pub domain_rand: DomainRandConfig,
+    /// Exteroception (off: proprioception only).
+    pub sensors: SensorConfig,
+}
+
+/// `[env.skills]`: what a robot on each kind of tile is asked to do.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SkillConfig {
+    /// Forward speed for the jumps (platform, gap, mixed tiles) (m/s). Default [0.6, 1.0].
+    pub jump_speed: [f32; 2],
+    /// Speed for stairs and crawl (m/s). Default [0.3, 0.8].
+    pub traverse_speed: [f32; 2],
+    /// Command directions (body frame) for stairs and crawl; the robot is turned so the
+    /// direction points across the obstacle. Default forward, backward, left, right.
+    pub traverse_directions: Vec<String>,
+    /// Heading hold on skill tiles: yaw-rate command = gain x heading error, clipped to
+    /// `ang_vel_z` (legged_gym's heading command). Default 0.5.
+    pub heading_gain: f32,
+}
+
+impl Default for SkillConfig {
+    fn default() -> Self {
+        Self { jump_speed: [0.6, 1.0], traverse_speed: [0.3, 0.8], traverse_directions: DIRECTIONS.iter().map(|s| s.to_string()).collect(), heading_gain: 0.5 }
+    }
+}
+
+/// Command directions in the body frame.
+pub const DIRECTIONS: [&str; 4] = ["forward", "backward", "left", "right"];
+
+fn direction(name: &str) -> [f32; 2] {
+    match name {
+        "forward" => [1.0, 0.0],
+        "backward" => [-1.0, 0.0],
+        "left" => [0.0, 1.0],
+        _ => [0.0, -1.0],
+    }
+}
+
+/// `[env.domain_rand]`: PIE's randomisation table, drawn per robot at every reset.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DomainRandConfig {
+    /// Randomise at all. Default false.
+    pub enabled: bool,
+    /// Payload added to the torso (kg). Default [-1, 2].
+    pub payload_kg: [f32; 2],
+    /// Torso centre-of-mass shift, ± this per axis (m). Default 0.05.
+    pub com_shift: f32,
+    /// Kp multiplier. Default [0.9, 1.1].
+    pub kp_scale: [f32; 2],
+    /// Kd multiplier. Default [0.9, 1.1].
+    pub kd_scale: [f32; 2],
+    /// Motor strength (torque limit) multiplier. Default [0.9, 1.1].
+    pub motor_strength: [f32; 2],
+    /// Friction coefficient against the terrain. Default [0.2, 1.2].
+    pub friction: [f32; 2],
+    /// Action delay (ms), rounded to physics steps. Default [0, 15].
+    pub action_delay_ms: [f32; 2],
+    /// Push interval (s); 0 disables pushes. Default 15 (legged_gym).
+    pub push_interval_s: f32,
+    /// Push: base velocity change up to this in x and y (m/s). Default 1.0.
+    pub push_vel: f32,
+}
+
+impl Default for DomainRandConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            payload_kg: [-1.0, 2.0],
+            com_shift: 0.05,
+            kp_scale: [0.9, 1.1],
+            kd_scale: [0.9, 1.1],
+            motor_strength: [0.9, 1.1],
+            friction: [0.2, 1.2],
+            action_delay_ms: [0.0, 15.0],
+            push_interval_s: 15.0,
+            push_vel: 1.0,
+        }
+    }
 }
 
 impl Default for EnvConfig {
@@ -79,6 +174,10 @@ impl Default for EnvConfig {
             max_tilt_gravity: 0.7,
             only_positive_rewards: true,
             rewards: RewardWeights::default(),
+            terrain: TerrainConfig::default(),
+            skills: SkillConfig::default(),
+            domain_rand: DomainRandConfig::default(),
+            sensors: SensorConfig::default(),
         }
     }
 }
@@ -92,6 +191,43 @@ impl EnvConfig {
     pub fn scales(&self) -> [f32; NUM_JOINTS] {
         std::array::from_fn(|j| self.action_scale[j % 3])
     }
+
+    /// Checks the nested sections; errors name the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.num_envs == 0 {
+            return Err("env.num_envs must be positive".into());
+        }
+        self.terrain.validate().map_err(|e| format!("env.{e}"))?;
+        self.sensors.validate().map_err(|e| format!("env.{e}"))?;
+        for d in &self.skills.traverse_directions {
+            if !DIRECTIONS.contains(&d.as_str()) {
+                return Err(format!("env.skills.traverse_directions: unknown direction {d:?} (known: {})", DIRECTIONS.join(", ")));
+            }
+        }
+        if self.skills.traverse_directions.is_empty() {
+            return Err("env.skills.traverse_directions must not be empty".into());
+        }
+        Ok(())
+    }
+}
+
+/// A robot's dynamics for one episode (nominal unless randomised).
+#[derive(Debug, Clone, Copy)]
+struct Dynamics {
+    kp: f32,
+    kd: f32,
+    strength: f32,
+    /// Physics steps a new target waits before it applies.
+    delay: u32,
+}
+
+/// One robot's sensor buffers.
+#[derive(Debug, Clone)]
+struct SensorSlot {
+    camera: CameraRig,
+    cube: Vec<f32>,
+    cube_id: u64,
+    foot: Vec<f32>,
 }
 
 /// Why an episode ended.
@@ -107,6 +243,18 @@ struct EnvSlot {
     step: u32,
     ret: f64,
     cmd_timer: u32,
+    /// Terrain column (type) and row (level).
+    column: usize,
+    level: usize,
+    /// Where the episode started (world).
+    start: Vector,
+    /// Heading to hold on skill tiles (None: free omnidirectional walking).
+    heading: Option<f32>,
+    dynamics: Dynamics,
+    /// The PD target in force before the last action (for the action delay).
+    prev_target: [f32; NUM_JOINTS],
+    push_timer: u32,
+    sensors: Option<SensorSlot>,
 }
 
 /// What [`VecEnv::step`] returns (flattened row-major arrays).
@@ -122,6 +270,16 @@ pub struct StepOut {
     pub dones: Vec<u8>,
     /// `[N]` episode ended by time-out.
     pub timeouts: Vec<u8>,
+    /// Sensors on: `[N, H, W]` the depth frame each policy sees now (metres, 0 invalid).
+    pub depth: Vec<f32>,
+    /// `[N]` the frame's id (unique per env; repeats while the frame repeats).
+    pub depth_ids: Vec<u64>,
+    /// Sensors on: `[N, 5, S, S]` the privileged cube map (faces as `sensors::CUBE_FACES`).
+    pub cube: Vec<f32>,
+    /// `[N]` the cube map's id.
+    pub cube_ids: Vec<u64>,
+    /// Sensors on: `[N, 4 g^2]` the privileged foot depth.
+    pub foot: Vec<f32>,
 }
 
 /// Running sums since the last [`VecEnv::take_log`].
@@ -141,6 +299,18 @@ pub struct EnvLog {
     pub sums: BTreeMap<String, f64>,
     /// Robot-steps counted.
     pub steps: u64,
+    /// Per terrain type: sum of the robots' levels over robot-steps.
+    pub level_sums: BTreeMap<String, f64>,
+    /// Per terrain type: robot-steps in `level_sums`.
+    pub level_steps: BTreeMap<String, u64>,
+    /// Curriculum moves: `promoted`, `demoted`, and per type `<type>.promoted`, ...
+    pub curriculum: BTreeMap<String, u32>,
+}
+
+/// `a` wrapped to (-pi, pi].
+fn wrap_angle(a: f32) -> f32 {
+    let t = std::f32::consts::TAU;
+    a - t * ((a + std::f32::consts::PI) / t).floor()
 }
 
 /// N Lite3 robots and their task.
@@ -156,33 +326,67 @@ pub struct VecEnv {
     scales: [f32; NUM_JOINTS],
     max_steps: u32,
     control_dt: f32,
+    terrain: Option<Terrain>,
+    frame_seq: u64,
+    refresh_steps: u32,
 }
 
 impl VecEnv {
-    /// Builds `cfg.num_envs` robots and resets them all.
+    /// Builds `cfg.num_envs` robots (and the terrain grid if enabled) and resets them all.
     pub fn new(model: &RobotModel, sim: &SimConfig, cfg: &EnvConfig, seed: u64) -> Self {
-        let world = World::new(model, cfg.num_envs, sim);
+        let mut world = World::new(model, cfg.num_envs, sim);
+        let terrain = cfg.terrain.enabled.then(|| Terrain::build(&cfg.terrain));
+        if let Some(t) = &terrain {
+            world.set_ground_z(-cfg.terrain.pit_depth);
+            for b in t.boxes() {
+                world.add_box(b.center, b.half);
+            }
+        }
+        world.refresh_queries();
         let default_q = cfg.default_q();
         let control_dt = sim.dt * sim.decimation as f32;
-        let slot = EnvSlot {
-            obs: ObsBuilder::new(default_q, DEFAULT_SCALES),
-            command: [0.0; 3],
-            actions: [[0.0; NUM_JOINTS]; 3],
-            dq_prev: [0.0; NUM_JOINTS],
-            step: 0,
-            ret: 0.0,
-            cmd_timer: 0,
-        };
+        let mut rng = StdRng::seed_from_u64(seed);
+        let columns = cfg.terrain.types.len();
+        let top_start = cfg.terrain.start_level_max.min(cfg.terrain.num_levels.saturating_sub(1));
+        let nominal = Dynamics { kp: sim.kp, kd: sim.kd, strength: 1.0, delay: 0 };
+        let slots = (0..cfg.num_envs)
+            .map(|r| EnvSlot {
+                obs: ObsBuilder::new(default_q, DEFAULT_SCALES),
+                command: [0.0; 3],
+                actions: [[0.0; NUM_JOINTS]; 3],
+                dq_prev: [0.0; NUM_JOINTS],
+                step: 0,
+                ret: 0.0,
+                cmd_timer: 0,
+                column: r % columns,
+                level: if terrain.is_some() { rng.random_range(0..=top_start) } else { 0 },
+                start: Vector::ZERO,
+                heading: None,
+                dynamics: nominal,
+                prev_target: default_q,
+                push_timer: 0,
+                sensors: cfg.sensors.enabled.then(|| SensorSlot {
+                    camera: CameraRig::nominal(&cfg.sensors.depth),
+                    cube: vec![0.0; 5 * cfg.sensors.cube.resolution.pow(2)],
+                    cube_id: 0,
+                    foot: vec![0.0; cfg.sensors.foot.len()],
+                }),
+            })
+            .collect();
+        let refresh_steps = ((1.0 / cfg.sensors.depth.refresh_hz) / control_dt).round().max(1.0) as u32;
         let mut env = Self {
             world,
             cfg: cfg.clone(),
-            slots: vec![slot; cfg.num_envs],
-            rng: StdRng::seed_from_u64(seed),
+            slots,
+            rng,
             log: EnvLog::default(),
             default_q,
             scales: cfg.scales(),
             max_steps: (cfg.episode_length_s / control_dt).round() as u32,
             control_dt,
+            terrain,
+            frame_seq: 0,
+            refresh_steps,
         };
         for r in 0..cfg.num_envs {
             env.reset(r);
@@ -192,6 +396,31 @@ impl VecEnv {
             env.slots[r].step = env.rng.random_range(0..env.max_steps.max(1));
         }
         env
+    }
+
+    /// The terrain grid, if enabled.
+    pub fn terrain(&self) -> Option<&Terrain> {
+        self.terrain.as_ref()
+    }
+
+    /// Robot `r`'s terrain (column, level).
+    pub fn tile_of(&self, r: usize) -> (usize, usize) {
+        (self.slots[r].column, self.slots[r].level)
+    }
+
+    /// Places robot `r` at `pos` / `rot` with joints `q`, at rest, and re-renders its sensors
+    /// (rendering, evaluation and tests).
+    pub fn place(&mut self, r: usize, pos: Vector, rot: Rotation, q: &[f32; NUM_JOINTS]) {
+        self.world.teleport(r, pos, rot, q, Vector::ZERO, Vector::ZERO);
+        if self.slots[r].sensors.is_some() {
+            self.sense(r, true);
+        }
+    }
+
+    /// Puts robot `r` on level `level` of its column (tests and evaluation); applies at its
+    /// next reset.
+    pub fn set_level(&mut self, r: usize, level: usize) {
+        self.slots[r].level = level;
     }
 
     /// Number of robots.
@@ -218,6 +447,104 @@ impl VecEnv {
         cmd
     }
 
+    /// Where robot `r` starts its next episode: base position, yaw, command and heading.
+    fn placement(&mut self, r: usize) -> (Vector, f32, [f32; 3], Option<f32>) {
+        let free_yaw = self.rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+        let Some(t) = &self.terrain else {
+            let cmd = self.sample_command();
+            return (self.world.robots[r].origin + Vector::new(0.0, 0.0, self.cfg.init_height), free_yaw, cmd, None);
+        };
+        let tc = &self.cfg.terrain;
+        let tile = t.tile(self.slots[r].level, self.slots[r].column);
+        let [x, y, z] = tile.spawn(tc);
+        let dy = self.rng.random_range(-1.0..=1.0) * (tc.tile_width / 2.0 - 0.5).max(0.0);
+        let pos = Vector::new(x, y + dy, z + self.cfg.init_height);
+        let sk = self.cfg.skills.clone();
+        let u = |rng: &mut StdRng, r: [f32; 2]| if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] };
+        match tile.kind.as_str() {
+            "flat" | "rough" => {
+                let cmd = self.sample_command();
+                (pos, free_yaw, cmd, None)
+            }
+            "platform" | "gap" | "mixed" => {
+                let v = u(&mut self.rng, sk.jump_speed);
+                (pos, 0.0, [v, 0.0, 0.0], Some(0.0))
+            }
+            _ => {
+                let d = direction(&sk.traverse_directions[self.rng.random_range(0..sk.traverse_directions.len())]);
+                let v = u(&mut self.rng, sk.traverse_speed);
+                // Turn the robot so that its commanded body direction points along +x.
+                let yaw = -d[1].atan2(d[0]);
+                (pos, yaw, [v * d[0], v * d[1], 0.0], Some(yaw))
+            }
+        }
+    }
+
+    /// Draws robot `r`'s dynamics for an episode and applies the body parts of it.
+    fn randomise(&mut self, r: usize) -> Dynamics {
+        let dr = self.cfg.domain_rand.clone();
+        let sim = &self.world.cfg;
+        if !dr.enabled {
+            return Dynamics { kp: sim.kp, kd: sim.kd, strength: 1.0, delay: 0 };
+        }
+        let u = |rng: &mut StdRng, r: [f32; 2]| if r[1] > r[0] { rng.random_range(r[0]..=r[1]) } else { r[0] };
+        let (kp, kd) = (sim.kp * u(&mut self.rng, dr.kp_scale), sim.kd * u(&mut self.rng, dr.kd_scale));
+        let strength = u(&mut self.rng, dr.motor_strength);
+        let delay = (u(&mut self.rng, dr.action_delay_ms) / 1000.0 / sim.dt).round() as u32;
+        let payload = u(&mut self.rng, dr.payload_kg);
+        let c = dr.com_shift;
+        let com = Vector::new(u(&mut self.rng, [-c, c]), u(&mut self.rng, [-c, c]), u(&mut self.rng, [-c, c]));
+        let friction = u(&mut self.rng, dr.friction);
+        self.world.set_payload(r, payload, com);
+        self.world.set_friction(r, friction);
+        Dynamics { kp, kd, strength, delay: delay.min(self.world.cfg.decimation) }
+    }
+
+    /// Legged_gym's terrain curriculum, judged by the obstacle: up a level when the robot
+    /// ended the episode past the tile's goal (it crossed the obstacle in the commanded
+    /// direction; walking tiles: more than half a tile from the start), down on a clear
+    /// failure (a fall short of the goal, or less than half the way there); past the top
+    /// level to a random level.
+    fn update_curriculum(&mut self, r: usize, fell: bool) {
+        let Some(t) = &self.terrain else { return };
+        let tc = &self.cfg.terrain;
+        let s = &self.slots[r];
+        let tile = t.tile(s.level, s.column);
+        let pos = self.world.base_pose(r).translation;
+        let (promote, demote) = match tile.feature {
+            Feature::None | Feature::Rough(_) => {
+                let dist = ((pos.x - s.start.x).powi(2) + (pos.y - s.start.y).powi(2)).sqrt();
+                let speed = (s.command[0].powi(2) + s.command[1].powi(2)).sqrt();
+                let expected = speed * s.step as f32 * self.control_dt;
+                let promote = !fell && dist > tc.tile_length / 2.0;
+                (promote, !promote && (fell || dist < 0.5 * expected))
+            }
+            _ => {
+                let local_x = pos.x - tile.origin[0];
+                let promote = local_x >= tile.goal_x;
+                let halfway = tc.spawn_x + 0.5 * (tile.goal_x - tc.spawn_x);
+                (promote, !promote && (fell || local_x < halfway))
+            }
+        };
+        let kind = tile.kind.clone();
+        let levels = tc.num_levels;
+        let level = s.level;
+        let next = if promote {
+            if level + 1 >= levels { self.rng.random_range(0..levels) } else { level + 1 }
+        } else if demote {
+            level.saturating_sub(1)
+        } else {
+            level
+        };
+        self.slots[r].level = next;
+        for (what, yes) in [("promoted", promote), ("demoted", demote)] {
+            if yes {
+                *self.log.curriculum.entry(what.into()).or_default() += 1;
+                *self.log.curriculum.entry(format!("{kind}.{what}")).or_default() += 1;
+            }
+        }
+    }
+
     fn reset(&mut self, r: usize) {
         let c = self.cfg.clone();
         let mut q = self.default_q;
@@ -225,21 +552,25 @@ impl VecEnv {
             let spec = &self.world.joints[j];
             *qj = (*qj + self.rng.random_range(-1.0..=1.0) * c.reset_joint_noise).clamp(spec.lower, spec.upper);
         }
+        let (pos, yaw, command, heading) = self.placement(r);
         let roll = self.rng.random_range(-1.0..=1.0) * c.reset_tilt;
         let pitch = self.rng.random_range(-1.0..=1.0) * c.reset_tilt;
-        let yaw = self.rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
         let rot = Rotation::from_rotation_z(yaw) * Rotation::from_rotation_y(pitch) * Rotation::from_rotation_x(roll);
         let v = Vector::new(
             self.rng.random_range(-1.0..=1.0) * c.reset_lin_vel,
             self.rng.random_range(-1.0..=1.0) * c.reset_lin_vel,
             0.0,
         );
-        let pos = self.world.robots[r].origin + Vector::new(0.0, 0.0, c.init_height);
         self.world.teleport(r, pos, rot, &q, v, Vector::ZERO);
-        let command = self.sample_command();
+        let dynamics = self.randomise(r);
         let p = self.proprio(r);
         let s = &mut self.slots[r];
         s.command = command;
+        s.heading = heading;
+        s.start = pos;
+        s.dynamics = dynamics;
+        s.prev_target = q;
+        s.push_timer = 0;
         s.actions = [[0.0; NUM_JOINTS]; 3];
         s.step = 0;
         s.ret = 0.0;
@@ -247,6 +578,41 @@ impl VecEnv {
         s.dq_prev = p.dq;
         let f = s.obs.frame(&p, s.command, &s.actions[0]);
         s.obs.reset(&f);
+        if let Some(ss) = &mut self.slots[r].sensors {
+            ss.camera = if c.domain_rand.enabled || c.sensors.depth.blind_prob > 0.0 || c.sensors.depth.z_offset_prob > 0.0 {
+                CameraRig::sample(&c.sensors.depth, &mut self.rng)
+            } else {
+                CameraRig::nominal(&c.sensors.depth)
+            };
+            self.sense(r, true);
+        }
+    }
+
+    /// Renders robot `r`'s sensors: at a refresh tick (every `refresh_steps`, staggered by
+    /// robot; always at a reset) a new camera frame and cube map, every step the foot depth,
+    /// then delivers the camera frame that is old enough.
+    fn sense(&mut self, r: usize, reset: bool) {
+        let base = self.world.base_pose(r);
+        let feet = self.world.feet_positions(r);
+        let step = self.slots[r].step;
+        let refresh = reset || (step + r as u32) % self.refresh_steps == 0;
+        let now = step as f64 * self.control_dt as f64;
+        let cfg = &self.cfg.sensors;
+        let qp = sensors::terrain_view(&self.world.physics);
+        let fwd = base.rotation * Vector::X;
+        let yaw = fwd.y.atan2(fwd.x);
+        let Some(ss) = self.slots[r].sensors.as_mut() else { return };
+        if reset {
+            ss.camera.clear();
+        }
+        if refresh {
+            self.frame_seq += 1;
+            ss.camera.capture(&qp, base, now, self.frame_seq, &cfg.depth, &mut self.rng);
+            sensors::render_cube(&qp, base.translation, yaw, &cfg.cube, &mut ss.cube);
+            ss.cube_id = self.frame_seq;
+        }
+        sensors::foot_depth(&qp, &feet, yaw, &cfg.foot, &mut ss.foot);
+        ss.camera.deliver(now, cfg.depth.latency_s);
     }
 
     fn proprio(&self, r: usize) -> Proprio {
@@ -272,6 +638,14 @@ impl VecEnv {
         out.privileged.extend_from_slice(s.obs.latest());
         let v = self.world.base_lin_vel_body(r);
         out.privileged.extend_from_slice(&[v.x, v.y, v.z]);
+        if let Some(ss) = &s.sensors {
+            let (id, img) = ss.camera.delivered();
+            out.depth.extend_from_slice(img);
+            out.depth_ids.push(id);
+            out.cube.extend_from_slice(&ss.cube);
+            out.cube_ids.push(ss.cube_id);
+            out.foot.extend_from_slice(&ss.foot);
+        }
     }
 
     /// Applies `actions` (`[N, 12]`, raw policy outputs), steps the physics `decimation`
@@ -279,8 +653,7 @@ impl VecEnv {
     pub fn step(&mut self, actions: &[f32]) -> StepOut {
         let n = self.num_envs();
         assert_eq!(actions.len(), n * NUM_JOINTS, "actions must be [N, 12]");
-        let kp = [self.world.cfg.kp; NUM_JOINTS];
-        let kd = [self.world.cfg.kd; NUM_JOINTS];
+        let mut targets = Vec::with_capacity(n);
         for r in 0..n {
             let a: [f32; NUM_JOINTS] = std::array::from_fn(|j| {
                 let x = actions[r * NUM_JOINTS + j];
@@ -289,17 +662,30 @@ impl VecEnv {
             let s = &mut self.slots[r];
             s.actions = [a, s.actions[0], s.actions[1]];
             let target: [f32; NUM_JOINTS] = std::array::from_fn(|j| self.default_q[j] + self.scales[j] * a[j]);
-            self.world.set_targets(r, &target, &kp, &kd, 1.0);
+            targets.push(target);
         }
-        for _ in 0..self.world.cfg.decimation {
+        for k in 0..self.world.cfg.decimation {
+            for r in 0..n {
+                let d = self.slots[r].dynamics;
+                // The action delay: the previous target holds for the first `delay` substeps.
+                if k == 0 || k == d.delay {
+                    let t = if k < d.delay { self.slots[r].prev_target } else { targets[r] };
+                    self.world.set_targets(r, &t, &[d.kp; NUM_JOINTS], &[d.kd; NUM_JOINTS], d.strength);
+                }
+            }
             self.world.step_physics();
         }
+        for (r, t) in targets.into_iter().enumerate() {
+            self.slots[r].prev_target = t;
+        }
+        self.push_robots();
         let mut out = StepOut {
             obs: Vec::with_capacity(n * POLICY_OBS_DIM),
             privileged: Vec::with_capacity(n * PRIVILEGED_OBS_DIM),
             rewards: vec![0.0; n],
             dones: vec![0; n],
             timeouts: vec![0; n],
+            ..Default::default()
         };
         let weights = self.cfg.rewards.clone();
         for r in 0..n {
@@ -340,7 +726,13 @@ impl VecEnv {
             let err = ((s.command[0] - v.x).powi(2) + (s.command[1] - v.y).powi(2)).sqrt();
             *self.log.sums.entry("lin_vel_error".into()).or_default() += err as f64;
             *self.log.sums.entry("ang_vel_error".into()).or_default() += (s.command[2] - w.z).abs() as f64;
-            *self.log.sums.entry("base_height".into()).or_default() += (st.pos.z - h.origin.z) as f64;
+            let s = &self.slots[r];
+            *self.log.sums.entry("base_height".into()).or_default() += (st.pos.z - s.start.z + self.cfg.init_height) as f64;
+            if let Some(t) = &self.terrain {
+                let kind = &t.cfg.types[s.column];
+                *self.log.level_sums.entry(kind.clone()).or_default() += s.level as f64;
+                *self.log.level_steps.entry(kind.clone()).or_default() += 1;
+            }
             self.log.steps += 1;
 
             let bad_orientation = g[2] > 0.0 || g[0].abs() > self.cfg.max_tilt_gravity || g[1].abs() > self.cfg.max_tilt_gravity;
@@ -367,13 +759,24 @@ impl VecEnv {
                 self.log.episodes += 1;
                 self.log.return_sum += slot.ret;
                 self.log.length_sum += slot.step as f64;
+                self.update_curriculum(r, cause != TERMINATIONS[2]);
                 self.reset(r);
             } else {
                 if slot.cmd_timer as f32 * self.control_dt >= self.cfg.resample_s {
                     slot.cmd_timer = 0;
-                    let c = self.sample_command();
-                    self.slots[r].command = c;
+                    // Skill tiles keep their command; free walking draws a new one.
+                    if slot.heading.is_none() {
+                        let c = self.sample_command();
+                        self.slots[r].command = c;
+                    }
                 }
+                if let Some(target) = self.slots[r].heading {
+                    let fwd = st.rot * Vector::X;
+                    let err = wrap_angle(target - fwd.y.atan2(fwd.x));
+                    let [lo, hi] = self.cfg.ang_vel_z;
+                    self.slots[r].command[2] = (self.cfg.skills.heading_gain * err).clamp(lo.min(hi), hi.max(lo));
+                }
+                self.sense(r, false);
                 let p = Proprio { ang_vel_b: [w.x, w.y, w.z], gravity_b: g, q: st.q, dq: st.dq };
                 let slot = &mut self.slots[r];
                 let f = slot.obs.frame(&p, slot.command, &slot.actions[0]);
@@ -382,6 +785,24 @@ impl VecEnv {
             self.write_obs(r, &mut out);
         }
         out
+    }
+
+    /// Pushes: every `push_interval_s` a random base velocity change (domain randomisation).
+    fn push_robots(&mut self) {
+        let dr = &self.cfg.domain_rand;
+        if !dr.enabled || dr.push_interval_s <= 0.0 {
+            return;
+        }
+        let every = (dr.push_interval_s / self.control_dt).round().max(1.0) as u32;
+        let v = dr.push_vel;
+        for r in 0..self.num_envs() {
+            self.slots[r].push_timer += 1;
+            if self.slots[r].push_timer >= every {
+                self.slots[r].push_timer = 0;
+                let dv = Vector::new(self.rng.random_range(-v..=v), self.rng.random_range(-v..=v), 0.0);
+                self.world.push(r, dv);
+            }
+        }
     }
 
     /// Returns and clears the log since the last call.
@@ -435,5 +856,111 @@ mod tests {
         }
         assert!(ended > 0, "flailing should end an episode");
         assert!(e.take_log().episodes as usize == ended);
+    }
+
+    fn terrain_env(types: &[&str], n: usize, sensors: bool) -> VecEnv {
+        let mut cfg = EnvConfig { num_envs: n, ..Default::default() };
+        cfg.terrain = TerrainConfig { enabled: true, types: types.iter().map(|s| s.to_string()).collect(), num_levels: 5, start_level_max: 2, ..Default::default() };
+        cfg.sensors.enabled = sensors;
+        VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 11)
+    }
+
+    #[test]
+    fn robot_that_crosses_is_promoted_one_that_falls_is_demoted() {
+        let mut e = terrain_env(&["stairs_up"], 2, false);
+        for r in 0..2 {
+            e.set_level(r, 2);
+            e.reset(r);
+        }
+        let tile = e.terrain().unwrap().tile(2, 0).clone();
+        // Robot 0 has walked across the obstacle and stands past the goal when time runs out.
+        let q = e.default_q;
+        let top = tile.boxes.iter().filter(|b| b.x_range()[0] - tile.origin[0] > tile.goal_x - 0.01).map(|b| b.top()).fold(0.0, f32::max);
+        let past = Vector::new(tile.origin[0] + tile.goal_x + 0.3, tile.origin[1] + 2.0, top + 0.34);
+        let yaw = Rotation::from_rotation_z(e.slots[0].heading.unwrap());
+        e.world.teleport(0, past, yaw, &q, Vector::ZERO, Vector::ZERO);
+        e.slots[0].step = e.max_steps - 1;
+        // Robot 1 falls over at the start.
+        let start = e.slots[1].start;
+        e.world.teleport(1, start, Rotation::from_rotation_x(3.0), &q, Vector::ZERO, Vector::ZERO);
+        let out = e.step(&[0.0; 24]);
+        assert_eq!((out.dones[0], out.timeouts[0]), (1, 1));
+        assert_eq!((out.dones[1], out.timeouts[1]), (1, 0));
+        assert_eq!(e.tile_of(0), (0, 3), "crossed: promoted");
+        assert_eq!(e.tile_of(1), (0, 1), "fell: demoted");
+        let log = e.take_log();
+        assert_eq!(log.curriculum.get("promoted"), Some(&1));
+        assert_eq!(log.curriculum.get("stairs_up.demoted"), Some(&1));
+        assert!(log.level_steps["stairs_up"] == 2);
+        // Past the top level: a random level.
+        e.set_level(0, 4);
+        e.update_curriculum(0, false);
+        assert!(e.tile_of(0).1 < 5);
+    }
+
+    #[test]
+    fn skill_commands_point_across_the_obstacle() {
+        let mut e = terrain_env(&["stairs_up", "overhang", "gap", "flat"], 16, false);
+        let mut lateral = 0;
+        for _ in 0..3 {
+            for r in 0..16 {
+                e.reset(r);
+                let s = &e.slots[r];
+                let kind = &e.cfg.terrain.types[s.column];
+                let st = e.world.state(r);
+                let fwd = st.rot * Vector::X;
+                let yaw = fwd.y.atan2(fwd.x);
+                let (c, sn) = (yaw.cos(), yaw.sin());
+                let world = [s.command[0] * c - s.command[1] * sn, s.command[0] * sn + s.command[1] * c];
+                match kind.as_str() {
+                    "flat" => assert!(s.heading.is_none()),
+                    _ => {
+                        let speed = (world[0].powi(2) + world[1].powi(2)).sqrt();
+                        assert!(world[0] > 0.9 * speed && speed > 0.2, "{kind}: command {:?} at yaw {yaw} goes {world:?}", s.command);
+                        if kind == "gap" {
+                            assert!(s.command[0] > 0.0 && s.command[1] == 0.0, "jumps are forward");
+                        }
+                        lateral += (s.command[1] != 0.0) as usize;
+                    }
+                }
+            }
+        }
+        assert!(lateral > 0, "stairs and crawl get lateral commands too");
+    }
+
+    #[test]
+    fn sensors_ride_along_at_ten_hertz() {
+        let mut e = terrain_env(&["platform"], 2, true);
+        let (h, w) = (24, 32);
+        let mut ids = Vec::new();
+        for _ in 0..12 {
+            let out = e.step(&[0.0; 24]);
+            assert_eq!(out.depth.len(), 2 * h * w);
+            assert_eq!(out.cube.len(), 2 * 5 * 24 * 24);
+            assert_eq!(out.foot.len(), 2 * 36);
+            assert!(out.depth.iter().chain(&out.cube).chain(&out.foot).all(|x| x.is_finite()));
+            ids.push(out.depth_ids[0]);
+        }
+        let changes = ids.windows(2).filter(|p| p[0] != p[1]).count();
+        assert!((1..=3).contains(&changes), "a new frame every 5 policy steps: {ids:?}");
+        // Standing on the floor: the feet see the ground just below.
+        let out = e.observe();
+        assert!(out.foot[..36].iter().filter(|&&d| d < 0.1).count() > 18, "{:?}", &out.foot[..36]);
+    }
+
+    #[test]
+    fn domain_randomisation_stays_stable() {
+        let mut cfg = EnvConfig { num_envs: 4, ..Default::default() };
+        cfg.domain_rand.enabled = true;
+        cfg.domain_rand.push_interval_s = 0.2;
+        let mut e = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 5);
+        let delays: Vec<u32> = e.slots.iter().map(|s| s.dynamics.delay).collect();
+        assert!(delays.iter().all(|&d| d <= 3), "0-15 ms is 0-3 physics steps: {delays:?}");
+        let kps: Vec<f32> = e.slots.iter().map(|s| s.dynamics.kp).collect();
+        assert!(kps.iter().all(|&k| (27.0..=33.0).contains(&k)) && kps.windows(2).any(|p| p[0] != p[1]), "{kps:?}");
+        for _ in 0..50 {
+            let out = e.step(&[0.0; 48]);
+            assert!(out.obs.iter().all(|x| x.is_finite()));
+        }
     }
 }

@@ -1,16 +1,23 @@
 //! The actor: simulates Lite3 robots and streams trajectories to the broker.
 //!
 //! - [`robot`]: the URDF description as plain data.
-//! - [`sim`]: the rapier world (N robots, force-based joint motors).
+//! - [`sim`]: the rapier world (N robots, PD joint torques, terrain boxes).
 //! - [`reward`]: PIE's reward terms, one function each.
-//! - [`env`]: the vectorised task (commands, rewards, terminations, resets, observations).
+//! - [`terrain`]: the curriculum tile grid, built from boxes.
+//! - [`sensors`]: ray-cast depth camera (noise, latency, variants), cube map, foot depth.
+//! - [`env`]: the vectorised task (commands, rewards, terminations, resets, observations,
+//!   curriculum, domain randomisation).
+//! - [`render`]: `gallop render-sensors` (the sensors of one robot on one tile, as PNG).
 //! - [`rollout`]: runs a policy snapshot over the env and cuts T x N chunks.
 //! - [`stream`]: the actor process: watch policies, roll out, stream chunks to the broker.
 #![warn(missing_docs)]
 
 pub mod env;
 pub mod reward;
+pub mod render;
 pub mod robot;
 pub mod rollout;
+pub mod sensors;
 pub mod sim;
 pub mod stream;
+pub mod terrain;

@@ -113,6 +113,9 @@ fn episode_stats(log: EnvLog) -> EpisodeStats {
         terminations: log.terminations.into_iter().collect(),
         sums: log.sums.into_iter().collect(),
         steps: log.steps,
+        level_sums: log.level_sums.into_iter().collect(),
+        level_steps: log.level_steps.into_iter().collect(),
+        curriculum: log.curriculum.into_iter().collect(),
     }
 }
 

@@ -98,6 +98,8 @@ pub struct World {
     pub cfg: SimConfig,
     /// Per robot: PD targets, kp, kd and torque scale (for the "pd" drive).
     targets: Vec<Drive>,
+    /// The torso's nominal mass properties (payload randomisation starts from these).
+    torso_mprops: MassProperties,
 }
 
 /// One robot's PD command.
@@ -169,6 +171,7 @@ impl World {
                 JointSpec { parent: body_of_link(jt.parent), origin: jt.origin, axis: jt.axis.unwrap(), lower: jt.lower, upper: jt.upper, effort: jt.effort }
             })
             .collect();
+        let torso_mprops = Self::merged_mass(model, 0);
         let side = (num_robots as f32).sqrt().ceil() as usize;
         let mut robots = Vec::with_capacity(num_robots);
         for r in 0..num_robots {
@@ -176,7 +179,18 @@ impl World {
             robots.push(Self::add_robot(&mut physics, model, &actuated, &joints, origin, cfg));
         }
         let drive = Drive { q_des: [0.0; NUM_JOINTS], kp: [cfg.kp; NUM_JOINTS], kd: [cfg.kd; NUM_JOINTS], strength: 1.0 };
-        Self { physics, robots, ground, ground_body, joints, cfg: cfg.clone(), targets: vec![drive; num_robots] }
+        Self { physics, robots, ground, ground_body, joints, cfg: cfg.clone(), targets: vec![drive; num_robots], torso_mprops }
+    }
+
+    /// Mass properties of link `li` with its fixed-joint children merged in.
+    fn merged_mass(model: &RobotModel, li: usize) -> MassProperties {
+        let link = &model.links[li];
+        let mut mprops = MassProperties::new(link.com, link.mass, link.inertia);
+        for fj in model.joints.iter().filter(|j| j.axis.is_none() && j.parent == li) {
+            let f = &model.links[fj.child];
+            mprops += MassProperties::new(f.com, f.mass, f.inertia).transform_by(&Pose::from_parts(fj.origin, fj.origin_rot));
+        }
+        mprops
     }
 
     fn add_robot(physics: &mut PhysicsWorld, model: &RobotModel, actuated: &[usize], joints: &[JointSpec], origin: Vector, cfg: &SimConfig) -> RobotHandles {
@@ -186,12 +200,11 @@ impl World {
         let links: Vec<usize> = std::iter::once(0).chain(actuated.iter().map(|&j| model.joints[j].child)).collect();
         for (b, &li) in links.iter().enumerate() {
             let link = &model.links[li];
-            let mut mprops = MassProperties::new(link.com, link.mass, link.inertia);
+            let mprops = Self::merged_mass(model, li);
             let mut geoms: Vec<(Pose, &Shape, bool)> = link.geoms.iter().map(|g| (Pose::from_parts(g.xyz, g.rot), &g.shape, false)).collect();
             for fj in model.joints.iter().filter(|j| j.axis.is_none() && j.parent == li) {
                 let f = &model.links[fj.child];
                 let at = Pose::from_parts(fj.origin, fj.origin_rot);
-                mprops += MassProperties::new(f.com, f.mass, f.inertia).transform_by(&at);
                 for g in &f.geoms {
                     geoms.push((at * Pose::from_parts(g.xyz, g.rot), &g.shape, true));
                 }
@@ -340,6 +353,61 @@ impl World {
     /// interact with the terrain group, so any active contact is a terrain contact).
     pub fn touches_ground(&self, c: ColliderHandle) -> bool {
         self.physics.narrow_phase.contact_pairs_with(c).any(|p| p.has_any_active_contact())
+    }
+
+    /// Moves the ground half-space to height `z` (the terrain's floor slabs sit above it).
+    pub fn set_ground_z(&mut self, z: f32) {
+        self.physics.colliders[self.ground].set_translation(Vector::new(0.0, 0.0, z));
+    }
+
+    /// Brings scene queries (ray casts) up to date with colliders added or moved since the
+    /// last step, without integrating.
+    pub fn refresh_queries(&mut self) {
+        self.physics.detect_collisions(&(), &());
+    }
+
+    /// Robot `r`'s torso carries `payload` kg more (negative: less) with its centre of mass
+    /// shifted by `com_shift` (body frame); the inertia scales with the mass.
+    pub fn set_payload(&mut self, r: usize, payload: f32, com_shift: Vector) {
+        let mut mp = self.torso_mprops;
+        let m = mp.mass();
+        mp.set_mass((m + payload).max(0.1 * m), true);
+        mp.local_com += com_shift;
+        self.physics.bodies[self.robots[r].bodies[0]].set_additional_mass_properties(mp, false);
+    }
+
+    /// Robot `r`'s friction coefficient against the terrain (its colliders multiply with the
+    /// terrain's `sim.friction`).
+    pub fn set_friction(&mut self, r: usize, friction: f32) {
+        let h = &self.robots[r];
+        for &c in h.feet.iter().chain(&h.torso).chain(&h.limbs) {
+            let col = &mut self.physics.colliders[c];
+            col.set_friction(friction);
+            col.set_friction_combine_rule(CoefficientCombineRule::Multiply);
+        }
+    }
+
+    /// Adds `dv` to robot `r`'s base linear velocity (a push).
+    pub fn push(&mut self, r: usize, dv: Vector) {
+        let torso = &mut self.physics.bodies[self.robots[r].bodies[0]];
+        let v = torso.linvel();
+        torso.set_linvel(v + dv, false);
+    }
+
+    /// World positions of robot `r`'s four foot centres, from the body poses (valid right
+    /// after a teleport, before the colliders are synchronised).
+    pub fn feet_positions(&self, r: usize) -> [Vector; 4] {
+        let h = &self.robots[r];
+        std::array::from_fn(|k| {
+            let c = &self.physics.colliders[h.feet[k]];
+            let body = &self.physics.bodies[c.parent().expect("feet are attached")];
+            (*body.position() * *c.position_wrt_parent().expect("feet are attached")).translation
+        })
+    }
+
+    /// Robot `r`'s base pose.
+    pub fn base_pose(&self, r: usize) -> Pose {
+        *self.physics.bodies[self.robots[r].bodies[0]].position()
     }
 
     /// Robot `r`'s base linear velocity in its body frame (no joint readout).

@@ -73,6 +73,12 @@ pub struct IterationLog {
     pub terminations: BTreeMap<String, u32>,
     /// Diagnostics: mean per step.
     pub diag: BTreeMap<String, f64>,
+    /// Per terrain type: mean curriculum level over the batch's robot-steps.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub terrain_level: BTreeMap<String, f64>,
+    /// Curriculum moves at episode ends (`promoted`, `demoted`, per type `<type>.promoted`).
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub curriculum: BTreeMap<String, u32>,
     /// Loss terms and PPO diagnostics.
     pub loss: LossStats,
     /// Oldest behaviour-policy version in the batch vs the version trained.
@@ -219,6 +225,8 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
             reward: st.reward_terms.iter().map(|(k, v)| (k.clone(), per_step(*v))).collect(),
             terminations: st.terminations.clone(),
             diag: st.sums.iter().map(|(k, v)| (k.clone(), per_step(*v))).collect(),
+            terrain_level: st.levels.iter().map(|(k, (sum, n))| (k.clone(), sum / (*n).max(1) as f64)).collect(),
+            curriculum: st.curriculum.clone(),
             loss,
             policy_lag: version.saturating_sub(st.versions.0),
             broker: BTreeMap::from([

@@ -56,6 +56,10 @@ pub struct BatchStats {
     pub steps: u64,
     /// Oldest and newest behaviour policy version.
     pub versions: (u64, u64),
+    /// Per terrain type: level sums and robot-steps (mean level = sum / steps).
+    pub levels: BTreeMap<String, (f64, u64)>,
+    /// Curriculum moves.
+    pub curriculum: BTreeMap<String, u32>,
 }
 
 /// One PPO batch.
@@ -160,6 +164,14 @@ impl Batch {
                 }
                 for (k, v) in &ep.sums {
                     *st.sums.entry(k.clone()).or_default() += v;
+                }
+                for (k, v) in &ep.level_sums {
+                    let e = st.levels.entry(k.clone()).or_default();
+                    e.0 += v;
+                    e.1 += ep.level_steps.get(k).copied().unwrap_or(0);
+                }
+                for (k, v) in &ep.curriculum {
+                    *st.curriculum.entry(k.clone()).or_default() += v;
                 }
             }
             b.stats.versions = (b.stats.versions.0.min(c.policy_version), b.stats.versions.1.max(c.policy_version));

@@ -1,0 +1,551 @@
+//! Exteroception by ray casts: the robot's limited, noisy front view and the privileged views.
+//!
+//! Every ray goes through rapier's query pipeline (parry underneath) with dynamic bodies
+//! excluded, so a robot never sees itself or another robot, only the terrain.
+//! - [`render_depth`]: the front depth camera (pinhole; a pixel holds the depth along the
+//!   optical axis in metres, clipped to `far`; 0 means "no reading").
+//! - [`render_cube`]: the privileged cube map, five 90-degree egocentric faces (front, up,
+//!   down, left, right) around the base, in the yaw-aligned frame.
+//! - [`foot_depth`]: a small grid of downward rays around each foot.
+//! - [`apply_noise`] / [`blind`]: the stereo noise model and the obstructed-camera mode.
+//! - [`CameraRig`]: one robot's camera (randomised pose, FOV, blind and offset variants) and
+//!   its 10 Hz refresh with latency.
+//! All outputs are finite by construction.
+use rand::{Rng, rngs::StdRng};
+use rand_distr::{Distribution, Normal};
+use rapier3d::math::{Pose, Rotation, Vector};
+use rapier3d::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+/// `[sensors]`: what the actors render.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorConfig {
+    /// Render the sensors at all. Default false (proprioceptive training needs none).
+    pub enabled: bool,
+    /// The front depth camera.
+    pub depth: DepthConfig,
+    /// The privileged cube map.
+    pub cube: CubeConfig,
+    /// The privileged foot depth.
+    pub foot: FootConfig,
+}
+
+impl Default for SensorConfig {
+    fn default() -> Self {
+        Self { enabled: false, depth: DepthConfig::default(), cube: CubeConfig::default(), foot: FootConfig::default() }
+    }
+}
+
+/// `[sensors.depth]`: the front camera (a RealSense D435i on the Lite3).
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct DepthConfig {
+    /// Image size [height, width]: the presets are [24, 32] (tests) and [48, 64] (full).
+    /// Default [24, 32].
+    pub resolution: [usize; 2],
+    /// Horizontal field of view (deg). Default 87 (D435i).
+    pub hfov_deg: f32,
+    /// Vertical field of view (deg). Default 58 (D435i).
+    pub vfov_deg: f32,
+    /// Camera position in the base frame (m). Default [0.255, 0, 0.03] (no official mount
+    /// pose exists; this is the Lite3 training repo's camera hint).
+    pub pos: [f32; 3],
+    /// Downward pitch (deg). Default 26 (same source).
+    pub pitch_deg: f32,
+    /// Readings nearer than this are invalid (0): stereo's minimum distance (m). Default 0.12.
+    pub near: f32,
+    /// Range clip (m). Default 2.0.
+    pub far: f32,
+    /// Refresh rate (Hz); a frame repeats between refreshes. Default 10.
+    pub refresh_hz: f32,
+    /// A frame reaches the policy this long after it was taken (s). Default 0.1.
+    pub latency_s: f32,
+    /// Stereo noise std at the near end (m). Default 0.02.
+    pub near_std: f32,
+    /// Stereo noise std at `far`; the std grows with depth squared in between (m). Default 0.08.
+    pub far_std: f32,
+    /// Per frame, each of `max_blocks` occlusion blocks appears with this probability.
+    /// Default 0.1.
+    pub block_prob: f32,
+    /// Occlusion blocks per frame at most. Default 3.
+    pub max_blocks: usize,
+    /// Per-pixel dropout (reading 0) probability. Default 0.01.
+    pub dropout_prob: f32,
+    /// Fraction of robots whose camera is obstructed for the episode (blind variant).
+    /// Default 0.05.
+    pub blind_prob: f32,
+    /// A blind camera reads uniform near-object values in [0, this] (m). Default 0.15.
+    pub blind_max: f32,
+    /// Fraction of robots whose camera is raised by U[0, z_offset_max] (offset variant).
+    /// Default 0.2.
+    pub z_offset_prob: f32,
+    /// Largest camera z offset (m). Default 0.2.
+    pub z_offset_max: f32,
+    /// Domain randomisation (PIE): camera position ± this per axis (m). Default 0.01.
+    pub rand_pos: f32,
+    /// Domain randomisation: pitch ± this (deg). Default 1.
+    pub rand_pitch_deg: f32,
+    /// Domain randomisation: horizontal FOV range (deg). Default [86, 88].
+    pub rand_hfov_deg: [f32; 2],
+    /// Apply the noise model. Default true.
+    pub noise: bool,
+}
+
+impl Default for DepthConfig {
+    fn default() -> Self {
+        Self {
+            resolution: [24, 32],
+            hfov_deg: 87.0,
+            vfov_deg: 58.0,
+            pos: [0.255, 0.0, 0.03],
+            pitch_deg: 26.0,
+            near: 0.12,
+            far: 2.0,
+            refresh_hz: 10.0,
+            latency_s: 0.1,
+            near_std: 0.02,
+            far_std: 0.08,
+            block_prob: 0.1,
+            max_blocks: 3,
+            dropout_prob: 0.01,
+            blind_prob: 0.05,
+            blind_max: 0.15,
+            z_offset_prob: 0.2,
+            z_offset_max: 0.2,
+            rand_pos: 0.01,
+            rand_pitch_deg: 1.0,
+            rand_hfov_deg: [86.0, 88.0],
+            noise: true,
+        }
+    }
+}
+
+/// `[sensors.cube]`: five egocentric depth faces around the base.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct CubeConfig {
+    /// Face resolution (square). Default 24.
+    pub resolution: usize,
+    /// Range clip (m). Default 2.0.
+    pub range: f32,
+}
+
+impl Default for CubeConfig {
+    fn default() -> Self {
+        Self { resolution: 24, range: 2.0 }
+    }
+}
+
+/// `[sensors.foot]`: sparse downward depth around each foot.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct FootConfig {
+    /// Points per side of the square grid around each foot. Default 3 (9 per foot, 36 in all).
+    pub grid: usize,
+    /// Grid spacing (m). Default 0.08.
+    pub spacing: f32,
+    /// Range clip below the foot centre (m). Default 1.0.
+    pub range: f32,
+}
+
+impl Default for FootConfig {
+    fn default() -> Self {
+        Self { grid: 3, spacing: 0.08, range: 1.0 }
+    }
+}
+
+impl FootConfig {
+    /// Values per robot (four feet).
+    pub fn len(&self) -> usize {
+        4 * self.grid * self.grid
+    }
+    /// Whether the grid is empty.
+    pub fn is_empty(&self) -> bool {
+        self.grid == 0
+    }
+}
+
+/// Cube-map faces in their stored order.
+pub const CUBE_FACES: [&str; 5] = ["front", "up", "down", "left", "right"];
+
+impl SensorConfig {
+    /// Checks sizes; errors name the key.
+    pub fn validate(&self) -> Result<(), String> {
+        let d = &self.depth;
+        if d.resolution.contains(&0) || self.cube.resolution == 0 {
+            return Err("sensors.depth.resolution and sensors.cube.resolution must be positive".into());
+        }
+        if !(d.far > d.near && d.near >= 0.0) {
+            return Err("sensors.depth: need 0 <= near < far".into());
+        }
+        if !(d.hfov_deg > 0.0 && d.hfov_deg < 180.0 && d.vfov_deg > 0.0 && d.vfov_deg < 180.0) {
+            return Err("sensors.depth.hfov_deg / vfov_deg must be in (0, 180)".into());
+        }
+        if !(d.refresh_hz > 0.0) {
+            return Err("sensors.depth.refresh_hz must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+/// Pinhole intrinsics of one camera (tangents of the half fields of view).
+#[derive(Debug, Clone, Copy)]
+pub struct Pinhole {
+    /// Rows.
+    pub height: usize,
+    /// Columns.
+    pub width: usize,
+    /// tan(hfov / 2).
+    pub tan_h: f32,
+    /// tan(vfov / 2).
+    pub tan_v: f32,
+}
+
+impl Pinhole {
+    /// From fields of view in degrees.
+    pub fn from_fov(height: usize, width: usize, hfov_deg: f32, vfov_deg: f32) -> Self {
+        Self { height, width, tan_h: (hfov_deg.to_radians() / 2.0).tan(), tan_v: (vfov_deg.to_radians() / 2.0).tan() }
+    }
+}
+
+/// The terrain as the sensors see it: dynamic bodies (robots) excluded.
+pub fn terrain_view(physics: &PhysicsWorld) -> QueryPipeline<'_> {
+    physics.query_pipeline_with_filter(QueryFilter::exclude_dynamic())
+}
+
+/// Renders a depth image looking along `frame`'s +x (image right is -y, image up +z), into
+/// `out` (`[height, width]`, row-major, row 0 at the top). Each pixel is the depth along the
+/// optical axis, clipped to `far` (the ray direction has unit forward component, so the time
+/// of impact is that depth).
+pub fn render_depth(qp: &QueryPipeline, frame: Pose, cam: &Pinhole, far: f32, out: &mut [f32]) {
+    assert_eq!(out.len(), cam.height * cam.width, "depth buffer must be [height, width]");
+    let r = frame.rotation;
+    let (fwd, left, up) = (r * Vector::X, r * Vector::Y, r * Vector::Z);
+    for i in 0..cam.height {
+        let v = ((i as f32 + 0.5) / cam.height as f32 * 2.0 - 1.0) * cam.tan_v;
+        for j in 0..cam.width {
+            let u = ((j as f32 + 0.5) / cam.width as f32 * 2.0 - 1.0) * cam.tan_h;
+            let dir = fwd - left * u - up * v;
+            let ray = Ray::new(frame.translation, dir);
+            out[i * cam.width + j] = qp.cast_ray(&ray, far, true).map_or(far, |(_, t)| t);
+        }
+    }
+}
+
+/// The five cube-map face frames (front, up, down, left, right) around `pos` with heading `yaw`.
+pub fn cube_frames(pos: Vector, yaw: f32) -> [Pose; 5] {
+    let h = Rotation::from_rotation_z(yaw);
+    let face = |r: Rotation| Pose::from_parts(pos, h * r);
+    use std::f32::consts::FRAC_PI_2;
+    [
+        face(Rotation::IDENTITY),
+        face(Rotation::from_rotation_y(-FRAC_PI_2)),
+        face(Rotation::from_rotation_y(FRAC_PI_2)),
+        face(Rotation::from_rotation_z(FRAC_PI_2)),
+        face(Rotation::from_rotation_z(-FRAC_PI_2)),
+    ]
+}
+
+/// Renders the cube map (`[5, res, res]`, faces in [`CUBE_FACES`] order) around `pos`.
+pub fn render_cube(qp: &QueryPipeline, pos: Vector, yaw: f32, cfg: &CubeConfig, out: &mut [f32]) {
+    let n = cfg.resolution;
+    assert_eq!(out.len(), 5 * n * n, "cube buffer must be [5, res, res]");
+    let cam = Pinhole { height: n, width: n, tan_h: 1.0, tan_v: 1.0 };
+    for (f, frame) in cube_frames(pos, yaw).into_iter().enumerate() {
+        render_depth(qp, frame, &cam, cfg.range, &mut out[f * n * n..(f + 1) * n * n]);
+    }
+}
+
+/// Downward depth from each foot centre on a `grid x grid` pattern (heading-aligned), into
+/// `out` (`[4, grid * grid]`), clipped to `range`.
+pub fn foot_depth(qp: &QueryPipeline, feet: &[Vector; 4], yaw: f32, cfg: &FootConfig, out: &mut [f32]) {
+    let g = cfg.grid;
+    assert_eq!(out.len(), cfg.len(), "foot buffer must be [4, grid^2]");
+    let h = Rotation::from_rotation_z(yaw);
+    let half = (g as f32 - 1.0) / 2.0;
+    for (k, p) in feet.iter().enumerate() {
+        for a in 0..g {
+            for b in 0..g {
+                let off = h * Vector::new((a as f32 - half) * cfg.spacing, (b as f32 - half) * cfg.spacing, 0.0);
+                let ray = Ray::new(*p + off, -Vector::Z);
+                out[k * g * g + a * g + b] = qp.cast_ray(&ray, cfg.range, true).map_or(cfg.range, |(_, t)| t);
+            }
+        }
+    }
+}
+
+/// The stereo noise model on a clean image (`[h, w]`, metres): readings below `near` become 0
+/// (invalid), depth-dependent Gaussian noise (std from `near_std` to `far_std`, growing with
+/// depth squared), occlusion blocks of a random constant depth, per-pixel dropouts; result
+/// clipped to [0, far].
+pub fn apply_noise(img: &mut [f32], h: usize, w: usize, cfg: &DepthConfig, rng: &mut StdRng) {
+    let unit = Normal::new(0.0f32, 1.0).unwrap();
+    for x in img.iter_mut() {
+        if *x < cfg.near {
+            *x = 0.0;
+            continue;
+        }
+        let s = (*x / cfg.far).min(1.0);
+        let std = cfg.near_std + (cfg.far_std - cfg.near_std) * s * s;
+        *x = (*x + std * unit.sample(rng)).clamp(0.0, cfg.far);
+    }
+    for _ in 0..cfg.max_blocks {
+        if rng.random::<f32>() >= cfg.block_prob {
+            continue;
+        }
+        let bh = ((h as f32 * rng.random_range(0.05..0.25f32)).ceil() as usize).clamp(1, h);
+        let bw = ((w as f32 * rng.random_range(0.1..0.4f32)).ceil() as usize).clamp(1, w);
+        let (i0, j0) = (rng.random_range(0..=h - bh), rng.random_range(0..=w - bw));
+        let value = rng.random_range(0.0..cfg.far);
+        for i in i0..i0 + bh {
+            img[i * w + j0..i * w + j0 + bw].fill(value);
+        }
+    }
+    if cfg.dropout_prob > 0.0 {
+        for x in img.iter_mut() {
+            if rng.random::<f32>() < cfg.dropout_prob {
+                *x = 0.0;
+            }
+        }
+    }
+}
+
+/// The obstructed camera: every pixel a near-object reading in [0, `blind_max`].
+pub fn blind(img: &mut [f32], cfg: &DepthConfig, rng: &mut StdRng) {
+    for x in img.iter_mut() {
+        *x = rng.random_range(0.0..=cfg.blind_max);
+    }
+}
+
+/// One robot's camera for an episode: its randomised mount and FOV, its variant, and the
+/// frames in flight (taken but not yet delivered, for the latency).
+#[derive(Debug, Clone)]
+pub struct CameraRig {
+    /// Camera pose in the base frame (offset and pitch included).
+    pub mount: Pose,
+    /// Intrinsics for this episode.
+    pub pinhole: Pinhole,
+    /// Obstructed for the episode.
+    pub blind: bool,
+    /// Raised by this much (m) for the episode.
+    pub z_offset: f32,
+    in_flight: VecDeque<(f64, u64, Vec<f32>)>,
+    delivered: (u64, Vec<f32>),
+}
+
+impl CameraRig {
+    /// Draws this episode's camera: domain-randomised pose and FOV, blind and offset variants.
+    pub fn sample(cfg: &DepthConfig, rng: &mut StdRng) -> Self {
+        let j = |rng: &mut StdRng, a: f32| if a > 0.0 { rng.random_range(-a..=a) } else { 0.0 };
+        let blind = rng.random::<f32>() < cfg.blind_prob;
+        let z_offset = if rng.random::<f32>() < cfg.z_offset_prob { rng.random_range(0.0..=cfg.z_offset_max) } else { 0.0 };
+        let pos = Vector::new(cfg.pos[0] + j(rng, cfg.rand_pos), cfg.pos[1] + j(rng, cfg.rand_pos), cfg.pos[2] + j(rng, cfg.rand_pos) + z_offset);
+        let pitch = (cfg.pitch_deg + j(rng, cfg.rand_pitch_deg)).to_radians();
+        let [lo, hi] = cfg.rand_hfov_deg;
+        let hfov = if hi > lo { rng.random_range(lo..=hi) } else { cfg.hfov_deg };
+        let vfov = cfg.vfov_deg * hfov / cfg.hfov_deg;
+        let [h, w] = cfg.resolution;
+        Self {
+            mount: Pose::from_parts(pos, Rotation::from_rotation_y(pitch)),
+            pinhole: Pinhole::from_fov(h, w, hfov, vfov),
+            blind,
+            z_offset,
+            in_flight: VecDeque::new(),
+            delivered: (0, vec![0.0; h * w]),
+        }
+    }
+
+    /// The nominal camera: no randomisation, no variant.
+    pub fn nominal(cfg: &DepthConfig) -> Self {
+        let [h, w] = cfg.resolution;
+        let pos = Vector::from(cfg.pos);
+        Self {
+            mount: Pose::from_parts(pos, Rotation::from_rotation_y(cfg.pitch_deg.to_radians())),
+            pinhole: Pinhole::from_fov(h, w, cfg.hfov_deg, cfg.vfov_deg),
+            blind: false,
+            z_offset: 0.0,
+            in_flight: VecDeque::new(),
+            delivered: (0, vec![0.0; h * w]),
+        }
+    }
+
+    /// Takes a frame at time `now` from base pose `base` (rendered, then noised or blinded).
+    /// `id` names the frame (unique per actor) so a chunk can pool repeated frames.
+    pub fn capture(&mut self, qp: &QueryPipeline, base: Pose, now: f64, id: u64, cfg: &DepthConfig, rng: &mut StdRng) {
+        let mut img = vec![0.0; self.pinhole.height * self.pinhole.width];
+        render_depth(qp, base * self.mount, &self.pinhole, cfg.far, &mut img);
+        if self.blind {
+            blind(&mut img, cfg, rng);
+        } else if cfg.noise {
+            apply_noise(&mut img, self.pinhole.height, self.pinhole.width, cfg, rng);
+        }
+        self.in_flight.push_back((now, id, img));
+    }
+
+    /// The frame the policy sees at `now`: the newest one taken at least `latency` ago (at
+    /// the start of an episode, before any is that old, the oldest one).
+    pub fn deliver(&mut self, now: f64, latency: f32) -> (u64, &[f32]) {
+        while let Some((t, _, _)) = self.in_flight.front() {
+            let ready = *t + latency as f64 <= now + 1e-6;
+            if !ready && self.delivered.0 != 0 {
+                break;
+            }
+            let (_, id, img) = self.in_flight.pop_front().unwrap();
+            self.delivered = (id, img);
+            if !ready {
+                break;
+            }
+        }
+        (self.delivered.0, &self.delivered.1)
+    }
+
+    /// The frame delivered last (id 0 before any).
+    pub fn delivered(&self) -> (u64, &[f32]) {
+        (self.delivered.0, &self.delivered.1)
+    }
+
+    /// Forgets frames of the last episode.
+    pub fn clear(&mut self) {
+        self.in_flight.clear();
+        self.delivered.0 = 0;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// A world with only the terrain: the ground at z = 0 and the given boxes.
+    fn scene(boxes: &[([f32; 3], [f32; 3])]) -> PhysicsWorld {
+        scene_at(0.0, boxes)
+    }
+
+    /// The same with the ground half-space at `ground_z`.
+    fn scene_at(ground_z: f32, boxes: &[([f32; 3], [f32; 3])]) -> PhysicsWorld {
+        let mut w = PhysicsWorld::new();
+        let g = w.insert_body(RigidBodyBuilder::fixed());
+        w.insert_collider(ColliderBuilder::new(SharedShape::halfspace(Vector::Z)).translation(Vector::new(0.0, 0.0, ground_z)), Some(g));
+        for (c, h) in boxes {
+            w.insert_collider(ColliderBuilder::cuboid(h[0], h[1], h[2]).translation(Vector::from(*c)), Some(g));
+        }
+        w.detect_collisions(&(), &());
+        w
+    }
+
+    #[test]
+    fn wall_at_known_distance_gives_known_depth_at_centre() {
+        // A wall whose face is at x = 1.5; a level camera at the origin, 1 m up.
+        let w = scene(&[([2.0, 0.0, 1.0], [0.5, 5.0, 2.0])]);
+        let cam = Pinhole::from_fov(24, 32, 87.0, 58.0);
+        let mut img = vec![0.0; 24 * 32];
+        render_depth(&terrain_view(&w), Pose::from_translation(Vector::new(0.0, 0.0, 1.0)), &cam, 4.0, &mut img);
+        // The four centre pixels straddle the axis: all at the wall's depth (a plane normal to
+        // the optical axis has one depth everywhere).
+        for (i, j) in [(11, 15), (11, 16), (12, 15), (12, 16)] {
+            assert!((img[i * 32 + j] - 1.5).abs() < 1e-4, "pixel ({i},{j}) = {}", img[i * 32 + j]);
+        }
+        assert!(img.iter().all(|&d| (d - 1.5).abs() < 1e-3), "a fronto-parallel wall fills the view at one depth");
+        // Out of range is clipped to far.
+        let mut img2 = vec![0.0; 24 * 32];
+        render_depth(&terrain_view(&w), Pose::from_translation(Vector::new(-10.0, 0.0, 1.0)), &cam, 4.0, &mut img2);
+        assert!(img2[12 * 32 + 16] == 4.0);
+        // Pitched down 26 deg from 0.3 m up: the bottom rows see the ground at ~0.3/sin(angle).
+        let pitched = Pose::from_parts(Vector::new(-5.0, 0.0, 0.3), Rotation::from_rotation_y(26f32.to_radians()));
+        render_depth(&terrain_view(&w), pitched, &cam, 4.0, &mut img2);
+        assert!(img2[23 * 32 + 16] < img2[12 * 32 + 16], "lower rows are nearer on flat ground");
+    }
+
+    #[test]
+    fn overhang_in_up_face_not_down_face_and_gap_in_foot_depth() {
+        let cfg = CubeConfig::default();
+        let n = cfg.resolution;
+        // An overhang slab from z 0.5 to 0.6 over x in [-1, 1].
+        let w = scene(&[([0.0, 0.0, 0.55], [1.0, 2.0, 0.05])]);
+        let open = scene(&[]);
+        let (mut under, mut clear) = (vec![0.0; 5 * n * n], vec![0.0; 5 * n * n]);
+        let base = Vector::new(0.0, 0.0, 0.3);
+        render_cube(&terrain_view(&w), base, 0.3, &cfg, &mut under);
+        render_cube(&terrain_view(&open), base, 0.3, &cfg, &mut clear);
+        let face = |img: &[f32], f: usize| img[f * n * n..(f + 1) * n * n].to_vec();
+        let up = face(&under, 1);
+        let centre = up[(n / 2) * n + n / 2];
+        assert!((centre - 0.2).abs() < 1e-3, "the overhang underside is 0.2 m above the base: {centre}");
+        assert!(face(&clear, 1).iter().all(|&d| d == cfg.range), "nothing above in the open");
+        assert_eq!(face(&under, 2), face(&clear, 2), "the down face does not see the overhang");
+        assert!(face(&under, 2).iter().all(|&d| (d - 0.3).abs() < 1e-3), "flat ground at 0.3 m below: {:?}", &face(&under, 2)[..4]);
+
+        // A gap: the floor is a slab with a hole between x = 0.2 and x = 1.0; below it the
+        // ground is 1.2 m down.
+        let gap = scene_at(-1.2, &[([-2.4, 0.0, -0.6], [2.6, 2.0, 0.6]), ([3.0, 0.0, -0.6], [2.0, 2.0, 0.6])]);
+        let fc = FootConfig::default();
+        let feet = [Vector::new(0.0, 0.1, 0.022), Vector::new(0.0, -0.1, 0.022), Vector::new(0.6, 0.1, 0.022), Vector::new(-0.4, -0.1, 0.022)];
+        let mut fd = vec![0.0; fc.len()];
+        foot_depth(&terrain_view(&gap), &feet, 0.0, &fc, &mut fd);
+        let per = fc.grid * fc.grid;
+        assert!(fd[2 * per..3 * per].iter().all(|&d| d == fc.range), "foot over the gap sees nothing within range");
+        assert!(fd[3 * per..4 * per].iter().all(|&d| (d - 0.022).abs() < 1e-4), "foot on the floor");
+        // A foot 0.2 m short of the edge: its whole grid (±0.08 m) is still on the floor.
+        assert!(fd[..per].iter().all(|&d| (d - 0.022).abs() < 1e-4));
+    }
+
+    #[test]
+    fn noise_and_blind_change_the_image_as_specified_and_stay_finite() {
+        let cfg = DepthConfig::default();
+        let (h, w) = (24, 32);
+        let clean: Vec<f32> = (0..h * w).map(|k| 0.05 + 1.95 * (k as f32 / (h * w) as f32)).collect();
+        let mut rng = StdRng::seed_from_u64(3);
+        let mut diffs = Vec::new();
+        for _ in 0..200 {
+            let mut img = clean.clone();
+            apply_noise(&mut img, h, w, &cfg, &mut rng);
+            assert!(img.iter().all(|x| x.is_finite() && (0.0..=cfg.far).contains(x)));
+            for (k, (&a, &b)) in img.iter().zip(&clean).enumerate() {
+                if b < cfg.near {
+                    assert_eq!(a, 0.0, "too near for stereo is invalid");
+                }
+                diffs.push((k, a - b));
+            }
+        }
+        // Depth-dependent noise: far pixels scatter more than near ones (blocks and dropouts
+        // aside, which the median absolute error ignores).
+        let mad = |lo: usize, hi: usize| {
+            let mut v: Vec<f32> = diffs.iter().filter(|(k, _)| (lo..hi).contains(k)).map(|(_, d)| d.abs()).collect();
+            v.sort_by(f32::total_cmp);
+            v[v.len() / 2]
+        };
+        let (near, far) = (mad(100, 200), mad(h * w - 150, h * w - 50));
+        assert!(far > 2.0 * near, "noise grows with depth: near {near}, far {far}");
+        // Blocks and dropouts show up over many frames.
+        let zeros = diffs.iter().filter(|(k, d)| clean[*k] > cfg.near && (clean[*k] + d) == 0.0).count();
+        assert!(zeros > 0, "dropouts happen");
+        let mut img = clean.clone();
+        blind(&mut img, &cfg, &mut rng);
+        assert!(img.iter().all(|&x| x.is_finite() && (0.0..=cfg.blind_max).contains(&x)));
+        let mean = img.iter().sum::<f32>() / img.len() as f32;
+        assert!(mean < cfg.blind_max, "blind reads near objects everywhere");
+        // Off: the clean image passes through.
+        let quiet = DepthConfig { near: 0.0, near_std: 0.0, far_std: 0.0, block_prob: 0.0, dropout_prob: 0.0, ..cfg };
+        let mut img = clean.clone();
+        apply_noise(&mut img, h, w, &quiet, &mut rng);
+        assert_eq!(img, clean);
+    }
+
+    #[test]
+    fn frames_arrive_after_the_latency() {
+        let w = scene(&[]);
+        let cfg = DepthConfig { noise: false, ..Default::default() };
+        let mut rig = CameraRig::nominal(&cfg);
+        let mut rng = StdRng::seed_from_u64(1);
+        let base = Pose::from_translation(Vector::new(0.0, 0.0, 0.3));
+        rig.capture(&terrain_view(&w), base, 0.0, 1, &cfg, &mut rng);
+        assert_eq!(rig.deliver(0.0, 0.1).0, 1, "at the start the first frame is all there is");
+        rig.capture(&terrain_view(&w), base, 0.1, 2, &cfg, &mut rng);
+        assert_eq!(rig.deliver(0.12, 0.1).0, 1, "frame 2 is still in flight");
+        assert_eq!(rig.deliver(0.2, 0.1).0, 2);
+        let img = rig.deliver(0.2, 0.1).1;
+        assert!(img.iter().all(|x| x.is_finite()));
+    }
+}
