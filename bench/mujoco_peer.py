@@ -1,5 +1,10 @@
 """MuJoCo peer for `gallop bench sim`.
 
+Two modes. Physics (default): see below. Rays (`"mode": "rays"`): builds the terrain the
+Rust side built (the same boxes as static geoms, the ground plane at the same height), casts
+the same ray bundles (one origin, many directions each) with `mj_multiRay`, and prints rays/s
+and every hit distance (clipped to the cutoff) so the bench can check both sides agree.
+
 Loads Gallop's own configs/robots/lite3.urdf, adds a free base, a ground plane, PD
 position actuators (same kp/kd and torque limits), and optionally the same box-stairs tile
 as the Rust side; steps N robots (one MjData each, as separate models share nothing) with
@@ -37,8 +42,32 @@ def build(urdf, kp, kd, dt, stairs):
     return spec.compile()
 
 
+def rays(args):
+    spec = mujoco.MjSpec()
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0, 0, 0.1], pos=[0, 0, args["ground_z"]])
+    for (cx, cy, cz, hx, hy, hz) in args["boxes"]:
+        spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, pos=[cx, cy, cz], size=[hx, hy, hz])
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    bundles = [(np.array(b["origin"], dtype=np.float64), np.array(b["dirs"], dtype=np.float64).reshape(-1)) for b in args["bundles"]]
+    cutoff = args["cutoff"]
+    outs = [(np.zeros(len(v) // 3, dtype=np.int32), np.zeros(len(v) // 3)) for _, v in bundles]
+    t0 = time.perf_counter()
+    for _ in range(args["repeats"]):
+        for (p, v), (gid, dist) in zip(bundles, outs):
+            mujoco.mj_multiRay(model, data, p, v, None, True, -1, gid, dist, None, len(v) // 3, cutoff)
+    dt = time.perf_counter() - t0
+    n = sum(len(v) // 3 for _, v in bundles) * args["repeats"]
+    hits = [float(min(x, cutoff)) if x >= 0 else cutoff for _, dist in outs for x in dist]
+    print(json.dumps({"rays_per_s": n / dt, "mujoco": mujoco.__version__, "ngeom": int(model.ngeom), "dist": hits}))
+
+
 def main():
-    args = json.loads(sys.argv[1])
+    arg = sys.argv[1]
+    args = json.loads(open(arg[1:]).read() if arg.startswith("@") else arg)
+    if args.get("mode") == "rays":
+        return rays(args)
     model = build(args["urdf"], args["kp"], args["kd"], args["dt"], args.get("stairs"))
     q0 = np.array([0.0, -0.65, 1.3] * 4)
     rng = np.random.default_rng(0)

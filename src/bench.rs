@@ -4,10 +4,18 @@
 //! torque limits, the same terrain (flat ground, then a box-stairs tile), the same number
 //! of robots, and run on one core. The MuJoCo peer (`bench/mujoco_peer.py`) runs from a
 //! venv the bench creates on first use (`target/bench-venv`, PyPI `mujoco`).
+//!
+//! Then sensing: the same robots on the curriculum terrain grid, physics only next to all
+//! sensors on (front depth camera at 10 Hz, cube map at 10 Hz, foot depth every step), and
+//! ray-cast throughput on that scene next to MuJoCo's `mj_multiRay` casting the same ray
+//! bundles against the same boxes, with the hit distances compared.
 use anyhow::{Context, Result, bail};
 use gallop_actor::env::{EnvConfig, VecEnv};
 use gallop_actor::robot::{LITE3_URDF, RobotModel};
+use gallop_actor::sensors::{self, CameraRig};
 use gallop_actor::sim::SimConfig;
+use rapier3d::math::Vector;
+use rapier3d::prelude::Ray;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
@@ -35,6 +43,12 @@ fn rust_side(robots: usize, steps: usize, stairs: bool) -> f64 {
             }
         }
     }
+    random_steps(&mut env, steps)
+}
+
+/// Steps `env` with small random actions; env-steps per second.
+fn random_steps(env: &mut VecEnv, steps: usize) -> f64 {
+    let robots = env.num_envs();
     let mut rng = 0x2545_F491u32;
     let mut a = vec![0.0f32; robots * 12];
     let t0 = Instant::now();
@@ -48,6 +62,76 @@ fn rust_side(robots: usize, steps: usize, stairs: bool) -> f64 {
         env.step(&a);
     }
     (steps * robots) as f64 / t0.elapsed().as_secs_f64()
+}
+
+/// Robots on the default curriculum grid, with or without the sensors.
+fn terrain_env(robots: usize, sensing: bool) -> VecEnv {
+    let mut cfg = EnvConfig { num_envs: robots, episode_length_s: 1e6, ..Default::default() };
+    cfg.terrain.enabled = true;
+    cfg.sensors.enabled = sensing;
+    VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 0)
+}
+
+/// One origin and its unit ray directions.
+type Bundle = (Vector, Vec<Vector>);
+
+/// Per robot: the nominal depth camera and the five cube faces, as the sensors cast them.
+fn ray_bundles(env: &VecEnv) -> Vec<Bundle> {
+    let cfg = &env.cfg.sensors;
+    let cam = CameraRig::nominal(&cfg.depth);
+    let cube = sensors::cube_pinhole(&cfg.cube);
+    let mut out = Vec::new();
+    for r in 0..env.num_envs() {
+        let base = env.world.base_pose(r);
+        let frame = base * cam.mount;
+        out.push((frame.translation, sensors::pinhole_dirs(frame, &cam.pinhole).map(|d| d.normalize()).collect()));
+        let fwd = base.rotation * Vector::X;
+        for f in sensors::cube_frames(base.translation, fwd.y.atan2(fwd.x)) {
+            out.push((f.translation, sensors::pinhole_dirs(f, &cube).map(|d| d.normalize()).collect()));
+        }
+    }
+    out
+}
+
+/// Casts every bundle `repeats` times through the query pipeline; rays/s and the distances.
+fn rust_rays(env: &VecEnv, bundles: &[Bundle], cutoff: f32, repeats: usize) -> (f64, Vec<f32>) {
+    let qp = sensors::terrain_view(&env.world.physics);
+    let mut dist = Vec::new();
+    let t0 = Instant::now();
+    for k in 0..repeats {
+        for (o, dirs) in bundles {
+            for d in dirs {
+                let t = qp.cast_ray(&Ray::new(*o, *d), cutoff, true).map_or(cutoff, |(_, t)| t);
+                if k == 0 {
+                    dist.push(t);
+                }
+            }
+        }
+    }
+    let n: usize = bundles.iter().map(|b| b.1.len()).sum::<usize>() * repeats;
+    (n as f64 / t0.elapsed().as_secs_f64(), dist)
+}
+
+/// The same bundles against the same boxes in MuJoCo: rays/s, distances, version, geoms.
+fn mujoco_rays(root: &Path, env: &VecEnv, bundles: &[Bundle], cutoff: f32, repeats: usize) -> Result<(f64, Vec<f32>, String, u64)> {
+    let py = venv_python(root)?;
+    let t = env.terrain().expect("terrain on");
+    let boxes: Vec<[f32; 6]> = t.boxes().map(|b| [b.center[0], b.center[1], b.center[2], b.half[0], b.half[1], b.half[2]]).collect();
+    let bundles: Vec<_> = bundles
+        .iter()
+        .map(|(o, d)| serde_json::json!({"origin": [o.x, o.y, o.z], "dirs": d.iter().flat_map(|v| [v.x, v.y, v.z]).collect::<Vec<f32>>()}))
+        .collect();
+    let args = serde_json::json!({"mode": "rays", "ground_z": -t.cfg.pit_depth, "boxes": boxes, "bundles": bundles, "cutoff": cutoff, "repeats": repeats});
+    let file = std::env::temp_dir().join(format!("gallop-rays-{}.json", std::process::id()));
+    std::fs::write(&file, args.to_string())?;
+    let out = Command::new(py).arg(root.join("bench/mujoco_peer.py")).arg(format!("@{}", file.display())).output().context("run the MuJoCo peer")?;
+    std::fs::remove_file(&file).ok();
+    if !out.status.success() {
+        bail!("MuJoCo peer failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("peer output")?;
+    let dist = v["dist"].as_array().map(|a| a.iter().map(|x| x.as_f64().unwrap_or(-1.0) as f32).collect()).unwrap_or_default();
+    Ok((v["rays_per_s"].as_f64().unwrap_or(0.0), dist, v["mujoco"].as_str().unwrap_or("?").to_string(), v["ngeom"].as_u64().unwrap_or(0)))
 }
 
 fn venv_python(root: &Path) -> Result<PathBuf> {
@@ -104,5 +188,54 @@ pub fn sim(robots: usize, steps: usize, repeats: usize, peer: bool) -> Result<()
         };
         println!("{name:<12} {ours:>12.0} /s {theirs:>12.0} /s {:>7.2}x   (mujoco {ver})", ours / theirs);
     }
+    sensing(root, robots, steps, repeats, peer)
+}
+
+/// Sensing cost on the curriculum grid, and ray-cast throughput next to `mj_multiRay`.
+fn sensing(root: &Path, robots: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
+    let probe = terrain_env(robots, true);
+    let t = probe.terrain().expect("terrain on");
+    let s = &probe.cfg.sensors;
+    println!();
+    println!(
+        "sensing on the curriculum grid ({} levels x {} types, {} boxes), {robots} robots: depth {}x{} at {} Hz, cube 5x{}x{} at {} Hz, foot {} rays every step",
+        t.cfg.num_levels,
+        t.columns(),
+        t.boxes().count(),
+        s.depth.resolution[0],
+        s.depth.resolution[1],
+        s.depth.refresh_hz,
+        s.cube.resolution,
+        s.cube.resolution,
+        s.depth.refresh_hz,
+        s.foot.len()
+    );
+    let physics = median((0..repeats).map(|_| random_steps(&mut terrain_env(robots, false), steps)).collect());
+    let full = median((0..repeats).map(|_| random_steps(&mut terrain_env(robots, true), steps)).collect());
+    println!("{:<22} {physics:>10.0} env-steps/s", "physics only");
+    println!("{:<22} {full:>10.0} env-steps/s   sensing adds {:.0}% to the step (goal <= 50%)", "all sensors on", (physics / full - 1.0) * 100.0);
+    let bundles = ray_bundles(&probe);
+    let cutoff = s.depth.far;
+    let nrays: usize = bundles.iter().map(|b| b.1.len()).sum();
+    let rep = 20;
+    let runs: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&probe, &bundles, cutoff, rep)).collect();
+    let ours = median(runs.iter().map(|r| r.0).collect());
+    if !peer {
+        println!("ray casts ({nrays} rays x {rep}): gallop {:.2} M rays/s", ours / 1e6);
+        return Ok(());
+    }
+    let peer_runs: Result<Vec<_>> = (0..repeats).map(|_| mujoco_rays(root, &probe, &bundles, cutoff, rep)).collect();
+    let peer_runs = peer_runs?;
+    let theirs = median(peer_runs.iter().map(|r| r.0).collect());
+    let (ver, ngeom) = (peer_runs[0].2.clone(), peer_runs[0].3);
+    let diffs: Vec<f64> = runs[0].1.iter().zip(&peer_runs[0].1).map(|(a, b)| (a - b).abs() as f64).collect();
+    let agree = diffs.iter().filter(|&&d| d < 0.01).count() as f64 / diffs.len().max(1) as f64;
+    println!(
+        "ray casts ({nrays} rays x {rep}): gallop {:.2} M rays/s, mujoco mj_multiRay {:.2} M rays/s ({ngeom} geoms, mujoco {ver}), ratio {:.2}x; hits within 1 cm: {:.1}%",
+        ours / 1e6,
+        theirs / 1e6,
+        ours / theirs,
+        agree * 100.0
+    );
     Ok(())
 }

@@ -221,17 +221,29 @@ pub fn terrain_view(physics: &PhysicsWorld) -> QueryPipeline<'_> {
 /// of impact is that depth).
 pub fn render_depth(qp: &QueryPipeline, frame: Pose, cam: &Pinhole, far: f32, out: &mut [f32]) {
     assert_eq!(out.len(), cam.height * cam.width, "depth buffer must be [height, width]");
+    for (px, dir) in out.iter_mut().zip(pinhole_dirs(frame, cam)) {
+        let ray = Ray::new(frame.translation, dir);
+        *px = qp.cast_ray(&ray, far, true).map_or(far, |(_, t)| t);
+    }
+}
+
+/// The world direction of every pixel of `cam` at `frame`, row-major, each with unit
+/// component along the optical axis (so a time of impact is a depth).
+pub fn pinhole_dirs(frame: Pose, cam: &Pinhole) -> impl Iterator<Item = Vector> + '_ {
     let r = frame.rotation;
     let (fwd, left, up) = (r * Vector::X, r * Vector::Y, r * Vector::Z);
-    for i in 0..cam.height {
+    (0..cam.height).flat_map(move |i| {
         let v = ((i as f32 + 0.5) / cam.height as f32 * 2.0 - 1.0) * cam.tan_v;
-        for j in 0..cam.width {
+        (0..cam.width).map(move |j| {
             let u = ((j as f32 + 0.5) / cam.width as f32 * 2.0 - 1.0) * cam.tan_h;
-            let dir = fwd - left * u - up * v;
-            let ray = Ray::new(frame.translation, dir);
-            out[i * cam.width + j] = qp.cast_ray(&ray, far, true).map_or(far, |(_, t)| t);
-        }
-    }
+            fwd - left * u - up * v
+        })
+    })
+}
+
+/// The cube map's pinhole (90 degrees each way).
+pub fn cube_pinhole(cfg: &CubeConfig) -> Pinhole {
+    Pinhole { height: cfg.resolution, width: cfg.resolution, tan_h: 1.0, tan_v: 1.0 }
 }
 
 /// The five cube-map face frames (front, up, down, left, right) around `pos` with heading `yaw`.
@@ -252,7 +264,7 @@ pub fn cube_frames(pos: Vector, yaw: f32) -> [Pose; 5] {
 pub fn render_cube(qp: &QueryPipeline, pos: Vector, yaw: f32, cfg: &CubeConfig, out: &mut [f32]) {
     let n = cfg.resolution;
     assert_eq!(out.len(), 5 * n * n, "cube buffer must be [5, res, res]");
-    let cam = Pinhole { height: n, width: n, tan_h: 1.0, tan_v: 1.0 };
+    let cam = cube_pinhole(cfg);
     for (f, frame) in cube_frames(pos, yaw).into_iter().enumerate() {
         render_depth(qp, frame, &cam, cfg.range, &mut out[f * n * n..(f + 1) * n * n]);
     }
