@@ -12,7 +12,7 @@
 use anyhow::{Context, Result, bail};
 use gallop_actor::env::{EnvConfig, VecEnv};
 use gallop_actor::robot::{LITE3_URDF, RobotModel};
-use gallop_actor::sensors::{self, CameraRig};
+use gallop_actor::sensors::{self, CameraRig, RayScene};
 use gallop_actor::sim::SimConfig;
 use rapier3d::math::Vector;
 use rapier3d::prelude::Ray;
@@ -93,15 +93,14 @@ fn ray_bundles(env: &VecEnv) -> Vec<Bundle> {
     out
 }
 
-/// Casts every bundle `repeats` times through the query pipeline; rays/s and the distances.
-fn rust_rays(env: &VecEnv, bundles: &[Bundle], cutoff: f32, repeats: usize) -> (f64, Vec<f32>) {
-    let qp = sensors::terrain_view(&env.world.physics);
+/// Casts every bundle `repeats` times with `qp`; rays/s and the distances.
+fn rust_rays(qp: &RayScene, bundles: &[Bundle], cutoff: f32, repeats: usize) -> (f64, Vec<f32>) {
     let mut dist = Vec::new();
     let t0 = Instant::now();
     for k in 0..repeats {
         for (o, dirs) in bundles {
             for d in dirs {
-                let t = qp.cast_ray(&Ray::new(*o, *d), cutoff, true).map_or(cutoff, |(_, t)| t);
+                let t = qp.cast(&Ray::new(*o, *d), cutoff);
                 if k == 0 {
                     dist.push(t);
                 }
@@ -218,8 +217,18 @@ fn sensing(root: &Path, robots: usize, steps: usize, repeats: usize, peer: bool)
     let cutoff = s.depth.far;
     let nrays: usize = bundles.iter().map(|b| b.1.len()).sum();
     let rep = 20;
-    let runs: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&probe, &bundles, cutoff, rep)).collect();
+    let runs: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&probe.ray_scene(), &bundles, cutoff, rep)).collect();
     let ours = median(runs.iter().map(|r| r.0).collect());
+    let pipeline = RayScene::pipeline(&probe.world.physics);
+    let via_pipeline: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&pipeline, &bundles, cutoff, rep)).collect();
+    let same = runs[0].1.iter().zip(&via_pipeline[0].1).filter(|(a, b)| (*a - *b).abs() < 1e-3).count() as f64 / nrays as f64;
+    println!(
+        "rays, rapier query pipeline (robots excluded): {:.2} M rays/s; terrain BVH {:.2} M rays/s ({:.1}x), same hits for {:.1}% of rays",
+        median(via_pipeline.iter().map(|r| r.0).collect()) / 1e6,
+        ours / 1e6,
+        ours / median(via_pipeline.iter().map(|r| r.0).collect()),
+        same * 100.0
+    );
     if !peer {
         println!("ray casts ({nrays} rays x {rep}): gallop {:.2} M rays/s", ours / 1e6);
         return Ok(());

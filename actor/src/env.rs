@@ -16,7 +16,7 @@
 //! latency and noise), the cube map and the foot depth into [`StepOut`].
 use crate::reward::{self, RewardInputs, RewardWeights, TERM_NAMES};
 use crate::robot::RobotModel;
-use crate::sensors::{self, CameraRig, SensorConfig};
+use crate::sensors::{self, CameraRig, RayScene, SensorConfig, TerrainRays};
 use crate::sim::{SimConfig, World};
 use crate::terrain::{Feature, Terrain, TerrainConfig};
 use gallop_deploy::obs::{ObsBuilder, Proprio, gravity_in_body};
@@ -327,6 +327,8 @@ pub struct VecEnv {
     max_steps: u32,
     control_dt: f32,
     terrain: Option<Terrain>,
+    /// The `terrain_bvh` ray backend's scene (sensors on).
+    rays: Option<TerrainRays>,
     frame_seq: u64,
     refresh_steps: u32,
 }
@@ -374,6 +376,10 @@ impl VecEnv {
             })
             .collect();
         let refresh_steps = ((1.0 / cfg.sensors.depth.refresh_hz) / control_dt).round().max(1.0) as u32;
+        let rays = cfg.sensors.enabled.then(|| match &terrain {
+            Some(t) => TerrainRays::new(t.boxes().map(|b| (b.center, b.half)), -cfg.terrain.pit_depth),
+            None => TerrainRays::new([], 0.0),
+        });
         let mut env = Self {
             world,
             cfg: cfg.clone(),
@@ -385,6 +391,7 @@ impl VecEnv {
             max_steps: (cfg.episode_length_s / control_dt).round() as u32,
             control_dt,
             terrain,
+            rays,
             frame_seq: 0,
             refresh_steps,
         };
@@ -401,6 +408,15 @@ impl VecEnv {
     /// The terrain grid, if enabled.
     pub fn terrain(&self) -> Option<&Terrain> {
         self.terrain.as_ref()
+    }
+
+    /// What the sensors cast rays against (the configured backend; the terrain BVH is only
+    /// there with the sensors on).
+    pub fn ray_scene(&self) -> RayScene<'_> {
+        match (&self.rays, self.cfg.sensors.backend.as_str()) {
+            (Some(t), "terrain_bvh") => RayScene::Terrain(t),
+            _ => RayScene::pipeline(&self.world.physics),
+        }
     }
 
     /// Robot `r`'s terrain (column, level).
@@ -598,7 +614,10 @@ impl VecEnv {
         let refresh = reset || (step + r as u32) % self.refresh_steps == 0;
         let now = step as f64 * self.control_dt as f64;
         let cfg = &self.cfg.sensors;
-        let qp = sensors::terrain_view(&self.world.physics);
+        let qp = match (&self.rays, cfg.backend.as_str()) {
+            (Some(t), "terrain_bvh") => RayScene::Terrain(t),
+            _ => RayScene::pipeline(&self.world.physics),
+        };
         let fwd = base.rotation * Vector::X;
         let yaw = fwd.y.atan2(fwd.x);
         let Some(ss) = self.slots[r].sensors.as_mut() else { return };

@@ -8,7 +8,7 @@
 //! repetition.
 use crate::env::{EnvConfig, VecEnv};
 use crate::robot::RobotModel;
-use crate::sensors::{self, CUBE_FACES};
+use crate::sensors::CUBE_FACES;
 use crate::sim::SimConfig;
 use crate::terrain::{TERRAIN_TYPES, TerrainConfig};
 use rapier3d::math::{Rotation, Vector};
@@ -80,7 +80,7 @@ pub fn render_sensors(env_cfg: &EnvConfig, sim: &SimConfig, kind: &str, difficul
     // Top view: heights over the tile at 2 cm, from rays cast down from 3 m.
     let res = 0.02;
     let (tw, th) = ((tc.tile_length / res) as usize, (tc.tile_width / res) as usize);
-    let qp = sensors::terrain_view(&env.world.physics);
+    let qp = env.ray_scene();
     let (lo, hi) = (-tc.pit_depth, 1.5f32);
     let mut grey = vec![0u8; th * tw];
     for i in 0..th {
@@ -89,7 +89,8 @@ pub fn render_sensors(env_cfg: &EnvConfig, sim: &SimConfig, kind: &str, difficul
             let x = tile.origin[0] + (j as f32 + 0.5) * res;
             let y = tile.origin[1] + tc.tile_width - (i as f32 + 0.5) * res;
             let ray = Ray::new(Vector::new(x, y, 3.0), -Vector::Z);
-            let z = qp.cast_ray(&ray, 10.0, true).map_or(lo, |(_, t)| 3.0 - t);
+            let t = qp.cast(&ray, 10.0);
+            let z = if t < 10.0 { 3.0 - t } else { lo };
             grey[i * tw + j] = (255.0 * ((z - lo) / (hi - lo)).clamp(0.0, 1.0)) as u8;
         }
     }

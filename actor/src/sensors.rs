@@ -1,7 +1,13 @@
 //! Exteroception by ray casts: the robot's limited, noisy front view and the privileged views.
 //!
-//! Every ray goes through rapier's query pipeline (parry underneath) with dynamic bodies
-//! excluded, so a robot never sees itself or another robot, only the terrain.
+//! Rays see only the terrain, never a robot. Two backends cast them ([`RayScene`]):
+//! - `terrain_bvh` (default): parry's SAH-built `Bvh` over the terrain boxes alone, parry's
+//!   cuboid ray cast at the leaves, the ground half-space analytically. Built once per
+//!   world (the terrain is static).
+//! - `query_pipeline`: rapier's query pipeline over the physics world with dynamic bodies
+//!   excluded. Same hits; it traverses the broad-phase tree, which also holds every robot
+//!   collider and is built by incremental insertion, and measured ~8x slower here (1.4 vs
+//!   11.9 M rays/s on the default grid with 16 robots; `gallop bench sim` prints both).
 //! - [`render_depth`]: the front depth camera (pinhole; a pixel holds the depth along the
 //!   optical axis in metres, clipped to `far`; 0 means "no reading").
 //! - [`render_cube`]: the privileged cube map, five 90-degree egocentric faces (front, up,
@@ -14,6 +20,10 @@
 use rand::{Rng, rngs::StdRng};
 use rand_distr::{Distribution, Normal};
 use rapier3d::math::{Pose, Rotation, Vector};
+use rapier3d::parry::bounding_volume::Aabb;
+use rapier3d::parry::partitioning::{Bvh, BvhBuildStrategy};
+use rapier3d::parry::query::RayCast;
+use rapier3d::parry::shape::Cuboid;
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
@@ -24,6 +34,9 @@ use std::collections::VecDeque;
 pub struct SensorConfig {
     /// Render the sensors at all. Default false (proprioceptive training needs none).
     pub enabled: bool,
+    /// Ray backend: "terrain_bvh" or "query_pipeline" (see the module doc). Default
+    /// "terrain_bvh".
+    pub backend: String,
     /// The front depth camera.
     pub depth: DepthConfig,
     /// The privileged cube map.
@@ -34,7 +47,7 @@ pub struct SensorConfig {
 
 impl Default for SensorConfig {
     fn default() -> Self {
-        Self { enabled: false, depth: DepthConfig::default(), cube: CubeConfig::default(), foot: FootConfig::default() }
+        Self { enabled: false, backend: "terrain_bvh".into(), depth: DepthConfig::default(), cube: CubeConfig::default(), foot: FootConfig::default() }
     }
 }
 
@@ -173,6 +186,9 @@ pub const CUBE_FACES: [&str; 5] = ["front", "up", "down", "left", "right"];
 impl SensorConfig {
     /// Checks sizes; errors name the key.
     pub fn validate(&self) -> Result<(), String> {
+        if !["terrain_bvh", "query_pipeline"].contains(&self.backend.as_str()) {
+            return Err(format!("sensors.backend: unknown backend {:?} (known: terrain_bvh, query_pipeline)", self.backend));
+        }
         let d = &self.depth;
         if d.resolution.contains(&0) || self.cube.resolution == 0 {
             return Err("sensors.depth.resolution and sensors.cube.resolution must be positive".into());
@@ -210,20 +226,80 @@ impl Pinhole {
     }
 }
 
-/// The terrain as the sensors see it: dynamic bodies (robots) excluded.
-pub fn terrain_view(physics: &PhysicsWorld) -> QueryPipeline<'_> {
-    physics.query_pipeline_with_filter(QueryFilter::exclude_dynamic())
+/// The static terrain for the `terrain_bvh` backend: boxes in a SAH-built parry BVH, and the
+/// ground half-space below them.
+#[derive(Clone)]
+pub struct TerrainRays {
+    bvh: Bvh,
+    boxes: Vec<(Vector, Cuboid)>,
+    ground_z: f32,
+}
+
+impl TerrainRays {
+    /// From box centres and half extents, and the ground height.
+    pub fn new(boxes: impl IntoIterator<Item = ([f32; 3], [f32; 3])>, ground_z: f32) -> Self {
+        let boxes: Vec<(Vector, Cuboid)> = boxes.into_iter().map(|(c, h)| (Vector::from(c), Cuboid::new(Vector::from(h)))).collect();
+        let aabbs: Vec<Aabb> = boxes.iter().map(|(c, b)| Aabb::new(*c - b.half_extents, *c + b.half_extents)).collect();
+        Self { bvh: Bvh::from_leaves(BvhBuildStrategy::Binned, &aabbs), boxes, ground_z }
+    }
+
+    /// Time of impact of `ray` within `max`, if any.
+    pub fn cast(&self, ray: &Ray, max: f32) -> Option<f32> {
+        let ground = if ray.dir.z < 0.0 {
+            let t = (self.ground_z - ray.origin.z) / ray.dir.z;
+            Some(t.max(0.0)).filter(|&t| t <= max)
+        } else if ray.origin.z <= self.ground_z {
+            Some(0.0)
+        } else {
+            None
+        };
+        let best = ground.unwrap_or(max);
+        let hit = if self.boxes.is_empty() {
+            None
+        } else {
+            self.bvh.cast_ray(ray, best, |i, best| {
+                let (c, b) = &self.boxes[i as usize];
+                b.cast_local_ray(&Ray::new(ray.origin - *c, ray.dir), best, true)
+            })
+        };
+        hit.map(|(_, t)| t).or(ground)
+    }
+}
+
+/// What the sensors cast rays against: the terrain only.
+pub enum RayScene<'a> {
+    /// The static terrain BVH.
+    Terrain(&'a TerrainRays),
+    /// rapier's query pipeline with dynamic bodies (robots) excluded.
+    Pipeline(QueryPipeline<'a>),
+}
+
+impl RayScene<'_> {
+    /// rapier's query pipeline over `physics`, robots excluded.
+    pub fn pipeline(physics: &PhysicsWorld) -> RayScene<'_> {
+        RayScene::Pipeline(physics.query_pipeline_with_filter(QueryFilter::exclude_dynamic()))
+    }
+
+    /// Time of impact of `ray` within `max`, or `max` when nothing is hit.
+    #[inline]
+    pub fn cast(&self, ray: &Ray, max: f32) -> f32 {
+        match self {
+            RayScene::Terrain(t) => t.cast(ray, max),
+            RayScene::Pipeline(qp) => qp.cast_ray(ray, max, true).map(|(_, t)| t),
+        }
+        .unwrap_or(max)
+    }
 }
 
 /// Renders a depth image looking along `frame`'s +x (image right is -y, image up +z), into
 /// `out` (`[height, width]`, row-major, row 0 at the top). Each pixel is the depth along the
 /// optical axis, clipped to `far` (the ray direction has unit forward component, so the time
 /// of impact is that depth).
-pub fn render_depth(qp: &QueryPipeline, frame: Pose, cam: &Pinhole, far: f32, out: &mut [f32]) {
+pub fn render_depth(qp: &RayScene, frame: Pose, cam: &Pinhole, far: f32, out: &mut [f32]) {
     assert_eq!(out.len(), cam.height * cam.width, "depth buffer must be [height, width]");
     for (px, dir) in out.iter_mut().zip(pinhole_dirs(frame, cam)) {
         let ray = Ray::new(frame.translation, dir);
-        *px = qp.cast_ray(&ray, far, true).map_or(far, |(_, t)| t);
+        *px = qp.cast(&ray, far);
     }
 }
 
@@ -261,7 +337,7 @@ pub fn cube_frames(pos: Vector, yaw: f32) -> [Pose; 5] {
 }
 
 /// Renders the cube map (`[5, res, res]`, faces in [`CUBE_FACES`] order) around `pos`.
-pub fn render_cube(qp: &QueryPipeline, pos: Vector, yaw: f32, cfg: &CubeConfig, out: &mut [f32]) {
+pub fn render_cube(qp: &RayScene, pos: Vector, yaw: f32, cfg: &CubeConfig, out: &mut [f32]) {
     let n = cfg.resolution;
     assert_eq!(out.len(), 5 * n * n, "cube buffer must be [5, res, res]");
     let cam = cube_pinhole(cfg);
@@ -272,7 +348,7 @@ pub fn render_cube(qp: &QueryPipeline, pos: Vector, yaw: f32, cfg: &CubeConfig, 
 
 /// Downward depth from each foot centre on a `grid x grid` pattern (heading-aligned), into
 /// `out` (`[4, grid * grid]`), clipped to `range`.
-pub fn foot_depth(qp: &QueryPipeline, feet: &[Vector; 4], yaw: f32, cfg: &FootConfig, out: &mut [f32]) {
+pub fn foot_depth(qp: &RayScene, feet: &[Vector; 4], yaw: f32, cfg: &FootConfig, out: &mut [f32]) {
     let g = cfg.grid;
     assert_eq!(out.len(), cfg.len(), "foot buffer must be [4, grid^2]");
     let h = Rotation::from_rotation_z(yaw);
@@ -282,7 +358,7 @@ pub fn foot_depth(qp: &QueryPipeline, feet: &[Vector; 4], yaw: f32, cfg: &FootCo
             for b in 0..g {
                 let off = h * Vector::new((a as f32 - half) * cfg.spacing, (b as f32 - half) * cfg.spacing, 0.0);
                 let ray = Ray::new(*p + off, -Vector::Z);
-                out[k * g * g + a * g + b] = qp.cast_ray(&ray, cfg.range, true).map_or(cfg.range, |(_, t)| t);
+                out[k * g * g + a * g + b] = qp.cast(&ray, cfg.range);
             }
         }
     }
@@ -385,7 +461,7 @@ impl CameraRig {
 
     /// Takes a frame at time `now` from base pose `base` (rendered, then noised or blinded).
     /// `id` names the frame (unique per actor) so a chunk can pool repeated frames.
-    pub fn capture(&mut self, qp: &QueryPipeline, base: Pose, now: f64, id: u64, cfg: &DepthConfig, rng: &mut StdRng) {
+    pub fn capture(&mut self, qp: &RayScene, base: Pose, now: f64, id: u64, cfg: &DepthConfig, rng: &mut StdRng) {
         let mut img = vec![0.0; self.pinhole.height * self.pinhole.width];
         render_depth(qp, base * self.mount, &self.pinhole, cfg.far, &mut img);
         if self.blind {
@@ -430,13 +506,10 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
 
-    /// A world with only the terrain: the ground at z = 0 and the given boxes.
-    fn scene(boxes: &[([f32; 3], [f32; 3])]) -> PhysicsWorld {
-        scene_at(0.0, boxes)
-    }
+    type Boxes<'a> = &'a [([f32; 3], [f32; 3])];
 
-    /// The same with the ground half-space at `ground_z`.
-    fn scene_at(ground_z: f32, boxes: &[([f32; 3], [f32; 3])]) -> PhysicsWorld {
+    /// A physics world with only the terrain: the ground half-space at `ground_z` and boxes.
+    fn scene_at(ground_z: f32, boxes: Boxes) -> PhysicsWorld {
         let mut w = PhysicsWorld::new();
         let g = w.insert_body(RigidBodyBuilder::fixed());
         w.insert_collider(ColliderBuilder::new(SharedShape::halfspace(Vector::Z)).translation(Vector::new(0.0, 0.0, ground_z)), Some(g));
@@ -447,60 +520,81 @@ mod tests {
         w
     }
 
+    /// Runs `f` over the same scene with each backend; returns what each gave.
+    fn each_backend<T>(ground_z: f32, boxes: Boxes, f: impl Fn(&RayScene) -> T) -> Vec<T> {
+        let w = scene_at(ground_z, boxes);
+        let t = TerrainRays::new(boxes.iter().copied(), ground_z);
+        vec![f(&RayScene::Terrain(&t)), f(&RayScene::pipeline(&w))]
+    }
+
     #[test]
     fn wall_at_known_distance_gives_known_depth_at_centre() {
         // A wall whose face is at x = 1.5; a level camera at the origin, 1 m up.
-        let w = scene(&[([2.0, 0.0, 1.0], [0.5, 5.0, 2.0])]);
+        let wall: Boxes = &[([2.0, 0.0, 1.0], [0.5, 5.0, 2.0])];
         let cam = Pinhole::from_fov(24, 32, 87.0, 58.0);
-        let mut img = vec![0.0; 24 * 32];
-        render_depth(&terrain_view(&w), Pose::from_translation(Vector::new(0.0, 0.0, 1.0)), &cam, 4.0, &mut img);
-        // The four centre pixels straddle the axis: all at the wall's depth (a plane normal to
-        // the optical axis has one depth everywhere).
-        for (i, j) in [(11, 15), (11, 16), (12, 15), (12, 16)] {
-            assert!((img[i * 32 + j] - 1.5).abs() < 1e-4, "pixel ({i},{j}) = {}", img[i * 32 + j]);
-        }
-        assert!(img.iter().all(|&d| (d - 1.5).abs() < 1e-3), "a fronto-parallel wall fills the view at one depth");
-        // Out of range is clipped to far.
-        let mut img2 = vec![0.0; 24 * 32];
-        render_depth(&terrain_view(&w), Pose::from_translation(Vector::new(-10.0, 0.0, 1.0)), &cam, 4.0, &mut img2);
-        assert!(img2[12 * 32 + 16] == 4.0);
-        // Pitched down 26 deg from 0.3 m up: the bottom rows see the ground at ~0.3/sin(angle).
-        let pitched = Pose::from_parts(Vector::new(-5.0, 0.0, 0.3), Rotation::from_rotation_y(26f32.to_radians()));
-        render_depth(&terrain_view(&w), pitched, &cam, 4.0, &mut img2);
-        assert!(img2[23 * 32 + 16] < img2[12 * 32 + 16], "lower rows are nearer on flat ground");
+        let images = each_backend(0.0, wall, |qp| {
+            let mut img = vec![0.0; 24 * 32];
+            render_depth(qp, Pose::from_translation(Vector::new(0.0, 0.0, 1.0)), &cam, 4.0, &mut img);
+            // The four centre pixels straddle the axis: all at the wall's depth (a plane
+            // normal to the optical axis has one depth everywhere).
+            for (i, j) in [(11, 15), (11, 16), (12, 15), (12, 16)] {
+                assert!((img[i * 32 + j] - 1.5).abs() < 1e-4, "pixel ({i},{j}) = {}", img[i * 32 + j]);
+            }
+            assert!(img.iter().all(|&d| (d - 1.5).abs() < 1e-3), "a fronto-parallel wall fills the view at one depth");
+            // Out of range is clipped to far.
+            let mut far = vec![0.0; 24 * 32];
+            render_depth(qp, Pose::from_translation(Vector::new(-10.0, 0.0, 1.0)), &cam, 4.0, &mut far);
+            assert!(far[12 * 32 + 16] == 4.0);
+            // Pitched down 26 deg from 0.3 m up: lower rows see the ground nearer.
+            let pitched = Pose::from_parts(Vector::new(-5.0, 0.0, 0.3), Rotation::from_rotation_y(26f32.to_radians()));
+            let mut ground = vec![0.0; 24 * 32];
+            render_depth(qp, pitched, &cam, 4.0, &mut ground);
+            assert!(ground[23 * 32 + 16] < ground[12 * 32 + 16], "lower rows are nearer on flat ground");
+            ground
+        });
+        let diff = images[0].iter().zip(&images[1]).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        assert!(diff < 1e-4, "both backends see the same scene: {diff}");
     }
 
     #[test]
     fn overhang_in_up_face_not_down_face_and_gap_in_foot_depth() {
         let cfg = CubeConfig::default();
         let n = cfg.resolution;
-        // An overhang slab from z 0.5 to 0.6 over x in [-1, 1].
-        let w = scene(&[([0.0, 0.0, 0.55], [1.0, 2.0, 0.05])]);
-        let open = scene(&[]);
-        let (mut under, mut clear) = (vec![0.0; 5 * n * n], vec![0.0; 5 * n * n]);
         let base = Vector::new(0.0, 0.0, 0.3);
-        render_cube(&terrain_view(&w), base, 0.3, &cfg, &mut under);
-        render_cube(&terrain_view(&open), base, 0.3, &cfg, &mut clear);
+        let cube = |qp: &RayScene| {
+            let mut img = vec![0.0; 5 * n * n];
+            render_cube(qp, base, 0.3, &cfg, &mut img);
+            img
+        };
+        // An overhang slab from z 0.5 to 0.6 over x in [-1, 1].
+        let under = each_backend(0.0, &[([0.0, 0.0, 0.55], [1.0, 2.0, 0.05])], cube);
+        let clear = each_backend(0.0, &[], cube);
         let face = |img: &[f32], f: usize| img[f * n * n..(f + 1) * n * n].to_vec();
-        let up = face(&under, 1);
-        let centre = up[(n / 2) * n + n / 2];
-        assert!((centre - 0.2).abs() < 1e-3, "the overhang underside is 0.2 m above the base: {centre}");
-        assert!(face(&clear, 1).iter().all(|&d| d == cfg.range), "nothing above in the open");
-        assert_eq!(face(&under, 2), face(&clear, 2), "the down face does not see the overhang");
-        assert!(face(&under, 2).iter().all(|&d| (d - 0.3).abs() < 1e-3), "flat ground at 0.3 m below: {:?}", &face(&under, 2)[..4]);
+        for (under, clear) in under.iter().zip(&clear) {
+            let up = face(under, 1);
+            let centre = up[(n / 2) * n + n / 2];
+            assert!((centre - 0.2).abs() < 1e-3, "the overhang underside is 0.2 m above the base: {centre}");
+            assert!(face(clear, 1).iter().all(|&d| d == cfg.range), "nothing above in the open");
+            assert_eq!(face(under, 2), face(clear, 2), "the down face does not see the overhang");
+            assert!(face(under, 2).iter().all(|&d| (d - 0.3).abs() < 1e-3), "flat ground at 0.3 m below: {:?}", &face(under, 2)[..4]);
+        }
 
-        // A gap: the floor is a slab with a hole between x = 0.2 and x = 1.0; below it the
-        // ground is 1.2 m down.
-        let gap = scene_at(-1.2, &[([-2.4, 0.0, -0.6], [2.6, 2.0, 0.6]), ([3.0, 0.0, -0.6], [2.0, 2.0, 0.6])]);
+        // A gap: the floor is a slab with a hole between x = 0.2 and x = 1.0; the ground
+        // half-space is 1.2 m down.
         let fc = FootConfig::default();
         let feet = [Vector::new(0.0, 0.1, 0.022), Vector::new(0.0, -0.1, 0.022), Vector::new(0.6, 0.1, 0.022), Vector::new(-0.4, -0.1, 0.022)];
-        let mut fd = vec![0.0; fc.len()];
-        foot_depth(&terrain_view(&gap), &feet, 0.0, &fc, &mut fd);
-        let per = fc.grid * fc.grid;
-        assert!(fd[2 * per..3 * per].iter().all(|&d| d == fc.range), "foot over the gap sees nothing within range");
-        assert!(fd[3 * per..4 * per].iter().all(|&d| (d - 0.022).abs() < 1e-4), "foot on the floor");
-        // A foot 0.2 m short of the edge: its whole grid (±0.08 m) is still on the floor.
-        assert!(fd[..per].iter().all(|&d| (d - 0.022).abs() < 1e-4));
+        let slabs: Boxes = &[([-2.4, 0.0, -0.6], [2.6, 2.0, 0.6]), ([3.0, 0.0, -0.6], [2.0, 2.0, 0.6])];
+        for fd in each_backend(-1.2, slabs, |qp| {
+            let mut fd = vec![0.0; fc.len()];
+            foot_depth(qp, &feet, 0.0, &fc, &mut fd);
+            fd
+        }) {
+            let per = fc.grid * fc.grid;
+            assert!(fd[2 * per..3 * per].iter().all(|&d| d == fc.range), "foot over the gap sees nothing within range");
+            assert!(fd[3 * per..4 * per].iter().all(|&d| (d - 0.022).abs() < 1e-4), "foot on the floor");
+            // A foot 0.2 m short of the edge: its whole grid (±0.08 m) is still on the floor.
+            assert!(fd[..per].iter().all(|&d| (d - 0.022).abs() < 1e-4));
+        }
     }
 
     #[test]
@@ -547,14 +641,15 @@ mod tests {
 
     #[test]
     fn frames_arrive_after_the_latency() {
-        let w = scene(&[]);
+        let w = TerrainRays::new([], 0.0);
+        let qp = RayScene::Terrain(&w);
         let cfg = DepthConfig { noise: false, ..Default::default() };
         let mut rig = CameraRig::nominal(&cfg);
         let mut rng = StdRng::seed_from_u64(1);
         let base = Pose::from_translation(Vector::new(0.0, 0.0, 0.3));
-        rig.capture(&terrain_view(&w), base, 0.0, 1, &cfg, &mut rng);
+        rig.capture(&qp, base, 0.0, 1, &cfg, &mut rng);
         assert_eq!(rig.deliver(0.0, 0.1).0, 1, "at the start the first frame is all there is");
-        rig.capture(&terrain_view(&w), base, 0.1, 2, &cfg, &mut rng);
+        rig.capture(&qp, base, 0.1, 2, &cfg, &mut rng);
         assert_eq!(rig.deliver(0.12, 0.1).0, 1, "frame 2 is still in flight");
         assert_eq!(rig.deliver(0.2, 0.1).0, 2);
         let img = rig.deliver(0.2, 0.1).1;

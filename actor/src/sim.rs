@@ -357,7 +357,7 @@ impl World {
 
     /// Moves the ground half-space to height `z` (the terrain's floor slabs sit above it).
     pub fn set_ground_z(&mut self, z: f32) {
-        self.physics.colliders[self.ground].set_translation(Vector::new(0.0, 0.0, z));
+        self.physics.colliders[self.ground].set_translation_wrt_parent(Vector::new(0.0, 0.0, z));
     }
 
     /// Brings scene queries (ray casts) up to date with colliders added or moved since the
