@@ -209,10 +209,14 @@ fn sensing(root: &Path, robots: usize, steps: usize, repeats: usize, peer: bool)
         s.depth.refresh_hz,
         s.foot.len()
     );
-    let physics = median((0..repeats).map(|_| random_steps(&mut terrain_env(robots, false), steps)).collect());
-    let full = median((0..repeats).map(|_| random_steps(&mut terrain_env(robots, true), steps)).collect());
+    // Interleaved pairs, so that drift on a shared machine hits both sides alike; the
+    // overhead is the median of the per-pair ratios.
+    let pairs: Vec<(f64, f64)> = (0..repeats).map(|_| (random_steps(&mut terrain_env(robots, false), steps), random_steps(&mut terrain_env(robots, true), steps))).collect();
+    let physics = median(pairs.iter().map(|p| p.0).collect());
+    let full = median(pairs.iter().map(|p| p.1).collect());
+    let overhead = median(pairs.iter().map(|p| p.0 / p.1 - 1.0).collect());
     println!("{:<22} {physics:>10.0} env-steps/s", "physics only");
-    println!("{:<22} {full:>10.0} env-steps/s   sensing adds {:.0}% to the step (goal <= 50%)", "all sensors on", (physics / full - 1.0) * 100.0);
+    println!("{:<22} {full:>10.0} env-steps/s   sensing adds {:.0}% to the step (median of {repeats} interleaved pairs; goal <= 50%)", "all sensors on", overhead * 100.0);
     let bundles = ray_bundles(&probe);
     let cutoff = s.depth.far;
     let nrays: usize = bundles.iter().map(|b| b.1.len()).sum();

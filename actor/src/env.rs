@@ -270,13 +270,11 @@ pub struct StepOut {
     pub dones: Vec<u8>,
     /// `[N]` episode ended by time-out.
     pub timeouts: Vec<u8>,
-    /// Sensors on: `[N, H, W]` the depth frame each policy sees now (metres, 0 invalid).
-    pub depth: Vec<f32>,
-    /// `[N]` the frame's id (unique per env; repeats while the frame repeats).
+    /// Sensors on: `[N]` the id of the depth frame each robot's policy sees now (unique per
+    /// env, repeated while the frame repeats; the frame itself is [`VecEnv::depth_frame`], so
+    /// a consumer copies each frame once into its pool).
     pub depth_ids: Vec<u64>,
-    /// Sensors on: `[N, 5, S, S]` the privileged cube map (faces as `sensors::CUBE_FACES`).
-    pub cube: Vec<f32>,
-    /// `[N]` the cube map's id.
+    /// Sensors on: `[N]` the id of each robot's cube map ([`VecEnv::cube_frame`]).
     pub cube_ids: Vec<u64>,
     /// Sensors on: `[N, 4 g^2]` the privileged foot depth.
     pub foot: Vec<f32>,
@@ -408,6 +406,17 @@ impl VecEnv {
     /// The terrain grid, if enabled.
     pub fn terrain(&self) -> Option<&Terrain> {
         self.terrain.as_ref()
+    }
+
+    /// Sensors on: robot `r`'s current depth frame (`[H, W]`, metres, 0 invalid) and its id.
+    pub fn depth_frame(&self, r: usize) -> Option<(u64, &[f32])> {
+        self.slots[r].sensors.as_ref().map(|s| s.camera.delivered())
+    }
+
+    /// Sensors on: robot `r`'s current cube map (`[5, S, S]`, faces as
+    /// `sensors::CUBE_FACES`) and its id.
+    pub fn cube_frame(&self, r: usize) -> Option<(u64, &[f32])> {
+        self.slots[r].sensors.as_ref().map(|s| (s.cube_id, &s.cube[..]))
     }
 
     /// What the sensors cast rays against (the configured backend; the terrain BVH is only
@@ -595,11 +604,7 @@ impl VecEnv {
         let f = s.obs.frame(&p, s.command, &s.actions[0]);
         s.obs.reset(&f);
         if let Some(ss) = &mut self.slots[r].sensors {
-            ss.camera = if c.domain_rand.enabled || c.sensors.depth.blind_prob > 0.0 || c.sensors.depth.z_offset_prob > 0.0 {
-                CameraRig::sample(&c.sensors.depth, &mut self.rng)
-            } else {
-                CameraRig::nominal(&c.sensors.depth)
-            };
+            ss.camera = CameraRig::sample(&c.sensors.depth, c.domain_rand.enabled, &mut self.rng);
             self.sense(r, true);
         }
     }
@@ -658,10 +663,7 @@ impl VecEnv {
         let v = self.world.base_lin_vel_body(r);
         out.privileged.extend_from_slice(&[v.x, v.y, v.z]);
         if let Some(ss) = &s.sensors {
-            let (id, img) = ss.camera.delivered();
-            out.depth.extend_from_slice(img);
-            out.depth_ids.push(id);
-            out.cube.extend_from_slice(&ss.cube);
+            out.depth_ids.push(ss.camera.delivered().0);
             out.cube_ids.push(ss.cube_id);
             out.foot.extend_from_slice(&ss.foot);
         }
@@ -954,10 +956,17 @@ mod tests {
         let mut ids = Vec::new();
         for _ in 0..12 {
             let out = e.step(&[0.0; 24]);
-            assert_eq!(out.depth.len(), 2 * h * w);
-            assert_eq!(out.cube.len(), 2 * 5 * 24 * 24);
             assert_eq!(out.foot.len(), 2 * 36);
-            assert!(out.depth.iter().chain(&out.cube).chain(&out.foot).all(|x| x.is_finite()));
+            assert!(out.foot.iter().all(|x| x.is_finite()));
+            for r in 0..2 {
+                let (id, depth) = e.depth_frame(r).unwrap();
+                assert_eq!(id, out.depth_ids[r]);
+                assert_eq!(depth.len(), h * w);
+                let (cid, cube) = e.cube_frame(r).unwrap();
+                assert_eq!(cid, out.cube_ids[r]);
+                assert_eq!(cube.len(), 5 * 24 * 24);
+                assert!(depth.iter().chain(cube).all(|x| x.is_finite()));
+            }
             ids.push(out.depth_ids[0]);
         }
         let changes = ids.windows(2).filter(|p| p[0] != p[1]).count();

@@ -65,16 +65,17 @@ pub fn render_sensors(env_cfg: &EnvConfig, sim: &SimConfig, kind: &str, difficul
     let pos = Vector::new(tile.origin[0] + tc.obstacle_start - 0.6, tile.origin[1] + tc.tile_width / 2.0, tile.spawn_z + cfg.init_height);
     let q = cfg.default_q();
     env.place(0, pos, Rotation::IDENTITY, &q);
-    let view = env.observe();
+    let (_, depth) = env.depth_frame(0).expect("sensors on");
+    let (_, cube) = env.cube_frame(0).expect("sensors on");
     let mut files = Vec::new();
     let [h, w] = cfg.sensors.depth.resolution;
     let p = out_dir.join("depth.png");
-    write_depth_png(&p, &view.depth, h, w, cfg.sensors.depth.far, (256 / w).max(1))?;
+    write_depth_png(&p, depth, h, w, cfg.sensors.depth.far, (256 / w).max(1))?;
     files.push(p);
     let n = cfg.sensors.cube.resolution;
     for (f, name) in CUBE_FACES.iter().enumerate() {
         let p = out_dir.join(format!("cube_{name}.png"));
-        write_depth_png(&p, &view.cube[f * n * n..(f + 1) * n * n], n, n, cfg.sensors.cube.range, (192 / n).max(1))?;
+        write_depth_png(&p, &cube[f * n * n..(f + 1) * n * n], n, n, cfg.sensors.cube.range, (192 / n).max(1))?;
         files.push(p);
     }
     // Top view: heights over the tile at 2 cm, from rays cast down from 3 m.

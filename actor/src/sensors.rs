@@ -23,7 +23,6 @@ use rapier3d::math::{Pose, Rotation, Vector};
 use rapier3d::parry::bounding_volume::Aabb;
 use rapier3d::parry::partitioning::{Bvh, BvhBuildStrategy};
 use rapier3d::parry::query::RayCast;
-use rapier3d::parry::shape::Cuboid;
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::VecDeque;
@@ -231,16 +230,17 @@ impl Pinhole {
 #[derive(Clone)]
 pub struct TerrainRays {
     bvh: Bvh,
-    boxes: Vec<(Vector, Cuboid)>,
+    boxes: Vec<Aabb>,
     ground_z: f32,
 }
 
 impl TerrainRays {
     /// From box centres and half extents, and the ground height.
     pub fn new(boxes: impl IntoIterator<Item = ([f32; 3], [f32; 3])>, ground_z: f32) -> Self {
-        let boxes: Vec<(Vector, Cuboid)> = boxes.into_iter().map(|(c, h)| (Vector::from(c), Cuboid::new(Vector::from(h)))).collect();
-        let aabbs: Vec<Aabb> = boxes.iter().map(|(c, b)| Aabb::new(*c - b.half_extents, *c + b.half_extents)).collect();
-        Self { bvh: Bvh::from_leaves(BvhBuildStrategy::Binned, &aabbs), boxes, ground_z }
+        // The terrain boxes are axis-aligned, so each is its own AABB: parry's ray-AABB cast
+        // is the exact cuboid cast.
+        let boxes: Vec<Aabb> = boxes.into_iter().map(|(c, h)| Aabb::new(Vector::from(c) - Vector::from(h), Vector::from(c) + Vector::from(h))).collect();
+        Self { bvh: Bvh::from_leaves(BvhBuildStrategy::Binned, &boxes), boxes, ground_z }
     }
 
     /// Time of impact of `ray` within `max`, if any.
@@ -257,10 +257,7 @@ impl TerrainRays {
         let hit = if self.boxes.is_empty() {
             None
         } else {
-            self.bvh.cast_ray(ray, best, |i, best| {
-                let (c, b) = &self.boxes[i as usize];
-                b.cast_local_ray(&Ray::new(ray.origin - *c, ray.dir), best, true)
-            })
+            self.bvh.cast_ray(ray, best, |i, best| self.boxes[i as usize].cast_local_ray(ray, best, true))
         };
         hit.map(|(_, t)| t).or(ground)
     }
@@ -424,15 +421,16 @@ pub struct CameraRig {
 }
 
 impl CameraRig {
-    /// Draws this episode's camera: domain-randomised pose and FOV, blind and offset variants.
-    pub fn sample(cfg: &DepthConfig, rng: &mut StdRng) -> Self {
-        let j = |rng: &mut StdRng, a: f32| if a > 0.0 { rng.random_range(-a..=a) } else { 0.0 };
+    /// Draws this episode's camera: the blind and offset variants, and with `randomise` the
+    /// domain-randomised pose and FOV.
+    pub fn sample(cfg: &DepthConfig, randomise: bool, rng: &mut StdRng) -> Self {
+        let j = |rng: &mut StdRng, a: f32| if randomise && a > 0.0 { rng.random_range(-a..=a) } else { 0.0 };
         let blind = rng.random::<f32>() < cfg.blind_prob;
         let z_offset = if rng.random::<f32>() < cfg.z_offset_prob { rng.random_range(0.0..=cfg.z_offset_max) } else { 0.0 };
         let pos = Vector::new(cfg.pos[0] + j(rng, cfg.rand_pos), cfg.pos[1] + j(rng, cfg.rand_pos), cfg.pos[2] + j(rng, cfg.rand_pos) + z_offset);
         let pitch = (cfg.pitch_deg + j(rng, cfg.rand_pitch_deg)).to_radians();
         let [lo, hi] = cfg.rand_hfov_deg;
-        let hfov = if hi > lo { rng.random_range(lo..=hi) } else { cfg.hfov_deg };
+        let hfov = if randomise && hi > lo { rng.random_range(lo..=hi) } else { cfg.hfov_deg };
         let vfov = cfg.vfov_deg * hfov / cfg.hfov_deg;
         let [h, w] = cfg.resolution;
         Self {
