@@ -5,11 +5,66 @@
 //! recurrent state at the chunk start goes into the chunk; a done robot's state is zeroed.
 use crate::env::{EnvLog, StepOut, VecEnv};
 use gallop_deploy::policy::{Policy, PolicyError};
-use gallop_proto::codec::{f32_tensor, u8_tensor};
+use gallop_proto::codec::{f32_tensor, i32_tensor, u8_tensor};
 use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use gallop_proto::pb::{EpisodeStats, TrajectoryChunk};
 use rand::{SeedableRng, rngs::StdRng};
 use rand_distr::{Distribution, StandardNormal};
+use std::collections::HashMap;
+
+/// A chunk's pool of unique sensor frames and, per (step, env), the index into it.
+#[derive(Default)]
+struct FramePool {
+    ids: HashMap<u64, i32>,
+    frames: Vec<f32>,
+    index: Vec<i32>,
+}
+
+impl FramePool {
+    /// Records the frame (`id`, `data`), copying it only the first time it is seen.
+    fn push(&mut self, id: u64, data: &[f32]) {
+        let next = self.ids.len() as i32;
+        let k = *self.ids.entry(id).or_insert_with(|| {
+            self.frames.extend_from_slice(data);
+            next
+        });
+        self.index.push(k);
+    }
+}
+
+/// The sensor part of a chunk being collected.
+#[derive(Default)]
+struct SensorPools {
+    depth: FramePool,
+    cube: FramePool,
+    foot: Vec<f32>,
+}
+
+impl SensorPools {
+    /// Records what every robot's sensors hold now (the frames of the current observation).
+    fn record(&mut self, env: &VecEnv, last: &StepOut) {
+        for r in 0..env.num_envs() {
+            if let (Some((d, depth)), Some((c, cube))) = (env.depth_frame(r), env.cube_frame(r)) {
+                self.depth.push(d, depth);
+                self.cube.push(c, cube);
+            }
+        }
+        self.foot.extend_from_slice(&last.foot);
+    }
+
+    /// The five chunk tensors for `steps` steps (plus the bootstrap row) of `n` robots.
+    fn into_chunk(self, chunk: &mut TrajectoryChunk, env: &VecEnv, steps: usize) {
+        let n = env.num_envs();
+        let s = &env.cfg.sensors;
+        let [h, w] = s.depth.resolution;
+        let c = s.cube.resolution;
+        chunk.depth_frames = Some(f32_tensor(&self.depth.frames, &[self.depth.ids.len(), h, w]));
+        chunk.depth_index = Some(i32_tensor(&self.depth.index, &[steps + 1, n]));
+        chunk.cube_frames = Some(f32_tensor(&self.cube.frames, &[self.cube.ids.len(), 5, c, c]));
+        chunk.cube_index = Some(i32_tensor(&self.cube.index, &[steps + 1, n]));
+        chunk.foot_depth = Some(f32_tensor(&self.foot, &[steps + 1, n, s.foot.len()]));
+    }
+}
 
 /// Log-density of a diagonal Gaussian at `a` (summed over the 12 joints).
 pub fn gaussian_log_prob(a: &[f32], mean: &[f32], log_std: &[f32]) -> f32 {
@@ -54,7 +109,11 @@ impl Rollout {
         let mut privileged = Vec::with_capacity(steps * n * PRIVILEGED_OBS_DIM);
         let mut actions = Vec::with_capacity(steps * n * NUM_JOINTS);
         let (mut logp, mut rewards, mut dones, mut timeouts) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut pools = self.env.cfg.sensors.enabled.then(SensorPools::default);
         for _ in 0..steps {
+            if let Some(p) = pools.as_mut() {
+                p.record(&self.env, &self.last);
+            }
             let out = policy.run(&self.last.obs, &self.state)?;
             let mut a = vec![0.0f32; n * NUM_JOINTS];
             for r in 0..n {
@@ -80,8 +139,11 @@ impl Rollout {
             timeouts.extend_from_slice(&next.timeouts);
             self.last = next;
         }
+        if let Some(p) = pools.as_mut() {
+            p.record(&self.env, &self.last);
+        }
         let log = self.env.take_log();
-        let chunk = TrajectoryChunk {
+        let mut chunk = TrajectoryChunk {
             actor_id: self.actor_id.clone(),
             chunk_seq: self.seq,
             policy_version: version,
@@ -98,7 +160,11 @@ impl Rollout {
             last_observations: Some(f32_tensor(&self.last.obs, &[n, POLICY_OBS_DIM])),
             last_privileged_observations: Some(f32_tensor(&self.last.privileged, &[n, PRIVILEGED_OBS_DIM])),
             episodes: Some(episode_stats(log)),
+            ..Default::default()
         };
+        if let Some(p) = pools {
+            p.into_chunk(&mut chunk, &self.env, steps);
+        }
         self.seq += 1;
         Ok(chunk)
     }

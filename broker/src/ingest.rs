@@ -82,7 +82,48 @@ pub fn validate(c: &TrajectoryChunk, max_transitions: u64, state_dim: Option<usi
     if let Some(i) = timeouts.iter().zip(&dones).position(|(&o, &d)| o > d) {
         return Err(err("timeouts", format!("time-out without done at flat index {i}")));
     }
-    Ok(())
+    validate_sensors(c, t, n)
+}
+
+/// The exteroception fields: all absent, or all present with a pool of finite, non-negative
+/// depths and indices that point into it.
+fn validate_sensors(c: &TrajectoryChunk, t: usize, n: usize) -> Result<(), ValidationError> {
+    let fields = [("depth_frames", &c.depth_frames), ("depth_index", &c.depth_index), ("cube_frames", &c.cube_frames), ("cube_index", &c.cube_index), ("foot_depth", &c.foot_depth)];
+    let present = fields.iter().filter(|f| f.1.is_some()).count();
+    if present == 0 {
+        return Ok(());
+    }
+    if let Some((name, _)) = fields.iter().find(|f| f.1.is_none()) {
+        return Err(err(name, "missing (sensor fields come all together or not at all)"));
+    }
+    let depths = |field: &'static str, v: &[f32]| -> Result<(), ValidationError> {
+        finite(field, v)?;
+        match v.iter().position(|&x| x < 0.0) {
+            None => Ok(()),
+            Some(i) => Err(err(field, format!("negative depth {} at flat index {i}", v[i]))),
+        }
+    };
+    let pool = |field: &'static str, tensor, rank: usize, fixed: &[Option<usize>]| -> Result<usize, ValidationError> {
+        let (v, shape) = codec::decode_f32_any(tensor, rank, fixed).map_err(|e| err(field, e))?;
+        if shape[0] == 0 {
+            return Err(err(field, "shape: empty frame pool"));
+        }
+        depths(field, &v)?;
+        Ok(shape[0])
+    };
+    let index = |field: &'static str, tensor, size: usize| -> Result<(), ValidationError> {
+        let idx = codec::decode_i32(tensor, &[t + 1, n]).map_err(|e| err(field, e))?;
+        match idx.iter().position(|&k| k < 0 || k as usize >= size) {
+            None => Ok(()),
+            Some(i) => Err(err(field, format!("index {} at flat index {i} outside the pool of {size}", idx[i]))),
+        }
+    };
+    let f = pool("depth_frames", c.depth_frames.as_ref(), 3, &[])?;
+    index("depth_index", c.depth_index.as_ref(), f)?;
+    let g = pool("cube_frames", c.cube_frames.as_ref(), 4, &[None, Some(5)])?;
+    index("cube_index", c.cube_index.as_ref(), g)?;
+    let (foot, _) = codec::decode_f32_any(c.foot_depth.as_ref(), 3, &[Some(t + 1), Some(n)]).map_err(|e| err("foot_depth", e))?;
+    depths("foot_depth", &foot)
 }
 
 /// Payload size of a chunk in bytes (what the queue bound counts).
@@ -98,6 +139,11 @@ pub fn chunk_bytes(c: &TrajectoryChunk) -> u64 {
         &c.recurrent_state,
         &c.last_observations,
         &c.last_privileged_observations,
+        &c.depth_frames,
+        &c.depth_index,
+        &c.cube_frames,
+        &c.cube_index,
+        &c.foot_depth,
     ]
     .iter()
     .map(|t| t.as_ref().map(|t| t.data.len() as u64).unwrap_or(0))

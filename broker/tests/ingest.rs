@@ -1,7 +1,7 @@
 //! Over real gRPC: malformed chunks get INVALID_ARGUMENT, are counted, never reach the learner;
 //! the policy-fetch API serves versions, tags and watches.
 use gallop_broker::{BrokerConfig, server};
-use gallop_proto::codec::{f32_tensor, u8_tensor};
+use gallop_proto::codec::{f32_tensor, i32_tensor, u8_tensor};
 use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
@@ -26,7 +26,45 @@ fn chunk(t: usize, n: usize) -> TrajectoryChunk {
         last_observations: Some(f32_tensor(&vec![0.0; n * POLICY_OBS_DIM], &[n, POLICY_OBS_DIM])),
         last_privileged_observations: Some(f32_tensor(&vec![0.0; n * PRIVILEGED_OBS_DIM], &[n, PRIVILEGED_OBS_DIM])),
         episodes: None,
+        ..Default::default()
     }
+}
+
+/// `chunk` with a sensor pool: 2 depth frames (4x6), 1 cube map (5x2x2), foot depth K = 4.
+fn sensor_chunk(t: usize, n: usize) -> TrajectoryChunk {
+    let mut c = chunk(t, n);
+    c.depth_frames = Some(f32_tensor(&vec![1.0; 2 * 4 * 6], &[2, 4, 6]));
+    c.depth_index = Some(i32_tensor(&(0..(t + 1) * n).map(|k| (k % 2) as i32).collect::<Vec<_>>(), &[t + 1, n]));
+    c.cube_frames = Some(f32_tensor(&vec![2.0; 5 * 4], &[1, 5, 2, 2]));
+    c.cube_index = Some(i32_tensor(&vec![0; (t + 1) * n], &[t + 1, n]));
+    c.foot_depth = Some(f32_tensor(&vec![0.02; (t + 1) * n * 4], &[t + 1, n, 4]));
+    c
+}
+
+#[test]
+fn sensor_pools_are_validated() {
+    use gallop_broker::ingest::validate;
+    let ok = sensor_chunk(3, 2);
+    validate(&ok, 1 << 20, None).unwrap();
+    let field = |c: &TrajectoryChunk| validate(c, 1 << 20, None).unwrap_err().field;
+    let mut c = ok.clone();
+    c.depth_index = Some(i32_tensor(&[0, 1, 2, 0, 0, 0, 0, 0], &[4, 2]));
+    assert_eq!(field(&c), "depth_index", "index 2 points past a pool of 2");
+    let mut c = ok.clone();
+    let mut bad = vec![1.0; 48];
+    bad[7] = f32::NAN;
+    c.depth_frames = Some(f32_tensor(&bad, &[2, 4, 6]));
+    let e = validate(&c, 1 << 20, None).unwrap_err();
+    assert_eq!((e.field, e.kind()), ("depth_frames", "non_finite"));
+    let mut c = ok.clone();
+    c.cube_frames = None;
+    assert_eq!(field(&c), "cube_frames", "all sensor fields or none");
+    let mut c = ok.clone();
+    c.foot_depth = Some(f32_tensor(&vec![-0.5; 3 * 2 * 4], &[3, 2, 4]));
+    assert_eq!(field(&c), "foot_depth", "T + 1 rows, and no negative depth");
+    let mut c = ok.clone();
+    c.cube_frames = Some(f32_tensor(&vec![2.0; 4 * 4], &[1, 4, 2, 2]));
+    assert_eq!(field(&c), "cube_frames", "five faces");
 }
 
 async fn start() -> (String, tokio::sync::oneshot::Sender<()>, tempfile::TempDir) {

@@ -4,7 +4,7 @@
 //! the batch). Time-outs are bootstrapped here, when the step is stored (rsl_rl's rule:
 //! r += γ V(s_t) on a time-out), not in the update. Recurrent split-and-pad will live here
 //! too, so PPO never asks whether the policy is recurrent.
-use gallop_proto::codec::{decode_f32, decode_u8};
+use gallop_proto::codec::{decode_f32, decode_f32_any, decode_i32, decode_u8};
 use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use gallop_proto::pb::TrajectoryChunk;
 use std::collections::BTreeMap;
@@ -87,6 +87,87 @@ pub struct Batch {
     pub last_privileged: Vec<f32>,
     /// Merged statistics.
     pub stats: BatchStats,
+    /// Exteroception, when the actors render sensors.
+    pub sensors: Option<SensorBatch>,
+}
+
+/// A batch's sensor frames: the chunks' frame pools concatenated, and for every transition
+/// the index of its frame, in the batch layout `step * n + env`, with row `t` the frame
+/// after the last step. A frame repeats over the 5 policy steps of a 10 Hz camera, so an
+/// encoder can run once per pooled frame and gather by index.
+#[derive(Debug, Clone, Default)]
+pub struct SensorBatch {
+    /// Depth frame size `[H, W]`.
+    pub depth_hw: [usize; 2],
+    /// `[F, H, W]` unique depth frames.
+    pub depth_frames: Vec<f32>,
+    /// `[(t + 1) * n]` index into `depth_frames`.
+    pub depth_index: Vec<u32>,
+    /// Cube face resolution S.
+    pub cube_res: usize,
+    /// `[G, 5, S, S]` unique cube maps.
+    pub cube_frames: Vec<f32>,
+    /// `[(t + 1) * n]` index into `cube_frames`.
+    pub cube_index: Vec<u32>,
+    /// Foot depth values per transition K.
+    pub foot_dim: usize,
+    /// `[(t + 1) * n, K]`.
+    pub foot: Vec<f32>,
+}
+
+impl SensorBatch {
+    /// Unique depth frames.
+    pub fn num_depth_frames(&self) -> usize {
+        self.depth_frames.len() / (self.depth_hw[0] * self.depth_hw[1]).max(1)
+    }
+
+    /// The depth frame of batch row `row` (`step * n + env`, `step` up to `t`).
+    pub fn depth(&self, row: usize) -> &[f32] {
+        let sz = self.depth_hw[0] * self.depth_hw[1];
+        let k = self.depth_index[row] as usize;
+        &self.depth_frames[k * sz..(k + 1) * sz]
+    }
+
+    /// The cube map of batch row `row`.
+    pub fn cube(&self, row: usize) -> &[f32] {
+        let sz = 5 * self.cube_res * self.cube_res;
+        let k = self.cube_index[row] as usize;
+        &self.cube_frames[k * sz..(k + 1) * sz]
+    }
+
+    /// Appends chunk `c` (`cn` envs, placed at env offset `e0` of `n`) into the batch layout.
+    fn add_chunk(&mut self, c: &TrajectoryChunk, index: usize, t: usize, n: usize, e0: usize) -> Result<(), StorageError> {
+        let fe = |field: &'static str| move |e: gallop_proto::codec::CodecError| StorageError::Field { index, field, reason: e.to_string() };
+        let cn = c.num_envs as usize;
+        let (depth, ds) = decode_f32_any(c.depth_frames.as_ref(), 3, &[]).map_err(fe("depth_frames"))?;
+        let (cube, cs) = decode_f32_any(c.cube_frames.as_ref(), 4, &[None, Some(5)]).map_err(fe("cube_frames"))?;
+        let (foot, fs) = decode_f32_any(c.foot_depth.as_ref(), 3, &[Some(t + 1), Some(cn)]).map_err(fe("foot_depth"))?;
+        let di = decode_i32(c.depth_index.as_ref(), &[t + 1, cn]).map_err(fe("depth_index"))?;
+        let ci = decode_i32(c.cube_index.as_ref(), &[t + 1, cn]).map_err(fe("cube_index"))?;
+        if self.depth_index.is_empty() {
+            self.depth_hw = [ds[1], ds[2]];
+            self.cube_res = cs[2];
+            self.foot_dim = fs[2];
+            self.depth_index = vec![0; (t + 1) * n];
+            self.cube_index = vec![0; (t + 1) * n];
+            self.foot = vec![0.0; (t + 1) * n * fs[2]];
+        } else if [ds[1], ds[2]] != self.depth_hw || cs[2] != self.cube_res || fs[2] != self.foot_dim {
+            return Err(StorageError::Field { index, field: "depth_frames", reason: "sensor sizes differ between chunks".into() });
+        }
+        let (d0, c0) = (self.num_depth_frames() as u32, (self.cube_frames.len() / (5 * self.cube_res * self.cube_res)) as u32);
+        self.depth_frames.extend_from_slice(&depth);
+        self.cube_frames.extend_from_slice(&cube);
+        let k = self.foot_dim;
+        for s in 0..=t {
+            for e in 0..cn {
+                let (src, dst) = (s * cn + e, s * n + e0 + e);
+                self.depth_index[dst] = d0 + di[src] as u32;
+                self.cube_index[dst] = c0 + ci[src] as u32;
+                self.foot[dst * k..(dst + 1) * k].copy_from_slice(&foot[src * k..(src + 1) * k]);
+            }
+        }
+        Ok(())
+    }
 }
 
 impl Batch {
@@ -117,6 +198,7 @@ impl Batch {
             timeouts: vec![0.0; t * n],
             last_privileged: Vec::with_capacity(n * PRIVILEGED_OBS_DIM),
             stats: BatchStats { versions: (u64::MAX, 0), ..Default::default() },
+            sensors: first.depth_frames.is_some().then(SensorBatch::default),
         };
         let mut e0 = 0;
         for (index, c) in chunks.iter().enumerate() {
@@ -149,6 +231,11 @@ impl Batch {
                 }
             }
             b.last_privileged.extend_from_slice(&lpv);
+            match (&mut b.sensors, c.depth_frames.is_some()) {
+                (Some(sb), true) => sb.add_chunk(c, index, t, n, e0)?,
+                (None, false) => {}
+                _ => return Err(StorageError::Field { index, field: "depth_frames", reason: "some chunks carry sensors and some do not".into() }),
+            }
             e0 += cn;
             if let Some(ep) = &c.episodes {
                 let st = &mut b.stats;

@@ -48,6 +48,16 @@ pub fn f32_tensor(data: &[f32], shape: &[usize]) -> Tensor {
     }
 }
 
+/// Encodes `data` (row-major, `shape`) as an i32 wire tensor.
+pub fn i32_tensor(data: &[i32], shape: &[usize]) -> Tensor {
+    debug_assert_eq!(data.len(), shape.iter().product::<usize>());
+    Tensor {
+        dtype: DType::DtypeI32 as i32,
+        shape: shape.iter().map(|&d| d as u64).collect(),
+        data: data.iter().flat_map(|x| x.to_le_bytes()).collect(),
+    }
+}
+
 /// Encodes `data` (row-major, `shape`) as a u8 wire tensor.
 pub fn u8_tensor(data: &[u8], shape: &[usize]) -> Tensor {
     debug_assert_eq!(data.len(), shape.iter().product::<usize>());
@@ -82,6 +92,24 @@ pub fn decode_f32(t: Option<&Tensor>, shape: &[usize]) -> Result<Vec<f32>, Codec
     Ok(t.data.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
 }
 
+/// Decodes an i32 tensor of exactly `shape`.
+pub fn decode_i32(t: Option<&Tensor>, shape: &[usize]) -> Result<Vec<i32>, CodecError> {
+    let t = check(t, DType::DtypeI32, shape)?;
+    Ok(t.data.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+}
+
+/// Decodes an f32 tensor of rank `rank` whose leading dimensions are `lead` (`None` leaves a
+/// dimension free), returning the data and the full shape.
+pub fn decode_f32_any(t: Option<&Tensor>, rank: usize, lead: &[Option<usize>]) -> Result<(Vec<f32>, Vec<usize>), CodecError> {
+    let shape = shape_of(t);
+    let fits = shape.len() == rank && lead.iter().zip(&shape).all(|(want, got)| want.is_none_or(|w| w == *got));
+    if t.is_some() && !fits {
+        let want = (0..rank).map(|i| lead.get(i).copied().flatten().unwrap_or(0) as u64).collect();
+        return Err(CodecError::Shape { got: shape.iter().map(|&d| d as u64).collect(), want });
+    }
+    Ok((decode_f32(t, &shape)?, shape))
+}
+
 /// Decodes a u8 tensor of exactly `shape`.
 pub fn decode_u8(t: Option<&Tensor>, shape: &[usize]) -> Result<Vec<u8>, CodecError> {
     Ok(check(t, DType::DtypeU8, shape)?.data.to_vec())
@@ -108,5 +136,10 @@ mod tests {
         assert_eq!(decode_f32(None, &[1]), Err(CodecError::Missing));
         let u = u8_tensor(&[0, 1, 1], &[3]);
         assert_eq!(decode_u8(Some(&u), &[3]).unwrap(), vec![0, 1, 1]);
+        let i = i32_tensor(&[-1, 7], &[2]);
+        assert_eq!(decode_i32(Some(&i), &[2]).unwrap(), vec![-1, 7]);
+        let (v, shape) = decode_f32_any(Some(&t), 2, &[Some(2)]).unwrap();
+        assert_eq!((v.len(), shape), (6, vec![2, 3]));
+        assert!(matches!(decode_f32_any(Some(&t), 3, &[]), Err(CodecError::Shape { .. })));
     }
 }

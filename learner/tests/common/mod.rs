@@ -30,6 +30,7 @@ pub fn synthetic_batch(t: usize, n: usize, salt: u32) -> Batch {
         timeouts: vec![0.0; len],
         last_privileged: (0..n * PRIVILEGED_OBS_DIM).map(|_| r()).collect(),
         stats: Default::default(),
+        sensors: None,
     };
     // Behaviour log-probs of a unit Gaussian at zero mean (close to a fresh policy).
     for i in 0..len {

@@ -1,0 +1,67 @@
+//! Sensor frames from the actor's rollout through broker validation into a learner batch:
+//! each unique frame travels once, every transition points at the frame its policy saw.
+use gallop_actor::env::{EnvConfig, VecEnv};
+use gallop_actor::robot::RobotModel;
+use gallop_actor::rollout::Rollout;
+use gallop_actor::sim::SimConfig;
+use gallop_deploy::policy::Policy;
+use gallop_learner::config::LearnerConfig;
+use gallop_learner::export::{ManifestInputs, export_onnx, manifest};
+use gallop_learner::ppo::{Ppo, default_device};
+use gallop_learner::storage::Batch;
+
+fn policy(n: usize) -> Policy {
+    let ppo = Ppo::new(LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() }, default_device());
+    let q0: Vec<f32> = (0..12).map(|j| [0.0, -0.65, 1.3][j % 3]).collect();
+    let m = manifest(
+        &ManifestInputs {
+            joint_names: (0..12).map(|j| format!("j{j}")).collect(),
+            default_joint_pos: &q0,
+            action_scale: &[0.25; 12],
+            kp: &[30.0; 12],
+            kd: &[1.0; 12],
+            torque_limits: &[24.0; 12],
+            sim_dt: 0.005,
+            decimation: 4,
+            action_clip: 100.0,
+        },
+        vec![0],
+    );
+    Policy::load(&export_onnx(&ppo.model, None, &m), n).unwrap()
+}
+
+#[test]
+fn frames_are_pooled_validated_and_gathered() {
+    let n = 3;
+    let mut cfg = EnvConfig { num_envs: n, ..Default::default() };
+    cfg.terrain.enabled = true;
+    cfg.terrain.num_levels = 3;
+    cfg.sensors.enabled = true;
+    let env = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 2);
+    let mut ro = Rollout::new(env, "sensor-test".into(), 1);
+    let p = policy(n);
+    let t = 20;
+    let chunks: Vec<_> = (0..2).map(|_| ro.collect(&p, 1, t).unwrap()).collect();
+    for c in &chunks {
+        gallop_broker::ingest::validate(c, 1 << 20, Some(0)).unwrap();
+        // 10 Hz frames under a 50 Hz policy: about (t / 5 + 1) frames per robot, not t + 1.
+        let f = c.depth_frames.as_ref().unwrap().shape[0] as usize;
+        assert!(f >= n * (t / 5) && f <= n * (t / 5 + 2), "{f} depth frames for {n} robots x {} steps", t + 1);
+    }
+    let b = Batch::from_chunks(&chunks).unwrap();
+    let s = b.sensors.as_ref().expect("sensor batch");
+    assert_eq!((b.t, b.n), (t, 2 * n));
+    assert_eq!(s.depth_hw, [24, 32]);
+    // Row t (after the last step) of the second chunk is what the env shows now.
+    for e in 0..n {
+        let (_, now) = ro.env.depth_frame(e).unwrap();
+        assert_eq!(s.depth(t * b.n + n + e), now, "env {e}: the bootstrap frame");
+        let (_, cube) = ro.env.cube_frame(e).unwrap();
+        assert_eq!(s.cube(t * b.n + n + e), cube);
+    }
+    // Consecutive steps mostly share a frame; the indices into the merged pool stay in range.
+    let same = (0..t).filter(|&k| s.depth_index[k * b.n] == s.depth_index[(k + 1) * b.n]).count();
+    assert!(same >= t / 2, "frames repeat between refreshes: {same} of {t}");
+    assert!(s.depth_index.iter().all(|&k| (k as usize) < s.num_depth_frames()));
+    assert!(s.foot.iter().all(|x| x.is_finite()) && s.foot.len() == (t + 1) * b.n * 36);
+}
