@@ -375,7 +375,7 @@ impl VecEnv {
             .collect();
         let refresh_steps = ((1.0 / cfg.sensors.depth.refresh_hz) / control_dt).round().max(1.0) as u32;
         let rays = cfg.sensors.enabled.then(|| match &terrain {
-            Some(t) => TerrainRays::new(t.boxes().map(|b| (b.center, b.half)), -cfg.terrain.pit_depth),
+            Some(t) => TerrainRays::from_terrain(t),
             None => TerrainRays::new([], 0.0),
         });
         let mut env = Self {
@@ -990,5 +990,24 @@ mod tests {
             let out = e.step(&[0.0; 48]);
             assert!(out.obs.iter().all(|x| x.is_finite()));
         }
+    }
+
+    #[test]
+    fn ray_backends_agree_on_the_grid() {
+        let e = terrain_env(&["stairs_down", "gap", "overhang", "rough", "platform"], 2, true);
+        let (bvh, pipeline) = (e.ray_scene(), RayScene::pipeline(&e.world.physics));
+        let mut rng = StdRng::seed_from_u64(9);
+        let (mut diff, mut into_holes) = (0, 0);
+        for _ in 0..20_000 {
+            // Origins over the tiles (some inside pits and gaps), directions anywhere.
+            let o = Vector::new(rng.random_range(-1.0..42.0), rng.random_range(-1.0..21.0), rng.random_range(-1.0..1.5));
+            let d = Vector::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let ray = rapier3d::prelude::Ray::new(o, d);
+            let (a, b) = (bvh.cast(&ray, 3.0), pipeline.cast(&ray, 3.0));
+            diff += ((a - b).abs() > 1e-3) as usize;
+            into_holes += (a < 3.0 && o.z + d.z * a < -0.01) as usize;
+        }
+        assert!(into_holes > 100, "the sample reaches below the floor: {into_holes}");
+        assert_eq!(diff, 0, "the terrain BVH and rapier's query pipeline disagree");
     }
 }

@@ -1,13 +1,15 @@
 //! Exteroception by ray casts: the robot's limited, noisy front view and the privileged views.
 //!
 //! Rays see only the terrain, never a robot. Two backends cast them ([`RayScene`]):
-//! - `terrain_bvh` (default): parry's SAH-built `Bvh` over the terrain boxes alone, parry's
-//!   cuboid ray cast at the leaves, the ground half-space analytically. Built once per
-//!   world (the terrain is static).
+//! - `terrain_bvh` (default): parry's SAH-built `Bvh` over the obstacle boxes alone
+//!   (parry's ray-AABB cast at the leaves: the boxes are axis-aligned), the floor's top face
+//!   as a plane with the tiles' holes cut out, the floor slabs only for rays that go below
+//!   it, the ground half-space analytically. Built once per world (the terrain is static).
 //! - `query_pipeline`: rapier's query pipeline over the physics world with dynamic bodies
-//!   excluded. Same hits; it traverses the broad-phase tree, which also holds every robot
-//!   collider and is built by incremental insertion, and measured ~8x slower here (1.4 vs
-//!   11.9 M rays/s on the default grid with 16 robots; `gallop bench sim` prints both).
+//!   excluded. The same hits (a test casts 20,000 random rays through both); it traverses
+//!   the broad-phase tree, which also holds every robot collider and is built by incremental
+//!   insertion, and measured 8x slower here (3.1 vs 25 M rays/s on the default grid with 16
+//!   robots; `gallop bench sim` prints both).
 //! - [`render_depth`]: the front depth camera (pinhole; a pixel holds the depth along the
 //!   optical axis in metres, clipped to `far`; 0 means "no reading").
 //! - [`render_cube`]: the privileged cube map, five 90-degree egocentric faces (front, up,
@@ -17,6 +19,7 @@
 //! - [`CameraRig`]: one robot's camera (randomised pose, FOV, blind and offset variants) and
 //!   its 10 Hz refresh with latency.
 //! All outputs are finite by construction.
+use crate::terrain::Terrain;
 use rand::{Rng, rngs::StdRng};
 use rand_distr::{Distribution, Normal};
 use rapier3d::math::{Pose, Rotation, Vector};
@@ -225,41 +228,88 @@ impl Pinhole {
     }
 }
 
-/// The static terrain for the `terrain_bvh` backend: boxes in a SAH-built parry BVH, and the
-/// ground half-space below them.
+/// The static terrain for the `terrain_bvh` backend: obstacle boxes in a SAH-built parry
+/// BVH, the ground half-space below them, and (built from a [`Terrain`]) the tiles' floor:
+/// its top face at z = 0 is tested analytically (a plane with the tile's holes cut out), and
+/// its slabs, whose walls line the gaps and pits, only for rays that go below z = 0.
 #[derive(Clone)]
 pub struct TerrainRays {
-    bvh: Bvh,
-    boxes: Vec<Aabb>,
+    obstacles: Boxes,
+    floor: Option<(Terrain, Boxes)>,
     ground_z: f32,
 }
 
+/// Axis-aligned boxes in a BVH (each box is its own AABB, so parry's ray-AABB cast is the
+/// exact cuboid cast).
+#[derive(Clone)]
+struct Boxes {
+    bvh: Bvh,
+    aabbs: Vec<Aabb>,
+}
+
+impl Boxes {
+    fn new(boxes: impl IntoIterator<Item = ([f32; 3], [f32; 3])>) -> Self {
+        let aabbs: Vec<Aabb> = boxes.into_iter().map(|(c, h)| Aabb::new(Vector::from(c) - Vector::from(h), Vector::from(c) + Vector::from(h))).collect();
+        Self { bvh: Bvh::from_leaves(BvhBuildStrategy::Binned, &aabbs), aabbs }
+    }
+
+    fn cast(&self, ray: &Ray, best: f32) -> Option<f32> {
+        if self.aabbs.is_empty() {
+            return None;
+        }
+        self.bvh.cast_ray(ray, best, |i, best| self.aabbs[i as usize].cast_local_ray(ray, best, true)).map(|(_, t)| t)
+    }
+}
+
 impl TerrainRays {
-    /// From box centres and half extents, and the ground height.
+    /// From box centres and half extents, and the ground height (no floor grid).
     pub fn new(boxes: impl IntoIterator<Item = ([f32; 3], [f32; 3])>, ground_z: f32) -> Self {
-        // The terrain boxes are axis-aligned, so each is its own AABB: parry's ray-AABB cast
-        // is the exact cuboid cast.
-        let boxes: Vec<Aabb> = boxes.into_iter().map(|(c, h)| Aabb::new(Vector::from(c) - Vector::from(h), Vector::from(c) + Vector::from(h))).collect();
-        Self { bvh: Bvh::from_leaves(BvhBuildStrategy::Binned, &boxes), boxes, ground_z }
+        Self { obstacles: Boxes::new(boxes), floor: None, ground_z }
+    }
+
+    /// The curriculum grid: obstacles, floor and the ground `pit_depth` below.
+    pub fn from_terrain(t: &Terrain) -> Self {
+        let obstacles = Boxes::new(t.tiles.iter().flat_map(|x| &x.boxes).map(|b| (b.center, b.half)));
+        let slabs = Boxes::new(t.tiles.iter().flat_map(|x| &x.floor).map(|b| (b.center, b.half)));
+        Self { obstacles, floor: Some((t.clone(), slabs)), ground_z: -t.cfg.pit_depth }
     }
 
     /// Time of impact of `ray` within `max`, if any.
     pub fn cast(&self, ray: &Ray, max: f32) -> Option<f32> {
-        let ground = if ray.dir.z < 0.0 {
-            let t = (self.ground_z - ray.origin.z) / ray.dir.z;
-            Some(t.max(0.0)).filter(|&t| t <= max)
-        } else if ray.origin.z <= self.ground_z {
-            Some(0.0)
-        } else {
-            None
+        let (o, d) = (ray.origin, ray.dir);
+        let mut best = max;
+        let mut hit = None;
+        let mut keep = |t: Option<f32>, best: &mut f32| {
+            if let Some(t) = t.filter(|&t| t <= *best) {
+                *best = t;
+                hit = Some(t);
+            }
         };
-        let best = ground.unwrap_or(max);
-        let hit = if self.boxes.is_empty() {
-            None
-        } else {
-            self.bvh.cast_ray(ray, best, |i, best| self.boxes[i as usize].cast_local_ray(ray, best, true))
-        };
-        hit.map(|(_, t)| t).or(ground)
+        let ground = if d.z < 0.0 { Some(((self.ground_z - o.z) / d.z).max(0.0)) } else { (o.z <= self.ground_z).then_some(0.0) };
+        keep(ground, &mut best);
+        if let Some((terrain, slabs)) = &self.floor {
+            // Above the floor, a ray reaches the slabs only through their top face, unless it
+            // crosses z = 0 over a hole; from below z = 0 it may meet a slab's wall.
+            let below = if o.z > 0.0 && d.z < 0.0 {
+                let t = -o.z / d.z;
+                let (x, y) = (o.x + d.x * t, o.y + d.y * t);
+                if t > best {
+                    false
+                } else if terrain.tile_at(x, y).is_some_and(|tile| tile.has_floor(x, y)) {
+                    keep(Some(t), &mut best);
+                    false
+                } else {
+                    true
+                }
+            } else {
+                o.z <= 0.0
+            };
+            if below {
+                keep(slabs.cast(ray, best), &mut best);
+            }
+        }
+        keep(self.obstacles.cast(ray, best), &mut best);
+        hit
     }
 }
 

@@ -209,8 +209,17 @@ pub struct Tile {
     pub goal_x: f32,
     /// The obstacle's headline dimension.
     pub feature: Feature,
-    /// Every box of the tile (floor slabs included), world coordinates.
+    /// The obstacle's boxes, world coordinates.
     pub boxes: Vec<TerrainBox>,
+    /// The floor slabs (top at z = 0) over the stretches between holes, world coordinates.
+    pub floor: Vec<TerrainBox>,
+}
+
+impl Tile {
+    /// Whether the floor (z = 0) exists at world (`x`, `y`): inside one of the slabs.
+    pub fn has_floor(&self, x: f32, y: f32) -> bool {
+        self.floor.iter().any(|b| (x - b.center[0]).abs() <= b.half[0] && (y - b.center[1]).abs() <= b.half[1])
+    }
 }
 
 impl Tile {
@@ -259,9 +268,18 @@ impl Terrain {
         &self.tiles[level * self.columns() + column]
     }
 
-    /// Every box of every tile.
+    /// Every box of every tile, floor slabs included (what the physics collides with).
     pub fn boxes(&self) -> impl Iterator<Item = &TerrainBox> {
-        self.tiles.iter().flat_map(|t| t.boxes.iter())
+        self.tiles.iter().flat_map(|t| t.boxes.iter().chain(&t.floor))
+    }
+
+    /// The tile whose footprint holds world (`x`, `y`), if any.
+    pub fn tile_at(&self, x: f32, y: f32) -> Option<&Tile> {
+        let (l, c) = ((x / self.cfg.tile_length).floor(), (y / self.cfg.tile_width).floor());
+        if l < 0.0 || c < 0.0 || l as usize >= self.cfg.num_levels || c as usize >= self.columns() {
+            return None;
+        }
+        Some(self.tile(l as usize, c as usize))
     }
 }
 
@@ -288,7 +306,7 @@ pub fn build_tile(cfg: &TerrainConfig, level: usize, column: usize, kind: &str) 
     // World coordinates; floor slabs over the complement of the holes.
     let (ox, oy) = (origin[0], origin[1]);
     let y = [oy, oy + cfg.tile_width];
-    let mut boxes: Vec<TerrainBox> = piece
+    let boxes: Vec<TerrainBox> = piece
         .boxes
         .iter()
         .map(|b| TerrainBox { center: [b.center[0] + ox, b.center[1] + oy, b.center[2]], half: b.half })
@@ -296,13 +314,14 @@ pub fn build_tile(cfg: &TerrainConfig, level: usize, column: usize, kind: &str) 
     let mut holes = piece.holes.clone();
     holes.sort_by(|a, b| a[0].total_cmp(&b[0]));
     let mut x = 0.0f32;
+    let mut floor = Vec::new();
     for h in holes.iter().chain(std::iter::once(&[cfg.tile_length, cfg.tile_length])) {
         if h[0] > x + 1e-4 {
-            boxes.push(TerrainBox::span([ox + x, ox + h[0]], y, [-cfg.pit_depth, 0.0]));
+            floor.push(TerrainBox::span([ox + x, ox + h[0]], y, [-cfg.pit_depth, 0.0]));
         }
         x = x.max(h[1]);
     }
-    Tile { level, column, kind: kind.to_string(), difficulty: d, origin, spawn_z: 0.0, goal_x, feature: piece.feature, boxes }
+    Tile { level, column, kind: kind.to_string(), difficulty: d, origin, spawn_z: 0.0, goal_x, feature: piece.feature, boxes, floor }
 }
 
 /// One obstacle starting at tile-local `x0` (boxes in tile-local coordinates: x from the tile
@@ -402,7 +421,7 @@ mod tests {
         }
         // The geometry itself, not just the label: the gap is a hole of 0.9 m in the floor.
         let gap = tile(&t, 1, "gap");
-        let mut floor: Vec<[f32; 2]> = gap.boxes.iter().filter(|b| b.top() == 0.0).map(|b| b.x_range()).collect();
+        let mut floor: Vec<[f32; 2]> = gap.floor.iter().map(|b| b.x_range()).collect();
         floor.sort_by(|a, b| a[0].total_cmp(&b[0]));
         assert_eq!(floor.len(), 2);
         assert!((floor[1][0] - floor[0][1] - 0.9).abs() < 1e-5, "{floor:?}");
@@ -426,7 +445,7 @@ mod tests {
         let other = Terrain::build(&TerrainConfig { seed: 2, ..c.clone() });
         assert_ne!(ab, other.boxes().collect::<Vec<_>>(), "the seed drives the rough blocks and mixed tiles");
         for t in &a.tiles {
-            for bx in &t.boxes {
+            for bx in t.boxes.iter().chain(&t.floor) {
                 let [x0, x1] = bx.x_range();
                 assert!(x0 >= t.origin[0] - 1e-4 && x1 <= t.origin[0] + c.tile_length + 1e-4, "{} box outside its tile", t.kind);
                 assert!(bx.half.iter().all(|&h| h > 0.0));
