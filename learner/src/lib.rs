@@ -18,6 +18,7 @@ pub mod export;
 pub mod model;
 pub mod optim;
 pub mod ppo;
+pub mod psnet;
 pub mod rng;
 pub mod runner;
 pub mod storage;
