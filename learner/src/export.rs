@@ -33,7 +33,7 @@ pub mod names {
 
 const FLOAT: i32 = 1;
 
-fn initializer(name: &str, dims: &[usize], data: &[f32]) -> TensorProto {
+pub(crate) fn initializer(name: &str, dims: &[usize], data: &[f32]) -> TensorProto {
     TensorProto {
         name: name.into(),
         dims: dims.iter().map(|&d| d as i64).collect(),
@@ -43,7 +43,7 @@ fn initializer(name: &str, dims: &[usize], data: &[f32]) -> TensorProto {
     }
 }
 
-fn value_info(name: &str, dims: &[Option<usize>]) -> ValueInfoProto {
+pub(crate) fn value_info(name: &str, dims: &[Option<usize>]) -> ValueInfoProto {
     let dim = dims
         .iter()
         .map(|d| Dimension {
@@ -64,7 +64,7 @@ fn value_info(name: &str, dims: &[Option<usize>]) -> ValueInfoProto {
     }
 }
 
-fn node(op: &str, inputs: &[&str], output: &str, attrs: Vec<AttributeProto>) -> NodeProto {
+pub(crate) fn node(op: &str, inputs: &[&str], output: &str, attrs: Vec<AttributeProto>) -> NodeProto {
     NodeProto {
         op_type: op.into(),
         name: format!("{op}_{output}"),
@@ -115,18 +115,18 @@ pub fn export_onnx(model: &ActorCritic, obs_norm: Option<&Normalizer>, manifest:
     nodes.push(node("Identity", &["log_std_value"], names::LOG_STD, vec![]));
     nodes.push(node("Identity", &[names::STATE_IN], names::STATE_OUT, vec![]));
     let state_dim = manifest.recurrent_state_shape.iter().product::<u32>() as usize;
-    let graph = GraphProto {
-        name: "gallop_policy".into(),
-        node: nodes,
-        initializer: inits,
-        input: vec![value_info(names::OBS, &[None, Some(obs_dim)]), value_info(names::STATE_IN, &[None, Some(state_dim)])],
-        output: vec![
-            value_info(names::ACTIONS, &[None, Some(na)]),
-            value_info(names::STATE_OUT, &[None, Some(state_dim)]),
-            value_info(names::LOG_STD, &[Some(na)]),
-        ],
-        ..Default::default()
-    };
+    let inputs = vec![value_info(names::OBS, &[None, Some(obs_dim)]), value_info(names::STATE_IN, &[None, Some(state_dim)])];
+    let outputs = vec![
+        value_info(names::ACTIONS, &[None, Some(na)]),
+        value_info(names::STATE_OUT, &[None, Some(state_dim)]),
+        value_info(names::LOG_STD, &[Some(na)]),
+    ];
+    model_bytes(nodes, inits, inputs, outputs, manifest)
+}
+
+/// An opset-17 model of the given graph, with `manifest` in `metadata_props`, as bytes.
+pub(crate) fn model_bytes(nodes: Vec<NodeProto>, inits: Vec<TensorProto>, inputs: Vec<ValueInfoProto>, outputs: Vec<ValueInfoProto>, manifest: &Manifest) -> Vec<u8> {
+    let graph = GraphProto { name: "gallop_policy".into(), node: nodes, initializer: inits, input: inputs, output: outputs, ..Default::default() };
     let model_proto = ModelProto {
         ir_version: 8,
         opset_import: vec![OperatorSetIdProto { domain: String::new(), version: 17 }],

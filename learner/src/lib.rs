@@ -8,6 +8,8 @@
 //! - [`ppo`]: the update, reading top to bottom; [`ppo::LossStats`] names every term.
 //! - [`optim`]: Adam with a global grad-norm clip over host-side state (checkpointable).
 //! - [`export`]: our own ONNX writer for the deployable path.
+//! - [`psnet`]: MOVE's PS-Net and its auxiliary losses; [`export_psnet`] its deployable
+//!   path (standard-input encoder + policy) as ONNX.
 //! - [`checkpoint`]: everything needed to resume exactly.
 //! - [`runner`]: pull batches from the broker, update, publish, checkpoint, log.
 #![warn(missing_docs)]
@@ -15,6 +17,7 @@
 pub mod checkpoint;
 pub mod config;
 pub mod export;
+pub mod export_psnet;
 pub mod model;
 pub mod optim;
 pub mod ppo;

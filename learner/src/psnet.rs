@@ -566,8 +566,10 @@ impl PsNet {
         (self.encoder.heads(h, &self.sizes), last)
     }
 
-    /// Action means from the current frame o_t `[N, 45]` and the latent (its mean z).
-    pub fn act(&self, frame: Tensor<2>, lat: &Latent) -> Tensor<2> {
+    /// Action means from the history `[N, 450]` (its newest frame is o_t) and the latent
+    /// (its mean z: PPO's log-probs use the mean, as the deployed policy does).
+    pub fn act(&self, hist: Tensor<2>, lat: &Latent) -> Tensor<2> {
+        let frame = hist.narrow(1, POLICY_OBS_DIM - FRAME_DIM, FRAME_DIM);
         self.policy.forward(Tensor::cat(vec![frame, lat.v.clone(), lat.z_mu.clone(), lat.z_f.clone(), lat.z_c.clone()], 1))
     }
 

@@ -1,0 +1,287 @@
+//! ONNX export of PS-Net's deployable path: the standard-input encoder and the policy head,
+//! one control step per call (opset 17, batch dimension symbolic).
+//!
+//! Inputs `obs [B, 450]` (o^H, oldest frame first), `depth [B, H, W]` (metres), `state_in
+//! [B, G]` (the GRU state; the caller zeroes it at an episode start, exactly as the masked
+//! GRU does in training). Outputs `actions [B, 12]`, `state_out [B, G]`, `v_hat [B, 3]`,
+//! `log_std [12]`. Every op maps one-to-one to `psnet`'s burn code: Conv (kernel = stride),
+//! Elu, MatMul/Add, LayerNorm spelled out (ReduceMean, Sub, Mul, Sqrt, Div), Softmax, the GRU
+//! gates (Slice, Sigmoid, Tanh). The manifest sits in `metadata_props`.
+use crate::export::{self, names};
+use crate::model::Mlp;
+use crate::optim::host;
+use crate::psnet::{Attention, Cnn, EncoderLayer, PsNet};
+use burn::module::Module;
+use burn::nn::{LayerNorm, Linear};
+use gallop_proto::obs_spec::{FRAME_DIM, POLICY_OBS_DIM};
+use gallop_proto::pb::Manifest;
+use tract_onnx::pb::{AttributeProto, NodeProto, TensorProto};
+
+/// Name of the depth input.
+pub const DEPTH: &str = "depth";
+/// Name of the velocity-estimate output.
+pub const V_HAT: &str = "v_hat";
+
+/// burn's LayerNorm epsilon (its default; the psnet layers use it).
+const LN_EPS: f32 = 1e-5;
+
+/// Accumulates nodes and initializers with fresh names.
+struct Graph {
+    nodes: Vec<NodeProto>,
+    inits: Vec<TensorProto>,
+    next: usize,
+}
+
+fn ints(name: &str, v: &[i64]) -> AttributeProto {
+    AttributeProto { name: name.into(), r#type: 7, ints: v.to_vec(), ..Default::default() }
+}
+
+fn int(name: &str, v: i64) -> AttributeProto {
+    AttributeProto { name: name.into(), r#type: 2, i: v, ..Default::default() }
+}
+
+impl Graph {
+    fn fresh(&mut self, hint: &str) -> String {
+        self.next += 1;
+        format!("{hint}_{}", self.next)
+    }
+
+    fn constant(&mut self, hint: &str, dims: &[usize], data: &[f32]) -> String {
+        let name = self.fresh(hint);
+        self.inits.push(export::initializer(&name, dims, data));
+        name
+    }
+
+    fn int64s(&mut self, hint: &str, v: &[i64]) -> String {
+        let name = self.fresh(hint);
+        self.inits.push(TensorProto {
+            name: name.clone(),
+            dims: vec![v.len() as i64],
+            data_type: 7,
+            raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            ..Default::default()
+        });
+        name
+    }
+
+    fn op(&mut self, op: &str, inputs: &[&str], attrs: Vec<AttributeProto>) -> String {
+        let out = self.fresh(&op.to_lowercase());
+        self.nodes.push(export::node(op, inputs, &out, attrs));
+        out
+    }
+
+    /// `op` writing to the given output name.
+    fn op_to(&mut self, op: &str, inputs: &[&str], out: &str) {
+        self.nodes.push(export::node(op, inputs, out, vec![]));
+    }
+
+    fn linear(&mut self, x: &str, l: &Linear) -> String {
+        let w = l.weight.val();
+        let w = self.constant("w", &w.dims(), &host(w));
+        let mm = self.op("MatMul", &[x, &w], vec![]);
+        match &l.bias {
+            Some(b) => {
+                let b = b.val();
+                let b = self.constant("b", &b.dims(), &host(b));
+                self.op("Add", &[&mm, &b], vec![])
+            }
+            None => mm,
+        }
+    }
+
+    fn elu(&mut self, x: &str) -> String {
+        let alpha = AttributeProto { name: "alpha".into(), r#type: 1, f: 1.0, ..Default::default() };
+        self.op("Elu", &[x], vec![alpha])
+    }
+
+    fn mlp(&mut self, x: &str, m: &Mlp) -> String {
+        let mut x = x.to_string();
+        for (i, l) in m.layers.iter().enumerate() {
+            x = self.linear(&x, l);
+            if i + 1 < m.layers.len() {
+                x = self.elu(&x);
+            }
+        }
+        x
+    }
+
+    fn reshape(&mut self, x: &str, shape: &[i64]) -> String {
+        let s = self.int64s("shape", shape);
+        self.op("Reshape", &[x, &s], vec![])
+    }
+
+    fn transpose(&mut self, x: &str, perm: &[i64]) -> String {
+        self.op("Transpose", &[x], vec![ints("perm", perm)])
+    }
+
+    fn slice(&mut self, x: &str, axis: i64, start: i64, end: i64) -> String {
+        let (s, e, a) = (self.int64s("start", &[start]), self.int64s("end", &[end]), self.int64s("axis", &[axis]));
+        self.op("Slice", &[x, &s, &e, &a], vec![])
+    }
+
+    fn mean(&mut self, x: &str, axis: i64, keep: bool) -> String {
+        self.op("ReduceMean", &[x], vec![ints("axes", &[axis]), int("keepdims", keep as i64)])
+    }
+
+    fn layer_norm(&mut self, x: &str, ln: &LayerNorm) -> String {
+        let mu = self.mean(x, -1, true);
+        let d = self.op("Sub", &[x, &mu], vec![]);
+        let sq = self.op("Mul", &[&d, &d], vec![]);
+        let var = self.mean(&sq, -1, true);
+        let eps = self.constant("eps", &[], &[LN_EPS]);
+        let ve = self.op("Add", &[&var, &eps], vec![]);
+        let sd = self.op("Sqrt", &[&ve], vec![]);
+        let y = self.op("Div", &[&d, &sd], vec![]);
+        let g = ln.gamma.val();
+        let g = self.constant("gamma", &g.dims(), &host(g));
+        let y = self.op("Mul", &[&y, &g], vec![]);
+        match &ln.beta {
+            Some(b) => {
+                let b = b.val();
+                let b = self.constant("beta", &b.dims(), &host(b));
+                self.op("Add", &[&y, &b], vec![])
+            }
+            None => y,
+        }
+    }
+
+    /// A patch convolution as an ONNX Conv (kernel = stride); the Linear's rows are the
+    /// patch flattened as (channel, row, column).
+    fn patch_conv(&mut self, x: &str, pc: &crate::psnet::PatchConv) -> String {
+        let w = pc.proj.weight.val();
+        let [ckk, co] = w.dims();
+        let k = pc.k;
+        let c = ckk / (k * k);
+        let lin = host(w);
+        let mut conv = vec![0.0f32; co * ckk];
+        for o in 0..co {
+            for r in 0..ckk {
+                conv[o * ckk + r] = lin[r * co + o];
+            }
+        }
+        let wn = self.constant("conv_w", &[co, c, k, k], &conv);
+        let b = pc.proj.bias.as_ref().expect("patch conv has a bias").val();
+        let bn = self.constant("conv_b", &[co], &host(b));
+        let kk = k as i64;
+        self.op("Conv", &[x, &wn, &bn], vec![ints("kernel_shape", &[kk, kk]), ints("strides", &[kk, kk])])
+    }
+
+    /// `[B, H, W]` -> `[B, L, D]`.
+    fn cnn(&mut self, img: &str, cnn: &Cnn) -> String {
+        let axes = self.int64s("axes", &[1]);
+        let x = self.op("Unsqueeze", &[img, &axes], vec![]);
+        let x = self.patch_conv(&x, &cnn.c1);
+        let x = self.elu(&x);
+        let x = self.patch_conv(&x, &cnn.c2);
+        let x = self.elu(&x);
+        let d = cnn.c2.proj.weight.val().dims()[1] as i64;
+        let x = self.reshape(&x, &[0, d, -1]);
+        self.transpose(&x, &[0, 2, 1])
+    }
+
+    /// Self-attention of `x [B, L, D]` (query = key = value input).
+    fn attention(&mut self, x: &str, a: &Attention, l: i64, d: i64) -> String {
+        let h = a.heads as i64;
+        let dh = d / h;
+        let heads = |g: &mut Graph, y: &str, perm: &[i64]| {
+            let y = g.reshape(y, &[0, l, h, dh]);
+            g.transpose(&y, perm)
+        };
+        let q = self.linear(x, &a.q);
+        let q = heads(self, &q, &[0, 2, 1, 3]);
+        let k = self.linear(x, &a.k);
+        let k = heads(self, &k, &[0, 2, 3, 1]);
+        let v = self.linear(x, &a.v);
+        let v = heads(self, &v, &[0, 2, 1, 3]);
+        let s = self.op("MatMul", &[&q, &k], vec![]);
+        let scale = self.constant("scale", &[], &[1.0 / (dh as f32).sqrt()]);
+        let s = self.op("Mul", &[&s, &scale], vec![]);
+        let att = self.op("Softmax", &[&s], vec![int("axis", -1)]);
+        let ctx = self.op("MatMul", &[&att, &v], vec![]);
+        let ctx = self.transpose(&ctx, &[0, 2, 1, 3]);
+        let ctx = self.reshape(&ctx, &[0, l, d]);
+        self.linear(&ctx, &a.o)
+    }
+
+    fn encoder_layer(&mut self, x: &str, e: &EncoderLayer, l: i64, d: i64) -> String {
+        let n = self.layer_norm(x, &e.norm1);
+        let a = self.attention(&n, &e.attn, l, d);
+        let x = self.op("Add", &[x, &a], vec![]);
+        let n = self.layer_norm(&x, &e.norm2);
+        let f = self.linear(&n, &e.ff1);
+        let f = self.elu(&f);
+        let f = self.linear(&f, &e.ff2);
+        self.op("Add", &[&x, &f], vec![])
+    }
+}
+
+/// Serialises PS-Net's deployable path with `manifest`.
+pub fn export_psnet_onnx(net: &PsNet, manifest: &Manifest) -> Vec<u8> {
+    let net = net.valid();
+    let [h, w, _s, _k, z, zf, zc, gru] = net.sizes;
+    let enc = &net.encoder;
+    let d = enc.pos.val().dims()[2] as i64;
+    let l = ((h / 8) * (w / 8)) as i64;
+    let mut g = Graph { nodes: Vec::new(), inits: Vec::new(), next: 0 };
+    // Tokens: the proprio token, then the depth tokens, plus the position embedding.
+    let p = g.mlp(names::OBS, &enc.proprio);
+    let axes = g.int64s("axes", &[1]);
+    let p = g.op("Unsqueeze", &[&p, &axes], vec![]);
+    let dt = g.cnn(DEPTH, &enc.depth);
+    let tokens = g.op("Concat", &[&p, &dt], vec![int("axis", 1)]);
+    let pos = enc.pos.val();
+    let pos = g.constant("pos", &pos.dims(), &host(pos));
+    let mut x = g.op("Add", &[&tokens, &pos], vec![]);
+    for layer in &enc.layers {
+        x = g.encoder_layer(&x, layer, l + 1, d);
+    }
+    let first = g.slice(&x, 1, 0, 1);
+    let first = g.reshape(&first, &[0, d]);
+    let rest = g.slice(&x, 1, 1, l + 1);
+    let rest = g.mean(&rest, 1, false);
+    let gin = g.op("Concat", &[&first, &rest], vec![int("axis", 1)]);
+    // GRU step (gates reset, update, new): h' = n + z (h - n).
+    let hd = gru as i64;
+    let gx = g.linear(&gin, &enc.gru.wx);
+    let gh = g.linear(names::STATE_IN, &enc.gru.wh);
+    let part = |g: &mut Graph, t: &str, i: i64| g.slice(t, 1, i * hd, (i + 1) * hd);
+    let (xr, hr) = (part(&mut g, &gx, 0), part(&mut g, &gh, 0));
+    let r = g.op("Add", &[&xr, &hr], vec![]);
+    let r = g.op("Sigmoid", &[&r], vec![]);
+    let (xz, hz) = (part(&mut g, &gx, 1), part(&mut g, &gh, 1));
+    let zg = g.op("Add", &[&xz, &hz], vec![]);
+    let zg = g.op("Sigmoid", &[&zg], vec![]);
+    let (xn, hn) = (part(&mut g, &gx, 2), part(&mut g, &gh, 2));
+    let rn = g.op("Mul", &[&r, &hn], vec![]);
+    let n = g.op("Add", &[&xn, &rn], vec![]);
+    let n = g.op("Tanh", &[&n], vec![]);
+    let hmn = g.op("Sub", &[names::STATE_IN, &n], vec![]);
+    let zh = g.op("Mul", &[&zg, &hmn], vec![]);
+    g.op_to("Add", &[&n, &zh], names::STATE_OUT);
+    // Heads: [v (3), z mean, z log-variance, z_f, z_c]; the policy reads the mean.
+    let y = g.linear(names::STATE_OUT, &enc.head);
+    let (z, zf, zc) = (z as i64, zf as i64, zc as i64);
+    let v = g.slice(&y, 1, 0, 3);
+    g.op_to("Identity", &[&v], V_HAT);
+    let z_mu = g.slice(&y, 1, 3, 3 + z);
+    let rest = g.slice(&y, 1, 3 + 2 * z, 3 + 2 * z + zf + zc);
+    let frame = g.slice(names::OBS, 1, (POLICY_OBS_DIM - FRAME_DIM) as i64, POLICY_OBS_DIM as i64);
+    let pin = g.op("Concat", &[&frame, V_HAT, &z_mu, &rest], vec![int("axis", 1)]);
+    let a = g.mlp(&pin, &net.policy);
+    g.op_to("Identity", &[&a], names::ACTIONS);
+    let ls = host(net.log_std.val());
+    let lsn = g.constant("log_std_value", &[ls.len()], &ls);
+    g.op_to("Identity", &[&lsn], names::LOG_STD);
+    let inputs = vec![
+        export::value_info(names::OBS, &[None, Some(POLICY_OBS_DIM)]),
+        export::value_info(DEPTH, &[None, Some(h), Some(w)]),
+        export::value_info(names::STATE_IN, &[None, Some(gru)]),
+    ];
+    let outputs = vec![
+        export::value_info(names::ACTIONS, &[None, Some(ls.len())]),
+        export::value_info(names::STATE_OUT, &[None, Some(gru)]),
+        export::value_info(V_HAT, &[None, Some(3)]),
+        export::value_info(names::LOG_STD, &[Some(ls.len())]),
+    ];
+    export::model_bytes(g.nodes, g.inits, inputs, outputs, manifest)
+}
