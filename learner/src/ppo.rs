@@ -18,6 +18,65 @@ use serde::Serialize;
 /// ln(2π) / 2.
 pub const HALF_LOG_2PI: f32 = 0.918_938_5;
 
+/// One minibatch's PPO terms (each `[1]`), and the probability ratio for the clip fraction.
+pub struct PpoTerms {
+    /// Clipped surrogate: max(-A r, -A clip(r, 1 ± ε)), mean.
+    pub surrogate: Tensor<1>,
+    /// Value loss, clipped around the pre-update value (rsl_rl) or plain.
+    pub value: Tensor<1>,
+    /// Entropy of the diagonal Gaussian.
+    pub entropy: Tensor<1>,
+    /// π(a|s) / π_old(a|s).
+    pub ratio: Tensor<1>,
+}
+
+impl PpoTerms {
+    /// surrogate + value_loss_coef · value − entropy_coef · entropy.
+    pub fn loss(&self, cfg: &LearnerConfig) -> Tensor<1> {
+        self.surrogate.clone() + self.value.clone() * cfg.value_loss_coef - self.entropy.clone() * cfg.entropy_coef
+    }
+}
+
+/// PPO's terms from the new means `mu [B, 12]`, `log_std [12]`, values `[B]` and the
+/// batch's actions, behaviour log-probs, advantages, pre-update values and returns.
+#[allow(clippy::too_many_arguments)]
+pub fn ppo_terms(mu: Tensor<2>, log_std: Tensor<1>, actions: Tensor<2>, old_logp: Tensor<1>, adv: Tensor<1>, value: Tensor<1>, old_v: Tensor<1>, ret: Tensor<1>, cfg: &LearnerConfig) -> PpoTerms {
+    let b = mu.dims()[0];
+    // log π(a|s) = Σ_j [-(a - μ)² / (2σ²) - log σ - ln(2π)/2]
+    let ls = log_std.clone().unsqueeze::<2>().expand([b, NUM_JOINTS]);
+    let z = (actions - mu) / ls.clone().exp();
+    let logp = (z.clone() * z * (-0.5) - ls - HALF_LOG_2PI).sum_dim(1).reshape([b]);
+    let ratio = (logp - old_logp).exp();
+    // Clipped surrogate: max(-A r, -A clip(r, 1 ± ε)).
+    let surrogate = (adv.clone().neg() * ratio.clone()).max_pair(adv.neg() * ratio.clone().clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)).mean();
+    // Value loss, clipped around the pre-update value.
+    let value = if cfg.use_clipped_value_loss {
+        let clipped = old_v.clone() + (value.clone() - old_v).clamp(-cfg.clip_param, cfg.clip_param);
+        let a = (value - ret.clone()).powi_scalar(2);
+        let c = (clipped - ret).powi_scalar(2);
+        a.max_pair(c).mean()
+    } else {
+        (value - ret).powi_scalar(2).mean()
+    };
+    // Entropy of the diagonal Gaussian: Σ_j (log σ_j + 1/2 + ln(2π)/2).
+    let entropy = (log_std + 0.5 + HALF_LOG_2PI).sum();
+    PpoTerms { surrogate, value, entropy, ratio }
+}
+
+/// rsl_rl's adaptive learning rate: /1.5 above twice the desired KL, x1.5 below half of it.
+pub fn adapt_lr(lr: f64, kl: f32, cfg: &LearnerConfig) -> f64 {
+    if cfg.schedule != "adaptive" {
+        return lr;
+    }
+    if kl > 2.0 * cfg.desired_kl as f32 {
+        (lr / 1.5).max(cfg.lr_bounds[0])
+    } else if kl > 0.0 && kl < cfg.desired_kl as f32 / 2.0 {
+        (lr * 1.5).min(cfg.lr_bounds[1])
+    } else {
+        lr
+    }
+}
+
 /// Means of every loss term and diagnostic over one update.
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct LossStats {
@@ -68,16 +127,16 @@ pub struct Ppo {
     pub device: Device,
 }
 
-fn tensor2(v: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+pub(crate) fn tensor2(v: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(v, [rows, cols]), device)
 }
 
-fn tensor1(v: Vec<f32>, device: &Device) -> Tensor<1> {
+pub(crate) fn tensor1(v: Vec<f32>, device: &Device) -> Tensor<1> {
     let n = v.len();
     Tensor::from_data(TensorData::new(v, [n]), device)
 }
 
-fn gather(src: &[f32], dim: usize, idx: &[usize]) -> Vec<f32> {
+pub(crate) fn gather(src: &[f32], dim: usize, idx: &[usize]) -> Vec<f32> {
     let mut out = Vec::with_capacity(idx.len() * dim);
     for &i in idx {
         out.extend_from_slice(&src[i * dim..(i + 1) * dim]);
@@ -167,34 +226,11 @@ impl Ppo {
 
                 // Adaptive learning rate from the analytic KL(old || new).
                 let kl = gaussian_kl(&gather(&old_mu, NUM_JOINTS, mb), &old_log_std, &host(mu.clone().detach()), &host(log_std.clone().detach()));
-                if cfg.schedule == "adaptive" {
-                    if kl > 2.0 * cfg.desired_kl as f32 {
-                        self.lr = (self.lr / 1.5).max(cfg.lr_bounds[0]);
-                    } else if kl > 0.0 && kl < cfg.desired_kl as f32 / 2.0 {
-                        self.lr = (self.lr * 1.5).min(cfg.lr_bounds[1]);
-                    }
-                }
+                self.lr = adapt_lr(self.lr, kl, &cfg);
 
-                // log π(a|s) = Σ_j [-(a - μ)² / (2σ²) - log σ - ln(2π)/2]
-                let ls = log_std.clone().unsqueeze::<2>().expand([b, NUM_JOINTS]);
-                let z = (act_t - mu) / ls.clone().exp();
-                let logp = (z.clone() * z * (-0.5) - ls - HALF_LOG_2PI).sum_dim(1).reshape([b]);
-                let ratio = (logp - old_logp).exp();
-                // Clipped surrogate: max(-A r, -A clip(r, 1 ± ε)).
-                let surr = (adv_t.clone().neg() * ratio.clone()).max_pair(adv_t.neg() * ratio.clone().clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)).mean();
-                // Value loss, clipped around the pre-update value.
-                let value_loss = if cfg.use_clipped_value_loss {
-                    let clipped = old_v.clone() + (value.clone() - old_v).clamp(-cfg.clip_param, cfg.clip_param);
-                    let a = (value - ret_t.clone()).powi_scalar(2);
-                    let c = (clipped - ret_t).powi_scalar(2);
-                    a.max_pair(c).mean()
-                } else {
-                    (value - ret_t).powi_scalar(2).mean()
-                };
-                // Entropy of the diagonal Gaussian: Σ_j (log σ_j + 1/2 + ln(2π)/2).
-                let entropy = (log_std + 0.5 + HALF_LOG_2PI).sum();
-
-                let loss = surr.clone() + value_loss.clone() * cfg.value_loss_coef - entropy.clone() * cfg.entropy_coef;
+                let terms = ppo_terms(mu, log_std, act_t, old_logp, adv_t, value, old_v, ret_t, &cfg);
+                let loss = terms.loss(&cfg);
+                let (surr, value_loss, entropy, ratio) = (terms.surrogate, terms.value, terms.entropy, terms.ratio);
 
                 let grads = GradientsParams::from_grads(loss.backward(), &self.model);
                 let (model, norm) = self.adam.step(self.model.clone(), grads, self.lr, cfg.max_grad_norm);

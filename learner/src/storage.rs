@@ -85,6 +85,12 @@ pub struct Batch {
     pub timeouts: Vec<f32>,
     /// `[n, PRIVILEGED_OBS_DIM]` after the last step.
     pub last_privileged: Vec<f32>,
+    /// `[n, POLICY_OBS_DIM]` policy input after the last step.
+    pub last_obs: Vec<f32>,
+    /// `[n, state_dim]` recurrent state at the start of each env's sequence.
+    pub state0: Vec<f32>,
+    /// Recurrent state size of the behaviour policy.
+    pub state_dim: usize,
     /// Merged statistics.
     pub stats: BatchStats,
     /// Exteroception, when the actors render sensors.
@@ -197,6 +203,9 @@ impl Batch {
             dones: vec![0.0; t * n],
             timeouts: vec![0.0; t * n],
             last_privileged: Vec::with_capacity(n * PRIVILEGED_OBS_DIM),
+            last_obs: Vec::with_capacity(n * POLICY_OBS_DIM),
+            state0: Vec::new(),
+            state_dim: gallop_proto::codec::shape_of(first.recurrent_state.as_ref()).get(1).copied().unwrap_or(0),
             stats: BatchStats { versions: (u64::MAX, 0), ..Default::default() },
             sensors: first.depth_frames.is_some().then(SensorBatch::default),
         };
@@ -231,6 +240,8 @@ impl Batch {
                 }
             }
             b.last_privileged.extend_from_slice(&lpv);
+            b.last_obs.extend(decode_f32(c.last_observations.as_ref(), &[cn, POLICY_OBS_DIM]).map_err(fe("last_observations"))?);
+            b.state0.extend(decode_f32(c.recurrent_state.as_ref(), &[cn, b.state_dim]).map_err(fe("recurrent_state"))?);
             match (&mut b.sensors, c.depth_frames.is_some()) {
                 (Some(sb), true) => sb.add_chunk(c, index, t, n, e0)?,
                 (None, false) => {}
@@ -265,6 +276,59 @@ impl Batch {
         }
         Ok(b)
     }
+}
+
+/// Recurrent minibatches are whole env sequences (all T steps of a subset of envs), each
+/// starting from the GRU state its chunk carried. Where an episode ends inside a sequence
+/// the next step starts from a zero state: `keep[t * n + e]` is 0 there (after a done at
+/// t - 1), else 1. With a masked GRU this replaces rsl_rl's split-at-dones-and-pad: no
+/// padding, no trajectory bookkeeping in the algorithm.
+pub fn episode_keep(dones: &[f32], t: usize, n: usize) -> Vec<f32> {
+    (0..t * n).map(|i| if i < n { 1.0 } else { 1.0 - dones[i - n] }).collect()
+}
+
+/// The successor frame o_{t+1} of every transition (`[T * n, FRAME_DIM]`: the newest frame
+/// of the next policy input, or of `last_obs` after the last step) and its mask (0 where the
+/// episode ended at t: the next input belongs to a new episode).
+pub fn next_frames(b: &Batch) -> (Vec<f32>, Vec<f32>) {
+    use gallop_proto::obs_spec::FRAME_DIM;
+    let newest = |row: &[f32]| row[POLICY_OBS_DIM - FRAME_DIM..].to_vec();
+    let mut frames = Vec::with_capacity(b.len() * FRAME_DIM);
+    for i in 0..b.len() {
+        let next = if i + b.n < b.len() { &b.obs[(i + b.n) * POLICY_OBS_DIM..(i + b.n + 1) * POLICY_OBS_DIM] } else { &b.last_obs[(i + b.n - b.len()) * POLICY_OBS_DIM..(i + b.n - b.len() + 1) * POLICY_OBS_DIM] };
+        frames.extend(newest(next));
+    }
+    (frames, b.dones.iter().map(|d| 1.0 - d).collect())
+}
+
+/// Rows of `src` (`[T * n, dim]`) for the envs `envs`, in minibatch layout `t * |envs| + j`.
+pub fn gather_envs(src: &[f32], dim: usize, t: usize, n: usize, envs: &[usize]) -> Vec<f32> {
+    let mut out = Vec::with_capacity(t * envs.len() * dim);
+    for s in 0..t {
+        for &e in envs {
+            let i = s * n + e;
+            out.extend_from_slice(&src[i * dim..(i + 1) * dim]);
+        }
+    }
+    out
+}
+
+/// A minibatch's own frame pool: the unique frames its rows point at (`[F_m, size]`) and
+/// each row's index into it.
+pub fn local_pool(frames: &[f32], size: usize, index: &[u32], rows: impl Iterator<Item = usize>) -> (Vec<f32>, Vec<i64>) {
+    let mut map = std::collections::HashMap::new();
+    let mut pool = Vec::new();
+    let idx = rows
+        .map(|r| {
+            let k = index[r] as usize;
+            let next = map.len() as i64;
+            *map.entry(k).or_insert_with(|| {
+                pool.extend_from_slice(&frames[k * size..(k + 1) * size]);
+                next
+            })
+        })
+        .collect();
+    (pool, idx)
 }
 
 /// Bootstraps time-outs into the rewards: r_t += γ V(s_t) where the episode timed out.
@@ -334,6 +398,15 @@ mod tests {
         let mut r = vec![1.0, 1.0];
         bootstrap_timeouts(&mut r, &[10.0, 10.0], &[0.0, 1.0], 0.9);
         assert_eq!(r, vec![1.0, 10.0]);
+    }
+
+    #[test]
+    fn keep_mask_zeroes_the_step_after_a_done() {
+        // T = 3, n = 2; env 1 done at step 0, env 0 done at step 1.
+        let dones = [0.0, 1.0, 1.0, 0.0, 0.0, 0.0];
+        assert_eq!(episode_keep(&dones, 3, 2), vec![1.0, 1.0, 1.0, 0.0, 0.0, 1.0]);
+        let (pool, idx) = local_pool(&[0.0, 0.0, 1.0, 1.0, 2.0, 2.0], 2, &[2, 2, 0, 2], [0, 1, 2, 3].into_iter());
+        assert_eq!((pool, idx), (vec![2.0, 2.0, 0.0, 0.0], vec![0, 0, 1, 0]));
     }
 
     #[test]

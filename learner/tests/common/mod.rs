@@ -30,6 +30,9 @@ pub fn synthetic_batch(t: usize, n: usize, salt: u32) -> Batch {
         timeouts: vec![0.0; len],
         last_privileged: (0..n * PRIVILEGED_OBS_DIM).map(|_| r()).collect(),
         stats: Default::default(),
+        last_obs: (0..n * POLICY_OBS_DIM).map(|_| r()).collect(),
+        state0: Vec::new(),
+        state_dim: 0,
         sensors: None,
     };
     // Behaviour log-probs of a unit Gaussian at zero mean (close to a fresh policy).
