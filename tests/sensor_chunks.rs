@@ -65,3 +65,41 @@ fn frames_are_pooled_validated_and_gathered() {
     assert!(s.depth_index.iter().all(|&k| (k as usize) < s.num_depth_frames()));
     assert!(s.foot.iter().all(|x| x.is_finite()) && s.foot.len() == (t + 1) * b.n * 36);
 }
+
+#[test]
+fn psnet_learner_updates_on_rollout_chunks() {
+    use gallop_learner::ppo_psnet::PsNetPpo;
+    use gallop_learner::psnet::{LossWeights, PsNetConfig};
+    let n = 4;
+    let mut cfg = EnvConfig { num_envs: n, ..Default::default() };
+    cfg.terrain.enabled = true;
+    cfg.terrain.num_levels = 3;
+    cfg.sensors.enabled = true;
+    let env = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 4);
+    let mut ro = Rollout::new(env, "psnet-test".into(), 2);
+    let p = policy(n);
+    let chunks: Vec<_> = (0..2).map(|_| ro.collect(&p, 1, 20).unwrap()).collect();
+    let batch = Batch::from_chunks(&chunks).unwrap();
+    let lcfg = LearnerConfig { num_learning_epochs: 2, num_mini_batches: 2, ..Default::default() };
+    let mut learner = PsNetPpo::new(lcfg, PsNetConfig::small(), LossWeights::default(), default_device());
+    for _ in 0..2 {
+        let st = learner.update(&batch).unwrap();
+        assert!(st.ppo.total.is_finite() && st.ppo.kl.is_finite() && st.ppo.grad_norm > 0.0, "{st:?}");
+        for k in ["kl", "obs", "vel", "front", "contrast"] {
+            assert!(st.aux[k].is_finite(), "{k}: {st:?}");
+        }
+        // Every term but the KL (zero at a fresh init) reaches the shared trunk.
+        for k in ["ppo", "obs", "vel", "front", "contrast"] {
+            assert!(st.trunk_grad_norm[k] > 0.0, "{k} puts no gradient on the trunk: {:?}", st.trunk_grad_norm);
+        }
+        assert!(st.collapse > 0.0 && st.collapse < 1.0, "{}", st.collapse);
+    }
+    // The ablations run through the same code: without the contrastive term it is absent.
+    let mut wo_cl = PsNetPpo::new(LearnerConfig { num_learning_epochs: 1, num_mini_batches: 2, ..Default::default() }, PsNetConfig { surround_attention: "self".into(), ..PsNetConfig::small() }, LossWeights { contrast: 0.0, ..Default::default() }, default_device());
+    let st = wo_cl.update(&batch).unwrap();
+    assert_eq!(st.aux["contrast"], 0.0);
+    // Without sensors the PS-Net learner refuses the batch by name.
+    let mut plain = batch.clone();
+    plain.sensors = None;
+    assert!(learner.update(&plain).unwrap_err().contains("env.sensors.enabled"));
+}

@@ -6,6 +6,7 @@
 //!   `forward` surface) and the empirical observation normaliser.
 //! - [`storage`]: trajectory chunks -> batch, GAE, minibatch generator.
 //! - [`ppo`]: the update, reading top to bottom; [`ppo::LossStats`] names every term.
+//! - [`ppo_psnet`]: recurrent PPO on PS-Net with the reconstruction and contrastive losses.
 //! - [`optim`]: Adam with a global grad-norm clip over host-side state (checkpointable).
 //! - [`export`]: our own ONNX writer for the deployable path.
 //! - [`psnet`]: MOVE's PS-Net and its auxiliary losses; [`export_psnet`] its deployable
@@ -21,6 +22,7 @@ pub mod export_psnet;
 pub mod model;
 pub mod optim;
 pub mod ppo;
+pub mod ppo_psnet;
 pub mod psnet;
 pub mod rng;
 pub mod runner;
