@@ -76,6 +76,18 @@ impl GallopConfig {
         if !(self.sim.dt > 0.0) || self.sim.decimation == 0 {
             bail!("sim.dt and sim.decimation must be positive");
         }
+        if self.learner.network == "psnet" {
+            let (s, p) = (&self.env.sensors, &self.learner.psnet);
+            if !s.enabled {
+                bail!("learner.network = \"psnet\" needs env.sensors.enabled = true");
+            }
+            if p.depth != s.depth.resolution || p.cube != s.cube.resolution || p.foot != s.foot.len() {
+                bail!(
+                    "learner.psnet sizes (depth {:?}, cube {}, foot {}) must match env.sensors (depth.resolution {:?}, cube.resolution {}, foot {})",
+                    p.depth, p.cube, p.foot, s.depth.resolution, s.cube.resolution, s.foot.len()
+                );
+            }
+        }
         Ok(())
     }
 

@@ -38,11 +38,13 @@ pub fn resolve(config: Option<&Path>, run_dir: Option<PathBuf>, iterations: Opti
     Ok((cfg, run_dir, ckpt))
 }
 
-/// The snapshot manifest for this config's robot.
+/// The snapshot manifest for this config's robot (and, for PS-Net, its camera).
 pub fn robot_manifest(cfg: &GallopConfig) -> Result<Manifest> {
     let model: RobotModel = gallop_actor::stream::load_model(&cfg.sim)?;
     let joints = model.actuated();
-    Ok(manifest(
+    let psnet = cfg.learner.network == "psnet";
+    let state = if psnet { vec![cfg.learner.psnet.gru as u32] } else { vec![0] };
+    let mut m = manifest(
         &ManifestInputs {
             joint_names: joints.iter().map(|j| j.name.clone()).collect(),
             default_joint_pos: &cfg.env.default_q(),
@@ -54,8 +56,15 @@ pub fn robot_manifest(cfg: &GallopConfig) -> Result<Manifest> {
             decimation: cfg.sim.decimation,
             action_clip: cfg.env.action_clip,
         },
-        vec![0],
-    ))
+        state,
+    );
+    if psnet {
+        let d = &cfg.env.sensors.depth;
+        m.depth_input_name = gallop_learner::export_psnet::DEPTH.into();
+        m.depth_shape = d.resolution.iter().map(|&x| x as u32).collect();
+        m.camera = vec![d.hfov_deg, d.vfov_deg, d.pos[0], d.pos[1], d.pos[2], d.pitch_deg, d.far, d.refresh_hz];
+    }
+    Ok(m)
 }
 
 /// Settings of actor number `k`.
@@ -96,7 +105,7 @@ fn run_learner_blocking(url: String, cfg: GallopConfig, run_dir: PathBuf, resume
         if let Some(bar) = pb {
             bar.finish();
         }
-        eprintln!("gallop: {} iterations done; run folder {}", ppo.iteration, run_dir.display());
+        eprintln!("gallop: {} iterations done; run folder {}", ppo.iteration(), run_dir.display());
         Ok(())
     }))
 }

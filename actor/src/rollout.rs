@@ -110,11 +110,19 @@ impl Rollout {
         let mut actions = Vec::with_capacity(steps * n * NUM_JOINTS);
         let (mut logp, mut rewards, mut dones, mut timeouts) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut pools = self.env.cfg.sensors.enabled.then(SensorPools::default);
+        let mut depth = Vec::new();
         for _ in 0..steps {
             if let Some(p) = pools.as_mut() {
                 p.record(&self.env, &self.last);
             }
-            let out = policy.run(&self.last.obs, &self.state)?;
+            if policy.depth_len() > 0 {
+                depth.clear();
+                for r in 0..n {
+                    let (_, img) = self.env.depth_frame(r).ok_or_else(|| PolicyError::Onnx("this policy needs the depth camera: enable env.sensors".into()))?;
+                    depth.extend_from_slice(img);
+                }
+            }
+            let out = policy.run_with_depth(&self.last.obs, &depth, &self.state)?;
             let mut a = vec![0.0f32; n * NUM_JOINTS];
             for r in 0..n {
                 let m = &out.actions[r * NUM_JOINTS..(r + 1) * NUM_JOINTS];

@@ -1,9 +1,11 @@
 //! Runs a policy snapshot with tract.
 //!
-//! A snapshot is one ONNX file whose inputs are the policy observation `[B, obs_dim]` and the
+//! A snapshot is one ONNX file whose inputs are the policy observation `[B, obs_dim]`, for a
+//! vision policy the depth image `[B, H, W]` (the manifest's `depth_shape`), and the
 //! recurrent state `[B, state_dim]` (state_dim may be 0), and whose outputs are the action
-//! means `[B, 12]`, the new recurrent state and the per-joint log-std `[12]`. The robot
-//! contract (a [`Manifest`]) sits in the ONNX `metadata_props` under [`MANIFEST_KEY`].
+//! means `[B, 12]`, the new recurrent state, optionally more (PS-Net's v_hat), and last the
+//! per-joint log-std `[12]`. The robot contract (a [`Manifest`]) sits in the ONNX
+//! `metadata_props` under [`MANIFEST_KEY`].
 use gallop_proto::pb::Manifest;
 pub use gallop_proto::snapshot::{MANIFEST_KEY, sha256_hex};
 use tract_onnx::prelude::*;
@@ -40,6 +42,8 @@ pub struct Policy {
     batch: usize,
     obs_dim: usize,
     state_dim: usize,
+    /// `H x W` of the depth input (0: no depth input).
+    depth_len: usize,
     /// The manifest read from the metadata.
     pub manifest: Manifest,
 }
@@ -70,14 +74,22 @@ impl Policy {
             serde_json::from_str(&manifest_json).map_err(|e| PolicyError::Onnx(format!("manifest: {e}")))?;
         let obs_dim = manifest.obs_layout.iter().map(|f| f.size as usize).sum::<usize>() * manifest.history_len as usize;
         let state_dim = manifest.recurrent_state_shape.iter().product::<u32>() as usize;
-        let model = tract_onnx::onnx()
-            .model_for_proto_model(&proto)
-            .and_then(|m| m.with_input_fact(0, f32::fact([batch, obs_dim]).into()))
-            .and_then(|m| m.with_input_fact(1, f32::fact([batch, state_dim]).into()))
-            .and_then(|m| m.into_optimized())
-            .and_then(|m| m.into_runnable())
-            .map_err(err)?;
-        Ok(Self { plan: model, batch, obs_dim, state_dim, manifest })
+        let depth: Vec<usize> = manifest.depth_shape.iter().map(|&d| d as usize).collect();
+        let depth_len = if depth.is_empty() { 0 } else { depth.iter().product() };
+        let mut facts = vec![f32::fact([batch, obs_dim])];
+        if depth_len > 0 {
+            if depth.len() != 2 {
+                return Err(PolicyError::Onnx(format!("manifest depth_shape {depth:?}: expected [H, W]")));
+            }
+            facts.push(f32::fact([batch, depth[0], depth[1]]));
+        }
+        facts.push(f32::fact([batch, state_dim]));
+        let mut model = tract_onnx::onnx().model_for_proto_model(&proto).map_err(err)?;
+        for (i, f) in facts.into_iter().enumerate() {
+            model = model.with_input_fact(i, f.into()).map_err(err)?;
+        }
+        let model = model.into_optimized().and_then(|m| m.into_runnable()).map_err(err)?;
+        Ok(Self { plan: model, batch, obs_dim, state_dim, depth_len, manifest })
     }
 
     /// Verifies `sha256` against `onnx`, then loads it.
@@ -99,8 +111,19 @@ impl Policy {
         self.state_dim
     }
 
-    /// Runs the policy on `obs` (`[B, obs_dim]`) and `state` (`[B, state_dim]`).
+    /// Depth values per robot the policy takes (0: proprioceptive policy).
+    pub fn depth_len(&self) -> usize {
+        self.depth_len
+    }
+
+    /// Runs a proprioceptive policy on `obs` (`[B, obs_dim]`) and `state` (`[B, state_dim]`).
     pub fn run(&self, obs: &[f32], state: &[f32]) -> Result<PolicyOutput, PolicyError> {
+        self.run_with_depth(obs, &[], state)
+    }
+
+    /// Runs the policy; `depth` (`[B, H, W]`) is required by vision policies and ignored
+    /// (pass `&[]`) by proprioceptive ones.
+    pub fn run_with_depth(&self, obs: &[f32], depth: &[f32], state: &[f32]) -> Result<PolicyOutput, PolicyError> {
         if obs.len() != self.batch * self.obs_dim {
             return Err(PolicyError::Input { name: "obs", got: obs.len(), want: self.batch * self.obs_dim });
         }
@@ -110,10 +133,19 @@ impl Policy {
         let err = |e: TractError| PolicyError::Onnx(format!("{e:#}"));
         let o = tract_ndarray::Array2::from_shape_vec((self.batch, self.obs_dim), obs.to_vec()).expect("checked");
         let s = tract_ndarray::Array2::from_shape_vec((self.batch, self.state_dim), state.to_vec()).expect("checked");
-        let out = self.plan.run(tvec!(Tensor::from(o).into(), Tensor::from(s).into())).map_err(err)?;
+        let mut inputs: TVec<TValue> = tvec!(Tensor::from(o).into());
+        if self.depth_len > 0 {
+            if depth.len() != self.batch * self.depth_len {
+                return Err(PolicyError::Input { name: "depth", got: depth.len(), want: self.batch * self.depth_len });
+            }
+            let (h, w) = (self.manifest.depth_shape[0] as usize, self.manifest.depth_shape[1] as usize);
+            inputs.push(Tensor::from(tract_ndarray::Array3::from_shape_vec((self.batch, h, w), depth.to_vec()).expect("checked")).into());
+        }
+        inputs.push(Tensor::from(s).into());
+        let out = self.plan.run(inputs).map_err(err)?;
         let take = |i: usize| -> Result<Vec<f32>, PolicyError> {
             Ok(out[i].to_plain_array_view::<f32>().map_err(err)?.iter().copied().collect())
         };
-        Ok(PolicyOutput { actions: take(0)?, state: take(1)?, log_std: take(2)? })
+        Ok(PolicyOutput { actions: take(0)?, state: take(1)?, log_std: take(out.len() - 1)? })
     }
 }

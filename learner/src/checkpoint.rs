@@ -5,10 +5,10 @@
 //! state, Adam step and constants, normalisers, learner config, parameter shapes, runner
 //! counters), then raw f32 arrays: parameters, Adam first moments, Adam second moments.
 //! Written with write, fsync, rename, so a crash never leaves half a checkpoint.
+use crate::agent::Agent;
 use crate::config::LearnerConfig;
 use crate::model::Normalizer;
-use crate::optim::{read_params, write_params, Adam, HostParams};
-use crate::ppo::Ppo;
+use crate::optim::{Adam, HostParams};
 use crate::rng::SplitMix64;
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
@@ -57,22 +57,26 @@ struct Header {
 }
 
 /// Serialises the learner state (and opaque runner counters) to bytes.
-pub fn to_bytes(ppo: &Ppo, runner: serde_json::Value) -> Vec<u8> {
-    let p = read_params(&ppo.model);
+pub fn to_bytes(agent: &Agent, runner: serde_json::Value) -> Vec<u8> {
+    let (p, adam, lr, rng, iteration) = agent.parts();
+    let (obs_norm, priv_norm) = match agent {
+        Agent::Mlp(ppo) => (ppo.obs_norm.clone(), ppo.priv_norm.clone()),
+        Agent::PsNet(_) => (Normalizer::new(0), Normalizer::new(0)),
+    };
     let h = Header {
         format: 1,
-        iteration: ppo.iteration,
-        learning_rate: ppo.lr,
-        rng: ppo.rng,
-        adam_step: ppo.adam.step,
-        adam_betas: [ppo.adam.beta1, ppo.adam.beta2],
-        adam_eps: ppo.adam.eps,
-        obs_norm: ppo.obs_norm.clone(),
-        priv_norm: ppo.priv_norm.clone(),
-        config: ppo.cfg.clone(),
+        iteration,
+        learning_rate: lr,
+        rng,
+        adam_step: adam.step,
+        adam_betas: [adam.beta1, adam.beta2],
+        adam_eps: adam.eps,
+        obs_norm,
+        priv_norm,
+        config: agent.cfg().clone(),
         shapes: p.shapes.clone(),
-        m_lens: ppo.adam.m.iter().map(|v| v.len()).collect(),
-        v_lens: ppo.adam.v.iter().map(|v| v.len()).collect(),
+        m_lens: adam.m.iter().map(|v| v.len()).collect(),
+        v_lens: adam.v.iter().map(|v| v.len()).collect(),
         runner,
     };
     let header = serde_json::to_vec(&h).expect("header serialises");
@@ -80,7 +84,7 @@ pub fn to_bytes(ppo: &Ppo, runner: serde_json::Value) -> Vec<u8> {
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&(header.len() as u64).to_le_bytes());
     out.extend_from_slice(&header);
-    for v in p.values.iter().chain(&ppo.adam.m).chain(&ppo.adam.v) {
+    for v in p.values.iter().chain(&adam.m).chain(&adam.v) {
         for x in v {
             out.extend_from_slice(&x.to_le_bytes());
         }
@@ -89,19 +93,19 @@ pub fn to_bytes(ppo: &Ppo, runner: serde_json::Value) -> Vec<u8> {
 }
 
 /// Writes a checkpoint atomically.
-pub fn save(path: &Path, ppo: &Ppo, runner: serde_json::Value) -> Result<(), CheckpointError> {
-    gallop_proto::durable::write_atomic(path, &to_bytes(ppo, runner)).map_err(|source| CheckpointError::Io { path: path.display().to_string(), source })
+pub fn save(path: &Path, agent: &Agent, runner: serde_json::Value) -> Result<(), CheckpointError> {
+    gallop_proto::durable::write_atomic(path, &to_bytes(agent, runner)).map_err(|source| CheckpointError::Io { path: path.display().to_string(), source })
 }
 
 /// Loads a checkpoint into a fresh learner on `device`; returns it with the runner counters.
-pub fn load(path: &Path, device: Device) -> Result<(Ppo, serde_json::Value), CheckpointError> {
+pub fn load(path: &Path, device: Device) -> Result<(Agent, serde_json::Value), CheckpointError> {
     let name = path.display().to_string();
     let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: name.clone(), source })?;
     from_bytes(&bytes, device).map_err(|what| CheckpointError::Format { path: name, what })
 }
 
 /// Parses checkpoint bytes.
-pub fn from_bytes(bytes: &[u8], device: Device) -> Result<(Ppo, serde_json::Value), String> {
+pub fn from_bytes(bytes: &[u8], device: Device) -> Result<(Agent, serde_json::Value), String> {
     if bytes.len() < 16 || &bytes[..8] != MAGIC {
         return Err("not a Gallop checkpoint (bad magic)".into());
     }
@@ -116,17 +120,12 @@ pub fn from_bytes(bytes: &[u8], device: Device) -> Result<(Ppo, serde_json::Valu
     let values = h.shapes.iter().map(|s| take(s.iter().product())).collect::<Result<Vec<_>, _>>()?;
     let m = h.m_lens.iter().map(|&n| take(n)).collect::<Result<Vec<_>, _>>()?;
     let v = h.v_lens.iter().map(|&n| take(n)).collect::<Result<Vec<_>, _>>()?;
-    let mut ppo = Ppo::new(h.config.clone(), device);
-    let fresh = read_params(&ppo.model);
-    if fresh.shapes != h.shapes {
-        return Err(format!("network shapes {:?} differ from the config's {:?}", h.shapes, fresh.shapes));
+    let mut agent = Agent::new(h.config.clone(), device);
+    let adam = Adam { beta1: h.adam_betas[0], beta2: h.adam_betas[1], eps: h.adam_eps, step: h.adam_step, m, v };
+    agent.restore(HostParams { shapes: h.shapes, values }, adam, h.learning_rate, h.rng, h.iteration)?;
+    if let Agent::Mlp(ppo) = &mut agent {
+        ppo.obs_norm = h.obs_norm;
+        ppo.priv_norm = h.priv_norm;
     }
-    ppo.model = write_params(ppo.model, &HostParams { shapes: h.shapes, values });
-    ppo.adam = Adam { beta1: h.adam_betas[0], beta2: h.adam_betas[1], eps: h.adam_eps, step: h.adam_step, m, v };
-    ppo.lr = h.learning_rate;
-    ppo.rng = h.rng;
-    ppo.iteration = h.iteration;
-    ppo.obs_norm = h.obs_norm;
-    ppo.priv_norm = h.priv_norm;
-    Ok((ppo, h.runner))
+    Ok((agent, h.runner))
 }

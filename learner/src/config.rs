@@ -45,6 +45,13 @@ pub struct LearnerConfig {
     pub checkpoint_every: u64,
     /// Seed for initialisation and minibatch shuffling. Default 1.
     pub seed: u64,
+    /// The network: "mlp" (the MLP actor-critic on proprioception; plain PPO, the
+    /// `baseline` ablation) or "psnet" (MOVE; needs the actors' sensors). Default "mlp".
+    pub network: String,
+    /// `[learner.psnet]`: PS-Net sizes (network = "psnet").
+    pub psnet: crate::psnet::PsNetConfig,
+    /// `[learner.losses]`: weights of the reconstruction and contrastive terms.
+    pub losses: crate::psnet::LossWeights,
 }
 
 impl Default for LearnerConfig {
@@ -70,6 +77,9 @@ impl Default for LearnerConfig {
             chunks_per_update: 8,
             checkpoint_every: 50,
             seed: 1,
+            network: "mlp".into(),
+            psnet: crate::psnet::PsNetConfig::default(),
+            losses: crate::psnet::LossWeights::default(),
         }
     }
 }
@@ -77,6 +87,12 @@ impl Default for LearnerConfig {
 impl LearnerConfig {
     /// Checks values a typo could make nonsensical; the error names the key.
     pub fn validate(&self) -> Result<(), String> {
+        if self.network != "mlp" && self.network != "psnet" {
+            return Err(format!("learner.network: {:?} is not \"mlp\" or \"psnet\"", self.network));
+        }
+        if self.network == "psnet" {
+            self.psnet.validate()?;
+        }
         if self.schedule != "adaptive" && self.schedule != "fixed" {
             return Err(format!("learner.schedule: `{}` is neither \"adaptive\" nor \"fixed\"", self.schedule));
         }

@@ -184,6 +184,7 @@ pub fn manifest(m: &ManifestInputs, state_shape: Vec<u32>) -> Manifest {
         log_std_name: names::LOG_STD.into(),
         action_clip: m.action_clip,
         torque_limits: m.torque_limits.to_vec(),
+        ..Default::default()
     }
 }
 

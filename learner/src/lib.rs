@@ -11,10 +11,12 @@
 //! - [`export`]: our own ONNX writer for the deployable path.
 //! - [`psnet`]: MOVE's PS-Net and its auxiliary losses; [`export_psnet`] its deployable
 //!   path (standard-input encoder + policy) as ONNX.
+//! - [`agent`]: the learner `learner.network` picks (MLP or PS-Net), one enum.
 //! - [`checkpoint`]: everything needed to resume exactly.
 //! - [`runner`]: pull batches from the broker, update, publish, checkpoint, log.
 #![warn(missing_docs)]
 
+pub mod agent;
 pub mod checkpoint;
 pub mod config;
 pub mod export;

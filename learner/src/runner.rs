@@ -5,8 +5,8 @@
 //! `metrics.jsonl` (one JSON object per iteration: every reward term, loss and timing).
 use crate::checkpoint;
 use crate::config::LearnerConfig;
-use crate::export::export_onnx;
-use crate::ppo::{LossStats, Ppo};
+use crate::agent::Agent;
+use crate::ppo::LossStats;
 use crate::storage::{Batch, StorageError};
 use gallop_proto::MAX_MESSAGE_BYTES;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
@@ -81,10 +81,25 @@ pub struct IterationLog {
     pub curriculum: BTreeMap<String, u32>,
     /// Loss terms and PPO diagnostics.
     pub loss: LossStats,
+    /// PS-Net: auxiliary loss terms (`aux.*`), the gradient norm each term puts on the
+    /// shared trunk (`trunk_grad_norm.*`) and the collapse metric.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub psnet: Option<PsNetLog>,
     /// Oldest behaviour-policy version in the batch vs the version trained.
     pub policy_lag: u64,
     /// Broker counters.
     pub broker: BTreeMap<String, u64>,
+}
+
+/// PS-Net's part of an iteration log.
+#[derive(Debug, Clone, Serialize)]
+pub struct PsNetLog {
+    /// Auxiliary loss terms: kl, obs, vel, front, contrast.
+    pub aux: BTreeMap<String, f32>,
+    /// Gradient norm on the standard-input encoder per term (ppo and the auxiliary ones).
+    pub trunk_grad_norm: BTreeMap<String, f32>,
+    /// Mean per-channel std of the l2-normalised z_hat_c (healthy ~ 1/sqrt(dim)).
+    pub collapse: f32,
 }
 
 /// What the learner needs to run.
@@ -122,10 +137,10 @@ fn write_snapshot(run_dir: &Path, iteration: u64, onnx: &[u8], keep: bool) -> Re
     Ok(())
 }
 
-fn save_checkpoint(run_dir: &Path, ppo: &Ppo, total_steps: u64) -> Result<(), RunnerError> {
+fn save_checkpoint(run_dir: &Path, agent: &Agent, total_steps: u64) -> Result<(), RunnerError> {
     let runner = serde_json::json!({ "total_steps": total_steps });
-    let bytes = checkpoint::to_bytes(ppo, runner);
-    for name in [format!("ckpt_{:06}.bin", ppo.iteration), "latest.bin".to_string()] {
+    let bytes = checkpoint::to_bytes(agent, runner);
+    for name in [format!("ckpt_{:06}.bin", agent.iteration()), "latest.bin".to_string()] {
         let p = run_dir.join("checkpoints").join(name);
         gallop_proto::durable::write_atomic(&p, &bytes).map_err(|source| RunnerError::Io { path: p, source })?;
     }
@@ -134,17 +149,17 @@ fn save_checkpoint(run_dir: &Path, ppo: &Ppo, total_steps: u64) -> Result<(), Ru
 
 /// Runs the learner against the broker at `url` until `iterations` or `stop`.
 /// Blocking: call it from a dedicated thread; it drives gRPC through `rt`.
-pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>, mut progress: impl FnMut(&IterationLog)) -> Result<Ppo, RunnerError> {
+pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>, mut progress: impl FnMut(&IterationLog)) -> Result<Agent, RunnerError> {
     settings.learner.validate().map_err(RunnerError::Config)?;
     prepare_run_dir(&settings.run_dir)?;
     let (mut ppo, mut total_steps) = match &settings.resume {
         Some(path) => {
             let (ppo, runner) = checkpoint::load(path, crate::ppo::default_device())?;
             let steps = runner.get("total_steps").and_then(|v| v.as_u64()).unwrap_or(0);
-            tracing::info!("learner: resumed {} at iteration {} (lr {:.2e})", path.display(), ppo.iteration, ppo.lr);
+            tracing::info!("learner: resumed {} at iteration {} (lr {:.2e})", path.display(), ppo.iteration(), ppo.lr());
             (ppo, steps)
         }
-        None => (Ppo::new(settings.learner.clone(), crate::ppo::default_device()), 0),
+        None => (Agent::new(settings.learner.clone(), crate::ppo::default_device()), 0),
     };
     let broker = |e: tonic::Status| RunnerError::Broker(format!("{}: {}", e.code(), e.message()));
     let mut client = rt
@@ -152,32 +167,31 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
         .map_err(|e| RunnerError::Broker(e.to_string()))?
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let publish = |client: &mut TrajectoriesClient<tonic::transport::Channel>, ppo: &Ppo| -> Result<(u64, Vec<u8>), RunnerError> {
-        let norm = ppo.cfg.normalize_observations.then_some(&ppo.obs_norm);
-        let onnx = export_onnx(&ppo.model, norm, &settings.manifest);
+    let publish = |client: &mut TrajectoriesClient<tonic::transport::Channel>, ppo: &Agent| -> Result<(u64, Vec<u8>), RunnerError> {
+        let onnx = ppo.export(&settings.manifest);
         let snap = PolicySnapshot {
             version: 0,
             sha256: gallop_proto::snapshot::sha256_hex(&onnx),
             onnx: onnx.clone(),
             manifest: Some(settings.manifest.clone()),
-            iteration: ppo.iteration,
+            iteration: ppo.iteration(),
             tags: vec![],
         };
         let info = rt.block_on(client.publish(snap)).map_err(broker)?.into_inner();
         Ok((info.version, onnx))
     };
     let (mut version, onnx) = publish(&mut client, &ppo)?;
-    write_snapshot(&settings.run_dir, ppo.iteration, &onnx, true)?;
+    write_snapshot(&settings.run_dir, ppo.iteration(), &onnx, true)?;
     let metrics_path = settings.run_dir.join("metrics.jsonl");
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&metrics_path)
         .map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
-    while ppo.iteration < settings.iterations && !stop.load(Ordering::Relaxed) {
+    while ppo.iteration() < settings.iterations && !stop.load(Ordering::Relaxed) {
         let t0 = Instant::now();
         let pull = async {
-            let mut s = client.pull(PullRequest { count: ppo.cfg.chunks_per_update as u32, min_policy_version: 0 }).await?.into_inner();
+            let mut s = client.pull(PullRequest { count: ppo.cfg().chunks_per_update as u32, min_policy_version: 0 }).await?.into_inner();
             let mut out = Vec::new();
             while let Some(c) = s.message().await? {
                 out.push(c);
@@ -197,22 +211,22 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
         });
         let Some(chunks) = chunks else { break };
         let chunks = chunks.map_err(broker)?;
-        if stop.load(Ordering::Relaxed) || chunks.len() < ppo.cfg.chunks_per_update {
+        if stop.load(Ordering::Relaxed) || chunks.len() < ppo.cfg().chunks_per_update {
             break;
         }
         let batch = Batch::from_chunks(&chunks)?;
         let t1 = Instant::now();
-        let loss = ppo.update(&batch);
+        let (loss, psnet) = ppo.update(&batch).map_err(RunnerError::Config)?;
         let learn_s = t1.elapsed().as_secs_f64();
         let (v, onnx) = publish(&mut client, &ppo)?;
-        let keep = ppo.iteration % ppo.cfg.checkpoint_every == 0 || ppo.iteration >= settings.iterations;
-        write_snapshot(&settings.run_dir, ppo.iteration, &onnx, keep)?;
+        let keep = ppo.iteration() % ppo.cfg().checkpoint_every == 0 || ppo.iteration() >= settings.iterations;
+        write_snapshot(&settings.run_dir, ppo.iteration(), &onnx, keep)?;
         total_steps += batch.len() as u64;
         let st = &batch.stats;
         let per_step = |x: f64| x / (st.steps.max(1) as f64);
         let stats = rt.block_on(client.stats(StatsRequest {})).map_err(broker)?.into_inner();
         let log = IterationLog {
-            iteration: ppo.iteration,
+            iteration: ppo.iteration(),
             total_steps,
             batch_steps: batch.len() as u64,
             steps_per_s: batch.len() as f64 / t0.elapsed().as_secs_f64(),
@@ -228,6 +242,7 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
             terrain_level: st.levels.iter().map(|(k, (sum, n))| (k.clone(), sum / (*n).max(1) as f64)).collect(),
             curriculum: st.curriculum.clone(),
             loss,
+            psnet: psnet.map(|p| PsNetLog { aux: p.aux, trunk_grad_norm: p.trunk_grad_norm, collapse: p.collapse }),
             policy_lag: version.saturating_sub(st.versions.0),
             broker: BTreeMap::from([
                 ("chunks_accepted".into(), stats.chunks_accepted),

@@ -1,5 +1,6 @@
 //! A checkpoint restores everything: the resumed learner's next update equals the original's.
 mod common;
+use gallop_learner::agent::Agent;
 use gallop_learner::checkpoint;
 use gallop_learner::optim::read_params;
 use gallop_learner::ppo::{default_device, Ppo};
@@ -10,8 +11,11 @@ fn resume_gives_the_same_next_update() {
     for k in 0..3 {
         a.update(&common::synthetic_batch(8, 4, k));
     }
+    let a = Agent::Mlp(a);
     let bytes = checkpoint::to_bytes(&a, serde_json::json!({"total_steps": 96}));
-    let (mut b, runner) = checkpoint::from_bytes(&bytes, default_device()).unwrap();
+    let Agent::Mlp(mut a) = a else { unreachable!() };
+    let (b, runner) = checkpoint::from_bytes(&bytes, default_device()).unwrap();
+    let Agent::Mlp(mut b) = b else { panic!("an MLP checkpoint restores an MLP learner") };
     assert_eq!(runner["total_steps"], 96);
     assert_eq!(b.iteration, 3);
     assert_eq!(b.lr, a.lr, "the adaptive learning rate is restored");
@@ -35,7 +39,7 @@ fn resume_gives_the_same_next_update() {
 
 #[test]
 fn corrupt_checkpoints_are_named_errors() {
-    let a = Ppo::new(common::small_config(), default_device());
+    let a = Agent::Mlp(Ppo::new(common::small_config(), default_device()));
     let bytes = checkpoint::to_bytes(&a, serde_json::Value::Null);
     assert!(checkpoint::from_bytes(&bytes[..bytes.len() - 10], default_device()).unwrap_err().contains("truncated"));
     assert!(checkpoint::from_bytes(b"not a checkpoint at all", default_device()).unwrap_err().contains("magic"));
