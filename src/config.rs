@@ -52,13 +52,18 @@ impl GallopConfig {
         Ok(cfg)
     }
 
-    /// Loads `path`, or the embedded default.
+    /// Loads `path`, or the embedded default. A file may start from another one with a
+    /// top-level `extends = "other.toml"` (relative to the file): its tables are merged over
+    /// the other's, key by key, so a preset says only what it changes.
     pub fn load(path: Option<&Path>) -> Result<Self> {
         match path {
             None => Self::parse(DEFAULT_CONFIG, "embedded configs/train/flat.toml"),
             Some(p) => {
-                let text = std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?;
-                Self::parse(&text, &p.display().to_string())
+                let value = load_merged(p, 0)?;
+                let origin = p.display().to_string();
+                let cfg: GallopConfig = value.try_into().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+                cfg.validate().with_context(|| origin.clone())?;
+                Ok(cfg)
             }
         }
     }
@@ -97,6 +102,33 @@ impl GallopConfig {
     }
 }
 
+/// `path` as a TOML table with its `extends` chain resolved.
+fn load_merged(path: &Path, depth: usize) -> Result<toml::Table> {
+    if depth > 8 {
+        bail!("{}: extends chain deeper than 8 (a cycle?)", path.display());
+    }
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
+    let mut table: toml::Table = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let Some(base) = table.remove("extends") else { return Ok(table) };
+    let Some(base) = base.as_str() else { bail!("{}: extends must be a file name", path.display()) };
+    let base_path = path.parent().unwrap_or(Path::new(".")).join(base);
+    let mut merged = load_merged(&base_path, depth + 1).with_context(|| format!("{}: extends {base}", path.display()))?;
+    merge(&mut merged, table);
+    Ok(merged)
+}
+
+/// Merges `over` into `base`: tables key by key, anything else replaced.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -105,7 +137,7 @@ mod tests {
     fn every_preset_parses() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
         let mut n = 0;
-        for sub in ["train", "test"] {
+        for sub in ["train", "test", "ablations"] {
             let Ok(rd) = std::fs::read_dir(dir.join(sub)) else { continue };
             for e in rd {
                 let p = e.unwrap().path();
@@ -127,6 +159,20 @@ mod tests {
         assert!(e.contains("y.toml") && e.contains("num_envs"), "{e}");
         let e = GallopConfig::parse("[learner]\nschedule = \"cosine\"\n", "z.toml").unwrap_err();
         assert!(format!("{e:#}").contains("learner.schedule"), "{e:#}");
+    }
+
+    #[test]
+    fn extends_merges_key_by_key() {
+        let dir = std::env::temp_dir().join(format!("gallop-extends-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("base.toml"), "[env]\nnum_envs = 7\nepisode_length_s = 3.0\n[learner]\nseed = 4\n").unwrap();
+        std::fs::write(dir.join("child.toml"), "extends = \"base.toml\"\n[env]\nnum_envs = 2\n").unwrap();
+        let c = GallopConfig::load(Some(&dir.join("child.toml"))).unwrap();
+        assert_eq!((c.env.num_envs, c.env.episode_length_s, c.learner.seed), (2, 3.0, 4));
+        std::fs::write(dir.join("bad.toml"), "extends = \"missing.toml\"\n").unwrap();
+        let e = format!("{:#}", GallopConfig::load(Some(&dir.join("bad.toml"))).unwrap_err());
+        assert!(e.contains("bad.toml") && e.contains("missing.toml"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
