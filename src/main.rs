@@ -7,6 +7,7 @@
 //! - `gallop render-sensors`: one robot's depth image, cube map and the tile's top view as PNG.
 //! - `gallop bench ...`: benchmarks next to their peers.
 mod bench;
+mod bench_learner;
 mod config;
 mod single_node;
 
@@ -126,6 +127,21 @@ enum BenchCmd {
         #[arg(long)]
         no_peer: bool,
     },
+    /// PS-Net training steps/s on the full preset, next to PyTorch.
+    Learner {
+        /// Env sequences per step.
+        #[arg(long, default_value_t = 64)]
+        envs: usize,
+        /// Steps per sequence.
+        #[arg(long, default_value_t = 24)]
+        steps: usize,
+        /// Measurements per side (the median is printed).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Skip the PyTorch peer.
+        #[arg(long)]
+        no_peer: bool,
+    },
 }
 
 fn init_tracing() {
@@ -161,6 +177,7 @@ fn main() -> Result<()> {
             rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, ctrl_c()))
         }
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer } } => bench::sim(robots, steps, repeats, !no_peer),
+        Cmd::Bench { what: BenchCmd::Learner { envs, steps, repeats, no_peer } } => bench_learner::learner(envs, steps, repeats, !no_peer),
         Cmd::RenderSensors { terrain, difficulty, out, config } => {
             let cfg = GallopConfig::load(config.as_deref())?;
             let files = gallop_actor::render::render_sensors(&cfg.env, &cfg.sim, &terrain, difficulty, &out).map_err(anyhow::Error::msg)?;

@@ -1,0 +1,134 @@
+//! `gallop bench learner`: PS-Net training steps (forward, backward, global clip, Adam) per
+//! second on the full preset, side by side in one run with PyTorch running the identical
+//! network, loss and batch (`bench/torch_peer.py`, PyPI torch on CPU, in the bench venv).
+//!
+//! The batch is `envs` sequences of `steps` policy steps (the storage's layout), depth frames
+//! refreshed every 5 steps (10 Hz under a 50 Hz policy). The loss is the sum of MOVE's
+//! auxiliary terms plus an MSE of the action means and the value against fixed targets (the
+//! PPO terms cost the same and need behaviour data). Printed: the median step time of each
+//! side, their ratio, Gallop with and without the frame pool (the depth CNN once per unique
+//! frame vs once per transition), and the full PPO update it implies (98,304 transitions x 5
+//! epochs).
+use anyhow::{Context, Result, bail};
+use burn::optim::GradientsParams;
+use burn::tensor::{Int, Tensor, TensorData};
+use gallop_learner::optim::Adam;
+use gallop_learner::ppo::default_device;
+use gallop_learner::psnet::{AuxTargets, LossWeights, PsNet, PsNetConfig};
+use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
+use std::path::Path;
+use std::process::Command;
+use std::time::Instant;
+
+/// Deterministic pseudo-random values in [-1, 1).
+fn rand(seed: u32, n: usize) -> Vec<f32> {
+    let mut s = seed | 1;
+    (0..n)
+        .map(|_| {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            (s as f32 / u32::MAX as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+/// Median seconds per training step over `repeats` (after one warm-up), with the depth CNN
+/// run once per unique frame (`pooled`) or once per transition.
+fn gallop_step(cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bool) -> f64 {
+    let d = default_device();
+    let mut net = PsNet::new(cfg, &d);
+    let mut adam = Adam::default();
+    let n = t * b;
+    let [h, w] = cfg.depth;
+    let s = cfg.cube;
+    let frames_per_env = t.div_ceil(5);
+    let (frames, index): (usize, Vec<i64>) = if pooled {
+        (b * frames_per_env, (0..n).map(|i| ((i / b / 5) * b + i % b) as i64).collect())
+    } else {
+        (n, (0..n as i64).collect())
+    };
+    let t2 = |v: Vec<f32>, r: usize, c: usize| Tensor::<2>::from_data(TensorData::new(v, [r, c]), &d);
+    let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), &d);
+    let weights = LossWeights::default();
+    let mut times = Vec::new();
+    for k in 0..=repeats {
+        let pool = Tensor::<3>::from_data(TensorData::new(rand(1, frames * h * w).iter().map(|x| 1.0 + x).collect::<Vec<_>>(), [frames, h, w]), &d);
+        let idx = Tensor::<1, Int>::from_data(TensorData::new(index.clone(), [n]), &d);
+        let hist = t2(rand(2, n * POLICY_OBS_DIM), n, POLICY_OBS_DIM);
+        let prv = t2(rand(3, n * PRIVILEGED_OBS_DIM), n, PRIVILEGED_OBS_DIM);
+        let cube = Tensor::<4>::from_data(TensorData::new(rand(4, n * 5 * s * s).iter().map(|x| 1.0 + x).collect::<Vec<_>>(), [n, 5, s, s]), &d);
+        let foot = t2(rand(5, n * cfg.foot), n, cfg.foot);
+        let targets = AuxTargets {
+            next_frame: t2(rand(6, n * FRAME_DIM), n, FRAME_DIM),
+            next_mask: t1(vec![1.0; n]),
+            velocity: t2(rand(7, n * 3), n, 3),
+            front: cube.clone().narrow(1, 0, 1).reshape([n, s * s]),
+        };
+        let act_target = t2(rand(8, n * NUM_JOINTS), n, NUM_JOINTS);
+        let ret = t1(rand(9, n));
+        let t0 = Instant::now();
+        let tokens = net.encode_depth_pool(pool, idx);
+        let (lat, _) = net.encode(hist.clone(), tokens, Tensor::zeros([b, cfg.gru], &d), t1(vec![1.0; n]), t);
+        let mu = net.act(hist, &lat);
+        let v = net.critic.forward(prv.clone(), cube.clone(), foot.clone());
+        let aux = net.aux_losses(&lat, &targets, prv, cube, foot, &weights);
+        let loss = (mu - act_target).powi_scalar(2).mean() + (v - ret).powi_scalar(2).mean() + aux.total(&weights);
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = adam.step(net, grads, 1e-4, 1.0).0;
+        if k > 0 {
+            times.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    median(times)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn torch_step(root: &Path, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize) -> Result<(f64, String)> {
+    let py = root.join("target/bench-venv/bin/python");
+    if !py.exists() {
+        bail!("no bench venv (run `gallop bench sim` once, or create target/bench-venv)");
+    }
+    let ok = Command::new(&py).args(["-c", "import torch"]).status()?.success();
+    if !ok {
+        eprintln!("bench: installing PyPI torch into target/bench-venv (first run only, ~5 GB)...");
+        if !Command::new(root.join("target/bench-venv/bin/pip")).args(["install", "-q", "torch"]).status()?.success() {
+            bail!("could not install torch into the bench venv");
+        }
+    }
+    let args = serde_json::json!({"cfg": cfg, "t": t, "b": b, "repeats": repeats, "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)});
+    let out = Command::new(py).arg(root.join("bench/torch_peer.py")).arg(args.to_string()).output().context("run the PyTorch peer")?;
+    if !out.status.success() {
+        bail!("PyTorch peer failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("peer output")?;
+    Ok((v["step_s"].as_f64().unwrap_or(f64::NAN), v["torch"].as_str().unwrap_or("?").to_string()))
+}
+
+/// Runs the learner benchmark and prints both sides and their ratio.
+pub fn learner(envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let cfg = PsNetConfig::default();
+    let n = envs * steps;
+    let params = {
+        use burn::module::Module;
+        PsNet::new(&cfg, &default_device()).num_params()
+    };
+    println!("gallop bench learner: PS-Net full preset ({params} parameters), {envs} sequences x {steps} steps = {n} transitions per step, median of {repeats}");
+    let pooled = gallop_step(&cfg, steps, envs, repeats, true);
+    let unpooled = gallop_step(&cfg, steps, envs, repeats, false);
+    println!("{:<34} {:>9.3} s/step {:>10.0} samples/s", "gallop (burn flex), frame pool", pooled, n as f64 / pooled);
+    println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   pool gain {:.2}x", "gallop, one CNN pass per transition", unpooled, n as f64 / unpooled, unpooled / pooled);
+    if peer {
+        let (torch, ver) = torch_step(root, &cfg, steps, envs, repeats)?;
+        println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   (torch {ver})", "pytorch, same net and batch", torch, n as f64 / torch);
+        println!("ratio gallop / pytorch (samples/s): {:.2}x (goal >= 1.0x)", torch / pooled);
+    }
+    let update = 98_304.0 * 5.0 / (n as f64 / pooled);
+    println!("a PPO update of 98,304 transitions x 5 epochs at this rate: {update:.0} s (goal <= 60 s)");
+    Ok(())
+}
