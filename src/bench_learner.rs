@@ -21,16 +21,8 @@ use std::process::Command;
 use std::time::Instant;
 
 /// Deterministic pseudo-random values in [-1, 1).
-fn rand(seed: u32, n: usize) -> Vec<f32> {
-    let mut s = seed | 1;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            (s as f32 / u32::MAX as f32) * 2.0 - 1.0
-        })
-        .collect()
+fn rand(seed: u64, n: usize) -> Vec<f32> {
+    gallop_learner::rng::SplitMix64::new(seed).uniform_vec(n)
 }
 
 /// Median seconds per training step over `repeats` (after one warm-up), with the depth CNN

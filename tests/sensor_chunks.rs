@@ -6,27 +6,13 @@ use gallop_actor::rollout::Rollout;
 use gallop_actor::sim::SimConfig;
 use gallop_deploy::policy::Policy;
 use gallop_learner::config::LearnerConfig;
-use gallop_learner::export::{ManifestInputs, export_onnx, manifest};
+use gallop_learner::export::{export_onnx, test_manifest};
 use gallop_learner::ppo::{Ppo, default_device};
 use gallop_learner::storage::Batch;
 
 fn policy(n: usize) -> Policy {
     let ppo = Ppo::new(LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() }, default_device());
-    let q0: Vec<f32> = (0..12).map(|j| [0.0, -0.65, 1.3][j % 3]).collect();
-    let m = manifest(
-        &ManifestInputs {
-            joint_names: (0..12).map(|j| format!("j{j}")).collect(),
-            default_joint_pos: &q0,
-            action_scale: &[0.25; 12],
-            kp: &[30.0; 12],
-            kd: &[1.0; 12],
-            torque_limits: &[24.0; 12],
-            sim_dt: 0.005,
-            decimation: 4,
-            action_clip: 100.0,
-        },
-        vec![0],
-    );
+    let m = test_manifest(vec![0]);
     Policy::load(&export_onnx(&ppo.model, None, &m), n).unwrap()
 }
 

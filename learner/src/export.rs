@@ -188,6 +188,27 @@ pub fn manifest(m: &ManifestInputs, state_shape: Vec<u32>) -> Manifest {
     }
 }
 
+/// A Lite3 manifest with generic joint names, the default pose, kp 30 / kd 1 and the
+/// legged_gym action scales, for tests and benchmarks that need a snapshot but no robot file.
+pub fn test_manifest(state_shape: Vec<u32>) -> Manifest {
+    let q0: Vec<f32> = (0..12).map(|j| [0.0, -0.65, 1.3][j % 3]).collect();
+    let sc: Vec<f32> = (0..12).map(|j| [0.125, 0.25, 0.25][j % 3]).collect();
+    manifest(
+        &ManifestInputs {
+            joint_names: (0..12).map(|j| format!("j{j}")).collect(),
+            default_joint_pos: &q0,
+            action_scale: &sc,
+            kp: &[30.0; 12],
+            kd: &[1.0; 12],
+            torque_limits: &[24.0; 12],
+            sim_dt: 0.005,
+            decimation: 4,
+            action_clip: 100.0,
+        },
+        state_shape,
+    )
+}
+
 /// Host forward of the exported path (normaliser + actor), for tests against tract.
 pub fn reference_forward(model: &ActorCritic, obs_norm: Option<&Normalizer>, obs: &[f32]) -> Vec<f32> {
     let mut x = obs.to_vec();

@@ -24,6 +24,16 @@ impl SplitMix64 {
         z ^ (z >> 31)
     }
 
+    /// A uniform value in [-1, 1).
+    pub fn uniform(&mut self) -> f32 {
+        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+    }
+
+    /// `n` uniform values in [-1, 1) (synthetic data for tests and benchmarks).
+    pub fn uniform_vec(&mut self, n: usize) -> Vec<f32> {
+        (0..n).map(|_| self.uniform()).collect()
+    }
+
     /// A uniform permutation of 0..n (Fisher-Yates).
     pub fn permutation(&mut self, n: usize) -> Vec<usize> {
         let mut p: Vec<usize> = (0..n).collect();

@@ -1,27 +1,12 @@
 //! The exported ONNX, run by tract (the deploy runtime), equals the learner's forward.
 mod common;
 use gallop_deploy::policy::Policy;
-use gallop_learner::export::{export_onnx, manifest, reference_forward, ManifestInputs};
+use gallop_learner::export::{export_onnx, reference_forward};
 use gallop_learner::ppo::{default_device, Ppo};
 use gallop_proto::obs_spec::POLICY_OBS_DIM;
 
 fn lite3_manifest() -> gallop_proto::pb::Manifest {
-    let q0: Vec<f32> = (0..12).map(|j| [0.0, -0.65, 1.3][j % 3]).collect();
-    let sc: Vec<f32> = (0..12).map(|j| [0.125, 0.25, 0.25][j % 3]).collect();
-    manifest(
-        &ManifestInputs {
-            joint_names: (0..12).map(|j| format!("j{j}")).collect(),
-            default_joint_pos: &q0,
-            action_scale: &sc,
-            kp: &[30.0; 12],
-            kd: &[1.0; 12],
-            torque_limits: &[24.0; 12],
-            sim_dt: 0.005,
-            decimation: 4,
-            action_clip: 100.0,
-        },
-        vec![0],
-    )
+    gallop_learner::export::test_manifest(vec![0])
 }
 
 #[test]

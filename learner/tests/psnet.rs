@@ -8,18 +8,7 @@ use gallop_learner::ppo::default_device;
 use gallop_learner::psnet::*;
 use gallop_proto::obs_spec::{FRAME_DIM, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 
-struct Rand(u32);
-impl Rand {
-    fn next(&mut self) -> f32 {
-        self.0 ^= self.0 << 13;
-        self.0 ^= self.0 >> 17;
-        self.0 ^= self.0 << 5;
-        (self.0 as f32 / u32::MAX as f32) * 2.0 - 1.0
-    }
-    fn vec(&mut self, n: usize) -> Vec<f32> {
-        (0..n).map(|_| self.next()).collect()
-    }
-}
+type Rand = gallop_learner::rng::SplitMix64;
 
 fn t2(v: Vec<f32>, r: usize, c: usize, d: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(v, [r, c]), d)
@@ -47,25 +36,25 @@ struct Synth {
 }
 
 fn synth(cfg: &PsNetConfig, t: usize, b: usize) -> Synth {
-    let mut r = Rand(0x9e37_79b9);
+    let mut r = Rand::new(0x9e37_79b9);
     let n = t * b;
     let [h, w] = cfg.depth;
     let f = b * (t / 5 + 1);
     let s = cfg.cube;
-    let prv = r.vec(n * PRIVILEGED_OBS_DIM);
+    let prv = r.uniform_vec(n * PRIVILEGED_OBS_DIM);
     // The velocity target is a function of the inputs (here: of s_t), so it is learnable.
     let vel: Vec<f32> = (0..n).flat_map(|i| (0..3).map(move |k| (i, k))).map(|(i, k)| prv[i * PRIVILEGED_OBS_DIM + 45 + k]).collect();
     Synth {
         t,
         b,
-        hist: r.vec(n * POLICY_OBS_DIM),
-        frames: r.vec(f * h * w).into_iter().map(|x| 1.0 + x).collect(),
+        hist: r.uniform_vec(n * POLICY_OBS_DIM),
+        frames: r.uniform_vec(f * h * w).into_iter().map(|x| 1.0 + x).collect(),
         index: (0..n).map(|i| ((i / b / 5) * b + i % b) as i64).collect(),
         keep: (0..n).map(|i| if i / b == t / 2 && i % b == 0 { 0.0 } else { 1.0 }).collect(),
         prv,
-        cube: r.vec(n * 5 * s * s).into_iter().map(|x| 1.0 + x).collect(),
-        foot: r.vec(n * cfg.foot).into_iter().map(|x| 0.5 + 0.5 * x).collect(),
-        next: r.vec(n * FRAME_DIM),
+        cube: r.uniform_vec(n * 5 * s * s).into_iter().map(|x| 1.0 + x).collect(),
+        foot: r.uniform_vec(n * cfg.foot).into_iter().map(|x| 0.5 + 0.5 * x).collect(),
+        next: r.uniform_vec(n * FRAME_DIM),
         next_mask: (0..n).map(|i| (i % 7 != 0) as u8 as f32).collect(),
         vel,
     }
@@ -96,8 +85,8 @@ fn full_preset_has_about_two_million_parameters() {
 #[test]
 fn vae_kl_matches_the_closed_form() {
     let d = Device::flex();
-    let mut r = Rand(7);
-    let (mu, lv) = (r.vec(40), r.vec(40));
+    let mut r = Rand::new(7);
+    let (mu, lv) = (r.uniform_vec(40), r.uniform_vec(40));
     let got = kl_standard_normal(t2(mu.clone(), 4, 10, &d), t2(lv.clone(), 4, 10, &d)).into_scalar::<f32>();
     // KL(N(m, s^2) || N(0, 1)) = log(1/s) + (s^2 + m^2) / 2 - 1/2 per element.
     let want = mu.iter().zip(&lv).map(|(m, l)| -0.5 * l + ((l.exp() + m * m) / 2.0) - 0.5).sum::<f32>() / 40.0;
@@ -110,9 +99,9 @@ fn masked_gru_after_a_reset_equals_a_fresh_state() {
     let d = Device::flex();
     let gru = MaskedGru::new(5, 7, &d);
     let (t, b) = (6, 2);
-    let mut r = Rand(11);
-    let x = r.vec(t * b * 5);
-    let h0 = r.vec(b * 7);
+    let mut r = Rand::new(11);
+    let x = r.uniform_vec(t * b * 5);
+    let h0 = r.uniform_vec(b * 7);
     // Env 0 starts a new episode at step 3.
     let keep: Vec<f32> = (0..t * b).map(|i| if i == 3 * b { 0.0 } else { 1.0 }).collect();
     let (out, _) = gru.forward_seq(t2(x.clone(), t * b, 5, &d), t2(h0.clone(), b, 7, &d), t1(keep, &d), t);
@@ -138,11 +127,11 @@ fn cross_attention_skip_carries_only_the_visual_embedding() {
     let d = default_device();
     let cfg = PsNetConfig::small();
     let mut net = PsNet::new(&cfg, &d);
-    let mut r = Rand(5);
+    let mut r = Rand::new(5);
     let (n, dm) = (3, cfg.token);
-    let visual = Tensor::<3>::from_data(TensorData::new(r.vec(n * 6 * dm), [n, 6, dm]), &d);
-    let q1 = Tensor::<3>::from_data(TensorData::new(r.vec(n * dm), [n, 1, dm]), &d);
-    let q2 = Tensor::<3>::from_data(TensorData::new(r.vec(n * dm), [n, 1, dm]), &d);
+    let visual = Tensor::<3>::from_data(TensorData::new(r.uniform_vec(n * 6 * dm), [n, 6, dm]), &d);
+    let q1 = Tensor::<3>::from_data(TensorData::new(r.uniform_vec(n * dm), [n, 1, dm]), &d);
+    let q2 = Tensor::<3>::from_data(TensorData::new(r.uniform_vec(n * dm), [n, 1, dm]), &d);
     let a = host(net.surround.attend(q1.clone(), visual.clone()));
     let b = host(net.surround.attend(q2.clone(), visual.clone()));
     assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-4), "the query matters through the attention");

@@ -2,7 +2,7 @@
 //! 24-step sequence with an episode reset in the middle.
 use burn::module::{Module, Param};
 use burn::tensor::{Tensor, TensorData};
-use gallop_learner::export::{ManifestInputs, manifest};
+use gallop_learner::export::test_manifest;
 use gallop_learner::export_psnet::export_psnet_onnx;
 use gallop_learner::optim::host;
 use gallop_learner::ppo::default_device;
@@ -10,16 +10,8 @@ use gallop_learner::psnet::{PsNet, PsNetConfig};
 use gallop_proto::obs_spec::POLICY_OBS_DIM;
 use tract_onnx::prelude::*;
 
-fn rand(seed: u32, n: usize) -> Vec<f32> {
-    let mut s = seed;
-    (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 17;
-            s ^= s << 5;
-            (s as f32 / u32::MAX as f32) * 2.0 - 1.0
-        })
-        .collect()
+fn rand(seed: u64, n: usize) -> Vec<f32> {
+    gallop_learner::rng::SplitMix64::new(seed).uniform_vec(n)
 }
 
 #[test]
@@ -50,21 +42,7 @@ fn tract_matches_burn_over_a_sequence_with_a_reset() {
     let want_actions = host(net.act(ht, &lat));
     let want_v = host(lat.v.clone());
 
-    let q0: Vec<f32> = (0..12).map(|j| [0.0, -0.65, 1.3][j % 3]).collect();
-    let m = manifest(
-        &ManifestInputs {
-            joint_names: (0..12).map(|j| format!("j{j}")).collect(),
-            default_joint_pos: &q0,
-            action_scale: &[0.25; 12],
-            kp: &[30.0; 12],
-            kd: &[1.0; 12],
-            torque_limits: &[24.0; 12],
-            sim_dt: 0.005,
-            decimation: 4,
-            action_clip: 100.0,
-        },
-        vec![g as u32],
-    );
+    let m = test_manifest(vec![g as u32]);
     let onnx = export_psnet_onnx(&net, &m);
     let plan = tract_onnx::onnx()
         .model_for_read(&mut &onnx[..])
