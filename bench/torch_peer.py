@@ -3,8 +3,8 @@
 The identical PS-Net (learner/src/psnet.rs: patch convolutions, pre-norm transformer with
 ELU feed-forward, masked GRU, latent heads, the visual-skip cross-attention, critic,
 decoders, SimSiam predictor), the same loss (MOVE's auxiliary terms + MSE of the action
-means and values against fixed targets) and the same batch shapes (the depth CNN once per
-unique frame, gathered by index); one training step = forward, backward, global grad-norm
+means and values against fixed targets) and the same batch shapes (the depth and cube CNNs
+once per unique frame, gathered by index); one training step = forward, backward, global grad-norm
 clip 1.0, Adam. Prints the median step time as JSON.
 """
 import json
@@ -111,9 +111,9 @@ class PsNet(nn.Module):
         s.c_fusion, s.c_value = EncoderLayer(c), mlp(2 * d, c["critic_hidden"], 1)
         s.log_std = nn.Parameter(torch.zeros(ACT))
 
-    def visual(s, faces_cnn, foot_mlp, cube, foot):
-        n, f, sz, _ = cube.shape
-        faces = faces_cnn(cube.reshape(n * f, sz, sz)).mean(1).reshape(n, f, -1)
+    def visual(s, faces_cnn, foot_mlp, cube, index, foot):
+        g, f, sz, _ = cube.shape
+        faces = faces_cnn(cube.reshape(g * f, sz, sz)).mean(1).reshape(g, f, -1).index_select(0, index)
         return torch.cat([faces, foot_mlp(foot).unsqueeze(1)], 1)
 
     def forward(s, frames, index, hist, keep, h0, t, prv, cube, foot):
@@ -127,12 +127,12 @@ class PsNet(nn.Module):
         z, zf, zc = c["z"], c["z_f"], c["z_c"]
         v, mu, lv, f_, zhc = y[:, :3], y[:, 3:3 + z], y[:, 3 + z:3 + 2 * z], y[:, 3 + 2 * z:3 + 2 * z + zf], y[:, 3 + 2 * z + zf:]
         act = s.policy(torch.cat([hist[:, OBS - FRAME:], v, mu, f_, zhc], 1))
-        vis = s.visual(s.s_faces, s.s_foot, cube, foot)
+        vis = s.visual(s.s_faces, s.s_foot, cube, index, foot)
         q = s.s_query(prv).unsqueeze(1)
         a = s.s_norm1(vis.mean(1, keepdim=True) + s.s_cross(q, vis))
         a = s.s_norm2(a + s.s_ff2(F.elu(s.s_ff1(a))))
         z_c = s.s_head(a[:, 0])
-        cv = torch.cat([s.c_state(prv).unsqueeze(1), s.visual(s.c_faces, s.c_foot, cube, foot)], 1)
+        cv = torch.cat([s.c_state(prv).unsqueeze(1), s.visual(s.c_faces, s.c_foot, cube, index, foot)], 1)
         cv = s.c_fusion(cv)
         value = s.c_value(torch.cat([cv[:, 0], cv[:, 1:].mean(1)], 1)).squeeze(1)
         return act, value, v, mu, lv, f_, zhc, z_c
@@ -157,9 +157,10 @@ def main():
     for k in range(reps + 1):
         frames = 1 + torch.rand(frames_n, H, W) * 2 - 1
         hist, prv = torch.rand(n, OBS) * 2 - 1, torch.rand(n, PRIV) * 2 - 1
-        cube, foot = 1 + torch.rand(n, 5, S, S) * 2 - 1, torch.rand(n, K) * 2 - 1
+        # Cube maps in the same frame pool as the depth (they refresh together).
+        cube, foot = 1 + torch.rand(frames_n, 5, S, S) * 2 - 1, torch.rand(n, K) * 2 - 1
         nxt, vel, act_t, ret = torch.rand(n, FRAME), torch.rand(n, 3), torch.rand(n, ACT), torch.rand(n)
-        front = cube[:, 0].reshape(n, S * S)
+        front = cube[:, 0].reshape(frames_n, S * S).index_select(0, index)
         t0 = time.perf_counter()
         act, value, v, mu, lv, f_, zhc, z_c = net(frames, index, hist, torch.ones(n), torch.zeros(b, c["gru"]), t, prv, cube, foot)
         kl = (-0.5 * (1 + lv - mu ** 2 - lv.exp())).mean()

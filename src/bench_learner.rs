@@ -6,15 +6,15 @@
 //! refreshed every 5 steps (10 Hz under a 50 Hz policy). The loss is the sum of MOVE's
 //! auxiliary terms plus an MSE of the action means and the value against fixed targets (the
 //! PPO terms cost the same and need behaviour data). Printed: the median step time of each
-//! side, their ratio, Gallop with and without the frame pool (the depth CNN once per unique
-//! frame vs once per transition), and the full PPO update it implies (98,304 transitions x 5
-//! epochs).
+//! side, their ratio, Gallop with and without the frame pool (the depth and cube CNNs once
+//! per unique frame vs once per transition), and the full PPO update it implies (98,304
+//! transitions x 5 epochs).
 use anyhow::{Context, Result, bail};
 use burn::optim::GradientsParams;
 use burn::tensor::{Int, Tensor, TensorData};
 use gallop_learner::optim::Adam;
 use gallop_learner::ppo::default_device;
-use gallop_learner::psnet::{AuxTargets, LossWeights, PsNet, PsNetConfig};
+use gallop_learner::psnet::{AuxTargets, LossWeights, Privileged, PsNet, PsNetConfig};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use std::path::Path;
 use std::process::Command;
@@ -49,22 +49,24 @@ fn gallop_step(cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bo
         let idx = Tensor::<1, Int>::from_data(TensorData::new(index.clone(), [n]), &d);
         let hist = t2(rand(2, n * POLICY_OBS_DIM), n, POLICY_OBS_DIM);
         let prv = t2(rand(3, n * PRIVILEGED_OBS_DIM), n, PRIVILEGED_OBS_DIM);
-        let cube = Tensor::<4>::from_data(TensorData::new(rand(4, n * 5 * s * s).iter().map(|x| 1.0 + x).collect::<Vec<_>>(), [n, 5, s, s]), &d);
+        // Cube maps refresh with the camera: the same pool layout as the depth frames.
+        let cube = Tensor::<4>::from_data(TensorData::new(rand(4, frames * 5 * s * s).iter().map(|x| 1.0 + x).collect::<Vec<_>>(), [frames, 5, s, s]), &d);
         let foot = t2(rand(5, n * cfg.foot), n, cfg.foot);
         let targets = AuxTargets {
             next_frame: t2(rand(6, n * FRAME_DIM), n, FRAME_DIM),
             next_mask: t1(vec![1.0; n]),
             velocity: t2(rand(7, n * 3), n, 3),
-            front: cube.clone().narrow(1, 0, 1).reshape([n, s * s]),
+            front: cube.clone().narrow(1, 0, 1).reshape([frames, s * s]).select(0, idx.clone()),
         };
         let act_target = t2(rand(8, n * NUM_JOINTS), n, NUM_JOINTS);
         let ret = t1(rand(9, n));
         let t0 = Instant::now();
-        let tokens = net.encode_depth_pool(pool, idx);
+        let tokens = net.encode_depth_pool(pool, idx.clone());
         let (lat, _) = net.encode(hist.clone(), tokens, Tensor::zeros([b, cfg.gru], &d), t1(vec![1.0; n]), t);
         let mu = net.act(hist, &lat);
-        let v = net.critic.forward(prv.clone(), cube.clone(), foot.clone());
-        let aux = net.aux_losses(&lat, &targets, prv, cube, foot, &weights);
+        let p = Privileged { s: prv, cube_pool: cube, cube_index: idx.clone(), foot };
+        let v = net.critic.forward(&p);
+        let aux = net.aux_losses(&lat, &targets, &p, &weights);
         let loss = (mu - act_target).powi_scalar(2).mean() + (v - ret).powi_scalar(2).mean() + aux.total(&weights);
         let grads = GradientsParams::from_grads(loss.backward(), &net);
         net = adam.step(net, grads, 1e-4, 1.0).0;

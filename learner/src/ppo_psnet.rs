@@ -11,7 +11,7 @@
 use crate::config::LearnerConfig;
 use crate::optim::{host, read_grads, Adam};
 use crate::ppo::{adapt_lr, gather, gaussian_kl, ppo_terms, tensor1, tensor2, LossStats};
-use crate::psnet::{collapse_metric, AuxLosses, AuxTargets, LossWeights, PsNet, PsNetConfig};
+use crate::psnet::{collapse_metric, AuxLosses, AuxTargets, LossWeights, Privileged, PsNet, PsNetConfig};
 use crate::rng::SplitMix64;
 use crate::storage::{self, Batch, SensorBatch};
 use burn::module::Module;
@@ -66,9 +66,7 @@ struct Seq {
     depth_index: Tensor<1, Int>,
     keep: Tensor<1>,
     h0: Tensor<2>,
-    prv: Tensor<2>,
-    cube: Tensor<4>,
-    foot: Tensor<2>,
+    prv: Privileged,
     targets: AuxTargets,
 }
 
@@ -110,8 +108,8 @@ impl PsNetPpo {
         let velocity: Vec<f32> = prv.chunks(PRIVILEGED_OBS_DIM).flat_map(|r| r[FRAME_DIM..FRAME_DIM + 3].to_vec()).collect();
         let cube_frames = cpool.len() / (5 * c * c);
         let cube_pool = Tensor::<4>::from_data(TensorData::new(cpool, [cube_frames, 5, c, c]), device);
-        let cube = cube_pool.select(0, int1(cidx, device));
-        let front = cube.clone().narrow(1, 0, 1).reshape([t * m, c * c]);
+        let cube_index = int1(cidx, device);
+        let front = cube_pool.clone().narrow(1, 0, 1).reshape([cube_frames, c * c]).select(0, cube_index.clone());
         let targets = AuxTargets {
             next_frame: tensor2(storage::gather_envs(&next.0, FRAME_DIM, t, n, envs), t * m, FRAME_DIM, device),
             next_mask: tensor1(storage::gather_envs(&next.1, 1, t, n, envs), device),
@@ -126,9 +124,12 @@ impl PsNetPpo {
             depth_index: int1(didx, device),
             keep: tensor1(storage::gather_envs(keep, 1, t, n, envs), device),
             h0: tensor2(h0, m, g, device),
-            prv: tensor2(prv, t * m, PRIVILEGED_OBS_DIM, device),
-            cube,
-            foot: tensor2(storage::gather_envs(&s.foot, s.foot_dim, t, n, envs), t * m, s.foot_dim, device),
+            prv: Privileged {
+                s: tensor2(prv, t * m, PRIVILEGED_OBS_DIM, device),
+                cube_pool,
+                cube_index,
+                foot: tensor2(storage::gather_envs(&s.foot, s.foot_dim, t, n, envs), t * m, s.foot_dim, device),
+            },
             targets,
         }
     }
@@ -138,9 +139,9 @@ impl PsNetPpo {
         let tokens = self.net.encode_depth_pool(q.depth_pool, q.depth_index);
         let (lat, _) = self.net.encode(q.hist.clone(), tokens, q.h0, q.keep, q.t);
         let mu = self.net.act(q.hist, &lat);
-        let value = self.net.critic.forward(q.prv.clone(), q.cube.clone(), q.foot.clone());
+        let value = self.net.critic.forward(&q.prv);
         let terms = ppo_terms(mu.clone(), self.net.log_std(), r.actions, r.old_logp, r.adv, value, r.old_v, r.ret, &self.cfg);
-        let aux = self.net.aux_losses(&lat, &q.targets, q.prv, q.cube, q.foot, &self.weights);
+        let aux = self.net.aux_losses(&lat, &q.targets, &q.prv, &self.weights);
         (mu, terms, aux)
     }
 
@@ -163,7 +164,7 @@ impl PsNetPpo {
             let tokens = valid.encode_depth_pool(q.depth_pool, q.depth_index);
             let (lat, _) = valid.encode(q.hist.clone(), tokens, q.h0, q.keep, t);
             let mu = host(valid.act(q.hist, &lat));
-            let v = host(valid.critic.forward(q.prv, q.cube, q.foot));
+            let v = host(valid.critic.forward(&q.prv));
             zc.extend(host(lat.z_c));
             for st in 0..t {
                 for (j, &e) in envs.iter().enumerate() {
@@ -176,11 +177,11 @@ impl PsNetPpo {
         // Bootstrap values after the last step: s_T with the cube map and foot depth of row T.
         let last_cube: Vec<f32> = (0..n).flat_map(|e| s.cube(t * n + e).to_vec()).collect();
         let c = s.cube_res;
-        let last_values = host(valid.critic.forward(
+        let last_values = host(valid.critic.forward(&Privileged::unpooled(
             tensor2(batch.last_privileged.clone(), n, PRIVILEGED_OBS_DIM, &vd),
             Tensor::from_data(TensorData::new(last_cube, [n, 5, c, c]), &vd),
             tensor2(s.foot[t * n * s.foot_dim..].to_vec(), n, s.foot_dim, &vd),
-        ));
+        )));
         let old_log_std = host(self.net.log_std());
         let mut rewards = batch.rewards.clone();
         storage::bootstrap_timeouts(&mut rewards, &values, &batch.timeouts, cfg.gamma);

@@ -407,6 +407,44 @@ fn mean_tokens(x: Tensor<3>) -> Tensor<3> {
     x.mean_dim(1)
 }
 
+/// One token per cube face: `cube [G, 5, S, S]` -> `[G, 5, D]` (each face's CNN tokens
+/// mean-pooled).
+pub fn face_tokens(cnn: &Cnn, cube: Tensor<4>) -> Tensor<3> {
+    let [g, f, s, _] = cube.dims();
+    let faces = mean_tokens(cnn.forward(cube.reshape([g * f, s, s])));
+    let d = faces.dims()[2];
+    faces.reshape([g, f, d])
+}
+
+/// The privileged inputs of N transitions: s_t, the cube maps as a pool of unique frames with
+/// an index per transition (the cube CNNs run once per unique frame), the foot depth.
+#[derive(Debug, Clone)]
+pub struct Privileged {
+    /// `[N, 48]`.
+    pub s: Tensor<2>,
+    /// `[G, 5, S, S]` unique cube maps.
+    pub cube_pool: Tensor<4>,
+    /// `[N]` index into `cube_pool`.
+    pub cube_index: Tensor<1, Int>,
+    /// `[N, K]`.
+    pub foot: Tensor<2>,
+}
+
+impl Privileged {
+    /// Every transition with its own cube map (index = identity).
+    pub fn unpooled(s: Tensor<2>, cube: Tensor<4>, foot: Tensor<2>) -> Self {
+        let n = cube.dims()[0];
+        let device = cube.device();
+        let cube_index = Tensor::<1, Int>::from_data(TensorData::new((0..n as i64).collect::<Vec<_>>(), [n]), &device);
+        Self { s, cube_pool: cube, cube_index, foot }
+    }
+
+    /// The face tokens of every transition through `cnn`.
+    fn faces(&self, cnn: &Cnn) -> Tensor<3> {
+        face_tokens(cnn, self.cube_pool.clone()).select(0, self.cube_index.clone())
+    }
+}
+
 impl SurroundEncoder {
     fn new(cfg: &PsNetConfig, device: &Device) -> Self {
         let d = cfg.token;
@@ -424,14 +462,11 @@ impl SurroundEncoder {
         }
     }
 
-    /// The visual tokens: one per cube face (mean-pooled CNN tokens), one for the feet.
-    /// `cube [N, 5, S, S]`, `foot [N, K]` -> `[N, 6, D]`.
-    pub fn visual(&self, cube: Tensor<4>, foot: Tensor<2>) -> Tensor<3> {
-        let [n, f, s, _] = cube.dims();
-        let faces = mean_tokens(self.faces.forward(cube.reshape([n * f, s, s])));
-        let d = faces.dims()[2];
-        let faces = faces.reshape([n, f, d]);
-        let foot = self.foot.forward(foot).reshape([n, 1, d]);
+    /// The visual tokens: one per cube face, one for the feet -> `[N, 6, D]`.
+    pub fn visual(&self, p: &Privileged) -> Tensor<3> {
+        let faces = p.faces(&self.faces);
+        let [n, _, d] = faces.dims();
+        let foot = self.foot.forward(p.foot.clone()).reshape([n, 1, d]);
         Tensor::cat(vec![faces, foot], 1)
     }
 
@@ -453,12 +488,12 @@ impl SurroundEncoder {
         x.reshape([n, d])
     }
 
-    /// `s [N, 48]`, `cube [N, 5, S, S]`, `foot [N, K]` -> z_c `[N, z_c]`.
-    pub fn forward(&self, s: Tensor<2>, cube: Tensor<4>, foot: Tensor<2>) -> Tensor<2> {
-        let n = s.dims()[0];
-        let q = self.query.forward(s);
+    /// The privileged inputs -> z_c `[N, z_c]`.
+    pub fn forward(&self, p: &Privileged) -> Tensor<2> {
+        let n = p.s.dims()[0];
+        let q = self.query.forward(p.s.clone());
         let d = q.dims()[1];
-        let x = self.attend(q.reshape([n, 1, d]), self.visual(cube, foot));
+        let x = self.attend(q.reshape([n, 1, d]), self.visual(p));
         self.head.forward(x)
     }
 }
@@ -475,13 +510,13 @@ impl Critic {
         }
     }
 
-    /// `s [N, 48]`, `cube [N, 5, S, S]`, `foot [N, K]` -> V `[N]`.
-    pub fn forward(&self, s: Tensor<2>, cube: Tensor<4>, foot: Tensor<2>) -> Tensor<1> {
-        let [n, f, sz, _] = cube.dims();
-        let st = self.state.forward(s);
-        let d = st.dims()[1];
-        let faces = mean_tokens(self.faces.forward(cube.reshape([n * f, sz, sz]))).reshape([n, f, d]);
-        let foot = self.foot.forward(foot).reshape([n, 1, d]);
+    /// The privileged inputs -> V `[N]`.
+    pub fn forward(&self, p: &Privileged) -> Tensor<1> {
+        let st = self.state.forward(p.s.clone());
+        let [n, d] = st.dims();
+        let faces = p.faces(&self.faces);
+        let f = faces.dims()[1];
+        let foot = self.foot.forward(p.foot.clone()).reshape([n, 1, d]);
         let x = self.fusion.forward(Tensor::cat(vec![st.reshape([n, 1, d]), faces, foot], 1));
         let first = x.clone().narrow(1, 0, 1).reshape([n, d]);
         let rest = mean_tokens(x.narrow(1, 1, f + 1)).reshape([n, d]);
@@ -579,7 +614,7 @@ impl PsNet {
     }
 
     /// The auxiliary losses on a sequence batch (per-element means).
-    pub fn aux_losses(&self, lat: &Latent, t: &AuxTargets, prv: Tensor<2>, cube: Tensor<4>, foot: Tensor<2>, ablation: &LossWeights) -> AuxLosses {
+    pub fn aux_losses(&self, lat: &Latent, t: &AuxTargets, prv: &Privileged, ablation: &LossWeights) -> AuxLosses {
         // VAE: KL(N(mu, sigma^2) || N(0, I)) = -1/2 (1 + log sigma^2 - mu^2 - sigma^2), mean.
         let kl = kl_standard_normal(lat.z_mu.clone(), lat.z_logvar.clone());
         // o_{t+1} from z_hat (its mean), masked where the successor belongs to a new episode.
@@ -591,7 +626,7 @@ impl PsNet {
         let front = (self.decode_front.forward(lat.z_f.clone()) - t.front.clone()).powi_scalar(2).mean();
         // SimSiam, both directions, stop-gradient on each target.
         let contrast = if ablation.contrast > 0.0 {
-            let z_c = self.surround.forward(prv, cube, foot);
+            let z_c = self.surround.forward(prv);
             let p = self.predictor.forward(z_c.clone());
             let p_hat = self.predictor.forward(lat.z_c.clone());
             neg_cosine(p, lat.z_c.clone().detach()) + neg_cosine(p_hat, z_c.detach())

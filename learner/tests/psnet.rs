@@ -166,7 +166,7 @@ fn stop_gradient_keeps_each_target_branch_out() {
     let h0 = Tensor::zeros([s.b, cfg.gru], &d);
     let tokens = net.encode_depth_pool(frames, index);
     let (lat, _) = net.encode(hist, tokens, h0, keep, s.t);
-    let z_c = net.surround.forward(prv, cube, foot);
+    let z_c = net.surround.forward(&Privileged::unpooled(prv, cube, foot));
     // -cos(p, sg(z_hat_c)): trains the surroundings side (and the predictor), never the encoder.
     let l1 = neg_cosine(net.predictor.forward(z_c.clone()), lat.z_c.clone().detach());
     let g1 = GradientsParams::from_grads(l1.backward(), &net);
@@ -192,7 +192,7 @@ fn every_auxiliary_loss_decreases_on_a_fixed_batch() {
         let h0 = Tensor::zeros([s.b, cfg.gru], &d);
         let tokens = net.encode_depth_pool(frames, index);
         let (lat, _) = net.encode(hist, tokens, h0, keep, s.t);
-        let aux = net.aux_losses(&lat, &targets, prv, cube, foot, &w);
+        let aux = net.aux_losses(&lat, &targets, &Privileged::unpooled(prv, cube, foot), &w);
         let terms = [&aux.kl, &aux.obs, &aux.vel, &aux.front, &aux.contrast].map(|x| x.clone().into_scalar::<f32>());
         assert!(terms.iter().all(|x| x.is_finite()), "step {step}: {terms:?}");
         if step == 0 {
