@@ -4,6 +4,7 @@
 //! - `gallop train`: single-node mode — broker, learner and actors in one process, talking
 //!   real gRPC over loopback.
 //! - `gallop broker` / `gallop learner` / `gallop actor`: the same pieces as processes.
+//! - `gallop sim-robot`: a simulated Lite3 behind the MotionSDK UDP protocol.
 //! - `gallop render-sensors`: one robot's depth image, cube map and the tile's top view as PNG.
 //! - `gallop bench ...`: benchmarks next to their peers.
 mod bench;
@@ -72,6 +73,24 @@ enum Cmd {
         /// Config file for the sensor and terrain settings (default: the embedded one).
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// One simulated Lite3 speaking the robot side of the MotionSDK UDP protocol.
+    SimRobot {
+        /// Command port to listen on.
+        #[arg(long, default_value = "127.0.0.1:43893")]
+        listen: String,
+        /// Where the 0x0906 state packets go.
+        #[arg(long, default_value = "127.0.0.1:43897")]
+        state_to: String,
+        /// State packets per second.
+        #[arg(long, default_value_t = 1000.0)]
+        rate: f32,
+        /// Put the robot on a terrain tile of this type (default: flat ground).
+        #[arg(long)]
+        terrain: Option<String>,
+        /// Difficulty of that tile.
+        #[arg(long, default_value_t = 0.5)]
+        difficulty: f32,
     },
     /// Run one actor against a broker.
     Actor {
@@ -192,6 +211,18 @@ fn main() -> Result<()> {
             for f in files {
                 println!("{}", f.display());
             }
+            Ok(())
+        }
+        Cmd::SimRobot { listen, state_to, rate, terrain, difficulty } => {
+            let cfg = gallop_actor::sim_robot::SimRobotConfig { listen, state_to, rate_hz: rate, terrain: terrain.map(|t| (t, difficulty)), ..Default::default() };
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            let s2 = stop.clone();
+            rt.spawn(async move {
+                ctrl_c().await;
+                s2.store(true, std::sync::atomic::Ordering::Relaxed);
+            });
+            eprintln!("gallop sim-robot: commands on {}, state to {} at {} Hz", cfg.listen, cfg.state_to, cfg.rate_hz);
+            gallop_actor::sim_robot::run(&cfg, stop, gallop_actor::sim_robot::new_status())?;
             Ok(())
         }
         Cmd::Actor { broker, config, seed } => {

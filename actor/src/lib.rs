@@ -9,6 +9,7 @@
 //!   curriculum, domain randomisation).
 //! - [`render`]: `gallop render-sensors` (the sensors of one robot on one tile, as PNG).
 //! - [`rollout`]: runs a policy snapshot over the env and cuts T x N chunks.
+//! - [`sim_robot`]: `gallop sim-robot`, one simulated Lite3 behind the MotionSDK UDP protocol.
 //! - [`stream`]: the actor process: watch policies, roll out, stream chunks to the broker.
 #![warn(missing_docs)]
 
@@ -19,5 +20,6 @@ pub mod robot;
 pub mod rollout;
 pub mod sensors;
 pub mod sim;
+pub mod sim_robot;
 pub mod stream;
 pub mod terrain;

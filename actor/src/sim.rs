@@ -102,10 +102,12 @@ pub struct World {
     torso_mprops: MassProperties,
 }
 
-/// One robot's PD command.
+/// One robot's joint command: τ = kp (q* - q) + kd (q̇* - q̇) + τ_ff, clamped.
 #[derive(Debug, Clone, Copy)]
 struct Drive {
     q_des: [f32; NUM_JOINTS],
+    dq_des: [f32; NUM_JOINTS],
+    tau_ff: [f32; NUM_JOINTS],
     kp: [f32; NUM_JOINTS],
     kd: [f32; NUM_JOINTS],
     strength: f32,
@@ -178,7 +180,7 @@ impl World {
             let origin = Vector::new((r % side) as f32 * cfg.spacing, (r / side) as f32 * cfg.spacing, 0.0);
             robots.push(Self::add_robot(&mut physics, model, &actuated, &joints, origin, cfg));
         }
-        let drive = Drive { q_des: [0.0; NUM_JOINTS], kp: [cfg.kp; NUM_JOINTS], kd: [cfg.kd; NUM_JOINTS], strength: 1.0 };
+        let drive = Drive { q_des: [0.0; NUM_JOINTS], dq_des: [0.0; NUM_JOINTS], tau_ff: [0.0; NUM_JOINTS], kp: [cfg.kp; NUM_JOINTS], kd: [cfg.kd; NUM_JOINTS], strength: 1.0 };
         Self { physics, robots, ground, ground_body, joints, cfg: cfg.clone(), targets: vec![drive; num_robots], torso_mprops }
     }
 
@@ -251,7 +253,13 @@ impl World {
 
     /// Sets every joint's PD target (and gains) of robot `r`.
     pub fn set_targets(&mut self, r: usize, q_des: &[f32; NUM_JOINTS], kp: &[f32; NUM_JOINTS], kd: &[f32; NUM_JOINTS], strength: f32) {
-        self.targets[r] = Drive { q_des: *q_des, kp: *kp, kd: *kd, strength };
+        self.set_command(r, q_des, &[0.0; NUM_JOINTS], &[0.0; NUM_JOINTS], kp, kd, strength);
+    }
+
+    /// The Lite3 drive's full law for robot `r`: τ = kp (q* - q) + kd (q̇* - q̇) + τ_ff.
+    #[allow(clippy::too_many_arguments)]
+    pub fn set_command(&mut self, r: usize, q_des: &[f32; NUM_JOINTS], dq_des: &[f32; NUM_JOINTS], tau_ff: &[f32; NUM_JOINTS], kp: &[f32; NUM_JOINTS], kd: &[f32; NUM_JOINTS], strength: f32) {
+        self.targets[r] = Drive { q_des: *q_des, dq_des: *dq_des, tau_ff: *tau_ff, kp: *kp, kd: *kd, strength };
         if self.cfg.drive != "motor" {
             return;
         }
@@ -280,7 +288,7 @@ impl World {
         let d = &self.targets[r];
         std::array::from_fn(|j| {
             let lim = self.joints[j].effort * d.strength;
-            (d.kp[j] * (d.q_des[j] - s.q[j]) - d.kd[j] * s.dq[j]).clamp(-lim, lim)
+            (d.kp[j] * (d.q_des[j] - s.q[j]) + d.kd[j] * (d.dq_des[j] - s.dq[j]) + d.tau_ff[j]).clamp(-lim, lim)
         })
     }
 
