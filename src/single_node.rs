@@ -58,6 +58,8 @@ pub fn robot_manifest(cfg: &GallopConfig) -> Result<Manifest> {
         },
         state,
     );
+    m.joint_lower = joints.iter().map(|j| j.lower).collect();
+    m.joint_upper = joints.iter().map(|j| j.upper).collect();
     if psnet {
         let d = &cfg.env.sensors.depth;
         m.depth_input_name = gallop_learner::export_psnet::DEPTH.into();

@@ -4,8 +4,10 @@
 //!   robot sees exactly what training saw.
 //! - [`policy`]: runs a policy snapshot (ONNX) with tract, recurrent state in and out.
 //! - [`protocol`]: the Lite3 MotionSDK UDP frames (check, parse, encode).
+//! - [`agent`]: the control loop: stand-up, policy, release; safety latches to damping.
 #![warn(missing_docs)]
 
+pub mod agent;
 pub mod obs;
 pub mod policy;
 pub mod protocol;

@@ -193,7 +193,7 @@ pub fn manifest(m: &ManifestInputs, state_shape: Vec<u32>) -> Manifest {
 pub fn test_manifest(state_shape: Vec<u32>) -> Manifest {
     let q0: Vec<f32> = (0..12).map(|j| [0.0, -0.65, 1.3][j % 3]).collect();
     let sc: Vec<f32> = (0..12).map(|j| [0.125, 0.25, 0.25][j % 3]).collect();
-    manifest(
+    let mut m = manifest(
         &ManifestInputs {
             joint_names: (0..12).map(|j| format!("j{j}")).collect(),
             default_joint_pos: &q0,
@@ -206,7 +206,11 @@ pub fn test_manifest(state_shape: Vec<u32>) -> Manifest {
             action_clip: 100.0,
         },
         state_shape,
-    )
+    );
+    // The Lite3's limits (configs/robots/lite3.urdf): HipX, HipY, Knee.
+    m.joint_lower = (0..12).map(|j| [-0.523, -2.67, 0.524][j % 3]).collect();
+    m.joint_upper = (0..12).map(|j| [0.523, 0.314, 2.792][j % 3]).collect();
+    m
 }
 
 /// Host forward of the exported path (normaliser + actor), for tests against tract.

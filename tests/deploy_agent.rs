@@ -1,0 +1,133 @@
+//! The deploy agent against the simulated Lite3 over UDP on loopback: stand-up reaches the
+//! stand height, a standing policy holds it, and the safety rules latch damping in the tick
+//! that sees the fault.
+use burn::module::Param;
+use gallop_actor::robot::RobotModel;
+use gallop_actor::sim::{SimConfig, World};
+use gallop_actor::sim_robot::{self, SimRobotConfig};
+use gallop_deploy::agent::{self, AgentConfig, Controller, Phase};
+use gallop_deploy::policy::Policy;
+use gallop_deploy::protocol::{Message, RobotState};
+use gallop_learner::config::LearnerConfig;
+use gallop_learner::export::{export_onnx, test_manifest};
+use gallop_learner::ppo::{Ppo, default_device};
+use rapier3d::math::{Pose, Vector};
+use std::net::UdpSocket;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+/// A standing policy: its last layer is zero, so every action is 0 (the default pose).
+fn standing_policy() -> Policy {
+    let mut ppo = Ppo::new(LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() }, default_device());
+    let last = ppo.model.actor.layers.last_mut().unwrap();
+    last.weight = Param::from_tensor(last.weight.val().zeros_like());
+    last.bias = last.bias.take().map(|b| Param::from_tensor(b.val().zeros_like()));
+    Policy::load(&export_onnx(&ppo.model, None, &test_manifest(vec![0])), 1).unwrap()
+}
+
+/// Base height of the default pose on flat ground: forward kinematics, feet on the floor.
+fn stand_height() -> f32 {
+    let w = World::new(&RobotModel::lite3(), 1, &SimConfig::default());
+    let q: [f32; 12] = std::array::from_fn(|j| [0.0, -0.65, 1.3][j % 3]);
+    let poses = w.forward_kinematics(Pose::from_translation(Vector::ZERO), &q);
+    // Foot centres: each shank body's pose applied to its foot collider offset.
+    let h = &w.robots[0];
+    let lowest = h.feet.iter().map(|&c| {
+        let col = &w.physics.colliders[c];
+        let body = h.bodies.iter().position(|&b| Some(b) == col.parent()).unwrap();
+        (poses[body] * *col.position_wrt_parent().unwrap()).translation.z
+    }).fold(f32::INFINITY, f32::min);
+    -lowest + 0.022
+}
+
+fn free_port() -> u16 {
+    UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+#[test]
+fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
+    let (robot_port, agent_port) = (free_port(), free_port());
+    let rcfg = SimRobotConfig { listen: format!("127.0.0.1:{robot_port}"), state_to: format!("127.0.0.1:{agent_port}"), ..Default::default() };
+    let stop_robot = Arc::new(AtomicBool::new(false));
+    let status = sim_robot::new_status();
+    let (sr, st) = (stop_robot.clone(), status.clone());
+    let robot = std::thread::spawn(move || sim_robot::run(&rcfg, sr, st));
+    let acfg = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
+    let stop_agent = Arc::new(AtomicBool::new(false));
+    let sa = stop_agent.clone();
+    let agent = std::thread::spawn(move || agent::run(acfg, standing_policy(), sa));
+    // Stand-up: at the end of the settle (1.5 s spline + 0.5 s), with the stand-up gains.
+    std::thread::sleep(Duration::from_millis(1900));
+    let target = stand_height();
+    let h = status.lock().unwrap().base_height;
+    assert!((h - target).abs() < 0.02, "stand height {h:.3} m vs {target:.3} m");
+    std::thread::sleep(Duration::from_millis(300));
+    // The standing policy holds it (here 3 s; the robot never falls).
+    for _ in 0..30 {
+        std::thread::sleep(Duration::from_millis(100));
+        let s = status.lock().unwrap().clone();
+        assert!(s.base_height > target - 0.06 && s.roll_pitch.iter().all(|a| a.abs() < 0.2), "fell: {s:?}");
+    }
+    stop_agent.store(true, Ordering::Relaxed);
+    let transitions = agent.join().unwrap().unwrap();
+    let phases: Vec<&str> = transitions.iter().map(|t| match t.to { Phase::StandUp { .. } => "standup", Phase::Policy => "policy", Phase::Release { .. } => "release", Phase::Done => "done", Phase::Damping(_) => "damping", Phase::Idle => "idle" }).collect();
+    assert_eq!(phases, ["standup", "policy", "release", "done"], "{transitions:?}");
+    // Control was given back: the robot is passive again.
+    std::thread::sleep(Duration::from_millis(50));
+    assert_eq!(status.lock().unwrap().mode, sim_robot::Mode::Passive);
+    stop_robot.store(true, Ordering::Relaxed);
+    robot.join().unwrap().unwrap();
+}
+
+fn level_state() -> RobotState {
+    RobotState { q: std::array::from_fn(|j| [0.0, -0.65, 1.3][j % 3]), ..Default::default() }
+}
+
+fn is_damping(msgs: &[Message]) -> bool {
+    msgs.iter().any(|m| matches!(m, Message::JointCommand(c) if c.iter().all(|j| j.kp == 0.0 && j.kd > 0.0)))
+}
+
+/// A controller already in the policy phase.
+fn running() -> Controller {
+    let mut c = Controller::new(AgentConfig { standup_s: 0.1, settle_s: 0.0, ..Default::default() }, standing_policy());
+    let s = level_state();
+    c.tick(0.0, Some((&s, 1.0)));
+    c.tick(0.2, Some((&s, 1.0)));
+    c.tick(0.21, Some((&s, 1.0)));
+    assert_eq!(c.phase, Phase::Policy);
+    c
+}
+
+#[test]
+fn safety_faults_latch_damping_in_the_same_tick() {
+    // Tilt beyond 30 deg roll.
+    let mut c = running();
+    let mut s = level_state();
+    s.rpy_deg[0] = 35.0;
+    assert!(is_damping(&c.tick(0.3, Some((&s, 1.0)))), "roll 35 deg damps in this tick");
+    assert!(matches!(&c.phase, Phase::Damping(r) if r.contains("roll")));
+    // It stays latched even when the robot is level again.
+    assert!(is_damping(&c.tick(0.31, Some((&level_state(), 1.0)))));
+    // Pitch beyond 45 deg.
+    let mut c = running();
+    let mut s = level_state();
+    s.rpy_deg[1] = -50.0;
+    assert!(is_damping(&c.tick(0.3, Some((&s, 1.0)))));
+    // Stale state (older than 50 ms).
+    let mut c = running();
+    assert!(is_damping(&c.tick(0.3, Some((&level_state(), 80.0)))));
+    assert!(matches!(&c.phase, Phase::Damping(r) if r.contains("old")));
+    // A non-finite action.
+    let mut c = running();
+    c.apply_action(0.3, &[f32::NAN; 12]);
+    assert!(is_damping(&c.tick(0.31, Some((&level_state(), 1.0)))));
+    // Targets are clamped to the joint limits.
+    let mut c = running();
+    c.tick(0.3, Some((&level_state(), 1.0)));
+    c.apply_action(0.3, &[100.0; 12]);
+    let msgs = c.tick(0.301, Some((&level_state(), 1.0)));
+    let Some(Message::JointCommand(cmd)) = msgs.last() else { panic!("{msgs:?}") };
+    assert!(cmd.iter().all(|j| j.position <= 2.792 + 1e-6), "{cmd:?}");
+    assert!((cmd[0].position - 0.523).abs() < 1e-6 && (cmd[1].position - 0.314).abs() < 1e-6);
+}
