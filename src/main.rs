@@ -4,6 +4,7 @@
 //! - `gallop train`: single-node mode — broker, learner and actors in one process, talking
 //!   real gRPC over loopback.
 //! - `gallop broker` / `gallop learner` / `gallop actor`: the same pieces as processes.
+//! - `gallop deploy`: the deploy agent driving a Lite3 (or the sim-robot) with a snapshot.
 //! - `gallop sim-robot`: a simulated Lite3 behind the MotionSDK UDP protocol.
 //! - `gallop render-sensors`: one robot's depth image, cube map and the tile's top view as PNG.
 //! - `gallop bench ...`: benchmarks next to their peers.
@@ -73,6 +74,24 @@ enum Cmd {
         /// Config file for the sensor and terrain settings (default: the embedded one).
         #[arg(long)]
         config: Option<PathBuf>,
+    },
+    /// Drive a Lite3 (or `gallop sim-robot`) with a policy snapshot over the MotionSDK.
+    Deploy {
+        /// The snapshot (ONNX) to run.
+        #[arg(long)]
+        policy: PathBuf,
+        /// Expected sha256 of the snapshot (refused if it differs).
+        #[arg(long)]
+        sha256: Option<String>,
+        /// The robot's command address.
+        #[arg(long, default_value = "192.168.1.120:43893")]
+        robot: String,
+        /// Where the robot sends its state.
+        #[arg(long, default_value = "0.0.0.0:43897")]
+        state_listen: String,
+        /// Velocity command v_x, v_y, yaw rate.
+        #[arg(long, value_delimiter = ',', default_value = "0,0,0")]
+        command: Vec<f32>,
     },
     /// One simulated Lite3 speaking the robot side of the MotionSDK UDP protocol.
     SimRobot {
@@ -210,6 +229,26 @@ fn main() -> Result<()> {
             let files = gallop_actor::render::render_sensors(&cfg.env, &cfg.sim, &terrain, difficulty, &out).map_err(anyhow::Error::msg)?;
             for f in files {
                 println!("{}", f.display());
+            }
+            Ok(())
+        }
+        Cmd::Deploy { policy, sha256, robot, state_listen, command } => {
+            let bytes = std::fs::read(&policy).with_context(|| format!("{}: cannot read", policy.display()))?;
+            let p = match sha256 {
+                Some(d) => gallop_deploy::policy::Policy::load_verified(&bytes, &d, 1),
+                None => gallop_deploy::policy::Policy::load(&bytes, 1),
+            }
+            .map_err(|e| anyhow::anyhow!("{}: {e}", policy.display()))?;
+            anyhow::ensure!(command.len() == 3, "--command takes v_x,v_y,yaw_rate");
+            let cfg = gallop_deploy::agent::AgentConfig { robot, state_listen, command: [command[0], command[1], command[2]], ..Default::default() };
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            let s2 = stop.clone();
+            rt.spawn(async move {
+                ctrl_c().await;
+                s2.store(true, std::sync::atomic::Ordering::Relaxed);
+            });
+            for t in gallop_deploy::agent::run(cfg, p, stop)? {
+                eprintln!("deploy: t={:.3}s -> {:?}", t.t, t.to);
             }
             Ok(())
         }
