@@ -77,9 +77,15 @@ enum Cmd {
     },
     /// Drive a Lite3 (or `gallop sim-robot`) with a policy snapshot over the MotionSDK.
     Deploy {
-        /// The snapshot (ONNX) to run.
+        /// A snapshot file (ONNX) to run (instead of --broker).
         #[arg(long)]
-        policy: PathBuf,
+        policy: Option<PathBuf>,
+        /// Follow a tag on this broker (policy-fetch API), e.g. http://10.0.0.2:50051.
+        #[arg(long)]
+        broker: Option<String>,
+        /// The tag to follow.
+        #[arg(long, default_value = "promoted")]
+        tag: String,
         /// Expected sha256 of the snapshot (refused if it differs).
         #[arg(long)]
         sha256: Option<String>,
@@ -232,22 +238,39 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Deploy { policy, sha256, robot, state_listen, command } => {
-            let bytes = std::fs::read(&policy).with_context(|| format!("{}: cannot read", policy.display()))?;
-            let p = match sha256 {
-                Some(d) => gallop_deploy::policy::Policy::load_verified(&bytes, &d, 1),
-                None => gallop_deploy::policy::Policy::load(&bytes, 1),
-            }
-            .map_err(|e| anyhow::anyhow!("{}: {e}", policy.display()))?;
+        Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command } => {
             anyhow::ensure!(command.len() == 3, "--command takes v_x,v_y,yaw_rate");
-            let cfg = gallop_deploy::agent::AgentConfig { robot, state_listen, command: [command[0], command[1], command[2]], ..Default::default() };
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             let s2 = stop.clone();
             rt.spawn(async move {
                 ctrl_c().await;
                 s2.store(true, std::sync::atomic::Ordering::Relaxed);
             });
-            for t in gallop_deploy::agent::run(cfg, p, stop)? {
+            let (p, updates) = match (policy, broker) {
+                (Some(file), None) => {
+                    let bytes = std::fs::read(&file).with_context(|| format!("{}: cannot read", file.display()))?;
+                    let p = match sha256 {
+                        Some(d) => gallop_deploy::policy::Policy::load_verified(&bytes, &d, 1),
+                        None => gallop_deploy::policy::Policy::load(&bytes, 1),
+                    }
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+                    gallop_deploy::fetch::check_manifest(&p.manifest).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+                    (p, None)
+                }
+                (None, Some(url)) => {
+                    let (tx, rx) = std::sync::mpsc::channel();
+                    let s3 = stop.clone();
+                    std::thread::spawn(move || gallop_deploy::fetch::watch(url, tag, tx, s3, std::time::Duration::from_secs(2)));
+                    eprintln!("deploy: waiting for the first verified snapshot...");
+                    let (v, p) = rx.recv().context("policy watch ended before any snapshot")?;
+                    eprintln!("deploy: running snapshot v{v}");
+                    (p, Some(rx))
+                }
+                _ => anyhow::bail!("give exactly one of --policy FILE or --broker URL"),
+            };
+            let cfg = gallop_deploy::agent::AgentConfig { robot, state_listen, command: [command[0], command[1], command[2]], ..Default::default() };
+            let report = gallop_deploy::agent::run(cfg, p, updates, stop)?;
+            for t in &report.transitions {
                 eprintln!("deploy: t={:.3}s -> {:?}", t.t, t.to);
             }
             Ok(())

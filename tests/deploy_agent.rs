@@ -56,7 +56,7 @@ fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
     let acfg = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
     let stop_agent = Arc::new(AtomicBool::new(false));
     let sa = stop_agent.clone();
-    let agent = std::thread::spawn(move || agent::run(acfg, standing_policy(), sa));
+    let agent = std::thread::spawn(move || agent::run(acfg, standing_policy(), None, sa));
     // Stand-up: at the end of the settle (1.5 s spline + 0.5 s), with the stand-up gains.
     std::thread::sleep(Duration::from_millis(1900));
     let target = stand_height();
@@ -70,7 +70,7 @@ fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
         assert!(s.base_height > target - 0.06 && s.roll_pitch.iter().all(|a| a.abs() < 0.2), "fell: {s:?}");
     }
     stop_agent.store(true, Ordering::Relaxed);
-    let transitions = agent.join().unwrap().unwrap();
+    let transitions = agent.join().unwrap().unwrap().transitions;
     let phases: Vec<&str> = transitions.iter().map(|t| match t.to { Phase::StandUp { .. } => "standup", Phase::Policy => "policy", Phase::Release { .. } => "release", Phase::Done => "done", Phase::Damping(_) => "damping", Phase::Idle => "idle" }).collect();
     assert_eq!(phases, ["standup", "policy", "release", "done"], "{transitions:?}");
     // Control was given back: the robot is passive again.
@@ -130,4 +130,97 @@ fn safety_faults_latch_damping_in_the_same_tick() {
     let Some(Message::JointCommand(cmd)) = msgs.last() else { panic!("{msgs:?}") };
     assert!(cmd.iter().all(|j| j.position <= 2.792 + 1e-6), "{cmd:?}");
     assert!((cmd[0].position - 0.523).abs() < 1e-6 && (cmd[1].position - 0.314).abs() < 1e-6);
+}
+
+fn snapshot(onnx: Vec<u8>) -> gallop_proto::pb::PolicySnapshot {
+    gallop_proto::pb::PolicySnapshot { version: 0, sha256: gallop_proto::snapshot::sha256_hex(&onnx), onnx, manifest: None, iteration: 1, tags: vec![] }
+}
+
+fn standing_onnx() -> Vec<u8> {
+    let mut ppo = Ppo::new(LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() }, default_device());
+    let last = ppo.model.actor.layers.last_mut().unwrap();
+    last.weight = Param::from_tensor(last.weight.val().zeros_like());
+    export_onnx(&ppo.model, None, &test_manifest(vec![0]))
+}
+
+#[test]
+fn snapshots_are_verified_and_checked_before_use() {
+    use gallop_deploy::fetch::{check_manifest, load_snapshot};
+    let good = snapshot(standing_onnx());
+    load_snapshot(&good).unwrap();
+    let mut bad = good.clone();
+    bad.sha256 = "00".repeat(32);
+    let Err(e) = load_snapshot(&bad) else { panic!("a digest mismatch must be refused") };
+    assert!(e.contains("sha256"), "{e}");
+    let mut m = test_manifest(vec![0]);
+    m.joint_names.swap(0, 3);
+    assert!(check_manifest(&m).unwrap_err().contains("joint_names"));
+    let mut m = test_manifest(vec![0]);
+    m.control_dt = 0.01;
+    assert!(check_manifest(&m).unwrap_err().contains("control_dt"));
+}
+
+#[test]
+fn new_snapshots_swap_in_only_at_a_safe_moment() {
+    let mut c = running();
+    c.offer(7, standing_policy());
+    c.tick(0.3, Some((&level_state(), 1.0)));
+    assert_eq!(c.version, 0, "no swap mid-policy");
+    let mut s = level_state();
+    s.rpy_deg[0] = 40.0;
+    c.tick(0.31, Some((&s, 1.0)));
+    c.tick(0.32, Some((&s, 1.0)));
+    assert_eq!(c.version, 7, "swapped while damping");
+}
+
+#[test]
+fn agent_follows_the_broker_tag_and_keeps_running_when_the_broker_is_down() {
+    use gallop_proto::pb::trajectories_client::TrajectoriesClient;
+    use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
+    use gallop_proto::pb::SetTagRequest;
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).unwrap();
+    let url = format!("http://{}", listener.local_addr().unwrap());
+    let (down_tx, down_rx) = tokio::sync::oneshot::channel::<()>();
+    let reg = dir.path().to_path_buf();
+    let broker = rt.spawn(async move { gallop_broker::server::run(listener, gallop_broker::BrokerConfig::default(), &reg, |_| {}, async { let _ = down_rx.await; }).await });
+    std::thread::sleep(Duration::from_millis(100));
+    // Publish a standing snapshot and tag it `promoted`: the watcher hands it over verified.
+    let v = rt.block_on(async {
+        let mut t = TrajectoriesClient::connect(url.clone()).await.unwrap().max_encoding_message_size(64 << 20);
+        let info = t.publish(snapshot(standing_onnx())).await.unwrap().into_inner();
+        let mut f = PolicyFetchClient::connect(url.clone()).await.unwrap();
+        f.set_tag(SetTagRequest { tag: "promoted".into(), version: info.version }).await.unwrap();
+        info.version
+    });
+    let (tx, rx) = std::sync::mpsc::channel();
+    let stop = Arc::new(AtomicBool::new(false));
+    let (u2, s2) = (url.clone(), stop.clone());
+    let watcher = std::thread::spawn(move || gallop_deploy::fetch::watch(u2, "promoted".into(), tx, s2, Duration::from_millis(200)));
+    let (got, policy) = rx.recv_timeout(Duration::from_secs(10)).expect("the promoted snapshot arrives");
+    assert_eq!(got, v);
+    // The broker goes down; the agent runs the sim-robot on the policy it has.
+    let _ = down_tx.send(());
+    rt.block_on(broker).unwrap().unwrap();
+    let (robot_port, agent_port) = (free_port(), free_port());
+    let rcfg = SimRobotConfig { listen: format!("127.0.0.1:{robot_port}"), state_to: format!("127.0.0.1:{agent_port}"), ..Default::default() };
+    let stop_robot = Arc::new(AtomicBool::new(false));
+    let status = sim_robot::new_status();
+    let (sr, st) = (stop_robot.clone(), status.clone());
+    let robot = std::thread::spawn(move || sim_robot::run(&rcfg, sr, st));
+    let acfg = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
+    let stop_agent = Arc::new(AtomicBool::new(false));
+    let sa = stop_agent.clone();
+    let agent = std::thread::spawn(move || agent::run(acfg, policy, Some(rx), sa));
+    std::thread::sleep(Duration::from_millis(3000));
+    let s = status.lock().unwrap().clone();
+    assert!(s.base_height > 0.28, "still standing on the policy it has: {s:?}");
+    stop_agent.store(true, Ordering::Relaxed);
+    let report = agent.join().unwrap().unwrap();
+    assert!(report.policy_steps > 40, "the policy ran: {} steps", report.policy_steps);
+    stop.store(true, Ordering::Relaxed);
+    watcher.join().unwrap();
+    stop_robot.store(true, Ordering::Relaxed);
+    robot.join().unwrap().unwrap();
 }

@@ -129,6 +129,12 @@ pub struct Controller {
     next_policy_t: f64,
     /// Policy steps run.
     pub policy_steps: u64,
+    /// A verified snapshot waiting for a safe moment (standing up or damping).
+    pending: Option<(u64, Policy)>,
+    /// Snapshot version in use (0: the one given at start).
+    pub version: u64,
+    /// (time, version) of every swap.
+    pub swaps: Vec<(f64, u64)>,
 }
 
 fn arr(v: &[f32], fill: f32) -> [f32; NUM_JOINTS] {
@@ -172,28 +178,51 @@ pub fn smoothstep(x: f32) -> f32 {
 impl Controller {
     /// A controller for `policy`, whose manifest gives the robot contract.
     pub fn new(cfg: AgentConfig, policy: Policy) -> Self {
-        let m = &policy.manifest;
-        let default_q = arr(&m.default_joint_pos, 0.0);
-        let state = vec![0.0; policy.state_dim()];
-        Self {
-            obs: ObsBuilder::new(default_q, DEFAULT_SCALES),
-            default_q,
-            scale: arr(&m.action_scale, 0.25),
-            kp: arr(&m.kp, 30.0),
-            kd: arr(&m.kd, 1.0),
-            lower: arr(&m.joint_lower, f32::NEG_INFINITY),
-            upper: arr(&m.joint_upper, f32::INFINITY),
-            clip: if m.action_clip > 0.0 { m.action_clip } else { 100.0 },
+        let mut c = Self {
+            obs: ObsBuilder::new([0.0; NUM_JOINTS], DEFAULT_SCALES),
+            default_q: [0.0; NUM_JOINTS],
+            scale: [0.0; NUM_JOINTS],
+            kp: [0.0; NUM_JOINTS],
+            kd: [0.0; NUM_JOINTS],
+            lower: [0.0; NUM_JOINTS],
+            upper: [0.0; NUM_JOINTS],
+            clip: 100.0,
             phase: Phase::Idle,
             transitions: Vec::new(),
             last_action: [0.0; NUM_JOINTS],
-            state,
-            targets: default_q,
+            state: Vec::new(),
+            targets: [0.0; NUM_JOINTS],
             next_policy_t: 0.0,
             policy_steps: 0,
+            pending: None,
+            version: 0,
+            swaps: Vec::new(),
             policy,
             cfg,
-        }
+        };
+        c.adopt_contract();
+        c
+    }
+
+    /// Takes the robot contract from the current policy's manifest.
+    fn adopt_contract(&mut self) {
+        let m = &self.policy.manifest;
+        self.default_q = arr(&m.default_joint_pos, 0.0);
+        self.obs = ObsBuilder::new(self.default_q, DEFAULT_SCALES);
+        self.scale = arr(&m.action_scale, 0.25);
+        self.kp = arr(&m.kp, 30.0);
+        self.kd = arr(&m.kd, 1.0);
+        self.lower = arr(&m.joint_lower, f32::NEG_INFINITY);
+        self.upper = arr(&m.joint_upper, f32::INFINITY);
+        self.clip = if m.action_clip > 0.0 { m.action_clip } else { 100.0 };
+        self.state = vec![0.0; self.policy.state_dim()];
+        self.targets = self.default_q;
+    }
+
+    /// Offers a verified snapshot; it replaces the running one at the next safe moment
+    /// (before the policy phase, or while damping), never mid-stride.
+    pub fn offer(&mut self, version: u64, policy: Policy) {
+        self.pending = Some((version, policy));
     }
 
     fn enter(&mut self, t: f64, to: Phase) {
@@ -233,6 +262,15 @@ impl Controller {
     pub fn tick(&mut self, t: f64, latest: Option<(&RobotState, f32)>) -> Vec<Message> {
         if matches!(self.phase, Phase::Done) {
             return vec![];
+        }
+        if matches!(self.phase, Phase::Idle | Phase::StandUp { .. } | Phase::Damping(_))
+            && let Some((v, p)) = self.pending.take()
+        {
+            tracing::info!("deploy: t={t:.3}s swapping to snapshot v{v}");
+            self.policy = p;
+            self.adopt_contract();
+            self.version = v;
+            self.swaps.push((t, v));
         }
         // Safety first: in the tick that sees the fault.
         if !matches!(self.phase, Phase::Idle | Phase::Damping(_) | Phase::Release { .. }) {
@@ -307,8 +345,20 @@ impl Controller {
     }
 }
 
-/// Runs the agent against the robot until `stop`, then releases; returns the transitions.
-pub fn run(cfg: AgentConfig, policy: Policy, stop: Arc<AtomicBool>) -> std::io::Result<Vec<Transition>> {
+/// What a run did.
+#[derive(Debug, Clone)]
+pub struct RunReport {
+    /// Every phase change.
+    pub transitions: Vec<Transition>,
+    /// (time, version) of every snapshot swap.
+    pub swaps: Vec<(f64, u64)>,
+    /// Policy steps run.
+    pub policy_steps: u64,
+}
+
+/// Runs the agent against the robot until `stop`, then releases. New verified snapshots
+/// arriving on `updates` (from [`crate::fetch::watch`]) are swapped in at a safe moment.
+pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>, stop: Arc<AtomicBool>) -> std::io::Result<RunReport> {
     let sock = UdpSocket::bind(&cfg.state_listen)?;
     sock.set_nonblocking(true)?;
     let robot = cfg.robot.clone();
@@ -327,6 +377,11 @@ pub fn run(cfg: AgentConfig, policy: Policy, stop: Arc<AtomicBool>) -> std::io::
                 },
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
                 Err(e) => return Err(e),
+            }
+        }
+        if let Some(rx) = &updates {
+            while let Ok((v, p)) = rx.try_recv() {
+                c.offer(v, p);
             }
         }
         let t = start.elapsed().as_secs_f64();
@@ -350,5 +405,5 @@ pub fn run(cfg: AgentConfig, policy: Policy, stop: Arc<AtomicBool>) -> std::io::
     if malformed > 0 {
         tracing::warn!("deploy: ignored {malformed} malformed datagrams");
     }
-    Ok(c.transitions)
+    Ok(RunReport { transitions: c.transitions, swaps: c.swaps, policy_steps: c.policy_steps })
 }

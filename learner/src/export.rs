@@ -188,14 +188,15 @@ pub fn manifest(m: &ManifestInputs, state_shape: Vec<u32>) -> Manifest {
     }
 }
 
-/// A Lite3 manifest with generic joint names, the default pose, kp 30 / kd 1 and the
-/// legged_gym action scales, for tests and benchmarks that need a snapshot but no robot file.
+/// A Lite3 manifest (official joint names and order, the default pose, kp 30 / kd 1, the
+/// legged_gym action scales, the URDF's joint limits), for tests and benchmarks that need a
+/// snapshot but no robot file.
 pub fn test_manifest(state_shape: Vec<u32>) -> Manifest {
     let q0: Vec<f32> = (0..12).map(|j| [0.0, -0.65, 1.3][j % 3]).collect();
     let sc: Vec<f32> = (0..12).map(|j| [0.125, 0.25, 0.25][j % 3]).collect();
     let mut m = manifest(
         &ManifestInputs {
-            joint_names: (0..12).map(|j| format!("j{j}")).collect(),
+            joint_names: gallop_proto::obs_spec::LITE3_JOINTS.iter().map(|s| s.to_string()).collect(),
             default_joint_pos: &q0,
             action_scale: &sc,
             kp: &[30.0; 12],
