@@ -98,6 +98,9 @@ enum Cmd {
         /// Velocity command v_x, v_y, yaw rate.
         #[arg(long, value_delimiter = ',', default_value = "0,0,0")]
         command: Vec<f32>,
+        /// Also take velocity commands as UDP datagrams (3 x f32 LE) on this address.
+        #[arg(long)]
+        command_listen: Option<String>,
     },
     /// One simulated Lite3 speaking the robot side of the MotionSDK UDP protocol.
     SimRobot {
@@ -238,7 +241,7 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command } => {
+        Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command, command_listen } => {
             anyhow::ensure!(command.len() == 3, "--command takes v_x,v_y,yaw_rate");
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             let s2 = stop.clone();
@@ -268,7 +271,7 @@ fn main() -> Result<()> {
                 }
                 _ => anyhow::bail!("give exactly one of --policy FILE or --broker URL"),
             };
-            let cfg = gallop_deploy::agent::AgentConfig { robot, state_listen, command: [command[0], command[1], command[2]], ..Default::default() };
+            let cfg = gallop_deploy::agent::AgentConfig { robot, state_listen, command: [command[0], command[1], command[2]], command_listen, ..Default::default() };
             let report = gallop_deploy::agent::run(cfg, p, updates, stop)?;
             for t in &report.transitions {
                 eprintln!("deploy: t={:.3}s -> {:?}", t.t, t.to);

@@ -63,8 +63,8 @@ fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
     let h = status.lock().unwrap().base_height;
     assert!((h - target).abs() < 0.02, "stand height {h:.3} m vs {target:.3} m");
     std::thread::sleep(Duration::from_millis(300));
-    // The standing policy holds it (here 3 s; the robot never falls).
-    for _ in 0..30 {
+    // The standing policy holds it for 10 s: the robot never falls.
+    for _ in 0..100 {
         std::thread::sleep(Duration::from_millis(100));
         let s = status.lock().unwrap().clone();
         assert!(s.base_height > target - 0.06 && s.roll_pitch.iter().all(|a| a.abs() < 0.2), "fell: {s:?}");
@@ -223,4 +223,16 @@ fn agent_follows_the_broker_tag_and_keeps_running_when_the_broker_is_down() {
     watcher.join().unwrap();
     stop_robot.store(true, Ordering::Relaxed);
     robot.join().unwrap().unwrap();
+}
+
+#[test]
+fn velocity_commands_parse_and_bad_ones_are_rejected() {
+    use gallop_deploy::agent::parse_velocity_command;
+    let b: Vec<u8> = [0.5f32, -0.2, 0.3].iter().flat_map(|x| x.to_le_bytes()).collect();
+    assert_eq!(parse_velocity_command(&b), Some([0.5, -0.2, 0.3]));
+    assert_eq!(parse_velocity_command(&b[..8]), None);
+    let nan: Vec<u8> = [f32::NAN, 0.0, 0.0].iter().flat_map(|x| x.to_le_bytes()).collect();
+    assert_eq!(parse_velocity_command(&nan), None);
+    let fast: Vec<u8> = [9.0f32, 0.0, 0.0].iter().flat_map(|x| x.to_le_bytes()).collect();
+    assert_eq!(parse_velocity_command(&fast), None);
 }

@@ -48,8 +48,11 @@ pub struct AgentConfig {
     pub max_state_age_ms: f32,
     /// Damping before control is given back on release (s). Default 1.0.
     pub release_s: f32,
-    /// Velocity command (v_x, v_y, yaw rate).
+    /// Velocity command (v_x, v_y, yaw rate) at the start.
     pub command: [f32; 3],
+    /// Listen for velocity commands here (UDP datagrams of three little-endian f32:
+    /// v_x, v_y, yaw rate); None: the command stays fixed.
+    pub command_listen: Option<String>,
 }
 
 impl Default for AgentConfig {
@@ -68,6 +71,7 @@ impl Default for AgentConfig {
             max_state_age_ms: 50.0,
             release_s: 1.0,
             command: [0.0; 3],
+            command_listen: None,
         }
     }
 }
@@ -345,6 +349,16 @@ impl Controller {
     }
 }
 
+/// A velocity command datagram: three little-endian f32 (v_x, v_y, yaw rate), finite and
+/// within ±3 (m/s, rad/s); anything else is rejected.
+pub fn parse_velocity_command(b: &[u8]) -> Option<[f32; 3]> {
+    if b.len() != 12 {
+        return None;
+    }
+    let v: [f32; 3] = std::array::from_fn(|i| f32::from_le_bytes([b[4 * i], b[4 * i + 1], b[4 * i + 2], b[4 * i + 3]]));
+    v.iter().all(|x| x.is_finite() && x.abs() <= 3.0).then_some(v)
+}
+
 /// What a run did.
 #[derive(Debug, Clone)]
 pub struct RunReport {
@@ -361,6 +375,14 @@ pub struct RunReport {
 pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>, stop: Arc<AtomicBool>) -> std::io::Result<RunReport> {
     let sock = UdpSocket::bind(&cfg.state_listen)?;
     sock.set_nonblocking(true)?;
+    let commands = match &cfg.command_listen {
+        Some(addr) => {
+            let s = UdpSocket::bind(addr)?;
+            s.set_nonblocking(true)?;
+            Some(s)
+        }
+        None => None,
+    };
     let robot = cfg.robot.clone();
     let period = Duration::from_secs_f32(1.0 / cfg.command_hz);
     let mut c = Controller::new(cfg, policy);
@@ -377,6 +399,14 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
                 },
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
                 Err(e) => return Err(e),
+            }
+        }
+        if let Some(cs) = &commands {
+            while let Ok(len) = cs.recv(&mut buf) {
+                match parse_velocity_command(&buf[..len]) {
+                    Some(v) => c.cfg.command = v,
+                    None => malformed += 1,
+                }
             }
         }
         if let Some(rx) = &updates {
