@@ -9,6 +9,7 @@
 //! - `gallop render-sensors`: one robot's depth image, cube map and the tile's top view as PNG.
 //! - `gallop bench ...`: benchmarks next to their peers.
 mod bench;
+mod bench_inference;
 mod bench_learner;
 mod config;
 mod single_node;
@@ -174,6 +175,15 @@ enum BenchCmd {
         #[arg(long)]
         no_peer: bool,
     },
+    /// Deploy-path latency at batch 1 (tract next to onnxruntime) and the agent loop's.
+    Inference {
+        /// Calls per measurement.
+        #[arg(long, default_value_t = 500)]
+        iters: usize,
+        /// Skip the onnxruntime peer.
+        #[arg(long)]
+        no_peer: bool,
+    },
     /// PS-Net training steps/s on the full preset, next to PyTorch.
     Learner {
         /// Env sequences per step.
@@ -233,6 +243,7 @@ fn main() -> Result<()> {
         }
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer } } => bench::sim(robots, steps, repeats, !no_peer),
         Cmd::Bench { what: BenchCmd::Learner { envs, steps, repeats, no_peer } } => bench_learner::learner(envs, steps, repeats, !no_peer),
+        Cmd::Bench { what: BenchCmd::Inference { iters, no_peer } } => bench_inference::inference(iters, !no_peer),
         Cmd::RenderSensors { terrain, difficulty, out, config } => {
             let cfg = GallopConfig::load(config.as_deref())?;
             let files = gallop_actor::render::render_sensors(&cfg.env, &cfg.sim, &terrain, difficulty, &out).map_err(anyhow::Error::msg)?;

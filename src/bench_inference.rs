@@ -1,0 +1,116 @@
+//! `gallop bench inference`: the deploy path at batch 1 on one core. tract (what the robot and
+//! the actors run) next to onnxruntime (PyPI, one thread, `bench/ort_peer.py`) on the same
+//! ONNX file, for the MLP snapshot and PS-Net's full preset; and the agent's
+//! state-to-command latency (observation, policy, targets, encoded joint command) per policy
+//! step, from `deploy::agent::Controller::tick`.
+use anyhow::{Context, Result, bail};
+use gallop_deploy::agent::{AgentConfig, Controller, Phase};
+use gallop_deploy::policy::Policy;
+use gallop_deploy::protocol::RobotState;
+use gallop_learner::config::LearnerConfig;
+use gallop_learner::export::{export_onnx, test_manifest};
+use gallop_learner::export_psnet::export_psnet_onnx;
+use gallop_learner::ppo::{Ppo, default_device};
+use gallop_learner::psnet::{PsNet, PsNetConfig};
+use gallop_learner::rng::SplitMix64;
+use std::path::Path;
+use std::process::Command;
+use std::time::Instant;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+/// Median seconds per tract call at batch 1.
+fn tract_latency(onnx: &[u8], iters: usize) -> Result<f64> {
+    let p = Policy::load(onnx, 1).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut r = SplitMix64::new(3);
+    let obs = r.uniform_vec(p.obs_dim());
+    let depth = r.uniform_vec(p.depth_len()).iter().map(|x| 1.0 + x).collect::<Vec<_>>();
+    let state = vec![0.0; p.state_dim()];
+    for _ in 0..20 {
+        p.run_with_depth(&obs, &depth, &state).map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    let mut t = Vec::with_capacity(iters);
+    for _ in 0..iters {
+        let t0 = Instant::now();
+        std::hint::black_box(p.run_with_depth(&obs, &depth, &state).map_err(|e| anyhow::anyhow!("{e}"))?);
+        t.push(t0.elapsed().as_secs_f64());
+    }
+    Ok(median(t))
+}
+
+fn ort_latency(root: &Path, onnx: &[u8], iters: usize) -> Result<(f64, String)> {
+    let venv = root.join("target/bench-venv");
+    let py = venv.join("bin/python");
+    if !py.exists() {
+        let ok = Command::new("python3").args(["-m", "venv"]).arg(&venv).status()?.success();
+        if !ok {
+            bail!("could not create {}", venv.display());
+        }
+    }
+    if !Command::new(&py).args(["-c", "import onnxruntime"]).status()?.success() {
+        eprintln!("bench: installing PyPI onnxruntime into {} (first run only)...", venv.display());
+        if !Command::new(venv.join("bin/pip")).args(["install", "-q", "onnxruntime", "numpy"]).status()?.success() {
+            bail!("could not install onnxruntime");
+        }
+    }
+    let file = std::env::temp_dir().join(format!("gallop-bench-{}.onnx", std::process::id()));
+    std::fs::write(&file, onnx)?;
+    let out = Command::new(py).arg(root.join("bench/ort_peer.py")).arg(serde_json::json!({"onnx": file, "iters": iters}).to_string()).output().context("run the onnxruntime peer")?;
+    std::fs::remove_file(&file).ok();
+    if !out.status.success() {
+        bail!("onnxruntime peer failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("peer output")?;
+    Ok((v["median_s"].as_f64().unwrap_or(f64::NAN), v["onnxruntime"].as_str().unwrap_or("?").to_string()))
+}
+
+/// Median seconds of the agent's policy ticks (state in -> joint command out).
+fn loop_latency(onnx: &[u8], ticks: usize) -> Result<f64> {
+    let p = Policy::load(onnx, 1).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut c = Controller::new(AgentConfig { standup_s: 0.01, settle_s: 0.0, ..Default::default() }, p);
+    let s = RobotState { q: std::array::from_fn(|j| [0.0, -0.65, 1.3][j % 3]), ..Default::default() };
+    let mut t = 0.0;
+    while c.phase != Phase::Policy {
+        c.tick(t, Some((&s, 1.0)));
+        t += 0.002;
+    }
+    let mut lat = Vec::with_capacity(ticks);
+    for _ in 0..ticks {
+        t += 0.02; // every tick is a policy step
+        let t0 = Instant::now();
+        let msgs = c.tick(t, Some((&s, 1.0)));
+        let bytes: usize = msgs.iter().map(|m| gallop_deploy::protocol::encode(m).len()).sum();
+        std::hint::black_box(bytes);
+        lat.push(t0.elapsed().as_secs_f64());
+    }
+    Ok(median(lat))
+}
+
+/// Runs the inference benchmark.
+pub fn inference(iters: usize, peer: bool) -> Result<()> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mlp = {
+        let ppo = Ppo::new(LearnerConfig::default(), default_device());
+        export_onnx(&ppo.model, Some(&ppo.obs_norm), &test_manifest(vec![0]))
+    };
+    let psnet = {
+        let cfg = PsNetConfig::default();
+        let mut m = test_manifest(vec![cfg.gru as u32]);
+        m.depth_input_name = gallop_learner::export_psnet::DEPTH.into();
+        m.depth_shape = cfg.depth.iter().map(|&d| d as u32).collect();
+        export_psnet_onnx(&PsNet::new(&cfg, &default_device()), &m)
+    };
+    println!("gallop bench inference: batch 1, one core, median of {iters} calls");
+    println!("{:<36} {:>12} {:>14} {:>8}", "snapshot", "tract", "onnxruntime", "ratio");
+    for (name, onnx) in [("MLP 512-256-128 (flat)", &mlp), ("PS-Net full preset (48x64 depth)", &psnet)] {
+        let ours = tract_latency(onnx, iters)?;
+        let (theirs, ver) = if peer { ort_latency(root, onnx, iters)? } else { (f64::NAN, "-".into()) };
+        println!("{name:<36} {:>9.3} ms {:>11.3} ms {:>7.2}x   (onnxruntime {ver}; goals <= 1 ms, <= 1.5x)", ours * 1e3, theirs * 1e3, ours / theirs);
+    }
+    let l = loop_latency(&mlp, iters)?;
+    println!("agent state-to-command latency per policy step (MLP): {:.3} ms median", l * 1e3);
+    Ok(())
+}
