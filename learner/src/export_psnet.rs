@@ -5,7 +5,7 @@
 //! [B, G]` (the GRU state; the caller zeroes it at an episode start, exactly as the masked
 //! GRU does in training). Outputs `actions [B, 12]`, `state_out [B, G]`, `v_hat [B, 3]`,
 //! `log_std [12]`. Every op maps one-to-one to `psnet`'s burn code: Conv (kernel = stride),
-//! Elu, MatMul/Add, LayerNorm spelled out (ReduceMean, Sub, Mul, Sqrt, Div), Softmax, the GRU
+//! Elu, MatMul/Add, LayerNormalization, Softmax, the GRU
 //! gates (Slice, Sigmoid, Tanh). The manifest sits in `metadata_props`.
 use crate::export::{self, names};
 use crate::model::Mlp;
@@ -123,26 +123,17 @@ impl Graph {
         self.op("ReduceMean", &[x], vec![ints("axes", &[axis]), int("keepdims", keep as i64)])
     }
 
+    /// ONNX LayerNormalization (opset 17) over the last axis, epsilon as burn's.
     fn layer_norm(&mut self, x: &str, ln: &LayerNorm) -> String {
-        let mu = self.mean(x, -1, true);
-        let d = self.op("Sub", &[x, &mu], vec![]);
-        let sq = self.op("Mul", &[&d, &d], vec![]);
-        let var = self.mean(&sq, -1, true);
-        let eps = self.constant("eps", &[], &[LN_EPS]);
-        let ve = self.op("Add", &[&var, &eps], vec![]);
-        let sd = self.op("Sqrt", &[&ve], vec![]);
-        let y = self.op("Div", &[&d, &sd], vec![]);
         let g = ln.gamma.val();
-        let g = self.constant("gamma", &g.dims(), &host(g));
-        let y = self.op("Mul", &[&y, &g], vec![]);
-        match &ln.beta {
-            Some(b) => {
-                let b = b.val();
-                let b = self.constant("beta", &b.dims(), &host(b));
-                self.op("Add", &[&y, &b], vec![])
-            }
-            None => y,
-        }
+        let d = g.dims()[0];
+        let g = self.constant("gamma", &[d], &host(g));
+        let b = match &ln.beta {
+            Some(b) => self.constant("beta", &[d], &host(b.val())),
+            None => self.constant("beta", &[d], &vec![0.0; d]),
+        };
+        let eps = AttributeProto { name: "epsilon".into(), r#type: 1, f: LN_EPS, ..Default::default() };
+        self.op("LayerNormalization", &[x, &g, &b], vec![int("axis", -1), eps])
     }
 
     /// A patch convolution as an ONNX Conv (kernel = stride); the Linear's rows are the
