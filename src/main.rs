@@ -102,6 +102,12 @@ enum Cmd {
         /// Also take velocity commands as UDP datagrams (3 x f32 LE) on this address.
         #[arg(long)]
         command_listen: Option<String>,
+        /// Vision policies: depth frames from `gallop sim-robot --depth-to` on this address.
+        #[arg(long)]
+        depth_listen: Option<String>,
+        /// Vision policies: a recorded depth file ([F, H, W] f32 LE) replayed at 10 Hz.
+        #[arg(long)]
+        depth_file: Option<PathBuf>,
     },
     /// One simulated Lite3 speaking the robot side of the MotionSDK UDP protocol.
     SimRobot {
@@ -120,6 +126,12 @@ enum Cmd {
         /// Difficulty of that tile.
         #[arg(long, default_value_t = 0.5)]
         difficulty: f32,
+        /// Stream the front depth camera's frames to this address.
+        #[arg(long)]
+        depth_to: Option<String>,
+        /// Depth frame size H,W.
+        #[arg(long, value_delimiter = ',', default_value = "48,64")]
+        depth_resolution: Vec<usize>,
     },
     /// Run one actor against a broker.
     Actor {
@@ -252,7 +264,7 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command, command_listen } => {
+        Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command, command_listen, depth_listen, depth_file } => {
             anyhow::ensure!(command.len() == 3, "--command takes v_x,v_y,yaw_rate");
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             let s2 = stop.clone();
@@ -283,14 +295,27 @@ fn main() -> Result<()> {
                 _ => anyhow::bail!("give exactly one of --policy FILE or --broker URL"),
             };
             let cfg = gallop_deploy::agent::AgentConfig { robot, state_listen, command: [command[0], command[1], command[2]], command_listen, ..Default::default() };
-            let report = gallop_deploy::agent::run(cfg, p, updates, stop)?;
+            let depth = match (depth_listen, depth_file) {
+                (Some(a), None) => Some(gallop_deploy::depth::DepthSource::udp(&a)?),
+                (None, Some(f)) => {
+                    let s = &p.manifest.depth_shape;
+                    anyhow::ensure!(s.len() == 2, "--depth-file: the snapshot takes no depth input");
+                    Some(gallop_deploy::depth::DepthSource::file(&f, s[0] as usize, s[1] as usize, 10.0).map_err(anyhow::Error::msg)?)
+                }
+                (None, None) => None,
+                _ => anyhow::bail!("give at most one of --depth-listen and --depth-file"),
+            };
+            anyhow::ensure!(p.depth_len() == 0 || depth.is_some(), "this snapshot is a vision policy: give --depth-listen or --depth-file");
+            let report = gallop_deploy::agent::run(cfg, p, updates, depth, stop)?;
             for t in &report.transitions {
                 eprintln!("deploy: t={:.3}s -> {:?}", t.t, t.to);
             }
             Ok(())
         }
-        Cmd::SimRobot { listen, state_to, rate, terrain, difficulty } => {
-            let cfg = gallop_actor::sim_robot::SimRobotConfig { listen, state_to, rate_hz: rate, terrain: terrain.map(|t| (t, difficulty)), ..Default::default() };
+        Cmd::SimRobot { listen, state_to, rate, terrain, difficulty, depth_to, depth_resolution } => {
+            anyhow::ensure!(depth_resolution.len() == 2, "--depth-resolution takes H,W");
+            let depth = gallop_actor::sensors::DepthConfig { resolution: [depth_resolution[0], depth_resolution[1]], ..Default::default() };
+            let cfg = gallop_actor::sim_robot::SimRobotConfig { listen, state_to, rate_hz: rate, terrain: terrain.map(|t| (t, difficulty)), depth_to, depth, ..Default::default() };
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             let s2 = stop.clone();
             rt.spawn(async move {

@@ -19,11 +19,7 @@ use std::time::Duration;
 
 /// A standing policy: its last layer is zero, so every action is 0 (the default pose).
 fn standing_policy() -> Policy {
-    let mut ppo = Ppo::new(LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() }, default_device());
-    let last = ppo.model.actor.layers.last_mut().unwrap();
-    last.weight = Param::from_tensor(last.weight.val().zeros_like());
-    last.bias = last.bias.take().map(|b| Param::from_tensor(b.val().zeros_like()));
-    Policy::load(&export_onnx(&ppo.model, None, &test_manifest(vec![0])), 1).unwrap()
+    Policy::load(&standing_onnx(), 1).unwrap()
 }
 
 /// Base height of the default pose on flat ground: forward kinematics, feet on the floor.
@@ -56,7 +52,7 @@ fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
     let acfg = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
     let stop_agent = Arc::new(AtomicBool::new(false));
     let sa = stop_agent.clone();
-    let agent = std::thread::spawn(move || agent::run(acfg, standing_policy(), None, sa));
+    let agent = std::thread::spawn(move || agent::run(acfg, standing_policy(), None, None, sa));
     // Stand-up: at the end of the settle (1.5 s spline + 0.5 s), with the stand-up gains.
     std::thread::sleep(Duration::from_millis(1900));
     let target = stand_height();
@@ -136,10 +132,12 @@ fn snapshot(onnx: Vec<u8>) -> gallop_proto::pb::PolicySnapshot {
     gallop_proto::pb::PolicySnapshot { version: 0, sha256: gallop_proto::snapshot::sha256_hex(&onnx), onnx, manifest: None, iteration: 1, tags: vec![] }
 }
 
+/// The standing policy's snapshot bytes.
 fn standing_onnx() -> Vec<u8> {
     let mut ppo = Ppo::new(LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() }, default_device());
     let last = ppo.model.actor.layers.last_mut().unwrap();
     last.weight = Param::from_tensor(last.weight.val().zeros_like());
+    last.bias = last.bias.take().map(|b| Param::from_tensor(b.val().zeros_like()));
     export_onnx(&ppo.model, None, &test_manifest(vec![0]))
 }
 
@@ -212,7 +210,7 @@ fn agent_follows_the_broker_tag_and_keeps_running_when_the_broker_is_down() {
     let acfg = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
     let stop_agent = Arc::new(AtomicBool::new(false));
     let sa = stop_agent.clone();
-    let agent = std::thread::spawn(move || agent::run(acfg, policy, Some(rx), sa));
+    let agent = std::thread::spawn(move || agent::run(acfg, policy, Some(rx), None, sa));
     std::thread::sleep(Duration::from_millis(3000));
     let s = status.lock().unwrap().clone();
     assert!(s.base_height > 0.28, "still standing on the policy it has: {s:?}");
@@ -235,4 +233,59 @@ fn velocity_commands_parse_and_bad_ones_are_rejected() {
     assert_eq!(parse_velocity_command(&nan), None);
     let fast: Vec<u8> = [9.0f32, 0.0, 0.0].iter().flat_map(|x| x.to_le_bytes()).collect();
     assert_eq!(parse_velocity_command(&fast), None);
+}
+
+/// A standing PS-Net (small preset): its policy head's last layer is zero.
+fn standing_vision_policy() -> Policy {
+    use gallop_learner::psnet::{PsNet, PsNetConfig};
+    let cfg = PsNetConfig::small();
+    let mut net = PsNet::new(&cfg, &default_device());
+    let last = net.policy.layers.last_mut().unwrap();
+    last.weight = Param::from_tensor(last.weight.val().zeros_like());
+    last.bias = last.bias.take().map(|b| Param::from_tensor(b.val().zeros_like()));
+    let mut m = test_manifest(vec![cfg.gru as u32]);
+    m.depth_input_name = gallop_learner::export_psnet::DEPTH.into();
+    m.depth_shape = cfg.depth.iter().map(|&d| d as u32).collect();
+    Policy::load(&gallop_learner::export_psnet::export_psnet_onnx(&net, &m), 1).unwrap()
+}
+
+#[test]
+fn a_vision_policy_runs_end_to_end_on_the_sim_robots_depth_stream() {
+    let (robot_port, agent_port, depth_port) = (free_port(), free_port(), free_port());
+    let rcfg = SimRobotConfig {
+        listen: format!("127.0.0.1:{robot_port}"),
+        state_to: format!("127.0.0.1:{agent_port}"),
+        depth_to: Some(format!("127.0.0.1:{depth_port}")),
+        depth: gallop_actor::sensors::DepthConfig { resolution: [24, 32], ..Default::default() },
+        ..Default::default()
+    };
+    let stop_robot = Arc::new(AtomicBool::new(false));
+    let status = sim_robot::new_status();
+    let (sr, st) = (stop_robot.clone(), status.clone());
+    let robot = std::thread::spawn(move || sim_robot::run(&rcfg, sr, st));
+    let acfg = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
+    let depth = gallop_deploy::depth::DepthSource::udp(&format!("127.0.0.1:{depth_port}")).unwrap();
+    let stop_agent = Arc::new(AtomicBool::new(false));
+    let sa = stop_agent.clone();
+    let agent = std::thread::spawn(move || agent::run(acfg, standing_vision_policy(), None, Some(depth), sa));
+    std::thread::sleep(Duration::from_millis(3500));
+    let s = status.lock().unwrap().clone();
+    stop_agent.store(true, Ordering::Relaxed);
+    let report = agent.join().unwrap().unwrap();
+    stop_robot.store(true, Ordering::Relaxed);
+    robot.join().unwrap().unwrap();
+    assert!(!report.transitions.iter().any(|t| matches!(t.to, Phase::Damping(_))), "{:?}", report.transitions);
+    assert!(report.policy_steps > 50 && report.depth_frames > 25, "policy {} steps on {} depth frames", report.policy_steps, report.depth_frames);
+    assert!(s.base_height > 0.28, "the vision policy keeps it standing: {s:?}");
+}
+
+#[test]
+fn depth_frames_round_trip_and_bad_ones_are_refused() {
+    use gallop_deploy::depth::{decode_frame, encode_frame};
+    let b = encode_frame(5, 2, 3, &[0.0, 1.0, 2.0, 0.5, 0.25, 1.5]);
+    assert_eq!(decode_frame(&b).unwrap(), (5, 2, 3, vec![0.0, 1.0, 2.0, 0.5, 0.25, 1.5]));
+    assert!(decode_frame(&b[..b.len() - 1]).unwrap_err().contains("bytes"));
+    let nan = encode_frame(1, 1, 1, &[f32::NAN]);
+    assert!(decode_frame(&nan).is_err());
+    assert!(decode_frame(b"nope").is_err());
 }

@@ -38,6 +38,11 @@ pub struct SimRobotConfig {
     pub terrain: Option<(String, f32)>,
     /// Physics settings (kp/kd there are unused: the commands carry the gains).
     pub sim: SimConfig,
+    /// Also stream the front depth camera's frames here (`gallop_deploy::depth` datagrams),
+    /// rendered as the actors render them (refresh, latency, noise); None: no camera.
+    pub depth_to: Option<String>,
+    /// The camera.
+    pub depth: crate::sensors::DepthConfig,
 }
 
 impl Default for SimRobotConfig {
@@ -51,6 +56,8 @@ impl Default for SimRobotConfig {
             damping_kd: 1.0,
             terrain: None,
             sim: SimConfig::default(),
+            depth_to: None,
+            depth: crate::sensors::DepthConfig::default(),
         }
     }
 }
@@ -104,6 +111,7 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
     let mut world = World::new(&model, 1, &sim);
     let mut floor = 0.0;
     let mut spawn = Vector::new(0.0, 0.0, 0.0);
+    let mut rays = crate::sensors::TerrainRays::new([], 0.0);
     if let Some((kind, d)) = &cfg.terrain {
         if !TERRAIN_TYPES.contains(&kind.as_str()) {
             return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("terrain {kind:?}: unknown (known: {})", TERRAIN_TYPES.join(", "))));
@@ -114,6 +122,7 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
         for b in t.boxes() {
             world.add_box(b.center, b.half);
         }
+        rays = crate::sensors::TerrainRays::from_terrain(&t);
         let tile = t.tile(1, 0);
         let [x, y, z] = tile.spawn(&tc);
         spawn = Vector::new(x, y, z);
@@ -134,6 +143,14 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
     let mut step = 0u64;
     let mut buf = [0u8; 2048];
     let mut prev_v = Vector::ZERO;
+    let depth_to: Option<SocketAddr> = match &cfg.depth_to {
+        Some(a) => Some(a.parse().map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("depth_to {a}: {e}")))?),
+        None => None,
+    };
+    let mut camera = crate::sensors::CameraRig::nominal(&cfg.depth);
+    let mut cam_rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(7);
+    let frame_every = ((1.0 / cfg.depth.refresh_hz) / cfg.physics_dt).round().max(1.0) as u64;
+    let (mut frame_id, mut sent_id) = (0u64, 0u64);
     while !stop.load(Ordering::Relaxed) {
         // Inputs.
         loop {
@@ -204,6 +221,19 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
             states += 1;
             let mut s = status.lock().expect("status lock");
             *s = Status { mode, commands, malformed, states, base_height: st.pos.z - floor, roll_pitch: [r[0], r[1]] };
+        }
+        if let Some(to) = depth_to {
+            let now = step as f64 * cfg.physics_dt as f64;
+            if step % frame_every == 1 {
+                frame_id += 1;
+                camera.capture(&crate::sensors::RayScene::Terrain(&rays), world.base_pose(0), now, frame_id, &cfg.depth, &mut cam_rng);
+            }
+            let (id, img) = camera.deliver(now, cfg.depth.latency_s);
+            if id != sent_id && id != 0 {
+                let [h, w] = cfg.depth.resolution;
+                let _ = sock.send_to(&gallop_deploy::depth::encode_frame(id as u32, h, w, img), to);
+                sent_id = id;
+            }
         }
         // Real time: the next tick at start + step * dt.
         let due = start + dt * step as u32;

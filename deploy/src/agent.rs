@@ -50,6 +50,8 @@ pub struct AgentConfig {
     pub release_s: f32,
     /// Velocity command (v_x, v_y, yaw rate) at the start.
     pub command: [f32; 3],
+    /// A depth frame older than this is a fault for vision policies (s). Default 0.5.
+    pub max_depth_age_s: f32,
     /// Listen for velocity commands here (UDP datagrams of three little-endian f32:
     /// v_x, v_y, yaw rate); None: the command stays fixed.
     pub command_listen: Option<String>,
@@ -72,6 +74,7 @@ impl Default for AgentConfig {
             release_s: 1.0,
             command: [0.0; 3],
             command_listen: None,
+            max_depth_age_s: 0.5,
         }
     }
 }
@@ -139,6 +142,10 @@ pub struct Controller {
     pub version: u64,
     /// (time, version) of every swap.
     pub swaps: Vec<(f64, u64)>,
+    /// Vision policies: the newest depth frame and when it arrived (s).
+    depth: Option<(Vec<f32>, f64)>,
+    /// Depth frames received.
+    pub depth_frames: u64,
 }
 
 fn arr(v: &[f32], fill: f32) -> [f32; NUM_JOINTS] {
@@ -201,6 +208,8 @@ impl Controller {
             pending: None,
             version: 0,
             swaps: Vec::new(),
+            depth: None,
+            depth_frames: 0,
             policy,
             cfg,
         };
@@ -221,6 +230,12 @@ impl Controller {
         self.clip = if m.action_clip > 0.0 { m.action_clip } else { 100.0 };
         self.state = vec![0.0; self.policy.state_dim()];
         self.targets = self.default_q;
+    }
+
+    /// A new depth frame at time `t` (vision policies).
+    pub fn depth_frame(&mut self, t: f64, frame: Vec<f32>) {
+        self.depth = Some((frame, t));
+        self.depth_frames += 1;
     }
 
     /// Offers a verified snapshot; it replaces the running one at the next safe moment
@@ -278,10 +293,17 @@ impl Controller {
         }
         // Safety first: in the tick that sees the fault.
         if !matches!(self.phase, Phase::Idle | Phase::Damping(_) | Phase::Release { .. }) {
-            let fault = match latest {
+            let mut fault = match latest {
                 None => Some("no state".to_string()),
                 Some((s, age)) => safety_fault(s, age, &self.cfg),
             };
+            if fault.is_none() && matches!(self.phase, Phase::Policy) && self.policy.depth_len() > 0 {
+                match &self.depth {
+                    None => fault = Some("no depth frame".into()),
+                    Some((_, at)) if t - at > self.cfg.max_depth_age_s as f64 => fault = Some(format!("depth frame {:.2} s old", t - at)),
+                    _ => {}
+                }
+            }
             if let Some(reason) = fault {
                 self.enter(t, Phase::Damping(reason));
             }
@@ -316,7 +338,11 @@ impl Controller {
                     let s = latest.expect("checked above").0;
                     let f = self.obs.frame(&proprio(s), self.cfg.command, &self.last_action);
                     self.obs.push(&f);
-                    match self.policy.run(self.obs.policy_input(), &self.state) {
+                    let depth: &[f32] = match &self.depth {
+                        Some((d, _)) if self.policy.depth_len() > 0 => d,
+                        _ => &[],
+                    };
+                    match self.policy.run_with_depth(self.obs.policy_input(), depth, &self.state) {
                         Ok(out) => {
                             self.state = out.state;
                             self.apply_action(t, &out.actions);
@@ -368,11 +394,13 @@ pub struct RunReport {
     pub swaps: Vec<(f64, u64)>,
     /// Policy steps run.
     pub policy_steps: u64,
+    /// Depth frames received.
+    pub depth_frames: u64,
 }
 
 /// Runs the agent against the robot until `stop`, then releases. New verified snapshots
 /// arriving on `updates` (from [`crate::fetch::watch`]) are swapped in at a safe moment.
-pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>, stop: Arc<AtomicBool>) -> std::io::Result<RunReport> {
+pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>, mut depth: Option<crate::depth::DepthSource>, stop: Arc<AtomicBool>) -> std::io::Result<RunReport> {
     let sock = UdpSocket::bind(&cfg.state_listen)?;
     sock.set_nonblocking(true)?;
     let commands = match &cfg.command_listen {
@@ -415,6 +443,14 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
             }
         }
         let t = start.elapsed().as_secs_f64();
+        if let Some(src) = depth.as_mut() {
+            let shape = &c.policy.manifest.depth_shape;
+            if shape.len() == 2
+                && let Some(f) = src.poll(shape[0] as usize, shape[1] as usize, &mut malformed)
+            {
+                c.depth_frame(t, f);
+            }
+        }
         if stop.load(Ordering::Relaxed) {
             c.release(t);
         }
@@ -435,5 +471,5 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
     if malformed > 0 {
         tracing::warn!("deploy: ignored {malformed} malformed datagrams");
     }
-    Ok(RunReport { transitions: c.transitions, swaps: c.swaps, policy_steps: c.policy_steps })
+    Ok(RunReport { transitions: c.transitions, swaps: c.swaps, policy_steps: c.policy_steps, depth_frames: c.depth_frames })
 }

@@ -5,10 +5,12 @@
 //! - [`policy`]: runs a policy snapshot (ONNX) with tract, recurrent state in and out.
 //! - [`protocol`]: the Lite3 MotionSDK UDP frames (check, parse, encode).
 //! - [`agent`]: the control loop: stand-up, policy, release; safety latches to damping.
+//! - [`depth`]: depth sources for vision policies (sim-robot stream, recording).
 //! - [`fetch`]: follow a tag on the broker, verify digests and manifests, load snapshots.
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod depth;
 pub mod fetch;
 pub mod obs;
 pub mod policy;
