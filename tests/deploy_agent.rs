@@ -41,28 +41,62 @@ fn free_port() -> u16 {
     UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
+/// A sim-robot on loopback, and the agent settings that talk to it.
+struct Rig {
+    agent: AgentConfig,
+    stop: Arc<AtomicBool>,
+    status: Arc<std::sync::Mutex<sim_robot::Status>>,
+    handle: std::thread::JoinHandle<std::io::Result<()>>,
+}
+
+impl Rig {
+    /// Starts the robot; `depth` streams its camera frames ([H, W]) to that port.
+    fn start(depth: Option<(u16, [usize; 2])>) -> Self {
+        let (robot_port, agent_port) = (free_port(), free_port());
+        let mut rcfg = SimRobotConfig { listen: format!("127.0.0.1:{robot_port}"), state_to: format!("127.0.0.1:{agent_port}"), ..Default::default() };
+        if let Some((port, resolution)) = depth {
+            rcfg.depth_to = Some(format!("127.0.0.1:{port}"));
+            rcfg.depth = gallop_actor::sensors::DepthConfig { resolution, ..Default::default() };
+        }
+        let stop = Arc::new(AtomicBool::new(false));
+        let status = sim_robot::new_status();
+        let (sr, st) = (stop.clone(), status.clone());
+        let handle = std::thread::spawn(move || sim_robot::run(&rcfg, sr, st));
+        let agent = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
+        Self { agent, stop, status, handle }
+    }
+
+    fn status(&self) -> sim_robot::Status {
+        self.status.lock().unwrap().clone()
+    }
+
+    fn shutdown(self) {
+        self.stop.store(true, Ordering::Relaxed);
+        self.handle.join().unwrap().unwrap();
+    }
+}
+
+/// Runs the agent on a thread; returns its stop flag and handle.
+fn spawn_agent(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>, depth: Option<gallop_deploy::depth::DepthSource>) -> (Arc<AtomicBool>, std::thread::JoinHandle<std::io::Result<agent::RunReport>>) {
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = stop.clone();
+    (stop, std::thread::spawn(move || agent::run(cfg, policy, updates, depth, s)))
+}
+
 #[test]
 fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
-    let (robot_port, agent_port) = (free_port(), free_port());
-    let rcfg = SimRobotConfig { listen: format!("127.0.0.1:{robot_port}"), state_to: format!("127.0.0.1:{agent_port}"), ..Default::default() };
-    let stop_robot = Arc::new(AtomicBool::new(false));
-    let status = sim_robot::new_status();
-    let (sr, st) = (stop_robot.clone(), status.clone());
-    let robot = std::thread::spawn(move || sim_robot::run(&rcfg, sr, st));
-    let acfg = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
-    let stop_agent = Arc::new(AtomicBool::new(false));
-    let sa = stop_agent.clone();
-    let agent = std::thread::spawn(move || agent::run(acfg, standing_policy(), None, None, sa));
+    let rig = Rig::start(None);
+    let (stop_agent, agent) = spawn_agent(rig.agent.clone(), standing_policy(), None, None);
     // Stand-up: at the end of the settle (1.5 s spline + 0.5 s), with the stand-up gains.
     std::thread::sleep(Duration::from_millis(1900));
     let target = stand_height();
-    let h = status.lock().unwrap().base_height;
+    let h = rig.status().base_height;
     assert!((h - target).abs() < 0.02, "stand height {h:.3} m vs {target:.3} m");
     std::thread::sleep(Duration::from_millis(300));
     // The standing policy holds it for 10 s: the robot never falls.
     for _ in 0..100 {
         std::thread::sleep(Duration::from_millis(100));
-        let s = status.lock().unwrap().clone();
+        let s = rig.status();
         assert!(s.base_height > target - 0.06 && s.roll_pitch.iter().all(|a| a.abs() < 0.2), "fell: {s:?}");
     }
     stop_agent.store(true, Ordering::Relaxed);
@@ -71,9 +105,8 @@ fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
     assert_eq!(phases, ["standup", "policy", "release", "done"], "{transitions:?}");
     // Control was given back: the robot is passive again.
     std::thread::sleep(Duration::from_millis(50));
-    assert_eq!(status.lock().unwrap().mode, sim_robot::Mode::Passive);
-    stop_robot.store(true, Ordering::Relaxed);
-    robot.join().unwrap().unwrap();
+    assert_eq!(rig.status().mode, sim_robot::Mode::Passive);
+    rig.shutdown();
 }
 
 fn level_state() -> RobotState {
@@ -201,26 +234,17 @@ fn agent_follows_the_broker_tag_and_keeps_running_when_the_broker_is_down() {
     // The broker goes down; the agent runs the sim-robot on the policy it has.
     let _ = down_tx.send(());
     rt.block_on(broker).unwrap().unwrap();
-    let (robot_port, agent_port) = (free_port(), free_port());
-    let rcfg = SimRobotConfig { listen: format!("127.0.0.1:{robot_port}"), state_to: format!("127.0.0.1:{agent_port}"), ..Default::default() };
-    let stop_robot = Arc::new(AtomicBool::new(false));
-    let status = sim_robot::new_status();
-    let (sr, st) = (stop_robot.clone(), status.clone());
-    let robot = std::thread::spawn(move || sim_robot::run(&rcfg, sr, st));
-    let acfg = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
-    let stop_agent = Arc::new(AtomicBool::new(false));
-    let sa = stop_agent.clone();
-    let agent = std::thread::spawn(move || agent::run(acfg, policy, Some(rx), None, sa));
+    let rig = Rig::start(None);
+    let (stop_agent, agent) = spawn_agent(rig.agent.clone(), policy, Some(rx), None);
     std::thread::sleep(Duration::from_millis(3000));
-    let s = status.lock().unwrap().clone();
+    let s = rig.status();
     assert!(s.base_height > 0.28, "still standing on the policy it has: {s:?}");
     stop_agent.store(true, Ordering::Relaxed);
     let report = agent.join().unwrap().unwrap();
     assert!(report.policy_steps > 40, "the policy ran: {} steps", report.policy_steps);
     stop.store(true, Ordering::Relaxed);
     watcher.join().unwrap();
-    stop_robot.store(true, Ordering::Relaxed);
-    robot.join().unwrap().unwrap();
+    rig.shutdown();
 }
 
 #[test]
@@ -251,29 +275,15 @@ fn standing_vision_policy() -> Policy {
 
 #[test]
 fn a_vision_policy_runs_end_to_end_on_the_sim_robots_depth_stream() {
-    let (robot_port, agent_port, depth_port) = (free_port(), free_port(), free_port());
-    let rcfg = SimRobotConfig {
-        listen: format!("127.0.0.1:{robot_port}"),
-        state_to: format!("127.0.0.1:{agent_port}"),
-        depth_to: Some(format!("127.0.0.1:{depth_port}")),
-        depth: gallop_actor::sensors::DepthConfig { resolution: [24, 32], ..Default::default() },
-        ..Default::default()
-    };
-    let stop_robot = Arc::new(AtomicBool::new(false));
-    let status = sim_robot::new_status();
-    let (sr, st) = (stop_robot.clone(), status.clone());
-    let robot = std::thread::spawn(move || sim_robot::run(&rcfg, sr, st));
-    let acfg = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
+    let depth_port = free_port();
+    let rig = Rig::start(Some((depth_port, [24, 32])));
     let depth = gallop_deploy::depth::DepthSource::udp(&format!("127.0.0.1:{depth_port}")).unwrap();
-    let stop_agent = Arc::new(AtomicBool::new(false));
-    let sa = stop_agent.clone();
-    let agent = std::thread::spawn(move || agent::run(acfg, standing_vision_policy(), None, Some(depth), sa));
+    let (stop_agent, agent) = spawn_agent(rig.agent.clone(), standing_vision_policy(), None, Some(depth));
     std::thread::sleep(Duration::from_millis(3500));
-    let s = status.lock().unwrap().clone();
+    let s = rig.status();
     stop_agent.store(true, Ordering::Relaxed);
     let report = agent.join().unwrap().unwrap();
-    stop_robot.store(true, Ordering::Relaxed);
-    robot.join().unwrap().unwrap();
+    rig.shutdown();
     assert!(!report.transitions.iter().any(|t| matches!(t.to, Phase::Damping(_))), "{:?}", report.transitions);
     assert!(report.policy_steps > 50 && report.depth_frames > 25, "policy {} steps on {} depth frames", report.policy_steps, report.depth_frames);
     assert!(s.base_height > 0.28, "the vision policy keeps it standing: {s:?}");
