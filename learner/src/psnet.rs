@@ -20,7 +20,7 @@
 //! Every convolution has kernel = stride (a patch embedding): a reshape plus a matmul,
 //! fast on every backend and one ONNX Conv. Frames repeat across the policy steps of a 10 Hz
 //! camera, so the CNNs run once per unique frame of a pool and the tokens are gathered by
-//! index ([`PsNet::encode_depth_pool`]).
+//! index ([`PsNet::encode_depth_pool`] for the depth, [`Privileged`] for the cube maps).
 use crate::model::Mlp;
 use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
