@@ -170,23 +170,38 @@ impl Graph {
         self.transpose(&x, &[0, 2, 1])
     }
 
-    /// Self-attention of `x [B, L, D]` (query = key = value input).
+    /// Self-attention of `x [B, L, D]` (query = key = value input). The q, k and v
+    /// projections are one MatMul (`[D, 3D]`) and the 1/sqrt(d_head) score scale is folded
+    /// into the q weights: the same function with fewer ops.
     fn attention(&mut self, x: &str, a: &Attention, l: i64, d: i64) -> String {
         let h = a.heads as i64;
         let dh = d / h;
-        let heads = |g: &mut Graph, y: &str, perm: &[i64]| {
-            let y = g.reshape(y, &[0, l, h, dh]);
+        let du = d as usize;
+        let scale = 1.0 / (dh as f32).sqrt();
+        let (wq, wk, wv) = (host(a.q.weight.val()), host(a.k.weight.val()), host(a.v.weight.val()));
+        let bias = |l: &Linear| l.bias.as_ref().map_or(vec![0.0; du], |b| host(b.val()));
+        let (bq, bk, bv) = (bias(&a.q), bias(&a.k), bias(&a.v));
+        // Row i of the fused weight is [wq[i] * scale, wk[i], wv[i]].
+        let mut w = Vec::with_capacity(3 * du * du);
+        for i in 0..du {
+            w.extend(wq[i * du..(i + 1) * du].iter().map(|x| x * scale));
+            w.extend_from_slice(&wk[i * du..(i + 1) * du]);
+            w.extend_from_slice(&wv[i * du..(i + 1) * du]);
+        }
+        let b: Vec<f32> = bq.iter().map(|x| x * scale).chain(bk).chain(bv).collect();
+        let wn = self.constant("w_qkv", &[du, 3 * du], &w);
+        let bn = self.constant("b_qkv", &[3 * du], &b);
+        let mm = self.op("MatMul", &[x, &wn], vec![]);
+        let qkv = self.op("Add", &[&mm, &bn], vec![]);
+        let heads = |g: &mut Graph, i: i64, perm: &[i64]| {
+            let y = g.slice(&qkv, 2, i * d, (i + 1) * d);
+            let y = g.reshape(&y, &[0, l, h, dh]);
             g.transpose(&y, perm)
         };
-        let q = self.linear(x, &a.q);
-        let q = heads(self, &q, &[0, 2, 1, 3]);
-        let k = self.linear(x, &a.k);
-        let k = heads(self, &k, &[0, 2, 3, 1]);
-        let v = self.linear(x, &a.v);
-        let v = heads(self, &v, &[0, 2, 1, 3]);
+        let q = heads(self, 0, &[0, 2, 1, 3]);
+        let k = heads(self, 1, &[0, 2, 3, 1]);
+        let v = heads(self, 2, &[0, 2, 1, 3]);
         let s = self.op("MatMul", &[&q, &k], vec![]);
-        let scale = self.constant("scale", &[], &[1.0 / (dh as f32).sqrt()]);
-        let s = self.op("Mul", &[&s, &scale], vec![]);
         let att = self.op("Softmax", &[&s], vec![int("axis", -1)]);
         let ctx = self.op("MatMul", &[&att, &v], vec![]);
         let ctx = self.transpose(&ctx, &[0, 2, 1, 3]);
