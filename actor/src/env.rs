@@ -305,6 +305,15 @@ pub struct EnvLog {
     pub curriculum: BTreeMap<String, u32>,
 }
 
+/// The configured ray backend over the terrain (borrowing only the fields it reads, so the
+/// caller may still write its other fields).
+fn scene<'a>(rays: &'a Option<TerrainRays>, cfg: &SensorConfig, world: &'a World) -> RayScene<'a> {
+    match (rays, cfg.backend.as_str()) {
+        (Some(t), "terrain_bvh") => RayScene::Terrain(t),
+        _ => RayScene::pipeline(&world.physics),
+    }
+}
+
 /// `a` wrapped to (-pi, pi].
 fn wrap_angle(a: f32) -> f32 {
     let t = std::f32::consts::TAU;
@@ -337,10 +346,7 @@ impl VecEnv {
         let mut world = World::new(model, cfg.num_envs, sim);
         let terrain = cfg.terrain.enabled.then(|| Terrain::build(&cfg.terrain));
         if let Some(t) = &terrain {
-            world.set_ground_z(-cfg.terrain.pit_depth);
-            for b in t.boxes() {
-                world.add_box(b.center, b.half);
-            }
+            world.add_terrain(t);
         }
         world.refresh_queries();
         let default_q = cfg.default_q();
@@ -422,10 +428,7 @@ impl VecEnv {
     /// What the sensors cast rays against (the configured backend; the terrain BVH is only
     /// there with the sensors on).
     pub fn ray_scene(&self) -> RayScene<'_> {
-        match (&self.rays, self.cfg.sensors.backend.as_str()) {
-            (Some(t), "terrain_bvh") => RayScene::Terrain(t),
-            _ => RayScene::pipeline(&self.world.physics),
-        }
+        scene(&self.rays, &self.cfg.sensors, &self.world)
     }
 
     /// Robot `r`'s terrain (column, level).
@@ -619,10 +622,7 @@ impl VecEnv {
         let refresh = reset || (step + r as u32) % self.refresh_steps == 0;
         let now = step as f64 * self.control_dt as f64;
         let cfg = &self.cfg.sensors;
-        let qp = match (&self.rays, cfg.backend.as_str()) {
-            (Some(t), "terrain_bvh") => RayScene::Terrain(t),
-            _ => RayScene::pipeline(&self.world.physics),
-        };
+        let qp = scene(&self.rays, cfg, &self.world);
         let fwd = base.rotation * Vector::X;
         let yaw = fwd.y.atan2(fwd.x);
         let Some(ss) = self.slots[r].sensors.as_mut() else { return };

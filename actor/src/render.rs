@@ -10,7 +10,7 @@ use crate::env::{EnvConfig, VecEnv};
 use crate::robot::RobotModel;
 use crate::sensors::CUBE_FACES;
 use crate::sim::SimConfig;
-use crate::terrain::{TERRAIN_TYPES, TerrainConfig};
+use crate::terrain::TERRAIN_TYPES;
 use rapier3d::math::{Rotation, Vector};
 use rapier3d::prelude::Ray;
 use std::path::{Path, PathBuf};
@@ -51,8 +51,7 @@ pub fn render_sensors(env_cfg: &EnvConfig, sim: &SimConfig, kind: &str, difficul
     std::fs::create_dir_all(out_dir).map_err(|e| format!("{}: {e}", out_dir.display()))?;
     let mut cfg = env_cfg.clone();
     cfg.num_envs = 1;
-    // Two rows: row 1 sits exactly at the requested difficulty.
-    cfg.terrain = TerrainConfig { enabled: true, types: vec![kind.to_string()], num_levels: 2, max_difficulty: difficulty, start_level_max: 1, ..env_cfg.terrain.clone() };
+    cfg.terrain = env_cfg.terrain.one_tile(kind, difficulty);
     cfg.sensors.enabled = true;
     cfg.sensors.depth.blind_prob = 0.0;
     cfg.sensors.depth.z_offset_prob = 0.0;

@@ -363,6 +363,15 @@ impl World {
         self.physics.narrow_phase.contact_pairs_with(c).any(|p| p.has_any_active_contact())
     }
 
+    /// Adds a terrain grid: its boxes, and the ground half-space moved `pit_depth` below the
+    /// floor (what a robot falls into at a gap).
+    pub fn add_terrain(&mut self, t: &crate::terrain::Terrain) {
+        self.set_ground_z(-t.cfg.pit_depth);
+        for b in t.boxes() {
+            self.add_box(b.center, b.half);
+        }
+    }
+
     /// Moves the ground half-space to height `z` (the terrain's floor slabs sit above it).
     pub fn set_ground_z(&mut self, z: f32) {
         self.physics.colliders[self.ground].set_translation_wrt_parent(Vector::new(0.0, 0.0, z));

@@ -116,12 +116,9 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
         if !TERRAIN_TYPES.contains(&kind.as_str()) {
             return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("terrain {kind:?}: unknown (known: {})", TERRAIN_TYPES.join(", "))));
         }
-        let tc = TerrainConfig { enabled: true, types: vec![kind.clone()], num_levels: 2, max_difficulty: *d, ..Default::default() };
+        let tc = TerrainConfig::default().one_tile(kind, *d);
         let t = Terrain::build(&tc);
-        world.set_ground_z(-tc.pit_depth);
-        for b in t.boxes() {
-            world.add_box(b.center, b.half);
-        }
+        world.add_terrain(&t);
         rays = crate::sensors::TerrainRays::from_terrain(&t);
         let tile = t.tile(1, 0);
         let [x, y, z] = tile.spawn(&tc);

@@ -132,6 +132,12 @@ impl TerrainConfig {
         Ok(())
     }
 
+    /// A grid of one `kind` column whose tile (level 1, column 0) is at `difficulty` (the
+    /// other settings from `self`): one tile to render or to stand a robot on.
+    pub fn one_tile(&self, kind: &str, difficulty: f32) -> Self {
+        Self { enabled: true, types: vec![kind.to_string()], num_levels: 2, max_difficulty: difficulty, start_level_max: 1, ..self.clone() }
+    }
+
     /// Difficulty of row `level`.
     pub fn difficulty(&self, level: usize) -> f32 {
         if self.num_levels <= 1 { 0.0 } else { level as f32 / (self.num_levels - 1) as f32 * self.max_difficulty }

@@ -49,8 +49,9 @@ pub fn decode_frame(b: &[u8]) -> Result<(u32, usize, usize, Vec<f32>), String> {
 
 /// Where depth frames come from.
 pub enum DepthSource {
-    /// The simulated robot's UDP stream (non-blocking socket).
-    Udp(UdpSocket),
+    /// The simulated robot's UDP stream (non-blocking socket, and a datagram buffer reused
+    /// across polls).
+    Udp(UdpSocket, Vec<u8>),
     /// A recording `[F, H, W]` replayed at `rate_hz`, looping.
     File {
         /// Frames.
@@ -67,7 +68,7 @@ impl DepthSource {
     pub fn udp(addr: &str) -> std::io::Result<Self> {
         let s = UdpSocket::bind(addr)?;
         s.set_nonblocking(true)?;
-        Ok(DepthSource::Udp(s))
+        Ok(DepthSource::Udp(s, vec![0u8; 65_536]))
     }
 
     /// Loads a recording of `[h, w]` frames.
@@ -85,10 +86,9 @@ impl DepthSource {
     /// and counted in `bad`).
     pub fn poll(&mut self, h: usize, w: usize, bad: &mut u64) -> Option<Vec<f32>> {
         match self {
-            DepthSource::Udp(s) => {
-                let mut buf = vec![0u8; 65_536];
+            DepthSource::Udp(s, buf) => {
                 let mut newest = None;
-                while let Ok(len) = s.recv(&mut buf) {
+                while let Ok(len) = s.recv(buf) {
                     match decode_frame(&buf[..len]) {
                         Ok((_, fh, fw, d)) if fh == h && fw == w => newest = Some(d),
                         _ => *bad += 1,

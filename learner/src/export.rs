@@ -4,9 +4,12 @@
 //! `obs [B, obs_dim]` -> Sub(mean) -> Div(std) -> (MatMul, Add, Elu)* -> MatMul, Add -> `actions [B, 12]`;
 //! `state_in [B, S]` -> Identity -> `state_out [B, S]` (S = 0 for the MLP: the state is
 //! explicit even when empty, so the deploy loop never changes shape when the PS-Net lands);
-//! `log_std [12]` as a constant output. The manifest sits in `metadata_props`.
-use crate::model::{ActorCritic, Normalizer};
-use crate::optim::{host, read_params};
+//! `log_std [12]` as a constant output. The manifest sits in `metadata_props`. [`Graph`]
+//! (fresh names, Linear/MLP/LayerNorm/Reshape/Slice helpers) is the builder both this and
+//! `export_psnet` write with.
+use crate::model::{ActorCritic, Mlp, Normalizer};
+use burn::nn::{LayerNorm, Linear};
+use crate::optim::host;
 use burn::module::Module;
 use gallop_proto::snapshot::MANIFEST_KEY;
 use gallop_proto::pb::Manifest;
@@ -75,45 +78,145 @@ pub(crate) fn node(op: &str, inputs: &[&str], output: &str, attrs: Vec<Attribute
     }
 }
 
+/// burn's LayerNorm epsilon (its default; the psnet layers use it).
+const LN_EPS: f32 = 1e-5;
+
+/// Accumulates nodes and initializers with fresh names.
+pub(crate) struct Graph {
+    pub(crate) nodes: Vec<NodeProto>,
+    pub(crate) inits: Vec<TensorProto>,
+    next: usize,
+}
+
+pub(crate) fn ints(name: &str, v: &[i64]) -> AttributeProto {
+    AttributeProto { name: name.into(), r#type: 7, ints: v.to_vec(), ..Default::default() }
+}
+
+pub(crate) fn int(name: &str, v: i64) -> AttributeProto {
+    AttributeProto { name: name.into(), r#type: 2, i: v, ..Default::default() }
+}
+
+impl Graph {
+    /// An empty graph.
+    pub(crate) fn new() -> Self {
+        Self { nodes: Vec::new(), inits: Vec::new(), next: 0 }
+    }
+
+    pub(crate) fn fresh(&mut self, hint: &str) -> String {
+        self.next += 1;
+        format!("{hint}_{}", self.next)
+    }
+
+    pub(crate) fn constant(&mut self, hint: &str, dims: &[usize], data: &[f32]) -> String {
+        let name = self.fresh(hint);
+        self.inits.push(initializer(&name, dims, data));
+        name
+    }
+
+    pub(crate) fn int64s(&mut self, hint: &str, v: &[i64]) -> String {
+        let name = self.fresh(hint);
+        self.inits.push(TensorProto {
+            name: name.clone(),
+            dims: vec![v.len() as i64],
+            data_type: 7,
+            raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+            ..Default::default()
+        });
+        name
+    }
+
+    pub(crate) fn op(&mut self, op: &str, inputs: &[&str], attrs: Vec<AttributeProto>) -> String {
+        let out = self.fresh(&op.to_lowercase());
+        self.nodes.push(node(op, inputs, &out, attrs));
+        out
+    }
+
+    /// `op` writing to the given output name.
+    pub(crate) fn op_to(&mut self, op: &str, inputs: &[&str], out: &str) {
+        self.nodes.push(node(op, inputs, out, vec![]));
+    }
+
+    pub(crate) fn linear(&mut self, x: &str, l: &Linear) -> String {
+        let w = l.weight.val();
+        let w = self.constant("w", &w.dims(), &host(w));
+        let mm = self.op("MatMul", &[x, &w], vec![]);
+        match &l.bias {
+            Some(b) => {
+                let b = b.val();
+                let b = self.constant("b", &b.dims(), &host(b));
+                self.op("Add", &[&mm, &b], vec![])
+            }
+            None => mm,
+        }
+    }
+
+    pub(crate) fn elu(&mut self, x: &str) -> String {
+        let alpha = AttributeProto { name: "alpha".into(), r#type: 1, f: 1.0, ..Default::default() };
+        self.op("Elu", &[x], vec![alpha])
+    }
+
+    pub(crate) fn mlp(&mut self, x: &str, m: &Mlp) -> String {
+        let mut x = x.to_string();
+        for (i, l) in m.layers.iter().enumerate() {
+            x = self.linear(&x, l);
+            if i + 1 < m.layers.len() {
+                x = self.elu(&x);
+            }
+        }
+        x
+    }
+
+    pub(crate) fn reshape(&mut self, x: &str, shape: &[i64]) -> String {
+        let s = self.int64s("shape", shape);
+        self.op("Reshape", &[x, &s], vec![])
+    }
+
+    pub(crate) fn transpose(&mut self, x: &str, perm: &[i64]) -> String {
+        self.op("Transpose", &[x], vec![ints("perm", perm)])
+    }
+
+    pub(crate) fn slice(&mut self, x: &str, axis: i64, start: i64, end: i64) -> String {
+        let (s, e, a) = (self.int64s("start", &[start]), self.int64s("end", &[end]), self.int64s("axis", &[axis]));
+        self.op("Slice", &[x, &s, &e, &a], vec![])
+    }
+
+    pub(crate) fn mean(&mut self, x: &str, axis: i64, keep: bool) -> String {
+        self.op("ReduceMean", &[x], vec![ints("axes", &[axis]), int("keepdims", keep as i64)])
+    }
+
+    /// ONNX LayerNormalization (opset 17) over the last axis, epsilon as burn's.
+    pub(crate) fn layer_norm(&mut self, x: &str, ln: &LayerNorm) -> String {
+        let g = ln.gamma.val();
+        let d = g.dims()[0];
+        let g = self.constant("gamma", &[d], &host(g));
+        let b = match &ln.beta {
+            Some(b) => self.constant("beta", &[d], &host(b.val())),
+            None => self.constant("beta", &[d], &vec![0.0; d]),
+        };
+        let eps = AttributeProto { name: "epsilon".into(), r#type: 1, f: LN_EPS, ..Default::default() };
+        self.op("LayerNormalization", &[x, &g, &b], vec![int("axis", -1), eps])
+    }
+}
+
 /// Serialises the deployable policy: normaliser + actor MLP + log-std, with `manifest`.
 pub fn export_onnx(model: &ActorCritic, obs_norm: Option<&Normalizer>, manifest: &Manifest) -> Vec<u8> {
     let obs_dim = model.actor.layers[0].weight.val().dims()[0];
-    let mut inits = Vec::new();
-    let mut nodes = Vec::new();
+    let mut g = Graph::new();
     let mut x = names::OBS.to_string();
     if let Some(n) = obs_norm {
         let mean: Vec<f32> = n.mean.iter().map(|&m| m as f32).collect();
-        inits.push(initializer("obs_mean", &[obs_dim], &mean));
-        inits.push(initializer("obs_std", &[obs_dim], &n.std()));
-        nodes.push(node("Sub", &[&x, "obs_mean"], "obs_centred", vec![]));
-        nodes.push(node("Div", &["obs_centred", "obs_std"], "obs_normalised", vec![]));
-        x = "obs_normalised".into();
+        let mean = g.constant("obs_mean", &[obs_dim], &mean);
+        let std = g.constant("obs_std", &[obs_dim], &n.std());
+        let centred = g.op("Sub", &[&x, &mean], vec![]);
+        x = g.op("Div", &[&centred, &std], vec![]);
     }
-    let params = read_params(&model.actor);
-    let layers = model.actor.layers.len();
-    for l in 0..layers {
-        // Visiting order of a Linear: weight [in, out], then bias [out].
-        let (ws, w) = (&params.shapes[2 * l], &params.values[2 * l]);
-        let (bs, b) = (&params.shapes[2 * l + 1], &params.values[2 * l + 1]);
-        let (wn, bn) = (format!("actor.{l}.weight"), format!("actor.{l}.bias"));
-        inits.push(initializer(&wn, ws, w));
-        inits.push(initializer(&bn, bs, b));
-        let mm = format!("actor.{l}.matmul");
-        nodes.push(node("MatMul", &[&x, &wn], &mm, vec![]));
-        let out = if l + 1 == layers { names::ACTIONS.to_string() } else { format!("actor.{l}.linear") };
-        nodes.push(node("Add", &[&mm, &bn], &out, vec![]));
-        if l + 1 < layers {
-            let act = format!("actor.{l}.elu");
-            let alpha = AttributeProto { name: "alpha".into(), r#type: 1, f: 1.0, ..Default::default() };
-            nodes.push(node("Elu", &[&out], &act, vec![alpha]));
-            x = act;
-        }
-    }
+    let a = g.mlp(&x, &model.actor);
+    g.op_to("Identity", &[&a], names::ACTIONS);
     let log_std = host(model.log_std.val());
     let na = log_std.len();
-    inits.push(initializer("log_std_value", &[na], &log_std));
-    nodes.push(node("Identity", &["log_std_value"], names::LOG_STD, vec![]));
-    nodes.push(node("Identity", &[names::STATE_IN], names::STATE_OUT, vec![]));
+    let ls = g.constant("log_std_value", &[na], &log_std);
+    g.op_to("Identity", &[&ls], names::LOG_STD);
+    g.op_to("Identity", &[names::STATE_IN], names::STATE_OUT);
     let state_dim = manifest.recurrent_state_shape.iter().product::<u32>() as usize;
     let inputs = vec![value_info(names::OBS, &[None, Some(obs_dim)]), value_info(names::STATE_IN, &[None, Some(state_dim)])];
     let outputs = vec![
@@ -121,7 +224,7 @@ pub fn export_onnx(model: &ActorCritic, obs_norm: Option<&Normalizer>, manifest:
         value_info(names::STATE_OUT, &[None, Some(state_dim)]),
         value_info(names::LOG_STD, &[Some(na)]),
     ];
-    model_bytes(nodes, inits, inputs, outputs, manifest)
+    model_bytes(g.nodes, g.inits, inputs, outputs, manifest)
 }
 
 /// An opset-17 model of the given graph, with `manifest` in `metadata_props`, as bytes.

@@ -7,135 +7,21 @@
 //! `log_std [12]`. Every op maps one-to-one to `psnet`'s burn code: Conv (kernel = stride),
 //! Elu, MatMul/Add, LayerNormalization, Softmax, the GRU
 //! gates (Slice, Sigmoid, Tanh). The manifest sits in `metadata_props`.
-use crate::export::{self, names};
-use crate::model::Mlp;
+use crate::export::{self, names, Graph, int, ints};
 use crate::optim::host;
 use crate::psnet::{Attention, Cnn, EncoderLayer, PsNet};
 use burn::module::Module;
-use burn::nn::{LayerNorm, Linear};
+use burn::nn::Linear;
 use gallop_proto::obs_spec::{FRAME_DIM, POLICY_OBS_DIM};
 use gallop_proto::pb::Manifest;
-use tract_onnx::pb::{AttributeProto, NodeProto, TensorProto};
+
 
 /// Name of the depth input.
 pub const DEPTH: &str = "depth";
 /// Name of the velocity-estimate output.
 pub const V_HAT: &str = "v_hat";
 
-/// burn's LayerNorm epsilon (its default; the psnet layers use it).
-const LN_EPS: f32 = 1e-5;
-
-/// Accumulates nodes and initializers with fresh names.
-struct Graph {
-    nodes: Vec<NodeProto>,
-    inits: Vec<TensorProto>,
-    next: usize,
-}
-
-fn ints(name: &str, v: &[i64]) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: 7, ints: v.to_vec(), ..Default::default() }
-}
-
-fn int(name: &str, v: i64) -> AttributeProto {
-    AttributeProto { name: name.into(), r#type: 2, i: v, ..Default::default() }
-}
-
 impl Graph {
-    fn fresh(&mut self, hint: &str) -> String {
-        self.next += 1;
-        format!("{hint}_{}", self.next)
-    }
-
-    fn constant(&mut self, hint: &str, dims: &[usize], data: &[f32]) -> String {
-        let name = self.fresh(hint);
-        self.inits.push(export::initializer(&name, dims, data));
-        name
-    }
-
-    fn int64s(&mut self, hint: &str, v: &[i64]) -> String {
-        let name = self.fresh(hint);
-        self.inits.push(TensorProto {
-            name: name.clone(),
-            dims: vec![v.len() as i64],
-            data_type: 7,
-            raw_data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
-            ..Default::default()
-        });
-        name
-    }
-
-    fn op(&mut self, op: &str, inputs: &[&str], attrs: Vec<AttributeProto>) -> String {
-        let out = self.fresh(&op.to_lowercase());
-        self.nodes.push(export::node(op, inputs, &out, attrs));
-        out
-    }
-
-    /// `op` writing to the given output name.
-    fn op_to(&mut self, op: &str, inputs: &[&str], out: &str) {
-        self.nodes.push(export::node(op, inputs, out, vec![]));
-    }
-
-    fn linear(&mut self, x: &str, l: &Linear) -> String {
-        let w = l.weight.val();
-        let w = self.constant("w", &w.dims(), &host(w));
-        let mm = self.op("MatMul", &[x, &w], vec![]);
-        match &l.bias {
-            Some(b) => {
-                let b = b.val();
-                let b = self.constant("b", &b.dims(), &host(b));
-                self.op("Add", &[&mm, &b], vec![])
-            }
-            None => mm,
-        }
-    }
-
-    fn elu(&mut self, x: &str) -> String {
-        let alpha = AttributeProto { name: "alpha".into(), r#type: 1, f: 1.0, ..Default::default() };
-        self.op("Elu", &[x], vec![alpha])
-    }
-
-    fn mlp(&mut self, x: &str, m: &Mlp) -> String {
-        let mut x = x.to_string();
-        for (i, l) in m.layers.iter().enumerate() {
-            x = self.linear(&x, l);
-            if i + 1 < m.layers.len() {
-                x = self.elu(&x);
-            }
-        }
-        x
-    }
-
-    fn reshape(&mut self, x: &str, shape: &[i64]) -> String {
-        let s = self.int64s("shape", shape);
-        self.op("Reshape", &[x, &s], vec![])
-    }
-
-    fn transpose(&mut self, x: &str, perm: &[i64]) -> String {
-        self.op("Transpose", &[x], vec![ints("perm", perm)])
-    }
-
-    fn slice(&mut self, x: &str, axis: i64, start: i64, end: i64) -> String {
-        let (s, e, a) = (self.int64s("start", &[start]), self.int64s("end", &[end]), self.int64s("axis", &[axis]));
-        self.op("Slice", &[x, &s, &e, &a], vec![])
-    }
-
-    fn mean(&mut self, x: &str, axis: i64, keep: bool) -> String {
-        self.op("ReduceMean", &[x], vec![ints("axes", &[axis]), int("keepdims", keep as i64)])
-    }
-
-    /// ONNX LayerNormalization (opset 17) over the last axis, epsilon as burn's.
-    fn layer_norm(&mut self, x: &str, ln: &LayerNorm) -> String {
-        let g = ln.gamma.val();
-        let d = g.dims()[0];
-        let g = self.constant("gamma", &[d], &host(g));
-        let b = match &ln.beta {
-            Some(b) => self.constant("beta", &[d], &host(b.val())),
-            None => self.constant("beta", &[d], &vec![0.0; d]),
-        };
-        let eps = AttributeProto { name: "epsilon".into(), r#type: 1, f: LN_EPS, ..Default::default() };
-        self.op("LayerNormalization", &[x, &g, &b], vec![int("axis", -1), eps])
-    }
-
     /// A patch convolution as an ONNX Conv (kernel = stride); the Linear's rows are the
     /// patch flattened as (channel, row, column).
     fn patch_conv(&mut self, x: &str, pc: &crate::psnet::PatchConv) -> String {
@@ -228,7 +114,7 @@ pub fn export_psnet_onnx(net: &PsNet, manifest: &Manifest) -> Vec<u8> {
     let enc = &net.encoder;
     let d = enc.pos.val().dims()[2] as i64;
     let l = ((h / 8) * (w / 8)) as i64;
-    let mut g = Graph { nodes: Vec::new(), inits: Vec::new(), next: 0 };
+    let mut g = Graph::new();
     // Tokens: the proprio token, then the depth tokens, plus the position embedding.
     let p = g.mlp(names::OBS, &enc.proprio);
     let axes = g.int64s("axes", &[1]);

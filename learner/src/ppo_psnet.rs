@@ -80,6 +80,20 @@ struct PpoRows {
     old_v: Tensor<1>,
 }
 
+impl PpoRows {
+    /// The batch rows `rows` (indices `t * n + e`) with their advantages, returns and
+    /// pre-update values.
+    fn gather(b: &Batch, rows: &[usize], adv: &[f32], returns: &[f32], values: &[f32], d: &Device) -> Self {
+        Self {
+            actions: tensor2(gather(&b.actions, NUM_JOINTS, rows), rows.len(), NUM_JOINTS, d),
+            old_logp: tensor1(gather(&b.log_probs, 1, rows), d),
+            adv: tensor1(gather(adv, 1, rows), d),
+            ret: tensor1(gather(returns, 1, rows), d),
+            old_v: tensor1(gather(values, 1, rows), d),
+        }
+    }
+}
+
 fn int1(v: Vec<i64>, device: &Device) -> Tensor<1, Int> {
     let n = v.len();
     Tensor::from_data(TensorData::new(v, [n]), device)
@@ -199,25 +213,13 @@ impl PsNetPpo {
                 let q = self.sequences(batch, s, &envs, &keep, &next, &d);
                 let rows: Vec<usize> = (0..t).flat_map(|st| envs.iter().map(move |&e| st * n + e)).collect();
                 let b = rows.len();
-                let pr = PpoRows {
-                    actions: tensor2(gather(&batch.actions, NUM_JOINTS, &rows), b, NUM_JOINTS, &d),
-                    old_logp: tensor1(gather(&batch.log_probs, 1, &rows), &d),
-                    adv: tensor1(gather(&adv, 1, &rows), &d),
-                    ret: tensor1(gather(&returns, 1, &rows), &d),
-                    old_v: tensor1(gather(&values, 1, &rows), &d),
-                };
+                let pr = PpoRows::gather(batch, &rows, &adv, &returns, &values, &d);
                 if count == 0 {
                     // A few envs are enough to see which term pulls on the trunk.
                     let few: Vec<usize> = envs.iter().copied().take(8).collect();
                     let fr: Vec<usize> = (0..t).flat_map(|st| few.iter().map(move |&e| st * n + e)).collect();
                     let fq = self.sequences(batch, s, &few, &keep, &next, &d);
-                    let fp = PpoRows {
-                        actions: tensor2(gather(&batch.actions, NUM_JOINTS, &fr), fr.len(), NUM_JOINTS, &d),
-                        old_logp: tensor1(gather(&batch.log_probs, 1, &fr), &d),
-                        adv: tensor1(gather(&adv, 1, &fr), &d),
-                        ret: tensor1(gather(&returns, 1, &fr), &d),
-                        old_v: tensor1(gather(&values, 1, &fr), &d),
-                    };
+                    let fp = PpoRows::gather(batch, &fr, &adv, &returns, &values, &d);
                     st.trunk_grad_norm = self.trunk_norms(&fq, &fp);
                 }
                 let (mu, terms, aux) = self.forward(q, pr);
