@@ -67,6 +67,32 @@ fn ort_latency(root: &Path, onnx: &[u8], iters: usize) -> Result<(f64, String)> 
     Ok((v["median_s"].as_f64().unwrap_or(f64::NAN), v["onnxruntime"].as_str().unwrap_or("?").to_string()))
 }
 
+/// Where tract's time goes: mean milliseconds per call by op kind, then the slowest nodes
+/// (timed one op at a time, so the sum runs a little above the plain call's latency).
+fn print_profile(onnx: &[u8], iters: usize) -> Result<()> {
+    let p = Policy::load(onnx, 1).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut r = SplitMix64::new(3);
+    let obs = r.uniform_vec(p.obs_dim());
+    let depth = r.uniform_vec(p.depth_len()).iter().map(|x| 1.0 + x).collect::<Vec<_>>();
+    let nodes = p.profile(&obs, &depth, &vec![0.0; p.state_dim()], iters).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let total: f64 = nodes.iter().map(|n| n.2).sum();
+    let mut kinds = std::collections::BTreeMap::<&str, f64>::new();
+    for (op, _, t) in &nodes {
+        *kinds.entry(op).or_default() += t;
+    }
+    let mut kinds: Vec<_> = kinds.into_iter().collect();
+    kinds.sort_by(|a, b| b.1.total_cmp(&a.1));
+    println!("    by op kind ({:.3} ms in all):", total * 1e3);
+    for (op, t) in kinds.iter().take(10) {
+        println!("      {op:<30} {:>8.3} ms {:>5.1}%", t * 1e3, 100.0 * t / total);
+    }
+    println!("    slowest nodes:");
+    for (op, name, t) in nodes.iter().take(10) {
+        println!("      {:<30} {:>8.3} ms  {name}", op, t * 1e3);
+    }
+    Ok(())
+}
+
 /// Median seconds of the agent's policy ticks (state in -> joint command out).
 fn loop_latency(onnx: &[u8], ticks: usize) -> Result<f64> {
     let p = Policy::load(onnx, 1).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -90,7 +116,7 @@ fn loop_latency(onnx: &[u8], ticks: usize) -> Result<f64> {
 }
 
 /// Runs the inference benchmark.
-pub fn inference(iters: usize, peer: bool) -> Result<()> {
+pub fn inference(iters: usize, peer: bool, profile: bool) -> Result<()> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let mlp = {
         let ppo = Ppo::new(LearnerConfig::default(), default_device());
@@ -109,6 +135,9 @@ pub fn inference(iters: usize, peer: bool) -> Result<()> {
         let ours = tract_latency(onnx, iters)?;
         let (theirs, ver) = if peer { ort_latency(root, onnx, iters)? } else { (f64::NAN, "-".into()) };
         println!("{name:<36} {:>9.3} ms {:>11.3} ms {:>7.2}x   (onnxruntime {ver}; goals <= 1 ms, <= 1.5x)", ours * 1e3, theirs * 1e3, ours / theirs);
+        if profile {
+            print_profile(onnx, iters)?;
+        }
     }
     let l = loop_latency(&mlp, iters)?;
     println!("agent state-to-command latency per policy step (MLP): {:.3} ms median", l * 1e3);

@@ -195,6 +195,9 @@ enum BenchCmd {
         /// Skip the onnxruntime peer.
         #[arg(long)]
         no_peer: bool,
+        /// Also print where tract's time goes per op kind.
+        #[arg(long)]
+        profile: bool,
     },
     /// PS-Net training steps/s on the full preset, next to PyTorch.
     Learner {
@@ -255,7 +258,7 @@ fn main() -> Result<()> {
         }
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer } } => bench::sim(robots, steps, repeats, !no_peer),
         Cmd::Bench { what: BenchCmd::Learner { envs, steps, repeats, no_peer } } => bench_learner::learner(envs, steps, repeats, !no_peer),
-        Cmd::Bench { what: BenchCmd::Inference { iters, no_peer } } => bench_inference::inference(iters, !no_peer),
+        Cmd::Bench { what: BenchCmd::Inference { iters, no_peer, profile } } => bench_inference::inference(iters, !no_peer, profile),
         Cmd::RenderSensors { terrain, difficulty, out, config } => {
             let cfg = GallopConfig::load(config.as_deref())?;
             let files = gallop_actor::render::render_sensors(&cfg.env, &cfg.sim, &terrain, difficulty, &out).map_err(anyhow::Error::msg)?;

@@ -36,6 +36,10 @@ pub enum PolicyError {
     },
 }
 
+fn onnx_err(e: TractError) -> PolicyError {
+    PolicyError::Onnx(format!("{e:#}"))
+}
+
 /// A loaded policy for a fixed batch size.
 pub struct Policy {
     plan: std::sync::Arc<TypedRunnableModel>,
@@ -124,13 +128,41 @@ impl Policy {
     /// Runs the policy; `depth` (`[B, H, W]`) is required by vision policies and ignored
     /// (pass `&[]`) by proprioceptive ones.
     pub fn run_with_depth(&self, obs: &[f32], depth: &[f32], state: &[f32]) -> Result<PolicyOutput, PolicyError> {
+        let out = self.plan.run(self.inputs(obs, depth, state)?).map_err(onnx_err)?;
+        let take = |i: usize| -> Result<Vec<f32>, PolicyError> {
+            Ok(out[i].to_plain_array_view::<f32>().map_err(onnx_err)?.iter().copied().collect())
+        };
+        Ok(PolicyOutput { actions: take(0)?, state: take(1)?, log_std: take(out.len() - 1)? })
+    }
+
+    /// Where a call's time goes: runs the policy `iters` times on these inputs and returns,
+    /// per node of tract's optimised graph, its op kind, its name and its mean seconds per
+    /// call, slowest first.
+    pub fn profile(&self, obs: &[f32], depth: &[f32], state: &[f32], iters: usize) -> Result<Vec<(String, String, f64)>, PolicyError> {
+        let mut st = TypedSimpleState::new(&self.plan).map_err(onnx_err)?;
+        let mut by_node = std::collections::BTreeMap::<(String, String), f64>::new();
+        for _ in 0..iters {
+            let inputs = self.inputs(obs, depth, state)?;
+            st.run_plan_with_eval(inputs, |ctx, op_state, node, input| {
+                let t0 = std::time::Instant::now();
+                let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, input);
+                *by_node.entry((node.op().name().to_string(), node.name.clone())).or_default() += t0.elapsed().as_secs_f64();
+                r
+            })
+            .map_err(onnx_err)?;
+        }
+        let mut v: Vec<_> = by_node.into_iter().map(|((op, name), t)| (op, name, t / iters as f64)).collect();
+        v.sort_by(|a, b| b.2.total_cmp(&a.2));
+        Ok(v)
+    }
+
+    fn inputs(&self, obs: &[f32], depth: &[f32], state: &[f32]) -> Result<TVec<TValue>, PolicyError> {
         if obs.len() != self.batch * self.obs_dim {
             return Err(PolicyError::Input { name: "obs", got: obs.len(), want: self.batch * self.obs_dim });
         }
         if state.len() != self.batch * self.state_dim {
             return Err(PolicyError::Input { name: "state", got: state.len(), want: self.batch * self.state_dim });
         }
-        let err = |e: TractError| PolicyError::Onnx(format!("{e:#}"));
         let o = tract_ndarray::Array2::from_shape_vec((self.batch, self.obs_dim), obs.to_vec()).expect("checked");
         let s = tract_ndarray::Array2::from_shape_vec((self.batch, self.state_dim), state.to_vec()).expect("checked");
         let mut inputs: TVec<TValue> = tvec!(Tensor::from(o).into());
@@ -142,10 +174,6 @@ impl Policy {
             inputs.push(Tensor::from(tract_ndarray::Array3::from_shape_vec((self.batch, h, w), depth.to_vec()).expect("checked")).into());
         }
         inputs.push(Tensor::from(s).into());
-        let out = self.plan.run(inputs).map_err(err)?;
-        let take = |i: usize| -> Result<Vec<f32>, PolicyError> {
-            Ok(out[i].to_plain_array_view::<f32>().map_err(err)?.iter().copied().collect())
-        };
-        Ok(PolicyOutput { actions: take(0)?, state: take(1)?, log_std: take(out.len() - 1)? })
+        Ok(inputs)
     }
 }

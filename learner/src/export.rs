@@ -150,9 +150,16 @@ impl Graph {
         }
     }
 
+    /// ELU (alpha 1) as `max(x, exp(min(x, 0)) - 1)`: equal to it everywhere (e^x - 1 >= x,
+    /// with equality only at 0), and four vectorised elementwise ops in tract where its
+    /// `Elu` becomes a compare-and-select.
     pub(crate) fn elu(&mut self, x: &str) -> String {
-        let alpha = AttributeProto { name: "alpha".into(), r#type: 1, f: 1.0, ..Default::default() };
-        self.op("Elu", &[x], vec![alpha])
+        let zero = self.constant("zero", &[], &[0.0]);
+        let one = self.constant("one", &[], &[1.0]);
+        let neg = self.op("Min", &[x, &zero], vec![]);
+        let e = self.op("Exp", &[&neg], vec![]);
+        let em1 = self.op("Sub", &[&e, &one], vec![]);
+        self.op("Max", &[x, &em1], vec![])
     }
 
     pub(crate) fn mlp(&mut self, x: &str, m: &Mlp) -> String {

@@ -5,7 +5,8 @@
 //! [B, G]` (the GRU state; the caller zeroes it at an episode start, exactly as the masked
 //! GRU does in training). Outputs `actions [B, 12]`, `state_out [B, G]`, `v_hat [B, 3]`,
 //! `log_std [12]`. Every op maps one-to-one to `psnet`'s burn code: Conv (kernel = stride),
-//! Elu, MatMul/Add, LayerNormalization, Softmax, the GRU
+//! ELU (as max(x, exp(min(x, 0)) - 1)), MatMul/Add, LayerNormalization, Softmax (rows
+//! padded to a multiple of 64 for tract's row kernels), the GRU
 //! gates (Slice, Sigmoid, Tanh). The manifest sits in `metadata_props`.
 use crate::export::{self, names, Graph, int, ints};
 use crate::optim::host;
@@ -88,11 +89,27 @@ impl Graph {
         let k = heads(self, 1, &[0, 2, 3, 1]);
         let v = heads(self, 2, &[0, 2, 1, 3]);
         let s = self.op("MatMul", &[&q, &k], vec![]);
-        let att = self.op("Softmax", &[&s], vec![int("axis", -1)]);
+        let att = self.softmax_rows(&s, l);
         let ctx = self.op("MatMul", &[&att, &v], vec![]);
         let ctx = self.transpose(&ctx, &[0, 2, 1, 3]);
         let ctx = self.reshape(&ctx, &[0, l, d]);
         self.linear(&ctx, &a.o)
+    }
+
+    /// Softmax over the last axis (length `l`) of a rank-4 tensor. tract's f32 Softmax runs
+    /// three vector kernels per row, 64 lanes wide, through a scratch copy unless the row is
+    /// a whole number of 64-lane blocks; so the rows are padded with -inf (weight exactly 0)
+    /// to the next multiple of 64 and sliced back: 4x faster at 49 tokens.
+    fn softmax_rows(&mut self, s: &str, l: i64) -> String {
+        let pad = (64 - l % 64) % 64;
+        if pad == 0 {
+            return self.op("Softmax", &[s], vec![int("axis", -1)]);
+        }
+        let pads = self.int64s("pads", &[0, 0, 0, 0, 0, 0, 0, pad]);
+        let fill = self.constant("neg_inf", &[], &[f32::NEG_INFINITY]);
+        let padded = self.op("Pad", &[s, &pads, &fill], vec![]);
+        let att = self.op("Softmax", &[&padded], vec![int("axis", -1)]);
+        self.slice(&att, 3, 0, l)
     }
 
     fn encoder_layer(&mut self, x: &str, e: &EncoderLayer, l: i64, d: i64) -> String {
