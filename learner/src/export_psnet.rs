@@ -4,11 +4,13 @@
 //! Inputs `obs [B, 450]` (o^H, oldest frame first), `depth [B, H, W]` (metres), `state_in
 //! [B, G]` (the GRU state; the caller zeroes it at an episode start, exactly as the masked
 //! GRU does in training). Outputs `actions [B, 12]`, `state_out [B, G]`, `v_hat [B, 3]`,
-//! `log_std [12]`. Every op maps one-to-one to `psnet`'s burn code: Conv (kernel = stride),
-//! ELU (as max(x, exp(min(x, 0)) - 1)), MatMul/Add, LayerNormalization, Softmax (rows
-//! padded to a multiple of 64 for tract's row kernels), the GRU
-//! gates (Slice, Sigmoid, Tanh). The manifest sits in `metadata_props`.
-use crate::export::{self, names, Graph, int, ints};
+//! `log_std [12]`. Every op maps to `psnet`'s burn code: the patch convolutions (kernel =
+//! stride) as Reshape, Transpose and MatMul, ELU (as max(x, exp(min(x, 0)) - 1)), MatMul/Add,
+//! LayerNormalization, Softmax (rows padded to a multiple of 64 for tract's row kernels),
+//! the last layer's feed-forward output taken after the token mean (it is affine), and the
+//! GRU gates (Slice, Sigmoid, Tanh). The manifest sits in `metadata_props`. Measured with
+//! `gallop bench inference --profile`, which prints where tract's time goes.
+use crate::export::{self, names, Graph, int};
 use crate::optim::host;
 use crate::psnet::{Attention, Cnn, EncoderLayer, PsNet};
 use burn::module::Module;
@@ -23,38 +25,26 @@ pub const DEPTH: &str = "depth";
 pub const V_HAT: &str = "v_hat";
 
 impl Graph {
-    /// A patch convolution as an ONNX Conv (kernel = stride); the Linear's rows are the
-    /// patch flattened as (channel, row, column).
-    fn patch_conv(&mut self, x: &str, pc: &crate::psnet::PatchConv) -> String {
-        let w = pc.proj.weight.val();
-        let [ckk, co] = w.dims();
-        let k = pc.k;
-        let c = ckk / (k * k);
-        let lin = host(w);
-        let mut conv = vec![0.0f32; co * ckk];
-        for o in 0..co {
-            for r in 0..ckk {
-                conv[o * ckk + r] = lin[r * co + o];
-            }
-        }
-        let wn = self.constant("conv_w", &[co, c, k, k], &conv);
-        let b = pc.proj.bias.as_ref().expect("patch conv has a bias").val();
-        let bn = self.constant("conv_b", &[co], &host(b));
-        let kk = k as i64;
-        self.op("Conv", &[x, &wn, &bn], vec![ints("kernel_shape", &[kk, kk]), ints("strides", &[kk, kk])])
+    /// A patch convolution (kernel = stride `k`) on a channel-last grid `[B, H, W, C]` ->
+    /// `[B, H/k * W/k, C_out]`, as burn computes it: each patch flattened as (channel, row,
+    /// column), then the Linear. One Reshape, Transpose and MatMul: faster in tract than a
+    /// Conv, whose im2col is built for overlapping windows.
+    fn patch_conv(&mut self, x: &str, pc: &crate::psnet::PatchConv, [h, w, c]: [i64; 3]) -> String {
+        let k = pc.k as i64;
+        let x = self.reshape(x, &[0, h / k, k, w / k, k, c]);
+        let x = self.transpose(&x, &[0, 1, 3, 5, 2, 4]);
+        let x = self.reshape(&x, &[0, (h / k) * (w / k), c * k * k]);
+        self.linear(&x, &pc.proj)
     }
 
-    /// `[B, H, W]` -> `[B, L, D]`.
-    fn cnn(&mut self, img: &str, cnn: &Cnn) -> String {
-        let axes = self.int64s("axes", &[1]);
-        let x = self.op("Unsqueeze", &[img, &axes], vec![]);
-        let x = self.patch_conv(&x, &cnn.c1);
+    /// `[B, H, W]` -> `[B, L, D]` tokens in row-major patch order.
+    fn cnn(&mut self, img: &str, cnn: &Cnn, [h, w]: [i64; 2]) -> String {
+        let x = self.patch_conv(img, &cnn.c1, [h, w, 1]);
         let x = self.elu(&x);
-        let x = self.patch_conv(&x, &cnn.c2);
-        let x = self.elu(&x);
-        let d = cnn.c2.proj.weight.val().dims()[1] as i64;
-        let x = self.reshape(&x, &[0, d, -1]);
-        self.transpose(&x, &[0, 2, 1])
+        let c1 = cnn.c1.proj.weight.val().dims()[1] as i64;
+        let k1 = cnn.c1.k as i64;
+        let x = self.patch_conv(&x, &cnn.c2, [h / k1, w / k1, c1]);
+        self.elu(&x)
     }
 
     /// Self-attention of `x [B, L, D]` (query = key = value input). The q, k and v
@@ -112,15 +102,44 @@ impl Graph {
         self.slice(&att, 3, 0, l)
     }
 
-    fn encoder_layer(&mut self, x: &str, e: &EncoderLayer, l: i64, d: i64) -> String {
+    /// One pre-norm layer up to the feed-forward's hidden activation: `(x + attention, elu(ff1))`.
+    fn encoder_layer_hidden(&mut self, x: &str, e: &EncoderLayer, l: i64, d: i64) -> (String, String) {
         let n = self.layer_norm(x, &e.norm1);
         let a = self.attention(&n, &e.attn, l, d);
         let x = self.op("Add", &[x, &a], vec![]);
         let n = self.layer_norm(&x, &e.norm2);
         let f = self.linear(&n, &e.ff1);
-        let f = self.elu(&f);
+        (x, self.elu(&f))
+    }
+
+    fn encoder_layer(&mut self, x: &str, e: &EncoderLayer, l: i64, d: i64) -> String {
+        let (x, f) = self.encoder_layer_hidden(x, e, l, d);
         let f = self.linear(&f, &e.ff2);
         self.op("Add", &[&x, &f], vec![])
+    }
+
+    /// The last layer, read out as the GRU reads it: `[B, 2D]` = [token 0's output, the mean
+    /// of the other tokens' outputs]. ff2 is affine, so the mean of its outputs is ff2 of the
+    /// mean of its inputs: ff2 runs on two rows instead of `l` (the same function, 10% fewer
+    /// FLOPs in all).
+    fn encoder_readout(&mut self, x: &str, e: &EncoderLayer, l: i64, d: i64) -> String {
+        let (x, f) = self.encoder_layer_hidden(x, e, l, d);
+        let ff = e.ff1.weight.val().dims()[1] as i64;
+        let first = |g: &mut Graph, t: &str, w: i64| {
+            let y = g.slice(t, 1, 0, 1);
+            g.reshape(&y, &[0, w])
+        };
+        let rest = |g: &mut Graph, t: &str| {
+            let y = g.slice(t, 1, 1, l);
+            g.mean(&y, 1, false)
+        };
+        let (x0, f0) = (first(self, &x, d), first(self, &f, ff));
+        let (xm, fm) = (rest(self, &x), rest(self, &f));
+        let f0 = self.linear(&f0, &e.ff2);
+        let fm = self.linear(&fm, &e.ff2);
+        let y0 = self.op("Add", &[&x0, &f0], vec![]);
+        let ym = self.op("Add", &[&xm, &fm], vec![]);
+        self.op("Concat", &[&y0, &ym], vec![int("axis", 1)])
     }
 }
 
@@ -136,19 +155,16 @@ pub fn export_psnet_onnx(net: &PsNet, manifest: &Manifest) -> Vec<u8> {
     let p = g.mlp(names::OBS, &enc.proprio);
     let axes = g.int64s("axes", &[1]);
     let p = g.op("Unsqueeze", &[&p, &axes], vec![]);
-    let dt = g.cnn(DEPTH, &enc.depth);
+    let dt = g.cnn(DEPTH, &enc.depth, [h as i64, w as i64]);
     let tokens = g.op("Concat", &[&p, &dt], vec![int("axis", 1)]);
     let pos = enc.pos.val();
     let pos = g.constant("pos", &pos.dims(), &host(pos));
     let mut x = g.op("Add", &[&tokens, &pos], vec![]);
-    for layer in &enc.layers {
+    let (last, inner) = enc.layers.split_last().expect("the encoder has a layer");
+    for layer in inner {
         x = g.encoder_layer(&x, layer, l + 1, d);
     }
-    let first = g.slice(&x, 1, 0, 1);
-    let first = g.reshape(&first, &[0, d]);
-    let rest = g.slice(&x, 1, 1, l + 1);
-    let rest = g.mean(&rest, 1, false);
-    let gin = g.op("Concat", &[&first, &rest], vec![int("axis", 1)]);
+    let gin = g.encoder_readout(&x, last, l + 1, d);
     // GRU step (gates reset, update, new): h' = n + z (h - n).
     let hd = gru as i64;
     let gx = g.linear(&gin, &enc.gru.wx);

@@ -116,6 +116,9 @@ impl PsNetConfig {
         if self.depth.iter().any(|d| d % 8 != 0 || *d == 0) || self.cube % 8 != 0 || self.cube == 0 {
             return Err("learner.psnet.depth and learner.psnet.cube must be positive multiples of 8".into());
         }
+        if self.layers == 0 {
+            return Err("learner.psnet.layers must be at least 1".into());
+        }
         if self.token % self.heads != 0 {
             return Err(format!("learner.psnet.token {} must be divisible by learner.psnet.heads {}", self.token, self.heads));
         }
