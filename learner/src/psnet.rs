@@ -21,7 +21,7 @@
 //! fast on every backend and one ONNX Conv. Frames repeat across the policy steps of a 10 Hz
 //! camera, so the CNNs run once per unique frame of a pool and the tokens are gathered by
 //! index ([`PsNet::encode_depth_pool`] for the depth, [`Privileged`] for the cube maps).
-use crate::model::Mlp;
+use crate::model::{Mlp, elu};
 use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::{activation, Device, Int, Tensor, TensorData};
@@ -174,8 +174,8 @@ impl Cnn {
     /// `[B, H, W]` depth (metres) -> `[B, H/8 * W/8, token]`.
     pub fn forward(&self, img: Tensor<3>) -> Tensor<3> {
         let [b, h, w] = img.dims();
-        let x = activation::elu(self.c1.forward(img.reshape([b, 1, h, w])), 1.0);
-        let x = activation::elu(self.c2.forward(x), 1.0);
+        let x = elu(self.c1.forward(img.reshape([b, 1, h, w])));
+        let x = elu(self.c2.forward(x));
         let [_, c, ho, wo] = x.dims();
         x.reshape([b, c, ho * wo]).swap_dims(1, 2)
     }
@@ -251,7 +251,7 @@ impl EncoderLayer {
         let n = self.norm1.forward(x.clone());
         let x = x + self.attn.forward(n.clone(), n);
         let n = self.norm2.forward(x.clone());
-        x.clone() + self.ff2.forward(activation::elu(self.ff1.forward(n), 1.0))
+        x.clone() + self.ff2.forward(elu(self.ff1.forward(n)))
     }
 }
 
@@ -480,7 +480,7 @@ impl SurroundEncoder {
         let x = if self.self_attn.is_empty() {
             // Add & Norm whose skip path is the visual embedding only (not the query).
             let x = self.norm1.forward(mean_tokens(visual.clone()) + self.cross.forward(query, visual));
-            self.norm2.forward(x.clone() + self.ff2.forward(activation::elu(self.ff1.forward(x), 1.0)))
+            self.norm2.forward(x.clone() + self.ff2.forward(elu(self.ff1.forward(x))))
         } else {
             let mut x = Tensor::cat(vec![query, visual], 1);
             for l in &self.self_attn {
