@@ -7,7 +7,9 @@ use common::{gallop, metrics, tiny_config};
 fn short_run_learns_then_resumes() {
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
-    let iters = 120;
+    // 160 iterations: at 120 the last-20 mean reward ranged 0.0013-0.0049 over runs (the
+    // actors and the learner race, so no two runs are alike); at 160, 0.004-0.006.
+    let iters = 160;
     let out = gallop()
         .args(["train", "--config"])
         .arg(tiny_config())
@@ -31,6 +33,7 @@ fn short_run_learns_then_resumes() {
     let r = |i: usize| m[i]["mean_reward"].as_f64().unwrap();
     let early = (1..11).map(r).sum::<f64>() / 10.0;
     let late = (iters - 20..iters).map(r).sum::<f64>() / 20.0;
+    eprintln!("mean reward {early:.5} -> {late:.5}");
     assert!(late > early + 1.5e-3, "mean reward {early:.5} -> {late:.5}");
     // Run folder layout.
     assert!(run.join("snapshots/latest.onnx").exists());
