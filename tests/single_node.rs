@@ -33,7 +33,6 @@ fn short_run_learns_then_resumes() {
     let r = |i: usize| m[i]["mean_reward"].as_f64().unwrap();
     let early = (1..11).map(r).sum::<f64>() / 10.0;
     let late = (iters - 20..iters).map(r).sum::<f64>() / 20.0;
-    eprintln!("mean reward {early:.5} -> {late:.5}");
     assert!(late > early + 1.5e-3, "mean reward {early:.5} -> {late:.5}");
     // Run folder layout.
     assert!(run.join("snapshots/latest.onnx").exists());
