@@ -24,7 +24,7 @@ fn short_run_learns_then_resumes() {
     for key in ["tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "collision", "action_rate", "smoothness"] {
         assert!(m[0]["reward"].get(key).is_some(), "reward term {key} logged");
     }
-    for key in ["surrogate", "value", "entropy", "kl", "learning_rate", "grad_norm"] {
+    for key in ["surrogate", "value", "entropy", "kl", "learning_rate", "learning_rate_max", "grad_norm"] {
         assert!(m[0]["loss"].get(key).is_some(), "loss term {key} logged");
     }
     // Learning: the robots stop sitting on their shanks and start tracking. The mean step

@@ -98,6 +98,10 @@ pub struct LossStats {
     pub grad_norm: f32,
     /// Learning rate after the update.
     pub learning_rate: f64,
+    /// The largest learning rate a minibatch stepped with: the adaptive rule moves the rate
+    /// every minibatch (up while the KL is small, down once it overshoots), so the value after
+    /// the update alone hides how far it ramped.
+    pub learning_rate_max: f64,
     /// Mean action standard deviation.
     pub action_std: f32,
     /// Mean return target.
@@ -227,6 +231,7 @@ impl Ppo {
                 // Adaptive learning rate from the analytic KL(old || new).
                 let kl = gaussian_kl(&gather(&old_mu, NUM_JOINTS, mb), &old_log_std, &host(mu.clone().detach()), &host(log_std.clone().detach()));
                 self.lr = adapt_lr(self.lr, kl, &cfg);
+                st.learning_rate_max = st.learning_rate_max.max(self.lr);
 
                 let terms = ppo_terms(mu, log_std, act_t, old_logp, adv_t, value, old_v, ret_t, &cfg);
                 let loss = terms.loss(&cfg);

@@ -225,6 +225,7 @@ impl PsNetPpo {
                 let (mu, terms, aux) = self.forward(q, pr);
                 let kl = gaussian_kl(&gather(&old_mu, NUM_JOINTS, &rows), &old_log_std, &host(mu.detach()), &host(self.net.log_std().detach()));
                 self.lr = adapt_lr(self.lr, kl, &cfg);
+                st.ppo.learning_rate_max = st.ppo.learning_rate_max.max(self.lr);
                 let loss = terms.loss(&cfg) + aux.total(&self.weights);
 
                 let grads = GradientsParams::from_grads(loss.backward(), &self.net);
