@@ -16,15 +16,20 @@ fn policy(n: usize) -> Policy {
     Policy::load(&export_onnx(&ppo.model, None, &m), n).unwrap()
 }
 
-#[test]
-fn frames_are_pooled_validated_and_gathered() {
-    let n = 3;
+/// `n` robots on a 3-level curriculum grid with every sensor on.
+fn sensing_rollout(n: usize, seed: u64, id: &str, rollout_seed: u64) -> Rollout {
     let mut cfg = EnvConfig { num_envs: n, ..Default::default() };
     cfg.terrain.enabled = true;
     cfg.terrain.num_levels = 3;
     cfg.sensors.enabled = true;
-    let env = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 2);
-    let mut ro = Rollout::new(env, "sensor-test".into(), 1);
+    let env = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, seed);
+    Rollout::new(env, id.into(), rollout_seed)
+}
+
+#[test]
+fn frames_are_pooled_validated_and_gathered() {
+    let n = 3;
+    let mut ro = sensing_rollout(n, 2, "sensor-test", 1);
     let p = policy(n);
     let t = 20;
     let chunks: Vec<_> = (0..2).map(|_| ro.collect(&p, 1, t).unwrap()).collect();
@@ -57,12 +62,7 @@ fn psnet_learner_updates_on_rollout_chunks() {
     use gallop_learner::ppo_psnet::PsNetPpo;
     use gallop_learner::psnet::{LossWeights, PsNetConfig};
     let n = 4;
-    let mut cfg = EnvConfig { num_envs: n, ..Default::default() };
-    cfg.terrain.enabled = true;
-    cfg.terrain.num_levels = 3;
-    cfg.sensors.enabled = true;
-    let env = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 4);
-    let mut ro = Rollout::new(env, "psnet-test".into(), 2);
+    let mut ro = sensing_rollout(n, 4, "psnet-test", 2);
     let p = policy(n);
     let chunks: Vec<_> = (0..2).map(|_| ro.collect(&p, 1, 20).unwrap()).collect();
     let batch = Batch::from_chunks(&chunks).unwrap();
