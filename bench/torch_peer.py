@@ -5,7 +5,8 @@ ELU feed-forward, masked GRU, latent heads, the visual-skip cross-attention, cri
 decoders, SimSiam predictor), the same loss (MOVE's auxiliary terms + MSE of the action
 means and values against fixed targets) and the same batch shapes (the depth and cube CNNs
 once per unique frame, gathered by index); one training step = forward, backward, global grad-norm
-clip 1.0, Adam. Prints the median step time as JSON.
+clip 1.0, Adam. Prints the median step time as JSON. With "network": "mlp", the flat
+preset's MLP actor-critic on one minibatch instead.
 """
 import json
 import sys
@@ -142,8 +143,35 @@ def neg_cos(a, b):
     return -F.cosine_similarity(a, b, dim=1, eps=1e-8).mean()
 
 
+def mlp_main(args):
+    """The MLP actor-critic (flat preset): minibatch steps of forward, MSE, backward, clip, Adam."""
+    torch.set_num_threads(args["threads"])
+    torch.manual_seed(0)
+    actor = mlp(args["obs"], args["actor"], ACT)
+    critic = mlp(args["priv"], args["critic"], 1)
+    params = list(actor.parameters()) + list(critic.parameters())
+    opt = torch.optim.Adam(params, lr=1e-4)
+    b, reps = args["b"], args["repeats"]
+    times = []
+    for k in range(reps + 1):
+        obs, prv = torch.rand(b, args["obs"]) * 2 - 1, torch.rand(b, args["priv"]) * 2 - 1
+        act_t, ret = torch.rand(b, ACT), torch.rand(b)
+        t0 = time.perf_counter()
+        loss = ((actor(obs) - act_t) ** 2).mean() + ((critic(prv).reshape(b) - ret) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        if k > 0:
+            times.append(time.perf_counter() - t0)
+    times.sort()
+    print(json.dumps({"step_s": times[len(times) // 2], "torch": torch.__version__}))
+
+
 def main():
     args = json.loads(sys.argv[1])
+    if args.get("network") == "mlp":
+        return mlp_main(args)
     c, t, b, reps = args["cfg"], args["t"], args["b"], args["repeats"]
     torch.set_num_threads(args["threads"])
     torch.manual_seed(0)

@@ -9,10 +9,17 @@
 //! side, their ratio, Gallop with and without the frame pool (the depth and cube CNNs once
 //! per unique frame vs once per transition), and the full PPO update it implies (98,304
 //! transitions x 5 epochs).
+//!
+//! `--network mlp` times the MLP actor-critic of the flat preset instead (what bounds the
+//! single-node loop's throughput on this machine): minibatch steps of the same forward, MSE
+//! loss, backward, clip and Adam on both sides, reported per PPO update of `flat.toml`
+//! (3072 transitions, 5 epochs x 4 minibatches).
 use anyhow::{Context, Result, bail};
 use burn::optim::GradientsParams;
 use burn::tensor::{Int, Tensor, TensorData};
 use gallop_learner::optim::Adam;
+use gallop_learner::config::LearnerConfig;
+use gallop_learner::model::ActorCritic;
 use gallop_learner::ppo::default_device;
 use gallop_learner::psnet::{AuxTargets, LossWeights, Privileged, PsNet, PsNetConfig};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
@@ -77,12 +84,38 @@ fn gallop_step(cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bo
     median(times)
 }
 
+/// Median seconds per MLP actor-critic minibatch step (forward both nets, MSE of the means
+/// and values against fixed targets, backward, global clip, Adam) at minibatch `b`.
+fn gallop_mlp_step(cfg: &LearnerConfig, b: usize, repeats: usize) -> f64 {
+    let d = default_device();
+    let mut net = ActorCritic::new(POLICY_OBS_DIM, PRIVILEGED_OBS_DIM, NUM_JOINTS, cfg, &d);
+    let mut adam = Adam::default();
+    let t2 = |v: Vec<f32>, r: usize, c: usize| Tensor::<2>::from_data(TensorData::new(v, [r, c]), &d);
+    let mut times = Vec::new();
+    for k in 0..=repeats {
+        let obs = t2(rand(2 + k as u64, b * POLICY_OBS_DIM), b, POLICY_OBS_DIM);
+        let prv = t2(rand(3, b * PRIVILEGED_OBS_DIM), b, PRIVILEGED_OBS_DIM);
+        let act_target = t2(rand(8, b * NUM_JOINTS), b, NUM_JOINTS);
+        let ret = Tensor::<1>::from_data(TensorData::new(rand(9, b), [b]), &d);
+        let t0 = Instant::now();
+        let loss = (net.act(obs) - act_target).powi_scalar(2).mean() + (net.value(prv) - ret).powi_scalar(2).mean();
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        net = adam.step(net, grads, 1e-4, 1.0).0;
+        if k > 0 {
+            times.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    median(times)
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
 }
 
-fn torch_step(root: &Path, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize) -> Result<(f64, String)> {
+/// Runs `bench/torch_peer.py` with `args` (plus the thread count); its median step time and
+/// torch version.
+fn torch_step(root: &Path, mut args: serde_json::Value) -> Result<(f64, String)> {
     let py = root.join("target/bench-venv/bin/python");
     if !py.exists() {
         bail!("no bench venv (run `gallop bench sim` once, or create target/bench-venv)");
@@ -94,7 +127,7 @@ fn torch_step(root: &Path, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize
             bail!("could not install torch into the bench venv");
         }
     }
-    let args = serde_json::json!({"cfg": cfg, "t": t, "b": b, "repeats": repeats, "threads": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)});
+    args["threads"] = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).into();
     let out = Command::new(py).arg(root.join("bench/torch_peer.py")).arg(args.to_string()).output().context("run the PyTorch peer")?;
     if !out.status.success() {
         bail!("PyTorch peer failed: {}", String::from_utf8_lossy(&out.stderr));
@@ -103,8 +136,40 @@ fn torch_step(root: &Path, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize
     Ok((v["step_s"].as_f64().unwrap_or(f64::NAN), v["torch"].as_str().unwrap_or("?").to_string()))
 }
 
-/// Runs the learner benchmark and prints both sides and their ratio.
-pub fn learner(envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
+/// Runs the learner benchmark (`network` "psnet" or "mlp") and prints both sides and their ratio.
+pub fn learner(network: &str, envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
+    match network {
+        "psnet" => psnet(envs, steps, repeats, peer),
+        "mlp" => mlp(repeats, peer),
+        other => bail!("bench learner --network: `{other}` is neither \"psnet\" nor \"mlp\""),
+    }
+}
+
+/// The MLP actor-critic of `configs/train/flat.toml`, per PPO update of that preset.
+fn mlp(repeats: usize, peer: bool) -> Result<()> {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let flat = crate::config::GallopConfig::load(Some(&root.join("configs/train/flat.toml")))?;
+    let cfg = flat.learner;
+    let batch = cfg.chunks_per_update * flat.actor.chunk_steps * flat.env.num_envs;
+    let b = batch / cfg.num_mini_batches;
+    let steps = cfg.num_learning_epochs * cfg.num_mini_batches;
+    println!(
+        "gallop bench learner --network mlp: actor {:?} / critic {:?} ELU, minibatch {b} ({batch} transitions / {} minibatches), {steps} steps per update, median of {repeats}",
+        cfg.actor_hidden, cfg.critic_hidden, cfg.num_mini_batches
+    );
+    let g = gallop_mlp_step(&cfg, b, repeats);
+    println!("{:<34} {:>9.4} s/step {:>8.3} s/update {:>10.0} samples/s", "gallop (burn flex)", g, g * steps as f64, b as f64 / g);
+    if peer {
+        let args = serde_json::json!({"network": "mlp", "obs": POLICY_OBS_DIM, "priv": PRIVILEGED_OBS_DIM, "actor": cfg.actor_hidden, "critic": cfg.critic_hidden, "b": b, "repeats": repeats});
+        let (torch, ver) = torch_step(root, args)?;
+        println!("{:<34} {:>9.4} s/step {:>8.3} s/update {:>10.0} samples/s   (torch {ver})", "pytorch, same nets and batch", torch, torch * steps as f64, b as f64 / torch);
+        println!("ratio gallop / pytorch (samples/s): {:.2}x", torch / g);
+    }
+    Ok(())
+}
+
+/// PS-Net's full preset.
+fn psnet(envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let cfg = PsNetConfig::default();
     let n = envs * steps;
@@ -118,7 +183,7 @@ pub fn learner(envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<
     println!("{:<34} {:>9.3} s/step {:>10.0} samples/s", "gallop (burn flex), frame pool", pooled, n as f64 / pooled);
     println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   pool gain {:.2}x", "gallop, one CNN pass per transition", unpooled, n as f64 / unpooled, unpooled / pooled);
     if peer {
-        let (torch, ver) = torch_step(root, &cfg, steps, envs, repeats)?;
+        let (torch, ver) = torch_step(root, serde_json::json!({"network": "psnet", "cfg": cfg, "t": steps, "b": envs, "repeats": repeats}))?;
         println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   (torch {ver})", "pytorch, same net and batch", torch, n as f64 / torch);
         println!("ratio gallop / pytorch (samples/s): {:.2}x (goal >= 1.0x)", torch / pooled);
     }

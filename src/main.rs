@@ -199,8 +199,11 @@ enum BenchCmd {
         #[arg(long)]
         profile: bool,
     },
-    /// PS-Net training steps/s on the full preset, next to PyTorch.
+    /// PS-Net training steps/s on the full preset (or the flat preset's MLP), next to PyTorch.
     Learner {
+        /// "psnet" (the full MOVE preset) or "mlp" (flat.toml's actor-critic, per PPO update).
+        #[arg(long, default_value = "psnet")]
+        network: String,
         /// Env sequences per step.
         #[arg(long, default_value_t = 64)]
         envs: usize,
@@ -257,7 +260,7 @@ fn main() -> Result<()> {
             rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, ctrl_c()))
         }
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer } } => bench::sim(robots, steps, repeats, !no_peer),
-        Cmd::Bench { what: BenchCmd::Learner { envs, steps, repeats, no_peer } } => bench_learner::learner(envs, steps, repeats, !no_peer),
+        Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, no_peer } } => bench_learner::learner(&network, envs, steps, repeats, !no_peer),
         Cmd::Bench { what: BenchCmd::Inference { iters, no_peer, profile } } => bench_inference::inference(iters, !no_peer, profile),
         Cmd::RenderSensors { terrain, difficulty, out, config } => {
             let cfg = GallopConfig::load(config.as_deref())?;

@@ -39,12 +39,15 @@ impl Mlp {
     }
 }
 
-/// ELU (alpha 1) as `relu(x) + (exp(min(x, 0)) - 1)`: the same function as burn's
-/// `activation::elu`, 20% faster forward and backward on flex (relu has its own kernel and
-/// backward), and exp never sees a positive argument, so a large activation cannot make an
-/// infinite intermediate (burn's form masks `exp(x)`, whose backward is then inf x 0).
+/// ELU (alpha 1) as `r + (exp(x - r) - 1)` with `r = relu(x)`: `x - r` is exactly
+/// `min(x, 0)`, so this is the same function as burn's `activation::elu`. On flex, forward and
+/// backward take half the time of burn's (relu and subtraction have SIMD kernels and
+/// backwards, where `clamp_max` and burn's ELU go through an unvectorised mask fill), and exp
+/// never sees a positive argument, so a large activation cannot make an infinite intermediate
+/// (burn's form masks `exp(x)`, whose backward is then inf x 0).
 pub fn elu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    activation::relu(x.clone()) + (x.clamp_max(0.0).exp() - 1.0)
+    let r = activation::relu(x.clone());
+    r.clone() + ((x - r).exp() - 1.0)
 }
 
 /// The MLP actor-critic.
