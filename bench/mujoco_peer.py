@@ -19,10 +19,16 @@ import mujoco
 import numpy as np
 
 
-def build(urdf, kp, kd, dt, stairs):
+def build(urdf, kp, kd, dt, stairs, capsules):
     spec = mujoco.MjSpec.from_file(urdf)
     spec.option.timestep = dt
     spec.compiler.discardvisual = True
+    if capsules:
+        # As the Rust side: a capsule of the cylinder's radius and end-to-end length.
+        for g in spec.geoms:
+            if g.type == mujoco.mjtGeom.mjGEOM_CYLINDER:
+                g.type = mujoco.mjtGeom.mjGEOM_CAPSULE
+                g.size = [g.size[0], max(g.size[1] - g.size[0], 0.0), 0.0]
     torso = spec.worldbody.first_body()
     torso.add_freejoint()
     torso.pos = [0, 0, 0.375]
@@ -68,7 +74,7 @@ def main():
     args = json.loads(open(arg[1:]).read() if arg.startswith("@") else arg)
     if args.get("mode") == "rays":
         return rays(args)
-    model = build(args["urdf"], args["kp"], args["kd"], args["dt"], args.get("stairs"))
+    model = build(args["urdf"], args["kp"], args["kd"], args["dt"], args.get("stairs"), args.get("capsules", False))
     q0 = np.array([0.0, -0.65, 1.3] * 4)
     rng = np.random.default_rng(0)
     datas = []

@@ -1,7 +1,8 @@
 //! `gallop bench sim`: Lite3 env-steps/s per core, side by side with MuJoCo in one run.
 //!
 //! Both sides load `configs/robots/lite3.urdf`, use the same dt, decimation, PD gains and
-//! torque limits, the same terrain (flat ground, then a box-stairs tile), the same number
+//! torque limits, the same collision shapes (the URDF cylinders as capsules on both sides
+//! when `sim.cylinders_as_capsules` is on), the same terrain (flat ground, then a box-stairs tile), the same number
 //! of robots, and run on one core. The MuJoCo peer (`bench/mujoco_peer.py`) runs from a
 //! venv the bench creates on first use (`target/bench-venv`, PyPI `mujoco`).
 //!
@@ -155,7 +156,7 @@ fn mujoco_side(root: &Path, robots: usize, steps: usize, stairs: bool) -> Result
     let boxes: Option<Vec<[f32; 6]>> = stairs.then(|| stairs_boxes(0.0, 0.0));
     let args = serde_json::json!({
         "urdf": urdf, "robots": robots, "steps": steps, "kp": sim.kp, "kd": sim.kd,
-        "dt": sim.dt, "decimation": sim.decimation, "stairs": boxes,
+        "dt": sim.dt, "decimation": sim.decimation, "stairs": boxes, "capsules": sim.cylinders_as_capsules,
     });
     let out = Command::new(py).arg(root.join("bench/mujoco_peer.py")).arg(args.to_string()).output().context("run the MuJoCo peer")?;
     if !out.status.success() {

@@ -7,10 +7,12 @@
 //! - `gallop deploy`: the deploy agent driving a Lite3 (or the sim-robot) with a snapshot.
 //! - `gallop sim-robot`: a simulated Lite3 behind the MotionSDK UDP protocol.
 //! - `gallop render-sensors`: one robot's depth image, cube map and the tile's top view as PNG.
+//! - `gallop eval`: a snapshot's velocity tracking with its mean actions.
 //! - `gallop bench ...`: benchmarks next to their peers.
 mod bench;
 mod bench_inference;
 mod bench_learner;
+mod eval;
 mod config;
 mod single_node;
 
@@ -55,6 +57,27 @@ enum Cmd {
         broker: String,
         #[command(flatten)]
         run: RunArgs,
+    },
+    /// A snapshot's velocity tracking on the config's task (mean actions by default).
+    Eval {
+        /// The snapshot (ONNX), e.g. runs/<run>/snapshots/policy_001500.onnx.
+        #[arg(long)]
+        policy: PathBuf,
+        /// Config with the task (default: the embedded flat-ground one).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Robots.
+        #[arg(long, default_value_t = 32)]
+        envs: usize,
+        /// Simulated seconds.
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f32,
+        /// Sample actions from the policy's Gaussian, as the actors do.
+        #[arg(long)]
+        stochastic: bool,
+        /// Seed for resets and commands.
+        #[arg(long, default_value_t = 12345)]
+        seed: u64,
     },
     /// Benchmarks, each side by side with its peer in one run.
     Bench {
@@ -262,6 +285,7 @@ fn main() -> Result<()> {
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer } } => bench::sim(robots, steps, repeats, !no_peer),
         Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, no_peer } } => bench_learner::learner(&network, envs, steps, repeats, !no_peer),
         Cmd::Bench { what: BenchCmd::Inference { iters, no_peer, profile } } => bench_inference::inference(iters, !no_peer, profile),
+        Cmd::Eval { policy, config, envs, seconds, stochastic, seed } => eval::run(config.as_deref(), &policy, envs, seconds, stochastic, seed),
         Cmd::RenderSensors { terrain, difficulty, out, config } => {
             let cfg = GallopConfig::load(config.as_deref())?;
             let files = gallop_actor::render::render_sensors(&cfg.env, &cfg.sim, &terrain, difficulty, &out).map_err(anyhow::Error::msg)?;

@@ -24,7 +24,7 @@ fn short_run_learns_then_resumes() {
     for key in ["tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "collision", "action_rate", "smoothness"] {
         assert!(m[0]["reward"].get(key).is_some(), "reward term {key} logged");
     }
-    for key in ["surrogate", "value", "entropy", "kl", "learning_rate", "learning_rate_max", "grad_norm"] {
+    for key in ["surrogate", "value", "entropy", "kl", "learning_rate", "learning_rate_max", "grad_norm", "off_policy"] {
         assert!(m[0]["loss"].get(key).is_some(), "loss term {key} logged");
     }
     // Learning: the robots stop sitting on their shanks and start tracking. The mean step
@@ -40,6 +40,26 @@ fn short_run_learns_then_resumes() {
     assert!(run.join("config.toml").exists());
     let snaps = std::fs::read_dir(run.join("snapshots")).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "onnx")).count();
     assert!(snaps >= 2);
+
+    // Evaluation of the trained snapshot with its mean actions: a tracking fraction in (0, 1],
+    // every robot-step counted, and the same numbers for the same seed.
+    let eval = || {
+        let out = gallop()
+            .args(["eval", "--policy"])
+            .arg(run.join("snapshots/latest.onnx"))
+            .arg("--config")
+            .arg(tiny_config())
+            .args(["--envs", "3", "--seconds", "2"])
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "eval failed: {}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let (e1, e2) = (eval(), eval());
+    assert_eq!(e1, e2, "eval is deterministic for a seed");
+    assert!(e1.contains(" 300 robot-steps"), "3 robots x 100 policy steps: {e1}");
+    let frac: f64 = e1.split("velocity tracking: ").nth(1).and_then(|t| t.split(' ').next()).and_then(|x| x.parse().ok()).unwrap_or_else(|| panic!("no tracking line: {e1}"));
+    assert!(frac > 0.0 && frac <= 1.0, "{e1}");
 
     // Resume: the iteration count continues from the checkpoint.
     let out = gallop().args(["train", "--resume"]).arg(&run).args(["--iterations", &(iters + 2).to_string()]).output().unwrap();

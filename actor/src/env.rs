@@ -255,6 +255,9 @@ struct EnvSlot {
     prev_target: [f32; NUM_JOINTS],
     push_timer: u32,
     sensors: Option<SensorSlot>,
+    /// Per foot: seconds since it last touched the ground, and whether it touched last step.
+    air_time: [f32; 4],
+    foot_contact: [bool; 4],
 }
 
 /// What [`VecEnv::step`] returns (flattened row-major arrays).
@@ -370,6 +373,8 @@ impl VecEnv {
                 heading: None,
                 dynamics: nominal,
                 prev_target: default_q,
+                air_time: [0.0; 4],
+                foot_contact: [false; 4],
                 push_timer: 0,
                 sensors: cfg.sensors.enabled.then(|| SensorSlot {
                     camera: CameraRig::nominal(&cfg.sensors.depth),
@@ -604,6 +609,8 @@ impl VecEnv {
         s.ret = 0.0;
         s.cmd_timer = 0;
         s.dq_prev = p.dq;
+        s.air_time = [0.0; 4];
+        s.foot_contact = [true; 4];
         let f = s.obs.frame(&p, s.command, &s.actions[0]);
         s.obs.reset(&f);
         if let Some(ss) = &mut self.slots[r].sensors {
@@ -725,6 +732,10 @@ impl VecEnv {
             touching.dedup();
             let collisions = touching.len() as u32;
             let base_contact = h.torso.iter().any(|&c| self.world.touches_ground(c));
+            let contact: [bool; 4] = std::array::from_fn(|k| self.world.touches_ground(h.feet[k]));
+            let s = &mut self.slots[r];
+            let air = reward::step_air_times(&mut s.air_time, &mut s.foot_contact, contact, self.control_dt);
+            let s = &self.slots[r];
             let inputs = RewardInputs {
                 command: s.command,
                 lin_vel_b: [v.x, v.y, v.z],
@@ -735,6 +746,7 @@ impl VecEnv {
                 torques: &torques,
                 actions: [&s.actions[0], &s.actions[1], &s.actions[2]],
                 collisions,
+                feet_air_time: air,
             };
             let terms = reward::terms(&inputs, &weights, self.control_dt);
             let mut total: f32 = terms.iter().sum();

@@ -1,7 +1,8 @@
 //! PIE's reward terms (MOVE reuses them), one function per term.
 //!
 //! Each term is computed unweighted here; [`RewardWeights`] holds the weights (PIE Table I
-//! as transcribed in `shared/reference/rl/FACTS.md` §1b) and the env multiplies by weight
+//! as transcribed in `shared/reference/rl/FACTS.md` §1b, plus legged_gym's feet air time,
+//! off by default as PIE has none) and the env multiplies by weight
 //! and dt, logs every term, then sums (clipped at 0 when `only_positive`, legged_gym's rule).
 use serde::{Deserialize, Serialize};
 
@@ -26,6 +27,9 @@ pub struct RewardInputs<'a> {
     pub actions: [&'a [f32; 12]; 3],
     /// Number of non-foot bodies touching the ground.
     pub collisions: u32,
+    /// Σ over the feet that touched down this step of (air time - 0.5 s) (legged_gym's
+    /// `feet_air_time` before the command gate; the env tracks the air times).
+    pub feet_air_time: f32,
 }
 
 /// `[env.rewards]`: the weight of each term (0 disables it).
@@ -52,6 +56,10 @@ pub struct RewardWeights {
     pub action_rate: f32,
     /// |a_t - 2 a_{t-1} + a_{t-2}|^2. Default -0.01.
     pub smoothness: f32,
+    /// Σ_touchdowns (t_air - 0.5 s) while the horizontal command is above 0.1 m/s
+    /// (legged_gym's `feet_air_time`: steps of more than half a second pay, shuffling costs).
+    /// Not a PIE term. Default 0.
+    pub feet_air_time: f32,
 }
 
 impl Default for RewardWeights {
@@ -67,12 +75,13 @@ impl Default for RewardWeights {
             collision: -10.0,
             action_rate: -0.01,
             smoothness: -0.01,
+            feet_air_time: 0.0,
         }
     }
 }
 
 /// Term names, in the order [`terms`] returns them.
-pub const TERM_NAMES: [&str; 10] = [
+pub const TERM_NAMES: [&str; 11] = [
     "tracking_lin_vel",
     "tracking_ang_vel",
     "lin_vel_z",
@@ -83,6 +92,7 @@ pub const TERM_NAMES: [&str; 10] = [
     "collision",
     "action_rate",
     "smoothness",
+    "feet_air_time",
 ];
 
 /// The tracking error's sharpness: exp(-err^2 / σ) with σ = 0.25.
@@ -133,8 +143,30 @@ pub fn smoothness(i: &RewardInputs) -> f32 {
     (0..12).map(|k| sq(i.actions[0][k] - 2.0 * i.actions[1][k] + i.actions[2][k])).sum()
 }
 
+/// Advances the per-foot air times by one policy step of `dt` given this step's foot
+/// contacts; returns Σ over touchdowns of (air time - 0.5 s), the input of
+/// [`feet_air_time`]. legged_gym's rule: a touchdown is contact now or at the last step
+/// (contacts flicker on hard ground) after time in the air.
+pub fn step_air_times(air: &mut [f32; 4], last_contact: &mut [bool; 4], contact: [bool; 4], dt: f32) -> f32 {
+    let mut sum = 0.0;
+    for k in 0..4 {
+        let touch = contact[k] || last_contact[k];
+        if touch && air[k] > 0.0 {
+            sum += air[k] + dt - 0.5;
+        }
+        air[k] = if touch { 0.0 } else { air[k] + dt };
+        last_contact[k] = contact[k];
+    }
+    sum
+}
+
+/// Touchdowns after more than half a second in the air, gated on a moving command.
+pub fn feet_air_time(i: &RewardInputs) -> f32 {
+    if (i.command[0] * i.command[0] + i.command[1] * i.command[1]).sqrt() > 0.1 { i.feet_air_time } else { 0.0 }
+}
+
 /// Every term, already multiplied by its weight and `dt`, in [`TERM_NAMES`] order.
-pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 10] {
+pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 11] {
     [
         w.tracking_lin_vel * tracking_lin_vel(i),
         w.tracking_ang_vel * tracking_ang_vel(i),
@@ -146,6 +178,7 @@ pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 10] {
         w.collision * collision(i),
         w.action_rate * action_rate(i),
         w.smoothness * smoothness(i),
+        w.feet_air_time * feet_air_time(i),
     ]
     .map(|t| t * dt)
 }
@@ -167,12 +200,33 @@ mod tests {
             torques: &z,
             actions: [&z, &z, &z],
             collisions: 0,
+            feet_air_time: 0.0,
         };
         let t = terms(&i, &RewardWeights::default(), 0.02);
         assert!((t[0] - 1.5 * 0.02).abs() < 1e-6);
         assert!((t[1] - 0.5 * 0.02).abs() < 1e-6);
         assert!(t[2..].iter().all(|&x| x == 0.0));
         let slow = RewardInputs { lin_vel_b: [0.5, 0.0, 0.0], ..i };
+        // Feet air time is gated on a moving command.
+        assert_eq!(feet_air_time(&RewardInputs { feet_air_time: 0.3, ..i }), 0.3);
+        assert_eq!(feet_air_time(&RewardInputs { feet_air_time: 0.3, command: [0.05, 0.0, 0.5], ..i }), 0.0);
         assert!((tracking_lin_vel(&slow) - (-1.0f32).exp()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn air_time_pays_at_touchdown() {
+        let (mut air, mut last) = ([0.0f32; 4], [true; 4]);
+        // Foot 0 lifts: one step still counts as contact (the filter), then 35 steps in the air.
+        assert_eq!(step_air_times(&mut air, &mut last, [false, true, true, true], 0.02), 0.0);
+        assert_eq!(air[0], 0.0);
+        for _ in 0..35 {
+            assert_eq!(step_air_times(&mut air, &mut last, [false, true, true, true], 0.02), 0.0);
+        }
+        assert!((air[0] - 0.7).abs() < 1e-5);
+        // Touchdown: 0.7 + 0.02 - 0.5 paid once, then the clock is back at zero.
+        let r = step_air_times(&mut air, &mut last, [true; 4], 0.02);
+        assert!((r - 0.22).abs() < 1e-5, "{r}");
+        assert_eq!(air, [0.0; 4]);
+        assert_eq!(step_air_times(&mut air, &mut last, [true; 4], 0.02), 0.0);
     }
 }

@@ -5,6 +5,7 @@
 //! recurrent state at the chunk start goes into the chunk; a done robot's state is zeroed.
 use crate::env::{EnvLog, StepOut, VecEnv};
 use gallop_deploy::policy::{Policy, PolicyError};
+use gallop_proto::action::gaussian_log_prob;
 use gallop_proto::codec::{f32_tensor, i32_tensor, u8_tensor};
 use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use gallop_proto::pb::{EpisodeStats, TrajectoryChunk};
@@ -66,19 +67,6 @@ impl SensorPools {
     }
 }
 
-/// Log-density of a diagonal Gaussian at `a` (summed over the 12 joints).
-pub fn gaussian_log_prob(a: &[f32], mean: &[f32], log_std: &[f32]) -> f32 {
-    const HALF_LOG_2PI: f32 = 0.918_938_5;
-    a.iter()
-        .zip(mean)
-        .zip(log_std)
-        .map(|((a, m), ls)| {
-            let z = (a - m) / ls.exp();
-            -0.5 * z * z - ls - HALF_LOG_2PI
-        })
-        .sum()
-}
-
 /// Rolls one env forward chunk by chunk.
 pub struct Rollout {
     /// The environment.
@@ -88,13 +76,16 @@ pub struct Rollout {
     rng: StdRng,
     actor_id: String,
     seq: u64,
+    /// Act with the means instead of sampling (evaluation, `gallop eval`); the log-probs
+    /// are still those of the Gaussian. Default false.
+    pub deterministic: bool,
 }
 
 impl Rollout {
     /// Starts a rollout over `env`; `actor_id` is new per process start.
     pub fn new(env: VecEnv, actor_id: String, seed: u64) -> Self {
         let last = env.observe();
-        Self { env, last, state: Vec::new(), rng: StdRng::seed_from_u64(seed), actor_id, seq: 0 }
+        Self { env, last, state: Vec::new(), rng: StdRng::seed_from_u64(seed), actor_id, seq: 0, deterministic: false }
     }
 
     /// Collects `steps` policy steps with `policy` (version `version`) into one chunk.
@@ -127,7 +118,7 @@ impl Rollout {
             for r in 0..n {
                 let m = &out.actions[r * NUM_JOINTS..(r + 1) * NUM_JOINTS];
                 for j in 0..NUM_JOINTS {
-                    let eps: f32 = StandardNormal.sample(&mut self.rng);
+                    let eps: f32 = if self.deterministic { 0.0 } else { StandardNormal.sample(&mut self.rng) };
                     a[r * NUM_JOINTS + j] = m[j] + out.log_std[j].exp() * eps;
                 }
                 logp.push(gaussian_log_prob(&a[r * NUM_JOINTS..(r + 1) * NUM_JOINTS], m, &out.log_std));
@@ -190,18 +181,5 @@ fn episode_stats(log: EnvLog) -> EpisodeStats {
         level_sums: log.level_sums.into_iter().collect(),
         level_steps: log.level_steps.into_iter().collect(),
         curriculum: log.curriculum.into_iter().collect(),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn log_prob_of_the_mean() {
-        let lp = gaussian_log_prob(&[0.0; 12], &[0.0; 12], &[0.0; 12]);
-        assert!((lp - 12.0 * -0.918_938_5).abs() < 1e-4);
-        let lp2 = gaussian_log_prob(&[1.0; 12], &[0.0; 12], &[0.0; 12]);
-        assert!((lp2 - (lp - 6.0)).abs() < 1e-4);
     }
 }

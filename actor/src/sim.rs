@@ -24,7 +24,8 @@ pub struct SimConfig {
     pub kp: f32,
     /// Joint damping kd (N m s / rad). Default 1.
     pub kd: f32,
-    /// Solver iterations per physics step. Default 4.
+    /// Solver iterations per physics step (rapier's TGS substeps). Default 2: 4 -> 2 is
+    /// 1.3x the env-steps/s, and the robot stands and walks the same (the sim tests).
     pub solver_iterations: usize,
     /// Ground friction coefficient. Default 1.0.
     pub friction: f32,
@@ -32,6 +33,11 @@ pub struct SimConfig {
     pub spacing: f32,
     /// Robot description file; empty uses the embedded `configs/robots/lite3.urdf`.
     pub urdf: String,
+    /// Collide URDF cylinders as capsules of the same radius and overall length (legged_gym's
+    /// `replace_cylinder_with_capsule`): a capsule's contact with the ground is a segment test
+    /// instead of a polygonal cylinder face; with 2 solver iterations 1.23x the env-steps/s
+    /// on flat ground (`gallop bench sim`). Default true.
+    pub cylinders_as_capsules: bool,
     /// Joint drive: "pd" computes τ = kp (q* - q) - kd q̇ every physics step, clamped to the
     /// effort limit, and applies it to both bodies (the drive law of the real robot);
     /// "motor" uses rapier's force-based joint motors. Default "pd" (the motors' static
@@ -41,7 +47,7 @@ pub struct SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 4, friction: 1.0, spacing: 3.0, urdf: String::new(), drive: "pd".into() }
+        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 2, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, drive: "pd".into() }
     }
 }
 
@@ -133,10 +139,12 @@ pub struct RobotState {
 const GROUP_ROBOT: Group = Group::GROUP_1;
 const GROUP_GROUND: Group = Group::GROUP_2;
 
-/// A collider for a URDF shape at `pose` in its body frame.
-fn collider_for(shape: &Shape, pose: Pose) -> ColliderBuilder {
+/// A collider for a URDF shape at `pose` in its body frame (cylinders as capsules of the
+/// same radius and end-to-end length with `capsules`).
+fn collider_for(shape: &Shape, pose: Pose, capsules: bool) -> ColliderBuilder {
     match *shape {
         Shape::Box(s) => ColliderBuilder::cuboid(s.x / 2.0, s.y / 2.0, s.z / 2.0).position(pose),
+        Shape::Cylinder { radius, length } if capsules => ColliderBuilder::capsule_z((length / 2.0 - radius).max(0.0), radius).position(pose),
         // rapier cylinders run along local y, URDF ones along z: turn y onto z.
         Shape::Cylinder { radius, length } => ColliderBuilder::cylinder(length / 2.0, radius)
             .position(pose * Pose::from_rotation(Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2))),
@@ -217,7 +225,7 @@ impl World {
                 .can_sleep(false);
             let h = physics.insert_body(rb);
             for (pose, shape, is_foot) in geoms {
-                let c = collider_for(shape, pose).density(0.0).friction(cfg.friction).collision_groups(groups);
+                let c = collider_for(shape, pose, cfg.cylinders_as_capsules).density(0.0).friction(cfg.friction).collision_groups(groups);
                 let ch = physics.insert_collider(c, Some(h));
                 if is_foot {
                     feet.push(ch);

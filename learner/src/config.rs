@@ -25,6 +25,13 @@ pub struct LearnerConfig {
     pub lam: f32,
     /// PPO clip ε (also the value clip). Default 0.2.
     pub clip_param: f32,
+    /// What PPO's ratio and clip are taken against: "pre_update" (decoupled PPO: the
+    /// policy before this update, each row weighted by π_prox / π_behaviour) or "behaviour"
+    /// (the actors' log-probs, rsl_rl's choice; the same when actors run the newest policy).
+    /// Default "pre_update".
+    pub proximal_policy: String,
+    /// Cap on the π_prox / π_behaviour weight of "pre_update". Default 2.0.
+    pub behaviour_weight_max: f32,
     /// Value loss coefficient. Default 1.0.
     pub value_loss_coef: f32,
     /// Clipped value loss. Default true.
@@ -67,6 +74,8 @@ impl Default for LearnerConfig {
             gamma: 0.99,
             lam: 0.95,
             clip_param: 0.2,
+            proximal_policy: "pre_update".into(),
+            behaviour_weight_max: 2.0,
             value_loss_coef: 1.0,
             use_clipped_value_loss: true,
             entropy_coef: 0.01,
@@ -92,6 +101,9 @@ impl LearnerConfig {
         }
         if self.network == "psnet" {
             self.psnet.validate()?;
+        }
+        if self.proximal_policy != "pre_update" && self.proximal_policy != "behaviour" {
+            return Err(format!("learner.proximal_policy: `{}` is neither \"pre_update\" nor \"behaviour\"", self.proximal_policy));
         }
         if self.schedule != "adaptive" && self.schedule != "fixed" {
             return Err(format!("learner.schedule: `{}` is neither \"adaptive\" nor \"fixed\"", self.schedule));

@@ -1,7 +1,8 @@
 //! PPO (rsl_rl's algorithm, CleanRL's legibility).
 //!
 //! [`Ppo::update`] reads top to bottom: normalise inputs; values of the batch; bootstrap
-//! time-outs; GAE; then per epoch and minibatch: recompute log-probs and values, adapt the
+//! time-outs; GAE; the old policy the ratio is taken against ([`proximal`]); then per epoch
+//! and minibatch: recompute log-probs and values, adapt the
 //! learning rate from the KL to the pre-update policy, clipped surrogate + clipped value
 //! loss - entropy bonus (one line, every coefficient visible), global grad clip, Adam.
 use crate::config::LearnerConfig;
@@ -15,8 +16,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use serde::Serialize;
 
-/// ln(2π) / 2.
-pub const HALF_LOG_2PI: f32 = 0.918_938_5;
+pub use gallop_proto::action::HALF_LOG_2PI;
 
 /// One minibatch's PPO terms (each `[1]`), and the probability ratio for the clip fraction.
 pub struct PpoTerms {
@@ -37,18 +37,29 @@ impl PpoTerms {
     }
 }
 
+/// The "old" side of PPO's ratio for each row of a minibatch (see [`proximal`]).
+#[derive(Clone)]
+pub struct OldPolicy {
+    /// log π_old(a|s), `[B]`.
+    pub logp: Tensor<1>,
+    /// The weight of each row's surrogate, `[B]`: π_prox / π_behaviour (capped) when the
+    /// clip is taken around the pre-update policy, else 1.
+    pub weight: Tensor<1>,
+}
+
 /// PPO's terms from the new means `mu [B, 12]`, `log_std [12]`, values `[B]` and the
-/// batch's actions, behaviour log-probs, advantages, pre-update values and returns.
+/// batch's actions, old-policy log-probs and weights, advantages, pre-update values and
+/// returns.
 #[allow(clippy::too_many_arguments)]
-pub fn ppo_terms(mu: Tensor<2>, log_std: Tensor<1>, actions: Tensor<2>, old_logp: Tensor<1>, adv: Tensor<1>, value: Tensor<1>, old_v: Tensor<1>, ret: Tensor<1>, cfg: &LearnerConfig) -> PpoTerms {
+pub fn ppo_terms(mu: Tensor<2>, log_std: Tensor<1>, actions: Tensor<2>, old: OldPolicy, adv: Tensor<1>, value: Tensor<1>, old_v: Tensor<1>, ret: Tensor<1>, cfg: &LearnerConfig) -> PpoTerms {
     let b = mu.dims()[0];
     // log π(a|s) = Σ_j [-(a - μ)² / (2σ²) - log σ - ln(2π)/2]
     let ls = log_std.clone().unsqueeze::<2>().expand([b, NUM_JOINTS]);
     let z = (actions - mu) / ls.clone().exp();
     let logp = (z.clone() * z * (-0.5) - ls - HALF_LOG_2PI).sum_dim(1).reshape([b]);
-    let ratio = (logp - old_logp).exp();
-    // Clipped surrogate: max(-A r, -A clip(r, 1 ± ε)).
-    let surrogate = (adv.clone().neg() * ratio.clone()).max_pair(adv.neg() * ratio.clone().clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)).mean();
+    let ratio = (logp - old.logp).exp();
+    // Clipped surrogate: w · max(-A r, -A clip(r, 1 ± ε)).
+    let surrogate = ((adv.clone().neg() * ratio.clone()).max_pair(adv.neg() * ratio.clone().clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)) * old.weight).mean();
     // Value loss, clipped around the pre-update value.
     let value = if cfg.use_clipped_value_loss {
         let clipped = old_v.clone() + (value.clone() - old_v).clamp(-cfg.clip_param, cfg.clip_param);
@@ -77,6 +88,33 @@ pub fn adapt_lr(lr: f64, kl: f32, cfg: &LearnerConfig) -> f64 {
     }
 }
 
+/// The behaviour density of each row of `actions` (`[B, 12]` flattened) under means `mu`
+/// (same layout) and per-joint `log_std`.
+pub fn gaussian_log_prob(actions: &[f32], mu: &[f32], log_std: &[f32]) -> Vec<f32> {
+    actions.chunks_exact(NUM_JOINTS).zip(mu.chunks_exact(NUM_JOINTS)).map(|(a, m)| gallop_proto::action::gaussian_log_prob(a, m, log_std)).collect()
+}
+
+/// The old policy of every batch row, per `cfg.proximal_policy`: the log-probs PPO's ratio
+/// is taken against and each row's surrogate weight; and the mean |π_prox / π_b - 1|, how
+/// far the behaviour policy was from the pre-update one.
+///
+/// - "behaviour" (rsl_rl, where the two are the same policy): the actors' log-probs, weight 1.
+/// - "pre_update" (decoupled PPO, Hilton et al. 2021): the pre-update policy's log-probs
+///   (`old_mu`, `old_log_std`), weighted by π_prox / π_b capped at `behaviour_weight_max`.
+///   With actors a version behind (policy lag) and the observation normaliser moving between
+///   versions, the behaviour log-probs put many rows outside the clip before the first step
+///   (a clip fraction of ~0.5 on flat ground); against the pre-update policy the clip
+///   measures this update's own move, as PPO intends, and the weight corrects for the lag.
+pub fn proximal(actions: &[f32], behaviour_logp: &[f32], old_mu: &[f32], old_log_std: &[f32], cfg: &LearnerConfig) -> (Vec<f32>, Vec<f32>, f32) {
+    let prox = gaussian_log_prob(actions, old_mu, old_log_std);
+    let ratio: Vec<f32> = prox.iter().zip(behaviour_logp).map(|(p, b)| (p - b).exp()).collect();
+    let off_policy = ratio.iter().map(|r| (r - 1.0).abs() as f64).sum::<f64>() / ratio.len().max(1) as f64;
+    if cfg.proximal_policy == "behaviour" {
+        return (behaviour_logp.to_vec(), vec![1.0; behaviour_logp.len()], off_policy as f32);
+    }
+    (prox, ratio.iter().map(|r| r.min(cfg.behaviour_weight_max)).collect(), off_policy as f32)
+}
+
 /// Means of every loss term and diagnostic over one update.
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct LossStats {
@@ -102,6 +140,9 @@ pub struct LossStats {
     /// every minibatch (up while the KL is small, down once it overshoots), so the value after
     /// the update alone hides how far it ramped.
     pub learning_rate_max: f64,
+    /// Mean |π_prox / π_behaviour - 1| over the batch (0 when the actors ran the pre-update
+    /// policy with the same normaliser).
+    pub off_policy: f32,
     /// Mean action standard deviation.
     pub action_std: f32,
     /// Mean return target.
@@ -204,12 +245,13 @@ impl Ppo {
         let (old_mu, values) = self.evaluate(&obs, &prv);
         let (_, last_values) = self.evaluate(&[], &last_prv);
         let old_log_std = host(self.model.log_std());
+        let (old_logp, weight, off_policy) = proximal(&batch.actions, &batch.log_probs, &old_mu, &old_log_std, &cfg);
         let mut rewards = batch.rewards.clone();
         storage::bootstrap_timeouts(&mut rewards, &values, &batch.timeouts, cfg.gamma);
         let (mut adv, returns) = storage::compute_gae(&rewards, &values, &batch.dones, &last_values, batch.t, batch.n, cfg.gamma, cfg.lam);
         storage::normalize(&mut adv);
 
-        let mut st = LossStats { explained_variance: explained_variance(&values, &returns), mean_return: returns.iter().sum::<f32>() / n as f32, ..Default::default() };
+        let mut st = LossStats { explained_variance: explained_variance(&values, &returns), mean_return: returns.iter().sum::<f32>() / n as f32, off_policy, ..Default::default() };
         let mut count = 0usize;
         for _epoch in 0..cfg.num_learning_epochs {
             let perm = self.rng.permutation(n);
@@ -219,7 +261,7 @@ impl Ppo {
                 let obs_t = tensor2(gather(&obs, POLICY_OBS_DIM, mb), b, POLICY_OBS_DIM, d);
                 let prv_t = tensor2(gather(&prv, PRIVILEGED_OBS_DIM, mb), b, PRIVILEGED_OBS_DIM, d);
                 let act_t = tensor2(gather(&batch.actions, NUM_JOINTS, mb), b, NUM_JOINTS, d);
-                let old_logp = tensor1(gather(&batch.log_probs, 1, mb), d);
+                let old = OldPolicy { logp: tensor1(gather(&old_logp, 1, mb), d), weight: tensor1(gather(&weight, 1, mb), d) };
                 let adv_t = tensor1(gather(&adv, 1, mb), d);
                 let ret_t = tensor1(gather(&returns, 1, mb), d);
                 let old_v = tensor1(gather(&values, 1, mb), d);
@@ -233,7 +275,7 @@ impl Ppo {
                 self.lr = adapt_lr(self.lr, kl, &cfg);
                 st.learning_rate_max = st.learning_rate_max.max(self.lr);
 
-                let terms = ppo_terms(mu, log_std, act_t, old_logp, adv_t, value, old_v, ret_t, &cfg);
+                let terms = ppo_terms(mu, log_std, act_t, old, adv_t, value, old_v, ret_t, &cfg);
                 let loss = terms.loss(&cfg);
                 let (surr, value_loss, entropy, ratio) = (terms.surrogate, terms.value, terms.entropy, terms.ratio);
 
@@ -311,5 +353,26 @@ mod tests {
         // Unit std, mean shifted by 1 in every joint: KL = 12 * 1/2.
         let shifted: Vec<f32> = mu.iter().map(|m| m + 1.0).collect();
         assert!((gaussian_kl(&mu, &[0.0; 12], &shifted, &[0.0; 12]) - 6.0).abs() < 1e-5);
+    }
+
+    #[test]
+    fn proximal_policy_weights_rows_by_how_the_behaviour_policy_differed() {
+        // Two rows; the actions sit at the pre-update means (unit std).
+        let old_mu = vec![0.5f32; 24];
+        let actions = old_mu.clone();
+        let at_mean = 12.0 * -HALF_LOG_2PI;
+        let lp = gaussian_log_prob(&actions, &old_mu, &[0.0; 12]);
+        assert!(lp.iter().all(|l| (l - at_mean).abs() < 1e-4), "{lp:?}");
+        // Row 0: the behaviour policy gave the action the same probability; row 1: e^-1 of it.
+        let behaviour = vec![at_mean, at_mean - 1.0];
+        let mut cfg = LearnerConfig::default();
+        let (logp, w, off) = proximal(&actions, &behaviour, &old_mu, &[0.0; 12], &cfg);
+        assert_eq!(logp, lp);
+        assert!((w[0] - 1.0).abs() < 1e-4);
+        assert_eq!(w[1], cfg.behaviour_weight_max, "e^1 is capped at {}", cfg.behaviour_weight_max);
+        assert!((off - (1.0f32.exp() - 1.0) / 2.0).abs() < 1e-3, "{off}");
+        cfg.proximal_policy = "behaviour".into();
+        let (logp, w, _) = proximal(&actions, &behaviour, &old_mu, &[0.0; 12], &cfg);
+        assert_eq!((logp, w), (behaviour, vec![1.0, 1.0]));
     }
 }

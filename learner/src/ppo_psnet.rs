@@ -10,7 +10,7 @@
 //! shared trunk (the standard-input encoder).
 use crate::config::LearnerConfig;
 use crate::optim::{host, read_grads, Adam};
-use crate::ppo::{adapt_lr, gather, gaussian_kl, ppo_terms, tensor1, tensor2, LossStats};
+use crate::ppo::{adapt_lr, gather, gaussian_kl, ppo_terms, proximal, tensor1, tensor2, LossStats, OldPolicy};
 use crate::psnet::{collapse_metric, AuxLosses, AuxTargets, LossWeights, Privileged, PsNet, PsNetConfig};
 use crate::rng::SplitMix64;
 use crate::storage::{self, Batch, SensorBatch};
@@ -74,19 +74,20 @@ struct Seq {
 #[derive(Clone)]
 struct PpoRows {
     actions: Tensor<2>,
-    old_logp: Tensor<1>,
+    old: OldPolicy,
     adv: Tensor<1>,
     ret: Tensor<1>,
     old_v: Tensor<1>,
 }
 
 impl PpoRows {
-    /// The batch rows `rows` (indices `t * n + e`) with their advantages, returns and
-    /// pre-update values.
-    fn gather(b: &Batch, rows: &[usize], adv: &[f32], returns: &[f32], values: &[f32], d: &Device) -> Self {
+    /// The batch rows `rows` (indices `t * n + e`) with their old-policy log-probs and
+    /// weights, advantages, returns and pre-update values.
+    #[allow(clippy::too_many_arguments)]
+    fn gather(b: &Batch, rows: &[usize], old: (&[f32], &[f32]), adv: &[f32], returns: &[f32], values: &[f32], d: &Device) -> Self {
         Self {
             actions: tensor2(gather(&b.actions, NUM_JOINTS, rows), rows.len(), NUM_JOINTS, d),
-            old_logp: tensor1(gather(&b.log_probs, 1, rows), d),
+            old: OldPolicy { logp: tensor1(gather(old.0, 1, rows), d), weight: tensor1(gather(old.1, 1, rows), d) },
             adv: tensor1(gather(adv, 1, rows), d),
             ret: tensor1(gather(returns, 1, rows), d),
             old_v: tensor1(gather(values, 1, rows), d),
@@ -154,7 +155,7 @@ impl PsNetPpo {
         let (lat, _) = self.net.encode(q.hist.clone(), tokens, q.h0, q.keep, q.t);
         let mu = self.net.act(q.hist, &lat);
         let value = self.net.critic.forward(&q.prv);
-        let terms = ppo_terms(mu.clone(), self.net.log_std(), r.actions, r.old_logp, r.adv, value, r.old_v, r.ret, &self.cfg);
+        let terms = ppo_terms(mu.clone(), self.net.log_std(), r.actions, r.old, r.adv, value, r.old_v, r.ret, &self.cfg);
         let aux = self.net.aux_losses(&lat, &q.targets, &q.prv, &self.weights);
         (mu, terms, aux)
     }
@@ -197,6 +198,7 @@ impl PsNetPpo {
             tensor2(s.foot[t * n * s.foot_dim..].to_vec(), n, s.foot_dim, &vd),
         )));
         let old_log_std = host(self.net.log_std());
+        let (old_logp, weight, off_policy) = proximal(&batch.actions, &batch.log_probs, &old_mu, &old_log_std, &cfg);
         let mut rewards = batch.rewards.clone();
         storage::bootstrap_timeouts(&mut rewards, &values, &batch.timeouts, cfg.gamma);
         let (mut adv, returns) = storage::compute_gae(&rewards, &values, &batch.dones, &last_values, t, n, cfg.gamma, cfg.lam);
@@ -204,6 +206,7 @@ impl PsNetPpo {
 
         let mut st = PsNetStats { collapse: collapse_metric(&zc, self.psnet.z_c), ..Default::default() };
         st.ppo.explained_variance = crate::ppo::explained_variance(&values, &returns);
+        st.ppo.off_policy = off_policy;
         st.ppo.mean_return = returns.iter().sum::<f32>() / returns.len() as f32;
         let mut count = 0usize;
         for _epoch in 0..cfg.num_learning_epochs {
@@ -213,13 +216,13 @@ impl PsNetPpo {
                 let q = self.sequences(batch, s, &envs, &keep, &next, &d);
                 let rows: Vec<usize> = (0..t).flat_map(|st| envs.iter().map(move |&e| st * n + e)).collect();
                 let b = rows.len();
-                let pr = PpoRows::gather(batch, &rows, &adv, &returns, &values, &d);
+                let pr = PpoRows::gather(batch, &rows, (&old_logp, &weight), &adv, &returns, &values, &d);
                 if count == 0 {
                     // A few envs are enough to see which term pulls on the trunk.
                     let few: Vec<usize> = envs.iter().copied().take(8).collect();
                     let fr: Vec<usize> = (0..t).flat_map(|st| few.iter().map(move |&e| st * n + e)).collect();
                     let fq = self.sequences(batch, s, &few, &keep, &next, &d);
-                    let fp = PpoRows::gather(batch, &fr, &adv, &returns, &values, &d);
+                    let fp = PpoRows::gather(batch, &fr, (&old_logp, &weight), &adv, &returns, &values, &d);
                     st.trunk_grad_norm = self.trunk_norms(&fq, &fp);
                 }
                 let (mu, terms, aux) = self.forward(q, pr);

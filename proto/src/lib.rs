@@ -4,6 +4,7 @@
 //! - [`codec`]: tensors as bytes + dtype + shape, to and from `Vec<f32>` / `Vec<u8>`.
 //! - [`obs_spec`]: the robot-independent observation layout (o_t fields, history length).
 //! - [`code`]: error codes mapped once onto `tonic::Code`.
+//! - [`action`]: the Gaussian action density actors and learner share.
 #![warn(missing_docs)]
 
 /// Generated protobuf and gRPC code (package `gallop.v1`).
@@ -16,6 +17,7 @@ pub mod pb {
         include_bytes!(concat!(env!("OUT_DIR"), "/gallop_descriptor.bin"));
 }
 
+pub mod action;
 pub mod code;
 pub mod codec;
 pub mod durable;
