@@ -88,7 +88,7 @@ pub fn adapt_lr(lr: f64, kl: f32, cfg: &LearnerConfig) -> f64 {
     }
 }
 
-/// The behaviour density of each row of `actions` (`[B, 12]` flattened) under means `mu`
+/// The action density (`gallop_proto::action`) of each row of `actions` (`[B, 12]` flattened) under means `mu`
 /// (same layout) and per-joint `log_std`.
 pub fn gaussian_log_prob(actions: &[f32], mu: &[f32], log_std: &[f32]) -> Vec<f32> {
     actions.chunks_exact(NUM_JOINTS).zip(mu.chunks_exact(NUM_JOINTS)).map(|(a, m)| gallop_proto::action::gaussian_log_prob(a, m, log_std)).collect()
