@@ -172,21 +172,28 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Runs the sim benchmark and prints both sides and their ratio.
-pub fn sim(robots: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
+pub fn sim(robots: usize, steps: usize, repeats: usize, peer: bool, with_sensing: bool) -> Result<()> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     println!("gallop bench sim: {robots} robots x {steps} policy steps (dt 0.005, decimation 4, kp 30, kd 1), one core, median of {repeats}");
     println!("{:<12} {:>16} {:>16} {:>8}", "terrain", "gallop (rapier)", "mujoco", "ratio");
     for (name, stairs) in [("flat", false), ("box-stairs", true)] {
-        let ours = median((0..repeats).map(|_| rust_side(robots, steps, stairs)).collect());
-        let (theirs, ver) = if peer {
-            let runs: Result<Vec<_>> = (0..repeats).map(|_| mujoco_side(root, robots, steps, stairs)).collect();
-            let runs = runs?;
-            let ver = runs[0].1.clone();
-            (median(runs.into_iter().map(|r| r.0).collect()), ver)
-        } else {
-            (f64::NAN, "-".into())
-        };
-        println!("{name:<12} {ours:>12.0} /s {theirs:>12.0} /s {:>7.2}x   (mujoco {ver})", ours / theirs);
+        // Interleaved (ours, theirs, ours, ...): the machine's noise hits both sides alike.
+        let (mut ours, mut theirs, mut ver) = (Vec::new(), Vec::new(), "-".to_string());
+        for _ in 0..repeats {
+            ours.push(rust_side(robots, steps, stairs));
+            if peer {
+                let (r, v) = mujoco_side(root, robots, steps, stairs)?;
+                theirs.push(r);
+                ver = v;
+            }
+        }
+        let ratios: Vec<f64> = ours.iter().zip(&theirs).map(|(a, b)| a / b).collect();
+        let (ours, theirs) = (median(ours), if peer { median(theirs) } else { f64::NAN });
+        let ratio = if peer { median(ratios) } else { f64::NAN };
+        println!("{name:<12} {ours:>12.0} /s {theirs:>12.0} /s {ratio:>7.2}x   (mujoco {ver}; ratio: median of the {repeats} interleaved pairs)");
+    }
+    if !with_sensing {
+        return Ok(());
     }
     sensing(root, robots, steps, repeats, peer)
 }

@@ -209,6 +209,9 @@ enum BenchCmd {
         /// Skip the MuJoCo peer.
         #[arg(long)]
         no_peer: bool,
+        /// Only the flat and box-stairs physics rows (skip the sensing section).
+        #[arg(long)]
+        physics_only: bool,
     },
     /// Deploy-path latency at batch 1 (tract next to onnxruntime) and the agent loop's.
     Inference {
@@ -282,7 +285,7 @@ fn main() -> Result<()> {
             let (cfg, run_dir, resume_ckpt) = run.resolve()?;
             rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, ctrl_c()))
         }
-        Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer } } => bench::sim(robots, steps, repeats, !no_peer),
+        Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only } } => bench::sim(robots, steps, repeats, !no_peer, !physics_only),
         Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, no_peer } } => bench_learner::learner(&network, envs, steps, repeats, !no_peer),
         Cmd::Bench { what: BenchCmd::Inference { iters, no_peer, profile } } => bench_inference::inference(iters, !no_peer, profile),
         Cmd::Eval { policy, config, envs, seconds, stochastic, seed } => eval::run(config.as_deref(), &policy, envs, seconds, stochastic, seed),

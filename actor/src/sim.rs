@@ -38,6 +38,10 @@ pub struct SimConfig {
     /// instead of a polygonal cylinder face; with 2 solver iterations 1.23x the env-steps/s
     /// on flat ground (`gallop bench sim`). Default true.
     pub cylinders_as_capsules: bool,
+    /// Continuous collision detection for fast bodies. Default false: MuJoCo and legged_gym's
+    /// PhysX run without it, a foot at 5 m/s moves 2.5 cm per 5 ms step (about its own
+    /// diameter), and turning it off is 1.2x the env-steps/s on flat ground (`gallop bench sim`).
+    pub ccd: bool,
     /// Joint drive: "pd" computes τ = kp (q* - q) - kd q̇ every physics step, clamped to the
     /// effort limit, and applies it to both bodies (the drive law of the real robot);
     /// "motor" uses rapier's force-based joint motors. Default "pd" (the motors' static
@@ -47,7 +51,7 @@ pub struct SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 2, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, drive: "pd".into() }
+        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 2, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into() }
     }
 }
 
@@ -159,6 +163,8 @@ impl World {
         physics.gravity = Vector::new(0.0, 0.0, -9.81);
         physics.integration_parameters.dt = cfg.dt;
         physics.integration_parameters.num_solver_iterations = cfg.solver_iterations;
+        // rapier's global CCD switch: 0 substeps turns it off for every body.
+        physics.integration_parameters.max_ccd_substeps = usize::from(cfg.ccd);
         let (ground_body, ground) = physics.insert(
             RigidBodyBuilder::fixed(),
             // A half-space: contacts against it are a single support point per shape.
@@ -292,12 +298,27 @@ impl World {
 
     /// The torques the PD drive applies to robot `r` in its current state.
     pub fn pd_torques(&self, r: usize) -> [f32; NUM_JOINTS] {
-        let s = self.state(r);
+        let (q, dq) = self.joint_state(r);
         let d = &self.targets[r];
         std::array::from_fn(|j| {
             let lim = self.joints[j].effort * d.strength;
-            (d.kp[j] * (d.q_des[j] - s.q[j]) + d.kd[j] * (d.dq_des[j] - s.dq[j]) + d.tau_ff[j]).clamp(-lim, lim)
+            (d.kp[j] * (d.q_des[j] - q[j]) + d.kd[j] * (d.dq_des[j] - dq[j]) + d.tau_ff[j]).clamp(-lim, lim)
         })
+    }
+
+    /// Robot `r`'s joint angles and velocities (what the drive reads every physics step).
+    pub fn joint_state(&self, r: usize) -> ([f32; NUM_JOINTS], [f32; NUM_JOINTS]) {
+        let rb = &self.physics.bodies;
+        let h = &self.robots[r];
+        let (mut q, mut dq) = ([0.0; NUM_JOINTS], [0.0; NUM_JOINTS]);
+        for j in 0..NUM_JOINTS {
+            let parent = &rb[h.bodies[self.joints[j].parent]];
+            let child = &rb[h.bodies[j + 1]];
+            let axis = self.joints[j].axis;
+            q[j] = revolute_angle(parent.rotation(), child.rotation(), axis);
+            dq[j] = (child.angvel() - parent.angvel()).dot(*parent.rotation() * axis);
+        }
+        (q, dq)
     }
 
     fn apply_pd(&mut self, r: usize) {
@@ -320,15 +341,8 @@ impl World {
         let rb = &self.physics.bodies;
         let h = &self.robots[r];
         let torso = &rb[h.bodies[0]];
-        let mut s = RobotState { pos: torso.translation(), rot: *torso.rotation(), linvel: torso.linvel(), angvel: torso.angvel(), ..Default::default() };
-        for j in 0..NUM_JOINTS {
-            let parent = &rb[h.bodies[self.joints[j].parent]];
-            let child = &rb[h.bodies[j + 1]];
-            let axis_w = *parent.rotation() * self.joints[j].axis;
-            s.q[j] = revolute_angle(parent.rotation(), child.rotation(), self.joints[j].axis);
-            s.dq[j] = (child.angvel() - parent.angvel()).dot(axis_w);
-        }
-        s
+        let (q, dq) = self.joint_state(r);
+        RobotState { pos: torso.translation(), rot: *torso.rotation(), linvel: torso.linvel(), angvel: torso.angvel(), q, dq }
     }
 
     /// Places robot `r` with base pose (`pos`, `rot`), joint angles `q`, and base velocities.
