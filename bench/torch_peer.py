@@ -77,9 +77,10 @@ class MaskedGru(nn.Module):
     def forward(s, x, h, keep, t):
         b = x.shape[0] // t
         outs = []
+        gx_all = s.wx(x)  # the input projection once for every step, as Gallop's
         for st in range(t):
             h = h * keep[st * b:(st + 1) * b].unsqueeze(1)
-            gx, gh = s.wx(x[st * b:(st + 1) * b]), s.wh(h)
+            gx, gh = gx_all[st * b:(st + 1) * b], s.wh(h)
             r = torch.sigmoid(gx[:, :s.h] + gh[:, :s.h])
             z = torch.sigmoid(gx[:, s.h:2 * s.h] + gh[:, s.h:2 * s.h])
             n = torch.tanh(gx[:, 2 * s.h:] + r * gh[:, 2 * s.h:])
@@ -196,14 +197,17 @@ def main():
         loss = ((act - act_t) ** 2).mean() + ((value - ret) ** 2).mean() + kl + obs + ((v - vel) ** 2).mean() \
             + ((net.decode_front(f_) - front) ** 2).mean() \
             + neg_cos(net.predictor(z_c), zhc.detach()) + neg_cos(net.predictor(zhc), z_c.detach())
+        t1 = time.perf_counter()
         opt.zero_grad()
         loss.backward()
+        t2 = time.perf_counter()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
         opt.step()
         if k > 0:
-            times.append(time.perf_counter() - t0)
-    times.sort()
-    print(json.dumps({"step_s": times[len(times) // 2], "torch": torch.__version__,
+            times.append((t1 - t0, t2 - t1, time.perf_counter() - t2))
+    med = lambda xs: sorted(xs)[len(xs) // 2]
+    print(json.dumps({"step_s": med([sum(x) for x in times]), "torch": torch.__version__,
+                      "phases": [med([x[i] for x in times]) for i in range(3)],
                       "params": sum(p.numel() for p in net.parameters())}))
 
 

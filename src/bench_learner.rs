@@ -32,9 +32,36 @@ fn rand(seed: u64, n: usize) -> Vec<f32> {
     gallop_learner::rng::SplitMix64::new(seed).uniform_vec(n)
 }
 
+/// Median seconds of a training step and of its phases.
+#[derive(Debug, Clone, Copy)]
+struct Phases {
+    total: f64,
+    /// Forward through every net and the loss.
+    forward: f64,
+    /// `backward()` and gathering the gradients.
+    backward: f64,
+    /// Global clip and Adam.
+    optim: f64,
+}
+
+impl Phases {
+    fn median_of(runs: &[[f64; 3]]) -> Self {
+        let col = |i: usize| median(runs.iter().map(|r| r[i]).collect());
+        Self { total: median(runs.iter().map(|r| r.iter().sum()).collect()), forward: col(0), backward: col(1), optim: col(2) }
+    }
+
+    fn line(&self) -> String {
+        let pct = |x: f64| 100.0 * x / (self.forward + self.backward + self.optim);
+        format!(
+            "forward {:.3} s ({:.0}%), backward {:.3} s ({:.0}%), clip + Adam {:.3} s ({:.0}%)",
+            self.forward, pct(self.forward), self.backward, pct(self.backward), self.optim, pct(self.optim)
+        )
+    }
+}
+
 /// Median seconds per training step over `repeats` (after one warm-up), with the depth CNN
 /// run once per unique frame (`pooled`) or once per transition.
-fn gallop_step(cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bool) -> f64 {
+fn gallop_step(cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bool) -> Phases {
     let d = default_device();
     let mut net = PsNet::new(cfg, &d);
     let mut adam = Adam::default();
@@ -75,13 +102,15 @@ fn gallop_step(cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bo
         let v = net.critic.forward(&p);
         let aux = net.aux_losses(&lat, &targets, &p, &weights);
         let loss = (mu - act_target).powi_scalar(2).mean() + (v - ret).powi_scalar(2).mean() + aux.total(&weights);
+        let t1 = Instant::now();
         let grads = GradientsParams::from_grads(loss.backward(), &net);
+        let t2 = Instant::now();
         net = adam.step(net, grads, 1e-4, 1.0).0;
         if k > 0 {
-            times.push(t0.elapsed().as_secs_f64());
+            times.push([(t1 - t0).as_secs_f64(), (t2 - t1).as_secs_f64(), t2.elapsed().as_secs_f64()]);
         }
     }
-    median(times)
+    Phases::median_of(&times)
 }
 
 /// Median seconds per MLP actor-critic minibatch step (forward both nets, MSE of the means
@@ -115,7 +144,12 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Runs `bench/torch_peer.py` with `args` (plus the thread count); its median step time and
 /// torch version.
-fn torch_step(root: &Path, mut args: serde_json::Value) -> Result<(f64, String)> {
+fn torch_step(root: &Path, args: serde_json::Value) -> Result<(f64, String)> {
+    torch_run(root, args).map(|(v, ver)| (v["step_s"].as_f64().unwrap_or(f64::NAN), ver))
+}
+
+/// Runs the peer and returns its whole JSON answer and the torch version.
+fn torch_run(root: &Path, mut args: serde_json::Value) -> Result<(serde_json::Value, String)> {
     let py = root.join("target/bench-venv/bin/python");
     if !py.exists() {
         bail!("no bench venv (run `gallop bench sim` once, or create target/bench-venv)");
@@ -133,7 +167,8 @@ fn torch_step(root: &Path, mut args: serde_json::Value) -> Result<(f64, String)>
         bail!("PyTorch peer failed: {}", String::from_utf8_lossy(&out.stderr));
     }
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("peer output")?;
-    Ok((v["step_s"].as_f64().unwrap_or(f64::NAN), v["torch"].as_str().unwrap_or("?").to_string()))
+    let ver = v["torch"].as_str().unwrap_or("?").to_string();
+    Ok((v, ver))
 }
 
 /// Runs the learner benchmark (`network` "psnet" or "mlp") and prints both sides and their ratio.
@@ -178,14 +213,24 @@ fn psnet(envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
         PsNet::new(&cfg, &default_device()).num_params()
     };
     println!("gallop bench learner: PS-Net full preset ({params} parameters), {envs} sequences x {steps} steps = {n} transitions per step, median of {repeats}");
-    let pooled = gallop_step(&cfg, steps, envs, repeats, true);
-    let unpooled = gallop_step(&cfg, steps, envs, repeats, false);
+    let phases = gallop_step(&cfg, steps, envs, repeats, true);
+    let pooled = phases.total;
+    let unpooled = gallop_step(&cfg, steps, envs, repeats, false).total;
     println!("{:<34} {:>9.3} s/step {:>10.0} samples/s", "gallop (burn flex), frame pool", pooled, n as f64 / pooled);
     println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   pool gain {:.2}x", "gallop, one CNN pass per transition", unpooled, n as f64 / unpooled, unpooled / pooled);
     if peer {
-        let (torch, ver) = torch_step(root, serde_json::json!({"network": "psnet", "cfg": cfg, "t": steps, "b": envs, "repeats": repeats}))?;
+        let (v, ver) = torch_run(root, serde_json::json!({"network": "psnet", "cfg": cfg, "t": steps, "b": envs, "repeats": repeats}))?;
+        let torch = v["step_s"].as_f64().unwrap_or(f64::NAN);
         println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   (torch {ver})", "pytorch, same net and batch", torch, n as f64 / torch);
         println!("ratio gallop / pytorch (samples/s): {:.2}x (goal >= 1.0x)", torch / pooled);
+        println!("where the time goes, gallop:  {}", phases.line());
+        if let Some(p) = v["phases"].as_array().filter(|p| p.len() == 3) {
+            let f = |i: usize| p[i].as_f64().unwrap_or(f64::NAN);
+            let theirs = Phases { total: torch, forward: f(0), backward: f(1), optim: f(2) };
+            println!("where the time goes, pytorch: {}", theirs.line());
+        }
+    } else {
+        println!("where the time goes, gallop:  {}", phases.line());
     }
     let update = 98_304.0 * 5.0 / (n as f64 / pooled);
     println!("a PPO update of 98,304 transitions x 5 epochs at this rate: {update:.0} s (goal <= 60 s)");

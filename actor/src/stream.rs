@@ -1,8 +1,9 @@
 //! The actor process: watch the policy, roll out, stream chunks to the broker.
 //!
 //! Stateless by design: a new actor id per start, nothing on disk. The rollout runs on its
-//! own thread (simulation is CPU-bound); finished chunks go through a small channel to the
-//! gRPC ingest stream. On shutdown the chunk in progress is dropped, never sent half-full.
+//! own thread (simulation is CPU-bound); finished chunks go through a one-slot channel that
+//! the gRPC ingest stream pulls from, and the rollout reserves that slot before it collects,
+//! so it never simulates far ahead of what the broker takes in. On shutdown the chunk in progress is dropped, never sent half-full.
 use crate::env::{EnvConfig, VecEnv};
 use crate::robot::{RobotError, RobotModel};
 use crate::rollout::Rollout;
@@ -18,7 +19,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
-use tokio_stream::wrappers::ReceiverStream;
 
 /// `[actor]`: rollout and streaming settings.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -32,11 +32,17 @@ pub struct ActorConfig {
     pub reconnect_ms: u64,
     /// Policy tag to follow. Default "latest".
     pub tag: String,
+    /// Scheduling niceness of the rollout thread (Linux; 0 leaves it alone). Default 10: on
+    /// a machine the learner shares, the update gets the cores first and the rollout the
+    /// rest. The actors outrun a CPU learner, so every chunk beyond one update's worth ages
+    /// in the pipeline and is dropped as stale; at equal priority those chunks took the
+    /// update's CPU (flat preset on 2 cores: 0.68 s per update against 0.3 s alone).
+    pub nice: i32,
 }
 
 impl Default for ActorConfig {
     fn default() -> Self {
-        Self { chunk_steps: 24, num_actors: 2, reconnect_ms: 500, tag: "latest".into() }
+        Self { chunk_steps: 24, num_actors: 2, reconnect_ms: 500, tag: "latest".into(), nice: 10 }
     }
 }
 
@@ -101,8 +107,34 @@ async fn watch_policies(url: String, tag: String, reconnect: Duration, tx: watch
     }
 }
 
-async fn ingest(url: String, reconnect: Duration, mut rx: mpsc::Receiver<TrajectoryChunk>) {
-    while !rx.is_closed() || !rx.is_empty() {
+/// Raises the calling thread's niceness by `nice` (Linux threads have their own; elsewhere,
+/// or for 0, nothing happens). A failure is logged and otherwise ignored.
+fn lower_priority(nice: i32) {
+    #[cfg(target_os = "linux")]
+    if nice != 0 {
+        // SAFETY: plain syscalls on the calling thread; no memory is shared with them.
+        let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, nice) };
+        if rc != 0 {
+            tracing::debug!("actor: setpriority({nice}) failed: {}", std::io::Error::last_os_error());
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    let _ = nice;
+}
+
+/// Streams the rollout's chunks to the broker, reconnecting when a call ends. The gRPC
+/// stream pulls straight from the rollout's channel (no relay buffer): a chunk leaves the
+/// channel only when tonic can take it, so the rollout, which waits for a free slot before
+/// it collects, runs at most one chunk ahead of what the broker has accepted.
+async fn ingest(url: String, reconnect: Duration, rx: mpsc::Receiver<TrajectoryChunk>) {
+    let rx = Arc::new(tokio::sync::Mutex::new(rx));
+    loop {
+        {
+            let rx = rx.lock().await;
+            if rx.is_closed() && rx.is_empty() {
+                return;
+            }
+        }
         let mut client = match TrajectoriesClient::connect(url.clone()).await {
             Ok(c) => c.max_encoding_message_size(MAX_MESSAGE_BYTES),
             Err(e) => {
@@ -111,22 +143,18 @@ async fn ingest(url: String, reconnect: Duration, mut rx: mpsc::Receiver<Traject
                 continue;
             }
         };
-        // Each call streams until the rollout ends or the broker ends the call.
-        let (tx, inner_rx) = mpsc::channel(1);
-        let call = tokio::spawn(async move { client.ingest(ReceiverStream::new(inner_rx)).await });
-        while let Some(chunk) = rx.recv().await {
-            if tx.send(chunk).await.is_err() {
-                break;
-            }
-        }
-        drop(tx);
-        match call.await {
-            Ok(Ok(_)) => return,
-            Ok(Err(status)) => {
+        // Each call streams until the rollout ends or the broker ends the call; the channel
+        // outlives the call, so a reconnect picks up with the next chunk.
+        let chunks = futures::stream::unfold(rx.clone(), |rx| async move {
+            let chunk = rx.lock().await.recv().await;
+            chunk.map(|c| (c, rx))
+        });
+        match client.ingest(chunks).await {
+            Ok(_) => return,
+            Err(status) => {
                 tracing::warn!("actor: ingest ended: {} {}", status.code(), status.message());
                 tokio::time::sleep(reconnect).await;
             }
-            Err(_) => return,
         }
     }
 }
@@ -137,17 +165,25 @@ pub async fn run(url: String, settings: ActorSettings, shutdown: impl Future<Out
     let reconnect = Duration::from_millis(settings.actor.reconnect_ms);
     let (policy_tx, mut policy_rx) = watch::channel::<Option<Arc<PolicySnapshot>>>(None);
     let watcher = tokio::spawn(watch_policies(url.clone(), settings.actor.tag.clone(), reconnect, policy_tx));
-    let (chunk_tx, chunk_rx) = mpsc::channel::<TrajectoryChunk>(2);
+    // One slot: the rollout reserves it before collecting (see `ingest`).
+    let (chunk_tx, chunk_rx) = mpsc::channel::<TrajectoryChunk>(1);
+    let runtime = tokio::runtime::Handle::current();
     let sender = tokio::spawn(ingest(url, reconnect, chunk_rx));
     let stop = Arc::new(AtomicBool::new(false));
     let stop2 = stop.clone();
     let id = new_actor_id(settings.seed);
     tracing::info!("{id}: started ({} envs, T = {})", settings.env.num_envs, settings.actor.chunk_steps);
-    let worker = tokio::task::spawn_blocking(move || -> Result<(), ActorError> {
+    // The rollout's own thread (not tokio's blocking pool: its niceness must not outlive it).
+    let (done_tx, worker) = tokio::sync::oneshot::channel::<Result<(), ActorError>>();
+    let body = move || -> Result<(), ActorError> {
+        lower_priority(settings.actor.nice);
         let env = VecEnv::new(&model, &settings.sim, &settings.env, settings.seed);
         let mut rollout = Rollout::new(env, id, settings.seed ^ 0x9e37_79b9);
         let mut loaded: Option<(u64, Policy)> = None;
         while !stop2.load(Ordering::Relaxed) {
+            // Wait for room before simulating: a chunk collected while the stream is
+            // backed up would reach the broker a policy version late (and be dropped as stale).
+            let Ok(permit) = runtime.block_on(chunk_tx.reserve()) else { break };
             let snap = policy_rx.borrow_and_update().clone();
             let Some(snap) = snap else {
                 std::thread::sleep(Duration::from_millis(20));
@@ -165,12 +201,19 @@ pub async fn run(url: String, settings: ActorSettings, shutdown: impl Future<Out
             }
             let (version, policy) = loaded.as_ref().expect("loaded above");
             let chunk = rollout.collect(policy, *version, settings.actor.chunk_steps).map_err(|e| ActorError::Rollout(e.to_string()))?;
-            if stop2.load(Ordering::Relaxed) || chunk_tx.blocking_send(chunk).is_err() {
+            if stop2.load(Ordering::Relaxed) {
                 break;
             }
+            permit.send(chunk);
         }
         Ok(())
-    });
+    };
+    std::thread::Builder::new()
+        .name("rollout".into())
+        .spawn(move || {
+            let _ = done_tx.send(body());
+        })
+        .map_err(|e| ActorError::Rollout(format!("spawn the rollout thread: {e}")))?;
     tokio::pin!(shutdown);
     let mut worker = worker;
     let result = tokio::select! {

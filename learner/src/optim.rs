@@ -81,7 +81,19 @@ pub fn read_grads<M: Module>(m: &M, grads: &GradientsParams) -> Vec<Option<Vec<f
 
 /// Global L2 norm over all gradients.
 pub fn global_norm(grads: &[Option<Vec<f32>>]) -> f32 {
-    grads.iter().flatten().flat_map(|g| g.iter()).map(|&x| (x as f64) * (x as f64)).sum::<f64>().sqrt() as f32
+    // Each parameter's sum of squares in f32 over 8 lanes (vectorised), the totals in f64.
+    let sq = |g: &[f32]| {
+        let mut acc = [0.0f32; 8];
+        let chunks = g.chunks_exact(8);
+        let tail: f32 = chunks.remainder().iter().map(|x| x * x).sum();
+        for c in chunks {
+            for (a, x) in acc.iter_mut().zip(c) {
+                *a += x * x;
+            }
+        }
+        acc.iter().map(|&a| a as f64).sum::<f64>() + tail as f64
+    };
+    grads.iter().flatten().map(|g| sq(g)).sum::<f64>().sqrt() as f32
 }
 
 struct Replace<F: FnMut(usize, &mut Vec<f32>)> {
@@ -112,6 +124,30 @@ pub fn write_params<M: Module>(m: M, p: &HostParams) -> M {
     })
 }
 
+/// The constants of one Adam step.
+#[derive(Debug, Clone, Copy)]
+struct AdamStep {
+    scale: f32,
+    b1: f32,
+    b2: f32,
+    bc1: f32,
+    bc2: f32,
+    lr: f32,
+    eps: f32,
+}
+
+/// One parameter's Adam update, element by element over equal-length slices (zipped, so the
+/// compiler vectorises it: no index bounds checks in the loop).
+fn adam_update(w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
+    let (inv_bc1, inv_bc2) = (1.0 / c.bc1, 1.0 / c.bc2);
+    for (((w, &g), m), v) in w.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        let g = g * c.scale;
+        *m = c.b1 * *m + (1.0 - c.b1) * g;
+        *v = c.b2 * *v + (1.0 - c.b2) * g * g;
+        *w -= c.lr * (*m * inv_bc1) / ((*v * inv_bc2).sqrt() + c.eps);
+    }
+}
+
 impl Adam {
     /// Clips `grads` to `max_norm` globally and takes one Adam step at `lr`.
     /// Returns the pre-clip global norm.
@@ -137,16 +173,47 @@ impl Adam {
                     ms[i] = vec![0.0; w.len()];
                     vs[i] = vec![0.0; w.len()];
                 }
-                for k in 0..w.len() {
-                    let gk = gi[k] * scale;
-                    ms[i][k] = b1 * ms[i][k] + (1.0 - b1) * gk;
-                    vs[i][k] = b2 * vs[i][k] + (1.0 - b2) * gk * gk;
-                    let mh = ms[i][k] / bc1;
-                    let vh = vs[i][k] / bc2;
-                    w[k] -= lr * mh / (vh.sqrt() + eps);
-                }
+                adam_update(w, gi, &mut ms[i], &mut vs[i], AdamStep { scale, b1, b2, bc1, bc2, lr, eps });
+
             },
         });
         (m, norm)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn adam_update_matches_the_closed_form() {
+        let c = |step: i32| AdamStep { scale: 0.5, b1: 0.9, b2: 0.999, bc1: 1.0 - 0.9f32.powi(step), bc2: 1.0 - 0.999f32.powi(step), lr: 0.01, eps: 1e-8 };
+        let g = [2.0f32, -4.0, 0.0, 1e-3, -7.0];
+        let (mut w, mut m, mut v) = ([1.0f32; 5], [0.0f32; 5], [0.0f32; 5]);
+        // Step 1: m̂ = g', v̂ = g'^2, so each weight moves by lr against the gradient's sign.
+        adam_update(&mut w, &g, &mut m, &mut v, c(1));
+        for k in 0..5 {
+            let want = if g[k] == 0.0 { 1.0 } else { 1.0 - 0.01 * g[k].signum() };
+            assert!((w[k] - want).abs() < 1e-5, "w[{k}] = {} want {want}", w[k]);
+        }
+        // Step 2 by hand, in f64.
+        let w1 = w;
+        adam_update(&mut w, &g, &mut m, &mut v, c(2));
+        for k in 0..5 {
+            let gs = g[k] as f64 * 0.5;
+            let m2 = 0.9 * (0.1 * gs) + 0.1 * gs;
+            let v2 = 0.999 * (0.001 * gs * gs) + 0.001 * gs * gs;
+            let want = w1[k] as f64 - 0.01 * (m2 / (1.0 - 0.81)) / ((v2 / (1.0 - 0.999f64.powi(2))).sqrt() + 1e-8);
+            assert!((w[k] as f64 - want).abs() < 1e-5, "w[{k}] = {} want {want}", w[k]);
+        }
+    }
+
+    #[test]
+    fn global_norm_covers_every_element() {
+        let a: Vec<f32> = (0..13).map(|i| i as f32 * 0.25 - 1.0).collect();
+        let b: Vec<f32> = vec![3.0; 3];
+        let want = a.iter().chain(&b).map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
+        let got = global_norm(&[Some(a), None, Some(b)]);
+        assert!((got as f64 - want).abs() < 1e-5 * want, "{got} vs {want}");
     }
 }

@@ -275,8 +275,12 @@ impl MaskedGru {
 
     /// One step: `x [B, in]`, `h [B, H]` -> `h' [B, H]`.
     pub fn step(&self, x: Tensor<2>, h: Tensor<2>) -> Tensor<2> {
+        self.step_gates(self.wx.forward(x), h)
+    }
+
+    /// One step from the input's gate pre-activations `gx = W_x x + b_x` `[B, 3H]`.
+    fn step_gates(&self, gx: Tensor<2>, h: Tensor<2>) -> Tensor<2> {
         let hd = self.hidden;
-        let gx = self.wx.forward(x);
         let gh = self.wh.forward(h.clone());
         let b = h.dims()[0];
         let part = |g: &Tensor<2>, i: usize| g.clone().slice([0..b, i * hd..(i + 1) * hd]);
@@ -291,14 +295,18 @@ impl MaskedGru {
     /// where an episode starts at that step (the state is zeroed before the step), else 1.
     /// Returns every output `[T * B, H]` and the final state.
     pub fn forward_seq(&self, x: Tensor<2>, h0: Tensor<2>, keep: Tensor<1>, t: usize) -> (Tensor<2>, Tensor<2>) {
-        let [n, d] = x.dims();
+        let n = x.dims()[0];
         let b = n / t;
+        // The input projection does not depend on the state: one matmul for every step
+        // (as cuDNN's GRU), then only the state projection runs inside the loop.
+        let gx = self.wx.forward(x);
+        let g = gx.dims()[1];
         let mut h = h0;
         let mut outs = Vec::with_capacity(t);
         for s in 0..t {
-            let xs = x.clone().slice([s * b..(s + 1) * b, 0..d]);
+            let gs = gx.clone().slice([s * b..(s + 1) * b, 0..g]);
             let ks = keep.clone().slice([s * b..(s + 1) * b]).reshape([b, 1]);
-            h = self.step(xs, h * ks);
+            h = self.step_gates(gs, h * ks);
             outs.push(h.clone());
         }
         (Tensor::cat(outs, 0), h)
