@@ -3,7 +3,8 @@
 //! Stateless by design: a new actor id per start, nothing on disk. The rollout runs on its
 //! own thread (simulation is CPU-bound); finished chunks go through a one-slot channel that
 //! the gRPC ingest stream pulls from, and the rollout reserves that slot before it collects,
-//! so it never simulates far ahead of what the broker takes in. On shutdown the chunk in progress is dropped, never sent half-full.
+//! so it never simulates far ahead of what the broker takes in. On shutdown the chunk in
+//! progress is dropped, never sent half-full.
 use crate::env::{EnvConfig, VecEnv};
 use crate::robot::{RobotError, RobotModel};
 use crate::rollout::Rollout;
@@ -36,7 +37,8 @@ pub struct ActorConfig {
     /// a machine the learner shares, the update gets the cores first and the rollout the
     /// rest. The actors outrun a CPU learner, so every chunk beyond one update's worth ages
     /// in the pipeline and is dropped as stale; at equal priority those chunks took the
-    /// update's CPU (flat preset on 2 cores: 0.68 s per update against 0.3 s alone).
+    /// update's CPU (flat preset on 2 cores: 0.68 s per update, 0.45 s with niceness 10
+    /// and the one-slot channel; `gallop bench learner --network mlp` times it alone at 0.26 s).
     pub nice: i32,
 }
 
@@ -107,7 +109,7 @@ async fn watch_policies(url: String, tag: String, reconnect: Duration, tx: watch
     }
 }
 
-/// Raises the calling thread's niceness by `nice` (Linux threads have their own; elsewhere,
+/// Sets the calling thread's niceness to `nice` (Linux threads have their own; elsewhere,
 /// or for 0, nothing happens). A failure is logged and otherwise ignored.
 fn lower_priority(nice: i32) {
     #[cfg(target_os = "linux")]

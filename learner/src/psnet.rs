@@ -273,13 +273,9 @@ impl MaskedGru {
         Self { wx: LinearConfig::new(input, 3 * hidden).init(device), wh: LinearConfig::new(hidden, 3 * hidden).init(device), hidden }
     }
 
-    /// One step: `x [B, in]`, `h [B, H]` -> `h' [B, H]`.
-    pub fn step(&self, x: Tensor<2>, h: Tensor<2>) -> Tensor<2> {
-        self.step_gates(self.wx.forward(x), h)
-    }
-
-    /// One step from the input's gate pre-activations `gx = W_x x + b_x` `[B, 3H]`.
-    fn step_gates(&self, gx: Tensor<2>, h: Tensor<2>) -> Tensor<2> {
+    /// One step from the input's gate pre-activations `gx = W_x x + b_x` `[B, 3H]` and the
+    /// state `h [B, H]` -> `h' [B, H]`.
+    pub fn step(&self, gx: Tensor<2>, h: Tensor<2>) -> Tensor<2> {
         let hd = self.hidden;
         let gh = self.wh.forward(h.clone());
         let b = h.dims()[0];
@@ -306,7 +302,7 @@ impl MaskedGru {
         for s in 0..t {
             let gs = gx.clone().slice([s * b..(s + 1) * b, 0..g]);
             let ks = keep.clone().slice([s * b..(s + 1) * b]).reshape([b, 1]);
-            h = self.step_gates(gs, h * ks);
+            h = self.step(gs, h * ks);
             outs.push(h.clone());
         }
         (Tensor::cat(outs, 0), h)
