@@ -139,6 +139,7 @@ struct AdamStep {
 /// One parameter's Adam update, element by element over equal-length slices (zipped, so the
 /// compiler vectorises it: no index bounds checks in the loop).
 fn adam_update(w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
+    assert!(g.len() == w.len() && m.len() == w.len() && v.len() == w.len(), "Adam: gradient or moment length differs from the parameter's");
     let (inv_bc1, inv_bc2) = (1.0 / c.bc1, 1.0 / c.bc2);
     for (((w, &g), m), v) in w.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
         let g = g * c.scale;
@@ -174,7 +175,6 @@ impl Adam {
                     vs[i] = vec![0.0; w.len()];
                 }
                 adam_update(w, gi, &mut ms[i], &mut vs[i], AdamStep { scale, b1, b2, bc1, bc2, lr, eps });
-
             },
         });
         (m, norm)
