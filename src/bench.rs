@@ -166,7 +166,8 @@ fn mujoco_side(root: &Path, robots: usize, steps: usize, stairs: bool) -> Result
     Ok((v["env_steps_per_s"].as_f64().unwrap_or(0.0), v["mujoco"].as_str().unwrap_or("?").to_string()))
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+/// The median of `v` (the upper one for an even count); every bench reports these.
+pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
 }

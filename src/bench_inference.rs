@@ -17,10 +17,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
-}
+use crate::bench::median;
 
 /// `onnx` loaded for batch 1, with fixed pseudo-random inputs: obs, depth (1-2 m), zero state.
 fn policy_and_inputs(onnx: &[u8]) -> Result<(Policy, Vec<f32>, Vec<f32>, Vec<f32>)> {

@@ -27,6 +27,8 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
+use crate::bench::median;
+
 /// Deterministic pseudo-random values in [-1, 1).
 fn rand(seed: u64, n: usize) -> Vec<f32> {
     gallop_learner::rng::SplitMix64::new(seed).uniform_vec(n)
@@ -135,11 +137,6 @@ fn gallop_mlp_step(cfg: &LearnerConfig, b: usize, repeats: usize) -> f64 {
         }
     }
     median(times)
-}
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
 }
 
 /// Runs `bench/torch_peer.py` with `args` (plus the thread count); its median step time and

@@ -42,7 +42,7 @@ pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stoc
     let policy = Policy::load(onnx, envs)?;
     let mut rollout = Rollout::new(env, "eval".into(), seed);
     rollout.deterministic = !stochastic;
-    let policy_dt = cfg.sim.dt * cfg.sim.decimation as f32;
+    let policy_dt = rollout.env.control_dt();
     let total = (seconds / policy_dt).ceil() as usize;
     let mut out = EvalResult::default();
     let mut done = 0;
