@@ -257,7 +257,22 @@ async fn ctrl_c() {
 /// mimalloc's option index for `purge_delay` (mimalloc.h v2: `mi_option_purge_delay`).
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
+/// `.cargo/config.toml` builds for x86-64-v3: say so instead of dying on an illegal instruction.
+/// (Reads CPUID itself: `is_x86_feature_detected!` folds to `true` once the build enables AVX2.)
+fn check_cpu() -> Result<()> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{__cpuid, __cpuid_count};
+        let (fma, avx2) = (__cpuid(1).ecx & (1 << 12) != 0, __cpuid_count(7, 0).ebx & (1 << 5) != 0);
+        if !(fma && avx2) {
+            anyhow::bail!("this gallop build needs a CPU with AVX2 and FMA (x86-64-v3, set in .cargo/config.toml); rebuild with RUSTFLAGS=\"-C target-cpu=native\" for this machine");
+        }
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
+    check_cpu()?;
     // Keep freed memory committed instead of returning it to the OS after 10 ms: burn frees
     // and reallocates large tensors every step, and re-faulting those pages (the kernel
     // zeroing them) was 27% of a PS-Net training step; -1 cut the step by ~18%.

@@ -7,6 +7,8 @@
 //! - [`storage`]: trajectory chunks -> batch, GAE, minibatch generator.
 //! - [`ppo`]: the update, reading top to bottom; [`ppo::LossStats`] names every term.
 //! - [`ppo_psnet`]: recurrent PPO on PS-Net with the reconstruction and contrastive losses.
+//! - [`fused`]: ELU, sigmoid and tanh as one-pass autodiff ops on flex, over the
+//!   vectorised [`kernels`].
 //! - [`optim`]: Adam with a global grad-norm clip over host-side state (checkpointable).
 //! - [`export`]: our own ONNX writer for the deployable path.
 //! - [`psnet`]: MOVE's PS-Net and its auxiliary losses; [`export_psnet`] its deployable
@@ -21,6 +23,8 @@ pub mod checkpoint;
 pub mod config;
 pub mod export;
 pub mod export_psnet;
+pub mod fused;
+pub mod kernels;
 pub mod model;
 pub mod optim;
 pub mod ppo;

@@ -7,7 +7,7 @@
 //! the checkpoint, folded into the ONNX graph as a Sub/Div).
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::{activation, Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 /// A plain MLP: ELU between layers, none after the last.
@@ -39,15 +39,12 @@ impl Mlp {
     }
 }
 
-/// ELU (alpha 1) as `r + (exp(x - r) - 1)` with `r = relu(x)`: `x - r` is exactly
-/// `min(x, 0)`, so this is the same function as burn's `activation::elu`. On flex, forward and
-/// backward take half the time of burn's (relu and subtraction have SIMD kernels and
-/// backwards, where `clamp_max` and burn's ELU go through an unvectorised mask fill), and exp
-/// never sees a positive argument, so a large activation cannot make an infinite intermediate
-/// (burn's form masks `exp(x)`, whose backward is then inf x 0).
+/// ELU (alpha 1): one vectorised pass forward and one backward from the saved output on
+/// flex ([`crate::fused`]); elsewhere `r + (exp(x - r) - 1)` with `r = relu(x)`, which never
+/// feeds a positive argument to exp (burn 0.22's `activation::elu` masks `exp(x)`, whose
+/// backward is then inf x 0 for a large activation).
 pub fn elu<const D: usize>(x: Tensor<D>) -> Tensor<D> {
-    let r = activation::relu(x.clone());
-    r.clone() + ((x - r).exp() - 1.0)
+    crate::fused::elu(x)
 }
 
 /// The MLP actor-critic.

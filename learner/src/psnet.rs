@@ -21,6 +21,7 @@
 //! fast on every backend and one ONNX Conv. Frames repeat across the policy steps of a 10 Hz
 //! camera, so the CNNs run once per unique frame of a pool and the tokens are gathered by
 //! index ([`PsNet::encode_depth_pool`] for the depth, [`Privileged`] for the cube maps).
+use crate::fused;
 use crate::model::{Mlp, elu};
 use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -280,9 +281,11 @@ impl MaskedGru {
         let gh = self.wh.forward(h.clone());
         let b = h.dims()[0];
         let part = |g: &Tensor<2>, i: usize| g.clone().slice([0..b, i * hd..(i + 1) * hd]);
-        let r = activation::sigmoid(part(&gx, 0) + part(&gh, 0));
-        let z = activation::sigmoid(part(&gx, 1) + part(&gh, 1));
-        let n = (part(&gx, 2) + r * part(&gh, 2)).tanh();
+        // Reset and update gates in one sigmoid over their 2H columns.
+        let rz = fused::sigmoid(gx.clone().slice([0..b, 0..2 * hd]) + gh.clone().slice([0..b, 0..2 * hd]));
+        let r = rz.clone().slice([0..b, 0..hd]);
+        let z = rz.slice([0..b, hd..2 * hd]);
+        let n = fused::tanh(part(&gx, 2) + r * part(&gh, 2));
         // h' = (1 - z) n + z h
         n.clone() + z * (h - n)
     }
