@@ -30,7 +30,7 @@ impl Mlp {
     pub fn forward(&self, mut x: Tensor<2>) -> Tensor<2> {
         let last = self.layers.len() - 1;
         for (i, l) in self.layers.iter().enumerate() {
-            x = l.forward(x);
+            x = crate::fused::linear(l, x);
             if i < last {
                 x = elu(x);
             }

@@ -151,7 +151,7 @@ impl PatchConv {
         let k = self.k;
         let (ho, wo) = (h / k, w / k);
         let patches = x.reshape([b, c, ho, k, wo, k]).permute([0, 2, 4, 1, 3, 5]).reshape([b * ho * wo, c * k * k]);
-        let y = self.proj.forward(patches);
+        let y = fused::linear(&self.proj, patches);
         let co = y.dims()[1];
         y.reshape([b, ho, wo, co]).permute([0, 3, 1, 2])
     }
@@ -210,12 +210,12 @@ impl Attention {
         let lk = kv.dims()[1];
         let (h, dh) = (self.heads, d / self.heads);
         let split = |x: Tensor<3>, l: usize| x.reshape([b, l, h, dh]).swap_dims(1, 2);
-        let q = split(self.q.forward(query), lq);
-        let k = split(self.k.forward(kv.clone()), lk);
-        let v = split(self.v.forward(kv), lk);
+        let q = split(fused::linear(&self.q, query), lq);
+        let k = split(fused::linear(&self.k, kv.clone()), lk);
+        let v = split(fused::linear(&self.v, kv), lk);
         let att = activation::softmax(q.matmul(k.swap_dims(2, 3)) / (dh as f64).sqrt(), 3);
         let ctx = att.matmul(v).swap_dims(1, 2).reshape([b, lq, d]);
-        self.o.forward(ctx)
+        fused::linear(&self.o, ctx)
     }
 }
 
@@ -252,7 +252,7 @@ impl EncoderLayer {
         let n = self.norm1.forward(x.clone());
         let x = x + self.attn.forward(n.clone(), n);
         let n = self.norm2.forward(x.clone());
-        x.clone() + self.ff2.forward(elu(self.ff1.forward(n)))
+        x.clone() + fused::linear(&self.ff2, elu(fused::linear(&self.ff1, n)))
     }
 }
 
@@ -278,7 +278,7 @@ impl MaskedGru {
     /// state `h [B, H]` -> `h' [B, H]`.
     pub fn step(&self, gx: Tensor<2>, h: Tensor<2>) -> Tensor<2> {
         let hd = self.hidden;
-        let gh = self.wh.forward(h.clone());
+        let gh = fused::linear(&self.wh, h.clone());
         let b = h.dims()[0];
         let part = |g: &Tensor<2>, i: usize| g.clone().slice([0..b, i * hd..(i + 1) * hd]);
         // Reset and update gates in one sigmoid over their 2H columns.
@@ -298,7 +298,7 @@ impl MaskedGru {
         let b = n / t;
         // The input projection does not depend on the state: one matmul for every step
         // (as cuDNN's GRU), then only the state projection runs inside the loop.
-        let gx = self.wx.forward(x);
+        let gx = fused::linear(&self.wx, x);
         let g = gx.dims()[1];
         let mut h = h0;
         let mut outs = Vec::with_capacity(t);
@@ -487,7 +487,7 @@ impl SurroundEncoder {
         let x = if self.self_attn.is_empty() {
             // Add & Norm whose skip path is the visual embedding only (not the query).
             let x = self.norm1.forward(mean_tokens(visual.clone()) + self.cross.forward(query, visual));
-            self.norm2.forward(x.clone() + self.ff2.forward(elu(self.ff1.forward(x))))
+            self.norm2.forward(x.clone() + fused::linear(&self.ff2, elu(fused::linear(&self.ff1, x))))
         } else {
             let mut x = Tensor::cat(vec![query, visual], 1);
             for l in &self.self_attn {
@@ -504,7 +504,7 @@ impl SurroundEncoder {
         let q = self.query.forward(p.s.clone());
         let d = q.dims()[1];
         let x = self.attend(q.reshape([n, 1, d]), self.visual(p));
-        self.head.forward(x)
+        fused::linear(&self.head, x)
     }
 }
 
@@ -568,7 +568,7 @@ impl StandardEncoder {
     /// GRU states `[N, G]` -> the latent heads.
     pub fn heads(&self, h: Tensor<2>, sizes: &[usize; 8]) -> Latent {
         let [z, zf, zc] = [sizes[4], sizes[5], sizes[6]];
-        let y = self.head.forward(h);
+        let y = fused::linear(&self.head, h);
         let n = y.dims()[0];
         let mut at = 0;
         let mut take = |w: usize| {
