@@ -103,17 +103,13 @@ impl Backward<Flex, 1> for ActBackward {
 }
 
 fn apply<const D: usize>(act: Act, x: Tensor<D>) -> Tensor<D> {
-    if x.dtype() != DType::F32 {
-        return act.reference(x);
-    }
-    let d = x.into_dispatch();
-    match &d.kind {
-        DispatchTensorKind::Flex(_) => {
-            let t = Tensor::<D>::from_dispatch(d).try_into_primitive::<Flex>().expect("a flex tensor");
+    match kind_of(&x) {
+        On::Flex => {
+            let t = x.try_into_primitive::<Flex>().expect("a flex tensor");
             Tensor::from_primitive::<Flex>(map_flex(t, |s| act.forward(s)))
         }
-        DispatchTensorKind::Autodiff(inner) if matches!(**inner, DispatchTensorKind::Flex(_)) => {
-            let t = Tensor::<D>::from_dispatch(d).try_into_primitive::<Autodiff<Flex>>().expect("an autodiff flex tensor");
+        On::AutodiffFlex => {
+            let t = x.try_into_primitive::<Autodiff<Flex>>().expect("an autodiff flex tensor");
             let out = match ActBackward(act).prepare::<NoCheckpointing>([t.node()]).compute_bound().stateful() {
                 OpsKind::Tracked(prep) => {
                     let y = map_flex(t.into_primitive(), |s| act.forward(s));
@@ -123,7 +119,7 @@ fn apply<const D: usize>(act: Act, x: Tensor<D>) -> Tensor<D> {
             };
             Tensor::from_primitive::<Autodiff<Flex>>(out)
         }
-        _ => act.reference(Tensor::from_dispatch(d)),
+        On::Other => act.reference(x),
     }
 }
 
@@ -162,19 +158,30 @@ fn tensor_2d(v: Vec<f32>, rows: usize, cols: usize) -> FlexTensor {
 #[allow(clippy::too_many_arguments)]
 fn gemm_into(dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize, a: &[f32], a_rs: usize, a_cs: usize, b: &[f32], b_rs: usize, b_cs: usize) {
     assert_eq!(dst.len(), m * n, "gemm: output size");
-    assert!(m == 0 || k == 0 || (m - 1) * a_rs + (k - 1) * a_cs < a.len(), "gemm: lhs out of bounds");
-    assert!(k == 0 || n == 0 || (k - 1) * b_rs + (n - 1) * b_cs < b.len(), "gemm: rhs out of bounds");
     // Threads only pay off for large products (flex's own threshold).
     let par = if m * n * k >= 192 * 192 * 192 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+    gemm_block(dst, n, accumulate, 1.0, m, n, k, (a, a_rs, a_cs), (b, b_rs, b_cs), par);
+}
+
+/// `dst [m, n] (+)= scale a [m, k] b [k, n]` where `dst` has row stride `d_rs` (a block of a
+/// wider matrix) and `a`, `b` are `(data, row stride, col stride)`.
+#[allow(clippy::too_many_arguments)]
+fn gemm_block(dst: &mut [f32], d_rs: usize, accumulate: bool, scale: f32, m: usize, n: usize, k: usize, a: (&[f32], usize, usize), b: (&[f32], usize, usize), par: gemm::Parallelism) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    assert!((m - 1) * d_rs + n <= dst.len(), "gemm: output out of bounds");
+    assert!(k == 0 || (m - 1) * a.1 + (k - 1) * a.2 < a.0.len(), "gemm: lhs out of bounds");
+    assert!(k == 0 || (k - 1) * b.1 + (n - 1) * b.2 < b.0.len(), "gemm: rhs out of bounds");
     // SAFETY: the asserts above keep every index gemm forms inside the three slices.
     unsafe {
         gemm::gemm(
             m, n, k,
-            dst.as_mut_ptr(), 1, n as isize,
+            dst.as_mut_ptr(), 1, d_rs as isize,
             accumulate,
-            a.as_ptr(), a_cs as isize, a_rs as isize,
-            b.as_ptr(), b_cs as isize, b_rs as isize,
-            if accumulate { 1.0 } else { 0.0 }, 1.0,
+            a.0.as_ptr(), a.2 as isize, a.1 as isize,
+            b.0.as_ptr(), b.2 as isize, b.1 as isize,
+            if accumulate { 1.0 } else { 0.0 }, scale,
             false, false, false,
             par,
         );
@@ -272,6 +279,160 @@ impl Backward<Flex, 2> for LinearBackward {
     }
 }
 
+/// Sizes of one attention call: `q [b, lq, heads * dh]`, `k, v [b, lk, heads * dh]`.
+#[derive(Debug, Clone, Copy)]
+struct AttnDims {
+    b: usize,
+    lq: usize,
+    lk: usize,
+    heads: usize,
+    dh: usize,
+}
+
+impl AttnDims {
+    fn d(&self) -> usize {
+        self.heads * self.dh
+    }
+}
+
+/// Scaled dot-product attention with the heads as column blocks of `d` (no head transposes):
+/// returns the context `[b, lq, d]` and the attention weights `[b, heads, lq, lk]`.
+fn attention_forward(q: &[f32], k: &[f32], v: &[f32], s: AttnDims) -> (Vec<f32>, Vec<f32>) {
+    use rayon::prelude::*;
+    let (d, dh, lq, lk) = (s.d(), s.dh, s.lq, s.lk);
+    let scale = 1.0 / (dh as f32).sqrt();
+    let mut ctx = vec![0.0; s.b * lq * d];
+    let mut p = vec![0.0; s.b * s.heads * lq * lk];
+    ctx.par_chunks_mut(lq * d).zip(p.par_chunks_mut(s.heads * lq * lk)).enumerate().for_each(|(bi, (ctx, p))| {
+        let (qb, kb, vb) = (&q[bi * lq * d..(bi + 1) * lq * d], &k[bi * lk * d..(bi + 1) * lk * d], &v[bi * lk * d..(bi + 1) * lk * d]);
+        for h in 0..s.heads {
+            let ph = &mut p[h * lq * lk..(h + 1) * lq * lk];
+            // S = scale q_h k_h^T
+            gemm_block(ph, lk, false, scale, lq, lk, dh, (&qb[h * dh..], d, 1), (&kb[h * dh..], 1, d), gemm::Parallelism::None);
+            for row in ph.chunks_exact_mut(lk) {
+                let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+                let mut sum = 0.0;
+                for x in row.iter_mut() {
+                    *x = kernels::exp(*x - max);
+                    sum += *x;
+                }
+                let inv = 1.0 / sum;
+                row.iter_mut().for_each(|x| *x *= inv);
+            }
+            // O_h = P v_h, into the head's columns of the context.
+            gemm_block(&mut ctx[h * dh..], d, false, 1.0, lq, dh, lk, (ph, lk, 1), (&vb[h * dh..], d, 1), gemm::Parallelism::None);
+        }
+    });
+    (ctx, p)
+}
+
+/// The gradients of q, k and v from the context's gradient `g [b, lq, d]`.
+fn attention_backward(q: &[f32], k: &[f32], v: &[f32], p: &[f32], g: &[f32], s: AttnDims) -> [Vec<f32>; 3] {
+    use rayon::prelude::*;
+    let (d, dh, lq, lk) = (s.d(), s.dh, s.lq, s.lk);
+    let scale = 1.0 / (dh as f32).sqrt();
+    let mut dq = vec![0.0; s.b * lq * d];
+    let mut dk = vec![0.0; s.b * lk * d];
+    let mut dv = vec![0.0; s.b * lk * d];
+    dq.par_chunks_mut(lq * d).zip(dk.par_chunks_mut(lk * d)).zip(dv.par_chunks_mut(lk * d)).enumerate().for_each(|(bi, ((dq, dk), dv))| {
+        let (qb, kb, vb, gb) = (&q[bi * lq * d..(bi + 1) * lq * d], &k[bi * lk * d..(bi + 1) * lk * d], &v[bi * lk * d..(bi + 1) * lk * d], &g[bi * lq * d..(bi + 1) * lq * d]);
+        let mut ds = vec![0.0; lq * lk];
+        for h in 0..s.heads {
+            let ph = &p[(bi * s.heads + h) * lq * lk..(bi * s.heads + h + 1) * lq * lk];
+            // dV_h = P^T dO_h
+            gemm_block(&mut dv[h * dh..], d, false, 1.0, lk, dh, lq, (ph, 1, lk), (&gb[h * dh..], d, 1), gemm::Parallelism::None);
+            // dP = dO_h v_h^T, then dS = P (dP - rowsum(dP P)) (the softmax backward).
+            gemm_block(&mut ds, lk, false, 1.0, lq, lk, dh, (&gb[h * dh..], d, 1), (&vb[h * dh..], 1, d), gemm::Parallelism::None);
+            for (dsr, pr) in ds.chunks_exact_mut(lk).zip(ph.chunks_exact(lk)) {
+                let dot: f32 = dsr.iter().zip(pr).map(|(a, b)| a * b).sum();
+                dsr.iter_mut().zip(pr).for_each(|(x, &pv)| *x = pv * (*x - dot));
+            }
+            // dQ_h = scale dS k_h; dK_h = scale dS^T q_h
+            gemm_block(&mut dq[h * dh..], d, false, scale, lq, dh, lk, (&ds, lk, 1), (&kb[h * dh..], d, 1), gemm::Parallelism::None);
+            gemm_block(&mut dk[h * dh..], d, false, scale, lk, dh, lq, (&ds, 1, lk), (&qb[h * dh..], d, 1), gemm::Parallelism::None);
+        }
+    });
+    [dq, dk, dv]
+}
+
+fn tensor_3d(v: Vec<f32>, dims: [usize; 3]) -> FlexTensor {
+    FlexTensor::new(Bytes::from_elems(v), Layout::contiguous(Shape::from(dims.to_vec())), DType::F32)
+}
+
+#[derive(Debug, Clone)]
+struct AttnState {
+    q: FlexTensor,
+    k: FlexTensor,
+    v: FlexTensor,
+    p: FlexTensor,
+    dims: AttnDims,
+}
+
+#[derive(Debug)]
+struct AttnBackward;
+
+impl Backward<Flex, 3> for AttnBackward {
+    type State = AttnState;
+
+    fn backward(self, ops: Ops<AttnState, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let g = dense(grads.consume::<Flex>(&ops.node));
+        let st = ops.state;
+        let s = st.dims;
+        let out = attention_backward(f32s(&st.q), f32s(&st.k), f32s(&st.v), f32s(&st.p), f32s(&g), s);
+        let shapes = [[s.b, s.lq, s.d()], [s.b, s.lk, s.d()], [s.b, s.lk, s.d()]];
+        for ((parent, grad), dims) in ops.parents.into_iter().zip(out).zip(shapes) {
+            if let Some(node) = parent {
+                grads.register::<Flex>(node.id, tensor_3d(grad, dims));
+            }
+        }
+    }
+}
+
+/// Multi-head scaled dot-product attention on projected `q [B, Lq, D]`, `k, v [B, Lk, D]`
+/// with `heads` heads as column blocks of D: softmax(q_h k_h^T / sqrt(D/heads)) v_h per head,
+/// concatenated back to `[B, Lq, D]`. On flex it is one op (per sequence and head: two gemms
+/// forward, four backward, the softmax in between), with no head transposes.
+pub fn attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -> Tensor<3> {
+    let [b, lq, d] = q.dims();
+    let lk = k.dims()[1];
+    assert_eq!(d % heads, 0, "attention: width {d} is not a multiple of {heads} heads");
+    assert_eq!(k.dims(), [b, lk, d], "attention: k shape");
+    assert_eq!(v.dims(), [b, lk, d], "attention: v shape");
+    let s = AttnDims { b, lq, lk, heads, dh: d / heads };
+    match on(&[kind_of(&q), kind_of(&k), kind_of(&v)]) {
+        On::Flex => {
+            let [q, k, v] = [q, k, v].map(|t| dense(t.try_into_primitive::<Flex>().expect("flex")));
+            let (ctx, _) = attention_forward(f32s(&q), f32s(&k), f32s(&v), s);
+            Tensor::from_primitive::<Flex>(tensor_3d(ctx, [b, lq, d]))
+        }
+        On::AutodiffFlex => {
+            let [q, k, v] = [q, k, v].map(|t| t.try_into_primitive::<Autodiff<Flex>>().expect("autodiff flex"));
+            let (qd, kd, vd) = (dense(q.primitive().clone()), dense(k.primitive().clone()), dense(v.primitive().clone()));
+            let (ctx, p) = attention_forward(f32s(&qd), f32s(&kd), f32s(&vd), s);
+            let y = tensor_3d(ctx, [b, lq, d]);
+            let out = match AttnBackward.prepare::<NoCheckpointing>([q.node(), k.node(), v.node()]).compute_bound().stateful() {
+                OpsKind::Tracked(prep) => {
+                    let p = tensor_3d(p, [b * heads, lq, lk]);
+                    prep.finish(AttnState { q: qd, k: kd, v: vd, p, dims: s }, y)
+                }
+                OpsKind::UnTracked(prep) => prep.finish(y),
+            };
+            Tensor::from_primitive::<Autodiff<Flex>>(out)
+        }
+        On::Other => attention_reference(q, k, v, heads),
+    }
+}
+
+/// The same attention from burn's ops (heads split into a batch dimension).
+fn attention_reference(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -> Tensor<3> {
+    let [b, lq, d] = q.dims();
+    let lk = k.dims()[1];
+    let dh = d / heads;
+    let split = |x: Tensor<3>, l: usize| x.reshape([b, l, heads, dh]).swap_dims(1, 2);
+    let att = activation::softmax(split(q, lq).matmul(split(k, lk).swap_dims(2, 3)) / (dh as f64).sqrt(), 3);
+    att.matmul(split(v, lk)).swap_dims(1, 2).reshape([b, lq, d])
+}
+
 /// Which backend a set of tensors is on, for the fused path.
 enum On {
     Flex,
@@ -279,27 +440,33 @@ enum On {
     Other,
 }
 
-fn on(ts: &[&Tensor<2>]) -> On {
-    let kind = |t: &Tensor<2>| match &t.clone().into_dispatch().kind {
-        DispatchTensorKind::Flex(_) => On::Flex,
-        DispatchTensorKind::Autodiff(inner) if matches!(**inner, DispatchTensorKind::Flex(_)) => On::AutodiffFlex,
-        _ => On::Other,
-    };
-    if ts.iter().any(|t| t.dtype() != DType::F32) {
+/// Where one tensor lives.
+fn kind_of<const D: usize>(t: &Tensor<D>) -> On {
+    if t.dtype() != DType::F32 {
         return On::Other;
     }
-    match ts.iter().map(|t| kind(t)).collect::<Vec<_>>().as_slice() {
-        k if k.iter().all(|k| matches!(k, On::Flex)) => On::Flex,
-        k if k.iter().all(|k| matches!(k, On::AutodiffFlex)) => On::AutodiffFlex,
+    match &t.clone().into_dispatch().kind {
+        DispatchTensorKind::Flex(_) => On::Flex,
+        DispatchTensorKind::Autodiff(inner) if matches!(**inner, DispatchTensorKind::Flex(_)) => On::AutodiffFlex,
         _ => On::Other,
     }
 }
 
+/// The common place of several tensors (`Other` when they differ).
+fn on(kinds: &[On]) -> On {
+    if kinds.iter().all(|k| matches!(k, On::Flex)) {
+        On::Flex
+    } else if kinds.iter().all(|k| matches!(k, On::AutodiffFlex)) {
+        On::AutodiffFlex
+    } else {
+        On::Other
+    }
+}
+
 fn linear_2d(x: Tensor<2>, w: Tensor<2>, b: Option<Tensor<1>>) -> Tensor<2> {
-    let b2 = b.as_ref().map(|b| b.clone().unsqueeze::<2>());
-    let mut all = vec![&x, &w];
-    all.extend(b2.as_ref());
-    match on(&all) {
+    let mut kinds = vec![kind_of(&x), kind_of(&w)];
+    kinds.extend(b.as_ref().map(kind_of));
+    match on(&kinds) {
         On::Flex => {
             let x = dense(x.try_into_primitive::<Flex>().expect("flex"));
             let w = dense(w.try_into_primitive::<Flex>().expect("flex"));
@@ -363,6 +530,35 @@ mod tests {
         assert_eq!(a.len(), b.len(), "{what}: lengths");
         for (i, (x, y)) in a.iter().zip(b).enumerate() {
             assert!((x - y).abs() <= tol * y.abs().max(1.0), "{what}[{i}]: {x} vs {y}");
+        }
+    }
+
+    /// Fused attention against burn's ops: context and the gradients of q, k and v, for
+    /// self-attention and for a one-token query (cross-attention).
+    #[test]
+    fn fused_attention_matches_burn() {
+        let device = Device::default().autodiff();
+        for (lq, lk) in [(7, 7), (1, 9)] {
+            let (b, d, heads) = (3, 16, 4);
+            let mk = |n: usize, seed: usize| {
+                let v: Vec<f32> = (0..n).map(|i| (((i + seed) * 7919 % 211) as f32 - 105.0) * 0.03).collect();
+                v
+            };
+            let run = |fused: bool| {
+                let q = Tensor::<3>::from_data(TensorData::new(mk(b * lq * d, 1), [b, lq, d]), &device).require_grad();
+                let k = Tensor::<3>::from_data(TensorData::new(mk(b * lk * d, 2), [b, lk, d]), &device).require_grad();
+                let v = Tensor::<3>::from_data(TensorData::new(mk(b * lk * d, 3), [b, lk, d]), &device).require_grad();
+                let y = if fused { attention(q.clone(), k.clone(), v.clone(), heads) } else { attention_reference(q.clone(), k.clone(), v.clone(), heads) };
+                let wts = Tensor::<3>::from_data(TensorData::new((0..b * lq * d).map(|i| (i % 11) as f32 - 5.0).collect::<Vec<f32>>(), [b, lq, d]), &device);
+                let g = (y.clone() * wts).sum().backward();
+                let grads = [&q, &k, &v].map(|t| t.grad(&g).unwrap().into_data().to_vec::<f32>().unwrap());
+                (y.into_data().to_vec::<f32>().unwrap(), grads)
+            };
+            let (a, r) = (run(true), run(false));
+            close(&a.0, &r.0, 1e-5, "context");
+            for (i, name) in ["dq", "dk", "dv"].iter().enumerate() {
+                close(&a.1[i], &r.1[i], 1e-4, name);
+            }
         }
     }
 

@@ -17,8 +17,14 @@ const LN2_LO: f32 = -2.121_944_4e-4;
 /// gives NaN out.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
-    let xc = x.clamp(-87.0, 88.0);
-    let n = (xc * LOG2E).round_ties_even();
+    // max/min return the non-NaN operand, so xc is finite (NaN is restored at the end).
+    let xc = x.max(-87.0).min(88.0);
+    // n = round(xc / ln 2) by the 1.5 * 2^23 trick: the sum's low mantissa bits hold n, so
+    // no float-to-int conversion (which would not vectorise with Rust's saturating `as`).
+    const MAGIC: f32 = 12_582_912.0;
+    let t = xc.mul_add(LOG2E, MAGIC);
+    let n = t - MAGIC;
+    let ni = t.to_bits() as i32 - MAGIC.to_bits() as i32;
     let r = xc - n * LN2_HI - n * LN2_LO;
     let mut p = 1.987_569_1e-4_f32;
     p = p.mul_add(r, 1.398_199_9e-3);
@@ -27,8 +33,8 @@ pub fn exp(x: f32) -> f32 {
     p = p.mul_add(r, 1.666_666_5e-1);
     p = p.mul_add(r, 5.000_000_1e-1);
     let y = p.mul_add(r * r, r) + 1.0;
-    // 2^n by building the exponent bits (n + 127 is in [1, 254] after the clamp).
-    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    // 2^n from the exponent bits (n + 127 is in [1, 254] after the clamp).
+    let scale = f32::from_bits(((ni + 127) as u32) << 23);
     let out = y * scale;
     if x.is_nan() { x } else { out }
 }

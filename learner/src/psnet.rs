@@ -25,7 +25,7 @@ use crate::fused;
 use crate::model::{Mlp, elu};
 use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::{activation, Device, Int, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use serde::{Deserialize, Serialize};
 
@@ -206,15 +206,10 @@ impl Attention {
 
     /// `query [B, Lq, D]` attends over `kv [B, Lk, D]` -> `[B, Lq, D]`.
     pub fn forward(&self, query: Tensor<3>, kv: Tensor<3>) -> Tensor<3> {
-        let [b, lq, d] = query.dims();
-        let lk = kv.dims()[1];
-        let (h, dh) = (self.heads, d / self.heads);
-        let split = |x: Tensor<3>, l: usize| x.reshape([b, l, h, dh]).swap_dims(1, 2);
-        let q = split(fused::linear(&self.q, query), lq);
-        let k = split(fused::linear(&self.k, kv.clone()), lk);
-        let v = split(fused::linear(&self.v, kv), lk);
-        let att = activation::softmax(q.matmul(k.swap_dims(2, 3)) / (dh as f64).sqrt(), 3);
-        let ctx = att.matmul(v).swap_dims(1, 2).reshape([b, lq, d]);
+        let q = fused::linear(&self.q, query);
+        let k = fused::linear(&self.k, kv.clone());
+        let v = fused::linear(&self.v, kv);
+        let ctx = fused::attention(q, k, v, self.heads);
         fused::linear(&self.o, ctx)
     }
 }
