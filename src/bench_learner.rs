@@ -209,22 +209,41 @@ fn psnet(envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
         use burn::module::Module;
         PsNet::new(&cfg, &default_device()).num_params()
     };
-    println!("gallop bench learner: PS-Net full preset ({params} parameters), {envs} sequences x {steps} steps = {n} transitions per step, median of {repeats}");
-    let phases = gallop_step(&cfg, steps, envs, repeats, true);
-    let pooled = phases.total;
-    let unpooled = gallop_step(&cfg, steps, envs, repeats, false).total;
+    // This machine's speed drifts over minutes, so the two sides alternate: each round times
+    // 3 Gallop steps and then 3 PyTorch steps (each after a warm-up), and the ratio is the
+    // median of the rounds' ratios.
+    let rounds = repeats.max(1);
+    println!("gallop bench learner: PS-Net full preset ({params} parameters), {envs} sequences x {steps} steps = {n} transitions per step, {rounds} alternating rounds of 3 steps a side");
+    let mut ours = Vec::new();
+    let mut theirs: Vec<(f64, Option<Phases>)> = Vec::new();
+    let mut ver = String::new();
+    for _ in 0..rounds {
+        ours.push(gallop_step(&cfg, steps, envs, 3, true));
+        if peer {
+            let (v, version) = torch_run(root, serde_json::json!({"network": "psnet", "cfg": cfg, "t": steps, "b": envs, "repeats": 3}))?;
+            let torch = v["step_s"].as_f64().unwrap_or(f64::NAN);
+            let phases = v["phases"].as_array().filter(|p| p.len() == 3).map(|p| {
+                let f = |i: usize| p[i].as_f64().unwrap_or(f64::NAN);
+                Phases { total: torch, forward: f(0), backward: f(1), optim: f(2) }
+            });
+            theirs.push((torch, phases));
+            ver = version;
+        }
+    }
+    let phases = Phases::median_of(&ours.iter().map(|p| [p.forward, p.backward, p.optim]).collect::<Vec<_>>());
+    let pooled = median(ours.iter().map(|p| p.total).collect());
+    let unpooled = gallop_step(&cfg, steps, envs, 3, false).total;
     println!("{:<34} {:>9.3} s/step {:>10.0} samples/s", "gallop (burn flex), frame pool", pooled, n as f64 / pooled);
     println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   pool gain {:.2}x", "gallop, one CNN pass per transition", unpooled, n as f64 / unpooled, unpooled / pooled);
     if peer {
-        let (v, ver) = torch_run(root, serde_json::json!({"network": "psnet", "cfg": cfg, "t": steps, "b": envs, "repeats": repeats}))?;
-        let torch = v["step_s"].as_f64().unwrap_or(f64::NAN);
+        let torch = median(theirs.iter().map(|t| t.0).collect());
+        let ratio = median(ours.iter().zip(&theirs).map(|(g, t)| t.0 / g.total).collect());
         println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   (torch {ver})", "pytorch, same net and batch", torch, n as f64 / torch);
-        println!("ratio gallop / pytorch (samples/s): {:.2}x (goal >= 1.0x)", torch / pooled);
+        println!("ratio gallop / pytorch (samples/s): {ratio:.2}x, median of {rounds} rounds (goal >= 1.0x)");
         println!("where the time goes, gallop:  {}", phases.line());
-        if let Some(p) = v["phases"].as_array().filter(|p| p.len() == 3) {
-            let f = |i: usize| p[i].as_f64().unwrap_or(f64::NAN);
-            let theirs = Phases { total: torch, forward: f(0), backward: f(1), optim: f(2) };
-            println!("where the time goes, pytorch: {}", theirs.line());
+        let tp: Vec<[f64; 3]> = theirs.iter().filter_map(|t| t.1.as_ref().map(|p| [p.forward, p.backward, p.optim])).collect();
+        if !tp.is_empty() {
+            println!("where the time goes, pytorch: {}", Phases::median_of(&tp).line());
         }
     } else {
         println!("where the time goes, gallop:  {}", phases.line());

@@ -294,7 +294,18 @@ impl MaskedGru {
         // The input projection does not depend on the state: one matmul for every step
         // (as cuDNN's GRU), then only the state projection runs inside the loop.
         let gx = fused::linear(&self.wx, x);
-        let g = gx.dims()[1];
+        if let Some(out) = fused::gru_scan(gx.clone(), h0.clone(), &self.wh, &keep, t) {
+            let last = out.clone().slice([(t - 1) * b..t * b, 0..self.hidden]);
+            return (out, last);
+        }
+        self.scan_reference(gx, h0, keep, t)
+    }
+
+    /// The scan as a loop of [`Self::step`] over burn's ops (what `fused::gru_scan` computes
+    /// in one op on flex; its tests compare the two).
+    pub fn scan_reference(&self, gx: Tensor<2>, h0: Tensor<2>, keep: Tensor<1>, t: usize) -> (Tensor<2>, Tensor<2>) {
+        let [n, g] = gx.dims();
+        let b = n / t;
         let mut h = h0;
         let mut outs = Vec::with_capacity(t);
         for s in 0..t {
