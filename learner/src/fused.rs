@@ -34,8 +34,15 @@ enum Act {
     Tanh,
 }
 
+/// Element-wise work above twice this many elements is split across rayon's threads.
+const PAR_CHUNK: usize = 1 << 15;
+
 impl Act {
     fn forward(self, x: &mut [f32]) {
+        use rayon::prelude::*;
+        if x.len() > 2 * PAR_CHUNK {
+            return x.par_chunks_mut(PAR_CHUNK).for_each(|c| self.forward(c));
+        }
         match self {
             Act::Elu => kernels::elu_inplace(x),
             Act::Sigmoid => kernels::sigmoid_inplace(x),
@@ -45,7 +52,11 @@ impl Act {
 
     /// `g <- g * f'(x)`, written with the output `y = f(x)`.
     fn backward(self, y: &[f32], g: &mut [f32]) {
+        use rayon::prelude::*;
         assert_eq!(y.len(), g.len(), "{self:?} backward: output and gradient lengths differ");
+        if g.len() > 2 * PAR_CHUNK {
+            return g.par_chunks_mut(PAR_CHUNK).zip(y.par_chunks(PAR_CHUNK)).for_each(|(g, y)| self.backward(y, g));
+        }
         match self {
             Act::Elu => kernels::elu_backward_inplace(y, g),
             Act::Sigmoid => g.iter_mut().zip(y).for_each(|(g, &y)| *g *= y * (1.0 - y)),
@@ -158,8 +169,8 @@ fn tensor_2d(v: Vec<f32>, rows: usize, cols: usize) -> FlexTensor {
 #[allow(clippy::too_many_arguments)]
 fn gemm_into(dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize, a: &[f32], a_rs: usize, a_cs: usize, b: &[f32], b_rs: usize, b_cs: usize) {
     assert_eq!(dst.len(), m * n, "gemm: output size");
-    // Threads only pay off for large products (flex's own threshold).
-    let par = if m * n * k >= 192 * 192 * 192 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+    // Threads pay off from about a million multiply-adds (flex's own threshold is 192^3).
+    let par = if m * n * k >= 1 << 20 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
     gemm_block(dst, n, accumulate, 1.0, m, n, k, (a, a_rs, a_cs), (b, b_rs, b_cs), par);
 }
 
