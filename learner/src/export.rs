@@ -78,8 +78,8 @@ pub(crate) fn node(op: &str, inputs: &[&str], output: &str, attrs: Vec<Attribute
     }
 }
 
-/// burn's LayerNorm epsilon (its default; the psnet layers use it).
-const LN_EPS: f32 = 1e-5;
+/// The networks' LayerNorm epsilon.
+const LN_EPS: f32 = crate::fused::LAYER_NORM_EPS as f32;
 
 /// Accumulates nodes and initializers with fresh names.
 pub(crate) struct Graph {

@@ -234,9 +234,9 @@ impl EncoderLayer {
     pub fn new(cfg: &PsNetConfig, device: &Device) -> Self {
         let d = cfg.token;
         Self {
-            norm1: LayerNormConfig::new(d).init(device),
+            norm1: LayerNormConfig::new(d).with_epsilon(fused::LAYER_NORM_EPS).init(device),
             attn: Attention::new(d, cfg.heads, device),
-            norm2: LayerNormConfig::new(d).init(device),
+            norm2: LayerNormConfig::new(d).with_epsilon(fused::LAYER_NORM_EPS).init(device),
             ff1: LinearConfig::new(d, cfg.ff).init(device),
             ff2: LinearConfig::new(cfg.ff, d).init(device),
         }
@@ -244,9 +244,9 @@ impl EncoderLayer {
 
     /// `[B, L, D] -> [B, L, D]`.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let n = self.norm1.forward(x.clone());
+        let n = fused::layer_norm(&self.norm1, x.clone());
         let x = x + self.attn.forward(n.clone(), n);
-        let n = self.norm2.forward(x.clone());
+        let n = fused::layer_norm(&self.norm2, x.clone());
         x.clone() + fused::linear(&self.ff2, elu(fused::linear(&self.ff1, n)))
     }
 }
@@ -469,10 +469,10 @@ impl SurroundEncoder {
             faces: Cnn::new(cfg, device),
             foot: Mlp::new(cfg.foot, &[d], d, device),
             cross: Attention::new(d, cfg.heads, device),
-            norm1: LayerNormConfig::new(d).init(device),
+            norm1: LayerNormConfig::new(d).with_epsilon(fused::LAYER_NORM_EPS).init(device),
             ff1: LinearConfig::new(d, cfg.ff).init(device),
             ff2: LinearConfig::new(cfg.ff, d).init(device),
-            norm2: LayerNormConfig::new(d).init(device),
+            norm2: LayerNormConfig::new(d).with_epsilon(fused::LAYER_NORM_EPS).init(device),
             self_attn: if cfg.surround_attention == "self" { vec![EncoderLayer::new(cfg, device)] } else { vec![] },
             head: LinearConfig::new(d, cfg.z_c).init(device),
         }
@@ -492,8 +492,8 @@ impl SurroundEncoder {
         let d = query.dims()[2];
         let x = if self.self_attn.is_empty() {
             // Add & Norm whose skip path is the visual embedding only (not the query).
-            let x = self.norm1.forward(mean_tokens(visual.clone()) + self.cross.forward(query, visual));
-            self.norm2.forward(x.clone() + fused::linear(&self.ff2, elu(fused::linear(&self.ff1, x))))
+            let x = fused::layer_norm(&self.norm1, mean_tokens(visual.clone()) + self.cross.forward(query, visual));
+            fused::layer_norm(&self.norm2, x.clone() + fused::linear(&self.ff2, elu(fused::linear(&self.ff1, x))))
         } else {
             let mut x = Tensor::cat(vec![query, visual], 1);
             for l in &self.self_attn {
