@@ -8,7 +8,7 @@ use burn::backend::flex::{FlexTensor, Layout};
 use burn::backend::{Autodiff, Flex};
 use burn::tensor::{activation, Bytes, DType, Tensor};
 
-use super::{kind_of, On};
+use super::{flex, kind_of, tracked, On};
 use crate::kernels;
 
 /// Which activation.
@@ -101,11 +101,11 @@ impl Backward<Flex, 1> for ActBackward {
 fn apply<const D: usize>(act: Act, x: Tensor<D>) -> Tensor<D> {
     match kind_of(&x) {
         On::Flex => {
-            let t = x.try_into_primitive::<Flex>().expect("a flex tensor");
+            let t = flex(x);
             Tensor::from_primitive::<Flex>(map_flex(t, |s| act.forward(s)))
         }
         On::AutodiffFlex => {
-            let t = x.try_into_primitive::<Autodiff<Flex>>().expect("an autodiff flex tensor");
+            let t = tracked(x);
             let out = match ActBackward(act).prepare::<NoCheckpointing>([t.node()]).compute_bound().stateful() {
                 OpsKind::Tracked(prep) => {
                     let y = map_flex(t.into_primitive(), |s| act.forward(s));

@@ -8,7 +8,7 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::{Autodiff, Flex};
 use burn::tensor::{activation, Tensor};
 
-use super::{dense, f32s, gemm_block, kind_of, on, register, tensor, On};
+use super::{dense, f32s, flex, gemm_block, kind_of, on, register, tensor, tracked, On};
 use crate::kernels;
 
 /// Sizes of one attention call: `q [b, lq, heads * dh]`, `k, v [b, lk, heads * dh]`.
@@ -126,12 +126,12 @@ pub fn attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -> Tens
     let s = AttnDims { b, lq, lk, heads, dh: d / heads };
     match on(&[kind_of(&q), kind_of(&k), kind_of(&v)]) {
         On::Flex => {
-            let [q, k, v] = [q, k, v].map(|t| dense(t.try_into_primitive::<Flex>().expect("flex")));
+            let [q, k, v] = [q, k, v].map(flex);
             let (ctx, _) = attention_forward(f32s(&q), f32s(&k), f32s(&v), s);
             Tensor::from_primitive::<Flex>(tensor(ctx, &[b, lq, d]))
         }
         On::AutodiffFlex => {
-            let [q, k, v] = [q, k, v].map(|t| t.try_into_primitive::<Autodiff<Flex>>().expect("autodiff flex"));
+            let [q, k, v] = [q, k, v].map(tracked);
             let (qd, kd, vd) = (dense(q.primitive().clone()), dense(k.primitive().clone()), dense(v.primitive().clone()));
             let (ctx, p) = attention_forward(f32s(&qd), f32s(&kd), f32s(&vd), s);
             let y = tensor(ctx, &[b, lq, d]);

@@ -9,7 +9,7 @@ use burn::backend::{Autodiff, Flex};
 use burn::nn::Linear;
 use burn::tensor::{DType, Shape, Tensor};
 
-use super::{dense, f32s, gemm_into, kind_of, on, register, tensor, tensor_2d, On};
+use super::{dense, f32s, flex, gemm_into, kind_of, on, register, tensor, tensor_2d, tracked, On};
 use crate::kernels;
 
 /// What the GRU's backward needs, per step `[T * B, H]` each: the masked previous state, the
@@ -162,14 +162,14 @@ pub fn gru_scan(gx: Tensor<2>, h0: Tensor<2>, wh: &Linear, keep: &Tensor<1>, t: 
     assert_eq!(keep.len(), n, "gru: keep length");
     match on(&[kind_of(&gx), kind_of(&h0), kind_of(&w), kind_of(&bias)]) {
         On::Flex => {
-            let [gx, h0, w] = [gx, h0, w].map(|t| dense(t.try_into_primitive::<Flex>().expect("flex")));
-            let bias = dense(bias.try_into_primitive::<Flex>().expect("flex"));
+            let [gx, h0, w] = [gx, h0, w].map(flex);
+            let bias = flex(bias);
             let (out, _) = gru_forward(f32s(&gx), f32s(&h0), f32s(&w), f32s(&bias), &keep, t, b, h);
             Some(Tensor::from_primitive::<Flex>(tensor_2d(out, n, h)))
         }
         On::AutodiffFlex => {
-            let [gx, h0, w] = [gx, h0, w].map(|t| t.try_into_primitive::<Autodiff<Flex>>().expect("autodiff flex"));
-            let bias = bias.try_into_primitive::<Autodiff<Flex>>().expect("autodiff flex");
+            let [gx, h0, w] = [gx, h0, w].map(tracked);
+            let bias = tracked(bias);
             let wd = dense(w.primitive().clone());
             let (out, mut st) = gru_forward(f32s(&dense(gx.primitive().clone())), f32s(&dense(h0.primitive().clone())), f32s(&wd), f32s(&dense(bias.primitive().clone())), &keep, t, b, h);
             let y = tensor_2d(out, n, h);

@@ -9,7 +9,7 @@ use burn::backend::{Autodiff, Flex};
 use burn::nn::Linear;
 use burn::tensor::Tensor;
 
-use super::{dense, f32s, gemm_into, kind_of, on, register, tensor, tensor_2d, On};
+use super::{dense, f32s, flex, gemm_into, on_layer, register, tensor, tensor_2d, tracked, On};
 
 /// `x [m, k] W [k, n] + b [n]` on dense flex tensors.
 fn linear_forward(x: &FlexTensor, w: &FlexTensor, b: Option<&FlexTensor>) -> FlexTensor {
@@ -95,22 +95,20 @@ impl Backward<Flex, 2> for LinearBackward {
 }
 
 fn linear_2d(x: Tensor<2>, w: Tensor<2>, b: Option<Tensor<1>>) -> Tensor<2> {
-    let mut kinds = vec![kind_of(&x), kind_of(&w)];
-    kinds.extend(b.as_ref().map(kind_of));
-    match on(&kinds) {
+    match on_layer(&x, &w, b.as_ref()) {
         On::Flex => {
-            let x = dense(x.try_into_primitive::<Flex>().expect("flex"));
-            let w = dense(w.try_into_primitive::<Flex>().expect("flex"));
-            let b = b.map(|b| dense(b.try_into_primitive::<Flex>().expect("flex")));
+            let x = flex(x);
+            let w = flex(w);
+            let b = b.map(flex);
             Tensor::from_primitive::<Flex>(linear_forward(&x, &w, b.as_ref()))
         }
         On::AutodiffFlex => {
-            let x = x.try_into_primitive::<Autodiff<Flex>>().expect("autodiff flex");
-            let w = w.try_into_primitive::<Autodiff<Flex>>().expect("autodiff flex");
+            let x = tracked(x);
+            let w = tracked(w);
             let state = LinearState { x: dense(x.primitive().clone()), w: dense(w.primitive().clone()) };
             let out = match b {
                 Some(b) => {
-                    let b = b.try_into_primitive::<Autodiff<Flex>>().expect("autodiff flex");
+                    let b = tracked(b);
                     let y = linear_forward(&state.x, &state.w, Some(&dense(b.primitive().clone())));
                     match <LinearBackward as Backward<Flex, 3>>::prepare::<NoCheckpointing>(LinearBackward, [x.node(), w.node(), b.node()]).compute_bound().stateful() {
                         OpsKind::Tracked(prep) => prep.finish(state, y),

@@ -82,6 +82,19 @@ pub(super) fn gemm_block(dst: &mut [f32], d_rs: usize, accumulate: bool, scale: 
     }
 }
 
+/// `t`'s flex buffer, row-major (for a tensor [`kind_of`] found on flex).
+pub(super) fn flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
+    dense(t.try_into_primitive::<burn::backend::Flex>().expect("a flex tensor"))
+}
+
+/// `t`'s autodiff handle (for a tensor [`kind_of`] found on autodiff flex).
+pub(super) fn tracked<const D: usize>(t: Tensor<D>) -> Tracked {
+    t.try_into_primitive::<burn::backend::Autodiff<burn::backend::Flex>>().expect("an autodiff flex tensor")
+}
+
+/// An autodiff tensor on flex.
+pub(super) type Tracked = <burn::tensor::Float as burn::tensor::BackendPrimitive<burn::backend::Autodiff<burn::backend::Flex>>>::Primitive;
+
 /// A dense f32 tensor of shape `dims` over `v`.
 pub(super) fn tensor(v: Vec<f32>, dims: &[usize]) -> FlexTensor {
     debug_assert_eq!(v.len(), dims.iter().product::<usize>());
@@ -115,6 +128,13 @@ pub(super) fn kind_of<const D: usize>(t: &Tensor<D>) -> On {
         DispatchTensorKind::Autodiff(inner) if matches!(**inner, DispatchTensorKind::Flex(_)) => On::AutodiffFlex,
         _ => On::Other,
     }
+}
+
+/// Where an input and a layer's weight and optional bias live together.
+pub(super) fn on_layer<const D: usize, const W: usize>(x: &Tensor<D>, w: &Tensor<W>, b: Option<&Tensor<1>>) -> On {
+    let mut kinds = vec![kind_of(x), kind_of(w)];
+    kinds.extend(b.map(kind_of));
+    on(&kinds)
 }
 
 /// The common place of several tensors (`Other` when they differ).

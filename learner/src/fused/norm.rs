@@ -8,7 +8,7 @@ use burn::backend::{Autodiff, Flex};
 use burn::nn::LayerNorm;
 use burn::tensor::Tensor;
 
-use super::{dense, f32s, kind_of, on, register, tensor, On};
+use super::{dense, f32s, flex, on_layer, register, tensor, tracked, On};
 
 /// The epsilon of every LayerNorm in the networks (burn's default), which the fused op, the
 /// layers' configs and the ONNX exporter share.
@@ -126,21 +126,19 @@ pub fn layer_norm<const D: usize>(norm: &LayerNorm, x: Tensor<D>) -> Tensor<D> {
     let dims = x.dims();
     let d = dims[D - 1];
     assert_eq!(gamma.dims(), [d], "layer norm: gamma width");
-    let mut kinds = vec![kind_of(&x), kind_of(&gamma)];
-    kinds.extend(beta.as_ref().map(kind_of));
-    match on(&kinds) {
+    match on_layer(&x, &gamma, beta.as_ref()) {
         On::Flex => {
-            let x = dense(x.try_into_primitive::<Flex>().expect("flex"));
-            let g = dense(gamma.try_into_primitive::<Flex>().expect("flex"));
-            let b = beta.map(|b| dense(b.try_into_primitive::<Flex>().expect("flex")));
+            let x = flex(x);
+            let g = flex(gamma);
+            let b = beta.map(flex);
             let (y, _, _) = layer_norm_forward(f32s(&x), f32s(&g), b.as_ref().map(f32s), d);
             Tensor::from_primitive::<Flex>(tensor(y, &dims))
         }
         On::AutodiffFlex => {
-            let x = x.try_into_primitive::<Autodiff<Flex>>().expect("autodiff flex");
-            let g = gamma.try_into_primitive::<Autodiff<Flex>>().expect("autodiff flex");
+            let x = tracked(x);
+            let g = tracked(gamma);
             let gd = dense(g.primitive().clone());
-            let b = beta.map(|b| b.try_into_primitive::<Autodiff<Flex>>().expect("autodiff flex"));
+            let b = beta.map(tracked);
             let bd = b.as_ref().map(|b| dense(b.primitive().clone()));
             let (y, xhat, rstd) = layer_norm_forward(f32s(&dense(x.primitive().clone())), f32s(&gd), bd.as_ref().map(f32s), d);
             let y = tensor(y, &dims);
