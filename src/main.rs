@@ -236,7 +236,8 @@ enum BenchCmd {
         /// Steps per sequence.
         #[arg(long, default_value_t = 24)]
         steps: usize,
-        /// Measurements per side (the median is printed).
+        /// PS-Net: alternating rounds of 3 steps a side (the medians and the median of the
+        /// rounds' ratios are printed). MLP: measurements per side.
         #[arg(long, default_value_t = 3)]
         repeats: usize,
         /// Skip the PyTorch peer.

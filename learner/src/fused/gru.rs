@@ -7,9 +7,9 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::{Autodiff, Flex};
 use burn::nn::Linear;
-use burn::tensor::{DType, Shape, Tensor};
+use burn::tensor::Tensor;
 
-use super::{dense, f32s, flex, gemm_into, kind_of, on, register, tensor, tensor_2d, tracked, On};
+use super::{dense, f32s, flex, gemm_into, kind_of, on, register, tensor, tracked, On};
 use crate::kernels;
 
 /// What the GRU's backward needs, per step `[T * B, H]` each: the masked previous state, the
@@ -31,10 +31,11 @@ struct GruState {
 /// The masked GRU over a sequence (PyTorch's gate layout r, z, n): for each step,
 /// `hp = keep * h`, `[ar, az, an'] = gx + hp W + b`, `r, z = sigmoid`, `n = tanh(gx_n + r an')`,
 /// `h = n + z (hp - n)`. Returns every state `[T * B, H]` and what the backward needs.
-fn gru_forward(gx: &[f32], h0: &[f32], w: &[f32], bias: &[f32], keep: &[f32], t: usize, b: usize, h: usize) -> (Vec<f32>, GruState) {
+fn gru_forward(gx: &[f32], h0: &[f32], wt: &FlexTensor, bias: &[f32], keep: &[f32], t: usize, b: usize, h: usize) -> (Vec<f32>, GruState) {
+    let w = f32s(wt);
     let g = 3 * h;
     let mut out = vec![0.0; t * b * h];
-    let mut st = GruState { hp: vec![0.0; t * b * h], r: vec![0.0; t * b * h], z: vec![0.0; t * b * h], n: vec![0.0; t * b * h], ghn: vec![0.0; t * b * h], w: FlexTensor::empty(Shape::from(vec![0]), DType::F32), keep: keep.to_vec(), t, b, h };
+    let mut st = GruState { hp: vec![0.0; t * b * h], r: vec![0.0; t * b * h], z: vec![0.0; t * b * h], n: vec![0.0; t * b * h], ghn: vec![0.0; t * b * h], w: wt.clone(), keep: keep.to_vec(), t, b, h };
     let mut gh = vec![0.0; b * g];
     for s in 0..t {
         let rows = s * b * h..(s + 1) * b * h;
@@ -164,20 +165,17 @@ pub fn gru_scan(gx: Tensor<2>, h0: Tensor<2>, wh: &Linear, keep: &Tensor<1>, t: 
         On::Flex => {
             let [gx, h0, w] = [gx, h0, w].map(flex);
             let bias = flex(bias);
-            let (out, _) = gru_forward(f32s(&gx), f32s(&h0), f32s(&w), f32s(&bias), &keep, t, b, h);
-            Some(Tensor::from_primitive::<Flex>(tensor_2d(out, n, h)))
+            let (out, _) = gru_forward(f32s(&gx), f32s(&h0), &w, f32s(&bias), &keep, t, b, h);
+            Some(Tensor::from_primitive::<Flex>(tensor(out, &[n, h])))
         }
         On::AutodiffFlex => {
             let [gx, h0, w] = [gx, h0, w].map(tracked);
             let bias = tracked(bias);
             let wd = dense(w.primitive().clone());
-            let (out, mut st) = gru_forward(f32s(&dense(gx.primitive().clone())), f32s(&dense(h0.primitive().clone())), f32s(&wd), f32s(&dense(bias.primitive().clone())), &keep, t, b, h);
-            let y = tensor_2d(out, n, h);
+            let (out, st) = gru_forward(f32s(&dense(gx.primitive().clone())), f32s(&dense(h0.primitive().clone())), &wd, f32s(&dense(bias.primitive().clone())), &keep, t, b, h);
+            let y = tensor(out, &[n, h]);
             let out = match GruBackward.prepare::<NoCheckpointing>([gx.node(), h0.node(), w.node(), bias.node()]).compute_bound().stateful() {
-                OpsKind::Tracked(prep) => {
-                    st.w = wd;
-                    prep.finish(std::sync::Arc::new(st), y)
-                }
+                OpsKind::Tracked(prep) => prep.finish(std::sync::Arc::new(st), y),
                 OpsKind::UnTracked(prep) => prep.finish(y),
             };
             Some(Tensor::from_primitive::<Autodiff<Flex>>(out))

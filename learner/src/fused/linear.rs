@@ -9,7 +9,7 @@ use burn::backend::{Autodiff, Flex};
 use burn::nn::Linear;
 use burn::tensor::Tensor;
 
-use super::{dense, f32s, flex, gemm_into, on_layer, register, tensor, tensor_2d, tracked, On};
+use super::{dense, f32s, flex, gemm_into, on_layer, register, tensor, tracked, On};
 
 /// `x [m, k] W [k, n] + b [n]` on dense flex tensors.
 fn linear_forward(x: &FlexTensor, w: &FlexTensor, b: Option<&FlexTensor>) -> FlexTensor {
@@ -28,7 +28,7 @@ fn linear_forward(x: &FlexTensor, w: &FlexTensor, b: Option<&FlexTensor>) -> Fle
         None => out.resize(m * n, 0.0),
     }
     gemm_into(&mut out, b.is_some(), m, n, k, f32s(x), k, 1, f32s(w), n, 1);
-    tensor_2d(out, m, n)
+    tensor(out, &[m, n])
 }
 
 /// What the backward needs: the input and the weight (shared buffers, not copies).
@@ -50,13 +50,13 @@ impl LinearState {
         let dx = want[0].then(|| {
             let mut dx = vec![0.0; m * k];
             gemm_into(&mut dx, false, m, k, n, gs, n, 1, f32s(&self.w), 1, n);
-            tensor_2d(dx, m, k)
+            tensor(dx, &[m, k])
         });
         // dW = x^T g: x^T [k, m] is x read with strides (1, k).
         let dw = want[1].then(|| {
             let mut dw = vec![0.0; k * n];
             gemm_into(&mut dw, false, k, n, m, f32s(&self.x), 1, k, gs, n, 1);
-            tensor_2d(dw, k, n)
+            tensor(dw, &[k, n])
         });
         let db = want[2].then(|| {
             let mut db = vec![0.0f32; n];

@@ -42,11 +42,6 @@ pub(super) fn f32s(t: &FlexTensor) -> &[f32] {
     t.as_slice::<f32>().expect("a dense tensor")
 }
 
-pub(super) fn tensor_2d(v: Vec<f32>, rows: usize, cols: usize) -> FlexTensor {
-    debug_assert_eq!(v.len(), rows * cols);
-    FlexTensor::new(Bytes::from_elems(v), Layout::contiguous(Shape::from(vec![rows, cols])), DType::F32)
-}
-
 /// `dst [m, n] (+)= a [m, k] b [k, n]` with element strides `(row, col)` for `a` and `b`;
 /// `dst` is row-major. `accumulate` adds to what `dst` holds.
 #[allow(clippy::too_many_arguments)]
