@@ -4,11 +4,11 @@ use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{unary, Backward, Ops, OpsKind};
-use burn::backend::flex::{FlexTensor, Layout};
+use burn::backend::flex::FlexTensor;
 use burn::backend::{Autodiff, Flex};
-use burn::tensor::{activation, Bytes, DType, Tensor};
+use burn::tensor::{activation, Tensor};
 
-use super::{flex, kind_of, tracked, On};
+use super::{dense, f32s, flex, kind_of, tensor, tracked, On};
 use crate::kernels;
 
 /// Which activation.
@@ -64,22 +64,18 @@ impl Act {
 }
 
 /// Applies `f` to a row-major copy of `t`'s elements, in place when `t` owns its buffer.
-fn map_flex(mut t: FlexTensor, f: impl FnOnce(&mut [f32])) -> FlexTensor {
-    assert_eq!(t.dtype(), DType::F32, "fused activations run on f32 tensors");
+fn map_flex(t: FlexTensor, f: impl FnOnce(&mut [f32])) -> FlexTensor {
+    let mut t = dense(t);
     let n = t.layout().num_elements();
-    if t.is_contiguous() && t.layout().start_offset() == 0 {
+    if t.layout().start_offset() == 0 {
         if let Some(s) = t.try_storage_mut::<f32>() {
             f(&mut s[..n]);
             return t;
         }
     }
-    let shape = t.layout().shape().clone();
-    let mut v = match t.as_slice::<f32>() {
-        Some(s) => s.to_vec(),
-        None => t.to_contiguous().as_slice::<f32>().expect("a contiguous copy").to_vec(),
-    };
+    let mut v = f32s(&t).to_vec();
     f(&mut v);
-    FlexTensor::new(Bytes::from_elems(v), Layout::contiguous(shape), DType::F32)
+    tensor(v, t.layout().shape())
 }
 
 /// The backward step: the saved output and which activation.
@@ -101,8 +97,7 @@ impl Backward<Flex, 1> for ActBackward {
 fn apply<const D: usize>(act: Act, x: Tensor<D>) -> Tensor<D> {
     match kind_of(&x) {
         On::Flex => {
-            let t = flex(x);
-            Tensor::from_primitive::<Flex>(map_flex(t, |s| act.forward(s)))
+            Tensor::from_primitive::<Flex>(map_flex(flex(x), |s| act.forward(s)))
         }
         On::AutodiffFlex => {
             let t = tracked(x);
