@@ -724,7 +724,7 @@ impl VecEnv {
             let g = gravity_in_body([st.rot.x, st.rot.y, st.rot.z, st.rot.w]);
             let s = &self.slots[r];
             let acc: [f32; NUM_JOINTS] = std::array::from_fn(|j| (st.dq[j] - s.dq_prev[j]) / self.control_dt);
-            let torques = self.world.pd_torques(r);
+            let torques = self.world.pd_torques_at(r, &st.q, &st.dq);
             let h = &self.world.robots[r];
             // Non-foot bodies (not colliders: a shank has two) touching the terrain.
             let mut touching: Vec<_> = h.limbs.iter().chain(&h.torso).filter(|&&c| self.world.touches_ground(c)).filter_map(|&c| self.world.physics.colliders[c].parent()).collect();

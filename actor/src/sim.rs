@@ -47,11 +47,20 @@ pub struct SimConfig {
     /// "motor" uses rapier's force-based joint motors. Default "pd" (the motors' static
     /// stiffness at kp 30 let the hind legs fold under the robot's weight).
     pub drive: String,
+    /// Contact prediction distance (m): rapier creates contact points for shapes closer than
+    /// this, before they touch. Default 0.005: one 5 ms step of a foot landing at 1 m/s.
+    /// legged_gym's PhysX contact offset is 0.01 and MuJoCo's default margin 0. rapier's
+    /// default (0.02) gave 0.92x the env-steps/s (`gallop bench sim`).
+    pub prediction_distance: f32,
+    /// rapier's contact recycling: keep a pair's contacts while its relative pose has
+    /// barely moved. Default false: on walking robots the check costs more than it saves
+    /// (1.03x the env-steps/s without it, `gallop bench sim`).
+    pub contact_recycling: bool,
 }
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 2, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into() }
+        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 2, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into(), prediction_distance: 0.005, contact_recycling: false }
     }
 }
 
@@ -165,6 +174,9 @@ impl World {
         physics.integration_parameters.num_solver_iterations = cfg.solver_iterations;
         // rapier's global CCD switch: 0 substeps turns it off for every body.
         physics.integration_parameters.max_ccd_substeps = usize::from(cfg.ccd);
+        // length_unit is 1 (metres), so the normalized distance is the distance.
+        physics.integration_parameters.normalized_prediction_distance = cfg.prediction_distance;
+        physics.integration_parameters.contact_recycling = cfg.contact_recycling;
         let (ground_body, ground) = physics.insert(
             RigidBodyBuilder::fixed(),
             // A half-space: contacts against it are a single support point per shape.
@@ -299,6 +311,11 @@ impl World {
     /// The torques the PD drive applies to robot `r` in its current state.
     pub fn pd_torques(&self, r: usize) -> [f32; NUM_JOINTS] {
         let (q, dq) = self.joint_state(r);
+        self.pd_torques_at(r, &q, &dq)
+    }
+
+    /// The torques the PD drive gives robot `r` at joint angles `q` and velocities `dq`.
+    pub fn pd_torques_at(&self, r: usize, q: &[f32; NUM_JOINTS], dq: &[f32; NUM_JOINTS]) -> [f32; NUM_JOINTS] {
         let d = &self.targets[r];
         std::array::from_fn(|j| {
             let lim = self.joints[j].effort * d.strength;
@@ -324,15 +341,17 @@ impl World {
     fn apply_pd(&mut self, r: usize) {
         let tau = self.pd_torques(r);
         let h = self.robots[r].bodies;
-        for b in h {
-            self.physics.bodies[b].reset_torques(false);
-        }
+        let mut torque = [Vector::ZERO; NUM_BODIES];
         for j in 0..NUM_JOINTS {
-            let parent = h[self.joints[j].parent];
-            let axis_w = *self.physics.bodies[parent].rotation() * self.joints[j].axis;
-            let t = axis_w * tau[j];
-            self.physics.bodies[h[j + 1]].add_torque(t, false);
-            self.physics.bodies[parent].add_torque(-t, false);
+            let parent = self.joints[j].parent;
+            let t = (*self.physics.bodies[h[parent]].rotation() * self.joints[j].axis) * tau[j];
+            torque[j + 1] += t;
+            torque[parent] -= t;
+        }
+        // Untracked (vendor/README.md): marking 208 bodies modified every step made rapier
+        // rebuild its joint assembly every step.
+        for (b, t) in h.into_iter().zip(torque) {
+            self.physics.bodies.set_user_torque_untracked(b, t);
         }
     }
 
@@ -461,12 +480,46 @@ pub fn revolute_angle(parent: &Rotation, child: &Rotation, axis: Vector) -> f32 
     let rel = parent.inverse() * *child;
     let rel = if rel.w < 0.0 { -rel } else { rel };
     let s = Vector::new(rel.x, rel.y, rel.z).dot(axis);
-    2.0 * s.atan2(rel.w)
+    2.0 * atan2_half_plane(s, rel.w)
+}
+
+/// atan2(y, x) for x >= 0 (Cephes' `atanf` after the division): within 2e-7 rad of libm's, and
+/// inlined, where libm's `atan2f` call was 4% of a physics step (every joint, every step).
+fn atan2_half_plane(y: f32, x: f32) -> f32 {
+    use std::f32::consts::{FRAC_PI_2, FRAC_PI_4};
+    debug_assert!(x >= 0.0 || x.is_nan());
+    if x == 0.0 {
+        return if y == 0.0 { 0.0 } else { FRAC_PI_2.copysign(y) };
+    }
+    let t = (y / x).abs();
+    // Reduce to |t| <= tan(pi/8): atan t = pi/2 - atan(1/t) = pi/4 + atan((t - 1)/(t + 1)).
+    let (base, t) = if t > 2.414_213_6 { (FRAC_PI_2, -1.0 / t) } else if t > 0.414_213_57 { (FRAC_PI_4, (t - 1.0) / (t + 1.0)) } else { (0.0, t) };
+    let z = t * t;
+    let p = (((8.053_744_5e-2 * z - 1.387_768_6e-1) * z + 1.997_771_1e-1) * z - 3.333_295e-1) * z * t + t;
+    (base + p).copysign(y)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn atan2_half_plane_matches_libm() {
+        let mut worst = 0.0f32;
+        for i in 0..=2000 {
+            // The unit half circle (what a joint's half-angle quaternion gives), then far-off radii.
+            let a = -std::f32::consts::FRAC_PI_2 + std::f32::consts::PI * i as f32 / 2000.0;
+            for r in [1.0f32, 1e-6, 3.0e4] {
+                let (y, x) = (r * a.sin(), (r * a.cos()).max(0.0));
+                worst = worst.max((atan2_half_plane(y, x) - y.atan2(x)).abs());
+            }
+        }
+        assert!(worst < 2e-7, "max error {worst}");
+        assert_eq!(atan2_half_plane(0.0, 0.0), 0.0);
+        assert_eq!(atan2_half_plane(-1.0, 0.0), -std::f32::consts::FRAC_PI_2);
+        assert_eq!(atan2_half_plane(2.0, 0.0), std::f32::consts::FRAC_PI_2);
+        assert!(atan2_half_plane(f32::NAN, 1.0).is_nan());
+    }
 
     #[test]
     fn standing_robot_holds_pose_and_reads_joints() {
