@@ -49,8 +49,9 @@ pub struct SimConfig {
     pub drive: String,
     /// Contact prediction distance (m): rapier creates contact points for shapes closer than
     /// this, before they touch. Default 0.005: one 5 ms step of a foot landing at 1 m/s.
-    /// legged_gym's PhysX contact offset is 0.01 and MuJoCo's default margin 0. rapier's
-    /// default (0.02) gave 0.92x the env-steps/s (`gallop bench sim`).
+    /// legged_gym's PhysX contact offset is 0.01 and MuJoCo's default margin 0. Against
+    /// 0.005, 0.01 gave 0.97x the env-steps/s and rapier's defaults (0.02, recycling on)
+    /// 0.92x (`gallop bench sim`).
     pub prediction_distance: f32,
     /// rapier's contact recycling: keep a pair's contacts while its relative pose has
     /// barely moved. Default false: on walking robots the check costs more than it saves
