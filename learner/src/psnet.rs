@@ -24,7 +24,7 @@
 use crate::fused;
 use crate::model::{Mlp, elu};
 use burn::module::{Module, Param};
-use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
+use burn::nn::{LayerNorm, Linear, LinearConfig};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use serde::{Deserialize, Serialize};
@@ -234,9 +234,9 @@ impl EncoderLayer {
     pub fn new(cfg: &PsNetConfig, device: &Device) -> Self {
         let d = cfg.token;
         Self {
-            norm1: LayerNormConfig::new(d).with_epsilon(fused::LAYER_NORM_EPS).init(device),
+            norm1: fused::layer_norm_layer(d, device),
             attn: Attention::new(d, cfg.heads, device),
-            norm2: LayerNormConfig::new(d).with_epsilon(fused::LAYER_NORM_EPS).init(device),
+            norm2: fused::layer_norm_layer(d, device),
             ff1: LinearConfig::new(d, cfg.ff).init(device),
             ff2: LinearConfig::new(cfg.ff, d).init(device),
         }
@@ -469,10 +469,10 @@ impl SurroundEncoder {
             faces: Cnn::new(cfg, device),
             foot: Mlp::new(cfg.foot, &[d], d, device),
             cross: Attention::new(d, cfg.heads, device),
-            norm1: LayerNormConfig::new(d).with_epsilon(fused::LAYER_NORM_EPS).init(device),
+            norm1: fused::layer_norm_layer(d, device),
             ff1: LinearConfig::new(d, cfg.ff).init(device),
             ff2: LinearConfig::new(cfg.ff, d).init(device),
-            norm2: LayerNormConfig::new(d).with_epsilon(fused::LAYER_NORM_EPS).init(device),
+            norm2: fused::layer_norm_layer(d, device),
             self_attn: if cfg.surround_attention == "self" { vec![EncoderLayer::new(cfg, device)] } else { vec![] },
             head: LinearConfig::new(d, cfg.z_c).init(device),
         }

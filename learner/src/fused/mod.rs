@@ -30,7 +30,7 @@ pub use act::{elu, sigmoid, tanh};
 pub use attention::attention;
 pub use gru::gru_scan;
 pub use linear::linear;
-pub use norm::{layer_norm, LAYER_NORM_EPS};
+pub use norm::{layer_norm, layer_norm_layer, LAYER_NORM_EPS};
 
 /// A row-major f32 view of `t` (a copy only when `t` is strided).
 pub(super) fn dense(t: FlexTensor) -> FlexTensor {

@@ -14,6 +14,11 @@ use super::{dense, f32s, flex, on_layer, register, tensor, tracked, On};
 /// layers' configs and the ONNX exporter share.
 pub const LAYER_NORM_EPS: f64 = 1e-5;
 
+/// A LayerNorm layer of width `d` with [`LAYER_NORM_EPS`], what [`layer_norm`] runs.
+pub fn layer_norm_layer(d: usize, device: &burn::tensor::Device) -> LayerNorm {
+    burn::nn::LayerNormConfig::new(d).with_epsilon(LAYER_NORM_EPS).init(device)
+}
+
 /// Rows per rayon task in the row-wise ops.
 const ROW_CHUNK: usize = 256;
 
@@ -168,9 +173,8 @@ mod tests {
     /// The fused LayerNorm against burn's: output and the gradients of input, gamma and beta.
     #[test]
     fn fused_layer_norm_matches_burn() {
-        use burn::nn::LayerNormConfig;
         let device = Device::default().autodiff();
-        let mut norm = LayerNormConfig::new(16).with_epsilon(LAYER_NORM_EPS).init(&device);
+        let mut norm = layer_norm_layer(16, &device);
         // Non-trivial gamma and beta (burn starts them at 1 and 0).
         norm.gamma = burn::module::Param::from_tensor(Tensor::from_data(TensorData::new((0..16).map(|i| 0.5 + i as f32 * 0.1).collect::<Vec<f32>>(), [16]), &device));
         norm.beta = Some(burn::module::Param::from_tensor(Tensor::from_data(TensorData::new((0..16).map(|i| i as f32 * 0.05 - 0.3).collect::<Vec<f32>>(), [16]), &device)));
