@@ -12,6 +12,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .build_client(std::env::var("CARGO_FEATURE_CLIENT").is_ok())
         .type_attribute("gallop.v1.Manifest", "#[derive(serde::Serialize, serde::Deserialize)]")
         .type_attribute("gallop.v1.ObsField", "#[derive(serde::Serialize, serde::Deserialize)]")
+        // Printed as JSON by `gallop policies` and `gallop stats`.
+        .type_attribute("gallop.v1.PolicyInfo", "#[derive(serde::Serialize)]")
+        .type_attribute("gallop.v1.BrokerStats", "#[derive(serde::Serialize)]")
         .compile_fds(fds)?;
     Ok(())
 }

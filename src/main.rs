@@ -9,11 +9,13 @@
 //! - `gallop render-sensors`: one robot's depth image, cube map and the tile's top view as PNG.
 //! - `gallop eval`: a snapshot's velocity tracking with its mean actions.
 //! - `gallop bench ...`: benchmarks next to their peers.
+//! - `gallop health` / `policies` / `stats`: operator clients (health checks in containers).
 mod bench;
 mod bench_inference;
 mod bench_learner;
 mod eval;
 mod config;
+mod ops;
 mod single_node;
 
 use anyhow::{Context, Result};
@@ -46,9 +48,47 @@ enum Cmd {
         /// Listen address (overrides broker.listen).
         #[arg(long)]
         listen: Option<String>,
-        /// Registry folder (overrides broker.registry_dir).
-        #[arg(long, default_value = "registry")]
-        registry: PathBuf,
+        /// Registry folder (overrides broker.registry_dir; default "registry").
+        #[arg(long)]
+        registry: Option<PathBuf>,
+    },
+    /// grpc.health.v1 check of a server: exits 0 only when it is SERVING.
+    Health {
+        /// Server URL, e.g. http://127.0.0.1:50051.
+        url: String,
+        /// Service to check ("" is the whole server), e.g. gallop.v1.Trajectories.
+        #[arg(long, default_value = "")]
+        service: String,
+        /// Seconds before giving up.
+        #[arg(long, default_value_t = 3.0)]
+        timeout_s: f64,
+    },
+    /// The broker's registry: every version and its tags, one JSON object per line.
+    Policies {
+        /// Broker URL.
+        #[arg(long)]
+        broker: String,
+        /// Fetch every version and check its sha256 (exits 1 if any fails).
+        #[arg(long)]
+        verify: bool,
+    },
+    /// The broker's counters as JSON.
+    Stats {
+        /// Broker URL.
+        #[arg(long)]
+        broker: String,
+    },
+    /// Point a registry tag (e.g. `promoted`) at a version.
+    Tag {
+        /// Broker URL.
+        #[arg(long)]
+        broker: String,
+        /// The tag.
+        #[arg(long)]
+        tag: String,
+        /// The version it names.
+        #[arg(long)]
+        version: u64,
     },
     /// Run the learner against a broker.
     Learner {
@@ -164,9 +204,9 @@ enum Cmd {
         /// Config file.
         #[arg(long)]
         config: Option<PathBuf>,
-        /// Seed of this actor.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
+        /// Seed of this actor (default: a fresh one per start, so replicas differ).
+        #[arg(long)]
+        seed: Option<u64>,
     },
 }
 
@@ -185,10 +225,21 @@ struct RunArgs {
     /// Resume the run in this folder (its checkpoints/latest.bin and config.toml).
     #[arg(long)]
     resume: Option<PathBuf>,
+    /// Resume from --run-dir when it holds a checkpoint, else start there (a restarted
+    /// container picks up its run from its volume).
+    #[arg(long, requires = "run_dir", conflicts_with = "resume")]
+    auto_resume: bool,
 }
 
 impl RunArgs {
-    fn resolve(self) -> Result<(GallopConfig, PathBuf, Option<PathBuf>)> {
+    fn resolve(mut self) -> Result<(GallopConfig, PathBuf, Option<PathBuf>)> {
+        if self.auto_resume
+            && let Some(dir) = &self.run_dir
+            && dir.join("checkpoints/latest.bin").exists()
+        {
+            eprintln!("gallop: resuming the run in {}", dir.display());
+            self.resume = Some(dir.clone());
+        }
         single_node::resolve(self.config.as_deref(), self.run_dir, self.iterations, self.resume)
     }
 }
@@ -248,11 +299,44 @@ enum BenchCmd {
 
 fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_env("GALLOP_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+    // Colour codes only on a terminal: container logs and files get plain text.
+    let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi).init();
 }
 
-async fn ctrl_c() {
+/// Resolves on ctrl-c (SIGINT) or SIGTERM (`docker stop`, Kubernetes): every command's
+/// graceful stop (the learner checkpoints, actors drop their chunk in progress, the broker
+/// ends its streams, the deploy agent damps and gives control back).
+async fn shutdown_signal() {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        match signal(SignalKind::terminate()) {
+            Ok(mut term) => {
+                tokio::select! {
+                    _ = tokio::signal::ctrl_c() => {}
+                    _ = term.recv() => {}
+                }
+            }
+            Err(e) => {
+                tracing::warn!("no SIGTERM handler ({e}); stopping on ctrl-c only");
+                let _ = tokio::signal::ctrl_c().await;
+            }
+        }
+    }
+    #[cfg(not(unix))]
     let _ = tokio::signal::ctrl_c().await;
+}
+
+/// A flag set by [`shutdown_signal`], for the commands whose loops run on plain threads.
+fn stop_flag(rt: &tokio::runtime::Runtime) -> std::sync::Arc<std::sync::atomic::AtomicBool> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s2 = stop.clone();
+    rt.spawn(async move {
+        shutdown_signal().await;
+        s2.store(true, std::sync::atomic::Ordering::Relaxed);
+    });
+    stop
 }
 
 /// mimalloc's option index for `purge_delay` (mimalloc.h v2: `mi_option_purge_delay`).
@@ -272,6 +356,17 @@ fn check_cpu() -> Result<()> {
     Ok(())
 }
 
+/// A seed no other actor start is likely to share (clock and process id): replicas started
+/// from one compose or Kubernetes spec must not simulate the same episodes.
+fn fresh_seed() -> u64 {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    let mut x = (t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32);
+    // splitmix64's finaliser spreads the nearby clock values apart.
+    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    (x ^ (x >> 31)) % 1_000_000
+}
+
 fn main() -> Result<()> {
     check_cpu()?;
     // Keep freed memory committed instead of returning it to the OS after 10 ms: burn frees
@@ -285,21 +380,26 @@ fn main() -> Result<()> {
     match cli.cmd {
         Cmd::Train(run) => {
             let (cfg, run_dir, resume_ckpt) = run.resolve()?;
-            rt.block_on(single_node::train(cfg, run_dir, resume_ckpt, ctrl_c()))
+            rt.block_on(single_node::train(cfg, run_dir, resume_ckpt, shutdown_signal()))
         }
         Cmd::Broker { config, listen, registry } => {
             let cfg = GallopConfig::load(config.as_deref())?;
             let addr = listen.unwrap_or(cfg.broker.listen.clone());
+            let registry = registry.unwrap_or_else(|| PathBuf::from(if cfg.broker.registry_dir.is_empty() { "registry" } else { &cfg.broker.registry_dir }));
             rt.block_on(async move {
                 let listener = tokio::net::TcpListener::bind(&addr).await.with_context(|| format!("bind {addr}"))?;
                 eprintln!("gallop broker listening on {}", listener.local_addr()?);
-                gallop_broker::server::run(listener, cfg.broker, &registry, |_| {}, ctrl_c()).await?;
+                gallop_broker::server::run(listener, cfg.broker, &registry, |_| {}, shutdown_signal()).await?;
                 Ok(())
             })
         }
+        Cmd::Health { url, service, timeout_s } => rt.block_on(ops::health(&url, &service, std::time::Duration::from_secs_f64(timeout_s))),
+        Cmd::Policies { broker, verify } => rt.block_on(ops::policies(&broker, verify)),
+        Cmd::Stats { broker } => rt.block_on(ops::stats(&broker)),
+        Cmd::Tag { broker, tag, version } => rt.block_on(ops::tag(&broker, &tag, version)),
         Cmd::Learner { broker, run } => {
             let (cfg, run_dir, resume_ckpt) = run.resolve()?;
-            rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, ctrl_c()))
+            rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, shutdown_signal()))
         }
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only } } => bench::sim(robots, steps, repeats, !no_peer, !physics_only),
         Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, no_peer } } => bench_learner::learner(&network, envs, steps, repeats, !no_peer),
@@ -315,12 +415,7 @@ fn main() -> Result<()> {
         }
         Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command, command_listen, depth_listen, depth_file } => {
             anyhow::ensure!(command.len() == 3, "--command takes v_x,v_y,yaw_rate");
-            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-            let s2 = stop.clone();
-            rt.spawn(async move {
-                ctrl_c().await;
-                s2.store(true, std::sync::atomic::Ordering::Relaxed);
-            });
+            let stop = stop_flag(&rt);
             let (p, updates) = match (policy, broker) {
                 (Some(file), None) => {
                     let bytes = std::fs::read(&file).with_context(|| format!("{}: cannot read", file.display()))?;
@@ -365,20 +460,16 @@ fn main() -> Result<()> {
             anyhow::ensure!(depth_resolution.len() == 2, "--depth-resolution takes H,W");
             let depth = gallop_actor::sensors::DepthConfig { resolution: [depth_resolution[0], depth_resolution[1]], ..Default::default() };
             let cfg = gallop_actor::sim_robot::SimRobotConfig { listen, state_to, rate_hz: rate, terrain: terrain.map(|t| (t, difficulty)), depth_to, depth, ..Default::default() };
-            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-            let s2 = stop.clone();
-            rt.spawn(async move {
-                ctrl_c().await;
-                s2.store(true, std::sync::atomic::Ordering::Relaxed);
-            });
+            let stop = stop_flag(&rt);
             eprintln!("gallop sim-robot: commands on {}, state to {} at {} Hz", cfg.listen, cfg.state_to, cfg.rate_hz);
             gallop_actor::sim_robot::run(&cfg, stop, gallop_actor::sim_robot::new_status())?;
             Ok(())
         }
         Cmd::Actor { broker, config, seed } => {
             let cfg = GallopConfig::load(config.as_deref())?;
+            let seed = seed.unwrap_or_else(fresh_seed);
             let settings = single_node::actor_settings(&cfg, seed);
-            rt.block_on(gallop_actor::stream::run(broker, settings, ctrl_c()))?;
+            rt.block_on(gallop_actor::stream::run(broker, settings, shutdown_signal()))?;
             Ok(())
         }
     }

@@ -68,3 +68,84 @@ fn killing_an_actor_does_not_stop_training() {
     // Nothing invalid reached the learner: the broker rejected no chunk (partial chunks never decode).
     assert_eq!(m.last().unwrap()["broker"]["chunks_rejected"], 0);
 }
+
+fn spawn_broker(registry: &std::path::Path, listen: &str) -> (Kill, String) {
+    let mut broker = Kill(gallop().args(["broker", "--listen", listen, "--registry"]).arg(registry).stderr(Stdio::piped()).spawn().unwrap());
+    let mut line = String::new();
+    BufReader::new(broker.0.stderr.take().unwrap()).read_line(&mut line).unwrap();
+    (broker, line.trim().rsplit(' ').next().unwrap().to_string())
+}
+
+fn last_iteration(run: &std::path::Path) -> u64 {
+    metrics(run).last().map(|m| m["iteration"].as_u64().unwrap()).unwrap_or(0)
+}
+
+fn wait_until(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
+    let t0 = Instant::now();
+    while !f() {
+        assert!(t0.elapsed() < Duration::from_secs(secs), "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+/// The cluster's faults without containers: the broker is SIGKILLed and started again on
+/// the same port and registry, then the learner is SIGKILLed and started again with
+/// `--auto-resume`. The learner rides out the broker outage (no crash), resumes from its
+/// checkpoint, and `metrics.jsonl` holds every iteration exactly once. `gallop health`,
+/// `policies --verify` and `stats` work against the restarted broker.
+#[test]
+fn broker_and_learner_restarts_keep_every_iteration_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let registry = dir.path().join("registry");
+    let (broker, addr) = spawn_broker(&registry, "127.0.0.1:0");
+    let url = format!("http://{addr}");
+    let run = dir.path().join("run");
+    let learner = |log: &std::path::Path| {
+        Kill(
+            gallop()
+                .args(["learner", "--broker", &url, "--config"])
+                .arg(tiny_config())
+                .arg("--run-dir")
+                .arg(&run)
+                .args(["--iterations", "100000", "--auto-resume"])
+                .env("GALLOP_LOG", "info")
+                .stderr(std::fs::File::create(log).unwrap())
+                .spawn()
+                .unwrap(),
+        )
+    };
+    let mut l1 = learner(&dir.path().join("learner1.log"));
+    let _actor = Kill(gallop().args(["actor", "--broker", &url, "--config"]).arg(tiny_config()).stderr(Stdio::null()).spawn().unwrap());
+    wait_until("3 iterations", 240, || last_iteration(&run) >= 3);
+    let ok = |args: &[&str]| gallop().args(args).output().unwrap();
+    assert!(ok(&["health", &url]).status.success());
+
+    // The broker dies and comes back on the same address and registry.
+    drop(broker);
+    std::thread::sleep(Duration::from_millis(1500));
+    let down = last_iteration(&run);
+    assert!(!ok(&["health", &url, "--timeout-s", "1"]).status.success(), "health passed with the broker down");
+    let (_broker, addr2) = spawn_broker(&registry, &addr);
+    assert_eq!(addr2, addr);
+    wait_until("training after the broker restart", 120, || last_iteration(&run) >= down + 3);
+    assert!(l1.0.try_wait().unwrap().is_none(), "the learner exited during the broker outage");
+    let policies = ok(&["policies", "--broker", &url, "--verify"]);
+    assert!(policies.status.success(), "{}", String::from_utf8_lossy(&policies.stderr));
+    let listed = String::from_utf8_lossy(&policies.stdout).lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).collect::<Vec<_>>();
+    assert!(!listed.is_empty() && listed.iter().all(|p| p["verified"] == true));
+    let stats: serde_json::Value = serde_json::from_slice(&ok(&["stats", "--broker", &url]).stdout).unwrap();
+    assert!(stats["chunks_accepted"].as_u64().unwrap() > 0);
+
+    // The learner is SIGKILLed (past its checkpoint at 20 iterations) and started again.
+    wait_until("a checkpoint", 240, || last_iteration(&run) >= 22);
+    l1.0.kill().unwrap();
+    l1.0.wait().unwrap();
+    let killed_at = last_iteration(&run);
+    let log2 = dir.path().join("learner2.log");
+    let _l2 = learner(&log2);
+    wait_until("the resumed learner to pass its old iteration", 240, || last_iteration(&run) > killed_at);
+    let log = std::fs::read_to_string(&log2).unwrap();
+    assert!(log.contains("resuming the run in") && log.contains("at iteration 20"), "{log}");
+    let its: Vec<u64> = metrics(&run).iter().map(|m| m["iteration"].as_u64().unwrap()).collect();
+    assert_eq!(its, (1..=its.len() as u64).collect::<Vec<_>>(), "every iteration once, in order");
+}

@@ -14,7 +14,8 @@ use crate::terrain::{Terrain, TerrainConfig, TERRAIN_TYPES};
 use gallop_deploy::protocol::{self, JointCmd, Message, RobotState};
 use gallop_proto::obs_spec::NUM_JOINTS;
 use rapier3d::math::{Rotation, Vector};
-use std::net::{SocketAddr, UdpSocket};
+use gallop_deploy::peer::Peer;
+use std::net::UdpSocket;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -62,6 +63,9 @@ impl Default for SimRobotConfig {
     }
 }
 
+/// How often the robot logs its mode and pose (at `info`).
+const REPORT_EVERY: std::time::Duration = std::time::Duration::from_secs(5);
+
 /// Who drives the joints.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Mode {
@@ -105,7 +109,7 @@ pub fn rpy(r: &Rotation) -> [f32; 3] {
 pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status>>) -> std::io::Result<()> {
     let sock = UdpSocket::bind(&cfg.listen)?;
     sock.set_nonblocking(true)?;
-    let state_to: SocketAddr = cfg.state_to.parse().map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("state_to {}: {e}", cfg.state_to)))?;
+    let mut state_to = Peer::new(&cfg.state_to)?;
     let sim = SimConfig { dt: cfg.physics_dt, ..cfg.sim.clone() };
     let model = RobotModel::lite3();
     let mut world = World::new(&model, 1, &sim);
@@ -138,12 +142,10 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
     let dt = Duration::from_secs_f32(cfg.physics_dt);
     let start = Instant::now();
     let mut step = 0u64;
+    let mut last_report = Instant::now();
     let mut buf = [0u8; 2048];
     let mut prev_v = Vector::ZERO;
-    let depth_to: Option<SocketAddr> = match &cfg.depth_to {
-        Some(a) => Some(a.parse().map_err(|e| std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("depth_to {a}: {e}")))?),
-        None => None,
-    };
+    let mut depth_to = cfg.depth_to.as_deref().map(Peer::new).transpose()?;
     let mut camera = crate::sensors::CameraRig::nominal(&cfg.depth);
     let mut cam_rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(7);
     let frame_every = ((1.0 / cfg.depth.refresh_hz) / cfg.physics_dt).round().max(1.0) as u64;
@@ -214,12 +216,18 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
                 temperature: [40.0; NUM_JOINTS],
                 contact_force: contact,
             };
-            let _ = sock.send_to(&protocol::encode(&Message::State(Box::new(state))), state_to);
+            if let Some(to) = state_to.addr() {
+                let _ = sock.send_to(&protocol::encode(&Message::State(Box::new(state))), to);
+            }
             states += 1;
             let mut s = status.lock().expect("status lock");
             *s = Status { mode, commands, malformed, states, base_height: st.pos.z - floor, roll_pitch: [r[0], r[1]] };
+            if last_report.elapsed() >= REPORT_EVERY {
+                last_report = Instant::now();
+                tracing::info!("sim-robot: {:?}, base height {:.3} m, roll {:.1} pitch {:.1} deg, {commands} joint commands", mode, s.base_height, r[0].to_degrees(), r[1].to_degrees());
+            }
         }
-        if let Some(to) = depth_to {
+        if let Some(to) = depth_to.as_mut().and_then(Peer::addr) {
             let now = step as f64 * cfg.physics_dt as f64;
             if step % frame_every == 1 {
                 frame_id += 1;

@@ -90,8 +90,8 @@ pub fn load_model(sim: &SimConfig) -> Result<RobotModel, RobotError> {
 
 async fn watch_policies(url: String, tag: String, reconnect: Duration, tx: watch::Sender<Option<Arc<PolicySnapshot>>>) {
     loop {
-        if let Ok(mut client) = PolicyFetchClient::connect(url.clone()).await {
-            client = client.max_decoding_message_size(MAX_MESSAGE_BYTES);
+        if let Ok(channel) = gallop_proto::client::channel(&url) {
+            let mut client = PolicyFetchClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES);
             let after = tx.borrow().as_ref().map(|s| s.version).unwrap_or(0);
             if let Ok(resp) = client.watch(WatchRequest { tag: tag.clone(), after_version: after }).await {
                 let mut stream = resp.into_inner();
@@ -137,10 +137,17 @@ async fn ingest(url: String, reconnect: Duration, rx: mpsc::Receiver<TrajectoryC
                 return;
             }
         }
-        let mut client = match TrajectoriesClient::connect(url.clone()).await {
-            Ok(c) => c.max_encoding_message_size(MAX_MESSAGE_BYTES),
+        let mut client = match gallop_proto::client::endpoint(&url) {
+            Ok(ep) => match ep.connect().await {
+                Ok(ch) => TrajectoriesClient::new(ch).max_encoding_message_size(MAX_MESSAGE_BYTES),
+                Err(e) => {
+                    tracing::debug!("actor: broker unreachable: {e}");
+                    tokio::time::sleep(reconnect).await;
+                    continue;
+                }
+            },
             Err(e) => {
-                tracing::debug!("actor: broker unreachable: {e}");
+                tracing::error!("actor: {e}");
                 tokio::time::sleep(reconnect).await;
                 continue;
             }

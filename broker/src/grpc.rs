@@ -72,6 +72,8 @@ pub struct Shared {
     pub rejected: Mutex<BTreeMap<String, u64>>,
     /// Recurrent state size of the latest policy (from its manifest).
     pub state_dim: Mutex<Option<usize>>,
+    /// Ingest streams open now (one per connected actor).
+    pub ingest_streams: AtomicU64,
     /// Set when the server shuts down, so long-lived streams (Watch, Pull) end and the
     /// graceful shutdown can complete.
     pub closing: watch::Sender<bool>,
@@ -90,6 +92,7 @@ impl Shared {
             accepted: AtomicU64::new(0),
             rejected: Mutex::new(BTreeMap::new()),
             state_dim: Mutex::new(state_dim),
+            ingest_streams: AtomicU64::new(0),
             closing: watch::channel(false).0,
         })
     }
@@ -112,6 +115,12 @@ impl Shared {
         Ok(())
     }
 
+    /// Counts an open ingest stream until the guard drops.
+    fn open_stream(self: &Arc<Self>) -> StreamGuard {
+        self.ingest_streams.fetch_add(1, Ordering::Relaxed);
+        StreamGuard(self.clone())
+    }
+
     /// Counters.
     pub fn stats(&self) -> BrokerStats {
         let rejected = self.rejected.lock().unwrap().clone();
@@ -123,7 +132,17 @@ impl Shared {
             queue_chunks: self.queue.len() as u64,
             latest_version: self.latest(),
             rejected_by_reason: rejected.into_iter().collect(),
+            ingest_streams: self.ingest_streams.load(Ordering::Relaxed),
         }
+    }
+}
+
+/// Decrements [`Shared::ingest_streams`] when an ingest call ends, however it ends.
+struct StreamGuard(Arc<Shared>);
+
+impl Drop for StreamGuard {
+    fn drop(&mut self) {
+        self.0.ingest_streams.fetch_sub(1, Ordering::Relaxed);
     }
 }
 
@@ -150,9 +169,18 @@ type Stream<T> = Pin<Box<dyn tokio_stream::Stream<Item = Result<T, Status>> + Se
 impl Trajectories for TrajectoriesService {
     async fn ingest(&self, req: Request<Streaming<TrajectoryChunk>>) -> Result<Response<IngestReply>, Status> {
         let mut stream = req.into_inner();
+        let mut closing = self.0.closing.subscribe();
+        let _open = self.0.open_stream();
         let mut accepted = 0;
-        // A broken stream (actor killed mid-message) ends here; its partial chunk never decodes.
-        while let Some(chunk) = stream.message().await? {
+        // A broken stream (actor killed mid-message) ends here; its partial chunk never
+        // decodes. On shutdown the stream ends with UNAVAILABLE so the drain can finish (the
+        // actor reconnects to the next broker).
+        loop {
+            let next = tokio::select! {
+                m = stream.message() => m?,
+                _ = until_closed(&mut closing) => return Err(BrokerError::ShuttingDown.status()),
+            };
+            let Some(chunk) = next else { break };
             self.0.accept(chunk).await.map_err(|e| e.status())?;
             accepted += 1;
         }

@@ -29,8 +29,12 @@ pub struct BrokerConfig {
     pub max_policy_lag: u64,
     /// Largest accepted T x N per chunk. Default 65536.
     pub max_transitions: u64,
-    /// Registry folder; empty means `<run-dir>/registry`.
+    /// Registry folder; empty means `<run-dir>/registry` (single node) or `registry`.
     pub registry_dir: String,
+    /// Snapshot versions the registry keeps besides the tagged ones (`latest`, `promoted`,
+    /// ...); older ones and their blobs are deleted. 0 keeps every version. Default 32 (the
+    /// learner publishes every update: a default flat run makes 4,500 versions of 1.6 MB).
+    pub keep_versions: usize,
 }
 
 impl Default for BrokerConfig {
@@ -41,6 +45,7 @@ impl Default for BrokerConfig {
             max_policy_lag: 4,
             max_transitions: 65536,
             registry_dir: String::new(),
+            keep_versions: 32,
         }
     }
 }

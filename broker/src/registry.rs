@@ -4,6 +4,11 @@
 //! (versions, their digests, manifests and the tag map). Every file is written to a temp
 //! name, fsynced, renamed into place and the folder fsynced, so a crash leaves either the
 //! old or the new file, never half of one. The registry survives restarts.
+//!
+//! Retention: a learner publishes every update (thousands of versions a run), so only the
+//! newest `keep` versions and every tagged one stay; the index is saved first and the
+//! unreferenced blobs deleted after, so a crash in between leaves an orphan blob (swept at
+//! the next open), never an index entry without its blob.
 use gallop_proto::pb::{Manifest, PolicyInfo, PolicySnapshot};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -49,6 +54,8 @@ struct Index {
 pub struct Registry {
     dir: PathBuf,
     index: Index,
+    /// Versions kept besides the tagged ones (0: all).
+    keep: usize,
 }
 
 impl Registry {
@@ -66,7 +73,42 @@ impl Registry {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Index::default(),
             Err(e) => return Err(io(&ip)(e)),
         };
-        Ok(Self { dir, index })
+        let reg = Self { dir, index, keep: 0 };
+        reg.sweep_blobs();
+        Ok(reg)
+    }
+
+    /// Keeps only the newest `n` versions and the tagged ones from now on (0: all).
+    pub fn keep_versions(mut self, n: usize) -> Self {
+        self.keep = n;
+        self
+    }
+
+    /// Drops versions past the retention bound from the index (tagged ones stay).
+    fn retain(&mut self) -> bool {
+        if self.keep == 0 || self.index.versions.len() <= self.keep {
+            return false;
+        }
+        let cut = self.index.versions[self.index.versions.len() - self.keep].version;
+        let tagged: std::collections::BTreeSet<u64> = self.index.tags.values().copied().collect();
+        let before = self.index.versions.len();
+        self.index.versions.retain(|e| e.version >= cut || tagged.contains(&e.version));
+        self.index.versions.len() != before
+    }
+
+    /// Deletes the blobs no index entry refers to (and temp files a crash left). Failures
+    /// are logged: a stray blob costs disk, not correctness.
+    fn sweep_blobs(&self) {
+        let live: std::collections::BTreeSet<String> = self.index.versions.iter().map(|e| format!("{}.onnx", e.sha256)).collect();
+        let Ok(dir) = std::fs::read_dir(self.dir.join("blobs")) else { return };
+        for f in dir.flatten() {
+            let name = f.file_name().to_string_lossy().into_owned();
+            if !live.contains(&name)
+                && let Err(e) = std::fs::remove_file(f.path())
+            {
+                tracing::warn!("registry: cannot remove {}: {e}", f.path().display());
+            }
+        }
     }
 
     fn save_index(&self) -> Result<(), RegistryError> {
@@ -93,6 +135,15 @@ impl Registry {
         if !snap.sha256.is_empty() && snap.sha256 != sha {
             return Err(RegistryError::Invalid(format!("sha256 {} does not match the bytes ({sha})", snap.sha256)));
         }
+        // A publisher retrying a call whose reply it lost sends the same bytes for the same
+        // iteration again: that is the version it already has, not a new one.
+        if let Some(last) = self.index.versions.last()
+            && last.sha256 == sha
+            && last.iteration == snap.iteration
+            && snap.tags.iter().all(|t| self.index.tags.get(t) == Some(&last.version))
+        {
+            return Ok(self.info(last.version).expect("exists"));
+        }
         let path = self.blob_path(&sha);
         if !path.exists() {
             write_atomic(&path, &snap.onnx).map_err(|source| RegistryError::Io { path: path.clone(), source })?;
@@ -103,7 +154,11 @@ impl Registry {
         for t in &snap.tags {
             self.index.tags.insert(t.clone(), version);
         }
+        let pruned = self.retain();
         self.save_index()?;
+        if pruned {
+            self.sweep_blobs();
+        }
         Ok(self.info(version).expect("just added"))
     }
 
@@ -169,16 +224,35 @@ mod tests {
         assert_eq!(a.version, 1);
         let b = r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), ..Default::default() }).unwrap();
         assert_eq!(b.version, 2);
+        // A retried publish (same bytes, same iteration) is the same version...
+        assert_eq!(r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), ..Default::default() }).unwrap().version, 2);
+        // ...the same bytes at another iteration are not (a resumed learner republishing).
+        assert_eq!(r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), iteration: 7, ..Default::default() }).unwrap().version, 3);
         r.set_tag("promoted", 1).unwrap();
         assert!(matches!(r.set_tag("promoted", 9), Err(RegistryError::NotFound(_))));
         let bad = PolicySnapshot { onnx: b"x".to_vec(), sha256: "00".into(), ..Default::default() };
         assert!(matches!(r.publish(&bad), Err(RegistryError::Invalid(_))));
         drop(r);
         let r = Registry::open(dir.path()).unwrap();
-        assert_eq!(r.resolve("latest"), Some(2));
+        assert_eq!(r.resolve("latest"), Some(3));
         assert_eq!(r.resolve("promoted"), Some(1));
         assert_eq!(r.get(1).unwrap().onnx, b"model-a");
         assert_eq!(r.get(1).unwrap().iteration, 3);
+        // Retention: the newest 2 and the tagged version 1 stay, with their blobs only.
+        let mut r = r.keep_versions(2);
+        for k in 0..4u8 {
+            r.publish(&PolicySnapshot { onnx: vec![b'c', k], iteration: 10 + k as u64, ..Default::default() }).unwrap();
+        }
+        assert_eq!(r.list().iter().map(|p| p.version).collect::<Vec<_>>(), vec![1, 6, 7]);
+        assert_eq!(r.get(1).unwrap().onnx, b"model-a");
+        assert!(matches!(r.get(5), Err(RegistryError::NotFound(_))));
+        assert_eq!(std::fs::read_dir(dir.path().join("blobs")).unwrap().count(), 3);
+        // A blob no entry names (a crash between index and sweep) goes at the next open.
+        std::fs::write(dir.path().join("blobs/orphan.onnx"), b"x").unwrap();
+        drop(r);
+        let r = Registry::open(dir.path()).unwrap();
+        assert_eq!(std::fs::read_dir(dir.path().join("blobs")).unwrap().count(), 3);
+        assert_eq!(r.resolve("latest"), Some(7));
         // No temp files remain.
         let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp")).collect();
         assert!(leftovers.is_empty());

@@ -34,17 +34,21 @@ pub async fn run(
     on_ready: impl FnOnce(Arc<Shared>),
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ServerError> {
-    let registry = Registry::open(registry_dir)?;
+    let registry = Registry::open(registry_dir)?.keep_versions(cfg.keep_versions);
     let shared = Shared::new(cfg, registry);
     on_ready(shared.clone());
     let (health_reporter, health) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<TrajectoriesServer<TrajectoriesService>>().await;
     health_reporter.set_serving::<PolicyFetchServer<PolicyFetchService>>().await;
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(gallop_proto::pb::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| ServerError::Reflection(e.to_string()))?;
+    // Both reflection versions: grpcurl and tonic clients speak v1; Python's
+    // grpcio-reflection, Postman and older grpcurl only v1alpha.
+    let described = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(gallop_proto::pb::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection = described().build_v1().map_err(|e| ServerError::Reflection(e.to_string()))?;
+    let reflection_v1alpha = described().build_v1alpha().map_err(|e| ServerError::Reflection(e.to_string()))?;
     let traj = TrajectoriesServer::new(TrajectoriesService(shared.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
@@ -58,9 +62,14 @@ pub async fn run(
         shutdown.await;
         closing.closing.send_replace(true);
     };
+    // Keep-alive pings find clients that vanished without closing (a killed container, a
+    // cut network), so their streams end instead of holding the queue's consumers.
     tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(gallop_proto::client::KEEPALIVE))
+        .http2_keepalive_timeout(Some(gallop_proto::client::KEEPALIVE_TIMEOUT))
         .add_service(health)
         .add_service(reflection)
+        .add_service(reflection_v1alpha)
         .add_service(traj)
         .add_service(fetch)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)

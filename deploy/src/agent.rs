@@ -411,7 +411,7 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
         }
         None => None,
     };
-    let robot = cfg.robot.clone();
+    let mut robot = crate::peer::Peer::new(&cfg.robot)?;
     let period = Duration::from_secs_f32(1.0 / cfg.command_hz);
     let mut c = Controller::new(cfg, policy);
     let start = Instant::now();
@@ -455,8 +455,11 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
             c.release(t);
         }
         let seen = latest.as_ref().map(|(s, at)| (s, at.elapsed().as_secs_f32() * 1000.0));
+        let to = robot.addr();
         for m in c.tick(t, seen) {
-            let _ = sock.send_to(&protocol::encode(&m), &robot);
+            if let Some(to) = to {
+                let _ = sock.send_to(&protocol::encode(&m), to);
+            }
         }
         if matches!(c.phase, Phase::Done) {
             break;

@@ -53,7 +53,8 @@ pub fn watch(url: String, tag: String, tx: Sender<(u64, Policy)>, stop: Arc<Atom
     let mut after = 0u64;
     while !stop.load(Ordering::Relaxed) {
         let res: Result<(), String> = rt.block_on(async {
-            let mut client = PolicyFetchClient::connect(url.clone()).await.map_err(|e| format!("connect {url}: {e}"))?.max_decoding_message_size(256 << 20);
+            let channel = gallop_proto::client::endpoint(&url).map_err(|e| e.to_string())?.connect().await.map_err(|e| format!("connect {url}: {e}"))?;
+            let mut client = PolicyFetchClient::new(channel).max_decoding_message_size(gallop_proto::MAX_MESSAGE_BYTES);
             let mut stream = client.watch(WatchRequest { tag: tag.clone(), after_version: after }).await.map_err(|e| format!("watch: {e}"))?.into_inner();
             loop {
                 let next = tokio::time::timeout(Duration::from_millis(200), stream.message()).await;

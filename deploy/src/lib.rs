@@ -7,11 +7,13 @@
 //! - [`agent`]: the control loop: stand-up, policy, release; safety latches to damping.
 //! - [`depth`]: depth sources for vision policies (sim-robot stream, recording).
 //! - [`fetch`]: follow a tag on the broker, verify digests and manifests, load snapshots.
+//! - [`peer`]: a UDP peer by address or host name (re-resolved, for containers).
 #![warn(missing_docs)]
 
 pub mod agent;
 pub mod depth;
 pub mod fetch;
 pub mod obs;
+pub mod peer;
 pub mod policy;
 pub mod protocol;

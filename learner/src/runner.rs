@@ -10,7 +10,7 @@ use crate::ppo::LossStats;
 use crate::storage::{Batch, StorageError};
 use gallop_proto::MAX_MESSAGE_BYTES;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
-use gallop_proto::pb::{Manifest, PolicySnapshot, PullRequest, StatsRequest};
+use gallop_proto::pb::{Manifest, PolicySnapshot, PullRequest, StatsRequest, TrajectoryChunk};
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -161,14 +161,11 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
         }
         None => (Agent::new(settings.learner.clone(), crate::ppo::default_device()), 0),
     };
-    let broker = |e: tonic::Status| RunnerError::Broker(format!("{}: {}", e.code(), e.message()));
-    let mut client = rt
-        .block_on(TrajectoriesClient::connect(url.to_string()))
-        .map_err(|e| RunnerError::Broker(e.to_string()))?
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let publish = |client: &mut TrajectoriesClient<tonic::transport::Channel>, ppo: &Agent| -> Result<(u64, Vec<u8>), RunnerError> {
+    let channel = gallop_proto::client::channel(url).map_err(|e| RunnerError::Broker(e.to_string()))?;
+    let client = TrajectoriesClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES).max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let publish = |ppo: &Agent| -> Result<Option<(u64, Vec<u8>)>, RunnerError> {
         let onnx = ppo.export(&settings.manifest);
+        write_snapshot(&settings.run_dir, ppo.iteration(), &onnx, keep_snapshot(ppo, settings.iterations))?;
         let snap = PolicySnapshot {
             version: 0,
             sha256: gallop_proto::snapshot::sha256_hex(&onnx),
@@ -177,12 +174,19 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
             iteration: ppo.iteration(),
             tags: vec![],
         };
-        let info = rt.block_on(client.publish(snap)).map_err(broker)?.into_inner();
-        Ok((info.version, onnx))
+        // A retried publish whose first try did land returns that version (the registry
+        // treats the same bytes at the same iteration as one snapshot).
+        let info = rt.block_on(retrying("publish", &stop, || {
+            let (mut c, snap) = (client.clone(), snap.clone());
+            async move { c.publish(snap).await }
+        }))?;
+        Ok(info.map(|i| (i.into_inner().version, onnx)))
     };
-    let (mut version, onnx) = publish(&mut client, &ppo)?;
-    write_snapshot(&settings.run_dir, ppo.iteration(), &onnx, true)?;
+    let Some((mut version, _)) = publish(&ppo)? else { return finish(&settings.run_dir, ppo, total_steps) };
     let metrics_path = settings.run_dir.join("metrics.jsonl");
+    // Every iteration once in the run folder: a resumed run redoes those past its checkpoint,
+    // a fresh one in a used folder starts the file again.
+    trim_metrics(&metrics_path, ppo.iteration())?;
     let mut metrics = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -190,41 +194,24 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
         .map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
     while ppo.iteration() < settings.iterations && !stop.load(Ordering::Relaxed) {
         let t0 = Instant::now();
-        let pull = async {
-            let mut s = client.pull(PullRequest { count: ppo.cfg().chunks_per_update as u32, min_policy_version: 0 }).await?.into_inner();
-            let mut out = Vec::new();
-            while let Some(c) = s.message().await? {
-                out.push(c);
-            }
-            Ok::<_, tonic::Status>(out)
-        };
-        let stopped = async {
-            while !stop.load(Ordering::Relaxed) {
-                tokio::time::sleep(std::time::Duration::from_millis(50)).await;
-            }
-        };
-        let chunks = rt.block_on(async {
-            tokio::select! {
-                r = pull => Some(r),
-                _ = stopped => None,
-            }
-        });
-        let Some(chunks) = chunks else { break };
-        let chunks = chunks.map_err(broker)?;
-        if stop.load(Ordering::Relaxed) || chunks.len() < ppo.cfg().chunks_per_update {
-            break;
-        }
+        let Some(chunks) = rt.block_on(pull(&client, ppo.cfg().chunks_per_update, &stop))? else { break };
         let batch = Batch::from_chunks(&chunks)?;
         let t1 = Instant::now();
         let (loss, psnet) = ppo.update(&batch).map_err(RunnerError::Config)?;
         let learn_s = t1.elapsed().as_secs_f64();
-        let (v, onnx) = publish(&mut client, &ppo)?;
-        let keep = ppo.iteration() % ppo.cfg().checkpoint_every == 0 || ppo.iteration() >= settings.iterations;
-        write_snapshot(&settings.run_dir, ppo.iteration(), &onnx, keep)?;
         total_steps += batch.len() as u64;
+        // Stopped while publishing: the iteration is still logged and checkpointed (by
+        // `finish`), and the resumed learner publishes these weights first.
+        let published = publish(&ppo)?.map(|(v, _)| v);
         let st = &batch.stats;
         let per_step = |x: f64| x / (st.steps.max(1) as f64);
-        let stats = rt.block_on(client.stats(StatsRequest {})).map_err(broker)?.into_inner();
+        let stats = rt
+            .block_on(retrying("stats", &stop, || {
+                let mut c = client.clone();
+                async move { c.stats(StatsRequest {}).await }
+            }))?
+            .map(|r| r.into_inner())
+            .unwrap_or_default();
         let log = IterationLog {
             iteration: ppo.iteration(),
             total_steps,
@@ -249,16 +236,122 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
                 ("chunks_rejected".into(), stats.chunks_rejected),
                 ("chunks_stale".into(), stats.chunks_stale),
                 ("queue_bytes".into(), stats.queue_bytes),
+                ("ingest_streams".into(), stats.ingest_streams),
             ]),
         };
-        version = v;
         let line = serde_json::to_string(&log).expect("log serialises");
         writeln!(metrics, "{line}").and_then(|_| metrics.flush()).map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
-        if keep {
+        if keep_snapshot(&ppo, settings.iterations) {
             save_checkpoint(&settings.run_dir, &ppo, total_steps)?;
         }
         progress(&log);
+        match published {
+            Some(v) => version = v,
+            None => break,
+        }
     }
-    save_checkpoint(&settings.run_dir, &ppo, total_steps)?;
+    finish(&settings.run_dir, ppo, total_steps)
+}
+
+/// The last checkpoint of a run that ends (iterations done, or stopped).
+fn finish(run_dir: &Path, ppo: Agent, total_steps: u64) -> Result<Agent, RunnerError> {
+    save_checkpoint(run_dir, &ppo, total_steps)?;
     Ok(ppo)
+}
+
+/// Whether this iteration keeps a numbered snapshot and checkpoint.
+fn keep_snapshot(ppo: &Agent, iterations: u64) -> bool {
+    ppo.iteration() % ppo.cfg().checkpoint_every == 0 || ppo.iteration() >= iterations
+}
+
+/// Calls the broker until the call succeeds, a non-retryable error comes back, or `stop` is
+/// set (then `None`). Retryable failures (the broker restarting, a cut network) are logged
+/// and retried with backoff on the same self-reconnecting channel, so the learner rides
+/// out a broker outage instead of crashing.
+async fn retrying<T, F, Fut>(what: &str, stop: &AtomicBool, mut call: F) -> Result<Option<T>, RunnerError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<T, tonic::Status>>,
+{
+    let mut attempt = 0;
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            return Ok(None);
+        }
+        match call().await {
+            Ok(v) => {
+                if attempt > 0 {
+                    tracing::warn!("learner: broker {what} succeeded again after {attempt} retries");
+                }
+                return Ok(Some(v));
+            }
+            Err(e) if gallop_proto::code::retryable(e.code()) => {
+                tracing::warn!("learner: broker {what} failed ({}: {}); retrying", e.code(), e.message());
+                tokio::time::sleep(gallop_proto::client::backoff(attempt)).await;
+                attempt += 1;
+            }
+            Err(e) => return Err(RunnerError::Broker(format!("{what}: {}: {}", e.code(), e.message()))),
+        }
+    }
+}
+
+/// Pulls `count` chunks, across broker outages: chunks received before a stream broke are
+/// kept and only the rest is asked for again. `None` when `stop` is set first.
+async fn pull(client: &TrajectoriesClient<tonic::transport::Channel>, count: usize, stop: &AtomicBool) -> Result<Option<Vec<TrajectoryChunk>>, RunnerError> {
+    let mut out = Vec::with_capacity(count);
+    let stopped = async {
+        while !stop.load(Ordering::Relaxed) {
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+    };
+    let filled = async {
+        let mut attempt = 0;
+        while out.len() < count {
+            let want = (count - out.len()) as u32;
+            let mut c = client.clone();
+            let got = async {
+                let mut s = c.pull(PullRequest { count: want, min_policy_version: 0 }).await?.into_inner();
+                while let Some(chunk) = s.message().await? {
+                    out.push(chunk);
+                }
+                Ok::<_, tonic::Status>(())
+            }
+            .await;
+            match got {
+                Ok(()) => attempt = 0,
+                Err(e) if gallop_proto::code::retryable(e.code()) => {
+                    tracing::warn!("learner: broker pull failed ({}: {}) with {} of {count} chunks; retrying", e.code(), e.message(), out.len());
+                    tokio::time::sleep(gallop_proto::client::backoff(attempt)).await;
+                    attempt += 1;
+                }
+                Err(e) => return Err(RunnerError::Broker(format!("pull: {}: {}", e.code(), e.message()))),
+            }
+        }
+        Ok(())
+    };
+    tokio::select! {
+        r = filled => r.map(|()| Some(out)),
+        _ = stopped => Ok(None),
+    }
+}
+
+/// Drops the lines of `metrics.jsonl` past `iteration`, the one training starts from (a
+/// resumed checkpoint's, or 0), and a torn last line, so every iteration appears once.
+fn trim_metrics(path: &Path, iteration: u64) -> Result<(), RunnerError> {
+    let io = |source| RunnerError::Io { path: path.to_path_buf(), source };
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io(e)),
+    };
+    let kept: String = text
+        .split_inclusive('\n')
+        .filter(|l| l.ends_with('\n'))
+        .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["iteration"].as_u64()).is_some_and(|i| i <= iteration))
+        .collect();
+    if kept.len() != text.len() {
+        tracing::info!("learner: metrics.jsonl trimmed to iteration {iteration} (the resumed checkpoint)");
+        gallop_proto::durable::write_atomic(path, kept.as_bytes()).map_err(io)?;
+    }
+    Ok(())
 }

@@ -4,6 +4,7 @@
 //! - [`codec`]: tensors as bytes + dtype + shape, to and from `Vec<f32>` / `Vec<u8>`.
 //! - [`obs_spec`]: the robot-independent observation layout (o_t fields, history length).
 //! - [`code`]: error codes mapped once onto `tonic::Code`.
+//! - [`client`]: the broker channel every client uses (keep-alive, lazy reconnect, backoff).
 //! - [`action`]: the Gaussian action density actors and learner share.
 #![warn(missing_docs)]
 
@@ -18,6 +19,7 @@ pub mod pb {
 }
 
 pub mod action;
+pub mod client;
 pub mod code;
 pub mod codec;
 pub mod durable;

@@ -1,0 +1,53 @@
+# Actors: stateless, as many as the cluster has cores for (one rollout thread each, plus
+# tract's inference). Each pod start draws a fresh seed and actor id.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: actor
+  namespace: gallop
+  labels:
+    app.kubernetes.io/name: actor
+    app.kubernetes.io/part-of: gallop
+spec:
+  replicas: 8
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: actor
+  template:
+    metadata:
+      labels:
+        app.kubernetes.io/name: actor
+        app.kubernetes.io/part-of: gallop
+    spec:
+      terminationGracePeriodSeconds: 15
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+      containers:
+        - name: actor
+          image: gallop
+          args: ["actor", "--broker", "http://broker:50051", "--config", "/etc/gallop/gallop.toml"]
+          env:
+            - name: GALLOP_LOG
+              value: info
+          resources:
+            requests:
+              cpu: "1"
+              memory: 512Mi
+            limits:
+              cpu: "1"
+              memory: 1Gi
+          securityContext:
+            allowPrivilegeEscalation: false
+            readOnlyRootFilesystem: true
+            capabilities:
+              drop: ["ALL"]
+          volumeMounts:
+            - name: config
+              mountPath: /etc/gallop
+              readOnly: true
+      volumes:
+        - name: config
+          configMap:
+            name: gallop-config

@@ -1,0 +1,193 @@
+#!/usr/bin/env bash
+# The cluster test, run by .ci/run after the cargo tests:
+#   0. the Kubernetes manifests validate strictly against the bundled schemas;
+#   then, on the image cluster/image.sh builds and compose.yaml with a tiny config:
+#   1. up (broker, learner, 3 actors, sim-robot, deploy): training progresses; a generic
+#      gRPC client (Python grpcio-reflection, v1alpha) discovers and calls the broker;
+#   2. an actor is killed (docker kill, then started) and another crashes (its process
+#      killed from the host; the restart policy brings it back): training goes on, both
+#      rejoin with new ids;
+#   3. the learner's network is cut for ~10 s: it resumes pulling, no iteration lost or
+#      repeated, no restart;
+#   4. the broker is SIGKILLed and started again: registry intact (a tag, every sha256),
+#      actors and learner reconnect by themselves;
+#   5. the learner is SIGKILLed and started again: it resumes from its checkpoint and
+#      publishes again;
+#   6. the deploy agent drove the sim-robot with its policy through all of it and picked up
+#      snapshots published after the broker came back.
+# Each step prints what it measured. Containers, networks and volumes are removed whatever
+# happens. Needs Docker with docker-compose (1.29 or v2) and python3.
+#
+#   cluster/test.sh [path/to/gallop]      (default target/release/gallop, built if absent)
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+t_start=$(date +%s)
+bin="${1:-$root/target/release/gallop}"
+
+say() { printf '[cluster %4ss] %s\n' "$(( $(date +%s) - t_start ))" "$*"; }
+fail() { say "FAIL: $*" >&2; exit 1; }
+
+# --- 0. Python tools and the Kubernetes manifests --------------------------------------
+venv="$root/target/cluster-venv"
+if [ ! -x "$venv/bin/kubernetes-validate" ] || ! "$venv/bin/python" -c 'import grpc_reflection, grpc_health' 2>/dev/null; then
+  say "installing kubernetes-validate and grpcio-reflection into $venv"
+  python3 -m venv "$venv"
+  "$venv/bin/pip" install -q kubernetes-validate==1.37.0 grpcio==1.86.0 grpcio-reflection==1.85.1 grpcio-health-checking==1.86.0
+fi
+manifests=$(ls cluster/k8s/*.yaml | grep -v kustomization.yaml)
+"$venv/bin/kubernetes-validate" --strict --quiet $manifests || fail "Kubernetes manifests do not validate"
+say "0. Kubernetes manifests valid (strict): $(echo $manifests | wc -w) files"
+
+# --- the cluster ------------------------------------------------------------------------
+if command -v docker-compose >/dev/null; then compose_bin=(docker-compose); else compose_bin=(docker compose); fi
+[ -x "$bin" ] || cargo build --release
+cluster/image.sh "$bin"
+proj="gallop-test-$$"
+port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
+export GALLOP_CONFIG=cluster/test.toml GALLOP_BROKER_PORT=$port GALLOP_LOG=info GALLOP_IMAGE=gallop:local
+url="http://127.0.0.1:$port"
+dc() { "${compose_bin[@]}" -p "$proj" -f "$root/compose.yaml" "$@"; }
+cleanup() {
+  rc=$?
+  if [ $rc -ne 0 ]; then
+    say "logs (last lines of each service):"
+    dc logs --no-color --tail 25 2>&1 | sed 's/^/    /' || true
+  fi
+  dc down -v --remove-orphans -t 5 >/dev/null 2>&1 || true
+  say "cleaned up (project $proj); exit $rc"
+}
+trap cleanup EXIT
+
+cid() { dc ps -q "$1" | sed -n "${2:-1}p"; }
+# Iterations in the learner's metrics.jsonl, one per line (read from its container's
+# volume with docker cp, which also works while the container is stopped).
+iterations() { docker cp "$(cid learner)":/data/run/metrics.jsonl - 2>/dev/null | tar -xO 2>/dev/null | python3 -c '
+import json, sys
+for line in sys.stdin:
+    line = line.strip()
+    if line:
+        print(json.loads(line)["iteration"])' || true; }
+last_iteration() { iterations | tail -1; }
+count_iterations() { iterations | wc -l; }
+stat() { "$bin" stats --broker "$url" 2>/dev/null | python3 -c "import json, sys; print(json.load(sys.stdin).get('$1', 0))"; }
+# Waits until "$@" succeeds, at most $timeout seconds; prints the seconds it took.
+wait_for() {
+  local timeout=$1 what=$2; shift 2
+  local t0=$(date +%s)
+  until "$@" >/dev/null 2>&1; do
+    [ $(( $(date +%s) - t0 )) -lt "$timeout" ] || fail "timed out after ${timeout}s waiting for: $what"
+    sleep 1
+  done
+  echo $(( $(date +%s) - t0 ))
+}
+iterations_past() { local n; n=$(last_iteration); [ -n "$n" ] && [ "$n" -gt "$1" ]; }
+# Every iteration exactly once, consecutive (no gap, no repeat).
+check_consecutive() {
+  iterations | python3 -c '
+import sys
+its = [int(x) for x in sys.stdin.read().split()]
+bad = [(a, b) for a, b in zip(its, its[1:]) if b != a + 1]
+if not its or bad:
+    sys.exit(f"iterations not consecutive: {bad[:5]} (of {len(its)})")
+print(f"{len(its)} iterations, {its[0]}..{its[-1]}, each once")'
+}
+actor_ids() { docker logs "$1" 2>&1 | grep -o 'actor-[0-9a-f]*-[0-9a-f]*-[0-9]*: started' | cut -d: -f1; }
+restarts() { docker inspect -f '{{.RestartCount}}' "$1"; }
+
+# --- 1. up --------------------------------------------------------------------------------
+dc up -d --scale actor=3 >/dev/null 2>&1 || { dc up -d --scale actor=3; fail "docker-compose up"; }
+s=$(wait_for 120 "the broker to be healthy" "$bin" health "$url")
+say "1. broker healthy after ${s}s (gallop health over the published port)"
+s=$(wait_for 240 "3 training iterations" iterations_past 2)
+say "1. training: iteration $(last_iteration) ${s}s after the broker was healthy; $(stat ingest_streams) actor streams"
+"$venv/bin/python" cluster/reflection_check.py "127.0.0.1:$port" | sed 's/^/    /' || fail "generic gRPC client (grpcio-reflection) against the broker"
+
+# --- 2. actors killed ---------------------------------------------------------------------
+a1=$(cid actor 1); a2=$(cid actor 2)
+docker kill "$a1" >/dev/null
+n=$(last_iteration)
+s=$(wait_for 120 "training to go on with one actor down" iterations_past $((n + 2)))
+say "2. docker kill actor 1: training went on (iteration $(last_iteration) ${s}s later)"
+docker start "$a1" >/dev/null
+ids=$(actor_ids "$a1" | sort -u | wc -l)
+s=$(wait_for 60 "actor 1 to start again with a new id" bash -c "[ \$(docker logs $a1 2>&1 | grep -c ': started') -ge 2 ]")
+[ "$(actor_ids "$a1" | sort -u | wc -l)" -ge 2 ] || fail "actor 1 restarted with its old id"
+say "2. actor 1 started again with a new id: $(actor_ids "$a1" | tr '\n' ' ')"
+r0=$(restarts "$a2")
+kill -9 "$(docker inspect -f '{{.State.Pid}}' "$a2")"
+s=$(wait_for 60 "the restart policy to bring the crashed actor 2 back" bash -c "[ \$(docker inspect -f '{{.RestartCount}}' $a2) -gt $r0 ] && [ \$(docker inspect -f '{{.State.Running}}' $a2) = true ]")
+s2=$(wait_for 60 "the crashed actor to log its new id" bash -c "[ \$(docker logs $a2 2>&1 | grep -c ': started') -ge 2 ]")
+[ "$(actor_ids "$a2" | sort -u | wc -l)" -ge 2 ] || fail "actor 2 came back with its old id"
+s3=$(wait_for 60 "3 actor streams" bash -c "[ \$($bin stats --broker $url | python3 -c 'import json,sys; print(json.load(sys.stdin)[\"ingest_streams\"])') -ge 3 ]")
+n=$(last_iteration)
+wait_for 60 "training after the actors rejoined" iterations_past $((n + 1)) >/dev/null
+say "2. actor 2 crashed (kill -9 from the host): restarted by its policy after ${s}s, new id, 3 streams again after $((s + s2 + s3))s at most"
+
+# --- 3. partition of the learner ----------------------------------------------------------
+learner=$(cid learner)
+net="${proj}_gallop"
+lr0=$(restarts "$learner"); started0=$(docker inspect -f '{{.State.StartedAt}}' "$learner")
+n=$(last_iteration)
+docker network disconnect "$net" "$learner"
+t_cut=$(date +%s)
+sleep 10
+during=$(last_iteration)
+docker network connect --alias learner "$net" "$learner"
+s=$(wait_for 120 "the learner to pull again after the partition" iterations_past $((during + 2)))
+[ "$(restarts "$learner")" = "$lr0" ] && [ "$(docker inspect -f '{{.State.StartedAt}}' "$learner")" = "$started0" ] || fail "the learner restarted during the partition"
+check_consecutive >/dev/null || fail "$(check_consecutive 2>&1)"
+say "3. partition: learner cut off 10 s at iteration $n (reached $during meanwhile), training again ${s}s after reconnecting; no restart; $(check_consecutive)"
+
+# --- 4. broker SIGKILL + 6. the deploy agent through it -----------------------------------
+deploy=$(cid deploy)
+wait_for 60 "the deploy agent to run its policy" bash -c "docker logs $deploy 2>&1 | grep -q -- '-> Policy'" >/dev/null
+pin=$("$bin" policies --broker "$url" | tail -1 | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["version"], d["sha256"])')
+pin_v=${pin% *}; pin_sha=${pin#* }
+"$bin" tag --broker "$url" --tag pinned --version "$pin_v" >/dev/null
+v_before=$(stat latest_version)
+deploy_seen_before=$(docker logs "$deploy" 2>&1 | grep -o 'snapshot v[0-9]* verified' | tail -1 | tr -dc 0-9)
+docker kill -s KILL "$(cid broker)" >/dev/null
+t_kill=$(date +%s)
+sleep 5
+docker start "$(cid broker)" >/dev/null
+s=$(wait_for 60 "the broker to be healthy again" "$bin" health "$url")
+"$bin" policies --broker "$url" --verify > /tmp/$proj.policies || fail "registry verification after the broker's SIGKILL: $(cat /tmp/$proj.policies)"
+python3 - "$pin_v" "$pin_sha" /tmp/$proj.policies <<'PY' || fail "the pinned tag did not survive the broker's SIGKILL"
+import json, sys
+v, sha, path = int(sys.argv[1]), sys.argv[2], sys.argv[3]
+rows = [json.loads(l) for l in open(path)]
+assert all(r["verified"] for r in rows), rows
+pinned = [r for r in rows if "pinned" in r["tags"]]
+assert pinned and pinned[0]["version"] == v and pinned[0]["sha256"] == sha, (v, sha, pinned)
+assert any("latest" in r["tags"] for r in rows)
+PY
+nver=$(wc -l < /tmp/$proj.policies)
+n=$(last_iteration)
+s2=$(wait_for 120 "training again after the broker restart" iterations_past $((n + 1)))
+s3=$(wait_for 60 "3 actor streams after the broker restart" bash -c "[ \$($bin stats --broker $url | python3 -c 'import json,sys; print(json.load(sys.stdin)[\"ingest_streams\"])') -ge 3 ]")
+[ "$(stat latest_version)" -gt "$v_before" ] || fail "no new version after the broker restart"
+say "4. broker SIGKILL: healthy ${s}s after start; registry intact ($nver versions, every sha256 verified, tag pinned -> v$pin_v kept); learner training again ${s2}s later, 3 actor streams $((s2 + s3))s at most"
+
+# --- 5. learner SIGKILL ------------------------------------------------------------------
+n_before=$(last_iteration)
+docker kill -s KILL "$learner" >/dev/null
+docker start "$learner" >/dev/null
+s=$(wait_for 120 "the learner to resume and train" iterations_past "$n_before")
+docker logs "$learner" 2>&1 | grep -q 'resuming the run in /data/run' || fail "the restarted learner did not resume from its volume"
+check_consecutive >/dev/null || fail "after the learner's restart: $(check_consecutive 2>&1)"
+first_resumed=$(docker logs "$learner" 2>&1 | grep -o 'resumed .* at iteration [0-9]*' | tail -1 | grep -o '[0-9]*$')
+v_now=$(stat latest_version)
+s2=$(wait_for 60 "a publish from the resumed learner" bash -c "[ \$($bin stats --broker $url | python3 -c 'import json,sys; print(json.load(sys.stdin)[\"latest_version\"])') -gt $v_now ]")
+say "5. learner SIGKILL at iteration $n_before: resumed from checkpoint iteration ${first_resumed:-?} (not 0), past $n_before ${s}s after start, publishing again; $(check_consecutive)"
+
+# --- 6. the robot side -------------------------------------------------------------------
+[ "$(restarts "$deploy")" = 0 ] || fail "the deploy agent restarted"
+docker logs "$deploy" 2>&1 | grep -q 'Damping' && fail "the deploy agent fell back to damping: $(docker logs "$deploy" 2>&1 | grep Damping | head -3)"
+s=$(wait_for 60 "the deploy agent to verify a snapshot published after the broker restart" bash -c "[ \$(docker logs $deploy 2>&1 | grep -o 'snapshot v[0-9]* verified' | tail -1 | tr -dc 0-9) -gt $v_before ]")
+seen=$(docker logs "$deploy" 2>&1 | grep -o 'snapshot v[0-9]* verified' | tail -1 | tr -dc 0-9)
+height=$(docker logs "$(cid sim-robot)" 2>&1 | grep -o 'base height [0-9.]*' | tail -1 | grep -o '[0-9.]*$')
+python3 -c "import sys; sys.exit(0 if float('${height:-0}') > 0.2 else 1)" || fail "the sim-robot is down (base height ${height:-?} m)"
+say "6. deploy agent: in its policy phase throughout (no damping, no restart), had v$deploy_seen_before before the broker's SIGKILL, verified v$seen after it; sim-robot base height $height m"
+
+say "PASS in $(( $(date +%s) - t_start ))s"

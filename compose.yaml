@@ -1,0 +1,96 @@
+# Gallop as a cluster of containers on one machine (docker-compose 1.29 and `docker compose`
+# v2 both read this file):
+#
+#   cargo build --release && cluster/image.sh     # the gallop:local image, FROM scratch
+#   docker-compose up                             # broker, learner, 2 actors, sim-robot, deploy
+#   docker-compose up --scale actor=4             # more actors
+#   GALLOP_CONFIG=train/terrain.toml docker-compose up   # another preset (a file under configs/)
+#
+# The learner's run folder (metrics.jsonl, snapshots, checkpoints) is the `run` volume, the
+# broker's registry the `registry` volume; `docker-compose down -v` deletes both. The broker
+# is published on 127.0.0.1:${GALLOP_BROKER_PORT:-50051} for `gallop policies`, `gallop
+# deploy --broker` and generic gRPC clients (health, reflection). cluster/README.md has more.
+
+x-gallop: &gallop
+  image: ${GALLOP_IMAGE:-gallop:local}
+  environment:
+    GALLOP_LOG: ${GALLOP_LOG:-info}
+  networks: [gallop]
+
+services:
+  broker:
+    <<: *gallop
+    command: ["broker", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--listen", "0.0.0.0:50051", "--registry", "/data/registry"]
+    volumes:
+      - ./configs:/configs:ro
+      - registry:/data/registry
+    ports:
+      - "127.0.0.1:${GALLOP_BROKER_PORT:-50051}:50051"
+    healthcheck:
+      test: ["CMD", "/usr/local/bin/gallop", "health", "http://127.0.0.1:50051"]
+      interval: 2s
+      timeout: 5s
+      retries: 15
+      start_period: 5s
+    restart: unless-stopped
+    stop_grace_period: 15s
+
+  learner:
+    <<: *gallop
+    # --auto-resume: a restarted learner continues from the checkpoint on its volume.
+    command: ["learner", "--broker", "http://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--run-dir", "/data/run", "--auto-resume"]
+    volumes:
+      - ./configs:/configs:ro
+      - run:/data/run
+    depends_on:
+      broker:
+        condition: service_healthy
+    # A crash (non-zero exit) restarts it; a finished run (exit 0) stays finished.
+    restart: on-failure
+    # SIGTERM: the learner finishes its update and writes a checkpoint.
+    stop_grace_period: 60s
+
+  actor:
+    <<: *gallop
+    # No --seed: each replica (and each restart) draws a fresh seed and a new actor id.
+    command: ["actor", "--broker", "http://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}"]
+    volumes:
+      - ./configs:/configs:ro
+    depends_on:
+      broker:
+        condition: service_healthy
+    scale: 2
+    restart: unless-stopped
+    stop_grace_period: 15s
+    # On a machine they share, the learner and the robot side get the CPU first.
+    cpu_shares: 256
+
+  # The robot side: a simulated Lite3 behind the MotionSDK UDP protocol, and the deploy
+  # agent driving it with the snapshot the tag names (`latest` until promotion exists;
+  # GALLOP_DEPLOY_TAG=promoted follows what an operator promoted).
+  sim-robot:
+    <<: *gallop
+    command: ["sim-robot", "--listen", "0.0.0.0:43893", "--state-to", "deploy:43897"]
+    restart: unless-stopped
+    stop_grace_period: 5s
+    cpu_shares: 4096
+
+  deploy:
+    <<: *gallop
+    command: ["deploy", "--broker", "http://broker:50051", "--tag", "${GALLOP_DEPLOY_TAG:-latest}", "--robot", "sim-robot:43893", "--state-listen", "0.0.0.0:43897"]
+    depends_on:
+      broker:
+        condition: service_healthy
+      sim-robot:
+        condition: service_started
+    restart: unless-stopped
+    # SIGTERM: damping, then control given back to the robot.
+    stop_grace_period: 10s
+    cpu_shares: 4096
+
+networks:
+  gallop: {}
+
+volumes:
+  registry: {}
+  run: {}

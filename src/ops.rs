@@ -1,0 +1,83 @@
+//! Operator commands: small gRPC clients for health checks and for looking at a broker.
+//!
+//! - `gallop health URL`: a grpc.health.v1 check that exits 0 only on SERVING. Container
+//!   images have no shell, so compose health checks and scripts call this.
+//! - `gallop policies --broker URL [--verify]`: the registry's versions and tags, one JSON
+//!   object per line; `--verify` fetches every version and checks its sha256.
+//! - `gallop stats --broker URL`: the broker's counters as JSON.
+//! - `gallop tag --broker URL --tag T --version V`: points a tag at a version.
+use anyhow::{Context, Result, bail};
+use gallop_proto::MAX_MESSAGE_BYTES;
+use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
+use gallop_proto::pb::trajectories_client::TrajectoriesClient;
+use gallop_proto::pb::{GetPolicyRequest, ListRequest, SetTagRequest, StatsRequest, get_policy_request};
+use std::time::Duration;
+use tonic_health::pb::HealthCheckRequest;
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::health_client::HealthClient;
+
+/// A connected channel, or an error naming the URL (operator commands fail fast).
+async fn connect(url: &str, timeout: Duration) -> Result<tonic::transport::Channel> {
+    let ep = gallop_proto::client::endpoint(url)?.connect_timeout(timeout).timeout(timeout);
+    ep.connect().await.with_context(|| format!("{url}: cannot connect"))
+}
+
+/// grpc.health.v1 `Check` of `service` ("" = the whole server): Ok only on SERVING.
+pub async fn health(url: &str, service: &str, timeout: Duration) -> Result<()> {
+    let mut client = HealthClient::new(connect(url, timeout).await?);
+    let reply = client.check(HealthCheckRequest { service: service.to_string() }).await.with_context(|| format!("{url}: health check of {service:?}"))?;
+    let status = reply.into_inner().status();
+    if status != ServingStatus::Serving {
+        bail!("{url}: {service:?} is {}", status.as_str_name());
+    }
+    println!("{url}: SERVING");
+    Ok(())
+}
+
+/// Prints every registry version as a JSON line; with `verify`, fetches each and checks
+/// its digest (the broker re-reads the blob from disk for every Get).
+pub async fn policies(url: &str, verify: bool) -> Result<()> {
+    let ch = connect(url, Duration::from_secs(10)).await?;
+    let mut client = PolicyFetchClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES);
+    let list = client.list(ListRequest {}).await.with_context(|| format!("{url}: List"))?.into_inner().policies;
+    let mut bad = 0;
+    for info in &list {
+        let mut line = serde_json::to_value(info)?;
+        if verify {
+            let got = client.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Version(info.version)) }).await;
+            let ok = match got {
+                Ok(s) => {
+                    let s = s.into_inner();
+                    gallop_proto::snapshot::sha256_hex(&s.onnx) == info.sha256 && s.sha256 == info.sha256
+                }
+                Err(e) => {
+                    eprintln!("gallop policies: v{}: {}: {}", info.version, e.code(), e.message());
+                    false
+                }
+            };
+            bad += usize::from(!ok);
+            line["verified"] = ok.into();
+        }
+        println!("{line}");
+    }
+    if bad > 0 {
+        bail!("{url}: {bad} of {} versions failed verification", list.len());
+    }
+    Ok(())
+}
+
+/// Prints the broker's counters as one JSON object.
+pub async fn stats(url: &str) -> Result<()> {
+    let mut client = TrajectoriesClient::new(connect(url, Duration::from_secs(10)).await?);
+    let s = client.stats(StatsRequest {}).await.with_context(|| format!("{url}: Stats"))?.into_inner();
+    println!("{}", serde_json::to_string(&s)?);
+    Ok(())
+}
+
+/// Points `tag` at `version` and prints the version's info as JSON.
+pub async fn tag(url: &str, tag: &str, version: u64) -> Result<()> {
+    let mut client = PolicyFetchClient::new(connect(url, Duration::from_secs(10)).await?);
+    let info = client.set_tag(SetTagRequest { tag: tag.to_string(), version }).await.with_context(|| format!("{url}: SetTag {tag} -> v{version}"))?.into_inner();
+    println!("{}", serde_json::to_string(&info)?);
+    Ok(())
+}
