@@ -77,7 +77,11 @@ services:
 
   deploy:
     <<: *gallop
-    command: ["deploy", "--broker", "http://broker:50051", "--tag", "${GALLOP_DEPLOY_TAG:-latest}", "--robot", "sim-robot:43893", "--state-listen", "0.0.0.0:43897"]
+    # --max-state-age-ms: the real robot's rule is 50 ms (the default). This robot is a
+    # simulation sharing the machine's cores with training, where starting and stopping
+    # containers has delayed its state by 50 ms on 2 cores; 250 ms still damps a lost robot
+    # well inside its own 1 s watchdog.
+    command: ["deploy", "--broker", "http://broker:50051", "--tag", "${GALLOP_DEPLOY_TAG:-latest}", "--robot", "sim-robot:43893", "--state-listen", "0.0.0.0:43897", "--max-state-age-ms", "250"]
     depends_on:
       broker:
         condition: service_healthy

@@ -43,5 +43,5 @@ ENTRYPOINT ["/usr/local/bin/gallop"]
 CMD ["--help"]
 LABEL org.opencontainers.image.title="gallop" org.opencontainers.image.version="$version"
 DOCKERFILE
-docker build -q -t "gallop:$version" -t gallop:local "$ctx" >/dev/null
+docker build -q -t "gallop:$version" -t gallop:local "$ctx" >"$ctx/build.log" 2>&1 || { cat "$ctx/build.log" >&2; exit 1; }
 echo "gallop:$version gallop:local ($(docker image inspect -f '{{.Size}}' gallop:local | awk '{printf "%.1f MB", $1/1e6}'))"

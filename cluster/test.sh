@@ -23,9 +23,10 @@ set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
 t_start=$(date +%s)
+exec 3>&1  # the script's own stdout, for the cleanup (a failing step may have redirected it)
 bin="${1:-$root/target/release/gallop}"
 
-say() { printf '[cluster %4ss] %s\n' "$(( $(date +%s) - t_start ))" "$*"; }
+say() { printf '[cluster %4ss %s] %s\n' "$(( $(date +%s) - t_start ))" "$(date -u +%T)" "$*"; }
 fail() { say "FAIL: $*" >&2; exit 1; }
 
 # --- 0. Python tools and the Kubernetes manifests --------------------------------------
@@ -45,11 +46,15 @@ if command -v docker-compose >/dev/null; then compose_bin=(docker-compose); else
 cluster/image.sh "$bin"
 proj="gallop-test-$$"
 port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-export GALLOP_CONFIG=cluster/test.toml GALLOP_BROKER_PORT=$port GALLOP_LOG=info GALLOP_IMAGE=gallop:local
+# The deploy agent follows a tag of the test's own: the test points it at version 1, the
+# learner's initial policy (its seed is fixed, and it stands the sim-robot up), so what the
+# robot does does not hang on how far a tiny training run got.
+export GALLOP_CONFIG=cluster/test.toml GALLOP_BROKER_PORT=$port GALLOP_LOG=info GALLOP_IMAGE=gallop:local GALLOP_DEPLOY_TAG=robot-test
 url="http://127.0.0.1:$port"
 dc() { "${compose_bin[@]}" -p "$proj" -f "$root/compose.yaml" "$@"; }
 cleanup() {
   rc=$?
+  exec 1>&3 2>&3
   if [ $rc -ne 0 ]; then
     say "logs (last lines of each service):"
     dc logs --no-color --tail 25 2>&1 | sed 's/^/    /' || true
@@ -94,11 +99,18 @@ print(f"{len(its)} iterations, {its[0]}..{its[-1]}, each once")'
 }
 actor_ids() { docker logs "$1" 2>&1 | grep -o 'actor-[0-9a-f]*-[0-9a-f]*-[0-9]*: started' | cut -d: -f1; }
 restarts() { docker inspect -f '{{.RestartCount}}' "$1"; }
+# Whether a container's log has a line matching $2 (the whole log is read first: with
+# pipefail, `docker logs | grep -q` can fail on the SIGPIPE grep's early exit causes).
+logs_have() { docker logs "$1" > "/tmp/$proj.grep.log" 2>&1; grep -q -- "$2" "/tmp/$proj.grep.log"; }
 
 # --- 1. up --------------------------------------------------------------------------------
-dc up -d --scale actor=3 >/dev/null 2>&1 || { dc up -d --scale actor=3; fail "docker-compose up"; }
+# Everything but the actors first: the learner publishes its initial policy (version 1) and
+# waits for data, so the robot's tag names it before retention could drop it.
+dc up -d broker learner sim-robot deploy >/dev/null 2>&1 || { dc up -d broker learner sim-robot deploy; fail "docker-compose up"; }
 s=$(wait_for 120 "the broker to be healthy" "$bin" health "$url")
 say "1. broker healthy after ${s}s (gallop health over the published port)"
+wait_for 60 "the learner's first snapshot" "$bin" tag --broker "$url" --tag robot-test --version 1 >/dev/null
+dc up -d --scale actor=3 >/dev/null 2>&1 || { dc up -d --scale actor=3; fail "docker-compose up --scale actor=3"; }
 s=$(wait_for 240 "3 training iterations" iterations_past 2)
 say "1. training: iteration $(last_iteration) ${s}s after the broker was healthy; $(stat ingest_streams) actor streams"
 "$venv/bin/python" cluster/reflection_check.py "127.0.0.1:$port" | sed 's/^/    /' || fail "generic gRPC client (grpcio-reflection) against the broker"
@@ -142,11 +154,16 @@ say "3. partition: learner cut off 10 s at iteration $n (reached $during meanwhi
 # --- 4. broker SIGKILL + 6. the deploy agent through it -----------------------------------
 deploy=$(cid deploy)
 wait_for 60 "the deploy agent to run its policy" bash -c "docker logs $deploy 2>&1 | grep -q -- '-> Policy'" >/dev/null
-pin=$("$bin" policies --broker "$url" | tail -1 | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["version"], d["sha256"])')
+# Tag the newest version (retried: retention may drop it in the moment between asking and
+# tagging, the learner publishes ~10 a second here).
+pin=""
+for _ in 1 2 3 4 5; do
+  pin=$("$bin" tag --broker "$url" --tag pinned --version "$(stat latest_version)" 2>/dev/null | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["version"], d["sha256"])') && break
+done
+[ -n "$pin" ] || fail "could not tag a version"
 pin_v=${pin% *}; pin_sha=${pin#* }
-"$bin" tag --broker "$url" --tag pinned --version "$pin_v" >/dev/null
 v_before=$(stat latest_version)
-deploy_seen_before=$(docker logs "$deploy" 2>&1 | grep -o 'snapshot v[0-9]* verified' | tail -1 | tr -dc 0-9)
+deploy_seen_before=$(docker logs "$deploy" 2>&1 | grep -o 'snapshot v[0-9]* verified' | tail -1 | tr -dc 0-9 || true)
 docker kill -s KILL "$(cid broker)" >/dev/null
 t_kill=$(date +%s)
 sleep 5
@@ -174,20 +191,45 @@ n_before=$(last_iteration)
 docker kill -s KILL "$learner" >/dev/null
 docker start "$learner" >/dev/null
 s=$(wait_for 120 "the learner to resume and train" iterations_past "$n_before")
-docker logs "$learner" 2>&1 | grep -q 'resuming the run in /data/run' || fail "the restarted learner did not resume from its volume"
+logs_have "$learner" 'resuming the run in /data/run' || fail "the restarted learner did not resume from its volume"
 check_consecutive >/dev/null || fail "after the learner's restart: $(check_consecutive 2>&1)"
-first_resumed=$(docker logs "$learner" 2>&1 | grep -o 'resumed .* at iteration [0-9]*' | tail -1 | grep -o '[0-9]*$')
+first_resumed=$(docker logs "$learner" 2>&1 | grep -o 'resumed .* at iteration [0-9]*' | tail -1 | grep -o '[0-9]*$' || true)
 v_now=$(stat latest_version)
 s2=$(wait_for 60 "a publish from the resumed learner" bash -c "[ \$($bin stats --broker $url | python3 -c 'import json,sys; print(json.load(sys.stdin)[\"latest_version\"])') -gt $v_now ]")
-say "5. learner SIGKILL at iteration $n_before: resumed from checkpoint iteration ${first_resumed:-?} (not 0), past $n_before ${s}s after start, publishing again; $(check_consecutive)"
+say "5. learner SIGKILL after iteration $n_before: resumed from checkpoint iteration ${first_resumed:-?} (not 0), past $n_before ${s}s after start, publishing again; $(check_consecutive)"
 
 # --- 6. the robot side -------------------------------------------------------------------
 [ "$(restarts "$deploy")" = 0 ] || fail "the deploy agent restarted"
-docker logs "$deploy" 2>&1 | grep -q 'Damping' && fail "the deploy agent fell back to damping: $(docker logs "$deploy" 2>&1 | grep Damping | head -3)"
-s=$(wait_for 60 "the deploy agent to verify a snapshot published after the broker restart" bash -c "[ \$(docker logs $deploy 2>&1 | grep -o 'snapshot v[0-9]* verified' | tail -1 | tr -dc 0-9) -gt $v_before ]")
-seen=$(docker logs "$deploy" 2>&1 | grep -o 'snapshot v[0-9]* verified' | tail -1 | tr -dc 0-9)
-height=$(docker logs "$(cid sim-robot)" 2>&1 | grep -o 'base height [0-9.]*' | tail -1 | grep -o '[0-9.]*$')
-python3 -c "import sys; sys.exit(0 if float('${height:-0}') > 0.2 else 1)" || fail "the sim-robot is down (base height ${height:-?} m)"
-say "6. deploy agent: in its policy phase throughout (no damping, no restart), had v$deploy_seen_before before the broker's SIGKILL, verified v$seen after it; sim-robot base height $height m"
-
+newer=$(stat latest_version)
+"$bin" tag --broker "$url" --tag robot-test --version "$newer" >/dev/null
+s=$(wait_for 60 "the deploy agent to verify the snapshot tagged after the broker restart" bash -c "docker logs $deploy 2>&1 | grep -q 'snapshot v$newer verified'")
+seen=$newer
+# The agent drives the robot as long as the sim-robot is under SDK control with fresh joint
+# commands (its watchdog damps it 1 s after the last one): its reports every 5 s must say
+# Sdk, with the command count rising, across the broker's outage and until now.
+phases=$(docker logs "$deploy" 2>&1 | grep -o ' -> [A-Za-z]*' | tr -d ' >-' | tr '\n' ' ')
+[ "$phases" = "StandUp Policy " ] || fail "the deploy agent's phases were: $phases (expected StandUp Policy): $(docker logs "$deploy" 2>&1 | grep 'Policy -> ' | cut -c1-140 | head -3)"
+robot=$(cid sim-robot)
+docker logs "$robot" > "/tmp/$proj.robot.log" 2>&1
+robot_note=$(python3 - "$t_kill" "/tmp/$proj.robot.log" <<'PY'
+import datetime, re, sys
+t_kill, path = float(sys.argv[1]), sys.argv[2]
+rows = []
+for m in re.finditer(r"^(\S+?)(?:\.\d+)?Z .*sim-robot: (\w+), base height ([0-9.]+) m.*?, (\d+) joint commands", open(path).read(), re.M):
+    t = datetime.datetime.fromisoformat(m.group(1)).replace(tzinfo=datetime.timezone.utc).timestamp()
+    rows.append((t, m.group(2), float(m.group(3)), int(m.group(4))))
+assert rows, "no sim-robot reports"
+first = next((i for i, r in enumerate(rows) if r[1] == "Sdk"), None)
+assert first is not None, "the robot was never under SDK control"
+driven = rows[first:]
+around = [r for r in driven if r[0] > t_kill - 5]
+assert len(around) >= 3, f"too few sim-robot reports after the broker's SIGKILL: {around}"
+assert all(r[1] == "Sdk" for r in driven), [r[:2] for r in driven if r[1] != "Sdk"]
+assert all(r[2] > 0.2 for r in driven[1:]), f"the robot went down: {[r[2] for r in driven]}"
+assert all(b[3] > a[3] for a, b in zip(driven, driven[1:])), "joint commands stopped"
+rate = (around[-1][3] - around[0][3]) / (around[-1][0] - around[0][0])
+print(f"sim-robot: {len(around)} reports since the broker's SIGKILL, all under SDK control, {rate:.0f} joint commands/s, base height {around[-1][2]:.3f} m")
+PY
+) || fail "the sim-robot was not driven throughout: $robot_note $(tail -3 "/tmp/$proj.robot.log")"
+say "6. deploy agent: StandUp -> Policy and no other phase (no damping, no restart); had v$deploy_seen_before before the broker's SIGKILL, verified v$seen after it (held for the next safe swap); $robot_note"
 say "PASS in $(( $(date +%s) - t_start ))s"

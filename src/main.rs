@@ -171,6 +171,10 @@ enum Cmd {
         /// Vision policies: a recorded depth file ([F, H, W] f32 LE) replayed at 10 Hz.
         #[arg(long)]
         depth_file: Option<PathBuf>,
+        /// Robot state older than this latches damping (ms). 50 is the rule for the real
+        /// robot; a simulated robot sharing its cores with training may need more.
+        #[arg(long, default_value_t = 50.0)]
+        max_state_age_ms: f32,
     },
     /// One simulated Lite3 speaking the robot side of the MotionSDK UDP protocol.
     SimRobot {
@@ -413,7 +417,7 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command, command_listen, depth_listen, depth_file } => {
+        Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command, command_listen, depth_listen, depth_file, max_state_age_ms } => {
             anyhow::ensure!(command.len() == 3, "--command takes v_x,v_y,yaw_rate");
             let stop = stop_flag(&rt);
             let (p, updates) = match (policy, broker) {
@@ -438,7 +442,8 @@ fn main() -> Result<()> {
                 }
                 _ => anyhow::bail!("give exactly one of --policy FILE or --broker URL"),
             };
-            let cfg = gallop_deploy::agent::AgentConfig { robot, state_listen, command: [command[0], command[1], command[2]], command_listen, ..Default::default() };
+            anyhow::ensure!(max_state_age_ms.is_finite() && max_state_age_ms > 0.0, "--max-state-age-ms must be positive");
+            let cfg = gallop_deploy::agent::AgentConfig { robot, state_listen, command: [command[0], command[1], command[2]], command_listen, max_state_age_ms, ..Default::default() };
             let depth = match (depth_listen, depth_file) {
                 (Some(a), None) => Some(gallop_deploy::depth::DepthSource::udp(&a)?),
                 (None, Some(f)) => {
