@@ -14,7 +14,9 @@
 #   5. the learner is SIGKILLed and started again: it resumes from its checkpoint and
 #      publishes again;
 #   6. the deploy agent drove the sim-robot with its policy through all of it and picked up
-#      snapshots published after the broker came back.
+#      snapshots published after the broker came back;
+#   7. docker-compose stop: every process stops gracefully on SIGTERM (exit code 0) and
+#      the learner's last checkpoint is its last iteration.
 # Each step prints what it measured. Containers, networks and volumes are removed whatever
 # happens. Needs Docker with docker-compose (1.29 or v2) and python3.
 #
@@ -232,4 +234,24 @@ print(f"sim-robot: {len(around)} reports since the broker's SIGKILL, all under S
 PY
 ) || fail "the sim-robot was not driven throughout: $robot_note $(tail -3 "/tmp/$proj.robot.log")"
 say "6. deploy agent: StandUp -> Policy and no other phase (no damping, no restart); had v$deploy_seen_before before the broker's SIGKILL, verified v$seen after it (held for the next safe swap); $robot_note"
+# --- 7. graceful stop --------------------------------------------------------------------
+# SIGTERM within each service's stop_grace_period: exit code 0 (137 would mean killed at the
+# deadline); the learner's last checkpoint is the last iteration it logged.
+t0=$(date +%s)
+dc stop >/dev/null 2>&1
+stop_s=$(( $(date +%s) - t0 ))
+codes=""
+for c in $(dc ps -q); do
+  codes="$codes $(docker inspect -f '{{.Name}}={{.State.ExitCode}}' "$c" | sed 's|^/'"$proj"'_||')"
+done
+for c in $codes; do [ "${c##*=}" = 0 ] || fail "not a graceful stop: $codes"; done
+ckpt=$(docker cp "$learner":/data/run/checkpoints/latest.bin - | tar -xO | python3 -c '
+import json, struct, sys
+b = sys.stdin.buffer.read()
+assert b[:8] == b"GALLOPCK", "not a checkpoint"
+(n,) = struct.unpack("<Q", b[8:16])
+print(json.loads(b[16:16 + n])["iteration"])')
+[ "$ckpt" = "$(last_iteration)" ] || fail "the learner's last checkpoint is iteration $ckpt, its last logged iteration $(last_iteration)"
+say "7. docker-compose stop: every container exited 0 within ${stop_s}s (${codes# }); the learner's checkpoint is its last iteration ($ckpt)"
+
 say "PASS in $(( $(date +%s) - t_start ))s"
