@@ -149,3 +149,42 @@ fn broker_and_learner_restarts_keep_every_iteration_once() {
     let its: Vec<u64> = metrics(&run).iter().map(|m| m["iteration"].as_u64().unwrap()).collect();
     assert_eq!(its, (1..=its.len() as u64).collect::<Vec<_>>(), "every iteration once, in order");
 }
+
+/// SIGTERM (docker stop, Kubernetes) stops the learner gracefully: exit code 0, and its last
+/// checkpoint is the last iteration in `metrics.jsonl`. The broker exits 0 too, with an
+/// actor's ingest stream still open.
+#[test]
+fn sigterm_stops_learner_and_broker_gracefully() {
+    let dir = tempfile::tempdir().unwrap();
+    let (mut broker, addr) = spawn_broker(&dir.path().join("registry"), "127.0.0.1:0");
+    let url = format!("http://{addr}");
+    let run = dir.path().join("run");
+    let mut learner = Kill(gallop().args(["learner", "--broker", &url, "--config"]).arg(tiny_config()).arg("--run-dir").arg(&run).args(["--iterations", "100000"]).stderr(Stdio::null()).spawn().unwrap());
+    let _actor = Kill(gallop().args(["actor", "--broker", &url, "--config"]).arg(tiny_config()).stderr(Stdio::null()).spawn().unwrap());
+    wait_until("3 iterations", 240, || last_iteration(&run) >= 3);
+    let term = |c: &Child| assert!(std::process::Command::new("kill").args(["-TERM", &c.id().to_string()]).status().unwrap().success());
+    term(&learner.0);
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = learner.0.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(60), "the learner did not stop on SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "learner exit: {status:?}");
+    let ckpt = std::fs::read(run.join("checkpoints/latest.bin")).unwrap();
+    let n = u64::from_le_bytes(ckpt[8..16].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&ckpt[16..16 + n]).unwrap();
+    assert_eq!(header["iteration"].as_u64().unwrap(), last_iteration(&run), "checkpoint at the last logged iteration");
+    term(&broker.0);
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = broker.0.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(20), "the broker did not stop on SIGTERM");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    assert!(status.success(), "broker exit: {status:?}");
+}
