@@ -305,7 +305,9 @@ fn init_tracing() {
     let filter = tracing_subscriber::EnvFilter::try_from_env("GALLOP_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     // Colour codes only on a terminal: container logs and files get plain text.
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi).init();
+    // A log that cannot be written (its pipe closed) is dropped; by default tracing reports
+    // that with eprint!, which panics on the same closed stderr.
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi).log_internal_errors(false).init();
 }
 
 /// Resolves on ctrl-c (SIGINT) or SIGTERM (`docker stop`, Kubernetes): every command's

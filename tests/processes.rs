@@ -72,12 +72,24 @@ fn killing_an_actor_does_not_stop_training() {
 fn spawn_broker(registry: &std::path::Path, listen: &str) -> (Kill, String) {
     let mut broker = Kill(gallop().args(["broker", "--listen", listen, "--registry"]).arg(registry).stderr(Stdio::piped()).spawn().unwrap());
     let mut line = String::new();
-    BufReader::new(broker.0.stderr.take().unwrap()).read_line(&mut line).unwrap();
+    let mut err = BufReader::new(broker.0.stderr.take().unwrap());
+    err.read_line(&mut line).unwrap();
+    // Keep reading: the broker's later log lines must not meet a closed pipe.
+    std::thread::spawn(move || std::io::copy(&mut err, &mut std::io::sink()));
     (broker, line.trim().rsplit(' ').next().unwrap().to_string())
 }
 
 fn last_iteration(run: &std::path::Path) -> u64 {
     metrics(run).last().map(|m| m["iteration"].as_u64().unwrap()).unwrap_or(0)
+}
+
+fn wait_exit(c: &mut Child, what: &str, secs: u64) -> std::process::ExitStatus {
+    let mut status = None;
+    wait_until(what, secs, || {
+        status = c.try_wait().unwrap();
+        status.is_some()
+    });
+    status.unwrap()
 }
 
 fn wait_until(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
@@ -164,27 +176,13 @@ fn sigterm_stops_learner_and_broker_gracefully() {
     wait_until("3 iterations", 240, || last_iteration(&run) >= 3);
     let term = |c: &Child| assert!(std::process::Command::new("kill").args(["-TERM", &c.id().to_string()]).status().unwrap().success());
     term(&learner.0);
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(s) = learner.0.try_wait().unwrap() {
-            break s;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(60), "the learner did not stop on SIGTERM");
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let status = wait_exit(&mut learner.0, "the learner to stop on SIGTERM", 60);
     assert!(status.success(), "learner exit: {status:?}");
     let ckpt = std::fs::read(run.join("checkpoints/latest.bin")).unwrap();
     let n = u64::from_le_bytes(ckpt[8..16].try_into().unwrap()) as usize;
     let header: serde_json::Value = serde_json::from_slice(&ckpt[16..16 + n]).unwrap();
     assert_eq!(header["iteration"].as_u64().unwrap(), last_iteration(&run), "checkpoint at the last logged iteration");
     term(&broker.0);
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(s) = broker.0.try_wait().unwrap() {
-            break s;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(20), "the broker did not stop on SIGTERM");
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let status = wait_exit(&mut broker.0, "the broker to stop on SIGTERM", 20);
     assert!(status.success(), "broker exit: {status:?}");
 }

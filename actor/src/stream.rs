@@ -154,11 +154,20 @@ async fn ingest(url: String, reconnect: Duration, rx: mpsc::Receiver<TrajectoryC
         };
         // Each call streams until the rollout ends or the broker ends the call; the channel
         // outlives the call, so a reconnect picks up with the next chunk.
-        let chunks = futures::stream::unfold(rx.clone(), |rx| async move {
-            let chunk = rx.lock().await.recv().await;
-            chunk.map(|c| (c, rx))
-        });
-        match client.ingest(chunks).await {
+        // The request stream ends when the call does: after the broker answers (an error, or
+        // its shutdown), the half-open stream would otherwise hold the old connection open
+        // (and the broker's graceful drain waiting) until the next chunk.
+        let (call_done, ended) = tokio::sync::oneshot::channel::<()>();
+        let chunks = futures::StreamExt::take_until(
+            futures::stream::unfold(rx.clone(), |rx| async move {
+                let chunk = rx.lock().await.recv().await;
+                chunk.map(|c| (c, rx))
+            }),
+            ended,
+        );
+        let reply = client.ingest(chunks).await;
+        let _ = call_done.send(());
+        match reply {
             Ok(_) => return,
             Err(status) => {
                 tracing::warn!("actor: ingest ended: {} {}", status.code(), status.message());

@@ -154,7 +154,7 @@ pub struct TrajectoriesService(pub Arc<Shared>);
 pub struct PolicyFetchService(pub Arc<Shared>);
 
 /// Resolves once the server starts shutting down.
-async fn until_closed(rx: &mut watch::Receiver<bool>) {
+pub(crate) async fn until_closed(rx: &mut watch::Receiver<bool>) {
     loop {
         let closed = *rx.borrow_and_update();
         if closed || rx.changed().await.is_err() {

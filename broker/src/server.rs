@@ -1,5 +1,5 @@
 //! The broker server: both services plus grpc.health.v1 and reflection.
-use crate::grpc::{PolicyFetchService, Shared, TrajectoriesService};
+use crate::grpc::{PolicyFetchService, Shared, TrajectoriesService, until_closed};
 use crate::registry::{Registry, RegistryError};
 use crate::BrokerConfig;
 use gallop_proto::MAX_MESSAGE_BYTES;
@@ -10,6 +10,9 @@ use std::path::Path;
 use std::sync::Arc;
 use tokio::net::TcpListener;
 use tokio_stream::wrappers::TcpListenerStream;
+
+/// How long a graceful shutdown waits for clients to close their connections.
+pub const DRAIN: std::time::Duration = std::time::Duration::from_secs(5);
 
 /// Why the server stopped.
 #[derive(Debug, thiserror::Error)]
@@ -56,15 +59,21 @@ pub async fn run(
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     tracing::info!("broker: serving gallop.v1.Trajectories, gallop.v1.PolicyFetch, grpc.health.v1, reflection on {}", listener.local_addr().map(|a| a.to_string()).unwrap_or_default());
-    // On shutdown, end the long-lived streams first so the graceful drain can finish.
+    // On shutdown, end the long-lived streams first so the graceful drain can finish; a
+    // client that keeps a connection open anyway gets DRAIN, then the server stops.
     let closing = shared.clone();
     let shutdown = async move {
         shutdown.await;
         closing.closing.send_replace(true);
     };
+    let mut closed = shared.closing.subscribe();
+    let drain_deadline = async move {
+        until_closed(&mut closed).await;
+        tokio::time::sleep(DRAIN).await;
+    };
     // Keep-alive pings find clients that vanished without closing (a killed container, a
     // cut network), so their streams end instead of holding the queue's consumers.
-    tonic::transport::Server::builder()
+    let serve = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(gallop_proto::client::KEEPALIVE))
         .http2_keepalive_timeout(Some(gallop_proto::client::KEEPALIVE_TIMEOUT))
         .add_service(health)
@@ -72,7 +81,10 @@ pub async fn run(
         .add_service(reflection_v1alpha)
         .add_service(traj)
         .add_service(fetch)
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown)
-        .await?;
+        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown);
+    tokio::select! {
+        r = serve => r?,
+        _ = drain_deadline => tracing::warn!("broker: connections still open {DRAIN:?} after shutdown began; stopping"),
+    }
     Ok(())
 }
