@@ -94,7 +94,7 @@ fn describe(l: &IterationLog) -> String {
 fn run_learner_blocking(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, stop: Arc<AtomicBool>) -> Result<tokio::task::JoinHandle<Result<()>>> {
     std::fs::create_dir_all(&run_dir).with_context(|| format!("create {}", run_dir.display()))?;
     gallop_proto::durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes()).context("write config.toml")?;
-    let settings = RunnerSettings { learner: cfg.learner.clone(), manifest: robot_manifest(&cfg)?, run_dir: run_dir.clone(), iterations: cfg.run.iterations, resume };
+    let settings = RunnerSettings { learner: cfg.learner.clone(), manifest: robot_manifest(&cfg)?, run_dir: run_dir.clone(), iterations: cfg.run.iterations, resume, config_toml: cfg.to_toml() };
     let handle = tokio::runtime::Handle::current();
     Ok(tokio::task::spawn_blocking(move || {
         let mut pb: Option<ProgressBar> = None;

@@ -16,6 +16,7 @@
 //! - [`agent`]: the learner `learner.network` picks (MLP or PS-Net), one enum.
 //! - [`checkpoint`]: everything needed to resume exactly.
 //! - [`runner`]: pull batches from the broker, update, publish, checkpoint, log.
+//! - [`tensorboard`]: the run's TensorBoard event files, from the same log lines.
 #![warn(missing_docs)]
 
 pub mod agent;
@@ -33,3 +34,4 @@ pub mod psnet;
 pub mod rng;
 pub mod runner;
 pub mod storage;
+pub mod tensorboard;

@@ -115,6 +115,8 @@ pub struct RunnerSettings {
     pub iterations: u64,
     /// Resume from this checkpoint file.
     pub resume: Option<PathBuf>,
+    /// The run's config as TOML, shown as text in TensorBoard (empty: none).
+    pub config_toml: String,
 }
 
 /// Opens `run_dir`'s layout.
@@ -192,6 +194,12 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
         .append(true)
         .open(&metrics_path)
         .map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
+    let tb_dir = settings.run_dir.join("tb");
+    let tb_io = |source| RunnerError::Io { path: tb_dir.clone(), source };
+    let mut tb = crate::tensorboard::EventWriter::create(&tb_dir, settings.resume.as_ref().map(|_| ppo.iteration())).map_err(tb_io)?;
+    if !settings.config_toml.is_empty() {
+        tb.text("config", ppo.iteration(), &format!("```toml\n{}\n```", settings.config_toml)).map_err(tb_io)?;
+    }
     while ppo.iteration() < settings.iterations && !stop.load(Ordering::Relaxed) {
         let t0 = Instant::now();
         let Some(chunks) = rt.block_on(pull(&client, ppo.cfg().chunks_per_update, &stop))? else { break };
@@ -241,6 +249,7 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
         };
         let line = serde_json::to_string(&log).expect("log serialises");
         writeln!(metrics, "{line}").and_then(|_| metrics.flush()).map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
+        tb.scalars(log.iteration, &serde_json::to_value(&log).expect("log serialises")).map_err(tb_io)?;
         if keep_snapshot(&ppo, settings.iterations) {
             save_checkpoint(&settings.run_dir, &ppo, total_steps)?;
         }
