@@ -34,7 +34,7 @@ pub struct EvalResult {
 }
 
 /// Runs `policy` (ONNX bytes) on `cfg`'s task with `envs` robots for `seconds` of sim time.
-pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stochastic: bool, seed: u64) -> Result<EvalResult> {
+pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stochastic: bool, seed: u64, mut progress: impl FnMut(f32, f64)) -> Result<EvalResult> {
     let mut env_cfg = cfg.env.clone();
     env_cfg.num_envs = envs;
     let model = gallop_actor::stream::load_model(&cfg.sim)?;
@@ -61,13 +61,15 @@ pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stoc
         }
         out.steps += ep.steps;
         done += steps;
+        let per_step: std::collections::BTreeMap<String, f64> = out.reward.iter().map(|(k, v)| (k.clone(), v / out.steps.max(1) as f64)).collect();
+        progress(done as f32 * policy_dt, crate::single_node::tracking_fraction(cfg, &per_step));
     }
     let n = out.steps.max(1) as f64;
     out.reward.values_mut().for_each(|v| *v /= n);
     out.diag.values_mut().for_each(|v| *v /= n);
     let w = &cfg.env.rewards;
     let frac = |term: &str, weight: f32| out.reward.get(term).copied().unwrap_or(0.0) / (weight as f64 * policy_dt as f64);
-    out.tracking_lin_vel = frac("tracking_lin_vel", w.tracking_lin_vel);
+    out.tracking_lin_vel = crate::single_node::tracking_fraction(cfg, &out.reward);
     out.tracking_ang_vel = frac("tracking_ang_vel", w.tracking_ang_vel);
     Ok(out)
 }
@@ -76,7 +78,9 @@ pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stoc
 pub fn run(config: Option<&Path>, policy: &Path, envs: usize, seconds: f32, stochastic: bool, seed: u64) -> Result<()> {
     let cfg = GallopConfig::load(config)?;
     let onnx = std::fs::read(policy).with_context(|| format!("read {}", policy.display()))?;
-    let r = evaluate(&cfg, &onnx, envs, seconds, stochastic, seed)?;
+    let mut bar = crate::progress::Progress::new("gallop eval", "simulated s", seconds.ceil() as u64, 0);
+    let r = evaluate(&cfg, &onnx, envs, seconds, stochastic, seed, |t, track| bar.update(t as u64, format!("| tracking {track:.2} of max")))?;
+    bar.finish();
     println!(
         "gallop eval: {} on {} robots x {seconds} s ({}), {} robot-steps",
         policy.display(),

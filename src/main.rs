@@ -16,6 +16,7 @@ mod bench_learner;
 mod eval;
 mod config;
 mod ops;
+mod progress;
 mod single_node;
 
 use anyhow::{Context, Result};
@@ -307,7 +308,7 @@ fn init_tracing() {
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
     // A log that cannot be written (its pipe closed) is dropped; by default tracing reports
     // that with eprint!, which panics on the same closed stderr.
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(ansi).log_internal_errors(false).init();
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(|| progress::LogWriter).with_ansi(ansi).log_internal_errors(false).init();
 }
 
 /// Resolves on ctrl-c (SIGINT) or SIGTERM (`docker stop`, Kubernetes): every command's

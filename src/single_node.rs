@@ -6,7 +6,7 @@ use gallop_actor::stream::ActorSettings;
 use gallop_learner::export::{ManifestInputs, manifest};
 use gallop_learner::runner::{IterationLog, RunnerSettings};
 use gallop_proto::pb::Manifest;
-use indicatif::{ProgressBar, ProgressStyle};
+use crate::progress::Progress;
 use std::future::Future;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -74,20 +74,20 @@ pub fn actor_settings(cfg: &GallopConfig, k: u64) -> ActorSettings {
     ActorSettings { sim: cfg.sim.clone(), env: cfg.env.clone(), actor: cfg.actor.clone(), seed: cfg.run.seed + 1000 * k }
 }
 
-fn progress_bar(total: u64, start: u64) -> ProgressBar {
-    let pb = ProgressBar::new(total);
-    pb.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} {msg}").unwrap().progress_chars("=> "));
-    pb.set_position(start);
-    pb
+/// The training log's velocity tracking as a fraction of its maximum (weight x control dt
+/// per step): the number the README quotes ("walks at 0.8").
+pub fn tracking_fraction(cfg: &GallopConfig, reward: &std::collections::BTreeMap<String, f64>) -> f64 {
+    let max = cfg.env.rewards.tracking_lin_vel as f64 * (cfg.sim.dt * cfg.sim.decimation as f32) as f64;
+    reward.get("tracking_lin_vel").copied().unwrap_or(0.0) / max.max(1e-12)
 }
 
-fn describe(l: &IterationLog) -> String {
+fn describe(cfg: &GallopConfig, l: &IterationLog) -> String {
     format!(
-        "| {:.0} steps/s | reward {:.4} | ep len {} | track {:.3}",
+        "| {:.0} samples/s | tracking {:.2} of max | reward {:.4} | ep len {}",
         l.steps_per_s,
+        tracking_fraction(cfg, &l.reward),
         l.mean_reward,
         l.mean_episode_length.map(|x| format!("{x:.0}")).unwrap_or_else(|| "-".into()),
-        l.reward.get("tracking_lin_vel").copied().unwrap_or(0.0)
     )
 }
 
@@ -97,12 +97,11 @@ fn run_learner_blocking(url: String, cfg: GallopConfig, run_dir: PathBuf, resume
     let settings = RunnerSettings { learner: cfg.learner.clone(), manifest: robot_manifest(&cfg)?, run_dir: run_dir.clone(), iterations: cfg.run.iterations, resume, config_toml: cfg.to_toml() };
     let handle = tokio::runtime::Handle::current();
     Ok(tokio::task::spawn_blocking(move || {
-        let mut pb: Option<ProgressBar> = None;
+        let mut pb: Option<Progress> = None;
         let total = settings.iterations;
         let ppo = gallop_learner::runner::run(&url, settings, handle, stop, |log| {
-            let bar = pb.get_or_insert_with(|| progress_bar(total, log.iteration.saturating_sub(1)));
-            bar.set_position(log.iteration);
-            bar.set_message(describe(log));
+            let bar = pb.get_or_insert_with(|| Progress::new("gallop train", "iterations", total, log.iteration.saturating_sub(1)));
+            bar.update(log.iteration, describe(&cfg, log));
         })?;
         if let Some(bar) = pb {
             bar.finish();
