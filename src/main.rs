@@ -15,6 +15,7 @@ mod bench_inference;
 mod bench_learner;
 mod eval;
 mod config;
+mod metrics;
 mod ops;
 mod progress;
 mod single_node;
@@ -29,6 +30,7 @@ static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use clap::{Args, Parser, Subcommand};
 use config::GallopConfig;
 use std::path::PathBuf;
+use std::sync::Arc;
 
 #[derive(Parser)]
 #[command(name = "gallop", version, about = "Distributed actor-learner training of the MOVE policy for the DEEP Robotics Lite3")]
@@ -52,6 +54,9 @@ enum Cmd {
         /// Registry folder (overrides broker.registry_dir; default "registry").
         #[arg(long)]
         registry: Option<PathBuf>,
+        /// Serve Prometheus metrics (GET /metrics) on this address.
+        #[arg(long)]
+        metrics_listen: Option<String>,
     },
     /// grpc.health.v1 check of a server: exits 0 only when it is SERVING.
     Health {
@@ -212,6 +217,9 @@ enum Cmd {
         /// Seed of this actor (default: a fresh one per start, so replicas differ).
         #[arg(long)]
         seed: Option<u64>,
+        /// Serve Prometheus metrics (GET /metrics) on this address.
+        #[arg(long)]
+        metrics_listen: Option<String>,
     },
 }
 
@@ -234,10 +242,13 @@ struct RunArgs {
     /// container picks up its run from its volume).
     #[arg(long, requires = "run_dir", conflicts_with = "resume")]
     auto_resume: bool,
+    /// Serve Prometheus metrics (GET /metrics) on this address, e.g. 0.0.0.0:9100.
+    #[arg(long)]
+    metrics_listen: Option<String>,
 }
 
 impl RunArgs {
-    fn resolve(mut self) -> Result<(GallopConfig, PathBuf, Option<PathBuf>)> {
+    fn resolve(&mut self) -> Result<(GallopConfig, PathBuf, Option<PathBuf>)> {
         if self.auto_resume
             && let Some(dir) = &self.run_dir
             && dir.join("checkpoints/latest.bin").exists()
@@ -245,7 +256,7 @@ impl RunArgs {
             eprintln!("gallop: resuming the run in {}", dir.display());
             self.resume = Some(dir.clone());
         }
-        single_node::resolve(self.config.as_deref(), self.run_dir, self.iterations, self.resume)
+        single_node::resolve(self.config.as_deref(), self.run_dir.clone(), self.iterations, self.resume.clone())
     }
 }
 
@@ -385,18 +396,29 @@ fn main() -> Result<()> {
     let cli = Cli::parse();
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     match cli.cmd {
-        Cmd::Train(run) => {
+        Cmd::Train(mut run) => {
             let (cfg, run_dir, resume_ckpt) = run.resolve()?;
-            rt.block_on(single_node::train(cfg, run_dir, resume_ckpt, shutdown_signal()))
+            rt.block_on(single_node::train(cfg, run_dir, resume_ckpt, run.metrics_listen, shutdown_signal()))
         }
-        Cmd::Broker { config, listen, registry } => {
+        Cmd::Broker { config, listen, registry, metrics_listen } => {
             let cfg = GallopConfig::load(config.as_deref())?;
             let addr = listen.unwrap_or(cfg.broker.listen.clone());
             let registry = registry.unwrap_or_else(|| PathBuf::from(if cfg.broker.registry_dir.is_empty() { "registry" } else { &cfg.broker.registry_dir }));
             rt.block_on(async move {
                 let listener = tokio::net::TcpListener::bind(&addr).await.with_context(|| format!("bind {addr}"))?;
                 eprintln!("gallop broker listening on {}", listener.local_addr()?);
-                gallop_broker::server::run(listener, cfg.broker, &registry, |_| {}, shutdown_signal()).await?;
+                let (ready_tx, ready) = tokio::sync::oneshot::channel();
+                let server = gallop_broker::server::run(listener, cfg.broker, &registry, |shared| drop(ready_tx.send(shared)), shutdown_signal());
+                let with_metrics = async {
+                    if let (Some(addr), Ok(shared)) = (metrics_listen, ready.await) {
+                        metrics::serve(&addr, Arc::new(metrics::Metrics::new(false, Some(shared), Vec::new()))).await?;
+                    }
+                    std::future::pending::<Result<()>>().await
+                };
+                tokio::select! {
+                    r = server => r?,
+                    r = with_metrics => r?,
+                }
                 Ok(())
             })
         }
@@ -404,9 +426,9 @@ fn main() -> Result<()> {
         Cmd::Policies { broker, verify } => rt.block_on(ops::policies(&broker, verify)),
         Cmd::Stats { broker } => rt.block_on(ops::stats(&broker)),
         Cmd::Tag { broker, tag, version } => rt.block_on(ops::tag(&broker, &tag, version)),
-        Cmd::Learner { broker, run } => {
+        Cmd::Learner { broker, mut run } => {
             let (cfg, run_dir, resume_ckpt) = run.resolve()?;
-            rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, shutdown_signal()))
+            rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, run.metrics_listen, shutdown_signal()))
         }
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only } } => bench::sim(robots, steps, repeats, !no_peer, !physics_only),
         Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, no_peer } } => bench_learner::learner(&network, envs, steps, repeats, !no_peer),
@@ -473,11 +495,18 @@ fn main() -> Result<()> {
             gallop_actor::sim_robot::run(&cfg, stop, gallop_actor::sim_robot::new_status())?;
             Ok(())
         }
-        Cmd::Actor { broker, config, seed } => {
+        Cmd::Actor { broker, config, seed, metrics_listen } => {
             let cfg = GallopConfig::load(config.as_deref())?;
             let seed = seed.unwrap_or_else(fresh_seed);
             let settings = single_node::actor_settings(&cfg, seed);
-            rt.block_on(gallop_actor::stream::run(broker, settings, shutdown_signal()))?;
+            rt.block_on(async {
+                let stats = Arc::new(gallop_actor::stream::ActorStats::default());
+                if let Some(addr) = metrics_listen {
+                    metrics::serve(&addr, Arc::new(metrics::Metrics::new(false, None, vec![stats.clone()]))).await?;
+                }
+                gallop_actor::stream::run_counted(broker, settings, stats, shutdown_signal()).await?;
+                anyhow::Ok(())
+            })?;
             Ok(())
         }
     }

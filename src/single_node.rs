@@ -6,7 +6,9 @@ use gallop_actor::stream::ActorSettings;
 use gallop_learner::export::{ManifestInputs, manifest};
 use gallop_learner::runner::{IterationLog, RunnerSettings};
 use gallop_proto::pb::Manifest;
+use crate::metrics::Metrics;
 use crate::progress::Progress;
+use gallop_actor::stream::ActorStats;
 use std::future::Future;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -91,7 +93,7 @@ fn describe(cfg: &GallopConfig, l: &IterationLog) -> String {
     )
 }
 
-fn run_learner_blocking(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, stop: Arc<AtomicBool>) -> Result<tokio::task::JoinHandle<Result<()>>> {
+fn run_learner_blocking(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, stop: Arc<AtomicBool>, metrics: Option<Arc<Metrics>>) -> Result<tokio::task::JoinHandle<Result<()>>> {
     std::fs::create_dir_all(&run_dir).with_context(|| format!("create {}", run_dir.display()))?;
     gallop_proto::durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes()).context("write config.toml")?;
     let settings = RunnerSettings { learner: cfg.learner.clone(), manifest: robot_manifest(&cfg)?, run_dir: run_dir.clone(), iterations: cfg.run.iterations, resume, config_toml: cfg.to_toml() };
@@ -102,6 +104,9 @@ fn run_learner_blocking(url: String, cfg: GallopConfig, run_dir: PathBuf, resume
         let ppo = gallop_learner::runner::run(&url, settings, handle, stop, |log| {
             let bar = pb.get_or_insert_with(|| Progress::new("gallop train", "iterations", total, log.iteration.saturating_sub(1)));
             bar.update(log.iteration, describe(&cfg, log));
+            if let Some(m) = metrics.as_ref().and_then(|m| m.learner.as_ref()) {
+                m.observe(log, tracking_fraction(&cfg, &log.reward));
+            }
         })?;
         if let Some(bar) = pb {
             bar.finish();
@@ -111,29 +116,43 @@ fn run_learner_blocking(url: String, cfg: GallopConfig, run_dir: PathBuf, resume
     }))
 }
 
-/// Single-node training: broker, learner and actors in this process over loopback gRPC.
-pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, shutdown: impl Future<Output = ()>) -> Result<()> {
+/// Single-node training: broker, learner and actors in this process over loopback gRPC;
+/// with `metrics_listen`, one metrics endpoint for all three.
+pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, metrics_listen: Option<String>, shutdown: impl Future<Output = ()>) -> Result<()> {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let url = format!("http://{}", listener.local_addr()?);
     let (broker_stop, broker_rx) = tokio::sync::oneshot::channel::<()>();
     let registry = if cfg.broker.registry_dir.is_empty() { run_dir.join("registry") } else { PathBuf::from(&cfg.broker.registry_dir) };
     let broker_cfg = cfg.broker.clone();
+    let (ready_tx, ready) = tokio::sync::oneshot::channel();
     let broker = tokio::spawn(async move {
-        gallop_broker::server::run(listener, broker_cfg, &registry, |_| {}, async {
+        gallop_broker::server::run(listener, broker_cfg, &registry, |shared| drop(ready_tx.send(shared)), async {
             let _ = broker_rx.await;
         })
         .await
     });
     let (actor_stop, _) = tokio::sync::broadcast::channel::<()>(1);
     let mut actors = Vec::new();
+    let mut actor_stats = Vec::new();
     for k in 0..cfg.actor.num_actors {
         let settings = actor_settings(&cfg, k as u64);
         let mut rx = actor_stop.subscribe();
         let url = url.clone();
-        actors.push(tokio::spawn(async move { gallop_actor::stream::run(url, settings, async move { let _ = rx.recv().await; }).await }));
+        let stats = Arc::new(ActorStats::default());
+        actor_stats.push(stats.clone());
+        actors.push(tokio::spawn(async move { gallop_actor::stream::run_counted(url, settings, stats, async move { let _ = rx.recv().await; }).await }));
     }
+    let metrics = match metrics_listen {
+        Some(addr) => {
+            let shared = ready.await.context("the broker did not start")?;
+            let m = Arc::new(Metrics::new(true, Some(shared), actor_stats));
+            crate::metrics::serve(&addr, m.clone()).await?;
+            Some(m)
+        }
+        None => None,
+    };
     let stop = Arc::new(AtomicBool::new(false));
-    let learner = run_learner_blocking(url, cfg, run_dir, resume, stop.clone())?;
+    let learner = run_learner_blocking(url, cfg, run_dir, resume, stop.clone(), metrics)?;
     tokio::pin!(learner);
     tokio::pin!(shutdown);
     let result = tokio::select! {
@@ -157,9 +176,17 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
 }
 
 /// The learner as its own process.
-pub async fn learner(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, shutdown: impl Future<Output = ()>) -> Result<()> {
+pub async fn learner(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, metrics_listen: Option<String>, shutdown: impl Future<Output = ()>) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
-    let handle = run_learner_blocking(url, cfg, run_dir, resume, stop.clone())?;
+    let metrics = match metrics_listen {
+        Some(addr) => {
+            let m = Arc::new(Metrics::new(true, None, Vec::new()));
+            crate::metrics::serve(&addr, m.clone()).await?;
+            Some(m)
+        }
+        None => None,
+    };
+    let handle = run_learner_blocking(url, cfg, run_dir, resume, stop.clone(), metrics)?;
     tokio::pin!(handle);
     tokio::select! {
         r = &mut handle => r?,

@@ -79,13 +79,15 @@ pub struct Rollout {
     /// Act with the means instead of sampling (evaluation, `gallop eval`); the log-probs
     /// are still those of the Gaussian. Default false.
     pub deterministic: bool,
+    /// Seconds spent in the policy (inference) since the rollout started.
+    pub policy_s: f64,
 }
 
 impl Rollout {
     /// Starts a rollout over `env`; `actor_id` is new per process start.
     pub fn new(env: VecEnv, actor_id: String, seed: u64) -> Self {
         let last = env.observe();
-        Self { env, last, state: Vec::new(), rng: StdRng::seed_from_u64(seed), actor_id, seq: 0, deterministic: false }
+        Self { env, last, state: Vec::new(), rng: StdRng::seed_from_u64(seed), actor_id, seq: 0, deterministic: false, policy_s: 0.0 }
     }
 
     /// Collects `steps` policy steps with `policy` (version `version`) into one chunk.
@@ -113,7 +115,9 @@ impl Rollout {
                     depth.extend_from_slice(img);
                 }
             }
+            let t_policy = std::time::Instant::now();
             let out = policy.run_with_depth(&self.last.obs, &depth, &self.state)?;
+            self.policy_s += t_policy.elapsed().as_secs_f64();
             let mut a = vec![0.0f32; n * NUM_JOINTS];
             for r in 0..n {
                 let m = &out.actions[r * NUM_JOINTS..(r + 1) * NUM_JOINTS];

@@ -17,7 +17,7 @@ use gallop_proto::pb::{PolicySnapshot, TrajectoryChunk, WatchRequest};
 use serde::{Deserialize, Serialize};
 use std::future::Future;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
 
@@ -59,6 +59,19 @@ pub struct ActorSettings {
     pub actor: ActorConfig,
     /// Seed of this actor's env and sampling.
     pub seed: u64,
+}
+
+/// Counters of a running actor, for the metrics endpoint (read with relaxed loads).
+#[derive(Debug, Default)]
+pub struct ActorStats {
+    /// Robot-steps simulated (T x N per chunk).
+    pub env_steps: AtomicU64,
+    /// Chunks handed to the ingest stream.
+    pub chunks_sent: AtomicU64,
+    /// Microseconds spent running the policy.
+    pub inference_us: AtomicU64,
+    /// Broker connections opened again after a failure.
+    pub reconnects: AtomicU64,
 }
 
 /// Why an actor stopped.
@@ -128,8 +141,9 @@ fn lower_priority(nice: i32) {
 /// stream pulls straight from the rollout's channel (no relay buffer): a chunk leaves the
 /// channel only when tonic can take it, so the rollout, which waits for a free slot before
 /// it collects, runs at most one chunk ahead of what the broker has accepted.
-async fn ingest(url: String, reconnect: Duration, rx: mpsc::Receiver<TrajectoryChunk>) {
+async fn ingest(url: String, reconnect: Duration, rx: mpsc::Receiver<TrajectoryChunk>, stats: Arc<ActorStats>) {
     let rx = Arc::new(tokio::sync::Mutex::new(rx));
+    let mut first = true;
     loop {
         {
             let rx = rx.lock().await;
@@ -139,7 +153,12 @@ async fn ingest(url: String, reconnect: Duration, rx: mpsc::Receiver<TrajectoryC
         }
         let mut client = match gallop_proto::client::endpoint(&url) {
             Ok(ep) => match ep.connect().await {
-                Ok(ch) => TrajectoriesClient::new(ch).max_encoding_message_size(MAX_MESSAGE_BYTES),
+                Ok(ch) => {
+                    if !std::mem::take(&mut first) {
+                        stats.reconnects.fetch_add(1, Ordering::Relaxed);
+                    }
+                    TrajectoriesClient::new(ch).max_encoding_message_size(MAX_MESSAGE_BYTES)
+                }
                 Err(e) => {
                     tracing::debug!("actor: broker unreachable: {e}");
                     tokio::time::sleep(reconnect).await;
@@ -179,6 +198,11 @@ async fn ingest(url: String, reconnect: Duration, rx: mpsc::Receiver<TrajectoryC
 
 /// Runs one actor against the broker at `url` until `shutdown` resolves.
 pub async fn run(url: String, settings: ActorSettings, shutdown: impl Future<Output = ()>) -> Result<(), ActorError> {
+    run_counted(url, settings, Arc::default(), shutdown).await
+}
+
+/// [`run`], counting into `stats` (the metrics endpoint reads them).
+pub async fn run_counted(url: String, settings: ActorSettings, stats: Arc<ActorStats>, shutdown: impl Future<Output = ()>) -> Result<(), ActorError> {
     let model = load_model(&settings.sim)?;
     let reconnect = Duration::from_millis(settings.actor.reconnect_ms);
     let (policy_tx, mut policy_rx) = watch::channel::<Option<Arc<PolicySnapshot>>>(None);
@@ -186,7 +210,7 @@ pub async fn run(url: String, settings: ActorSettings, shutdown: impl Future<Out
     // One slot: the rollout reserves it before collecting (see `ingest`).
     let (chunk_tx, chunk_rx) = mpsc::channel::<TrajectoryChunk>(1);
     let runtime = tokio::runtime::Handle::current();
-    let sender = tokio::spawn(ingest(url, reconnect, chunk_rx));
+    let sender = tokio::spawn(ingest(url, reconnect, chunk_rx, stats.clone()));
     let stop = Arc::new(AtomicBool::new(false));
     let stop2 = stop.clone();
     let id = new_actor_id(settings.seed);
@@ -218,10 +242,14 @@ pub async fn run(url: String, settings: ActorSettings, shutdown: impl Future<Out
                 }
             }
             let (version, policy) = loaded.as_ref().expect("loaded above");
+            let policy_s = rollout.policy_s;
             let chunk = rollout.collect(policy, *version, settings.actor.chunk_steps).map_err(|e| ActorError::Rollout(e.to_string()))?;
             if stop2.load(Ordering::Relaxed) {
                 break;
             }
+            stats.env_steps.fetch_add(u64::from(chunk.num_steps) * u64::from(chunk.num_envs), Ordering::Relaxed);
+            stats.inference_us.fetch_add(((rollout.policy_s - policy_s) * 1e6) as u64, Ordering::Relaxed);
+            stats.chunks_sent.fetch_add(1, Ordering::Relaxed);
             permit.send(chunk);
         }
         Ok(())

@@ -74,6 +74,10 @@ pub struct Shared {
     pub state_dim: Mutex<Option<usize>>,
     /// Ingest streams open now (one per connected actor).
     pub ingest_streams: AtomicU64,
+    /// Payload bytes of the accepted chunks (`ingest::chunk_bytes`), for ingest rates.
+    pub ingest_bytes: AtomicU64,
+    /// Snapshots published since the broker started.
+    pub published: AtomicU64,
     /// Set when the server shuts down, so long-lived streams (Watch, Pull) end and the
     /// graceful shutdown can complete.
     pub closing: watch::Sender<bool>,
@@ -93,6 +97,8 @@ impl Shared {
             rejected: Mutex::new(BTreeMap::new()),
             state_dim: Mutex::new(state_dim),
             ingest_streams: AtomicU64::new(0),
+            ingest_bytes: AtomicU64::new(0),
+            published: AtomicU64::new(0),
             closing: watch::channel(false).0,
         })
     }
@@ -112,6 +118,7 @@ impl Shared {
         let size = ingest::chunk_bytes(&chunk);
         self.queue.push(chunk, size).await;
         self.accepted.fetch_add(1, Ordering::Relaxed);
+        self.ingest_bytes.fetch_add(size, Ordering::Relaxed);
         Ok(())
     }
 
@@ -220,6 +227,7 @@ impl Trajectories for TrajectoriesService {
             *self.0.state_dim.lock().unwrap() = Some(m.recurrent_state_shape.iter().product::<u32>() as usize);
         }
         self.0.registry_changed.send_replace(info.version);
+        self.0.published.fetch_add(1, Ordering::Relaxed);
         tracing::debug!("broker: published version {}", info.version);
         Ok(Response::new(info))
     }
