@@ -9,7 +9,9 @@
 # The learner's run folder (metrics.jsonl, snapshots, checkpoints) is the `run` volume, the
 # broker's registry the `registry` volume; `docker-compose down -v` deletes both. The broker
 # is published on 127.0.0.1:${GALLOP_BROKER_PORT:-50051} for `gallop policies`, `gallop
-# deploy --broker` and generic gRPC clients (health, reflection). cluster/README.md has more.
+# deploy --broker` and generic gRPC clients (health, reflection). The broker, learner and
+# actors serve Prometheus metrics on port 9100 of the private network (GET /metrics).
+# cluster/README.md has more.
 
 x-gallop: &gallop
   image: ${GALLOP_IMAGE:-gallop:local}
@@ -20,7 +22,7 @@ x-gallop: &gallop
 services:
   broker:
     <<: *gallop
-    command: ["broker", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--listen", "0.0.0.0:50051", "--registry", "/data/registry"]
+    command: ["broker", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--listen", "0.0.0.0:50051", "--registry", "/data/registry", "--metrics-listen", "0.0.0.0:9100"]
     volumes:
       - ./configs:/configs:ro
       - registry:/data/registry
@@ -38,7 +40,7 @@ services:
   learner:
     <<: *gallop
     # --auto-resume: a restarted learner continues from the checkpoint on its volume.
-    command: ["learner", "--broker", "http://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--run-dir", "/data/run", "--auto-resume"]
+    command: ["learner", "--broker", "http://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--run-dir", "/data/run", "--auto-resume", "--metrics-listen", "0.0.0.0:9100"]
     volumes:
       - ./configs:/configs:ro
       - run:/data/run
@@ -53,7 +55,7 @@ services:
   actor:
     <<: *gallop
     # No --seed: each replica (and each restart) draws a fresh seed and a new actor id.
-    command: ["actor", "--broker", "http://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}"]
+    command: ["actor", "--broker", "http://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--metrics-listen", "0.0.0.0:9100"]
     volumes:
       - ./configs:/configs:ro
     depends_on:

@@ -116,6 +116,11 @@ dc up -d --scale actor=3 >/dev/null 2>&1 || { dc up -d --scale actor=3; fail "do
 s=$(wait_for 240 "3 training iterations" iterations_past 2)
 say "1. training: iteration $(last_iteration) ${s}s after the broker was healthy; $(stat ingest_streams) actor streams"
 "$venv/bin/python" cluster/reflection_check.py "127.0.0.1:$port" | sed 's/^/    /' || fail "generic gRPC client (grpcio-reflection) against the broker"
+for svc in broker:gallop_broker_chunks_accepted_total learner:gallop_learner_iteration actor:gallop_actor_env_steps_total; do
+  ip=$(docker inspect -f '{{range .NetworkSettings.Networks}}{{.IPAddress}}{{end}}' "$(cid "${svc%%:*}")")
+  curl -sf "http://$ip:9100/metrics" > "/tmp/$proj.metrics" && grep -q "^${svc#*:} " "/tmp/$proj.metrics" || fail "${svc%%:*}: no ${svc#*:} on http://$ip:9100/metrics"
+done
+say "1. metrics: broker, learner and actor serve /metrics on port 9100 of the private network"
 
 # --- 2. actors killed ---------------------------------------------------------------------
 a1=$(cid actor 1); a2=$(cid actor 2)

@@ -15,6 +15,10 @@ spec:
       app.kubernetes.io/name: actor
   template:
     metadata:
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9100"
+        prometheus.io/path: /metrics
       labels:
         app.kubernetes.io/name: actor
         app.kubernetes.io/part-of: gallop
@@ -27,7 +31,10 @@ spec:
       containers:
         - name: actor
           image: gallop
-          args: ["actor", "--broker", "http://broker:50051", "--config", "/etc/gallop/gallop.toml"]
+          args: ["actor", "--broker", "http://broker:50051", "--config", "/etc/gallop/gallop.toml", "--metrics-listen", "0.0.0.0:9100"]
+          ports:
+            - name: metrics
+              containerPort: 9100
           env:
             - name: GALLOP_LOG
               value: info

@@ -33,6 +33,10 @@ spec:
       app.kubernetes.io/name: broker
   template:
     metadata:
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9100"
+        prometheus.io/path: /metrics
       labels:
         app.kubernetes.io/name: broker
         app.kubernetes.io/part-of: gallop
@@ -46,13 +50,15 @@ spec:
       containers:
         - name: broker
           image: gallop
-          args: ["broker", "--config", "/etc/gallop/gallop.toml", "--listen", "0.0.0.0:50051", "--registry", "/data/registry"]
+          args: ["broker", "--config", "/etc/gallop/gallop.toml", "--listen", "0.0.0.0:50051", "--registry", "/data/registry", "--metrics-listen", "0.0.0.0:9100"]
           env:
             - name: GALLOP_LOG
               value: info
           ports:
             - name: grpc
               containerPort: 50051
+            - name: metrics
+              containerPort: 9100
           readinessProbe:
             grpc:
               port: 50051

@@ -30,6 +30,10 @@ spec:
       app.kubernetes.io/name: learner
   template:
     metadata:
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: "9100"
+        prometheus.io/path: /metrics
       labels:
         app.kubernetes.io/name: learner
         app.kubernetes.io/part-of: gallop
@@ -44,7 +48,10 @@ spec:
       containers:
         - name: learner
           image: gallop
-          args: ["learner", "--broker", "http://broker:50051", "--config", "/etc/gallop/gallop.toml", "--run-dir", "/data/run", "--auto-resume"]
+          args: ["learner", "--broker", "http://broker:50051", "--config", "/etc/gallop/gallop.toml", "--run-dir", "/data/run", "--auto-resume", "--metrics-listen", "0.0.0.0:9100"]
+          ports:
+            - name: metrics
+              containerPort: 9100
           env:
             - name: GALLOP_LOG
               value: info
