@@ -163,7 +163,11 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
         }
         None => (Agent::new(settings.learner.clone(), crate::ppo::default_device()), 0),
     };
-    let channel = gallop_proto::client::channel(url).map_err(|e| RunnerError::Broker(e.to_string()))?;
+    // The lazy channel spawns its connection task on `rt`.
+    let channel = {
+        let _in_rt = rt.enter();
+        gallop_proto::client::channel(url).map_err(|e| RunnerError::Broker(e.to_string()))?
+    };
     let client = TrajectoriesClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES).max_encoding_message_size(MAX_MESSAGE_BYTES);
     let publish = |ppo: &Agent| -> Result<Option<(u64, Vec<u8>)>, RunnerError> {
         let onnx = ppo.export(&settings.manifest);
