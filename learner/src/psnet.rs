@@ -27,108 +27,9 @@ use burn::module::{Module, Param};
 use burn::nn::{LayerNorm, Linear, LinearConfig};
 use burn::tensor::{Device, Int, Tensor, TensorData};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
-use serde::{Deserialize, Serialize};
 
-/// `[learner.psnet]`: network sizes. Defaults are the full preset (~2M parameters).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct PsNetConfig {
-    /// Front depth image [H, W] (divisible by 8). Default [48, 64].
-    pub depth: [usize; 2],
-    /// Cube face resolution (divisible by 8). Default 24.
-    pub cube: usize,
-    /// Foot depth values. Default 36.
-    pub foot: usize,
-    /// Token width. Default 128.
-    pub token: usize,
-    /// Attention heads. Default 4.
-    pub heads: usize,
-    /// Transformer layers in the standard-input encoder. Default 2.
-    pub layers: usize,
-    /// Feed-forward width in the transformer layers. Default 256.
-    pub ff: usize,
-    /// Channels after the first depth patch convolution. Default 32.
-    pub conv_channels: usize,
-    /// GRU hidden size. Default 256.
-    pub gru: usize,
-    /// z_hat (VAE latent) size. Default 16.
-    pub z: usize,
-    /// z_hat_f (front-face latent) size. Default 32.
-    pub z_f: usize,
-    /// z_hat_c / z_c (contrastive latent) size. Default 16.
-    pub z_c: usize,
-    /// Policy MLP hidden sizes. Default [512, 256, 128].
-    pub actor_hidden: Vec<usize>,
-    /// Value MLP hidden sizes. Default [512, 256, 128].
-    pub critic_hidden: Vec<usize>,
-    /// Decoder and predictor hidden sizes. Default [128].
-    pub decoder_hidden: Vec<usize>,
-    /// Surroundings encoder: "cross" attention (MOVE) or "self" attention (the `wo_ca`
-    /// ablation). Default "cross".
-    pub surround_attention: String,
-    /// Initial action standard deviation. Default 1.0.
-    pub init_std: f32,
-}
-
-impl Default for PsNetConfig {
-    fn default() -> Self {
-        Self {
-            depth: [48, 64],
-            cube: 24,
-            foot: 36,
-            token: 128,
-            heads: 4,
-            layers: 2,
-            ff: 256,
-            conv_channels: 32,
-            gru: 256,
-            z: 16,
-            z_f: 32,
-            z_c: 16,
-            actor_hidden: vec![512, 256, 128],
-            critic_hidden: vec![512, 256, 128],
-            decoder_hidden: vec![128],
-            surround_attention: "cross".into(),
-            init_std: 1.0,
-        }
-    }
-}
-
-impl PsNetConfig {
-    /// The test preset: 24x32 depth, narrow layers.
-    pub fn small() -> Self {
-        Self {
-            depth: [24, 32],
-            token: 32,
-            heads: 2,
-            layers: 1,
-            ff: 64,
-            conv_channels: 8,
-            gru: 32,
-            actor_hidden: vec![64],
-            critic_hidden: vec![64],
-            decoder_hidden: vec![32],
-            ..Self::default()
-        }
-    }
-
-    /// Checks sizes; errors name the key.
-    pub fn validate(&self) -> Result<(), String> {
-        if self.depth.iter().any(|d| d % 8 != 0 || *d == 0) || self.cube % 8 != 0 || self.cube == 0 {
-            return Err("learner.psnet.depth and learner.psnet.cube must be positive multiples of 8".into());
-        }
-        if self.layers == 0 {
-            return Err("learner.psnet.layers must be at least 1".into());
-        }
-        if self.token % self.heads != 0 {
-            return Err(format!("learner.psnet.token {} must be divisible by learner.psnet.heads {}", self.token, self.heads));
-        }
-        if !["cross", "self"].contains(&self.surround_attention.as_str()) {
-            return Err(format!("learner.psnet.surround_attention: {:?} is not \"cross\" or \"self\"", self.surround_attention));
-        }
-        Ok(())
-    }
-}
+// The `[learner.psnet]` and `[learner.losses]` sections live with the rest of the config.
+pub use crate::config::{LossWeights, PsNetConfig};
 
 /// A convolution whose kernel equals its stride: `[B, C, H, W] -> [B, C_out, H/k, W/k]`.
 #[derive(Module, Debug)]
@@ -679,28 +580,6 @@ pub struct AuxLosses {
     pub front: Tensor<1>,
     /// SimSiam negative cosine, both directions.
     pub contrast: Tensor<1>,
-}
-
-/// `[learner.losses]`: a weight per term (0 disables it; the ablations are presets of these).
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct LossWeights {
-    /// KL. Default 1.
-    pub kl: f64,
-    /// MSE(o_{t+1}). Default 1.
-    pub obs: f64,
-    /// MSE(v). Default 1.
-    pub vel: f64,
-    /// MSE(front face). Default 1.
-    pub front: f64,
-    /// Contrastive. Default 1.
-    pub contrast: f64,
-}
-
-impl Default for LossWeights {
-    fn default() -> Self {
-        Self { kl: 1.0, obs: 1.0, vel: 1.0, front: 1.0, contrast: 1.0 }
-    }
 }
 
 impl AuxLosses {
