@@ -3,7 +3,8 @@
 //! - `gallop health URL`: a grpc.health.v1 check that exits 0 only on SERVING. Container
 //!   images have no shell, so compose health checks and scripts call this.
 //! - `gallop policies --broker URL [--verify]`: the registry's versions and tags, one JSON
-//!   object per line; `--verify` fetches every version and checks its sha256.
+//!   object per line; `--verify` fetches every version and checks its sha256 (a version
+//!   retention dropped between the listing and its fetch is left out, not failed).
 //! - `gallop stats --broker URL`: the broker's counters as JSON.
 //! - `gallop tag --broker URL --tag T --version V`: points a tag at a version.
 use anyhow::{Context, Result, bail};
@@ -50,6 +51,10 @@ pub async fn policies(url: &str, verify: bool) -> Result<()> {
                     let s = s.into_inner();
                     gallop_proto::snapshot::sha256_hex(&s.onnx) == info.sha256 && s.sha256 == info.sha256
                 }
+                Err(e) if e.code() == tonic::Code::NotFound && !still_listed(&mut client, info.version).await? => {
+                    // Retention dropped it since the List (a learner publishing meanwhile).
+                    continue;
+                }
                 Err(e) => {
                     eprintln!("gallop policies: v{}: {}: {}", info.version, e.code(), e.message());
                     false
@@ -64,6 +69,11 @@ pub async fn policies(url: &str, verify: bool) -> Result<()> {
         bail!("{url}: {bad} of {} versions failed verification", list.len());
     }
     Ok(())
+}
+
+/// Whether the registry lists `version` now.
+async fn still_listed(client: &mut PolicyFetchClient<tonic::transport::Channel>, version: u64) -> Result<bool> {
+    Ok(client.list(ListRequest {}).await?.into_inner().policies.iter().any(|p| p.version == version))
 }
 
 /// Prints the broker's counters as one JSON object.

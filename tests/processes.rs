@@ -186,3 +186,43 @@ fn sigterm_stops_learner_and_broker_gracefully() {
     let status = wait_exit(&mut broker.0, "the broker to stop on SIGTERM", 20);
     assert!(status.success(), "broker exit: {status:?}");
 }
+
+/// The broker SIGKILLed again and again while the learner publishes a snapshot every
+/// iteration (~10 a second with the tiny config): after each restart the registry opens,
+/// every listed version's blob verifies, `latest` is there, and no temp file of a cut-short
+/// write is left; the learner rides out every outage.
+#[test]
+fn broker_sigkilled_mid_publish_keeps_its_registry_consistent() {
+    let dir = tempfile::tempdir().unwrap();
+    let registry = dir.path().join("registry");
+    let (broker, addr) = spawn_broker(&registry, "127.0.0.1:0");
+    let url = format!("http://{addr}");
+    let run = dir.path().join("run");
+    let mut learner = Kill(gallop().args(["learner", "--broker", &url, "--config"]).arg(tiny_config()).arg("--run-dir").arg(&run).args(["--iterations", "100000"]).stderr(Stdio::null()).spawn().unwrap());
+    let _actor = Kill(gallop().args(["actor", "--broker", &url, "--config"]).arg(tiny_config()).stderr(Stdio::null()).spawn().unwrap());
+    wait_until("3 iterations", 240, || last_iteration(&run) >= 3);
+    let mut broker = Some(broker);
+    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+    let kills = 8;
+    for k in 0..kills {
+        // A pseudo-random moment in the publish stream: 50-550 ms after the broker is up.
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        std::thread::sleep(Duration::from_millis(50 + rng % 500));
+        drop(broker.take());
+        let leftovers: Vec<String> = std::fs::read_dir(&registry).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+        let (b, a) = spawn_broker(&registry, &addr);
+        assert_eq!(a, addr);
+        broker = Some(b);
+        let out = gallop().args(["policies", "--broker", &url, "--verify"]).output().unwrap();
+        assert!(out.status.success(), "kill {k}: {} (registry held {leftovers:?})", String::from_utf8_lossy(&out.stderr));
+        let listed: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+        assert!(listed.iter().any(|p| p["tags"].as_array().unwrap().iter().any(|t| t == "latest")), "kill {k}: no latest");
+        let tmp: Vec<String> = std::fs::read_dir(&registry).unwrap().flatten().chain(std::fs::read_dir(registry.join("blobs")).unwrap().flatten()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.contains(".tmp-")).collect();
+        assert!(tmp.is_empty(), "kill {k}: temp files left after reopening: {tmp:?}");
+    }
+    let before = last_iteration(&run);
+    wait_until("training after the last restart", 120, || last_iteration(&run) > before + 2);
+    assert!(learner.0.try_wait().unwrap().is_none(), "the learner exited during the broker's restarts");
+}

@@ -96,9 +96,18 @@ impl Registry {
         self.index.versions.len() != before
     }
 
-    /// Deletes the blobs no index entry refers to (and temp files a crash left). Failures
-    /// are logged: a stray blob costs disk, not correctness.
+    /// Deletes the blobs no index entry refers to, and the temp files of writes a crash cut
+    /// short (`.index.json.tmp-*` beside the index, `.*.tmp-*` among the blobs). Failures
+    /// are logged: a stray file costs disk, not correctness.
     fn sweep_blobs(&self) {
+        if let Ok(dir) = std::fs::read_dir(&self.dir) {
+            for f in dir.flatten() {
+                let name = f.file_name().to_string_lossy().into_owned();
+                if name.starts_with('.') && name.contains(".tmp-") && f.path().is_file() {
+                    let _ = std::fs::remove_file(f.path());
+                }
+            }
+        }
         let live: std::collections::BTreeSet<String> = self.index.versions.iter().map(|e| format!("{}.onnx", e.sha256)).collect();
         let Ok(dir) = std::fs::read_dir(self.dir.join("blobs")) else { return };
         for f in dir.flatten() {
@@ -247,8 +256,11 @@ mod tests {
         assert_eq!(r.get(1).unwrap().onnx, b"model-a");
         assert!(matches!(r.get(5), Err(RegistryError::NotFound(_))));
         assert_eq!(std::fs::read_dir(dir.path().join("blobs")).unwrap().count(), 3);
-        // A blob no entry names (a crash between index and sweep) goes at the next open.
+        // A blob no entry names (a crash between index and sweep) and the temp files of
+        // writes a crash cut short go at the next open.
         std::fs::write(dir.path().join("blobs/orphan.onnx"), b"x").unwrap();
+        std::fs::write(dir.path().join("blobs/.abc.onnx.tmp-7"), b"x").unwrap();
+        std::fs::write(dir.path().join(".index.json.tmp-7"), b"{").unwrap();
         drop(r);
         let r = Registry::open(dir.path()).unwrap();
         assert_eq!(std::fs::read_dir(dir.path().join("blobs")).unwrap().count(), 3);
