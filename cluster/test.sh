@@ -101,6 +101,15 @@ print(f"{len(its)} iterations, {its[0]}..{its[-1]}, each once")'
 }
 actor_ids() { docker logs "$1" 2>&1 | grep -o 'actor-[0-9a-f]*-[0-9a-f]*-[0-9]*: started' | cut -d: -f1; }
 restarts() { docker inspect -f '{{.RestartCount}}' "$1"; }
+# Points tag $1 at the newest version; prints "version sha256". Retried: retention (8
+# versions here, the learner publishes ~10 a second) may drop it between asking and tagging.
+tag_newest() {
+  local out
+  for _ in 1 2 3 4 5 6 7 8; do
+    out=$("$bin" tag --broker "$url" --tag "$1" --version "$(stat latest_version)" 2>/dev/null | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["version"], d["sha256"])') && { echo "$out"; return 0; }
+  done
+  return 1
+}
 # Whether a container's log has a line matching $2 (the whole log is read first: with
 # pipefail, `docker logs | grep -q` can fail on the SIGPIPE grep's early exit causes).
 logs_have() { docker logs "$1" > "/tmp/$proj.grep.log" 2>&1; grep -q -- "$2" "/tmp/$proj.grep.log"; }
@@ -161,13 +170,7 @@ say "3. partition: learner cut off 10 s at iteration $n (reached $during meanwhi
 # --- 4. broker SIGKILL + 6. the deploy agent through it -----------------------------------
 deploy=$(cid deploy)
 wait_for 60 "the deploy agent to run its policy" bash -c "docker logs $deploy 2>&1 | grep -q -- '-> Policy'" >/dev/null
-# Tag the newest version (retried: retention may drop it in the moment between asking and
-# tagging, the learner publishes ~10 a second here).
-pin=""
-for _ in 1 2 3 4 5; do
-  pin=$("$bin" tag --broker "$url" --tag pinned --version "$(stat latest_version)" 2>/dev/null | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["version"], d["sha256"])') && break
-done
-[ -n "$pin" ] || fail "could not tag a version"
+pin=$(tag_newest pinned) || fail "could not tag a version"
 pin_v=${pin% *}; pin_sha=${pin#* }
 v_before=$(stat latest_version)
 deploy_seen_before=$(docker logs "$deploy" 2>&1 | grep -o 'snapshot v[0-9]* verified' | tail -1 | tr -dc 0-9 || true)
@@ -207,8 +210,8 @@ say "5. learner SIGKILL after iteration $n_before: resumed from checkpoint itera
 
 # --- 6. the robot side -------------------------------------------------------------------
 [ "$(restarts "$deploy")" = 0 ] || fail "the deploy agent restarted"
-newer=$(stat latest_version)
-"$bin" tag --broker "$url" --tag robot-test --version "$newer" >/dev/null
+newer=$(tag_newest robot-test) || fail "could not tag a version"
+newer=${newer% *}
 s=$(wait_for 60 "the deploy agent to verify the snapshot tagged after the broker restart" bash -c "docker logs $deploy 2>&1 | grep -q 'snapshot v$newer verified'")
 seen=$newer
 # The agent drives the robot as long as the sim-robot is under SDK control with fresh joint
