@@ -18,7 +18,7 @@
 #   7. docker-compose stop: every process stops gracefully on SIGTERM (exit code 0) and
 #      the learner's last checkpoint is its last iteration.
 # Each step prints what it measured. Containers, networks and volumes are removed whatever
-# happens. Needs Docker with docker-compose (1.29 or v2) and python3.
+# happens. Needs Docker with docker-compose (1.29 or v2) and python3 (nothing else: no curl).
 #
 #   cluster/test.sh [path/to/gallop]      (default target/release/gallop, built if absent)
 set -euo pipefail
@@ -127,7 +127,7 @@ say "1. training: iteration $(last_iteration) ${s}s after the broker was healthy
 "$venv/bin/python" cluster/reflection_check.py "127.0.0.1:$port" | sed 's/^/    /' || fail "generic gRPC client (grpcio-reflection) against the broker"
 for svc in broker:gallop_broker_chunks_accepted_total learner:gallop_learner_iteration actor:gallop_actor_env_steps_total; do
   ip=$(docker inspect -f '{{range .NetworkSettings.Networks}}{{.IPAddress}}{{end}}' "$(cid "${svc%%:*}")")
-  curl -sf "http://$ip:9100/metrics" > "/tmp/$proj.metrics" && grep -q "^${svc#*:} " "/tmp/$proj.metrics" || fail "${svc%%:*}: no ${svc#*:} on http://$ip:9100/metrics"
+  python3 -c 'import sys, urllib.request; sys.stdout.write(urllib.request.urlopen(sys.argv[1], timeout=5).read().decode())' "http://$ip:9100/metrics" > "/tmp/$proj.metrics" && grep -q "^${svc#*:} " "/tmp/$proj.metrics" || fail "${svc%%:*}: no ${svc#*:} on http://$ip:9100/metrics"
 done
 say "1. metrics: broker, learner and actor serve /metrics on port 9100 of the private network"
 
