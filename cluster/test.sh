@@ -77,7 +77,9 @@ for line in sys.stdin:
         print(json.loads(line)["iteration"])' || true; }
 last_iteration() { iterations | tail -1; }
 count_iterations() { iterations | wc -l; }
-stat() { "$bin" stats --broker "$url" 2>/dev/null | python3 -c "import json, sys; print(json.load(sys.stdin).get('$1', 0))"; }
+# One of the broker's counters (`gallop stats`), and whether it is above $2.
+broker_stat() { "$bin" stats --broker "$url" 2>/dev/null | python3 -c "import json, sys; print(json.load(sys.stdin).get('$1', 0))"; }
+stat_above() { [ "$(broker_stat "$1")" -gt "$2" ]; }
 # Waits until "$@" succeeds, at most $timeout seconds; prints the seconds it took.
 wait_for() {
   local timeout=$1 what=$2; shift 2
@@ -106,7 +108,7 @@ restarts() { docker inspect -f '{{.RestartCount}}' "$1"; }
 tag_newest() {
   local out
   for _ in 1 2 3 4 5 6 7 8; do
-    out=$("$bin" tag --broker "$url" --tag "$1" --version "$(stat latest_version)" 2>/dev/null | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["version"], d["sha256"])') && { echo "$out"; return 0; }
+    out=$("$bin" tag --broker "$url" --tag "$1" --version "$(broker_stat latest_version)" 2>/dev/null | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["version"], d["sha256"])') && { echo "$out"; return 0; }
   done
   return 1
 }
@@ -123,7 +125,7 @@ say "1. broker healthy after ${s}s (gallop health over the published port)"
 wait_for 60 "the learner's first snapshot" "$bin" tag --broker "$url" --tag robot-test --version 1 >/dev/null
 dc up -d --scale actor=3 >/dev/null 2>&1 || { dc up -d --scale actor=3; fail "docker-compose up --scale actor=3"; }
 s=$(wait_for 240 "3 training iterations" iterations_past 2)
-say "1. training: iteration $(last_iteration) ${s}s after the broker was healthy; $(stat ingest_streams) actor streams"
+say "1. training: iteration $(last_iteration) ${s}s after the broker was healthy; $(broker_stat ingest_streams) actor streams"
 "$venv/bin/python" cluster/reflection_check.py "127.0.0.1:$port" | sed 's/^/    /' || fail "generic gRPC client (grpcio-reflection) against the broker"
 for svc in broker:gallop_broker_chunks_accepted_total learner:gallop_learner_iteration actor:gallop_actor_env_steps_total; do
   ip=$(docker inspect -f '{{range .NetworkSettings.Networks}}{{.IPAddress}}{{end}}' "$(cid "${svc%%:*}")")
@@ -147,7 +149,7 @@ kill -9 "$(docker inspect -f '{{.State.Pid}}' "$a2")"
 s=$(wait_for 60 "the restart policy to bring the crashed actor 2 back" bash -c "[ \$(docker inspect -f '{{.RestartCount}}' $a2) -gt $r0 ] && [ \$(docker inspect -f '{{.State.Running}}' $a2) = true ]")
 s2=$(wait_for 60 "the crashed actor to log its new id" bash -c "[ \$(docker logs $a2 2>&1 | grep -c ': started') -ge 2 ]")
 [ "$(actor_ids "$a2" | sort -u | wc -l)" -ge 2 ] || fail "actor 2 came back with its old id"
-s3=$(wait_for 60 "3 actor streams" bash -c "[ \$($bin stats --broker $url | python3 -c 'import json,sys; print(json.load(sys.stdin)[\"ingest_streams\"])') -ge 3 ]")
+s3=$(wait_for 60 "3 actor streams" stat_above ingest_streams 2)
 n=$(last_iteration)
 wait_for 60 "training after the actors rejoined" iterations_past $((n + 1)) >/dev/null
 say "2. actor 2 crashed (kill -9 from the host): restarted by its policy after ${s}s, new id, 3 streams again after $((s + s2 + s3))s at most"
@@ -172,7 +174,7 @@ deploy=$(cid deploy)
 wait_for 60 "the deploy agent to run its policy" bash -c "docker logs $deploy 2>&1 | grep -q -- '-> Policy'" >/dev/null
 pin=$(tag_newest pinned) || fail "could not tag a version"
 pin_v=${pin% *}; pin_sha=${pin#* }
-v_before=$(stat latest_version)
+v_before=$(broker_stat latest_version)
 deploy_seen_before=$(docker logs "$deploy" 2>&1 | grep -o 'snapshot v[0-9]* verified' | tail -1 | tr -dc 0-9 || true)
 docker kill -s KILL "$(cid broker)" >/dev/null
 t_kill=$(date +%s)
@@ -192,8 +194,8 @@ PY
 nver=$(wc -l < /tmp/$proj.policies)
 n=$(last_iteration)
 s2=$(wait_for 120 "training again after the broker restart" iterations_past $((n + 1)))
-s3=$(wait_for 60 "3 actor streams after the broker restart" bash -c "[ \$($bin stats --broker $url | python3 -c 'import json,sys; print(json.load(sys.stdin)[\"ingest_streams\"])') -ge 3 ]")
-[ "$(stat latest_version)" -gt "$v_before" ] || fail "no new version after the broker restart"
+s3=$(wait_for 60 "3 actor streams after the broker restart" stat_above ingest_streams 2)
+[ "$(broker_stat latest_version)" -gt "$v_before" ] || fail "no new version after the broker restart"
 say "4. broker SIGKILL: healthy ${s}s after start; registry intact ($nver versions, every sha256 verified, tag pinned -> v$pin_v kept); learner training again ${s2}s later, 3 actor streams $((s2 + s3))s at most"
 
 # --- 5. learner SIGKILL ------------------------------------------------------------------
@@ -204,8 +206,8 @@ s=$(wait_for 120 "the learner to resume and train" iterations_past "$n_before")
 logs_have "$learner" 'resuming the run in /data/run' || fail "the restarted learner did not resume from its volume"
 check_consecutive >/dev/null || fail "after the learner's restart: $(check_consecutive 2>&1)"
 first_resumed=$(docker logs "$learner" 2>&1 | grep -o 'resumed .* at iteration [0-9]*' | tail -1 | grep -o '[0-9]*$' || true)
-v_now=$(stat latest_version)
-s2=$(wait_for 60 "a publish from the resumed learner" bash -c "[ \$($bin stats --broker $url | python3 -c 'import json,sys; print(json.load(sys.stdin)[\"latest_version\"])') -gt $v_now ]")
+v_now=$(broker_stat latest_version)
+s2=$(wait_for 60 "a publish from the resumed learner" stat_above latest_version "$v_now")
 say "5. learner SIGKILL after iteration $n_before: resumed from checkpoint iteration ${first_resumed:-?} (not 0), past $n_before ${s}s after start, publishing again; $(check_consecutive)"
 
 # --- 6. the robot side -------------------------------------------------------------------

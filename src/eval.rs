@@ -46,6 +46,9 @@ pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stoc
     let total = (seconds / policy_dt).ceil() as usize;
     let mut out = EvalResult::default();
     let mut done = 0;
+    // A term's mean per step as a fraction of its maximum (weight x policy dt).
+    let w = &cfg.env.rewards;
+    let frac = |per_step: f64, weight: f32| per_step / (weight as f64 * policy_dt as f64);
     while done < total {
         let steps = 50.min(total - done);
         let chunk = rollout.collect(&policy, 0, steps)?;
@@ -61,16 +64,15 @@ pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stoc
         }
         out.steps += ep.steps;
         done += steps;
-        let per_step: std::collections::BTreeMap<String, f64> = out.reward.iter().map(|(k, v)| (k.clone(), v / out.steps.max(1) as f64)).collect();
-        progress(done as f32 * policy_dt, crate::single_node::tracking_fraction(cfg, &per_step));
+        let sum = out.reward.get("tracking_lin_vel").copied().unwrap_or(0.0);
+        progress(done as f32 * policy_dt, frac(sum / out.steps.max(1) as f64, w.tracking_lin_vel));
     }
     let n = out.steps.max(1) as f64;
     out.reward.values_mut().for_each(|v| *v /= n);
     out.diag.values_mut().for_each(|v| *v /= n);
-    let w = &cfg.env.rewards;
-    let frac = |term: &str, weight: f32| out.reward.get(term).copied().unwrap_or(0.0) / (weight as f64 * policy_dt as f64);
-    out.tracking_lin_vel = crate::single_node::tracking_fraction(cfg, &out.reward);
-    out.tracking_ang_vel = frac("tracking_ang_vel", w.tracking_ang_vel);
+    let term = |t: &str| out.reward.get(t).copied().unwrap_or(0.0);
+    out.tracking_lin_vel = frac(term("tracking_lin_vel"), w.tracking_lin_vel);
+    out.tracking_ang_vel = frac(term("tracking_ang_vel"), w.tracking_ang_vel);
     Ok(out)
 }
 

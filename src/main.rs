@@ -347,8 +347,8 @@ async fn shutdown_signal() {
 }
 
 /// A flag set by [`shutdown_signal`], for the commands whose loops run on plain threads.
-fn stop_flag(rt: &tokio::runtime::Runtime) -> std::sync::Arc<std::sync::atomic::AtomicBool> {
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+fn stop_flag(rt: &tokio::runtime::Runtime) -> Arc<std::sync::atomic::AtomicBool> {
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let s2 = stop.clone();
     rt.spawn(async move {
         shutdown_signal().await;
@@ -374,15 +374,12 @@ fn check_cpu() -> Result<()> {
     Ok(())
 }
 
-/// A seed no other actor start is likely to share (clock and process id): replicas started
-/// from one compose or Kubernetes spec must not simulate the same episodes.
+/// A seed no other actor start is likely to share (clock and process id, through
+/// SplitMix64 so nearby clock values land far apart): replicas started from one compose or
+/// Kubernetes spec must not simulate the same episodes.
 fn fresh_seed() -> u64 {
     let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
-    let mut x = (t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32);
-    // splitmix64's finaliser spreads the nearby clock values apart.
-    x = (x ^ (x >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    x = (x ^ (x >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    (x ^ (x >> 31)) % 1_000_000
+    gallop_learner::rng::SplitMix64::new((t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32)).next_u64() % 1_000_000
 }
 
 fn main() -> Result<()> {
@@ -409,9 +406,10 @@ fn main() -> Result<()> {
                 eprintln!("gallop broker listening on {}", listener.local_addr()?);
                 let (ready_tx, ready) = tokio::sync::oneshot::channel();
                 let server = gallop_broker::server::run(listener, cfg.broker, &registry, |shared| drop(ready_tx.send(shared)), shutdown_signal());
+                // The broker's counters exist once it runs: the endpoint starts when it is ready.
                 let with_metrics = async {
-                    if let (Some(addr), Ok(shared)) = (metrics_listen, ready.await) {
-                        metrics::serve(&addr, Arc::new(metrics::Metrics::new(false, Some(shared), Vec::new()))).await?;
+                    if let Ok(shared) = ready.await {
+                        metrics::start(metrics_listen.as_deref(), || metrics::Metrics::new(false, Some(shared), Vec::new())).await?;
                     }
                     std::future::pending::<Result<()>>().await
                 };
@@ -501,9 +499,7 @@ fn main() -> Result<()> {
             let settings = single_node::actor_settings(&cfg, seed);
             rt.block_on(async {
                 let stats = Arc::new(gallop_actor::stream::ActorStats::default());
-                if let Some(addr) = metrics_listen {
-                    metrics::serve(&addr, Arc::new(metrics::Metrics::new(false, None, vec![stats.clone()]))).await?;
-                }
+                metrics::start(metrics_listen.as_deref(), || metrics::Metrics::new(false, None, vec![stats.clone()])).await?;
                 gallop_actor::stream::run_counted(broker, settings, stats, shutdown_signal()).await?;
                 anyhow::Ok(())
             })?;

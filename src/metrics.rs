@@ -242,8 +242,16 @@ impl Metrics {
     }
 }
 
+/// With `listen` given, builds the metrics and serves them there; None without.
+pub async fn start(listen: Option<&str>, make: impl FnOnce() -> Metrics) -> Result<Option<Arc<Metrics>>> {
+    let Some(addr) = listen else { return Ok(None) };
+    let metrics = Arc::new(make());
+    serve(addr, metrics.clone()).await?;
+    Ok(Some(metrics))
+}
+
 /// Serves `GET /metrics` on `addr` until the process ends; returns the bound address.
-pub async fn serve(addr: &str, metrics: Arc<Metrics>) -> Result<std::net::SocketAddr> {
+async fn serve(addr: &str, metrics: Arc<Metrics>) -> Result<std::net::SocketAddr> {
     let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("--metrics-listen {addr}: cannot bind"))?;
     let bound = listener.local_addr()?;
     let app = axum::Router::new().route(

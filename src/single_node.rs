@@ -78,7 +78,7 @@ pub fn actor_settings(cfg: &GallopConfig, k: u64) -> ActorSettings {
 
 /// The training log's velocity tracking as a fraction of its maximum (weight x control dt
 /// per step): the number the README quotes ("walks at 0.8").
-pub fn tracking_fraction(cfg: &GallopConfig, reward: &std::collections::BTreeMap<String, f64>) -> f64 {
+fn tracking_fraction(cfg: &GallopConfig, reward: &std::collections::BTreeMap<String, f64>) -> f64 {
     let max = cfg.env.rewards.tracking_lin_vel as f64 * (cfg.sim.dt * cfg.sim.decimation as f32) as f64;
     reward.get("tracking_lin_vel").copied().unwrap_or(0.0) / max.max(1e-12)
 }
@@ -145,9 +145,7 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
     let metrics = match metrics_listen {
         Some(addr) => {
             let shared = ready.await.context("the broker did not start")?;
-            let m = Arc::new(Metrics::new(true, Some(shared), actor_stats));
-            crate::metrics::serve(&addr, m.clone()).await?;
-            Some(m)
+            crate::metrics::start(Some(&addr), || Metrics::new(true, Some(shared), actor_stats)).await?
         }
         None => None,
     };
@@ -178,14 +176,7 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
 /// The learner as its own process.
 pub async fn learner(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, metrics_listen: Option<String>, shutdown: impl Future<Output = ()>) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
-    let metrics = match metrics_listen {
-        Some(addr) => {
-            let m = Arc::new(Metrics::new(true, None, Vec::new()));
-            crate::metrics::serve(&addr, m.clone()).await?;
-            Some(m)
-        }
-        None => None,
-    };
+    let metrics = crate::metrics::start(metrics_listen.as_deref(), || Metrics::new(true, None, Vec::new())).await?;
     let handle = run_learner_blocking(url, cfg, run_dir, resume, stop.clone(), metrics)?;
     tokio::pin!(handle);
     tokio::select! {

@@ -74,7 +74,7 @@ impl Registry {
             Err(e) => return Err(io(&ip)(e)),
         };
         let reg = Self { dir, index, keep: 0 };
-        reg.sweep_blobs();
+        reg.sweep();
         Ok(reg)
     }
 
@@ -84,22 +84,35 @@ impl Registry {
         self
     }
 
-    /// Drops versions past the retention bound from the index (tagged ones stay).
-    fn retain(&mut self) -> bool {
+    /// Drops versions past the retention bound from the index (tagged ones stay); returns
+    /// the digests of the blobs no remaining entry refers to.
+    fn retain(&mut self) -> Vec<String> {
         if self.keep == 0 || self.index.versions.len() <= self.keep {
-            return false;
+            return Vec::new();
         }
         let cut = self.index.versions[self.index.versions.len() - self.keep].version;
         let tagged: std::collections::BTreeSet<u64> = self.index.tags.values().copied().collect();
-        let before = self.index.versions.len();
-        self.index.versions.retain(|e| e.version >= cut || tagged.contains(&e.version));
-        self.index.versions.len() != before
+        let (kept, dropped): (Vec<Entry>, Vec<Entry>) = std::mem::take(&mut self.index.versions).into_iter().partition(|e| e.version >= cut || tagged.contains(&e.version));
+        self.index.versions = kept;
+        let mut orphaned: Vec<String> = dropped.into_iter().map(|e| e.sha256).filter(|sha| !self.index.versions.iter().any(|e| &e.sha256 == sha)).collect();
+        orphaned.sort();
+        orphaned.dedup();
+        orphaned
     }
 
-    /// Deletes the blobs no index entry refers to, and the temp files of writes a crash cut
-    /// short (`.index.json.tmp-*` beside the index, `.*.tmp-*` among the blobs). Failures
-    /// are logged: a stray file costs disk, not correctness.
-    fn sweep_blobs(&self) {
+    /// Deletes one blob; a failure is logged (a stray blob costs disk, not correctness,
+    /// and the next open sweeps it).
+    fn remove_blob(&self, sha: &str) {
+        let path = self.blob_path(sha);
+        if let Err(e) = std::fs::remove_file(&path) {
+            tracing::warn!("registry: cannot remove {}: {e}", path.display());
+        }
+    }
+
+    /// At open: deletes the blobs no index entry refers to (a crash between saving the index
+    /// and deleting a dropped version's blob) and the temp files of writes a crash cut short
+    /// (`.index.json.tmp-*` beside the index, `.*.tmp-*` among the blobs).
+    fn sweep(&self) {
         if let Ok(dir) = std::fs::read_dir(&self.dir) {
             for f in dir.flatten() {
                 let name = f.file_name().to_string_lossy().into_owned();
@@ -163,10 +176,10 @@ impl Registry {
         for t in &snap.tags {
             self.index.tags.insert(t.clone(), version);
         }
-        let pruned = self.retain();
+        let orphaned = self.retain();
         self.save_index()?;
-        if pruned {
-            self.sweep_blobs();
+        for sha in &orphaned {
+            self.remove_blob(sha);
         }
         Ok(self.info(version).expect("just added"))
     }

@@ -34,14 +34,16 @@ impl Peer {
 
     fn refresh(&mut self, now: Instant) {
         self.resolved_at = Some(now);
-        match self.name.to_socket_addrs().map(|mut it| it.find(|a| a.is_ipv4()).or_else(|| self.name.to_socket_addrs().ok()?.next())) {
-            Ok(Some(a)) => {
+        // An IPv4 address first (the UDP socket is bound on 0.0.0.0), else whatever resolves.
+        let addrs: Vec<SocketAddr> = self.name.to_socket_addrs().map(|it| it.collect()).unwrap_or_default();
+        match addrs.iter().find(|a| a.is_ipv4()).or(addrs.first()).copied() {
+            Some(a) => {
                 if self.addr != Some(a) {
                     tracing::info!("peer {} is at {a}", self.name);
                 }
                 self.addr = Some(a);
             }
-            Ok(None) | Err(_) => {
+            None => {
                 if self.addr.is_some() {
                     tracing::warn!("peer {} no longer resolves", self.name);
                 }
