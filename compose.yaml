@@ -12,6 +12,16 @@
 # deploy --broker` and generic gRPC clients (health, reflection). The broker, learner and
 # actors serve Prometheus metrics on port 9100 of the private network (GET /metrics).
 # cluster/README.md has more.
+#
+# Secure by default: every gRPC link is TLS with bearer tokens per role, and snapshots are
+# signed by the learner and verified by actors and the deploy agent
+# (configs/cluster/secure.toml, merged over the preset). The credentials are files in
+# ${GALLOP_SECRETS:-./cluster/secrets}, mounted at /secrets; make test ones with
+#
+#   gallop certs --out cluster/secrets && gallop keygen --out cluster/secrets
+#   chmod -R a+rX cluster/secrets      # the containers run as uid 10001
+#
+# (a real deployment gives each service only the files its role reads).
 
 x-gallop: &gallop
   image: ${GALLOP_IMAGE:-gallop:local}
@@ -22,14 +32,15 @@ x-gallop: &gallop
 services:
   broker:
     <<: *gallop
-    command: ["broker", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--listen", "0.0.0.0:50051", "--registry", "/data/registry", "--metrics-listen", "0.0.0.0:9100"]
+    command: ["broker", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--config", "/configs/cluster/secure.toml", "--listen", "0.0.0.0:50051", "--registry", "/data/registry", "--metrics-listen", "0.0.0.0:9100"]
     volumes:
       - ./configs:/configs:ro
+      - ${GALLOP_SECRETS:-./cluster/secrets}:/secrets:ro
       - registry:/data/registry
     ports:
       - "127.0.0.1:${GALLOP_BROKER_PORT:-50051}:50051"
     healthcheck:
-      test: ["CMD", "/usr/local/bin/gallop", "health", "http://127.0.0.1:50051"]
+      test: ["CMD", "/usr/local/bin/gallop", "health", "https://127.0.0.1:50051", "--config", "/configs/cluster/secure.toml"]
       interval: 2s
       timeout: 5s
       retries: 15
@@ -40,9 +51,10 @@ services:
   learner:
     <<: *gallop
     # --auto-resume: a restarted learner continues from the checkpoint on its volume.
-    command: ["learner", "--broker", "http://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--run-dir", "/data/run", "--auto-resume", "--metrics-listen", "0.0.0.0:9100"]
+    command: ["learner", "--broker", "https://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--config", "/configs/cluster/secure.toml", "--run-dir", "/data/run", "--auto-resume", "--metrics-listen", "0.0.0.0:9100"]
     volumes:
       - ./configs:/configs:ro
+      - ${GALLOP_SECRETS:-./cluster/secrets}:/secrets:ro
       - run:/data/run
     depends_on:
       broker:
@@ -57,9 +69,10 @@ services:
     # No --seed: each replica (and each restart) draws a fresh seed and a new actor id.
     # Episodes (actor.record_every) go to the learner's run folder: episodes/ beside its
     # metrics.jsonl and tb/.
-    command: ["actor", "--broker", "http://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--metrics-listen", "0.0.0.0:9100", "--record-dir", "/data/run/episodes"]
+    command: ["actor", "--broker", "https://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--config", "/configs/cluster/secure.toml", "--metrics-listen", "0.0.0.0:9100", "--record-dir", "/data/run/episodes"]
     volumes:
       - ./configs:/configs:ro
+      - ${GALLOP_SECRETS:-./cluster/secrets}:/secrets:ro
       - run:/data/run
     depends_on:
       broker:
@@ -86,7 +99,10 @@ services:
     # simulation sharing the machine's cores with training, where starting and stopping
     # containers has delayed its state by 50 ms on 2 cores; 250 ms still damps a lost robot
     # well inside its own 1 s watchdog.
-    command: ["deploy", "--broker", "http://broker:50051", "--tag", "${GALLOP_DEPLOY_TAG:-latest}", "--robot", "sim-robot:43893", "--state-listen", "0.0.0.0:43897", "--max-state-age-ms", "250"]
+    command: ["deploy", "--broker", "https://broker:50051", "--config", "/configs/cluster/secure.toml", "--tag", "${GALLOP_DEPLOY_TAG:-latest}", "--robot", "sim-robot:43893", "--state-listen", "0.0.0.0:43897", "--max-state-age-ms", "250"]
+    volumes:
+      - ./configs:/configs:ro
+      - ${GALLOP_SECRETS:-./cluster/secrets}:/secrets:ro
     depends_on:
       broker:
         condition: service_healthy

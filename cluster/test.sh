@@ -51,8 +51,21 @@ port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0));
 # The deploy agent follows a tag of the test's own: the test points it at version 1, the
 # learner's initial policy (its seed is fixed, and it stands the sim-robot up), so what the
 # robot does does not hang on how far a tiny training run got.
-export GALLOP_CONFIG=cluster/test.toml GALLOP_BROKER_PORT=$port GALLOP_LOG=info GALLOP_IMAGE=gallop:local GALLOP_DEPLOY_TAG=robot-test
-url="http://127.0.0.1:$port"
+# Secure by default: test credentials (gallop certs, gallop keygen) mounted at /secrets and
+# readable by the containers' uid; the host's own calls use the same files through a config
+# naming their host paths.
+secrets=$(mktemp -d "/tmp/$proj.secrets.XXXX")
+"$bin" certs --out "$secrets" >/dev/null && "$bin" keygen --out "$secrets" >/dev/null || fail "gallop certs / keygen"
+chmod -R a+rX "$secrets"
+cat > "$secrets/host.toml" <<TOML
+[security.tokens]
+admin = { file = "$secrets/tokens/admin.token" }
+[security.tls]
+ca = "$secrets/ca.pem"
+TOML
+sec=(--config "$secrets/host.toml")
+export GALLOP_CONFIG=cluster/test.toml GALLOP_BROKER_PORT=$port GALLOP_LOG=info GALLOP_IMAGE=gallop:local GALLOP_DEPLOY_TAG=robot-test GALLOP_SECRETS=$secrets
+url="https://127.0.0.1:$port"
 dc() { "${compose_bin[@]}" -p "$proj" -f "$root/compose.yaml" "$@"; }
 cleanup() {
   rc=$?
@@ -62,6 +75,7 @@ cleanup() {
     dc logs --no-color --tail 25 2>&1 | sed 's/^/    /' || true
   fi
   dc down -v --remove-orphans -t 5 >/dev/null 2>&1 || true
+  rm -rf "$secrets"
   say "cleaned up (project $proj); exit $rc"
 }
 trap cleanup EXIT
@@ -78,7 +92,7 @@ for line in sys.stdin:
 last_iteration() { iterations | tail -1; }
 count_iterations() { iterations | wc -l; }
 # One of the broker's counters (`gallop stats`), and whether it is above $2.
-broker_stat() { "$bin" stats --broker "$url" 2>/dev/null | python3 -c "import json, sys; print(json.load(sys.stdin).get('$1', 0))"; }
+broker_stat() { "$bin" stats --broker "$url" "${sec[@]}" 2>/dev/null | python3 -c "import json, sys; print(json.load(sys.stdin).get('$1', 0))"; }
 stat_above() { [ "$(broker_stat "$1")" -gt "$2" ]; }
 # Waits until "$@" succeeds, at most $timeout seconds; prints the seconds it took.
 wait_for() {
@@ -108,7 +122,7 @@ restarts() { docker inspect -f '{{.RestartCount}}' "$1"; }
 tag_newest() {
   local out
   for _ in 1 2 3 4 5 6 7 8; do
-    out=$("$bin" tag --broker "$url" --tag "$1" --version "$(broker_stat latest_version)" 2>/dev/null | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["version"], d["sha256"])') && { echo "$out"; return 0; }
+    out=$("$bin" tag --broker "$url" "${sec[@]}" --tag "$1" --version "$(broker_stat latest_version)" 2>/dev/null | python3 -c 'import json,sys; d=json.load(sys.stdin); print(d["version"], d["sha256"])') && { echo "$out"; return 0; }
   done
   return 1
 }
@@ -120,18 +134,21 @@ logs_have() { docker logs "$1" > "/tmp/$proj.grep.log" 2>&1; grep -q -- "$2" "/t
 # Everything but the actors first: the learner publishes its initial policy (version 1) and
 # waits for data, so the robot's tag names it before retention could drop it.
 dc up -d broker learner sim-robot deploy >/dev/null 2>&1 || { dc up -d broker learner sim-robot deploy; fail "docker-compose up"; }
-s=$(wait_for 120 "the broker to be healthy" "$bin" health "$url")
+s=$(wait_for 120 "the broker to be healthy" "$bin" health "$url" "${sec[@]}")
 say "1. broker healthy after ${s}s (gallop health over the published port)"
-wait_for 60 "the learner's first snapshot" "$bin" tag --broker "$url" --tag robot-test --version 1 >/dev/null
+wait_for 60 "the learner's first snapshot" "$bin" tag --broker "$url" "${sec[@]}" --tag robot-test --version 1 >/dev/null
 dc up -d --scale actor=3 >/dev/null 2>&1 || { dc up -d --scale actor=3; fail "docker-compose up --scale actor=3"; }
 s=$(wait_for 240 "3 training iterations" iterations_past 2)
 say "1. training: iteration $(last_iteration) ${s}s after the broker was healthy; $(broker_stat ingest_streams) actor streams"
-"$venv/bin/python" cluster/reflection_check.py "127.0.0.1:$port" | sed 's/^/    /' || fail "generic gRPC client (grpcio-reflection) against the broker"
+"$venv/bin/python" cluster/reflection_check.py "127.0.0.1:$port" "$secrets/ca.pem" "$secrets/tokens/admin.token" | sed 's/^/    /' || fail "generic gRPC client (grpcio-reflection) against the broker"
 for svc in broker:gallop_broker_chunks_accepted_total learner:gallop_learner_iteration actor:gallop_actor_env_steps_total; do
   ip=$(docker inspect -f '{{range .NetworkSettings.Networks}}{{.IPAddress}}{{end}}' "$(cid "${svc%%:*}")")
   python3 -c 'import sys, urllib.request; sys.stdout.write(urllib.request.urlopen(sys.argv[1], timeout=5).read().decode())' "http://$ip:9100/metrics" > "/tmp/$proj.metrics" && grep -q "^${svc#*:} " "/tmp/$proj.metrics" || fail "${svc%%:*}: no ${svc#*:} on http://$ip:9100/metrics"
 done
 say "1. metrics: broker, learner and actor serve /metrics on port 9100 of the private network"
+logs_have "$(cid deploy)" "accepting snapshots signed by" || fail "the deploy agent does not pin the signing key"
+denied=$(broker_stat denied_by_reason)
+say "1. security: TLS on every link, tokens per role, signed snapshots pinned by the deploy agent; refused so far: $denied"
 
 # --- 2. actors killed ---------------------------------------------------------------------
 a1=$(cid actor 1); a2=$(cid actor 2)
@@ -180,8 +197,8 @@ docker kill -s KILL "$(cid broker)" >/dev/null
 t_kill=$(date +%s)
 sleep 5
 docker start "$(cid broker)" >/dev/null
-s=$(wait_for 60 "the broker to be healthy again" "$bin" health "$url")
-"$bin" policies --broker "$url" --verify > /tmp/$proj.policies || fail "registry verification after the broker's SIGKILL: $(cat /tmp/$proj.policies)"
+s=$(wait_for 60 "the broker to be healthy again" "$bin" health "$url" "${sec[@]}")
+"$bin" policies --broker "$url" "${sec[@]}" --verify > /tmp/$proj.policies || fail "registry verification after the broker's SIGKILL: $(cat /tmp/$proj.policies)"
 python3 - "$pin_v" "$pin_sha" /tmp/$proj.policies <<'PY' || fail "the pinned tag did not survive the broker's SIGKILL"
 import json, sys
 v, sha, path = int(sys.argv[1]), sys.argv[2], sys.argv[3]

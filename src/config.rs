@@ -1,11 +1,12 @@
 //! The run configuration: one TOML file whose sections each crate owns.
 //!
 //! `[run]` belongs to the binary; `[sim]`, `[env]`, `[actor]` to the actor; `[learner]` to
-//! the learner; `[broker]` to the broker; `[table]` to the binary's Table I harness. Unknown keys are errors (a typo never passes
+//! the learner; `[broker]` to the broker; `[security]` to gallop-proto (tokens, TLS, snapshot
+//! keys: every process reads it); `[table]` to the binary's Table I harness. Unknown keys are errors (a typo never passes
 //! silently), and every error names the file and the key.
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// The embedded default (`configs/train/flat.toml`), used when no `--config` is given.
 pub const DEFAULT_CONFIG: &str = include_str!("../configs/train/flat.toml");
@@ -44,6 +45,9 @@ pub struct GallopConfig {
     pub broker: gallop_broker::BrokerConfig,
     /// The Table I harness (`gallop eval --table`).
     pub table: crate::table::TableConfig,
+    /// Tokens per role, TLS files, snapshot signing and trust (gallop-proto's section:
+    /// every process dials or serves through it).
+    pub security: gallop_proto::security::SecurityConfig,
 }
 
 impl GallopConfig {
@@ -68,6 +72,24 @@ impl GallopConfig {
                 Ok(cfg)
             }
         }
+    }
+
+    /// Loads several files, each merged over the ones before it key by key (as `extends`
+    /// does): a preset, then what a deployment adds, e.g. a `[security]` file. None: the
+    /// embedded default.
+    pub fn load_layers(paths: &[PathBuf]) -> Result<Self> {
+        let Some((first, rest)) = paths.split_first() else { return Self::load(None) };
+        if rest.is_empty() {
+            return Self::load(Some(first));
+        }
+        let mut value = load_merged(first, 0)?;
+        for p in rest {
+            merge(&mut value, load_merged(p, 0)?);
+        }
+        let origin = paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" + ");
+        let cfg: GallopConfig = value.try_into().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        cfg.validate().with_context(|| origin.clone())?;
+        Ok(cfg)
     }
 
     /// Value checks serde cannot express; errors name the key.

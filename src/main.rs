@@ -11,6 +11,7 @@
 //! - `gallop bench ...`: benchmarks next to their peers.
 //! - `gallop health` / `policies` / `stats`: operator clients (health checks in containers).
 mod bench;
+mod certs;
 mod bench_inference;
 mod bench_learner;
 mod chart;
@@ -32,6 +33,7 @@ use anyhow::{Context, Result};
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use clap::{Args, Parser, Subcommand};
 use config::GallopConfig;
+use gallop_proto::security::Role;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -48,9 +50,10 @@ enum Cmd {
     Train(RunArgs),
     /// Run the broker (trajectory ingest, policy registry, fetch API).
     Broker {
-        /// Config file.
+        /// Config file(s); each later one merges over the ones before it, key by key (e.g. a
+        /// preset, then a `[security]` file).
         #[arg(long)]
-        config: Option<PathBuf>,
+        config: Vec<PathBuf>,
         /// Listen address (overrides broker.listen).
         #[arg(long)]
         listen: Option<String>,
@@ -71,6 +74,10 @@ enum Cmd {
         /// Seconds before giving up.
         #[arg(long, default_value_t = 3.0)]
         timeout_s: f64,
+        /// Config file(s); each later one merges over the ones before it, key by key (e.g. a
+        /// preset, then a `[security]` file).
+        #[arg(long)]
+        config: Vec<PathBuf>,
     },
     /// The broker's registry: every version and its tags, one JSON object per line.
     Policies {
@@ -80,12 +87,20 @@ enum Cmd {
         /// Fetch every version and check its sha256 (exits 1 if any fails).
         #[arg(long)]
         verify: bool,
+        /// Config file(s); each later one merges over the ones before it, key by key (e.g. a
+        /// preset, then a `[security]` file).
+        #[arg(long)]
+        config: Vec<PathBuf>,
     },
     /// The broker's counters as JSON.
     Stats {
         /// Broker URL.
         #[arg(long)]
         broker: String,
+        /// Config file(s); each later one merges over the ones before it, key by key (e.g. a
+        /// preset, then a `[security]` file).
+        #[arg(long)]
+        config: Vec<PathBuf>,
     },
     /// Point a registry tag (e.g. `promoted`) at a version.
     Tag {
@@ -98,6 +113,32 @@ enum Cmd {
         /// The version it names.
         #[arg(long)]
         version: u64,
+        /// Config file(s); each later one merges over the ones before it, key by key (e.g. a
+        /// preset, then a `[security]` file).
+        #[arg(long)]
+        config: Vec<PathBuf>,
+    },
+    /// Test credentials for a secure cluster: a CA, the broker's certificate (for the names
+    /// given, plus localhost and 127.0.0.1), a client certificate for mutual TLS, and one
+    /// random bearer token per role.
+    Certs {
+        /// Output folder (ca.pem, broker.pem, broker.key, client.pem, client.key,
+        /// tokens/<role>.token).
+        #[arg(long)]
+        out: PathBuf,
+        /// Host names the broker's certificate is valid for (besides localhost, 127.0.0.1).
+        #[arg(long, default_values_t = ["broker".to_string()])]
+        san: Vec<String>,
+    },
+    /// An ed25519 key pair for signing snapshots: OUT/NAME.key (the learner's secret) and
+    /// OUT/NAME.pub (what actors and deploy agents trust).
+    Keygen {
+        /// Output folder.
+        #[arg(long)]
+        out: PathBuf,
+        /// File name stem.
+        #[arg(long, default_value = "signing")]
+        name: String,
     },
     /// Run the learner against a broker.
     Learner {
@@ -202,6 +243,10 @@ enum Cmd {
         /// Record what the agent saw and sent (joints, IMU attitude, depth, phases) as MCAP.
         #[arg(long)]
         record: Option<PathBuf>,
+        /// Config file(s); each later one merges over the ones before it, key by key (e.g. a
+        /// preset, then a `[security]` file).
+        #[arg(long)]
+        config: Vec<PathBuf>,
     },
     /// One simulated Lite3 speaking the robot side of the MotionSDK UDP protocol.
     SimRobot {
@@ -235,9 +280,10 @@ enum Cmd {
         /// Broker URL.
         #[arg(long)]
         broker: String,
-        /// Config file.
+        /// Config file(s); each later one merges over the ones before it, key by key (e.g. a
+        /// preset, then a `[security]` file).
         #[arg(long)]
-        config: Option<PathBuf>,
+        config: Vec<PathBuf>,
         /// Seed of this actor (default: a fresh one per start, so replicas differ).
         #[arg(long)]
         seed: Option<u64>,
@@ -292,9 +338,11 @@ impl From<TableArgs> for eval::TableOptions {
 /// The flags of a training run (single node or learner process).
 #[derive(Args)]
 struct RunArgs {
-    /// Config file (TOML); the embedded configs/train/flat.toml when absent.
+    /// Config file (TOML); the embedded configs/train/flat.toml when absent. Given more
+    /// than once, each later file merges over the ones before it, key by key (e.g. a
+    /// preset, then a `[security]` file).
     #[arg(long)]
-    config: Option<PathBuf>,
+    config: Vec<PathBuf>,
     /// Run folder (snapshots/, checkpoints/, metrics.jsonl). Default runs/<timestamp>.
     #[arg(long)]
     run_dir: Option<PathBuf>,
@@ -322,7 +370,7 @@ impl RunArgs {
             eprintln!("gallop: resuming the run in {}", dir.display());
             self.resume = Some(dir.clone());
         }
-        single_node::resolve(self.config.as_deref(), self.run_dir.clone(), self.iterations, self.resume.clone())
+        single_node::resolve(&self.config, self.run_dir.clone(), self.iterations, self.resume.clone())
     }
 }
 
@@ -377,6 +425,11 @@ enum BenchCmd {
         #[arg(long)]
         no_peer: bool,
     },
+}
+
+/// How an operator command dials: the config's admin token and TLS files.
+fn admin(config: Vec<PathBuf>, url: &str) -> Result<gallop_proto::client::Broker> {
+    Ok(GallopConfig::load_layers(&config)?.security.broker(url, Role::Admin)?)
 }
 
 fn init_tracing() {
@@ -464,14 +517,14 @@ fn main() -> Result<()> {
             rt.block_on(single_node::train(cfg, run_dir, resume_ckpt, run.metrics_listen, shutdown_signal()))
         }
         Cmd::Broker { config, listen, registry, metrics_listen } => {
-            let cfg = GallopConfig::load(config.as_deref())?;
+            let cfg = GallopConfig::load_layers(&config)?;
             let addr = listen.unwrap_or(cfg.broker.listen.clone());
             let registry = registry.unwrap_or_else(|| PathBuf::from(if cfg.broker.registry_dir.is_empty() { "registry" } else { &cfg.broker.registry_dir }));
             rt.block_on(async move {
                 let listener = tokio::net::TcpListener::bind(&addr).await.with_context(|| format!("bind {addr}"))?;
                 eprintln!("gallop broker listening on {}", listener.local_addr()?);
                 let (ready_tx, ready) = tokio::sync::oneshot::channel();
-                let server = gallop_broker::server::run(listener, cfg.broker, &registry, |shared| drop(ready_tx.send(shared)), shutdown_signal());
+                let server = gallop_broker::server::run(listener, cfg.broker, &cfg.security, &registry, |shared| drop(ready_tx.send(shared)), shutdown_signal());
                 // The broker's counters exist once it runs: the endpoint starts when it is ready.
                 let with_metrics = async {
                     if let Ok(shared) = ready.await {
@@ -486,10 +539,27 @@ fn main() -> Result<()> {
                 Ok(())
             })
         }
-        Cmd::Health { url, service, timeout_s } => rt.block_on(ops::health(&url, &service, std::time::Duration::from_secs_f64(timeout_s))),
-        Cmd::Policies { broker, verify } => rt.block_on(ops::policies(&broker, verify)),
-        Cmd::Stats { broker } => rt.block_on(ops::stats(&broker)),
-        Cmd::Tag { broker, tag, version } => rt.block_on(ops::tag(&broker, &tag, version)),
+        Cmd::Health { url, service, timeout_s, config } => {
+            // Health is open: TLS settings only, no token.
+            let mut security = GallopConfig::load_layers(&config)?.security;
+            security.tokens = Default::default();
+            rt.block_on(ops::health(&security.broker(&url, Role::Admin)?, &service, std::time::Duration::from_secs_f64(timeout_s)))
+        }
+        Cmd::Policies { broker, verify, config } => rt.block_on(ops::policies(&admin(config, &broker)?, verify)),
+        Cmd::Stats { broker, config } => rt.block_on(ops::stats(&admin(config, &broker)?)),
+        Cmd::Tag { broker, tag, version, config } => rt.block_on(ops::tag(&admin(config, &broker)?, &tag, version)),
+        Cmd::Certs { out, san } => {
+            for f in certs::write(&out, &san)? {
+                println!("{}", f.display());
+            }
+            Ok(())
+        }
+        Cmd::Keygen { out, name } => {
+            for f in certs::keygen(&out, &name)? {
+                println!("{}", f.display());
+            }
+            Ok(())
+        }
         Cmd::Learner { broker, mut run } => {
             let (cfg, run_dir, resume_ckpt) = run.resolve()?;
             rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, run.metrics_listen, shutdown_signal()))
@@ -518,7 +588,7 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command, command_listen, depth_listen, depth_file, max_state_age_ms, record } => {
+        Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command, command_listen, depth_listen, depth_file, max_state_age_ms, record, config } => {
             anyhow::ensure!(command.len() == 3, "--command takes v_x,v_y,yaw_rate");
             let stop = stop_flag(&rt);
             let (p, updates) = match (policy, broker) {
@@ -533,9 +603,15 @@ fn main() -> Result<()> {
                     (p, None)
                 }
                 (None, Some(url)) => {
+                    let cfg = GallopConfig::load_layers(&config)?;
+                    let broker = cfg.security.broker(&url, Role::Deploy)?;
+                    let trust = single_node::trust(&cfg)?;
+                    if trust.enabled() {
+                        eprintln!("deploy: accepting snapshots signed by {:?} only", trust.ids());
+                    }
                     let (tx, rx) = std::sync::mpsc::channel();
                     let s3 = stop.clone();
-                    std::thread::spawn(move || gallop_deploy::fetch::watch(url, tag, tx, s3, std::time::Duration::from_secs(2)));
+                    std::thread::spawn(move || gallop_deploy::fetch::watch(broker, tag, trust, tx, s3, std::time::Duration::from_secs(2)));
                     eprintln!("deploy: waiting for the first verified snapshot...");
                     let (v, p) = rx.recv().context("policy watch ended before any snapshot")?;
                     eprintln!("deploy: running snapshot v{v}");
@@ -586,10 +662,12 @@ fn main() -> Result<()> {
             Ok(())
         }
         Cmd::Actor { broker, config, seed, metrics_listen, record_dir } => {
-            let cfg = GallopConfig::load(config.as_deref())?;
+            let cfg = GallopConfig::load_layers(&config)?;
             let seed = seed.unwrap_or_else(fresh_seed);
             let mut settings = single_node::actor_settings(&cfg, seed);
             settings.record_dir = record_dir;
+            settings.trust = single_node::trust(&cfg)?;
+            let broker = cfg.security.broker(&broker, Role::Actor)?;
             rt.block_on(async {
                 let stats = Arc::new(gallop_actor::stream::ActorStats::default());
                 metrics::start(metrics_listen.as_deref(), || metrics::Metrics::new(false, None, vec![stats.clone()])).await?;

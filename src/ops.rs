@@ -7,8 +7,12 @@
 //!   retention dropped between the listing and its fetch is left out, not failed).
 //! - `gallop stats --broker URL`: the broker's counters as JSON.
 //! - `gallop tag --broker URL --tag T --version V`: points a tag at a version.
+//!
+//! Each dials as the `admin` role of the config's `[security]` (its token, its TLS files);
+//! `health` needs no token.
 use anyhow::{Context, Result, bail};
 use gallop_proto::MAX_MESSAGE_BYTES;
+use gallop_proto::client::{Broker, Channel};
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
 use gallop_proto::pb::{GetPolicyRequest, ListRequest, SetTagRequest, StatsRequest, get_policy_request};
@@ -18,14 +22,16 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 
 /// A connected channel, or an error naming the URL (operator commands fail fast).
-async fn connect(url: &str, timeout: Duration) -> Result<tonic::transport::Channel> {
-    let ep = gallop_proto::client::endpoint(url)?.connect_timeout(timeout).timeout(timeout);
-    ep.connect().await.with_context(|| format!("{url}: cannot connect"))
+async fn connect(broker: &Broker, timeout: Duration) -> Result<Channel> {
+    let ep = broker.endpoint()?.connect_timeout(timeout).timeout(timeout);
+    let ch = ep.connect().await.with_context(|| format!("{}: cannot connect", broker.url))?;
+    Ok(broker.wrap(ch))
 }
 
 /// grpc.health.v1 `Check` of `service` ("" = the whole server): Ok only on SERVING.
-pub async fn health(url: &str, service: &str, timeout: Duration) -> Result<()> {
-    let mut client = HealthClient::new(connect(url, timeout).await?);
+pub async fn health(broker: &Broker, service: &str, timeout: Duration) -> Result<()> {
+    let url = &broker.url;
+    let mut client = HealthClient::new(connect(broker, timeout).await?);
     let reply = client.check(HealthCheckRequest { service: service.to_string() }).await.with_context(|| format!("{url}: health check of {service:?}"))?;
     let status = reply.into_inner().status();
     if status != ServingStatus::Serving {
@@ -37,8 +43,9 @@ pub async fn health(url: &str, service: &str, timeout: Duration) -> Result<()> {
 
 /// Prints every registry version as a JSON line; with `verify`, fetches each and checks
 /// its digest (the broker re-reads the blob from disk for every Get).
-pub async fn policies(url: &str, verify: bool) -> Result<()> {
-    let ch = connect(url, Duration::from_secs(10)).await?;
+pub async fn policies(broker: &Broker, verify: bool) -> Result<()> {
+    let url = &broker.url;
+    let ch = connect(broker, Duration::from_secs(10)).await?;
     let mut client = PolicyFetchClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES);
     let list = client.list(ListRequest {}).await.with_context(|| format!("{url}: List"))?.into_inner().policies;
     let mut bad = 0;
@@ -72,21 +79,23 @@ pub async fn policies(url: &str, verify: bool) -> Result<()> {
 }
 
 /// Whether the registry lists `version` now.
-async fn still_listed(client: &mut PolicyFetchClient<tonic::transport::Channel>, version: u64) -> Result<bool> {
+async fn still_listed(client: &mut PolicyFetchClient<Channel>, version: u64) -> Result<bool> {
     Ok(client.list(ListRequest {}).await?.into_inner().policies.iter().any(|p| p.version == version))
 }
 
 /// Prints the broker's counters as one JSON object.
-pub async fn stats(url: &str) -> Result<()> {
-    let mut client = TrajectoriesClient::new(connect(url, Duration::from_secs(10)).await?);
+pub async fn stats(broker: &Broker) -> Result<()> {
+    let url = &broker.url;
+    let mut client = TrajectoriesClient::new(connect(broker, Duration::from_secs(10)).await?);
     let s = client.stats(StatsRequest {}).await.with_context(|| format!("{url}: Stats"))?.into_inner();
     println!("{}", serde_json::to_string(&s)?);
     Ok(())
 }
 
 /// Points `tag` at `version` and prints the version's info as JSON.
-pub async fn tag(url: &str, tag: &str, version: u64) -> Result<()> {
-    let mut client = PolicyFetchClient::new(connect(url, Duration::from_secs(10)).await?);
+pub async fn tag(broker: &Broker, tag: &str, version: u64) -> Result<()> {
+    let url = &broker.url;
+    let mut client = PolicyFetchClient::new(connect(broker, Duration::from_secs(10)).await?);
     let info = client.set_tag(SetTagRequest { tag: tag.to_string(), version }).await.with_context(|| format!("{url}: SetTag {tag} -> v{version}"))?.into_inner();
     println!("{}", serde_json::to_string(&info)?);
     Ok(())

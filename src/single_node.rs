@@ -5,22 +5,24 @@ use gallop_actor::robot::RobotModel;
 use gallop_actor::stream::ActorSettings;
 use gallop_learner::export::{ManifestInputs, manifest};
 use gallop_learner::runner::{IterationLog, RunnerSettings};
+use gallop_proto::client::Broker;
 use gallop_proto::pb::Manifest;
+use gallop_proto::security::Role;
+use gallop_proto::signing::{SigningKey, Trust};
 use crate::metrics::Metrics;
 use crate::progress::Progress;
 use gallop_actor::stream::ActorStats;
 use std::future::Future;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Config, run folder and checkpoint from the CLI flags. `--resume DIR` reuses DIR's saved
 /// config (unless `--config` overrides it) and its `checkpoints/latest.bin`.
-pub fn resolve(config: Option<&Path>, run_dir: Option<PathBuf>, iterations: Option<u64>, resume: Option<PathBuf>) -> Result<(GallopConfig, PathBuf, Option<PathBuf>)> {
-    let mut cfg = match (&resume, config) {
-        (_, Some(c)) => GallopConfig::load(Some(c))?,
-        (Some(dir), None) if dir.join("config.toml").exists() => GallopConfig::load(Some(&dir.join("config.toml")))?,
-        _ => GallopConfig::load(None)?,
+pub fn resolve(config: &[PathBuf], run_dir: Option<PathBuf>, iterations: Option<u64>, resume: Option<PathBuf>) -> Result<(GallopConfig, PathBuf, Option<PathBuf>)> {
+    let mut cfg = match &resume {
+        Some(dir) if config.is_empty() && dir.join("config.toml").exists() => GallopConfig::load(Some(&dir.join("config.toml")))?,
+        _ => GallopConfig::load_layers(config)?,
     };
     if let Some(n) = iterations {
         cfg.run.iterations = n;
@@ -73,7 +75,20 @@ pub fn robot_manifest(cfg: &GallopConfig) -> Result<Manifest> {
 
 /// Settings of actor number `k`.
 pub fn actor_settings(cfg: &GallopConfig, k: u64) -> ActorSettings {
-    ActorSettings { sim: cfg.sim.clone(), env: cfg.env.clone(), actor: cfg.actor.clone(), seed: cfg.run.seed + 1000 * k, record_dir: None }
+    ActorSettings { sim: cfg.sim.clone(), env: cfg.env.clone(), actor: cfg.actor.clone(), seed: cfg.run.seed + 1000 * k, record_dir: None, trust: Trust::default() }
+}
+
+/// The snapshot keys the config trusts (`[security.signing] trusted`).
+pub fn trust(cfg: &GallopConfig) -> Result<Trust> {
+    Ok(Trust::load(&cfg.security.signing.trusted)?)
+}
+
+/// The learner's signing key (`[security.signing] key`), if the config names one.
+pub fn signer(cfg: &GallopConfig) -> Result<Option<Arc<SigningKey>>> {
+    let Some(secret) = &cfg.security.signing.key else { return Ok(None) };
+    let text = secret.lines("signing.key")?.join("");
+    let origin = if secret.file.is_empty() { format!("${}", secret.env) } else { secret.file.clone() };
+    Ok(Some(Arc::new(SigningKey::from_hex(&text, &origin)?)))
 }
 
 /// The training log's velocity tracking as a fraction of its maximum (weight x control dt
@@ -93,15 +108,23 @@ fn describe(cfg: &GallopConfig, l: &IterationLog) -> String {
     )
 }
 
-fn run_learner_blocking(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, stop: Arc<AtomicBool>, metrics: Option<Arc<Metrics>>) -> Result<tokio::task::JoinHandle<Result<()>>> {
+fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, stop: Arc<AtomicBool>, metrics: Option<Arc<Metrics>>) -> Result<tokio::task::JoinHandle<Result<()>>> {
     std::fs::create_dir_all(&run_dir).with_context(|| format!("create {}", run_dir.display()))?;
     gallop_proto::durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes()).context("write config.toml")?;
-    let settings = RunnerSettings { learner: cfg.learner.clone(), manifest: robot_manifest(&cfg)?, run_dir: run_dir.clone(), iterations: cfg.run.iterations, resume, config_toml: cfg.to_toml() };
+    let settings = RunnerSettings {
+        learner: cfg.learner.clone(),
+        manifest: robot_manifest(&cfg)?,
+        run_dir: run_dir.clone(),
+        iterations: cfg.run.iterations,
+        resume,
+        config_toml: cfg.to_toml(),
+        signer: signer(&cfg)?,
+    };
     let handle = tokio::runtime::Handle::current();
     Ok(tokio::task::spawn_blocking(move || {
         let mut pb: Option<Progress> = None;
         let total = settings.iterations;
-        let ppo = gallop_learner::runner::run(&url, settings, handle, stop, |log| {
+        let ppo = gallop_learner::runner::run(broker, settings, handle, stop, |log| {
             let bar = pb.get_or_insert_with(|| Progress::new("gallop train", "iterations", total, log.iteration.saturating_sub(1)));
             bar.update(log.iteration, describe(&cfg, log));
             if let Some(m) = metrics.as_ref().and_then(|m| m.learner.as_ref()) {
@@ -117,16 +140,22 @@ fn run_learner_blocking(url: String, cfg: GallopConfig, run_dir: PathBuf, resume
 }
 
 /// Single-node training: broker, learner and actors in this process over loopback gRPC;
-/// with `metrics_listen`, one metrics endpoint for all three.
+/// with `metrics_listen`, one metrics endpoint for all three. `[security]` applies as in a
+/// cluster (tokens per role, TLS when the broker has a certificate, signed snapshots).
 pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, metrics_listen: Option<String>, shutdown: impl Future<Output = ()>) -> Result<()> {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
-    let url = format!("http://{}", listener.local_addr()?);
+    let scheme = if cfg.security.tls.cert.is_empty() { "http" } else { "https" };
+    // TLS verifies the broker's name: its certificate names localhost (`gallop certs`).
+    let host = if scheme == "https" { "localhost".to_string() } else { "127.0.0.1".to_string() };
+    let url = format!("{scheme}://{host}:{}", listener.local_addr()?.port());
+    let security = cfg.security.clone();
+    let trust = trust(&cfg)?;
     let (broker_stop, broker_rx) = tokio::sync::oneshot::channel::<()>();
     let registry = if cfg.broker.registry_dir.is_empty() { run_dir.join("registry") } else { PathBuf::from(&cfg.broker.registry_dir) };
     let broker_cfg = cfg.broker.clone();
     let (ready_tx, ready) = tokio::sync::oneshot::channel();
     let broker = tokio::spawn(async move {
-        gallop_broker::server::run(listener, broker_cfg, &registry, |shared| drop(ready_tx.send(shared)), async {
+        gallop_broker::server::run(listener, broker_cfg, &security, &registry, |shared| drop(ready_tx.send(shared)), async {
             let _ = broker_rx.await;
         })
         .await
@@ -138,11 +167,12 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
         let mut settings = actor_settings(&cfg, k as u64);
         // One actor records (`actor.record_every`) into the run folder.
         settings.record_dir = (k == 0).then(|| run_dir.join("episodes"));
+        settings.trust = trust.clone();
         let mut rx = actor_stop.subscribe();
-        let url = url.clone();
+        let broker = cfg.security.broker(&url, Role::Actor)?;
         let stats = Arc::new(ActorStats::default());
         actor_stats.push(stats.clone());
-        actors.push(tokio::spawn(async move { gallop_actor::stream::run_counted(url, settings, stats, async move { let _ = rx.recv().await; }).await }));
+        actors.push(tokio::spawn(async move { gallop_actor::stream::run_counted(broker, settings, stats, async move { let _ = rx.recv().await; }).await }));
     }
     let metrics = match metrics_listen {
         Some(addr) => {
@@ -152,7 +182,8 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
         None => None,
     };
     let stop = Arc::new(AtomicBool::new(false));
-    let learner = run_learner_blocking(url, cfg, run_dir, resume, stop.clone(), metrics)?;
+    let dial = cfg.security.broker(&url, Role::Learner)?;
+    let learner = run_learner_blocking(dial, cfg, run_dir, resume, stop.clone(), metrics)?;
     tokio::pin!(learner);
     tokio::pin!(shutdown);
     let result = tokio::select! {
@@ -179,7 +210,8 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
 pub async fn learner(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, metrics_listen: Option<String>, shutdown: impl Future<Output = ()>) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     let metrics = crate::metrics::start(metrics_listen.as_deref(), || Metrics::new(true, None, Vec::new())).await?;
-    let handle = run_learner_blocking(url, cfg, run_dir, resume, stop.clone(), metrics)?;
+    let broker = cfg.security.broker(&url, Role::Learner)?;
+    let handle = run_learner_blocking(broker, cfg, run_dir, resume, stop.clone(), metrics)?;
     tokio::pin!(handle);
     tokio::select! {
         r = &mut handle => r?,

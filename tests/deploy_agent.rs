@@ -202,7 +202,7 @@ fn safety_faults_latch_damping_in_the_same_tick() {
 }
 
 fn snapshot(onnx: Vec<u8>) -> gallop_proto::pb::PolicySnapshot {
-    gallop_proto::pb::PolicySnapshot { version: 0, sha256: gallop_proto::snapshot::sha256_hex(&onnx), onnx, manifest: None, iteration: 1, tags: vec![] }
+    gallop_proto::pb::PolicySnapshot { version: 0, sha256: gallop_proto::snapshot::sha256_hex(&onnx), onnx, manifest: None, iteration: 1, ..Default::default() }
 }
 
 /// The standing policy's snapshot bytes.
@@ -214,10 +214,10 @@ fn standing_onnx() -> Vec<u8> {
 fn snapshots_are_verified_and_checked_before_use() {
     use gallop_deploy::fetch::{check_manifest, load_snapshot};
     let good = snapshot(standing_onnx());
-    load_snapshot(&good).unwrap();
+    load_snapshot(&good, &Default::default()).unwrap();
     let mut bad = good.clone();
     bad.sha256 = "00".repeat(32);
-    let Err(e) = load_snapshot(&bad) else { panic!("a digest mismatch must be refused") };
+    let Err(e) = load_snapshot(&bad, &Default::default()) else { panic!("a digest mismatch must be refused") };
     assert!(e.contains("sha256"), "{e}");
     let mut m = test_manifest(vec![0]);
     m.joint_names.swap(0, 3);
@@ -251,7 +251,7 @@ fn agent_follows_the_broker_tag_and_keeps_running_when_the_broker_is_down() {
     let url = format!("http://{}", listener.local_addr().unwrap());
     let (down_tx, down_rx) = tokio::sync::oneshot::channel::<()>();
     let reg = dir.path().to_path_buf();
-    let broker = rt.spawn(async move { gallop_broker::server::run(listener, gallop_broker::BrokerConfig::default(), &reg, |_| {}, async { let _ = down_rx.await; }).await });
+    let broker = rt.spawn(async move { gallop_broker::server::run(listener, gallop_broker::BrokerConfig::default(), &Default::default(), &reg, |_| {}, async { let _ = down_rx.await; }).await });
     std::thread::sleep(Duration::from_millis(100));
     // Publish a standing snapshot and tag it `promoted`: the watcher hands it over verified.
     let v = rt.block_on(async {
@@ -264,7 +264,7 @@ fn agent_follows_the_broker_tag_and_keeps_running_when_the_broker_is_down() {
     let (tx, rx) = std::sync::mpsc::channel();
     let stop = Arc::new(AtomicBool::new(false));
     let (u2, s2) = (url.clone(), stop.clone());
-    let watcher = std::thread::spawn(move || gallop_deploy::fetch::watch(u2, "promoted".into(), tx, s2, Duration::from_millis(200)));
+    let watcher = std::thread::spawn(move || gallop_deploy::fetch::watch(u2, "promoted".into(), Default::default(), tx, s2, Duration::from_millis(200)));
     let (got, policy) = rx.recv_timeout(Duration::from_secs(10)).expect("the promoted snapshot arrives");
     assert_eq!(got, v);
     // The broker goes down; the agent runs the sim-robot on the policy it has.

@@ -11,6 +11,7 @@ use crate::rollout::Rollout;
 use crate::sim::SimConfig;
 use gallop_deploy::policy::Policy;
 use gallop_proto::MAX_MESSAGE_BYTES;
+use gallop_proto::client::Broker;
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
 use gallop_proto::pb::{PolicySnapshot, TrajectoryChunk, WatchRequest};
@@ -65,6 +66,8 @@ pub struct ActorSettings {
     pub seed: u64,
     /// Where episodes go (`actor.record_every`); None: no recording.
     pub record_dir: Option<std::path::PathBuf>,
+    /// The snapshot keys this actor trusts (`[security.signing] trusted`; empty: any).
+    pub trust: gallop_proto::signing::Trust,
 }
 
 /// Counters of a running actor, for the metrics endpoint (read with relaxed loads).
@@ -107,9 +110,9 @@ pub fn load_model(sim: &SimConfig) -> Result<RobotModel, RobotError> {
     }
 }
 
-async fn watch_policies(url: String, tag: String, reconnect: Duration, tx: watch::Sender<Option<Arc<PolicySnapshot>>>) {
+async fn watch_policies(broker: Broker, tag: String, reconnect: Duration, tx: watch::Sender<Option<Arc<PolicySnapshot>>>) {
     loop {
-        if let Ok(channel) = gallop_proto::client::channel(&url) {
+        if let Ok(channel) = broker.channel() {
             let mut client = PolicyFetchClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES);
             let after = tx.borrow().as_ref().map(|s| s.version).unwrap_or(0);
             if let Ok(resp) = client.watch(WatchRequest { tag: tag.clone(), after_version: after }).await {
@@ -147,7 +150,7 @@ fn lower_priority(nice: i32) {
 /// stream pulls straight from the rollout's channel (no relay buffer): a chunk leaves the
 /// channel only when tonic can take it, so the rollout, which waits for a free slot before
 /// it collects, runs at most one chunk ahead of what the broker has accepted.
-async fn ingest(url: String, reconnect: Duration, rx: mpsc::Receiver<TrajectoryChunk>, stats: Arc<ActorStats>) {
+async fn ingest(broker: Broker, reconnect: Duration, rx: mpsc::Receiver<TrajectoryChunk>, stats: Arc<ActorStats>) {
     let rx = Arc::new(tokio::sync::Mutex::new(rx));
     let mut first = true;
     loop {
@@ -157,22 +160,15 @@ async fn ingest(url: String, reconnect: Duration, rx: mpsc::Receiver<TrajectoryC
                 return;
             }
         }
-        let mut client = match gallop_proto::client::endpoint(&url) {
-            Ok(ep) => match ep.connect().await {
-                Ok(ch) => {
-                    if !std::mem::take(&mut first) {
-                        stats.reconnects.fetch_add(1, Ordering::Relaxed);
-                    }
-                    TrajectoriesClient::new(ch).max_encoding_message_size(MAX_MESSAGE_BYTES)
+        let mut client = match broker.connect().await {
+            Ok(ch) => {
+                if !std::mem::take(&mut first) {
+                    stats.reconnects.fetch_add(1, Ordering::Relaxed);
                 }
-                Err(e) => {
-                    tracing::debug!("actor: broker unreachable: {e}");
-                    tokio::time::sleep(reconnect).await;
-                    continue;
-                }
-            },
+                TrajectoriesClient::new(ch).max_encoding_message_size(MAX_MESSAGE_BYTES)
+            }
             Err(e) => {
-                tracing::error!("actor: {e}");
+                tracing::debug!("actor: broker unreachable: {e}");
                 tokio::time::sleep(reconnect).await;
                 continue;
             }
@@ -202,21 +198,23 @@ async fn ingest(url: String, reconnect: Duration, rx: mpsc::Receiver<TrajectoryC
     }
 }
 
-/// Runs one actor against the broker at `url` until `shutdown` resolves.
-pub async fn run(url: String, settings: ActorSettings, shutdown: impl Future<Output = ()>) -> Result<(), ActorError> {
-    run_counted(url, settings, Arc::default(), shutdown).await
+/// Runs one actor against `broker` (a URL, or a [`Broker`] with token and TLS) until
+/// `shutdown` resolves.
+pub async fn run(broker: impl Into<Broker>, settings: ActorSettings, shutdown: impl Future<Output = ()>) -> Result<(), ActorError> {
+    run_counted(broker, settings, Arc::default(), shutdown).await
 }
 
 /// [`run`], counting into `stats` (the metrics endpoint reads them).
-pub async fn run_counted(url: String, settings: ActorSettings, stats: Arc<ActorStats>, shutdown: impl Future<Output = ()>) -> Result<(), ActorError> {
+pub async fn run_counted(broker: impl Into<Broker>, settings: ActorSettings, stats: Arc<ActorStats>, shutdown: impl Future<Output = ()>) -> Result<(), ActorError> {
+    let broker = broker.into();
     let model = load_model(&settings.sim)?;
     let reconnect = Duration::from_millis(settings.actor.reconnect_ms);
     let (policy_tx, mut policy_rx) = watch::channel::<Option<Arc<PolicySnapshot>>>(None);
-    let watcher = tokio::spawn(watch_policies(url.clone(), settings.actor.tag.clone(), reconnect, policy_tx));
+    let watcher = tokio::spawn(watch_policies(broker.clone(), settings.actor.tag.clone(), reconnect, policy_tx));
     // One slot: the rollout reserves it before collecting (see `ingest`).
     let (chunk_tx, chunk_rx) = mpsc::channel::<TrajectoryChunk>(1);
     let runtime = tokio::runtime::Handle::current();
-    let sender = tokio::spawn(ingest(url, reconnect, chunk_rx, stats.clone()));
+    let sender = tokio::spawn(ingest(broker, reconnect, chunk_rx, stats.clone()));
     let stop = Arc::new(AtomicBool::new(false));
     let stop2 = stop.clone();
     let id = new_actor_id(settings.seed);
@@ -240,7 +238,7 @@ pub async fn run_counted(url: String, settings: ActorSettings, stats: Arc<ActorS
                 continue;
             };
             if loaded.as_ref().map(|(v, _)| *v) != Some(snap.version) {
-                match Policy::load_verified(&snap.onnx, &snap.sha256, rollout.env.num_envs()) {
+                match gallop_deploy::fetch::verify(&snap, &settings.trust, rollout.env.num_envs()) {
                     Ok(p) => loaded = Some((snap.version, p)),
                     Err(e) => {
                         tracing::warn!("actor: snapshot {} refused: {e}", snap.version);

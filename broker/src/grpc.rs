@@ -2,7 +2,12 @@
 //!
 //! This is the only code that builds a `tonic::Status`: [`BrokerError::status`] maps each
 //! domain error exhaustively (validation -> InvalidArgument with the field, unknown version
-//! or tag -> NotFound, shutting down -> Unavailable, I/O -> Internal, logged here).
+//! or tag -> NotFound, shutting down -> Unavailable, I/O -> Internal, logged here; at the
+//! edge, no or an unknown token -> Unauthenticated, a role not allowed -> PermissionDenied).
+//!
+//! [`EdgeLayer`] is the broker's one interceptor: every call passes [`crate::auth::Gate`]
+//! before it reaches a service, and each refusal is counted by reason.
+use crate::auth::{Denied, Gate};
 use crate::ingest::{self, ValidationError};
 use crate::queue::Queue;
 use crate::registry::{Registry, RegistryError};
@@ -37,6 +42,9 @@ pub enum BrokerError {
     /// Shutting down.
     #[error("broker is shutting down")]
     ShuttingDown,
+    /// Refused at the edge (token, role).
+    #[error(transparent)]
+    Denied(#[from] Denied),
 }
 
 impl BrokerError {
@@ -52,6 +60,8 @@ impl BrokerError {
                 Code::Internal.status("registry i/o failure")
             }
             BrokerError::ShuttingDown => Code::Unavailable.status("broker is shutting down"),
+            BrokerError::Denied(d @ Denied::Unauthenticated(_)) => Code::Unauthenticated.status(d.to_string()),
+            BrokerError::Denied(d @ Denied::PermissionDenied { .. }) => Code::PermissionDenied.status(d.to_string()),
         }
     }
 }
@@ -81,11 +91,20 @@ pub struct Shared {
     /// Set when the server shuts down, so long-lived streams (Watch, Pull) end and the
     /// graceful shutdown can complete.
     pub closing: watch::Sender<bool>,
+    /// Who may call what.
+    pub gate: Gate,
+    /// Calls refused at the edge, by [`Denied::reason`].
+    pub denied: Mutex<BTreeMap<String, u64>>,
 }
 
 impl Shared {
-    /// Shared state over an opened registry.
+    /// Shared state over an opened registry, open to every caller.
     pub fn new(cfg: BrokerConfig, registry: Registry) -> Arc<Self> {
+        Self::gated(cfg, registry, Gate::default())
+    }
+
+    /// Shared state whose calls pass `gate`.
+    pub fn gated(cfg: BrokerConfig, registry: Registry, gate: Gate) -> Arc<Self> {
         let latest = registry.latest_version();
         let state_dim = registry.get(latest).ok().and_then(|s| s.manifest).map(|m| m.recurrent_state_shape.iter().product::<u32>() as usize);
         Arc::new(Self {
@@ -100,6 +119,16 @@ impl Shared {
             ingest_bytes: AtomicU64::new(0),
             published: AtomicU64::new(0),
             closing: watch::channel(false).0,
+            gate,
+            denied: Mutex::new(BTreeMap::new()),
+        })
+    }
+
+    /// The edge check of one call; a refusal is counted and logged.
+    pub fn admit(&self, path: &str, authorization: Option<&[u8]>) -> Result<(), Denied> {
+        self.gate.check(path, authorization).map(drop).inspect_err(|d| {
+            *self.denied.lock().unwrap().entry(d.reason()).or_default() += 1;
+            tracing::warn!("broker: refused {path}: {d}");
         })
     }
 
@@ -140,6 +169,7 @@ impl Shared {
             latest_version: self.latest(),
             rejected_by_reason: rejected.into_iter().collect(),
             ingest_streams: self.ingest_streams.load(Ordering::Relaxed),
+            denied_by_reason: self.denied.lock().unwrap().clone().into_iter().collect(),
         }
     }
 }
@@ -150,6 +180,53 @@ struct StreamGuard(Arc<Shared>);
 impl Drop for StreamGuard {
     fn drop(&mut self) {
         self.0.ingest_streams.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// The broker's edge: wraps every service, so each call is admitted by [`Shared::admit`]
+/// (token and role) before any service code runs.
+#[derive(Clone)]
+pub struct EdgeLayer(pub Arc<Shared>);
+
+impl<S> tower_layer::Layer<S> for EdgeLayer {
+    type Service = Edge<S>;
+    fn layer(&self, inner: S) -> Edge<S> {
+        Edge { inner, shared: self.0.clone() }
+    }
+}
+
+/// [`EdgeLayer`]'s service.
+#[derive(Clone)]
+pub struct Edge<S> {
+    inner: S,
+    shared: Arc<Shared>,
+}
+
+type EdgeFuture<R, E> = Pin<Box<dyn std::future::Future<Output = Result<R, E>> + Send>>;
+
+impl<S, B, RB> tonic::codegen::Service<tonic::codegen::http::Request<B>> for Edge<S>
+where
+    S: tonic::codegen::Service<tonic::codegen::http::Request<B>, Response = tonic::codegen::http::Response<RB>>,
+    S::Future: Send + 'static,
+    RB: Default + Send + 'static,
+{
+    type Response = S::Response;
+    type Error = S::Error;
+    type Future = EdgeFuture<S::Response, S::Error>;
+
+    fn poll_ready(&mut self, cx: &mut std::task::Context<'_>) -> std::task::Poll<Result<(), S::Error>> {
+        self.inner.poll_ready(cx)
+    }
+
+    fn call(&mut self, req: tonic::codegen::http::Request<B>) -> Self::Future {
+        let auth = req.headers().get(tonic::codegen::http::header::AUTHORIZATION).map(|v| v.as_bytes());
+        match self.shared.admit(req.uri().path(), auth) {
+            Ok(()) => Box::pin(self.inner.call(req)),
+            Err(d) => {
+                let response = BrokerError::Denied(d).status().into_http();
+                Box::pin(async move { Ok(response) })
+            }
+        }
     }
 }
 

@@ -4,10 +4,13 @@
 //! - [`ingest`]: validation of every chunk, with typed errors naming the field.
 //! - [`queue`]: byte-bounded chunk queue (backpressure) with the policy-lag cap.
 //! - [`registry`]: content-addressed policy snapshots on disk (write, fsync, rename), tags.
-//! - [`grpc`]: tonic adapters; the only code that builds a `tonic::Status`.
+//! - [`auth`]: the bearer-token table (roles per method, constant-time compare).
+//! - [`grpc`]: tonic adapters and the edge layer every call passes; the only code that
+//!   builds a `tonic::Status`.
 //! - [`server`]: `run(listener, cfg, shutdown)` with health and reflection.
 #![warn(missing_docs)]
 
+pub mod auth;
 pub mod grpc;
 pub mod ingest;
 pub mod queue;

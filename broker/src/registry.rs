@@ -42,6 +42,12 @@ struct Entry {
     size_bytes: u64,
     iteration: u64,
     manifest: Option<Manifest>,
+    /// The learner's signature (hex) and its key id; empty when unsigned (and in indexes
+    /// written before signing existed).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    signature: String,
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    key_id: String,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -162,6 +168,7 @@ impl Registry {
         if let Some(last) = self.index.versions.last()
             && last.sha256 == sha
             && last.iteration == snap.iteration
+            && last.signature == hex::encode(&snap.signature)
             && snap.tags.iter().all(|t| self.index.tags.get(t) == Some(&last.version))
         {
             return Ok(self.info(last.version).expect("exists"));
@@ -171,7 +178,15 @@ impl Registry {
             write_atomic(&path, &snap.onnx).map_err(|source| RegistryError::Io { path: path.clone(), source })?;
         }
         let version = self.latest_version().max(snap.version.saturating_sub(1)) + 1;
-        self.index.versions.push(Entry { version, sha256: sha, size_bytes: snap.onnx.len() as u64, iteration: snap.iteration, manifest: snap.manifest.clone() });
+        self.index.versions.push(Entry {
+            version,
+            sha256: sha,
+            size_bytes: snap.onnx.len() as u64,
+            iteration: snap.iteration,
+            manifest: snap.manifest.clone(),
+            signature: hex::encode(&snap.signature),
+            key_id: snap.key_id.clone(),
+        });
         self.index.tags.insert("latest".into(), version);
         for t in &snap.tags {
             self.index.tags.insert(t.clone(), version);
@@ -212,7 +227,14 @@ impl Registry {
 
     /// Metadata of one version.
     pub fn info(&self, version: u64) -> Option<PolicyInfo> {
-        self.entry(version).map(|e| PolicyInfo { version, sha256: e.sha256.clone(), size_bytes: e.size_bytes, iteration: e.iteration, tags: self.tags_of(version) })
+        self.entry(version).map(|e| PolicyInfo {
+            version,
+            sha256: e.sha256.clone(),
+            size_bytes: e.size_bytes,
+            iteration: e.iteration,
+            tags: self.tags_of(version),
+            key_id: e.key_id.clone(),
+        })
     }
 
     /// Every version, oldest first.
@@ -228,7 +250,17 @@ impl Registry {
         if sha256_hex(&onnx) != e.sha256 {
             return Err(RegistryError::Invalid(format!("{} is corrupt", path.display())));
         }
-        Ok(PolicySnapshot { version, sha256: e.sha256.clone(), onnx, manifest: e.manifest.clone(), iteration: e.iteration, tags: self.tags_of(version) })
+        let signature = hex::decode(&e.signature).map_err(|_| RegistryError::Invalid(format!("version {version}: the stored signature is not hex")))?;
+        Ok(PolicySnapshot {
+            version,
+            sha256: e.sha256.clone(),
+            onnx,
+            manifest: e.manifest.clone(),
+            iteration: e.iteration,
+            tags: self.tags_of(version),
+            signature,
+            key_id: e.key_id.clone(),
+        })
     }
 }
 

@@ -1,8 +1,11 @@
-//! The broker server: both services plus grpc.health.v1 and reflection.
-use crate::grpc::{PolicyFetchService, Shared, TrajectoriesService, until_closed};
+//! The broker server: both services plus grpc.health.v1 and reflection, behind the edge
+//! layer (tokens per role) and, when `[security.tls]` has a certificate, TLS.
+use crate::auth::Gate;
+use crate::grpc::{EdgeLayer, PolicyFetchService, Shared, TrajectoriesService, until_closed};
 use crate::registry::{Registry, RegistryError};
 use crate::BrokerConfig;
 use gallop_proto::MAX_MESSAGE_BYTES;
+use gallop_proto::security::{SecurityConfig, SecurityError};
 use gallop_proto::pb::policy_fetch_server::PolicyFetchServer;
 use gallop_proto::pb::trajectories_server::TrajectoriesServer;
 use std::future::Future;
@@ -26,6 +29,9 @@ pub enum ServerError {
     /// Reflection setup failed.
     #[error("reflection: {0}")]
     Reflection(String),
+    /// A `[security]` setting or file is wrong.
+    #[error(transparent)]
+    Security(#[from] SecurityError),
 }
 
 /// Serves the broker on `listener` until `shutdown` resolves; returns the shared state
@@ -33,12 +39,19 @@ pub enum ServerError {
 pub async fn run(
     listener: TcpListener,
     cfg: BrokerConfig,
+    security: &SecurityConfig,
     registry_dir: &Path,
     on_ready: impl FnOnce(Arc<Shared>),
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ServerError> {
+    let tls = security.server_tls()?;
+    let gate = Gate::new(security.tokens.load_all()?);
+    let addr = listener.local_addr().map(|a| a.to_string()).unwrap_or_default();
+    if !gate.enabled() && !listener.local_addr().is_ok_and(|a| a.ip().is_loopback()) {
+        tracing::warn!("broker: {addr} is not loopback and [security.tokens] is empty: anyone who reaches it may push chunks, publish and retag");
+    }
     let registry = Registry::open(registry_dir)?.keep_versions(cfg.keep_versions);
-    let shared = Shared::new(cfg, registry);
+    let shared = Shared::gated(cfg, registry, gate);
     on_ready(shared.clone());
     let (health_reporter, health) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<TrajectoriesServer<TrajectoriesService>>().await;
@@ -58,7 +71,12 @@ pub async fn run(
     let fetch = PolicyFetchServer::new(PolicyFetchService(shared.clone()))
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    tracing::info!("broker: serving gallop.v1.Trajectories, gallop.v1.PolicyFetch, grpc.health.v1, reflection on {}", listener.local_addr().map(|a| a.to_string()).unwrap_or_default());
+    tracing::info!(
+        "broker: serving gallop.v1.Trajectories, gallop.v1.PolicyFetch, grpc.health.v1{} on {addr} ({}, {})",
+        if security.reflection { ", reflection" } else { "" },
+        if tls.is_some() { "TLS" } else { "plaintext" },
+        if shared.gate.enabled() { "tokens required" } else { "no tokens" },
+    );
     // On shutdown, end the long-lived streams first so the graceful drain can finish; a
     // client that keeps a connection open anyway gets DRAIN, then the server stops.
     let closing = shared.clone();
@@ -73,12 +91,17 @@ pub async fn run(
     };
     // Keep-alive pings find clients that vanished without closing (a killed container, a
     // cut network), so their streams end instead of holding the queue's consumers.
-    let serve = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        builder = builder.tls_config(tls)?;
+    }
+    let serve = builder
         .http2_keepalive_interval(Some(gallop_proto::client::KEEPALIVE))
         .http2_keepalive_timeout(Some(gallop_proto::client::KEEPALIVE_TIMEOUT))
+        .layer(EdgeLayer(shared.clone()))
         .add_service(health)
-        .add_service(reflection)
-        .add_service(reflection_v1alpha)
+        .add_optional_service(security.reflection.then_some(reflection))
+        .add_optional_service(security.reflection.then_some(reflection_v1alpha))
         .add_service(traj)
         .add_service(fetch)
         .serve_with_incoming_shutdown(TcpListenerStream::new(listener), shutdown);

@@ -74,7 +74,7 @@ async fn start() -> (String, tokio::sync::oneshot::Sender<()>, tempfile::TempDir
     let (tx, rx) = tokio::sync::oneshot::channel::<()>();
     let reg = dir.path().to_path_buf();
     tokio::spawn(async move {
-        server::run(listener, BrokerConfig::default(), &reg, |_| {}, async {
+        server::run(listener, BrokerConfig::default(), &Default::default(), &reg, |_| {}, async {
             let _ = rx.await;
         })
         .await

@@ -1,8 +1,13 @@
 //! Policy fetch for the deploy agent: follow a tag on the broker's `PolicyFetch` API, verify
-//! each snapshot's sha256, check its manifest against what this agent drives, and load it
-//! with tract. The broker going away never stops the robot: [`watch`] keeps what it has,
-//! logs, and reconnects with backoff.
-use crate::policy::{Policy, sha256_hex};
+//! each snapshot's sha256 and signature, check its manifest against what this agent drives,
+//! and load it with tract. The broker going away never stops the robot: [`watch`] keeps what
+//! it has, logs, and reconnects with backoff.
+//!
+//! [`verify`] is the one intake check of a snapshot from the broker, for the deploy agent and
+//! for actors alike: a refused snapshot never replaces the policy they run.
+use crate::policy::Policy;
+use gallop_proto::client::Broker;
+use gallop_proto::signing::Trust;
 use gallop_proto::obs_spec::{DEFAULT_SCALES, HISTORY_LEN, LITE3_JOINTS, NUM_JOINTS, frame_layout};
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::{Manifest, PolicySnapshot, WatchRequest};
@@ -31,21 +36,27 @@ pub fn check_manifest(m: &Manifest) -> Result<(), String> {
     Ok(())
 }
 
-/// Verifies and loads a snapshot (batch 1).
-pub fn load_snapshot(s: &PolicySnapshot) -> Result<Policy, String> {
-    let actual = sha256_hex(&s.onnx);
-    if actual != s.sha256 {
-        return Err(format!("snapshot v{}: sha256 {actual} does not match the announced {}", s.version, s.sha256));
-    }
-    let p = Policy::load(&s.onnx, 1).map_err(|e| format!("snapshot v{}: {e}", s.version))?;
+/// A snapshot from the broker, checked before anything runs it: its bytes against the
+/// announced sha256, its signature against the pinned keys (`trust`; none pinned: not
+/// checked), then loaded by tract for `batch` robots.
+pub fn verify(s: &PolicySnapshot, trust: &Trust, batch: usize) -> Result<Policy, String> {
+    let p = Policy::load_verified(&s.onnx, &s.sha256, batch).map_err(|e| format!("snapshot v{}: {e}", s.version))?;
+    trust.verify(s).map_err(|e| e.to_string())?;
+    Ok(p)
+}
+
+/// [`verify`] for the deploy agent (batch 1), plus the manifest check of what it drives.
+pub fn load_snapshot(s: &PolicySnapshot, trust: &Trust) -> Result<Policy, String> {
+    let p = verify(s, trust, 1)?;
     check_manifest(&p.manifest).map_err(|e| format!("snapshot v{}: {e}", s.version))?;
     Ok(p)
 }
 
-/// Follows `tag` on the broker at `url` until `stop`, sending every verified new snapshot as
+/// Follows `tag` on `broker` until `stop`, sending every verified new snapshot as
 /// (version, policy) to `tx`. Refused snapshots are logged and skipped; a lost broker is
 /// retried every `retry` (the agent keeps running what it has). Blocking: run it on a thread.
-pub fn watch(url: String, tag: String, tx: Sender<(u64, Policy)>, stop: Arc<AtomicBool>, retry: Duration) {
+pub fn watch(broker: impl Into<Broker>, tag: String, trust: Trust, tx: Sender<(u64, Policy)>, stop: Arc<AtomicBool>, retry: Duration) {
+    let broker = broker.into();
     let rt = match tokio::runtime::Builder::new_current_thread().enable_all().build() {
         Ok(rt) => rt,
         Err(e) => return tracing::error!("deploy: no runtime for the policy watch: {e}"),
@@ -53,7 +64,7 @@ pub fn watch(url: String, tag: String, tx: Sender<(u64, Policy)>, stop: Arc<Atom
     let mut after = 0u64;
     while !stop.load(Ordering::Relaxed) {
         let res: Result<(), String> = rt.block_on(async {
-            let channel = gallop_proto::client::endpoint(&url).map_err(|e| e.to_string())?.connect().await.map_err(|e| format!("connect {url}: {e}"))?;
+            let channel = broker.connect().await?;
             let mut client = PolicyFetchClient::new(channel).max_decoding_message_size(gallop_proto::MAX_MESSAGE_BYTES);
             let mut stream = client.watch(WatchRequest { tag: tag.clone(), after_version: after }).await.map_err(|e| format!("watch: {e}"))?.into_inner();
             loop {
@@ -64,7 +75,7 @@ pub fn watch(url: String, tag: String, tx: Sender<(u64, Policy)>, stop: Arc<Atom
                 let Ok(msg) = next else { continue };
                 let Some(snap) = msg.map_err(|e| format!("watch stream: {e}"))? else { return Err("watch stream ended".into()) };
                 after = after.max(snap.version);
-                match load_snapshot(&snap) {
+                match load_snapshot(&snap, &trust) {
                     Ok(p) => {
                         tracing::info!("deploy: snapshot v{} verified and loaded", snap.version);
                         if tx.send((snap.version, p)).is_err() {

@@ -117,6 +117,8 @@ pub struct RunnerSettings {
     pub resume: Option<PathBuf>,
     /// The run's config as TOML, shown as text in TensorBoard (empty: none).
     pub config_toml: String,
+    /// Signs every published snapshot (`[security.signing] key`); None: unsigned.
+    pub signer: Option<Arc<gallop_proto::signing::SigningKey>>,
 }
 
 /// Opens `run_dir`'s layout.
@@ -149,9 +151,10 @@ fn save_checkpoint(run_dir: &Path, agent: &Agent, total_steps: u64) -> Result<()
     Ok(())
 }
 
-/// Runs the learner against the broker at `url` until `iterations` or `stop`.
+/// Runs the learner against `broker` (a URL, or a [`gallop_proto::client::Broker`] with
+/// token and TLS) until `iterations` or `stop`.
 /// Blocking: call it from a dedicated thread; it drives gRPC through `rt`.
-pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>, mut progress: impl FnMut(&IterationLog)) -> Result<Agent, RunnerError> {
+pub fn run(broker: impl Into<gallop_proto::client::Broker>, settings: RunnerSettings, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>, mut progress: impl FnMut(&IterationLog)) -> Result<Agent, RunnerError> {
     settings.learner.validate().map_err(RunnerError::Config)?;
     prepare_run_dir(&settings.run_dir)?;
     let (mut ppo, mut total_steps) = match &settings.resume {
@@ -166,20 +169,23 @@ pub fn run(url: &str, settings: RunnerSettings, rt: tokio::runtime::Handle, stop
     // The lazy channel spawns its connection task on `rt`.
     let channel = {
         let _in_rt = rt.enter();
-        gallop_proto::client::channel(url).map_err(|e| RunnerError::Broker(e.to_string()))?
+        broker.into().channel().map_err(|e| RunnerError::Broker(e.to_string()))?
     };
     let client = TrajectoriesClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES).max_encoding_message_size(MAX_MESSAGE_BYTES);
     let publish = |ppo: &Agent| -> Result<Option<(u64, Vec<u8>)>, RunnerError> {
         let onnx = ppo.export(&settings.manifest);
         write_snapshot(&settings.run_dir, ppo.iteration(), &onnx, keep_snapshot(ppo, settings.iterations))?;
-        let snap = PolicySnapshot {
+        let mut snap = PolicySnapshot {
             version: 0,
             sha256: gallop_proto::snapshot::sha256_hex(&onnx),
             onnx: onnx.clone(),
             manifest: Some(settings.manifest.clone()),
             iteration: ppo.iteration(),
-            tags: vec![],
+            ..Default::default()
         };
+        if let Some(key) = &settings.signer {
+            key.sign(&mut snap);
+        }
         // A retried publish whose first try did land returns that version (the registry
         // treats the same bytes at the same iteration as one snapshot).
         let info = rt.block_on(retrying("publish", &stop, || {
@@ -310,7 +316,7 @@ where
 
 /// Pulls `count` chunks, across broker outages: chunks received before a stream broke are
 /// kept and only the rest is asked for again. `None` when `stop` is set first.
-async fn pull(client: &TrajectoriesClient<tonic::transport::Channel>, count: usize, stop: &AtomicBool) -> Result<Option<Vec<TrajectoryChunk>>, RunnerError> {
+async fn pull(client: &TrajectoriesClient<gallop_proto::client::Channel>, count: usize, stop: &AtomicBool) -> Result<Option<Vec<TrajectoryChunk>>, RunnerError> {
     let mut out = Vec::with_capacity(count);
     let stopped = async {
         while !stop.load(Ordering::Relaxed) {

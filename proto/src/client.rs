@@ -7,8 +7,12 @@
 //! connect on the first call and reconnect (resolving the host name again, so a restarted
 //! container at a new address is found) on the next call after a failure. Callers retry
 //! calls that fail with a [`crate::code::retryable`] code.
+//!
+//! A [`Broker`] is the dial spec: the URL plus what `[security]` gives the caller's role (a
+//! bearer token sent on every call, TLS for `https://`). Its [`Channel`] carries the token.
 use std::time::Duration;
-use tonic::transport::{Channel, Endpoint};
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::transport::{ClientTlsConfig, Endpoint};
 
 /// HTTP/2 ping interval of every client channel.
 pub const KEEPALIVE: Duration = Duration::from_secs(5);
@@ -42,10 +46,98 @@ pub fn endpoint(url: &str) -> Result<Endpoint, BadUrl> {
         .tcp_keepalive(Some(Duration::from_secs(10))))
 }
 
-/// A lazily connecting, self-reconnecting channel to `url`. Must be called inside a tokio
-/// runtime.
-pub fn channel(url: &str) -> Result<Channel, BadUrl> {
-    Ok(endpoint(url)?.connect_lazy())
+/// Adds the caller's bearer token (if any) to every request.
+#[derive(Clone, Debug, Default)]
+pub struct Bearer(Option<MetadataValue<Ascii>>);
+
+impl tonic::service::Interceptor for Bearer {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+/// A channel to the broker that sends the caller's token: what every generated client
+/// stub (`TrajectoriesClient<Channel>`, `PolicyFetchClient<Channel>`) runs on.
+pub type Channel = tonic::codegen::InterceptedService<tonic::transport::Channel, Bearer>;
+
+/// How to reach the broker: URL, bearer token, TLS. Built by
+/// [`crate::security::SecurityConfig::broker`] for a role, or [`Broker::open`] for a broker
+/// without auth (tests, single-node mode on loopback).
+#[derive(Clone, Debug)]
+pub struct Broker {
+    /// `http://host:port` or `https://host:port`.
+    pub url: String,
+    bearer: Bearer,
+    tls: Option<ClientTlsConfig>,
+}
+
+impl Broker {
+    /// No token, TLS only if the URL asks for it (with the system's defaults: none here, so
+    /// an `https://` URL needs [`Broker::with_tls`]).
+    pub fn open(url: impl Into<String>) -> Self {
+        Self { url: url.into(), bearer: Bearer::default(), tls: None }
+    }
+
+    /// Sends `token` as `authorization: Bearer <token>` on every call.
+    pub fn with_token(mut self, token: &str) -> Result<Self, String> {
+        let v = format!("Bearer {token}").parse().map_err(|_| "the token must be printable ASCII".to_string())?;
+        self.bearer = Bearer(Some(v));
+        Ok(self)
+    }
+
+    /// Dials with TLS (for `https://` URLs).
+    pub fn with_tls(mut self, tls: ClientTlsConfig) -> Self {
+        self.tls = Some(tls);
+        self
+    }
+
+    /// The endpoint with Gallop's connection settings and TLS.
+    pub fn endpoint(&self) -> Result<Endpoint, BadUrl> {
+        let ep = endpoint(&self.url)?;
+        match (&self.tls, ep.uri().scheme_str()) {
+            (Some(tls), Some("https")) => ep.tls_config(tls.clone()).map_err(|e| BadUrl { url: self.url.clone(), reason: format!("tls: {e}") }),
+            (None, Some("https")) => Err(BadUrl { url: self.url.clone(), reason: "https:// needs [security.tls] ca".into() }),
+            (Some(_), _) => Err(BadUrl { url: self.url.clone(), reason: "TLS is configured for this link: use https://".into() }),
+            (None, _) => Ok(ep),
+        }
+    }
+
+    /// Wraps a connected transport channel so it carries the token.
+    pub fn wrap(&self, channel: tonic::transport::Channel) -> Channel {
+        tonic::codegen::InterceptedService::new(channel, self.bearer.clone())
+    }
+
+    /// A lazily connecting, self-reconnecting channel. Must be called inside a tokio runtime.
+    pub fn channel(&self) -> Result<Channel, BadUrl> {
+        Ok(self.wrap(self.endpoint()?.connect_lazy()))
+    }
+
+    /// A channel connected now (fails if the broker is not there).
+    pub async fn connect(&self) -> Result<Channel, String> {
+        let ch = self.endpoint().map_err(|e| e.to_string())?.connect().await.map_err(|e| format!("connect {}: {e}", self.url))?;
+        Ok(self.wrap(ch))
+    }
+}
+
+impl From<&str> for Broker {
+    fn from(url: &str) -> Self {
+        Broker::open(url)
+    }
+}
+
+impl From<String> for Broker {
+    fn from(url: String) -> Self {
+        Broker::open(url)
+    }
+}
+
+impl From<&String> for Broker {
+    fn from(url: &String) -> Self {
+        Broker::open(url.as_str())
+    }
 }
 
 /// The delay before retry number `attempt` (0-based): 0.25 s doubling up to 4 s.

@@ -16,6 +16,10 @@ pub enum Code {
     Unavailable,
     /// Internal failure (I/O); the cause is logged, not sent.
     Internal,
+    /// No valid credentials (missing or unknown token).
+    Unauthenticated,
+    /// Valid credentials whose role may not make the call.
+    PermissionDenied,
 }
 
 impl Code {
@@ -27,6 +31,8 @@ impl Code {
             Code::NotFound => tonic::Code::NotFound,
             Code::Unavailable => tonic::Code::Unavailable,
             Code::Internal => tonic::Code::Internal,
+            Code::Unauthenticated => tonic::Code::Unauthenticated,
+            Code::PermissionDenied => tonic::Code::PermissionDenied,
         }
     }
 

@@ -6,6 +6,9 @@
 //! - [`code`]: error codes mapped once onto `tonic::Code`.
 //! - [`client`]: the broker channel every client uses (keep-alive, lazy reconnect, backoff).
 //! - [`action`]: the Gaussian action density actors and learner share.
+//! - [`security`]: `[security]` (tokens per role, TLS files, trusted keys) and the access
+//!   rule of every method.
+//! - [`signing`]: ed25519 snapshot signatures (the learner signs, actors and deploy verify).
 #![warn(missing_docs)]
 
 /// Generated protobuf and gRPC code (package `gallop.v1`).
@@ -24,6 +27,8 @@ pub mod code;
 pub mod codec;
 pub mod durable;
 pub mod obs_spec;
+pub mod security;
+pub mod signing;
 pub mod snapshot;
 
 /// Largest gRPC message any Gallop service accepts or sends (tonic's default is 4 MiB).
