@@ -106,6 +106,7 @@ struct BrokerMetrics {
     shared: Arc<gallop_broker::grpc::Shared>,
     accepted: Counter,
     rejected: Family<Labels, Counter>,
+    denied: Family<Labels, Counter>,
     stale: Counter,
     queue_bytes: Gauge,
     queue_chunks: Gauge,
@@ -121,6 +122,7 @@ impl BrokerMetrics {
             shared,
             accepted: Counter::default(),
             rejected: Family::default(),
+            denied: Family::default(),
             stale: Counter::default(),
             queue_bytes: Gauge::default(),
             queue_chunks: Gauge::default(),
@@ -132,6 +134,7 @@ impl BrokerMetrics {
         let r = r.sub_registry_with_prefix("gallop_broker");
         r.register("chunks_accepted", "Chunks validated and queued", m.accepted.clone());
         r.register("chunks_rejected", "Chunks rejected by validation (label reason: field:kind)", m.rejected.clone());
+        r.register("calls_denied", "Calls refused at the edge (label reason: unauthenticated, permission_denied:role:method)", m.denied.clone());
         r.register("chunks_stale", "Chunks dropped at pull for policy lag", m.stale.clone());
         r.register("queue_bytes", "Chunk payload bytes queued", m.queue_bytes.clone());
         r.register("queue_chunks", "Chunks queued", m.queue_chunks.clone());
@@ -147,6 +150,9 @@ impl BrokerMetrics {
         advance(&self.accepted, s.chunks_accepted);
         for (reason, n) in &s.rejected_by_reason {
             advance(&self.rejected.get_or_create(&label("reason", reason)), *n);
+        }
+        for (reason, n) in &s.denied_by_reason {
+            advance(&self.denied.get_or_create(&label("reason", reason)), *n);
         }
         advance(&self.stale, s.chunks_stale);
         self.queue_bytes.set(s.queue_bytes as i64);
@@ -268,4 +274,25 @@ async fn serve(addr: &str, metrics: Arc<Metrics>) -> Result<std::net::SocketAddr
     });
     eprintln!("gallop: metrics on http://{bound}/metrics");
     Ok(bound)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gallop_proto::security::Role;
+
+    #[test]
+    fn calls_refused_at_the_edge_are_counted_by_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let registry = gallop_broker::registry::Registry::open(dir.path()).unwrap();
+        let gate = gallop_broker::auth::Gate::new([(Role::Actor, "a".to_string())]);
+        let shared = gallop_broker::grpc::Shared::gated(Default::default(), registry, gate);
+        let m = Metrics::new(false, Some(shared.clone()), Vec::new());
+        assert!(shared.admit("/gallop.v1.Trajectories/Publish", None).is_err());
+        assert!(shared.admit("/gallop.v1.Trajectories/Publish", Some(b"Bearer a")).is_err());
+        assert!(shared.admit("/gallop.v1.Trajectories/Ingest", Some(b"Bearer a")).is_ok());
+        let text = m.render();
+        assert!(text.contains("gallop_broker_calls_denied_total{reason=\"unauthenticated\"} 1"), "{text}");
+        assert!(text.contains("gallop_broker_calls_denied_total{reason=\"permission_denied:actor:Publish\"} 1"), "{text}");
+    }
 }
