@@ -134,12 +134,6 @@ impl From<String> for Broker {
     }
 }
 
-impl From<&String> for Broker {
-    fn from(url: &String) -> Self {
-        Broker::open(url.as_str())
-    }
-}
-
 /// The delay before retry number `attempt` (0-based): 0.25 s doubling up to 4 s.
 pub fn backoff(attempt: u32) -> Duration {
     Duration::from_millis(250u64 << attempt.min(4))

@@ -39,6 +39,11 @@ pub fn read_file(path: &str) -> Result<Vec<u8>, SecurityError> {
     std::fs::read(path).map_err(|e| SecurityError::File { path: path.into(), reason: e.to_string() })
 }
 
+/// [`read_file`] for text files (tokens, key files).
+pub fn read_text(path: &str) -> Result<String, SecurityError> {
+    String::from_utf8(read_file(path)?).map_err(|_| SecurityError::File { path: path.into(), reason: "not UTF-8 text".into() })
+}
+
 /// The roles a token can have.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -110,7 +115,7 @@ impl Secret {
     /// `key` names the setting in errors.
     pub fn lines(&self, key: &str) -> Result<Vec<String>, SecurityError> {
         let text = match (self.file.is_empty(), self.env.is_empty()) {
-            (false, true) => String::from_utf8(read_file(&self.file)?).map_err(|_| SecurityError::File { path: self.file.clone(), reason: "not UTF-8 text".into() })?,
+            (false, true) => read_text(&self.file)?,
             (true, false) => std::env::var(&self.env).map_err(|_| config_err(key, format!("environment variable {} is not set", self.env)))?,
             _ => return Err(config_err(key, "give exactly one of file = \"...\" or env = \"...\"")),
         };

@@ -9,7 +9,7 @@
 //! `NAME.pub` the 32-byte public key. A key's id is the first 16 hex digits of the sha256 of
 //! its public key; the broker stores it with the signature and shows it in List.
 use crate::pb::PolicySnapshot;
-use crate::security::{SecurityError, read_file};
+use crate::security::{SecurityError, read_text};
 use prost::Message;
 use ring::signature::{ED25519, Ed25519KeyPair, KeyPair, UnparsedPublicKey};
 
@@ -137,7 +137,7 @@ impl Trust {
     pub fn load(files: &[String]) -> Result<Self, SecurityError> {
         let mut keys = Vec::new();
         for f in files {
-            let text = String::from_utf8(read_file(f)?).map_err(|_| SecurityError::File { path: f.clone(), reason: "not UTF-8 text".into() })?;
+            let text = read_text(f)?;
             let public = hex_32(&text, f)?;
             keys.push((key_id(&public), public.to_vec()));
         }
