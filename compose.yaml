@@ -84,8 +84,9 @@ services:
     cpu_shares: 256
 
   # The robot side: a simulated Lite3 behind the MotionSDK UDP protocol, and the deploy
-  # agent driving it with the snapshot the tag names (`latest` until promotion exists;
-  # GALLOP_DEPLOY_TAG=promoted follows what an operator promoted).
+  # agent driving it with the snapshot `promoted` names: only a snapshot that passed the
+  # learner's evaluation gate ([promotion]) or `gallop promote` gets there
+  # (GALLOP_DEPLOY_TAG picks another tag).
   sim-robot:
     <<: *gallop
     command: ["sim-robot", "--listen", "0.0.0.0:43893", "--state-to", "deploy:43897"]
@@ -99,7 +100,7 @@ services:
     # simulation sharing the machine's cores with training, where starting and stopping
     # containers has delayed its state by 50 ms on 2 cores; 250 ms still damps a lost robot
     # well inside its own 1 s watchdog.
-    command: ["deploy", "--broker", "https://broker:50051", "--config", "/configs/cluster/secure.toml", "--tag", "${GALLOP_DEPLOY_TAG:-latest}", "--robot", "sim-robot:43893", "--state-listen", "0.0.0.0:43897", "--max-state-age-ms", "250"]
+    command: ["deploy", "--broker", "https://broker:50051", "--config", "/configs/cluster/secure.toml", "--tag", "${GALLOP_DEPLOY_TAG:-promoted}", "--robot", "sim-robot:43893", "--state-listen", "0.0.0.0:43897", "--max-state-age-ms", "250"]
     volumes:
       - ./configs:/configs:ro
       - ${GALLOP_SECRETS:-./cluster/secrets}:/secrets:ro

@@ -4,6 +4,7 @@
 #   then, on the image cluster/image.sh builds and compose.yaml with a tiny config:
 #   1. up (broker, learner, 3 actors, sim-robot, deploy): training progresses; a generic
 #      gRPC client (Python grpcio-reflection, v1alpha) discovers and calls the broker;
+#      the learner's promotion gate promotes a snapshot on its own (recorded as by learner);
 #   2. an actor is killed (docker kill, then started) and another crashes (its process
 #      killed from the host; the restart policy brings it back): training goes on, both
 #      rejoin with new ids;
@@ -147,6 +148,20 @@ for svc in broker:gallop_broker_chunks_accepted_total learner:gallop_learner_ite
 done
 say "1. metrics: broker, learner and actor serve /metrics on port 9100 of the private network"
 logs_have "$(cid deploy)" "accepting snapshots signed by" || fail "the deploy agent does not pin the signing key"
+# The learner's promotion gate ([promotion] in cluster/test.toml) promotes on its own, as the
+# learner role, and the registry says so.
+learner_promoted() {
+  "$bin" policies --broker "$url" "${sec[@]}" 2>/dev/null > "/tmp/$proj.promoted" || return 1
+  python3 - "/tmp/$proj.promoted" <<'PY'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+p = [r for r in rows if "promoted" in r["tags"] and (r.get("promotion") or {}).get("by") == "learner"]
+sys.exit(0 if p else 1)
+PY
+}
+s=$(wait_for 180 "the learner's first promotion" learner_promoted)
+promo=$(python3 -c 'import json,sys; r=[json.loads(l) for l in open(sys.argv[1])]; p=[x for x in r if "promoted" in x["tags"]][0]; print("v%d (iteration %d, score %.3f)" % (p["version"], p["iteration"], p["promotion"]["score"]))' "/tmp/$proj.promoted")
+say "1. promotion: the learner's gate promoted $promo ${s}s later, recorded by the broker as by learner"
 denied=$(broker_stat denied_by_reason)
 say "1. security: TLS on every link, tokens per role, signed snapshots pinned by the deploy agent; refused so far: $denied"
 

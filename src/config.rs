@@ -2,7 +2,8 @@
 //!
 //! `[run]` belongs to the binary; `[sim]`, `[env]`, `[actor]` to the actor; `[learner]` to
 //! the learner; `[broker]` to the broker; `[security]` to gallop-proto (tokens, TLS, snapshot
-//! keys: every process reads it); `[table]` to the binary's Table I harness. Unknown keys are errors (a typo never passes
+//! keys: every process reads it); `[table]` to the binary's Table I harness and
+//! `[promotion]` to its promotion gate. Unknown keys are errors (a typo never passes
 //! silently), and every error names the file and the key.
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
@@ -45,6 +46,8 @@ pub struct GallopConfig {
     pub broker: gallop_broker::BrokerConfig,
     /// The Table I harness (`gallop eval --table`).
     pub table: crate::table::TableConfig,
+    /// How a snapshot earns `promoted` (`gallop promote`, the learner's automatic gate).
+    pub promotion: crate::promote::PromotionConfig,
     /// Tokens per role, TLS files, snapshot signing and trust (gallop-proto's section:
     /// every process dials or serves through it).
     pub security: gallop_proto::security::SecurityConfig,
@@ -94,9 +97,13 @@ impl GallopConfig {
 
     /// Value checks serde cannot express; errors name the key.
     pub fn validate(&self) -> Result<()> {
+        if let Some(key) = toml::Value::try_from(self).ok().as_ref().and_then(|v| non_finite_key(v, "")) {
+            bail!("{key}: not a finite number (nan and inf are not settings)");
+        }
         self.learner.validate().map_err(|e| anyhow::anyhow!(e))?;
         self.env.validate().map_err(|e| anyhow::anyhow!(e))?;
         self.table.validate().map_err(|e| anyhow::anyhow!(e))?;
+        self.promotion.validate().map_err(|e| anyhow::anyhow!(e))?;
         if self.actor.chunk_steps == 0 {
             bail!("actor.chunk_steps must be positive");
         }
@@ -124,6 +131,17 @@ impl GallopConfig {
     /// The resolved config as TOML (saved to the run folder).
     pub fn to_toml(&self) -> String {
         toml::to_string_pretty(self).expect("config serialises")
+    }
+}
+
+/// The dotted key of the first NaN or infinity in `v`.
+fn non_finite_key(v: &toml::Value, at: &str) -> Option<String> {
+    let join = |k: &str| if at.is_empty() { k.to_string() } else { format!("{at}.{k}") };
+    match v {
+        toml::Value::Float(x) if !x.is_finite() => Some(at.to_string()),
+        toml::Value::Table(t) => t.iter().find_map(|(k, v)| non_finite_key(v, &join(k))),
+        toml::Value::Array(a) => a.iter().enumerate().find_map(|(i, v)| non_finite_key(v, &format!("{at}[{i}]"))),
+        _ => None,
     }
 }
 
@@ -184,6 +202,10 @@ mod tests {
         assert!(e.contains("y.toml") && e.contains("num_envs"), "{e}");
         let e = GallopConfig::parse("[learner]\nschedule = \"cosine\"\n", "z.toml").unwrap_err();
         assert!(format!("{e:#}").contains("learner.schedule"), "{e:#}");
+        let e = GallopConfig::parse("[learner]\nlearning_rate = nan\n", "n.toml").unwrap_err();
+        assert!(format!("{e:#}").contains("learner.learning_rate: not a finite number"), "{e:#}");
+        let e = GallopConfig::parse("[env.rewards]\ncollision = -inf\n", "i.toml").unwrap_err();
+        assert!(format!("{e:#}").contains("env.rewards.collision"), "{e:#}");
     }
 
     #[test]

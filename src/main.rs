@@ -9,20 +9,12 @@
 //! - `gallop render-sensors`: one robot's depth image, cube map and the tile's top view as PNG.
 //! - `gallop eval`: a snapshot's velocity tracking with its mean actions.
 //! - `gallop bench ...`: benchmarks next to their peers.
-//! - `gallop health` / `policies` / `stats`: operator clients (health checks in containers).
-mod bench;
-mod certs;
-mod bench_inference;
-mod bench_learner;
-mod chart;
-mod eval;
-mod config;
-mod curves;
-mod metrics;
-mod ops;
-mod progress;
-mod single_node;
-mod table;
+//! - `gallop health` / `policies` / `stats` / `tag` / `promote`: operator clients (health
+//!   checks in containers).
+//!
+//! The pieces live in the `gallop` library (`src/lib.rs`), so the fuzz targets (`fuzz/`) and
+//! the tests can call them; this file is only the CLI.
+use gallop::{bench, bench_inference, bench_learner, certs, config, curves, eval, metrics, ops, progress, promote, single_node};
 
 use anyhow::{Context, Result};
 
@@ -102,7 +94,8 @@ enum Cmd {
         #[arg(long)]
         config: Vec<PathBuf>,
     },
-    /// Point a registry tag (e.g. `promoted`) at a version.
+    /// Point a registry tag at a version (not `latest`, which follows publishing, nor
+    /// `promoted`, which moves only through `gallop promote` and the learner's gate).
     Tag {
         /// Broker URL.
         #[arg(long)]
@@ -115,6 +108,27 @@ enum Cmd {
         version: u64,
         /// Config file(s); each later one merges over the ones before it, key by key (e.g. a
         /// preset, then a `[security]` file).
+        #[arg(long)]
+        config: Vec<PathBuf>,
+    },
+    /// Promote a version (the tag deploy agents follow) after evaluating it against the
+    /// promoted one on the config's task: it must reach `[promotion] min_score` and beat the
+    /// incumbent by `margin`. `--force --reason` skips the evaluation (a rollback).
+    Promote {
+        /// Broker URL.
+        #[arg(long)]
+        broker: String,
+        /// The candidate version.
+        #[arg(long)]
+        version: u64,
+        /// Kept with the promotion record (required with --force).
+        #[arg(long, default_value = "")]
+        reason: String,
+        /// Promote without an evaluation (an operator's rollback); recorded as forced.
+        #[arg(long)]
+        force: bool,
+        /// Config file(s) with the task and `[promotion]` (and `[security]`); each later one
+        /// merges over the ones before it.
         #[arg(long)]
         config: Vec<PathBuf>,
     },
@@ -433,7 +447,7 @@ fn admin(config: Vec<PathBuf>, url: &str) -> Result<gallop_proto::client::Broker
 }
 
 fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_env("GALLOP_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    let filter = tracing_subscriber::EnvFilter::try_from_env("GALLOP_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,gallop::promote=info"));
     // Colour codes only on a terminal: container logs and files get plain text.
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
     // A log that cannot be written (its pipe closed) is dropped; by default tracing reports
@@ -548,6 +562,23 @@ fn main() -> Result<()> {
         Cmd::Policies { broker, verify, config } => rt.block_on(ops::policies(&admin(config, &broker)?, verify)),
         Cmd::Stats { broker, config } => rt.block_on(ops::stats(&admin(config, &broker)?)),
         Cmd::Tag { broker, tag, version, config } => rt.block_on(ops::tag(&admin(config, &broker)?, &tag, version)),
+        Cmd::Promote { broker, version, reason, force, config } => {
+            let cfg = GallopConfig::load_layers(&config)?;
+            let dial = cfg.security.broker(&broker, Role::Admin)?;
+            rt.block_on(async {
+                if force {
+                    anyhow::ensure!(!reason.trim().is_empty(), "--force needs --reason (it is kept with the record)");
+                    let info = promote::force(&dial, version, &reason).await?;
+                    println!("{}", serde_json::to_string(&info)?);
+                    return Ok(());
+                }
+                let trust = single_node::trust(&cfg)?;
+                let o = promote::gate(&dial, &cfg, &trust, version, &reason, &mut Default::default()).await?;
+                println!("{}", serde_json::to_string(&o)?);
+                anyhow::ensure!(o.promoted, "version {version} not promoted: {}", o.reason);
+                Ok(())
+            })
+        }
         Cmd::Certs { out, san } => {
             for f in certs::write(&out, &san)? {
                 println!("{}", f.display());

@@ -139,6 +139,17 @@ fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, res
     }))
 }
 
+/// The learner's automatic promotion (`[promotion] every` > 0) as a task beside it, logging
+/// to `RUN/promotions.jsonl`; it stops when the returned sender drops.
+fn start_promotion(broker: &Broker, cfg: &GallopConfig, run_dir: &std::path::Path) -> Result<Option<tokio::sync::watch::Sender<bool>>> {
+    if cfg.promotion.every == 0 {
+        return Ok(None);
+    }
+    let (tx, rx) = tokio::sync::watch::channel(false);
+    tokio::spawn(crate::promote::follow(broker.clone(), cfg.clone(), trust(cfg)?, run_dir.join("promotions.jsonl"), rx));
+    Ok(Some(tx))
+}
+
 /// Single-node training: broker, learner and actors in this process over loopback gRPC;
 /// with `metrics_listen`, one metrics endpoint for all three. `[security]` applies as in a
 /// cluster (tokens per role, TLS when the broker has a certificate, signed snapshots).
@@ -183,6 +194,7 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let dial = cfg.security.broker(&url, Role::Learner)?;
+    let _gate = start_promotion(&dial, &cfg, &run_dir)?;
     let learner = run_learner_blocking(dial, cfg, run_dir, resume, stop.clone(), metrics)?;
     tokio::pin!(learner);
     tokio::pin!(shutdown);
@@ -211,6 +223,7 @@ pub async fn learner(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: O
     let stop = Arc::new(AtomicBool::new(false));
     let metrics = crate::metrics::start(metrics_listen.as_deref(), || Metrics::new(true, None, Vec::new())).await?;
     let broker = cfg.security.broker(&url, Role::Learner)?;
+    let _gate = start_promotion(&broker, &cfg, &run_dir)?;
     let handle = run_learner_blocking(broker, cfg, run_dir, resume, stop.clone(), metrics)?;
     tokio::pin!(handle);
     tokio::select! {

@@ -244,7 +244,7 @@ fn new_snapshots_swap_in_only_at_a_safe_moment() {
 fn agent_follows_the_broker_tag_and_keeps_running_when_the_broker_is_down() {
     use gallop_proto::pb::trajectories_client::TrajectoriesClient;
     use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
-    use gallop_proto::pb::SetTagRequest;
+    use gallop_proto::pb::PromoteRequest;
     let rt = tokio::runtime::Runtime::new().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).unwrap();
@@ -253,12 +253,12 @@ fn agent_follows_the_broker_tag_and_keeps_running_when_the_broker_is_down() {
     let reg = dir.path().to_path_buf();
     let broker = rt.spawn(async move { gallop_broker::server::run(listener, gallop_broker::BrokerConfig::default(), &Default::default(), &reg, |_| {}, async { let _ = down_rx.await; }).await });
     std::thread::sleep(Duration::from_millis(100));
-    // Publish a standing snapshot and tag it `promoted`: the watcher hands it over verified.
+    // Publish a standing snapshot and promote it: the watcher hands it over verified.
     let v = rt.block_on(async {
         let mut t = TrajectoriesClient::connect(url.clone()).await.unwrap().max_encoding_message_size(64 << 20);
         let info = t.publish(snapshot(standing_onnx())).await.unwrap().into_inner();
         let mut f = PolicyFetchClient::connect(url.clone()).await.unwrap();
-        f.set_tag(SetTagRequest { tag: "promoted".into(), version: info.version }).await.unwrap();
+        f.promote(PromoteRequest { version: info.version, metric: "test".into(), score: 1.0, ..Default::default() }).await.unwrap();
         info.version
     });
     let (tx, rx) = std::sync::mpsc::channel();

@@ -9,7 +9,7 @@ use common::{gallop, standing_onnx};
 use gallop_proto::client::Broker;
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
-use gallop_proto::pb::{get_policy_request, GetPolicyRequest, ListRequest, PolicySnapshot, PullRequest, SetTagRequest, StatsRequest, WatchRequest};
+use gallop_proto::pb::{get_policy_request, GetPolicyRequest, ListRequest, PolicySnapshot, PromoteRequest, PullRequest, SetTagRequest, StatsRequest, WatchRequest};
 use gallop_proto::security::{Role, Secret, SecurityConfig, SigningConfig, TlsConfig, Tokens};
 use gallop_proto::signing::{SigningKey, Trust};
 use std::path::Path;
@@ -93,7 +93,8 @@ async fn call_all(broker: &Broker) -> Vec<(&'static str, Code)> {
         ("Get", code(f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Version(999)) }).await.map(drop))),
         ("Watch", code(f.watch(WatchRequest { tag: "none".into(), after_version: 0 }).await.map(drop))),
         ("List", code(f.list(ListRequest {}).await.map(drop))),
-        ("SetTag", code(f.set_tag(SetTagRequest { tag: "promoted".into(), version: 999 }).await.map(drop))),
+        ("SetTag", code(f.set_tag(SetTagRequest { tag: "robot".into(), version: 999 }).await.map(drop))),
+        ("Promote", code(f.promote(PromoteRequest { version: 999, ..Default::default() }).await.map(drop))),
     ]
 }
 
@@ -105,12 +106,13 @@ fn every_call_needs_a_token_of_a_role_allowed_to_make_it() {
     let rt = tokio::runtime::Runtime::new().unwrap();
     rt.block_on(async {
         let b = start(&sec).await;
-        // Who may do what (the table; operators also read: Get, Watch, List, Stats).
+        // Who may do what (the table; operators also read: Get, Watch, List, Stats;
+        // the learner's promotion gate reads snapshots and promotes).
         let allowed: [(Role, &[&str]); 4] = [
             (Role::Actor, &["Ingest", "Get", "Watch"]),
-            (Role::Learner, &["Pull", "Publish", "Stats"]),
+            (Role::Learner, &["Pull", "Publish", "Stats", "Get", "Watch", "Promote"]),
             (Role::Deploy, &["Get", "Watch", "List"]),
-            (Role::Admin, &["SetTag", "Get", "Watch", "List", "Stats"]),
+            (Role::Admin, &["SetTag", "Promote", "Get", "Watch", "List", "Stats"]),
         ];
         let mut refused = 0u64;
         for (role, methods) in allowed {
@@ -142,7 +144,8 @@ fn every_call_needs_a_token_of_a_role_allowed_to_make_it() {
         let mut t = TrajectoriesClient::new(sec.broker(&b.url, Role::Learner).unwrap().channel().unwrap());
         let stats = t.stats(StatsRequest {}).await.unwrap().into_inner();
         assert_eq!(stats.denied_by_reason.values().sum::<u64>(), refused, "{:?}", stats.denied_by_reason);
-        assert_eq!(stats.denied_by_reason["unauthenticated"], 16);
+        assert_eq!(stats.denied_by_reason["unauthenticated"], 18);
+        assert_eq!(stats.denied_by_reason["permission_denied:deploy:Promote"], 1);
         assert_eq!(stats.denied_by_reason["permission_denied:actor:Publish"], 1);
         eprintln!("refused {refused} calls: {:?}", stats.denied_by_reason);
     });
@@ -199,14 +202,14 @@ fn the_intake_refuses_unsigned_foreign_and_tampered_snapshots_and_keeps_its_poli
     let learner = sec.broker(&b.url, Role::Learner).unwrap();
     let admin = sec.broker(&b.url, Role::Admin).unwrap();
     let onnx = standing_onnx();
-    // Publishes `snap` and points `promoted` at it.
-    let promote = |snap: PolicySnapshot| {
+    // Publishes `snap` and points the robot's tag at it.
+    let publish_tagged = |snap: PolicySnapshot| {
         let (learner, admin) = (learner.clone(), admin.clone());
         rt.block_on(async move {
             let mut t = TrajectoriesClient::new(learner.channel().unwrap()).max_encoding_message_size(64 << 20);
             let v = t.publish(snap).await.unwrap().into_inner().version;
             let mut f = PolicyFetchClient::new(admin.channel().unwrap());
-            f.set_tag(SetTagRequest { tag: "promoted".into(), version: v }).await.unwrap();
+            f.set_tag(SetTagRequest { tag: "robot".into(), version: v }).await.unwrap();
             v
         })
     };
@@ -217,26 +220,26 @@ fn the_intake_refuses_unsigned_foreign_and_tampered_snapshots_and_keeps_its_poli
         }
         s
     };
-    let v1 = promote(snap(1, Some(&key)));
+    let v1 = publish_tagged(snap(1, Some(&key)));
     let (tx, rx) = std::sync::mpsc::channel();
     let stop = Arc::new(AtomicBool::new(false));
     let deploy = sec.broker(&b.url, Role::Deploy).unwrap();
     let (s2, t2) = (stop.clone(), trust.clone());
-    let watcher = std::thread::spawn(move || gallop_deploy::fetch::watch(deploy, "promoted".into(), t2, tx, s2, Duration::from_millis(200)));
+    let watcher = std::thread::spawn(move || gallop_deploy::fetch::watch(deploy, "robot".into(), t2, tx, s2, Duration::from_millis(200)));
     let (got, _) = rx.recv_timeout(Duration::from_secs(20)).expect("the signed snapshot arrives");
     assert_eq!(got, v1);
     // Unsigned, signed by an untrusted key, and a signed one whose iteration was changed.
     let mut tampered = snap(3, Some(&key));
     tampered.iteration = 4;
     for (what, s) in [("unsigned", snap(2, None)), ("foreign key", snap(5, Some(&foreign))), ("tampered", tampered)] {
-        let v = promote(s.clone());
+        let v = publish_tagged(s.clone());
         assert!(rx.recv_timeout(Duration::from_millis(1500)).is_err(), "{what} v{v} must not reach the agent");
         let mut got = s;
         got.version = v;
         // The actors' intake is the same check.
         assert!(gallop_deploy::fetch::verify(&got, &trust, 1).is_err(), "{what}");
     }
-    let v6 = promote(snap(6, Some(&key)));
+    let v6 = publish_tagged(snap(6, Some(&key)));
     let (got, _) = rx.recv_timeout(Duration::from_secs(20)).expect("the next signed snapshot arrives");
     assert_eq!(got, v6, "the agent kept v{v1} until a trusted one came");
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
@@ -245,6 +248,111 @@ fn the_intake_refuses_unsigned_foreign_and_tampered_snapshots_and_keeps_its_poli
     let list = rt.block_on(async { PolicyFetchClient::new(admin.channel().unwrap()).list(ListRequest {}).await.unwrap().into_inner().policies });
     let ids: Vec<&str> = list.iter().map(|p| p.key_id.as_str()).collect();
     assert_eq!(ids, [key.id(), "", foreign.id(), key.id(), key.id()]);
+}
+
+/// `[promotion]` settings as a config layer.
+fn promotion(dir: &Path, name: &str, body: &str) -> std::path::PathBuf {
+    let p = dir.join(format!("{name}.toml"));
+    std::fs::write(&p, format!("[promotion]\n{body}\n")).unwrap();
+    p
+}
+
+#[test]
+fn promoted_moves_only_after_an_evaluation_that_beats_it() {
+    let dir = tempfile::tempdir().unwrap();
+    credentials(dir.path());
+    let sec = security(dir.path(), false);
+    let sec_file = write_config(dir.path(), &sec);
+    let key = SigningKey::from_hex(&std::fs::read_to_string(dir.path().join("signing.key")).unwrap(), "signing.key").unwrap();
+    let rt = tokio::runtime::Runtime::new().unwrap();
+    let b = rt.block_on(start(&sec));
+    let learner = sec.broker(&b.url, Role::Learner).unwrap();
+    let admin = sec.broker(&b.url, Role::Admin).unwrap();
+    let onnx = standing_onnx();
+    let publish = |iteration: u64, signed: bool| {
+        let mut s = PolicySnapshot { sha256: gallop_proto::snapshot::sha256_hex(&onnx), onnx: onnx.clone(), iteration, ..Default::default() };
+        if signed {
+            key.sign(&mut s);
+        }
+        let learner = learner.clone();
+        rt.block_on(async move { TrajectoriesClient::new(learner.channel().unwrap()).max_encoding_message_size(64 << 20).publish(s).await.unwrap().into_inner().version })
+    };
+    // `gallop promote` as an operator: the tiny task, the secure config, then `layer`.
+    let promote = |args: &[&str], layer: &Path| {
+        let out = gallop().args(["promote", "--broker", &b.url]).args(args).arg("--config").arg(common::tiny_config()).arg("--config").arg(&sec_file).arg("--config").arg(layer).output().unwrap();
+        (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+    };
+    let promoted = || {
+        let admin = admin.clone();
+        rt.block_on(async move {
+            let mut f = PolicyFetchClient::new(admin.channel().unwrap());
+            f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Tag("promoted".into())) }).await.map(|r| r.into_inner().version).map_err(|s| s.code())
+        })
+    };
+    let out_of_reach = promotion(dir.path(), "strict", "min_score = 2.0"); // a fraction of the maximum is at most 1
+    let open = promotion(dir.path(), "open", "min_score = -1.0\nmargin = 0.0");
+    let v1 = publish(1, true);
+    // No shortcut: SetTag cannot move `promoted`.
+    let set = rt.block_on(async { PolicyFetchClient::new(admin.channel().unwrap()).set_tag(SetTagRequest { tag: "promoted".into(), version: v1 }).await });
+    assert_eq!(set.unwrap_err().code(), Code::FailedPrecondition);
+    // Below the floor: refused, nothing promoted.
+    let (ok, _, err) = promote(&["--version", &v1.to_string()], &out_of_reach);
+    assert!(!ok && err.contains("min_score"), "{err}");
+    assert_eq!(promoted(), Err(Code::NotFound));
+    // The first promotion has nothing to beat.
+    let (ok, out, err) = promote(&["--version", &v1.to_string(), "--reason", "first walk"], &open);
+    assert!(ok, "{err}");
+    let o: serde_json::Value = serde_json::from_str(&out).unwrap();
+    assert_eq!(o["promoted"], true, "{out}");
+    assert_eq!(promoted(), Ok(v1));
+    // The same policy again (a later version of the same bytes) ties: it does not beat it.
+    let v2 = publish(2, true);
+    let (ok, _, err) = promote(&["--version", &v2.to_string()], &open);
+    assert!(!ok && err.contains("not above"), "{err}");
+    // An unsigned snapshot never gets that far: refused at the intake check.
+    let v3 = publish(3, false);
+    let (ok, _, err) = promote(&["--version", &v3.to_string()], &open);
+    assert!(!ok && err.contains("refused at intake"), "{err}");
+    assert_eq!(promoted(), Ok(v1));
+    // An operator's rollback skips the evaluation, says why, and is recorded as forced.
+    let (ok, _, err) = promote(&["--version", &v2.to_string(), "--force"], &open);
+    assert!(!ok && err.contains("--reason"), "{err}");
+    let (ok, _, err) = promote(&["--version", &v2.to_string(), "--force", "--reason", "rollback drill"], &open);
+    assert!(ok, "{err}");
+    assert_eq!(promoted(), Ok(v2));
+    // List shows who promoted what, with which score and why.
+    let list = rt.block_on(async { PolicyFetchClient::new(admin.channel().unwrap()).list(ListRequest {}).await.unwrap().into_inner() });
+    let moves: Vec<(u64, u64, &str, bool)> = list.promotions.iter().map(|p| (p.previous, p.version, p.by.as_str(), p.forced)).collect();
+    assert_eq!(moves, [(0, v1, "admin", false), (v1, v2, "admin", true)]);
+    let first = &list.promotions[0];
+    assert!(first.metric.contains("tracking_lin_vel") && first.score.is_finite() && first.reason.contains("first walk"), "{first:?}");
+    let info = |v: u64| list.policies.iter().find(|p| p.version == v).unwrap().promotion.clone();
+    assert_eq!(info(v2).unwrap().reason, "rollback drill");
+    assert_eq!(info(v1).unwrap().version, v1);
+    assert!(info(v3).is_none());
+}
+
+#[test]
+fn the_learner_promotes_on_its_own_when_an_evaluation_passes() {
+    // Single-node training with every role's token and TLS: the learner's gate evaluates
+    // every 5 iterations and promotes as the `learner` role.
+    let dir = tempfile::tempdir().unwrap();
+    credentials(dir.path());
+    let sec_file = write_config(dir.path(), &security(dir.path(), false));
+    let gate = promotion(dir.path(), "gate", "every = 5\nmin_score = -1.0\nmargin = 0.0");
+    let run = dir.path().join("run");
+    let out = gallop().args(["train", "--iterations", "30", "--config"]).arg(common::tiny_config()).arg("--config").arg(&sec_file).arg("--config").arg(&gate).arg("--run-dir").arg(&run).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let log = std::fs::read_to_string(run.join("promotions.jsonl")).unwrap_or_default();
+    let outcomes: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert!(!outcomes.is_empty(), "no evaluation in 30 iterations");
+    assert_eq!(outcomes[0]["promoted"], true, "the first evaluation has nothing to beat: {log}");
+    assert!(outcomes[0]["iteration"].as_u64().unwrap() >= 5, "{log}");
+    let index: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("registry/index.json")).unwrap()).unwrap();
+    let moves = index["promotions"].as_array().unwrap();
+    assert_eq!(moves.len(), outcomes.iter().filter(|o| o["promoted"] == true).count());
+    assert!(moves.iter().all(|m| m["by"] == "learner"), "{moves:?}");
+    assert_eq!(index["tags"]["promoted"], moves.last().unwrap()["version"]);
 }
 
 #[test]

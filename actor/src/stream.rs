@@ -133,7 +133,7 @@ async fn watch_policies(broker: Broker, tag: String, reconnect: Duration, tx: wa
 
 /// Sets the calling thread's niceness to `nice` (Linux threads have their own; elsewhere,
 /// or for 0, nothing happens). A failure is logged and otherwise ignored.
-fn lower_priority(nice: i32) {
+pub fn lower_priority(nice: i32) {
     #[cfg(target_os = "linux")]
     if nice != 0 {
         // SAFETY: plain syscalls on the calling thread; no memory is shared with them.

@@ -17,8 +17,9 @@ use gallop_proto::pb::policy_fetch_server::PolicyFetch;
 use gallop_proto::pb::trajectories_server::Trajectories;
 use gallop_proto::pb::{
     get_policy_request, BrokerStats, GetPolicyRequest, IngestReply, ListReply, ListRequest, PolicyInfo, PolicySnapshot,
-    PullRequest, SetTagRequest, StatsRequest, TrajectoryChunk, WatchRequest,
+    PromoteRequest, Promotion, PullRequest, SetTagRequest, StatsRequest, TrajectoryChunk, WatchRequest,
 };
+use gallop_proto::security::Role;
 use std::collections::BTreeMap;
 use std::pin::Pin;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -55,6 +56,7 @@ impl BrokerError {
             BrokerError::BadRequest(m) => Code::InvalidArgument.status(m.clone()),
             BrokerError::Registry(RegistryError::NotFound(m)) => Code::NotFound.status(m.clone()),
             BrokerError::Registry(RegistryError::Invalid(m)) => Code::InvalidArgument.status(m.clone()),
+            BrokerError::Registry(e @ RegistryError::Refused(_)) => Code::FailedPrecondition.status(e.to_string()),
             BrokerError::Registry(e @ RegistryError::Io { .. }) => {
                 tracing::error!("broker: {e}");
                 Code::Internal.status("registry i/o failure")
@@ -124,9 +126,10 @@ impl Shared {
         })
     }
 
-    /// The edge check of one call; a refusal is counted and logged.
-    pub fn admit(&self, path: &str, authorization: Option<&[u8]>) -> Result<(), Denied> {
-        self.gate.check(path, authorization).map(drop).inspect_err(|d| {
+    /// The edge check of one call: the caller's role (None on an open broker); a refusal
+    /// is counted and logged.
+    pub fn admit(&self, path: &str, authorization: Option<&[u8]>) -> Result<Option<Role>, Denied> {
+        self.gate.check(path, authorization).inspect_err(|d| {
             *self.denied.lock().unwrap().entry(d.reason()).or_default() += 1;
             tracing::warn!("broker: refused {path}: {d}");
         })
@@ -218,15 +221,31 @@ where
         self.inner.poll_ready(cx)
     }
 
-    fn call(&mut self, req: tonic::codegen::http::Request<B>) -> Self::Future {
+    fn call(&mut self, mut req: tonic::codegen::http::Request<B>) -> Self::Future {
         let auth = req.headers().get(tonic::codegen::http::header::AUTHORIZATION).map(|v| v.as_bytes());
         match self.shared.admit(req.uri().path(), auth) {
-            Ok(()) => Box::pin(self.inner.call(req)),
+            Ok(role) => {
+                // Services that record who did something (Promote) read it from here.
+                req.extensions_mut().insert(Caller(role));
+                Box::pin(self.inner.call(req))
+            }
             Err(d) => {
                 let response = BrokerError::Denied(d).status().into_http();
                 Box::pin(async move { Ok(response) })
             }
         }
+    }
+}
+
+/// The role of the caller's token, put on each admitted request by [`Edge`] (None: an
+/// open broker).
+#[derive(Debug, Clone, Copy)]
+pub struct Caller(pub Option<Role>);
+
+impl Caller {
+    /// Who the registry records: the role's name, or "open".
+    fn of<T>(req: &Request<T>) -> &'static str {
+        req.extensions().get::<Caller>().and_then(|c| c.0).map_or("open", Role::name)
     }
 }
 
@@ -367,13 +386,25 @@ impl PolicyFetch for PolicyFetchService {
     }
 
     async fn list(&self, _: Request<ListRequest>) -> Result<Response<ListReply>, Status> {
-        Ok(Response::new(ListReply { policies: self.0.registry.lock().unwrap().list() }))
+        let reg = self.0.registry.lock().unwrap();
+        Ok(Response::new(ListReply { policies: reg.list(), promotions: reg.promotions().to_vec() }))
     }
 
     async fn set_tag(&self, req: Request<SetTagRequest>) -> Result<Response<PolicyInfo>, Status> {
         let SetTagRequest { tag, version } = req.into_inner();
         let info = self.0.registry.lock().unwrap().set_tag(&tag, version).map_err(|e| BrokerError::from(e).status())?;
         // Wake watchers: a tag now points elsewhere (the version counter itself is unchanged).
+        self.0.registry_changed.send_modify(|_| ());
+        Ok(Response::new(info))
+    }
+
+    async fn promote(&self, req: Request<PromoteRequest>) -> Result<Response<PolicyInfo>, Status> {
+        let by = Caller::of(&req).to_string();
+        let PromoteRequest { version, incumbent, metric, score, incumbent_score, reason, force } = req.into_inner();
+        let at_unix_ms = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
+        let record = Promotion { version, previous: incumbent, by, metric, score, previous_score: incumbent_score, reason, forced: force, at_unix_ms };
+        let info = self.0.registry.lock().unwrap().promote(record).map_err(|e| BrokerError::from(e).status())?;
+        tracing::info!("broker: promoted version {version} ({:?})", info.promotion);
         self.0.registry_changed.send_modify(|_| ());
         Ok(Response::new(info))
     }

@@ -9,7 +9,12 @@
 //! newest `keep` versions and every tagged one stay; the index is saved first and the
 //! unreferenced blobs deleted after, so a crash in between leaves an orphan blob (swept at
 //! the next open), never an index entry without its blob.
-use gallop_proto::pb::{Manifest, PolicyInfo, PolicySnapshot};
+//!
+//! Promotion: the `promoted` tag (what deploy agents follow) moves only through
+//! [`Registry::promote`], which checks that the evaluation it carries beats the version
+//! promoted now, measured in the same evaluation, and keeps a record of every move (who,
+//! what, the scores, why) in the index.
+use gallop_proto::pb::{Manifest, PolicyInfo, PolicySnapshot, Promotion};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use gallop_proto::durable::write_atomic;
@@ -25,6 +30,10 @@ pub enum RegistryError {
     /// The snapshot is not acceptable (digest, empty bytes).
     #[error("invalid snapshot: {0}")]
     Invalid(String),
+    /// A promotion the gate refuses (it does not beat the promoted version, `promoted`
+    /// moved since its evaluation), or `promoted` moved by SetTag.
+    #[error("promotion refused: {0}")]
+    Refused(String),
     /// Disk trouble.
     #[error("registry i/o at {path}: {source}")]
     Io {
@@ -54,7 +63,36 @@ struct Entry {
 struct Index {
     versions: Vec<Entry>,
     tags: BTreeMap<String, u64>,
+    /// Every move of `promoted`, oldest first.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    promotions: Vec<Promotion>,
 }
+
+/// What an index read from disk must hold before anything acts on it: versions positive
+/// and strictly increasing (a version names one entry), digests of 64 lower-case hex digits
+/// (a digest becomes a file name: nothing else may reach the file system), and tags naming
+/// listed versions.
+fn check_index(index: &Index) -> Result<(), String> {
+    let mut last = 0;
+    for e in &index.versions {
+        if e.version <= last {
+            return Err(format!("version {} after {last}: versions must increase", e.version));
+        }
+        last = e.version;
+        if e.sha256.len() != 64 || !e.sha256.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b)) {
+            return Err(format!("version {}: sha256 {:?} is not 64 lower-case hex digits", e.version, e.sha256));
+        }
+    }
+    for (tag, v) in &index.tags {
+        if index.versions.binary_search_by_key(v, |e| e.version).is_err() {
+            return Err(format!("tag {tag:?} names version {v}, which is not listed"));
+        }
+    }
+    Ok(())
+}
+
+/// The tag deploy agents follow; it moves only through [`Registry::promote`].
+pub const PROMOTED: &str = "promoted";
 
 /// The registry. Not internally synchronised: the gRPC layer holds it behind a mutex.
 pub struct Registry {
@@ -79,6 +117,7 @@ impl Registry {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Index::default(),
             Err(e) => return Err(io(&ip)(e)),
         };
+        check_index(&index).map_err(|e| RegistryError::Invalid(format!("{}: {e}", ip.display())))?;
         let reg = Self { dir, index, keep: 0 };
         reg.sweep();
         Ok(reg)
@@ -163,6 +202,9 @@ impl Registry {
         if !snap.sha256.is_empty() && snap.sha256 != sha {
             return Err(RegistryError::Invalid(format!("sha256 {} does not match the bytes ({sha})", snap.sha256)));
         }
+        if snap.tags.iter().any(|t| t == PROMOTED) {
+            return Err(RegistryError::Refused(format!("a snapshot cannot be published as `{PROMOTED}`: it moves only after an evaluation (Promote)")));
+        }
         // A publisher retrying a call whose reply it lost sends the same bytes for the same
         // iteration again: that is the version it already has, not a new one.
         if let Some(last) = self.index.versions.last()
@@ -177,7 +219,7 @@ impl Registry {
         if !path.exists() {
             write_atomic(&path, &snap.onnx).map_err(|source| RegistryError::Io { path: path.clone(), source })?;
         }
-        let version = self.latest_version().max(snap.version.saturating_sub(1)) + 1;
+        let version = self.latest_version().max(snap.version.saturating_sub(1)).checked_add(1).ok_or_else(|| RegistryError::Invalid("version numbers are exhausted".into()))?;
         self.index.versions.push(Entry {
             version,
             sha256: sha,
@@ -199,10 +241,17 @@ impl Registry {
         Ok(self.info(version).expect("just added"))
     }
 
-    /// Points `tag` at `version`.
+    /// Points `tag` at `version` (any tag but `latest`, which follows publishing, and
+    /// `promoted`, which only [`Registry::promote`] moves).
     pub fn set_tag(&mut self, tag: &str, version: u64) -> Result<PolicyInfo, RegistryError> {
         if tag.is_empty() {
             return Err(RegistryError::Invalid("empty tag".into()));
+        }
+        if tag == PROMOTED {
+            return Err(RegistryError::Refused(format!("`{PROMOTED}` moves only after an evaluation (Promote: `gallop promote --version {version}`)")));
+        }
+        if tag == "latest" {
+            return Err(RegistryError::Invalid("`latest` names the newest published version; it cannot be set".into()));
         }
         if !self.index.versions.iter().any(|e| e.version == version) {
             return Err(RegistryError::NotFound(format!("version {version}")));
@@ -210,6 +259,48 @@ impl Registry {
         self.index.tags.insert(tag.into(), version);
         self.save_index()?;
         Ok(self.info(version).expect("exists"))
+    }
+
+    /// Moves `promoted` to `record.version` if the gate passes: the version exists,
+    /// `promoted` still names `record.previous` (0: nothing yet), and either the record is
+    /// forced (with a reason) or its score is a finite number above `previous_score` on a
+    /// named metric. The record (stamped by the caller with who and when) is kept.
+    pub fn promote(&mut self, record: Promotion) -> Result<PolicyInfo, RegistryError> {
+        let v = record.version;
+        if self.entry(v).is_none() {
+            return Err(RegistryError::NotFound(format!("version {v}")));
+        }
+        let current = self.resolve(PROMOTED).unwrap_or(0);
+        if record.previous != current {
+            return Err(RegistryError::Refused(format!("version {v} was evaluated against promoted version {}, but {PROMOTED} names {current} now: evaluate again", record.previous)));
+        }
+        if v == current {
+            return Err(RegistryError::Refused(format!("version {v} is already {PROMOTED}")));
+        }
+        if record.forced {
+            if record.reason.trim().is_empty() {
+                return Err(RegistryError::Invalid("a forced promotion needs a reason".into()));
+            }
+        } else {
+            if record.metric.is_empty() || !record.score.is_finite() || !record.previous_score.is_finite() {
+                return Err(RegistryError::Invalid("a promotion needs a metric and finite scores".into()));
+            }
+            if current != 0 && record.score <= record.previous_score {
+                return Err(RegistryError::Refused(format!(
+                    "version {v} scores {:.4} on {}, not above promoted version {current}'s {:.4}",
+                    record.score, record.metric, record.previous_score
+                )));
+            }
+        }
+        self.index.tags.insert(PROMOTED.into(), v);
+        self.index.promotions.push(record);
+        self.save_index()?;
+        Ok(self.info(v).expect("exists"))
+    }
+
+    /// Every promotion, oldest first.
+    pub fn promotions(&self) -> &[Promotion] {
+        &self.index.promotions
     }
 
     /// The version a tag points at.
@@ -234,6 +325,7 @@ impl Registry {
             iteration: e.iteration,
             tags: self.tags_of(version),
             key_id: e.key_id.clone(),
+            promotion: self.index.promotions.iter().rev().find(|p| p.version == version).cloned(),
         })
     }
 
@@ -282,14 +374,14 @@ mod tests {
         assert_eq!(r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), ..Default::default() }).unwrap().version, 2);
         // ...the same bytes at another iteration are not (a resumed learner republishing).
         assert_eq!(r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), iteration: 7, ..Default::default() }).unwrap().version, 3);
-        r.set_tag("promoted", 1).unwrap();
-        assert!(matches!(r.set_tag("promoted", 9), Err(RegistryError::NotFound(_))));
+        r.set_tag("stable", 1).unwrap();
+        assert!(matches!(r.set_tag("stable", 9), Err(RegistryError::NotFound(_))));
         let bad = PolicySnapshot { onnx: b"x".to_vec(), sha256: "00".into(), ..Default::default() };
         assert!(matches!(r.publish(&bad), Err(RegistryError::Invalid(_))));
         drop(r);
         let r = Registry::open(dir.path()).unwrap();
         assert_eq!(r.resolve("latest"), Some(3));
-        assert_eq!(r.resolve("promoted"), Some(1));
+        assert_eq!(r.resolve("stable"), Some(1));
         assert_eq!(r.get(1).unwrap().onnx, b"model-a");
         assert_eq!(r.get(1).unwrap().iteration, 3);
         // Retention: the newest 2 and the tagged version 1 stay, with their blobs only.
@@ -310,8 +402,56 @@ mod tests {
         let r = Registry::open(dir.path()).unwrap();
         assert_eq!(std::fs::read_dir(dir.path().join("blobs")).unwrap().count(), 3);
         assert_eq!(r.resolve("latest"), Some(7));
+        assert_eq!(r.resolve("stable"), Some(1));
         // No temp files remain.
         let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp")).collect();
         assert!(leftovers.is_empty());
+    }
+
+    fn scored(version: u64, previous: u64, score: f64, previous_score: f64) -> Promotion {
+        Promotion { version, previous, score, previous_score, metric: "tracking".into(), by: "learner".into(), ..Default::default() }
+    }
+
+    #[test]
+    fn promoted_moves_only_through_a_promotion_that_beats_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut r = Registry::open(dir.path()).unwrap();
+        for k in 0..3u8 {
+            r.publish(&PolicySnapshot { onnx: vec![b'p', k], iteration: k as u64, ..Default::default() }).unwrap();
+        }
+        // Neither SetTag nor a publish can move it.
+        assert!(matches!(r.set_tag(PROMOTED, 1), Err(RegistryError::Refused(_))));
+        assert!(matches!(r.set_tag("latest", 1), Err(RegistryError::Invalid(_))));
+        let tagged = PolicySnapshot { onnx: b"q".to_vec(), tags: vec![PROMOTED.into()], ..Default::default() };
+        assert!(matches!(r.publish(&tagged), Err(RegistryError::Refused(_))));
+        assert_eq!(r.resolve(PROMOTED), None);
+        // The first promotion has nothing to beat; it still needs a metric and a score.
+        assert!(matches!(r.promote(Promotion { metric: String::new(), ..scored(1, 0, 0.3, 0.0) }), Err(RegistryError::Invalid(_))));
+        assert!(matches!(r.promote(scored(1, 0, f64::NAN, 0.0)), Err(RegistryError::Invalid(_))));
+        assert!(matches!(r.promote(scored(9, 0, 0.3, 0.0)), Err(RegistryError::NotFound(_))));
+        assert_eq!(r.promote(scored(1, 0, 0.3, 0.0)).unwrap().promotion.unwrap().score, 0.3);
+        // Not above the incumbent (ties included), or measured against a stale incumbent.
+        assert!(matches!(r.promote(scored(2, 1, 0.3, 0.3)), Err(RegistryError::Refused(_))));
+        assert!(matches!(r.promote(scored(2, 0, 0.9, 0.0)), Err(RegistryError::Refused(_))));
+        assert!(matches!(r.promote(scored(1, 1, 0.9, 0.3)), Err(RegistryError::Refused(_))), "already promoted");
+        assert_eq!(r.resolve(PROMOTED), Some(1));
+        r.promote(scored(3, 1, 0.5, 0.31)).unwrap();
+        // An operator's rollback is forced and says why.
+        let rollback = Promotion { version: 1, previous: 3, forced: true, by: "admin".into(), ..Default::default() };
+        assert!(matches!(r.promote(rollback.clone()), Err(RegistryError::Invalid(_))));
+        r.promote(Promotion { reason: "falls on the real robot".into(), ..rollback }).unwrap();
+        // Kept across a reopen, in order, and the promoted version survives retention.
+        drop(r);
+        let mut r = Registry::open(dir.path()).unwrap().keep_versions(1);
+        for k in 0..3u8 {
+            r.publish(&PolicySnapshot { onnx: vec![b'z', k], ..Default::default() }).unwrap();
+        }
+        assert_eq!(r.resolve(PROMOTED), Some(1));
+        let moves: Vec<(u64, u64, &str, bool)> = r.promotions().iter().map(|p| (p.previous, p.version, p.by.as_str(), p.forced)).collect();
+        assert_eq!(moves, [(0, 1, "learner", false), (1, 3, "learner", false), (3, 1, "admin", true)]);
+        let listed = r.list();
+        let one = listed.iter().find(|p| p.version == 1).unwrap();
+        assert_eq!(one.promotion.as_ref().unwrap().reason, "falls on the real robot", "List shows the latest move to it");
+        assert!(listed.iter().filter(|p| p.version != 1).all(|p| p.promotion.is_none()));
     }
 }

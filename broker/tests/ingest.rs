@@ -5,7 +5,7 @@ use gallop_proto::codec::{f32_tensor, i32_tensor, u8_tensor};
 use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
-use gallop_proto::pb::{get_policy_request, GetPolicyRequest, PolicySnapshot, PullRequest, SetTagRequest, StatsRequest, TrajectoryChunk, WatchRequest};
+use gallop_proto::pb::{get_policy_request, GetPolicyRequest, PolicySnapshot, PromoteRequest, PullRequest, SetTagRequest, StatsRequest, TrajectoryChunk, WatchRequest};
 use std::time::Duration;
 
 fn chunk(t: usize, n: usize) -> TrajectoryChunk {
@@ -136,9 +136,16 @@ async fn policy_fetch_versions_tags_watch() {
     assert_eq!(watch.message().await.unwrap().unwrap().version, v1.version);
     let v2 = t.publish(PolicySnapshot { onnx: b"two".to_vec(), ..Default::default() }).await.unwrap().into_inner();
     assert_eq!(watch.message().await.unwrap().unwrap().onnx, b"two");
-    f.set_tag(SetTagRequest { tag: "promoted".into(), version: v1.version }).await.unwrap();
-    let p = f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Tag("promoted".into())) }).await.unwrap().into_inner();
+    f.set_tag(SetTagRequest { tag: "stable".into(), version: v1.version }).await.unwrap();
+    let p = f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Tag("stable".into())) }).await.unwrap().into_inner();
     assert_eq!((p.version, p.onnx.as_slice()), (v1.version, &b"one"[..]));
+    // `promoted` moves only through Promote, which records who (an open broker: "open").
+    let e = f.set_tag(SetTagRequest { tag: "promoted".into(), version: v1.version }).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition);
+    let info = f.promote(PromoteRequest { version: v1.version, metric: "test".into(), score: 0.5, ..Default::default() }).await.unwrap().into_inner();
+    assert_eq!(info.promotion.map(|p| p.by), Some("open".into()));
+    let e = f.promote(PromoteRequest { version: v2.version, incumbent: v1.version, metric: "test".into(), score: 0.4, incumbent_score: 0.5, ..Default::default() }).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
     let e = f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Version(77)) }).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::NotFound);
     let e = f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Tag("nope".into())) }).await.unwrap_err();

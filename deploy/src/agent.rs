@@ -168,17 +168,81 @@ pub fn proprio(s: &RobotState) -> Proprio {
 }
 
 /// The safety rule: why this state (seen `age_ms` ago) must not be driven, if it must not.
+/// Comparisons are written so that NaN fails them.
 pub fn safety_fault(s: &RobotState, age_ms: f32, cfg: &AgentConfig) -> Option<String> {
-    if age_ms > cfg.max_state_age_ms {
+    if !(age_ms <= cfg.max_state_age_ms) {
         return Some(format!("state {age_ms:.0} ms old (limit {} ms)", cfg.max_state_age_ms));
     }
-    if s.rpy_deg[0].abs() > cfg.max_roll_deg {
+    if !(s.rpy_deg[0].abs() <= cfg.max_roll_deg) {
         return Some(format!("roll {:.1} deg beyond {}", s.rpy_deg[0], cfg.max_roll_deg));
     }
-    if s.rpy_deg[1].abs() > cfg.max_pitch_deg {
+    if !(s.rpy_deg[1].abs() <= cfg.max_pitch_deg) {
         return Some(format!("pitch {:.1} deg beyond {}", s.rpy_deg[1], cfg.max_pitch_deg));
     }
+    if let Some(field) = non_finite(s) {
+        return Some(format!("non-finite {field} in the state"));
+    }
     None
+}
+
+/// The first field of `s` the controller reads that holds a NaN or infinity.
+fn non_finite(s: &RobotState) -> Option<&'static str> {
+    let fields: [(&'static str, &[f32]); 4] = [("rpy", &s.rpy_deg), ("omega", &s.omega), ("q", &s.q), ("dq", &s.dq)];
+    fields.into_iter().find(|(_, v)| v.iter().any(|x| !x.is_finite())).map(|(f, _)| f)
+}
+
+/// Why [`StateIntake`] drops a 0x0906 state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StateRejected {
+    /// NaN or infinity in a field the controller reads.
+    NonFinite,
+    /// The same tick as the newest accepted state (a duplicate or a replay).
+    Replayed,
+    /// An older tick than the newest accepted state (reordered or replayed late).
+    OutOfOrder,
+}
+
+impl StateRejected {
+    /// The counter name.
+    pub fn reason(self) -> &'static str {
+        match self {
+            StateRejected::NonFinite => "non_finite",
+            StateRejected::Replayed => "replayed",
+            StateRejected::OutOfOrder => "out_of_order",
+        }
+    }
+}
+
+/// The deploy agent's one intake of robot states: a state reaches the controller (and so
+/// refreshes the age its safety rule checks) only if every field it reads is finite and its
+/// millisecond tick is newer than the newest accepted one (wrapping u32 arithmetic, so the
+/// counter may roll over). A replayed or reordered frame therefore can never make an old
+/// state look fresh: with only such frames arriving, the state ages and the controller damps.
+#[derive(Debug, Default)]
+pub struct StateIntake {
+    newest: Option<u32>,
+    /// Dropped states by [`StateRejected::reason`].
+    pub rejected: std::collections::BTreeMap<&'static str, u64>,
+}
+
+impl StateIntake {
+    /// Accepts or drops `s` (counted).
+    pub fn accept(&mut self, s: &RobotState) -> Result<(), StateRejected> {
+        let verdict = if non_finite(s).is_some() {
+            Err(StateRejected::NonFinite)
+        } else {
+            match self.newest.map(|n| s.tick.wrapping_sub(n) as i32) {
+                Some(0) => Err(StateRejected::Replayed),
+                Some(d) if d < 0 => Err(StateRejected::OutOfOrder),
+                _ => Ok(()),
+            }
+        };
+        match verdict {
+            Ok(()) => self.newest = Some(s.tick),
+            Err(r) => *self.rejected.entry(r.reason()).or_default() += 1,
+        }
+        verdict
+    }
 }
 
 /// Smoothstep (cubic, zero velocity at both ends) of `x` clamped to [0, 1].
@@ -469,13 +533,18 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
     let mut c = Controller::new(cfg, policy);
     let start = Instant::now();
     let mut latest: Option<(RobotState, Instant)> = None;
+    let mut intake = StateIntake::default();
     let (mut malformed, mut k) = (0u64, 0u32);
     let mut buf = [0u8; 2048];
     loop {
         loop {
             match sock.recv_from(&mut buf) {
                 Ok((len, _)) => match protocol::parse(&buf[..len]) {
-                    Ok(Message::State(s)) => latest = Some((*s, Instant::now())),
+                    Ok(Message::State(s)) => {
+                        if intake.accept(&s).is_ok() {
+                            latest = Some((*s, Instant::now()));
+                        }
+                    }
                     _ => malformed += 1,
                 },
                 Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
@@ -532,6 +601,9 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
     }
     if malformed > 0 {
         tracing::warn!("deploy: ignored {malformed} malformed datagrams");
+    }
+    if !intake.rejected.is_empty() {
+        tracing::warn!("deploy: dropped robot states: {:?}", intake.rejected);
     }
     let recorded = match record.map(|r| r.rec.finish()).transpose() {
         Ok(path) => path,

@@ -38,11 +38,12 @@ pub fn check_manifest(m: &Manifest) -> Result<(), String> {
 
 /// A snapshot from the broker, checked before anything runs it: its bytes against the
 /// announced sha256, its signature against the pinned keys (`trust`; none pinned: not
-/// checked), then loaded by tract for `batch` robots.
+/// checked), and only then parsed and loaded by tract for `batch` robots, so unsigned bytes
+/// never reach the ONNX parser.
 pub fn verify(s: &PolicySnapshot, trust: &Trust, batch: usize) -> Result<Policy, String> {
-    let p = Policy::load_verified(&s.onnx, &s.sha256, batch).map_err(|e| format!("snapshot v{}: {e}", s.version))?;
+    Policy::check_digest(&s.onnx, &s.sha256).map_err(|e| format!("snapshot v{}: {e}", s.version))?;
     trust.verify(s).map_err(|e| e.to_string())?;
-    Ok(p)
+    Policy::load(&s.onnx, batch).map_err(|e| format!("snapshot v{}: {e}", s.version))
 }
 
 /// [`verify`] for the deploy agent (batch 1), plus the manifest check of what it drives.

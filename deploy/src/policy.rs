@@ -40,7 +40,8 @@ fn onnx_err(e: TractError) -> PolicyError {
     PolicyError::Onnx(format!("{e:#}"))
 }
 
-/// A loaded policy for a fixed batch size.
+/// A loaded policy for a fixed batch size. Cloning shares the optimised plan.
+#[derive(Clone)]
 pub struct Policy {
     plan: std::sync::Arc<TypedRunnableModel>,
     batch: usize,
@@ -104,11 +105,17 @@ impl Policy {
 
     /// Verifies `sha256` against `onnx`, then loads it.
     pub fn load_verified(onnx: &[u8], sha256: &str, batch: usize) -> Result<Self, PolicyError> {
+        Self::check_digest(onnx, sha256)?;
+        Self::load(onnx, batch)
+    }
+
+    /// Whether `onnx` has the announced sha256 (lower-case hex).
+    pub fn check_digest(onnx: &[u8], sha256: &str) -> Result<(), PolicyError> {
         let actual = sha256_hex(onnx);
         if actual != sha256 {
             return Err(PolicyError::Digest { expected: sha256.to_string(), actual });
         }
-        Self::load(onnx, batch)
+        Ok(())
     }
 
     /// Policy input size per robot.

@@ -20,6 +20,9 @@ pub enum Code {
     Unauthenticated,
     /// Valid credentials whose role may not make the call.
     PermissionDenied,
+    /// The system is not in the state the call needs (a promotion that does not beat the
+    /// promoted version, or raced another one).
+    FailedPrecondition,
 }
 
 impl Code {
@@ -33,6 +36,7 @@ impl Code {
             Code::Internal => tonic::Code::Internal,
             Code::Unauthenticated => tonic::Code::Unauthenticated,
             Code::PermissionDenied => tonic::Code::PermissionDenied,
+            Code::FailedPrecondition => tonic::Code::FailedPrecondition,
         }
     }
 

@@ -50,7 +50,7 @@ pub fn read_text(path: &str) -> Result<String, SecurityError> {
 pub enum Role {
     /// Actors: Ingest, and Get/Watch for the policy they run.
     Actor,
-    /// The learner: Pull, Publish, Stats.
+    /// The learner: Pull, Publish, Stats; Get/Watch and Promote for its promotion gate.
     Learner,
     /// Deploy agents: Get/Watch/List.
     Deploy,
@@ -93,9 +93,11 @@ pub fn access(path: &str) -> Access {
         "/gallop.v1.Trajectories/Ingest" => &[Actor],
         "/gallop.v1.Trajectories/Pull" | "/gallop.v1.Trajectories/Publish" => &[Learner],
         "/gallop.v1.Trajectories/Stats" => &[Learner, Admin],
-        "/gallop.v1.PolicyFetch/Get" | "/gallop.v1.PolicyFetch/Watch" => &[Actor, Deploy, Admin],
+        "/gallop.v1.PolicyFetch/Get" | "/gallop.v1.PolicyFetch/Watch" => &[Actor, Learner, Deploy, Admin],
         "/gallop.v1.PolicyFetch/List" => &[Deploy, Admin],
-        "/gallop.v1.PolicyFetch/SetTag" | "/gallop.v1.PolicyFetch/Promote" => &[Admin],
+        "/gallop.v1.PolicyFetch/SetTag" => &[Admin],
+        // The learner's automatic gate and an operator's `gallop promote`.
+        "/gallop.v1.PolicyFetch/Promote" => &[Learner, Admin],
         _ => &Role::ALL,
     })
 }
@@ -302,7 +304,10 @@ mod tests {
         assert_eq!(access("/gallop.v1.Trajectories/Publish"), Access::Roles(&[Learner]));
         assert_eq!(access("/gallop.v1.PolicyFetch/SetTag"), Access::Roles(&[Admin]));
         let Access::Roles(watch) = access("/gallop.v1.PolicyFetch/Watch") else { panic!() };
-        assert!(watch.contains(&Actor) && watch.contains(&Deploy) && !watch.contains(&Learner));
+        assert!(watch.contains(&Actor) && watch.contains(&Deploy) && watch.contains(&Learner));
+        assert_eq!(access("/gallop.v1.PolicyFetch/Promote"), Access::Roles(&[Learner, Admin]));
+        let Access::Roles(list) = access("/gallop.v1.PolicyFetch/List") else { panic!() };
+        assert!(!list.contains(&Actor) && !list.contains(&Learner));
         let Access::Roles(unknown) = access("/gallop.v1.PolicyFetch/Nope") else { panic!() };
         assert_eq!(unknown.len(), 4);
     }
