@@ -10,6 +10,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     tonic_prost_build::configure()
         .build_server(std::env::var("CARGO_FEATURE_SERVER").is_ok())
         .build_client(std::env::var("CARGO_FEATURE_CLIENT").is_ok())
+        // Tensor payloads as `Bytes`: decoded as slices of the receive buffer, not copies
+        // (the broker holds one copy of each chunk in flight, not two).
+        .bytes(".gallop.v1.Tensor.data")
         .type_attribute("gallop.v1.Manifest", "#[derive(serde::Serialize, serde::Deserialize)]")
         .type_attribute("gallop.v1.ObsField", "#[derive(serde::Serialize, serde::Deserialize)]")
         // Printed as JSON by `gallop policies` and `gallop stats`.

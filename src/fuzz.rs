@@ -61,7 +61,7 @@ fn tensor(u: &mut Unstructured, shape: &[usize], dtype: i32) -> arbitrary::Resul
     if u.ratio(1, 20)? {
         data.truncate(u.choose_index(data.len().max(1))?);
     }
-    Ok(Some(Tensor { dtype, shape, data }))
+    Ok(Some(Tensor { dtype, shape, data: data.into() }))
 }
 
 /// A chunk near the valid shapes for T x N with optional sensor fields.
@@ -97,6 +97,30 @@ fn arbitrary_chunk(u: &mut Unstructured) -> arbitrary::Result<TrajectoryChunk> {
         c.foot_depth = tensor(u, &[t + 1, n, k], f)?;
     }
     Ok(c)
+}
+
+/// A valid chunk of `t` steps x `n` robots, all zeros, episodes ending at the last step
+/// (seeds, load tests).
+pub fn zero_chunk(t: usize, n: usize) -> TrajectoryChunk {
+    use gallop_proto::codec::{f32_tensor, u8_tensor};
+    let z = |len: usize| vec![0.0f32; len];
+    let last: Vec<u8> = (0..t * n).map(|k| u8::from(k / n == t - 1)).collect();
+    TrajectoryChunk {
+        actor_id: "zero".into(),
+        num_steps: t as u32,
+        num_envs: n as u32,
+        observations: Some(f32_tensor(&z(t * n * POLICY_OBS_DIM), &[t, n, POLICY_OBS_DIM])),
+        privileged_observations: Some(f32_tensor(&z(t * n * PRIVILEGED_OBS_DIM), &[t, n, PRIVILEGED_OBS_DIM])),
+        actions: Some(f32_tensor(&z(t * n * NUM_JOINTS), &[t, n, NUM_JOINTS])),
+        log_probs: Some(f32_tensor(&z(t * n), &[t, n])),
+        rewards: Some(f32_tensor(&z(t * n), &[t, n])),
+        dones: Some(u8_tensor(&last, &[t, n])),
+        timeouts: Some(u8_tensor(&last, &[t, n])),
+        recurrent_state: Some(f32_tensor(&[], &[n, 0])),
+        last_observations: Some(f32_tensor(&z(n * POLICY_OBS_DIM), &[n, POLICY_OBS_DIM])),
+        last_privileged_observations: Some(f32_tensor(&z(n * PRIVILEGED_OBS_DIM), &[n, PRIVILEGED_OBS_DIM])),
+        ..Default::default()
+    }
 }
 
 /// Chunk decode and broker validation (see the module docs).
@@ -159,6 +183,20 @@ fn trust() -> &'static (gallop_proto::signing::SigningKey, gallop_proto::signing
 /// picks how the bytes arrive: signed by the trusted key (so tract parses them), unsigned,
 /// or with a digest that does not match.
 pub fn snapshot(data: &[u8]) {
+    // libFuzzer's panic hook aborts on any panic, even one caught; the intake catches
+    // tract's (see `Policy::load`), so the default hook is put back (quiet for tract's). A
+    // panic that escapes still fails the run: libfuzzer-sys catches it and aborts.
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        drop(std::panic::take_hook());
+        let report = std::panic::take_hook();
+        // tract's panics are expected here (caught by the intake): not printed.
+        std::panic::set_hook(Box::new(move |info| {
+            if !info.location().is_some_and(|l| l.file().contains("/tract-")) {
+                report(info);
+            }
+        }));
+    });
     let Some((&mode, onnx)) = data.split_first() else { return };
     let (key, trust) = trust();
     let mut s = PolicySnapshot { version: 1, sha256: gallop_proto::snapshot::sha256_hex(onnx), onnx: onnx.to_vec(), iteration: 1, ..Default::default() };

@@ -517,13 +517,17 @@ fn fresh_seed() -> u64 {
 
 fn main() -> Result<()> {
     check_cpu()?;
-    // Keep freed memory committed instead of returning it to the OS after 10 ms: burn frees
-    // and reallocates large tensors every step, and re-faulting those pages (the kernel
-    // zeroing them) was 27% of a PS-Net training step; -1 cut the step by ~18%.
-    // SAFETY: sets a process-wide allocator option before any thread is started.
-    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
-    init_tracing();
     let cli = Cli::parse();
+    // The processes that train keep freed memory committed instead of returning it to the
+    // OS after 10 ms: burn frees and reallocates large tensors every step, and re-faulting
+    // those pages (the kernel zeroing them) was 27% of a PS-Net training step; -1 cut the
+    // step by ~18%. The others (broker, actors, deploy) return it at once: a broker under 64
+    // streams held 140 MB with mimalloc's default delay, 103 MB with none, for a 16 MB queue
+    // (`tests/load.rs`), at the same ingest rate.
+    let purge_delay = if matches!(cli.cmd, Cmd::Train(_) | Cmd::Learner { .. } | Cmd::Bench { .. }) { -1 } else { 0 };
+    // SAFETY: sets a process-wide allocator option before any thread is started.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, purge_delay) };
+    init_tracing();
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     match cli.cmd {
         Cmd::Train(mut run) => {

@@ -29,31 +29,12 @@ fn every_corpus_input_passes_its_harness() {
 #[test]
 #[ignore]
 fn write_seeds() {
-    use gallop_proto::codec::{f32_tensor, u8_tensor};
-    use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus");
     let put = |target: &str, name: &str, bytes: &[u8]| {
         std::fs::create_dir_all(root.join(target)).unwrap();
         std::fs::write(root.join(target).join(name), bytes).unwrap();
     };
-    let (t, n) = (2, 1);
-    let z = |len: usize| vec![0.0f32; len];
-    let c = gallop_proto::pb::TrajectoryChunk {
-        actor_id: "seed".into(),
-        num_steps: t as u32,
-        num_envs: n as u32,
-        observations: Some(f32_tensor(&z(t * n * POLICY_OBS_DIM), &[t, n, POLICY_OBS_DIM])),
-        privileged_observations: Some(f32_tensor(&z(t * n * PRIVILEGED_OBS_DIM), &[t, n, PRIVILEGED_OBS_DIM])),
-        actions: Some(f32_tensor(&z(t * n * NUM_JOINTS), &[t, n, NUM_JOINTS])),
-        log_probs: Some(f32_tensor(&z(t * n), &[t, n])),
-        rewards: Some(f32_tensor(&z(t * n), &[t, n])),
-        dones: Some(u8_tensor(&[0, 1], &[t, n])),
-        timeouts: Some(u8_tensor(&[0, 1], &[t, n])),
-        recurrent_state: Some(f32_tensor(&[], &[n, 0])),
-        last_observations: Some(f32_tensor(&z(n * POLICY_OBS_DIM), &[n, POLICY_OBS_DIM])),
-        last_privileged_observations: Some(f32_tensor(&z(n * PRIVILEGED_OBS_DIM), &[n, PRIVILEGED_OBS_DIM])),
-        ..Default::default()
-    };
+    let c = gallop::fuzz::zero_chunk(2, 1);
     put("chunk", "valid-protobuf", &[&[0u8][..], &prost::Message::encode_to_vec(&c)].concat());
     put("chunk", "structured", &(0..64u8).map(|i| i.wrapping_mul(37) | 1).collect::<Vec<_>>());
     put("snapshot", "signed-standing", &[&[0u8][..], gallop::fuzz::standing_onnx()].concat());

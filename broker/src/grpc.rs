@@ -154,6 +154,19 @@ impl Shared {
         Ok(())
     }
 
+    /// The status an Ingest stream ends with when reading its next chunk failed: a chunk
+    /// over `max_message_bytes` (tonic refuses it from its length prefix, OUT_OF_RANGE) is
+    /// counted as rejected and answered RESOURCE_EXHAUSTED; anything else (a broken stream)
+    /// passes through.
+    fn stream_error(&self, s: Status) -> Status {
+        if s.code() != tonic::Code::OutOfRange {
+            return s;
+        }
+        *self.rejected.lock().unwrap().entry("message:oversized".into()).or_default() += 1;
+        tracing::warn!("broker: rejected an oversized chunk: {}", s.message());
+        Code::ResourceExhausted.status(format!("chunk too large (broker.max_message_bytes = {}): {}", self.cfg.max_message_bytes, s.message()))
+    }
+
     /// Counts an open ingest stream until the guard drops.
     fn open_stream(self: &Arc<Self>) -> StreamGuard {
         self.ingest_streams.fetch_add(1, Ordering::Relaxed);
@@ -280,7 +293,7 @@ impl Trajectories for TrajectoriesService {
         // actor reconnects to the next broker).
         loop {
             let next = tokio::select! {
-                m = stream.message() => m?,
+                m = stream.message() => m.map_err(|s| self.0.stream_error(s))?,
                 _ = until_closed(&mut closing) => return Err(BrokerError::ShuttingDown.status()),
             };
             let Some(chunk) = next else { break };

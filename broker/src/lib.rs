@@ -32,6 +32,17 @@ pub struct BrokerConfig {
     pub max_policy_lag: u64,
     /// Largest accepted T x N per chunk. Default 65536.
     pub max_transitions: u64,
+    /// Largest message the broker decodes on the `Trajectories` service (an Ingest chunk or a
+    /// Publish snapshot), checked against its length prefix before any of it is buffered; a
+    /// larger chunk ends its Ingest stream with RESOURCE_EXHAUSTED. Default 64 MiB (a MOVE
+    /// chunk of 24 steps x 32 robots is ~4 MB).
+    pub max_message_bytes: u64,
+    /// HTTP/2 flow-control window per stream (the connection's is twice this): what one
+    /// client can have in flight that the broker has not read yet. The broker's memory is
+    /// about `queue_bytes` + clients x (this + one chunk). Default 128 KiB: 640 MB/s per actor
+    /// at a LAN's 0.2 ms round trip, 2.6 MB/s at 50 ms (a MOVE actor core makes ~5.5 MB/s:
+    /// raise it for actors across a WAN).
+    pub stream_window_bytes: u64,
     /// Registry folder; empty means `<run-dir>/registry` (single node) or `registry`.
     pub registry_dir: String,
     /// Snapshot versions the registry keeps besides the tagged ones (`latest`, `promoted`,
@@ -47,6 +58,8 @@ impl Default for BrokerConfig {
             queue_bytes: 64 << 20,
             max_policy_lag: 4,
             max_transitions: 65536,
+            max_message_bytes: 64 << 20,
+            stream_window_bytes: 128 << 10,
             registry_dir: String::new(),
             keep_versions: 32,
         }

@@ -158,14 +158,7 @@ impl Registry {
     /// and deleting a dropped version's blob) and the temp files of writes a crash cut short
     /// (`.index.json.tmp-*` beside the index, `.*.tmp-*` among the blobs).
     fn sweep(&self) {
-        if let Ok(dir) = std::fs::read_dir(&self.dir) {
-            for f in dir.flatten() {
-                let name = f.file_name().to_string_lossy().into_owned();
-                if name.starts_with('.') && name.contains(".tmp-") && f.path().is_file() {
-                    let _ = std::fs::remove_file(f.path());
-                }
-            }
-        }
+        gallop_proto::durable::sweep_temps(&self.dir);
         let live: std::collections::BTreeSet<String> = self.index.versions.iter().map(|e| format!("{}.onnx", e.sha256)).collect();
         let Ok(dir) = std::fs::read_dir(self.dir.join("blobs")) else { return };
         for f in dir.flatten() {

@@ -66,10 +66,11 @@ pub async fn run(
     let reflection = described().build_v1().map_err(|e| ServerError::Reflection(e.to_string()))?;
     let reflection_v1alpha = described().build_v1alpha().map_err(|e| ServerError::Reflection(e.to_string()))?;
     let traj = TrajectoriesServer::new(TrajectoriesService(shared.clone()))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(shared.cfg.max_message_bytes.min(MAX_MESSAGE_BYTES as u64) as usize)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
+    // Its requests are a version, a tag or nothing: 64 KiB is plenty.
     let fetch = PolicyFetchServer::new(PolicyFetchService(shared.clone()))
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_decoding_message_size(64 << 10)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     tracing::info!(
         "broker: serving gallop.v1.Trajectories, gallop.v1.PolicyFetch, grpc.health.v1{} on {addr} ({}, {})",
@@ -95,9 +96,14 @@ pub async fn run(
     if let Some(tls) = tls {
         builder = builder.tls_config(tls)?;
     }
+    // HTTP/2 flow-control windows bound what each client can have in flight unread (hyper's
+    // server default lets a stream buffer 2 MB: 64 actors held 190 MB besides the queue).
+    let window = shared.cfg.stream_window_bytes.clamp(65_535, i32::MAX as u64) as u32;
     let serve = builder
         .http2_keepalive_interval(Some(gallop_proto::client::KEEPALIVE))
         .http2_keepalive_timeout(Some(gallop_proto::client::KEEPALIVE_TIMEOUT))
+        .initial_stream_window_size(Some(window))
+        .initial_connection_window_size(Some(window.saturating_mul(2)))
         .layer(EdgeLayer(shared.clone()))
         .add_service(health)
         .add_optional_service(security.reflection.then_some(reflection))

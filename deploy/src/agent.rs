@@ -614,3 +614,41 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
     };
     Ok(RunReport { transitions: c.transitions, swaps: c.swaps, policy_steps: c.policy_steps, depth_frames: c.depth_frames, recorded })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_state_intake_drops_replayed_reordered_and_non_finite_states() {
+        let at = |tick: u32| RobotState { tick, ..Default::default() };
+        let mut intake = StateIntake::default();
+        assert_eq!(intake.accept(&at(10)), Ok(()));
+        assert_eq!(intake.accept(&at(10)), Err(StateRejected::Replayed));
+        assert_eq!(intake.accept(&at(9)), Err(StateRejected::OutOfOrder));
+        assert_eq!(intake.accept(&at(11)), Ok(()));
+        let nan = RobotState { rpy_deg: [f32::NAN, 0.0, 0.0], ..at(12) };
+        assert_eq!(intake.accept(&nan), Err(StateRejected::NonFinite));
+        // The millisecond counter rolls over after 49.7 days: still newer.
+        let mut wrap = StateIntake::default();
+        assert_eq!(wrap.accept(&at(u32::MAX - 1)), Ok(()));
+        assert_eq!(wrap.accept(&at(3)), Ok(()));
+        assert_eq!(wrap.accept(&at(u32::MAX)), Err(StateRejected::OutOfOrder));
+        assert_eq!(intake.rejected.values().sum::<u64>(), 3);
+        assert_eq!(intake.rejected["replayed"], 1);
+    }
+
+    #[test]
+    fn nan_never_passes_the_safety_rule() {
+        let cfg = AgentConfig::default();
+        let ok = RobotState::default();
+        assert!(safety_fault(&ok, 1.0, &cfg).is_none());
+        assert!(safety_fault(&ok, f32::NAN, &cfg).is_some(), "an unknown age is a fault");
+        for s in [RobotState { rpy_deg: [f32::NAN, 0.0, 0.0], ..ok }, RobotState { rpy_deg: [0.0, f32::NAN, 0.0], ..ok }] {
+            assert!(safety_fault(&s, 1.0, &cfg).is_some(), "{:?}", s.rpy_deg);
+        }
+        let mut q = ok;
+        q.q[4] = f32::INFINITY;
+        assert!(safety_fault(&q, 1.0, &cfg).unwrap().contains("non-finite q"));
+    }
+}

@@ -10,6 +10,9 @@ use gallop_proto::pb::Manifest;
 pub use gallop_proto::snapshot::{MANIFEST_KEY, sha256_hex};
 use tract_onnx::prelude::*;
 
+/// Actions per robot: one per Lite3 joint.
+const NUM_ACTIONS: usize = gallop_proto::obs_spec::NUM_JOINTS;
+
 /// Why a snapshot could not be loaded or run.
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyError {
@@ -23,6 +26,16 @@ pub enum PolicyError {
         expected: String,
         /// Of the bytes.
         actual: String,
+    },
+    /// An output had the wrong size.
+    #[error("output {name}: {got} values, expected {want}")]
+    Output {
+        /// Tensor name.
+        name: &'static str,
+        /// Found.
+        got: usize,
+        /// Expected.
+        want: usize,
     },
     /// An input had the wrong size.
     #[error("input {name}: {got} values, expected {want}")]
@@ -71,7 +84,18 @@ pub struct PolicyOutput {
 
 impl Policy {
     /// Loads `onnx` for batches of `batch` robots.
+    ///
+    /// tract can panic on malformed ONNX (`cargo fuzz run snapshot` found bytes that do:
+    /// `fuzz/corpus/snapshot/crash-*`); such a panic is caught here and is an error like any
+    /// other, so bad bytes never take down an actor or the deploy agent.
     pub fn load(onnx: &[u8], batch: usize) -> Result<Self, PolicyError> {
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| Self::load_unguarded(onnx, batch))).unwrap_or_else(|panic| {
+            let why = panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_default();
+            Err(PolicyError::Onnx(format!("the ONNX parser failed on these bytes (panicked: {why})")))
+        })
+    }
+
+    fn load_unguarded(onnx: &[u8], batch: usize) -> Result<Self, PolicyError> {
         let err = |e: TractError| PolicyError::Onnx(format!("{e:#}"));
         let proto = tract_onnx::onnx().proto_model_for_read(&mut &onnx[..]).map_err(err)?;
         let manifest_json = proto
@@ -99,7 +123,22 @@ impl Policy {
             model = model.with_input_fact(i, f.into()).map_err(err)?;
         }
         let z_c_output = proto.graph.as_ref().and_then(|g| g.output.iter().position(|o| o.name == "z_c"));
-        let model = model.into_optimized().and_then(|m| m.into_runnable()).map_err(err)?;
+        let model = model.into_optimized().map_err(err)?;
+        // The outputs the agent reads: actions [B, 12], the state [B, state_dim], and last
+        // the log-std [12] (`cargo fuzz run snapshot` found a model with 5400 "actions").
+        let outputs = model.output_outlets().map_err(err)?.len();
+        if outputs < 3 {
+            return Err(PolicyError::Onnx(format!("{outputs} outputs: expected actions, state, ..., log_std")));
+        }
+        for (i, want) in [(0, vec![batch, NUM_ACTIONS]), (1, vec![batch, state_dim]), (outputs - 1, vec![NUM_ACTIONS])] {
+            let fact = model.output_fact(i).map_err(err)?;
+            if let Some(shape) = fact.shape.as_concrete()
+                && shape != want.as_slice()
+            {
+                return Err(PolicyError::Onnx(format!("output {i} has shape {shape:?}, expected {want:?}")));
+            }
+        }
+        let model = model.into_runnable().map_err(err)?;
         Ok(Self { plan: model, batch, obs_dim, state_dim, depth_len, manifest, z_c_output })
     }
 
@@ -149,7 +188,13 @@ impl Policy {
             Some(i) => take(i)?,
             None => Vec::new(),
         };
-        Ok(PolicyOutput { actions: take(0)?, state: take(1)?, log_std: take(out.len() - 1)?, z_c })
+        let (actions, state, log_std) = (take(0)?, take(1)?, take(out.len() - 1)?);
+        for (name, got, want) in [("actions", actions.len(), self.batch * NUM_ACTIONS), ("state", state.len(), self.batch * self.state_dim), ("log_std", log_std.len(), NUM_ACTIONS)] {
+            if got != want {
+                return Err(PolicyError::Output { name, got, want });
+            }
+        }
+        Ok(PolicyOutput { actions, state, log_std, z_c })
     }
 
     /// Where a call's time goes: runs the policy `iters` times on these inputs and returns,

@@ -121,11 +121,16 @@ pub struct RunnerSettings {
     pub signer: Option<Arc<gallop_proto::signing::SigningKey>>,
 }
 
-/// Opens `run_dir`'s layout.
+/// Opens `run_dir`'s layout, deleting the temp files of writes a crash cut short (the
+/// files they were to become are the previous complete ones, or absent).
 pub fn prepare_run_dir(run_dir: &Path) -> Result<(), RunnerError> {
     for d in ["snapshots", "checkpoints"] {
         let p = run_dir.join(d);
-        std::fs::create_dir_all(&p).map_err(|source| RunnerError::Io { path: p, source })?;
+        std::fs::create_dir_all(&p).map_err(|source| RunnerError::Io { path: p.clone(), source })?;
+        let swept = gallop_proto::durable::sweep_temps(&p);
+        if swept > 0 {
+            tracing::info!("learner: removed {swept} unfinished temp files in {}", p.display());
+        }
     }
     Ok(())
 }
@@ -144,7 +149,10 @@ fn write_snapshot(run_dir: &Path, iteration: u64, onnx: &[u8], keep: bool) -> Re
 fn save_checkpoint(run_dir: &Path, agent: &Agent, total_steps: u64) -> Result<(), RunnerError> {
     let runner = serde_json::json!({ "total_steps": total_steps });
     let bytes = checkpoint::to_bytes(agent, runner);
-    for name in [format!("ckpt_{:06}.bin", agent.iteration()), "latest.bin".to_string()] {
+    // `latest.bin` first: a crash between the two writes then resumes from the newer state,
+    // and no numbered checkpoint is ever newer than the one a restart resumes from (so a
+    // resumed run never forks from a state it overwrites later).
+    for name in ["latest.bin".to_string(), format!("ckpt_{:06}.bin", agent.iteration())] {
         let p = run_dir.join("checkpoints").join(name);
         gallop_proto::durable::write_atomic(&p, &bytes).map_err(|source| RunnerError::Io { path: p, source })?;
     }

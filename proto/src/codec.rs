@@ -44,7 +44,7 @@ pub fn f32_tensor(data: &[f32], shape: &[usize]) -> Tensor {
     Tensor {
         dtype: DType::DtypeF32 as i32,
         shape: shape.iter().map(|&d| d as u64).collect(),
-        data: bytemuck::cast_slice(data).to_vec(),
+        data: bytemuck::cast_slice(data).to_vec().into(),
     }
 }
 
@@ -54,14 +54,14 @@ pub fn i32_tensor(data: &[i32], shape: &[usize]) -> Tensor {
     Tensor {
         dtype: DType::DtypeI32 as i32,
         shape: shape.iter().map(|&d| d as u64).collect(),
-        data: data.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        data: data.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>().into(),
     }
 }
 
 /// Encodes `data` (row-major, `shape`) as a u8 wire tensor.
 pub fn u8_tensor(data: &[u8], shape: &[usize]) -> Tensor {
     debug_assert_eq!(data.len(), shape.iter().product::<usize>());
-    Tensor { dtype: DType::DtypeU8 as i32, shape: shape.iter().map(|&d| d as u64).collect(), data: data.to_vec() }
+    Tensor { dtype: DType::DtypeU8 as i32, shape: shape.iter().map(|&d| d as u64).collect(), data: data.to_vec().into() }
 }
 
 fn check<'a>(t: Option<&'a Tensor>, dtype: DType, shape: &[usize]) -> Result<&'a Tensor, CodecError> {
@@ -131,7 +131,7 @@ mod tests {
         assert!(matches!(decode_f32(Some(&t), &[3, 2]), Err(CodecError::Shape { .. })));
         assert!(matches!(decode_u8(Some(&t), &[2, 3]), Err(CodecError::DType { .. })));
         let mut short = t.clone();
-        short.data.pop();
+        short.data = short.data.slice(..short.data.len() - 1);
         assert!(matches!(decode_f32(Some(&short), &[2, 3]), Err(CodecError::Size { .. })));
         assert_eq!(decode_f32(None, &[1]), Err(CodecError::Missing));
         let u = u8_tensor(&[0, 1, 1], &[3]);

@@ -20,3 +20,17 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     std::fs::rename(&tmp, path)?;
     std::fs::File::open(dir)?.sync_all()
 }
+
+/// Deletes the temp files of writes a crash cut short (`.NAME.tmp-PID`, see
+/// [`write_atomic`]) in `dir`; returns how many. Call it when a process opens its folder.
+pub fn sweep_temps(dir: &Path) -> usize {
+    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    entries
+        .flatten()
+        .filter(|f| {
+            let name = f.file_name().to_string_lossy().into_owned();
+            name.starts_with('.') && name.contains(".tmp-") && f.path().is_file()
+        })
+        .filter(|f| std::fs::remove_file(f.path()).is_ok())
+        .count()
+}
