@@ -41,7 +41,31 @@ if [ ! -x "$venv/bin/kubernetes-validate" ] || ! "$venv/bin/python" -c 'import g
 fi
 manifests=$(ls cluster/k8s/*.yaml | grep -v kustomization.yaml)
 "$venv/bin/kubernetes-validate" --strict --quiet $manifests || fail "Kubernetes manifests do not validate"
-say "0. Kubernetes manifests valid (strict): $(echo $manifests | wc -w) files"
+# Secure like compose: every client dials https with secure.toml, every pod that reads it
+# mounts the credentials Secret, and no pod mounts a secret its role does not read.
+"$venv/bin/python" - $manifests <<'PY' || fail "Kubernetes manifests are not secure by default"
+import sys, yaml
+needs = {"broker": {"actor.token", "learner.token", "deploy.token", "admin.token", "broker.pem", "broker.key", "ca.pem"},
+         "learner": {"learner.token", "ca.pem", "signing.key", "signing.pub"},
+         "actor": {"actor.token", "ca.pem", "signing.pub"},
+         "deploy": {"deploy.token", "ca.pem", "signing.pub"}}
+seen = set()
+for path in sys.argv[1:]:
+    for doc in yaml.safe_load_all(open(path)):
+        if not doc or doc.get("kind") not in ("Deployment", "StatefulSet"):
+            continue
+        pod = doc["spec"]["template"]["spec"]
+        for c in pod["containers"]:
+            args, role = c["args"], c["args"][0]
+            assert "/etc/gallop/secure.toml" in args, f"{path}: {role} runs without secure.toml"
+            if "--broker" in args:
+                assert args[args.index("--broker") + 1].startswith("https://"), f"{path}: {role} dials plaintext"
+            keys = {i["key"] for v in pod["volumes"] if "secret" in v for i in v["secret"]["items"]}
+            assert keys == needs[role], f"{path}: {role} mounts {sorted(keys)}, needs {sorted(needs[role])}"
+            seen.add(role)
+assert seen == set(needs), seen
+PY
+say "0. Kubernetes manifests valid (strict): $(echo $manifests | wc -w) files; TLS, tokens and signing keys per role"
 
 # --- the cluster ------------------------------------------------------------------------
 if command -v docker-compose >/dev/null; then compose_bin=(docker-compose); else compose_bin=(docker compose); fi

@@ -28,10 +28,12 @@ spec:
         runAsNonRoot: true
         runAsUser: 10001
         runAsGroup: 10001
+        # The credential files are group-readable (0440) by this group.
+        fsGroup: 10001
       containers:
         - name: actor
           image: gallop
-          args: ["actor", "--broker", "http://broker:50051", "--config", "/etc/gallop/gallop.toml", "--metrics-listen", "0.0.0.0:9100"]
+          args: ["actor", "--broker", "https://broker:50051", "--config", "/etc/gallop/gallop.toml", "--config", "/etc/gallop/secure.toml", "--metrics-listen", "0.0.0.0:9100"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -54,7 +56,21 @@ spec:
             - name: config
               mountPath: /etc/gallop
               readOnly: true
+            - name: credentials
+              mountPath: /etc/gallop-secrets
+              readOnly: true
       volumes:
         - name: config
           configMap:
             name: gallop-config
+        - name: credentials
+          secret:
+            secretName: gallop-credentials
+            defaultMode: 0440
+            items:
+              - key: actor.token
+                path: actor.token
+              - key: ca.pem
+                path: ca.pem
+              - key: signing.pub
+                path: signing.pub

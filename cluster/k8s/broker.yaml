@@ -50,7 +50,7 @@ spec:
       containers:
         - name: broker
           image: gallop
-          args: ["broker", "--config", "/etc/gallop/gallop.toml", "--listen", "0.0.0.0:50051", "--registry", "/data/registry", "--metrics-listen", "0.0.0.0:9100"]
+          args: ["broker", "--config", "/etc/gallop/gallop.toml", "--config", "/etc/gallop/secure.toml", "--listen", "0.0.0.0:50051", "--registry", "/data/registry", "--metrics-listen", "0.0.0.0:9100"]
           env:
             - name: GALLOP_LOG
               value: info
@@ -59,13 +59,16 @@ spec:
               containerPort: 50051
             - name: metrics
               containerPort: 9100
+          # kubelet's own gRPC probe speaks no TLS: `gallop health` over TLS (no token needed).
           readinessProbe:
-            grpc:
-              port: 50051
+            exec:
+              command: ["/usr/local/bin/gallop", "health", "https://localhost:50051", "--config", "/etc/gallop/secure.toml"]
             periodSeconds: 5
+            timeoutSeconds: 5
           livenessProbe:
-            grpc:
-              port: 50051
+            exec:
+              command: ["/usr/local/bin/gallop", "health", "https://localhost:50051", "--config", "/etc/gallop/secure.toml"]
+            timeoutSeconds: 5
             initialDelaySeconds: 10
             periodSeconds: 10
             failureThreshold: 3
@@ -84,12 +87,34 @@ spec:
             - name: config
               mountPath: /etc/gallop
               readOnly: true
+            - name: credentials
+              mountPath: /etc/gallop-secrets
+              readOnly: true
             - name: registry
               mountPath: /data/registry
       volumes:
         - name: config
           configMap:
             name: gallop-config
+        - name: credentials
+          secret:
+            secretName: gallop-credentials
+            defaultMode: 0440
+            items:
+              - key: actor.token
+                path: actor.token
+              - key: learner.token
+                path: learner.token
+              - key: deploy.token
+                path: deploy.token
+              - key: admin.token
+                path: admin.token
+              - key: broker.pem
+                path: broker.pem
+              - key: broker.key
+                path: broker.key
+              - key: ca.pem
+                path: ca.pem
   volumeClaimTemplates:
     - metadata:
         name: registry

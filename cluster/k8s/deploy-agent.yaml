@@ -35,10 +35,12 @@ spec:
         runAsNonRoot: true
         runAsUser: 10001
         runAsGroup: 10001
+        # The credential files are group-readable (0440) by this group.
+        fsGroup: 10001
       containers:
         - name: deploy
           image: gallop
-          args: ["deploy", "--broker", "http://broker.gallop.svc.cluster.local:50051", "--tag", "promoted", "--robot", "192.168.1.120:43893", "--state-listen", "0.0.0.0:43897"]
+          args: ["deploy", "--broker", "https://broker.gallop.svc.cluster.local:50051", "--config", "/etc/gallop/secure.toml", "--tag", "promoted", "--robot", "192.168.1.120:43893", "--state-listen", "0.0.0.0:43897"]
           env:
             - name: GALLOP_LOG
               value: info
@@ -53,3 +55,28 @@ spec:
             readOnlyRootFilesystem: true
             capabilities:
               drop: ["ALL"]
+          volumeMounts:
+            - name: config
+              mountPath: /etc/gallop
+              readOnly: true
+            - name: credentials
+              mountPath: /etc/gallop-secrets
+              readOnly: true
+      volumes:
+        - name: config
+          configMap:
+            name: gallop-config
+            items:
+              - key: secure.toml
+                path: secure.toml
+        - name: credentials
+          secret:
+            secretName: gallop-credentials
+            defaultMode: 0440
+            items:
+              - key: deploy.token
+                path: deploy.token
+              - key: ca.pem
+                path: ca.pem
+              - key: signing.pub
+                path: signing.pub

@@ -48,7 +48,7 @@ spec:
       containers:
         - name: learner
           image: gallop
-          args: ["learner", "--broker", "http://broker:50051", "--config", "/etc/gallop/gallop.toml", "--run-dir", "/data/run", "--auto-resume", "--metrics-listen", "0.0.0.0:9100"]
+          args: ["learner", "--broker", "https://broker:50051", "--config", "/etc/gallop/gallop.toml", "--config", "/etc/gallop/secure.toml", "--run-dir", "/data/run", "--auto-resume", "--metrics-listen", "0.0.0.0:9100"]
           ports:
             - name: metrics
               containerPort: 9100
@@ -70,12 +70,28 @@ spec:
             - name: config
               mountPath: /etc/gallop
               readOnly: true
+            - name: credentials
+              mountPath: /etc/gallop-secrets
+              readOnly: true
             - name: run
               mountPath: /data/run
       volumes:
         - name: config
           configMap:
             name: gallop-config
+        - name: credentials
+          secret:
+            secretName: gallop-credentials
+            defaultMode: 0440
+            items:
+              - key: learner.token
+                path: learner.token
+              - key: ca.pem
+                path: ca.pem
+              - key: signing.key
+                path: signing.key
+              - key: signing.pub
+                path: signing.pub
   volumeClaimTemplates:
     - metadata:
         name: run
