@@ -335,3 +335,45 @@ fn depth_frames_round_trip_and_bad_ones_are_refused() {
     assert!(decode_frame(&nan).is_err());
     assert!(decode_frame(b"nope").is_err());
 }
+
+#[test]
+fn replayed_and_reordered_states_never_keep_the_robot_driven() {
+    // The test is the robot: fresh states until the policy runs, then only a replay of the
+    // last frame and older ticks. Those must not count as fresh: the state ages and the
+    // agent damps.
+    let (robot_port, agent_port) = (free_port(), free_port());
+    let robot = UdpSocket::bind(format!("127.0.0.1:{robot_port}")).unwrap();
+    let cfg = AgentConfig {
+        robot: format!("127.0.0.1:{robot_port}"),
+        state_listen: format!("127.0.0.1:{agent_port}"),
+        standup_s: 0.2,
+        settle_s: 0.1,
+        max_state_age_ms: 200.0,
+        release_s: 0.1,
+        ..Default::default()
+    };
+    let (stop, handle) = spawn_agent(cfg, standing_policy(), None, None);
+    let to = format!("127.0.0.1:{agent_port}");
+    let frame = |tick: u32| gallop_deploy::protocol::encode(&Message::State(Box::new(RobotState { tick, ..level_state() })));
+    let t0 = std::time::Instant::now();
+    let mut tick = 1u32;
+    while t0.elapsed() < Duration::from_millis(1500) {
+        robot.send_to(&frame(tick), &to).unwrap();
+        tick += 2;
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    let last = frame(tick - 2);
+    while t0.elapsed() < Duration::from_millis(2500) {
+        robot.send_to(&last, &to).unwrap();
+        robot.send_to(&frame(tick - 50), &to).unwrap();
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    stop.store(true, Ordering::Relaxed);
+    let report = handle.join().unwrap().unwrap();
+    let phases: Vec<&Phase> = report.transitions.iter().map(|t| &t.to).collect();
+    let policy = phases.iter().position(|p| matches!(p, Phase::Policy)).unwrap_or_else(|| panic!("never ran the policy: {phases:?}"));
+    let damped = phases[policy..].iter().find_map(|p| if let Phase::Damping(why) = p { Some(why.clone()) } else { None });
+    assert!(damped.as_ref().is_some_and(|w| w.contains("ms old")), "replays kept the robot driven: {phases:?}");
+    assert!(report.rejected_states.get("replayed").is_some_and(|&n| n > 100), "{:?}", report.rejected_states);
+    assert!(report.rejected_states.get("out_of_order").is_some_and(|&n| n > 100), "{:?}", report.rejected_states);
+}

@@ -463,6 +463,8 @@ pub struct RunReport {
     pub depth_frames: u64,
     /// The recording it finished, if it recorded.
     pub recorded: Option<std::path::PathBuf>,
+    /// Robot states the intake dropped, by reason (`StateRejected::reason`).
+    pub rejected_states: std::collections::BTreeMap<&'static str, u64>,
 }
 
 /// The recording's view of a run: what the robot reported and what the agent decided,
@@ -612,7 +614,7 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
             None
         }
     };
-    Ok(RunReport { transitions: c.transitions, swaps: c.swaps, policy_steps: c.policy_steps, depth_frames: c.depth_frames, recorded })
+    Ok(RunReport { transitions: c.transitions, swaps: c.swaps, policy_steps: c.policy_steps, depth_frames: c.depth_frames, recorded, rejected_states: intake.rejected })
 }
 
 #[cfg(test)]
