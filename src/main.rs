@@ -577,7 +577,7 @@ fn main() -> Result<()> {
                     return Ok(());
                 }
                 let trust = single_node::trust(&cfg)?;
-                let o = promote::gate(&dial, &cfg, &trust, version, &reason, &mut Default::default()).await?;
+                let o = promote::gate(&dial, &cfg, &trust, gallop_proto::pb::get_policy_request::Selector::Version(version), &reason, &mut Default::default()).await?;
                 println!("{}", serde_json::to_string(&o)?);
                 anyhow::ensure!(o.promoted, "version {version} not promoted: {}", o.reason);
                 Ok(())

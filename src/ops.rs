@@ -22,7 +22,7 @@ use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 
 /// A connected channel, or an error naming the URL (operator commands fail fast).
-async fn connect(broker: &Broker, timeout: Duration) -> Result<Channel> {
+pub(crate) async fn connect(broker: &Broker, timeout: Duration) -> Result<Channel> {
     let ep = broker.endpoint()?.connect_timeout(timeout).timeout(timeout);
     let ch = ep.connect().await.with_context(|| format!("{}: cannot connect", broker.url))?;
     Ok(broker.wrap(ch))

@@ -13,7 +13,7 @@ use crate::config::GallopConfig;
 use anyhow::{Context, Result, bail};
 use gallop_proto::client::Broker;
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
-use gallop_proto::pb::{GetPolicyRequest, PolicyInfo, PolicySnapshot, PromoteRequest, WatchRequest, get_policy_request};
+use gallop_proto::pb::{GetPolicyRequest, PolicyInfo, PolicySnapshot, PromoteRequest, get_policy_request};
 use gallop_proto::signing::Trust;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -132,10 +132,8 @@ pub struct Outcome {
 /// Scores by digest: the incumbent's score is measured once, not at every evaluation.
 pub type ScoreCache = BTreeMap<String, f64>;
 
-/// A channel to the broker that gives up after `timeout`.
 async fn fetch_client(broker: &Broker, timeout: Duration) -> Result<PolicyFetchClient<gallop_proto::client::Channel>> {
-    let ch = broker.endpoint()?.connect_timeout(timeout).connect().await.with_context(|| format!("{}: cannot connect", broker.url))?;
-    Ok(PolicyFetchClient::new(broker.wrap(ch)).max_decoding_message_size(gallop_proto::MAX_MESSAGE_BYTES))
+    Ok(PolicyFetchClient::new(crate::ops::connect(broker, timeout).await?).max_decoding_message_size(gallop_proto::MAX_MESSAGE_BYTES))
 }
 
 async fn get(client: &mut PolicyFetchClient<gallop_proto::client::Channel>, selector: get_policy_request::Selector) -> Result<Option<PolicySnapshot>> {
@@ -157,13 +155,14 @@ async fn off_thread<T: Send + 'static>(nice: i32, f: impl FnOnce() -> T + Send +
     rx.await.context("the evaluation thread died")
 }
 
-/// Evaluates `version` against the promoted one and promotes it if it wins (see the module
-/// docs). `reason` is added to the record. Err only when something failed (broker,
+/// Evaluates the snapshot `candidate` names (a version, or `latest`) against the promoted
+/// one and promotes it if it wins (see the module docs). `reason` is added to the record. Err only when something failed (broker,
 /// verification, evaluation); a candidate that loses is an Ok outcome with `promoted: false`.
-pub async fn gate(broker: &Broker, cfg: &GallopConfig, trust: &Trust, version: u64, reason: &str, cache: &mut ScoreCache) -> Result<Outcome> {
+pub async fn gate(broker: &Broker, cfg: &GallopConfig, trust: &Trust, candidate: get_policy_request::Selector, reason: &str, cache: &mut ScoreCache) -> Result<Outcome> {
     use get_policy_request::Selector;
     let mut client = fetch_client(broker, Duration::from_secs(30)).await?;
-    let candidate = get(&mut client, Selector::Version(version)).await?.with_context(|| format!("{}: no version {version}", broker.url))?;
+    let candidate = get(&mut client, candidate.clone()).await?.with_context(|| format!("{}: no snapshot for {candidate:?}", broker.url))?;
+    let version = candidate.version;
     let incumbent = get(&mut client, Selector::Tag(gallop_broker::registry::PROMOTED.into())).await?;
     for s in std::iter::once(&candidate).chain(&incumbent) {
         gallop_deploy::fetch::verify(s, trust, 1).map_err(|e| anyhow::anyhow!("refused at intake: {e}"))?;
@@ -213,44 +212,39 @@ pub async fn force(broker: &Broker, version: u64, reason: &str) -> Result<Policy
     Ok(info.into_inner())
 }
 
-/// The learner's automatic promotion: follows `latest` and sends the newest snapshot
-/// through [`gate`] once every `[promotion] every` iterations, until `stop`. Each outcome is
-/// logged and appended to `log` (`promotions.jsonl` in the run folder). Failures are logged
-/// and retried: the gate never stops training.
-pub async fn follow(broker: Broker, cfg: GallopConfig, trust: Trust, log: PathBuf, mut stop: tokio::sync::watch::Receiver<bool>) {
+/// The learner's automatic promotion: each time the learner's iteration (`iterations`,
+/// sent by its progress callback) passes the next multiple of `[promotion] every`, the
+/// snapshot it just published (`latest`) goes through [`gate`]. Ends when the learner drops
+/// the sender. Each outcome is logged and appended to `log` (`promotions.jsonl` in the run
+/// folder); a failure is logged and the next due iteration tries again: the gate never
+/// stops training.
+pub async fn follow(broker: Broker, cfg: GallopConfig, trust: Trust, log: PathBuf, mut iterations: tokio::sync::watch::Receiver<u64>) {
     let every = cfg.promotion.every;
     let mut cache = ScoreCache::new();
     // A fresh policy is not worth an evaluation: the first comes `every` iterations in.
     let mut next_at = every;
-    let mut after = 0u64;
-    while !*stop.borrow() {
-        let round = async {
-            let mut client = fetch_client(&broker, Duration::from_secs(10)).await?;
-            let mut stream = client.watch(WatchRequest { tag: "latest".into(), after_version: after }).await?.into_inner();
-            while let Some(snap) = stream.message().await? {
-                after = snap.version;
-                if snap.iteration < next_at {
-                    continue;
-                }
-                next_at = snap.iteration + every;
-                let o = gate(&broker, &cfg, &trust, snap.version, "automatic, by the learner", &mut cache).await?;
-                let line = serde_json::to_string(&o)?;
-                if o.promoted {
-                    tracing::info!("promotion: version {} (iteration {}) promoted, score {:.4} vs {:?}", o.version, o.iteration, o.score, o.incumbent);
-                } else {
-                    tracing::info!("promotion: version {} (iteration {}) kept back: {}", o.version, o.iteration, o.reason);
-                }
-                append_line(&log, &line)?;
+    loop {
+        let it = loop {
+            let it = *iterations.borrow_and_update();
+            if it >= next_at {
+                break it;
             }
-            anyhow::Ok(())
+            if iterations.changed().await.is_err() {
+                return;
+            }
         };
-        tokio::select! {
-            r = round => if let Err(e) = r { tracing::warn!("promotion: {e:#}; retrying") },
-            _ = stop.changed() => return,
-        }
-        tokio::select! {
-            _ = tokio::time::sleep(Duration::from_secs(2)) => {}
-            _ = stop.changed() => return,
+        next_at = it + every;
+        let round = async {
+            let o = gate(&broker, &cfg, &trust, get_policy_request::Selector::Tag("latest".into()), "automatic, by the learner", &mut cache).await?;
+            if o.promoted {
+                tracing::info!("promotion: version {} (iteration {}) promoted, score {:.4} vs {:?}", o.version, o.iteration, o.score, o.incumbent);
+            } else {
+                tracing::info!("promotion: version {} (iteration {}) kept back: {}", o.version, o.iteration, o.reason);
+            }
+            append_line(&log, &serde_json::to_string(&o)?)
+        };
+        if let Err(e) = round.await {
+            tracing::warn!("promotion at iteration {it}: {e:#}; trying again at {next_at}");
         }
     }
 }

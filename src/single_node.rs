@@ -109,6 +109,7 @@ fn describe(cfg: &GallopConfig, l: &IterationLog) -> String {
 }
 
 fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, stop: Arc<AtomicBool>, metrics: Option<Arc<Metrics>>) -> Result<tokio::task::JoinHandle<Result<()>>> {
+    let gate = start_promotion(&broker, &cfg, &run_dir)?;
     std::fs::create_dir_all(&run_dir).with_context(|| format!("create {}", run_dir.display()))?;
     gallop_proto::durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes()).context("write config.toml")?;
     let settings = RunnerSettings {
@@ -130,6 +131,9 @@ fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, res
             if let Some(m) = metrics.as_ref().and_then(|m| m.learner.as_ref()) {
                 m.observe(log, tracking_fraction(&cfg, &log.reward));
             }
+            if let Some(g) = &gate {
+                g.send_replace(log.iteration);
+            }
         })?;
         if let Some(bar) = pb {
             bar.finish();
@@ -140,12 +144,13 @@ fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, res
 }
 
 /// The learner's automatic promotion (`[promotion] every` > 0) as a task beside it, logging
-/// to `RUN/promotions.jsonl`; it stops when the returned sender drops.
-fn start_promotion(broker: &Broker, cfg: &GallopConfig, run_dir: &std::path::Path) -> Result<Option<tokio::sync::watch::Sender<bool>>> {
+/// to `RUN/promotions.jsonl`: the learner sends its iteration after each publish, and the
+/// gate stops when that sender drops (the learner ended).
+fn start_promotion(broker: &Broker, cfg: &GallopConfig, run_dir: &std::path::Path) -> Result<Option<tokio::sync::watch::Sender<u64>>> {
     if cfg.promotion.every == 0 {
         return Ok(None);
     }
-    let (tx, rx) = tokio::sync::watch::channel(false);
+    let (tx, rx) = tokio::sync::watch::channel(0);
     tokio::spawn(crate::promote::follow(broker.clone(), cfg.clone(), trust(cfg)?, run_dir.join("promotions.jsonl"), rx));
     Ok(Some(tx))
 }
@@ -194,7 +199,6 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let dial = cfg.security.broker(&url, Role::Learner)?;
-    let _gate = start_promotion(&dial, &cfg, &run_dir)?;
     let learner = run_learner_blocking(dial, cfg, run_dir, resume, stop.clone(), metrics)?;
     tokio::pin!(learner);
     tokio::pin!(shutdown);
@@ -223,7 +227,6 @@ pub async fn learner(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: O
     let stop = Arc::new(AtomicBool::new(false));
     let metrics = crate::metrics::start(metrics_listen.as_deref(), || Metrics::new(true, None, Vec::new())).await?;
     let broker = cfg.security.broker(&url, Role::Learner)?;
-    let _gate = start_promotion(&broker, &cfg, &run_dir)?;
     let handle = run_learner_blocking(broker, cfg, run_dir, resume, stop.clone(), metrics)?;
     tokio::pin!(handle);
     tokio::select! {
