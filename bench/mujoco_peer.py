@@ -19,7 +19,17 @@ import mujoco
 import numpy as np
 
 
-def build(urdf, kp, kd, dt, stairs, capsules):
+EFFORT = {"HipX": 24.0, "HipY": 24.0, "Knee": 36.0}
+
+
+def effort(joint_name):
+    """The Lite3's torque limit of a joint (N m), by its kind."""
+    return next(v for k, v in EFFORT.items() if k in joint_name)
+
+
+def build(urdf, kp, kd, dt, stairs, capsules, motors=False):
+    """Gallop's URDF with a free base on a ground plane. Position actuators (kp, kd, clamped
+    to the torque limits) or, with `motors`, torque motors for a PD law computed outside."""
     spec = mujoco.MjSpec.from_file(urdf)
     spec.option.timestep = dt
     spec.compiler.discardvisual = True
@@ -41,8 +51,13 @@ def build(urdf, kp, kd, dt, stairs, capsules):
         a = spec.add_actuator()
         a.target = j.name
         a.trntype = mujoco.mjtTrn.mjTRN_JOINT
-        a.set_to_position(kp=kp, kv=kd)
-        lim = 36.0 if "Knee" in j.name else 24.0
+        lim = effort(j.name)
+        if motors:
+            a.set_to_motor()
+            a.ctrllimited = True
+            a.ctrlrange = [-lim, lim]
+        else:
+            a.set_to_position(kp=kp, kv=kd)
         a.forcelimited = True
         a.forcerange = [-lim, lim]
     return spec.compile()

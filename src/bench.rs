@@ -31,9 +31,10 @@ pub fn stairs_boxes(origin_x: f32, origin_y: f32) -> Vec<[f32; 6]> {
         .collect()
 }
 
-fn rust_side(robots: usize, steps: usize, stairs: bool) -> f64 {
+/// Gallop's env-steps/s with `sim`'s physics, `robots` robots, flat or box-stairs.
+pub(crate) fn rust_side(sim: &SimConfig, robots: usize, steps: usize, stairs: bool) -> f64 {
     // 5 m between robots: each robot's 2.9 m staircase stays clear of its neighbours.
-    let sim = SimConfig { spacing: 5.0, ..SimConfig::default() };
+    let sim = SimConfig { spacing: 5.0, ..sim.clone() };
     let cfg = EnvConfig { num_envs: robots, episode_length_s: 1e6, ..Default::default() };
     let mut env = VecEnv::new(&RobotModel::lite3(), &sim, &cfg, 0);
     if stairs {
@@ -114,7 +115,6 @@ fn rust_rays(qp: &RayScene, bundles: &[Bundle], cutoff: f32, repeats: usize) -> 
 
 /// The same bundles against the same boxes in MuJoCo: rays/s, distances, version, geoms.
 fn mujoco_rays(root: &Path, env: &VecEnv, bundles: &[Bundle], cutoff: f32, repeats: usize) -> Result<(f64, Vec<f32>, String, u64)> {
-    let py = venv_python(root)?;
     let t = env.terrain().expect("terrain on");
     let boxes: Vec<[f32; 6]> = t.boxes().map(|b| [b.center[0], b.center[1], b.center[2], b.half[0], b.half[1], b.half[2]]).collect();
     let bundles: Vec<_> = bundles
@@ -122,47 +122,62 @@ fn mujoco_rays(root: &Path, env: &VecEnv, bundles: &[Bundle], cutoff: f32, repea
         .map(|(o, d)| serde_json::json!({"origin": [o.x, o.y, o.z], "dirs": d.iter().flat_map(|v| [v.x, v.y, v.z]).collect::<Vec<f32>>()}))
         .collect();
     let args = serde_json::json!({"mode": "rays", "ground_z": -t.cfg.pit_depth, "boxes": boxes, "bundles": bundles, "cutoff": cutoff, "repeats": repeats});
-    let file = std::env::temp_dir().join(format!("gallop-rays-{}.json", std::process::id()));
-    std::fs::write(&file, args.to_string())?;
-    let out = Command::new(py).arg(root.join("bench/mujoco_peer.py")).arg(format!("@{}", file.display())).output().context("run the MuJoCo peer")?;
-    std::fs::remove_file(&file).ok();
-    if !out.status.success() {
-        bail!("MuJoCo peer failed: {}", String::from_utf8_lossy(&out.stderr));
-    }
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("peer output")?;
+    let v = run_peer(root, "mujoco_peer.py", &args)?;
     let dist = v["dist"].as_array().map(|a| a.iter().map(|x| x.as_f64().unwrap_or(-1.0) as f32).collect()).unwrap_or_default();
     Ok((v["rays_per_s"].as_f64().unwrap_or(0.0), dist, v["mujoco"].as_str().unwrap_or("?").to_string(), v["ngeom"].as_u64().unwrap_or(0)))
 }
 
-fn venv_python(root: &Path) -> Result<PathBuf> {
+/// The peers' venv (`target/bench-venv`), created on first use, with `packages` from PyPI
+/// installed where an import of one fails.
+fn venv_python(root: &Path, packages: &[&str]) -> Result<PathBuf> {
     let venv = root.join("target/bench-venv");
     let py = venv.join("bin/python");
     if !py.exists() {
-        eprintln!("bench: creating {} with PyPI mujoco (first run only)...", venv.display());
-        let ok = Command::new("python3").args(["-m", "venv"]).arg(&venv).status()?.success()
-            && Command::new(venv.join("bin/pip")).args(["install", "-q", "mujoco"]).status()?.success();
-        if !ok {
-            bail!("could not install the MuJoCo peer into {}", venv.display());
+        eprintln!("bench: creating {} for the peers (first run only)...", venv.display());
+        if !Command::new("python3").args(["-m", "venv"]).arg(&venv).status()?.success() {
+            bail!("could not create {}", venv.display());
+        }
+    }
+    let missing: Vec<&str> = packages.iter().copied().filter(|p| !Command::new(&py).args(["-c", &format!("import {p}")]).output().is_ok_and(|o| o.status.success())).collect();
+    if !missing.is_empty() {
+        eprintln!("bench: installing {} into {} from PyPI...", missing.join(", "), venv.display());
+        if !Command::new(venv.join("bin/pip")).args(["install", "-q"]).args(&missing).status()?.success() {
+            bail!("could not install {} into {}", missing.join(", "), venv.display());
         }
     }
     Ok(py)
 }
 
-fn mujoco_side(root: &Path, robots: usize, steps: usize, stairs: bool) -> Result<(f64, String)> {
-    let py = venv_python(root)?;
-    let urdf = std::env::temp_dir().join(format!("gallop-bench-{}.urdf", std::process::id()));
-    std::fs::write(&urdf, LITE3_URDF)?;
-    let sim = SimConfig::default();
+/// Runs `bench/<script>` from the venv with `args` (as a JSON file) and parses the JSON
+/// line it prints. The packages the scripts need: mujoco, and onnxruntime for the
+/// fidelity peer's policies.
+pub(crate) fn run_peer(root: &Path, script: &str, args: &serde_json::Value) -> Result<serde_json::Value> {
+    let py = venv_python(root, &["mujoco", "onnxruntime"])?;
+    let file = tempfile::Builder::new().prefix("gallop-peer-").suffix(".json").tempfile()?;
+    std::fs::write(file.path(), args.to_string())?;
+    let out = Command::new(py).arg(root.join("bench").join(script)).arg(format!("@{}", file.path().display())).output().with_context(|| format!("run bench/{script}"))?;
+    if !out.status.success() {
+        bail!("bench/{script} failed: {}", String::from_utf8_lossy(&out.stderr));
+    }
+    serde_json::from_slice(&out.stdout).with_context(|| format!("bench/{script}: its output"))
+}
+
+/// Gallop's URDF in a temporary file, for the peers.
+pub(crate) fn urdf_file() -> Result<tempfile::NamedTempFile> {
+    let f = tempfile::Builder::new().prefix("gallop-lite3-").suffix(".urdf").tempfile()?;
+    std::fs::write(f.path(), LITE3_URDF)?;
+    Ok(f)
+}
+
+/// MuJoCo's env-steps/s on the same robots, dt and decimation as `sim`; its version.
+pub(crate) fn mujoco_side(root: &Path, sim: &SimConfig, robots: usize, steps: usize, stairs: bool) -> Result<(f64, String)> {
+    let urdf = urdf_file()?;
     let boxes: Option<Vec<[f32; 6]>> = stairs.then(|| stairs_boxes(0.0, 0.0));
     let args = serde_json::json!({
-        "urdf": urdf, "robots": robots, "steps": steps, "kp": sim.kp, "kd": sim.kd,
+        "urdf": urdf.path(), "robots": robots, "steps": steps, "kp": sim.kp, "kd": sim.kd,
         "dt": sim.dt, "decimation": sim.decimation, "stairs": boxes, "capsules": sim.cylinders_as_capsules,
     });
-    let out = Command::new(py).arg(root.join("bench/mujoco_peer.py")).arg(args.to_string()).output().context("run the MuJoCo peer")?;
-    if !out.status.success() {
-        bail!("MuJoCo peer failed: {}", String::from_utf8_lossy(&out.stderr));
-    }
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("peer output")?;
+    let v = run_peer(root, "mujoco_peer.py", &args)?;
     Ok((v["env_steps_per_s"].as_f64().unwrap_or(0.0), v["mujoco"].as_str().unwrap_or("?").to_string()))
 }
 
@@ -181,9 +196,9 @@ pub fn sim(robots: usize, steps: usize, repeats: usize, peer: bool, with_sensing
         // Interleaved (ours, theirs, ours, ...): the machine's noise hits both sides alike.
         let (mut ours, mut theirs, mut ver) = (Vec::new(), Vec::new(), "-".to_string());
         for _ in 0..repeats {
-            ours.push(rust_side(robots, steps, stairs));
+            ours.push(rust_side(&SimConfig::default(), robots, steps, stairs));
             if peer {
-                let (r, v) = mujoco_side(root, robots, steps, stairs)?;
+                let (r, v) = mujoco_side(root, &SimConfig::default(), robots, steps, stairs)?;
                 theirs.push(r);
                 ver = v;
             }

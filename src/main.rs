@@ -14,7 +14,7 @@
 //!
 //! The pieces live in the `gallop` library (`src/lib.rs`), so the fuzz targets (`fuzz/`) and
 //! the tests can call them; this file is only the CLI.
-use gallop::{bench, bench_inference, bench_learner, certs, config, curves, eval, metrics, ops, progress, promote, single_node};
+use gallop::{bench, bench_fidelity, bench_inference, bench_learner, certs, config, curves, eval, metrics, ops, progress, promote, single_node};
 
 use anyhow::{Context, Result};
 
@@ -408,6 +408,32 @@ enum BenchCmd {
         #[arg(long)]
         physics_only: bool,
     },
+    /// Gallop's physics next to MuJoCo's on the same URDF: scripted trajectories (stand, drop,
+    /// push, slide, trot), the speed of each fidelity option, and with --policy a snapshot
+    /// walking in both.
+    Fidelity {
+        /// Config whose [sim] and [env] (PD gains, rates, default pose, commands) both sides use.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// A snapshot to run on flat ground in Gallop and in MuJoCo.
+        #[arg(long)]
+        policy: Option<PathBuf>,
+        /// Robots for the policy runs.
+        #[arg(long, default_value_t = 16)]
+        envs: usize,
+        /// Simulated seconds of the policy runs.
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f32,
+        /// Speed measurements per side (the median is printed).
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Skip the speed section.
+        #[arg(long)]
+        no_speed: bool,
+        /// Also print this scenario over time (stand, drop, push, slide, trot).
+        #[arg(long)]
+        trace: Option<String>,
+    },
     /// Deploy-path latency at batch 1 (tract next to onnxruntime) and the agent loop's.
     Inference {
         /// Calls per measurement.
@@ -601,6 +627,7 @@ fn main() -> Result<()> {
         }
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only } } => bench::sim(robots, steps, repeats, !no_peer, !physics_only),
         Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, no_peer } } => bench_learner::learner(&network, envs, steps, repeats, !no_peer),
+        Cmd::Bench { what: BenchCmd::Fidelity { config, policy, envs, seconds, repeats, no_speed, trace } } => bench_fidelity::fidelity(config.as_deref(), policy.as_deref(), envs, seconds, repeats, !no_speed, trace.as_deref()),
         Cmd::Bench { what: BenchCmd::Inference { iters, no_peer, profile } } => bench_inference::inference(iters, !no_peer, profile),
         Cmd::Eval { policy, config, envs, seconds, stochastic, seed, record, table: t } => {
             if t.table || !t.merge.is_empty() {

@@ -446,11 +446,17 @@ impl World {
         }
     }
 
-    /// Adds `dv` to robot `r`'s base linear velocity (a push).
+    /// Adds `dv` to robot `r`'s base linear velocity, joint rates unchanged: every body of
+    /// the robot gets it, as a push sets a floating base's velocity in reduced coordinates
+    /// (legged_gym, MuJoCo). Adding it to the torso alone made a push about half as strong
+    /// (the torso is 5.6 of the robot's 11.9 kg, and the joints shared the momentum out),
+    /// and kicked the legs (`gallop bench fidelity`, push and slide).
     pub fn push(&mut self, r: usize, dv: Vector) {
-        let torso = &mut self.physics.bodies[self.robots[r].bodies[0]];
-        let v = torso.linvel();
-        torso.set_linvel(v + dv, false);
+        for &b in &self.robots[r].bodies {
+            let body = &mut self.physics.bodies[b];
+            let v = body.linvel();
+            body.set_linvel(v + dv, false);
+        }
     }
 
     /// World positions of robot `r`'s four foot centres, from the body poses (valid right
@@ -520,6 +526,27 @@ mod tests {
         assert_eq!(atan2_half_plane(-1.0, 0.0), -std::f32::consts::FRAC_PI_2);
         assert_eq!(atan2_half_plane(2.0, 0.0), std::f32::consts::FRAC_PI_2);
         assert!(atan2_half_plane(f32::NAN, 1.0).is_nan());
+    }
+
+    #[test]
+    fn a_push_adds_its_velocity_to_the_whole_robot() {
+        let model = RobotModel::lite3();
+        let mut w = World::new(&model, 1, &SimConfig::default());
+        let q0 = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
+        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &q0, Vector::new(0.2, 0.0, 0.0), Vector::ZERO);
+        let momentum = |w: &World| w.robots[0].bodies.iter().map(|&b| w.physics.bodies[b].linvel() * w.physics.bodies[b].mass()).fold(Vector::ZERO, |a, b| a + b);
+        let mass: f32 = w.robots[0].bodies.iter().map(|&b| w.physics.bodies[b].mass()).sum();
+        let before = momentum(&w);
+        w.push(0, Vector::new(0.0, 0.8, 0.0));
+        let gained = momentum(&w) - before;
+        // The robot's momentum grows by its whole mass times the push (a torso-only push gave
+        // 5.6 of the 11.9 kg), and its base moves at the pushed velocity.
+        assert!((gained.y - 0.8 * mass).abs() < 1e-3, "gained {gained:?}, mass {mass}");
+        assert!(gained.x.abs() < 1e-4 && gained.z.abs() < 1e-4);
+        let v = w.state(0).linvel;
+        assert!((v.x - 0.2).abs() < 1e-5 && (v.y - 0.8).abs() < 1e-5, "{v:?}");
+        // Joint rates unchanged: the push moves the robot, not its legs against each other.
+        assert!(w.state(0).dq.iter().all(|d| d.abs() < 1e-4));
     }
 
     #[test]
