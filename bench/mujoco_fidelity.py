@@ -67,10 +67,10 @@ def quat_rotate_inverse(q, v):
 class Robot:
     """One MjData with Gallop's episode bookkeeping."""
 
-    def __init__(self, model, a, rng, qadr, dadr, torso_geoms, floor):
+    def __init__(self, model, a, rng, jids, qadr, dadr, torso_geoms, floor):
         self.m, self.a, self.rng = model, a, rng
         self.d = mujoco.MjData(model)
-        self.qadr, self.dadr, self.torso, self.floor = qadr, dadr, torso_geoms, floor
+        self.jids, self.qadr, self.dadr, self.torso, self.floor = jids, qadr, dadr, torso_geoms, floor
         self.q0 = np.array(a["default_leg_pose"] * 4)
         self.scale = np.array(a["action_scale"] * 4)
 
@@ -203,8 +203,7 @@ def main():
     rng = np.random.default_rng(a["seed"])
     robots = []
     for _ in range(n):
-        r = Robot(model, a, rng, qadr, dadr, torso_geoms, floor)
-        r.jids = jids
+        r = Robot(model, a, rng, jids, qadr, dadr, torso_geoms, floor)
         r.reset()
         robots.append(r)
     control_dt = a["dt"] * a["decimation"]
