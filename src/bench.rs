@@ -13,10 +13,9 @@
 use anyhow::{Context, Result, bail};
 use gallop_actor::env::{EnvConfig, VecEnv};
 use gallop_actor::robot::{LITE3_URDF, RobotModel};
-use gallop_actor::sensors::{self, CameraRig, RayScene};
+use gallop_actor::sensors::{self, CameraRig, RayScene, Rays};
 use gallop_actor::sim::SimConfig;
 use rapier3d::math::Vector;
-use rapier3d::prelude::Ray;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
@@ -67,10 +66,11 @@ fn random_steps(env: &mut VecEnv, steps: usize) -> f64 {
 }
 
 /// Robots on the default curriculum grid, with or without the sensors.
-fn terrain_env(robots: usize, sensing: bool) -> VecEnv {
+fn terrain_env(robots: usize, sensing: bool, depth: [usize; 2]) -> VecEnv {
     let mut cfg = EnvConfig { num_envs: robots, episode_length_s: 1e6, ..Default::default() };
     cfg.terrain.enabled = true;
     cfg.sensors.enabled = sensing;
+    cfg.sensors.depth.resolution = depth;
     VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 0)
 }
 
@@ -86,30 +86,44 @@ fn ray_bundles(env: &VecEnv) -> Vec<Bundle> {
     for r in 0..env.num_envs() {
         let base = env.world.base_pose(r);
         let frame = base * cam.mount;
-        out.push((frame.translation, sensors::pinhole_dirs(frame, &cam.pinhole).map(|d| d.normalize()).collect()));
         let fwd = base.rotation * Vector::X;
-        for f in sensors::cube_frames(base.translation, fwd.y.atan2(fwd.x)) {
-            out.push((f.translation, sensors::pinhole_dirs(f, &cube).map(|d| d.normalize()).collect()));
+        let frames = std::iter::once((frame, cam.pinhole)).chain(sensors::cube_frames(base.translation, fwd.y.atan2(fwd.x)).map(|f| (f, cube)));
+        for (frame, pinhole) in frames {
+            let rays = sensors::pinhole_rays(frame, &pinhole).1;
+            out.push((frame.translation, (0..rays.len()).map(|i| rays.get(i).dir.normalize()).collect()));
         }
     }
     out
 }
 
-/// Casts every bundle `repeats` times with `qp`; rays/s and the distances.
-fn rust_rays(qp: &RayScene, bundles: &[Bundle], cutoff: f32, repeats: usize) -> (f64, Vec<f32>) {
+/// Casts every bundle `repeats` times with `qp`, as the sensors do (`cast_bundle`) or
+/// `one_by_one`; rays/s and the distances.
+fn rust_rays(qp: &RayScene, bundles: &[Bundle], cutoff: f32, repeats: usize, one_by_one: bool) -> (f64, Vec<f32>) {
+    let bundles: Vec<Rays> = bundles
+        .iter()
+        .map(|(o, dirs)| {
+            let mut rays = Rays::default();
+            dirs.iter().for_each(|d| rays.push(*o, *d));
+            rays
+        })
+        .collect();
     let mut dist = Vec::new();
+    let mut out = Vec::new();
     let t0 = Instant::now();
     for k in 0..repeats {
-        for (o, dirs) in bundles {
-            for d in dirs {
-                let t = qp.cast(&Ray::new(*o, *d), cutoff);
-                if k == 0 {
-                    dist.push(t);
-                }
+        for rays in &bundles {
+            out.resize(rays.len(), 0.0);
+            if one_by_one {
+                out.iter_mut().enumerate().for_each(|(i, t)| *t = qp.cast(&rays.get(i), cutoff));
+            } else {
+                qp.cast_bundle(rays, cutoff, &mut out);
+            }
+            if k == 0 {
+                dist.extend_from_slice(&out);
             }
         }
     }
-    let n: usize = bundles.iter().map(|b| b.1.len()).sum::<usize>() * repeats;
+    let n: usize = bundles.iter().map(|b| b.len()).sum::<usize>() * repeats;
     (n as f64 / t0.elapsed().as_secs_f64(), dist)
 }
 
@@ -187,8 +201,9 @@ pub(crate) fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-/// Runs the sim benchmark and prints both sides and their ratio.
-pub fn sim(robots: usize, steps: usize, repeats: usize, peer: bool, with_sensing: bool) -> Result<()> {
+/// Runs the sim benchmark and prints both sides and their ratio; with `sensing_at` (the
+/// depth camera's resolution) the sensing section too.
+pub fn sim(robots: usize, steps: usize, repeats: usize, peer: bool, sensing_at: Option<[usize; 2]>) -> Result<()> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     println!("gallop bench sim: {robots} robots x {steps} policy steps (dt 0.005, decimation 4, kp 30, kd 1), one core, median of {repeats}");
     println!("{:<12} {:>16} {:>16} {:>8}", "terrain", "gallop (rapier)", "mujoco", "ratio");
@@ -208,15 +223,15 @@ pub fn sim(robots: usize, steps: usize, repeats: usize, peer: bool, with_sensing
         let ratio = if peer { median(ratios) } else { f64::NAN };
         println!("{name:<12} {ours:>12.0} /s {theirs:>12.0} /s {ratio:>7.2}x   (mujoco {ver}; ratio: median of the {repeats} interleaved pairs)");
     }
-    if !with_sensing {
-        return Ok(());
+    match sensing_at {
+        Some(depth) => sensing(root, robots, steps, repeats, peer, depth),
+        None => Ok(()),
     }
-    sensing(root, robots, steps, repeats, peer)
 }
 
 /// Sensing cost on the curriculum grid, and ray-cast throughput next to `mj_multiRay`.
-fn sensing(root: &Path, robots: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
-    let probe = terrain_env(robots, true);
+fn sensing(root: &Path, robots: usize, steps: usize, repeats: usize, peer: bool, depth: [usize; 2]) -> Result<()> {
+    let probe = terrain_env(robots, true, depth);
     let t = probe.terrain().expect("terrain on");
     let s = &probe.cfg.sensors;
     println!();
@@ -235,7 +250,7 @@ fn sensing(root: &Path, robots: usize, steps: usize, repeats: usize, peer: bool)
     );
     // Interleaved pairs, so that drift on a shared machine hits both sides alike; the
     // overhead is the median of the per-pair ratios.
-    let pairs: Vec<(f64, f64)> = (0..repeats).map(|_| (random_steps(&mut terrain_env(robots, false), steps), random_steps(&mut terrain_env(robots, true), steps))).collect();
+    let pairs: Vec<(f64, f64)> = (0..repeats).map(|_| (random_steps(&mut terrain_env(robots, false, depth), steps), random_steps(&mut terrain_env(robots, true, depth), steps))).collect();
     let physics = median(pairs.iter().map(|p| p.0).collect());
     let full = median(pairs.iter().map(|p| p.1).collect());
     let overhead = median(pairs.iter().map(|p| p.0 / p.1 - 1.0).collect());
@@ -245,17 +260,21 @@ fn sensing(root: &Path, robots: usize, steps: usize, repeats: usize, peer: bool)
     let cutoff = s.depth.far;
     let nrays: usize = bundles.iter().map(|b| b.1.len()).sum();
     let rep = 20;
-    let runs: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&probe.ray_scene(), &bundles, cutoff, rep)).collect();
+    let runs: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&probe.ray_scene(), &bundles, cutoff, rep, false)).collect();
     let ours = median(runs.iter().map(|r| r.0).collect());
+    let single: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&probe.ray_scene(), &bundles, cutoff, rep, true)).collect();
     let pipeline = RayScene::pipeline(&probe.world.physics);
-    let via_pipeline: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&pipeline, &bundles, cutoff, rep)).collect();
-    let same = runs[0].1.iter().zip(&via_pipeline[0].1).filter(|(a, b)| (*a - *b).abs() < 1e-3).count() as f64 / nrays as f64;
+    let via_pipeline: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&pipeline, &bundles, cutoff, rep, true)).collect();
+    let same = |other: &[f32]| runs[0].1.iter().zip(other).filter(|(a, b)| (*a - *b).abs() < 1e-3).count() as f64 / nrays as f64 * 100.0;
+    let rate = |r: &[(f64, Vec<f32>)]| median(r.iter().map(|r| r.0).collect());
     println!(
-        "rays, rapier query pipeline (robots excluded): {:.2} M rays/s; terrain BVH {:.2} M rays/s ({:.1}x), same hits for {:.1}% of rays",
-        median(via_pipeline.iter().map(|r| r.0).collect()) / 1e6,
+        "rays, one by one: rapier query pipeline (robots excluded) {:.2} M rays/s, terrain BVH {:.2} M rays/s; as the sensors cast them (bundles) {:.2} M rays/s ({:.1}x the BVH one by one); same hits for {:.1}% / {:.1}% of rays",
+        rate(&via_pipeline) / 1e6,
+        rate(&single) / 1e6,
         ours / 1e6,
-        ours / median(via_pipeline.iter().map(|r| r.0).collect()),
-        same * 100.0
+        ours / rate(&single),
+        same(&via_pipeline[0].1),
+        same(&single[0].1)
     );
     if !peer {
         println!("ray casts ({nrays} rays x {rep}): gallop {:.2} M rays/s", ours / 1e6);

@@ -407,6 +407,10 @@ enum BenchCmd {
         /// Only the flat and box-stairs physics rows (skip the sensing section).
         #[arg(long)]
         physics_only: bool,
+        /// The depth camera's resolution in the sensing section, HxW (the MOVE preset's by
+        /// default; the test preset's is 24x32).
+        #[arg(long, default_value = "48x64", value_parser = parse_resolution)]
+        depth: [usize; 2],
     },
     /// Gallop's physics next to MuJoCo's on the same URDF: scripted trajectories (stand, drop,
     /// push, slide, trot), the speed of each fidelity option, and with --policy a snapshot
@@ -468,6 +472,16 @@ enum BenchCmd {
 }
 
 /// How an operator command dials: the config's admin token and TLS files.
+/// `HxW`, e.g. `48x64`.
+fn parse_resolution(s: &str) -> Result<[usize; 2], String> {
+    let err = || format!("{s:?}: expected HxW, e.g. 48x64");
+    let (h, w) = s.split_once('x').ok_or_else(err)?;
+    match (h.parse::<usize>(), w.parse::<usize>()) {
+        (Ok(h), Ok(w)) if h > 0 && w > 0 => Ok([h, w]),
+        _ => Err(err()),
+    }
+}
+
 fn admin(config: Vec<PathBuf>, url: &str) -> Result<gallop_proto::client::Broker> {
     Ok(GallopConfig::load_layers(&config)?.security.broker(url, Role::Admin)?)
 }
@@ -625,7 +639,7 @@ fn main() -> Result<()> {
             let (cfg, run_dir, resume_ckpt) = run.resolve()?;
             rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, run.metrics_listen, shutdown_signal()))
         }
-        Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only } } => bench::sim(robots, steps, repeats, !no_peer, !physics_only),
+        Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only, depth } } => bench::sim(robots, steps, repeats, !no_peer, (!physics_only).then_some(depth)),
         Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, no_peer } } => bench_learner::learner(&network, envs, steps, repeats, !no_peer),
         Cmd::Bench { what: BenchCmd::Fidelity { config, policy, envs, seconds, repeats, no_speed, trace } } => bench_fidelity::fidelity(config.as_deref(), policy.as_deref(), envs, seconds, repeats, !no_speed, trace.as_deref()),
         Cmd::Bench { what: BenchCmd::Inference { iters, no_peer, profile } } => bench_inference::inference(iters, !no_peer, profile),

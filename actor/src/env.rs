@@ -1053,5 +1053,34 @@ mod tests {
         }
         assert!(into_holes > 100, "the sample reaches below the floor: {into_holes}");
         assert_eq!(diff, 0, "the terrain BVH and rapier's query pipeline disagree");
+
+        // Bundles (what the sensors cast) give the times of the rays one by one: coherent
+        // fans like a camera's, scattered rays, and straight-down rays like the feet's, some
+        // of them starting inside boxes, in pits or exactly on a box face.
+        let (mut worst, mut hits) = (0.0f32, 0);
+        for b in 0..300 {
+            let o = Vector::new(rng.random_range(-1.0..42.0), rng.random_range(-1.0..21.0), rng.random_range(-1.0..1.5));
+            let mean = Vector::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..0.5));
+            let n = rng.random_range(1..150);
+            let mut rays = sensors::Rays::default();
+            for k in 0..n {
+                let jitter = if b % 3 == 0 { 1.0 } else { 0.2 };
+                let d = mean + Vector::new(rng.random_range(-jitter..jitter), rng.random_range(-jitter..jitter), rng.random_range(-jitter..jitter));
+                match b % 5 {
+                    4 => rays.push(o + Vector::new(0.05 * k as f32, 0.0, 0.0), -Vector::Z),
+                    3 => rays.push(Vector::new(o.x, o.y, 0.0), d),
+                    _ => rays.push(o, d),
+                }
+            }
+            let mut got = vec![0.0; n];
+            bvh.cast_bundle(&rays, 3.0, &mut got);
+            for (i, &t) in got.iter().enumerate() {
+                let want = bvh.cast(&rays.get(i), 3.0);
+                worst = worst.max((t - want).abs());
+                hits += (want < 3.0) as usize;
+            }
+        }
+        assert!(hits > 5_000, "the bundles hit things: {hits}");
+        assert!(worst < 1e-4, "a bundle's times differ from the single rays' by {worst}");
     }
 }

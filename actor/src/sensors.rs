@@ -5,6 +5,11 @@
 //!   (parry's ray-AABB cast at the leaves: the boxes are axis-aligned), the floor's top face
 //!   as a plane with the tiles' holes cut out, the floor slabs only for rays that go below
 //!   it, the ground half-space analytically. Built once per world (the terrain is static).
+//!   The sensors cast whole images and foot grids through it as bundles
+//!   ([`TerrainRays::cast_bundle`], rays as [`Rays`]): the boxes near each 8 x 8 block of
+//!   rays are gathered once, the floor slabs' top faces standing in for the floor plane, and
+//!   eight rays at a time test them in SIMD lanes (8x the rate of casting the same rays one
+//!   by one: `gallop bench sim`).
 //! - `query_pipeline`: rapier's query pipeline over the physics world with dynamic bodies
 //!   excluded. The same hits (a test casts 20,000 random rays through both); it traverses
 //!   the broad-phase tree, which also holds every robot collider and is built by incremental
@@ -21,14 +26,18 @@
 //! All outputs are finite by construction.
 use crate::terrain::Terrain;
 use rand::{Rng, rngs::StdRng};
-use rand_distr::{Distribution, Normal};
+use rand::rngs::SmallRng;
+use rand::SeedableRng;
+use rand_distr::{Distribution, Geometric, StandardNormal};
 use rapier3d::math::{Pose, Rotation, Vector};
-use rapier3d::parry::bounding_volume::Aabb;
+use rapier3d::parry::bounding_volume::{Aabb, BoundingVolume};
 use rapier3d::parry::partitioning::{Bvh, BvhBuildStrategy};
 use rapier3d::parry::query::RayCast;
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
 use std::collections::VecDeque;
+use wide::f32x8;
 
 /// `[sensors]`: what the actors render.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -253,6 +262,14 @@ impl Boxes {
         Self { bvh: Bvh::from_leaves(BvhBuildStrategy::Binned, &aabbs), aabbs }
     }
 
+    /// The boxes that meet `aabb`.
+    fn meeting(&self, aabb: &Aabb) -> Vec<Aabb> {
+        if self.aabbs.is_empty() {
+            return Vec::new();
+        }
+        self.bvh.intersect_aabb(aabb).map(|i| self.aabbs[i as usize]).collect()
+    }
+
     fn cast(&self, ray: &Ray, best: f32) -> Option<f32> {
         if self.aabbs.is_empty() {
             return None;
@@ -276,41 +293,169 @@ impl TerrainRays {
 
     /// Time of impact of `ray` within `max`, if any.
     pub fn cast(&self, ray: &Ray, max: f32) -> Option<f32> {
-        let (o, d) = (ray.origin, ray.dir);
-        let mut best = max;
-        let mut hit = None;
+        let (mut best, mut hit, below) = self.cast_floor(ray, max);
         let mut keep = |t: Option<f32>, best: &mut f32| {
             if let Some(t) = t.filter(|&t| t <= *best) {
                 *best = t;
-                hit = Some(t);
+                hit = true;
             }
         };
-        let ground = if d.z < 0.0 { Some(((self.ground_z - o.z) / d.z).max(0.0)) } else { (o.z <= self.ground_z).then_some(0.0) };
-        keep(ground, &mut best);
-        if let Some((terrain, slabs)) = &self.floor {
-            // Above the floor, a ray reaches the slabs only through their top face, unless it
-            // crosses z = 0 over a hole; from below z = 0 it may meet a slab's wall.
-            let below = if o.z > 0.0 && d.z < 0.0 {
-                let t = -o.z / d.z;
-                let (x, y) = (o.x + d.x * t, o.y + d.y * t);
-                if t > best {
-                    false
-                } else if terrain.tile_at(x, y).is_some_and(|tile| tile.has_floor(x, y)) {
-                    keep(Some(t), &mut best);
-                    false
-                } else {
-                    true
-                }
-            } else {
-                o.z <= 0.0
-            };
-            if below {
-                keep(slabs.cast(ray, best), &mut best);
-            }
+        if below {
+            keep(self.floor.as_ref().and_then(|(_, slabs)| slabs.cast(ray, best)), &mut best);
         }
         keep(self.obstacles.cast(ray, best), &mut best);
-        hit
+        hit.then_some(best)
     }
+
+    /// The ground half-space and the floor's top face: the nearest time within `max` (`max`
+    /// when neither is hit), whether one was hit, and whether the ray may meet a floor slab
+    /// (it crosses z = 0 over a hole within that time, or starts below z = 0).
+    #[inline]
+    fn cast_floor(&self, ray: &Ray, max: f32) -> (f32, bool, bool) {
+        let (o, d) = (ray.origin, ray.dir);
+        let (mut best, mut hit) = (max, false);
+        let ground = if d.z < 0.0 { Some(((self.ground_z - o.z) / d.z).max(0.0)) } else { (o.z <= self.ground_z).then_some(0.0) };
+        if let Some(t) = ground.filter(|&t| t <= best) {
+            (best, hit) = (t, true);
+        }
+        let Some((terrain, _)) = &self.floor else { return (best, hit, false) };
+        // Above the floor, a ray reaches the slabs only through their top face, unless it
+        // crosses z = 0 over a hole; from below z = 0 it may meet a slab's wall.
+        let below = if o.z > 0.0 && d.z < 0.0 {
+            let t = -o.z / d.z;
+            let (x, y) = (o.x + d.x * t, o.y + d.y * t);
+            if t > best {
+                false
+            } else if terrain.tile_at(x, y).is_some_and(|tile| tile.has_floor(x, y)) {
+                (best, hit) = (t, true);
+                false
+            } else {
+                true
+            }
+        } else {
+            o.z <= 0.0
+        };
+        (best, hit, below)
+    }
+
+    /// Casts every ray of `rays` within `max` into `out` (`max` where nothing is hit): the
+    /// same times as [`cast`](Self::cast) ray by ray, found faster. The boxes (obstacles and
+    /// floor slabs, whose top faces are the floor) that the bundle's bounding box meets are
+    /// taken from the BVHs once; then each run of [`GROUP`] consecutive rays keeps those that
+    /// meet its own bounding box and tests them eight rays at a time (one SIMD lane per
+    /// ray), after the ground half-space. Callers order the rays so that neighbours look at
+    /// the same patch of the scene ([`pinhole_rays`]: 8 x 8 pixel blocks).
+    pub fn cast_bundle(&self, rays: &Rays, max: f32, out: &mut [f32]) {
+        let n = rays.len();
+        assert_eq!(n, out.len(), "one output per ray");
+        let groups: Vec<Aabb> = (0..n).step_by(GROUP).map(|g| rays.segments_aabb(g..(g + GROUP).min(n), max)).collect();
+        let whole = groups.iter().fold(Aabb::new_invalid(), |a, b| a.merged(b));
+        let mut coarse = self.obstacles.meeting(&whole);
+        if let Some((_, slabs)) = &self.floor {
+            coarse.extend(slabs.meeting(&whole));
+        }
+        let mut near: Vec<[f32x8; 6]> = Vec::new();
+        for (g, bounds) in groups.iter().enumerate() {
+            near.clear();
+            near.extend(coarse.iter().filter(|b| overlap(b, bounds)).map(|b| {
+                let s = |x: f32| f32x8::splat(x);
+                [s(b.mins.x), s(b.mins.y), s(b.mins.z), s(b.maxs.x), s(b.maxs.y), s(b.maxs.z)]
+            }));
+            for p in (g * GROUP..((g + 1) * GROUP).min(n)).step_by(LANES) {
+                let best = self.cast_packet(rays, p, max, &near);
+                let len = LANES.min(n - p);
+                out[p..p + len].copy_from_slice(&best.to_array()[..len]);
+            }
+        }
+    }
+
+    /// Rays `first..first + 8` of `rays` (the last one repeated past the end) against the
+    /// ground and `boxes` (splatted corners: min x, y, z, max x, y, z): the slab test.
+    #[inline]
+    fn cast_packet(&self, rays: &Rays, first: usize, max: f32, boxes: &[[f32x8; 6]]) -> f32x8 {
+        let last = rays.len() - 1;
+        let lane = |v: &Vec<f32>| f32x8::new(std::array::from_fn(|l| v[(first + l).min(last)]));
+        let o = [lane(&rays.origin[0]), lane(&rays.origin[1]), lane(&rays.origin[2])];
+        let d = [lane(&rays.dir[0]), lane(&rays.dir[1]), lane(&rays.dir[2])];
+        // 1 / d with zero components nudged to a tiny value of their sign: no 0 x inf below.
+        let tiny = f32x8::splat(1e-30);
+        let inv = d.map(|d| f32x8::ONE / d.abs().simd_lt(tiny).select(tiny.copysign(d), d));
+        let (zero, far) = (f32x8::ZERO, f32x8::splat(max));
+        let gz = f32x8::splat(self.ground_z);
+        let down = ((gz - o[2]) * inv[2]).fast_max(zero);
+        let ground = d[2].simd_lt(zero).select(down, o[2].simd_le(gz).select(zero, far));
+        let mut best = ground.fast_min(far);
+        for b in boxes {
+            let (mut tmin, mut tmax) = (zero, best);
+            for k in 0..3 {
+                let (t1, t2) = ((b[k] - o[k]) * inv[k], (b[k + 3] - o[k]) * inv[k]);
+                tmin = tmin.fast_max(t1.fast_min(t2));
+                tmax = tmax.fast_min(t1.fast_max(t2));
+            }
+            best = tmin.simd_le(tmax).select(tmin, best);
+        }
+        best
+    }
+}
+
+/// Rays as structure of arrays (`origin[axis][ray]`), what [`TerrainRays::cast_bundle`] casts.
+#[derive(Debug, Clone, Default)]
+pub struct Rays {
+    /// Origins, per axis.
+    pub origin: [Vec<f32>; 3],
+    /// Directions, per axis (a time of impact is in units of their length).
+    pub dir: [Vec<f32>; 3],
+}
+
+impl Rays {
+    /// Number of rays.
+    pub fn len(&self) -> usize {
+        self.origin[0].len()
+    }
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+    /// Forgets every ray (keeps the buffers).
+    pub fn clear(&mut self) {
+        self.origin.iter_mut().chain(self.dir.iter_mut()).for_each(Vec::clear);
+    }
+    /// Appends a ray.
+    pub fn push(&mut self, origin: Vector, dir: Vector) {
+        for k in 0..3 {
+            self.origin[k].push(origin[k]);
+            self.dir[k].push(dir[k]);
+        }
+    }
+    /// Ray `i`.
+    pub fn get(&self, i: usize) -> Ray {
+        let v = |a: &[Vec<f32>; 3]| Vector::new(a[0][i], a[1][i], a[2][i]);
+        Ray::new(v(&self.origin), v(&self.dir))
+    }
+
+    /// The bounding box of the segments `origin + t dir`, t in [0, max], of rays `range`.
+    fn segments_aabb(&self, range: std::ops::Range<usize>, max: f32) -> Aabb {
+        let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
+        for k in 0..3 {
+            for (&o, &d) in self.origin[k][range.clone()].iter().zip(&self.dir[k][range.clone()]) {
+                let (a, b) = (o, o + d * max);
+                let (a, b) = if a < b { (a, b) } else { (b, a) };
+                lo[k] = if a < lo[k] { a } else { lo[k] };
+                hi[k] = if b > hi[k] { b } else { hi[k] };
+            }
+        }
+        Aabb::new(Vector::from(lo), Vector::from(hi))
+    }
+}
+
+/// Rays cast together share one candidate list per this many (an 8 x 8 pixel block).
+pub const GROUP: usize = 64;
+/// Rays cast at once (an AVX register of f32).
+pub const LANES: usize = 8;
+
+/// Whether two boxes overlap (touching counts).
+fn overlap(a: &Aabb, b: &Aabb) -> bool {
+    (0..3).all(|k| a.mins[k] <= b.maxs[k] && b.mins[k] <= a.maxs[k])
 }
 
 /// What the sensors cast rays against: the terrain only.
@@ -336,6 +481,15 @@ impl RayScene<'_> {
         }
         .unwrap_or(max)
     }
+
+    /// Casts every ray of `rays` within `max` into `out` (`max` where nothing is hit); see
+    /// [`TerrainRays::cast_bundle`].
+    pub fn cast_bundle(&self, rays: &Rays, max: f32, out: &mut [f32]) {
+        match self {
+            RayScene::Terrain(t) => t.cast_bundle(rays, max, out),
+            RayScene::Pipeline(_) => out.iter_mut().enumerate().for_each(|(i, o)| *o = self.cast(&rays.get(i), max)),
+        }
+    }
 }
 
 /// Renders a depth image looking along `frame`'s +x (image right is -y, image up +z), into
@@ -344,9 +498,51 @@ impl RayScene<'_> {
 /// of impact is that depth).
 pub fn render_depth(qp: &RayScene, frame: Pose, cam: &Pinhole, far: f32, out: &mut [f32]) {
     assert_eq!(out.len(), cam.height * cam.width, "depth buffer must be [height, width]");
-    for (px, dir) in out.iter_mut().zip(pinhole_dirs(frame, cam)) {
-        let ray = Ray::new(frame.translation, dir);
-        *px = qp.cast(&ray, far);
+    thread_local! {
+        /// The pixel order, rays and depths of the last image, kept so that an image
+        /// allocates nothing (at 48 x 64 they are 100 KB, which the allocator would
+        /// otherwise take fresh from the kernel for each frame).
+        static SCRATCH: RefCell<(Vec<usize>, Rays, Vec<f32>)> = RefCell::new(Default::default());
+    }
+    SCRATCH.with_borrow_mut(|(order, rays, depth)| {
+        fill_pinhole_rays(frame, cam, order, rays);
+        depth.resize(rays.len(), 0.0);
+        qp.cast_bundle(rays, far, depth);
+        for (&k, &d) in order.iter().zip(depth.iter()) {
+            out[k] = d;
+        }
+    })
+}
+
+/// The ray of every pixel of `cam` at `frame` (directions as [`pinhole_dirs`]), in the
+/// order the sensors cast them: 8 x 8 pixel blocks, so that each group of rays cast
+/// together looks at one patch; with each ray's row-major pixel index.
+pub fn pinhole_rays(frame: Pose, cam: &Pinhole) -> (Vec<usize>, Rays) {
+    let (mut order, mut rays) = (Vec::new(), Rays::default());
+    fill_pinhole_rays(frame, cam, &mut order, &mut rays);
+    (order, rays)
+}
+
+/// [`pinhole_rays`] into buffers.
+fn fill_pinhole_rays(frame: Pose, cam: &Pinhole, order: &mut Vec<usize>, rays: &mut Rays) {
+    let r = frame.rotation;
+    let (fwd, left, up) = (r * Vector::X, r * Vector::Y, r * Vector::Z);
+    let axis = |k: usize, n: usize, tan: f32| ((k as f32 + 0.5) / n as f32 * 2.0 - 1.0) * tan;
+    let (h, w) = (cam.height, cam.width);
+    let columns: Vec<Vector> = (0..w).map(|j| fwd - left * axis(j, w, cam.tan_h)).collect();
+    order.clear();
+    rays.clear();
+    order.reserve(h * w);
+    for i0 in (0..h).step_by(8) {
+        for j0 in (0..w).step_by(8) {
+            for i in i0..(i0 + 8).min(h) {
+                let v = up * axis(i, h, cam.tan_v);
+                for (j, c) in columns.iter().enumerate().take((j0 + 8).min(w)).skip(j0) {
+                    order.push(i * w + j);
+                    rays.push(frame.translation, *c - v);
+                }
+            }
+        }
     }
 }
 
@@ -400,23 +596,26 @@ pub fn foot_depth(qp: &RayScene, feet: &[Vector; 4], yaw: f32, cfg: &FootConfig,
     assert_eq!(out.len(), cfg.len(), "foot buffer must be [4, grid^2]");
     let h = Rotation::from_rotation_z(yaw);
     let half = (g as f32 - 1.0) / 2.0;
-    for (k, p) in feet.iter().enumerate() {
+    let mut rays = Rays::default();
+    for p in feet {
         for a in 0..g {
             for b in 0..g {
                 let off = h * Vector::new((a as f32 - half) * cfg.spacing, (b as f32 - half) * cfg.spacing, 0.0);
-                let ray = Ray::new(*p + off, -Vector::Z);
-                out[k * g * g + a * g + b] = qp.cast(&ray, cfg.range);
+                rays.push(*p + off, -Vector::Z);
             }
         }
     }
+    qp.cast_bundle(&rays, cfg.range, out);
 }
 
 /// The stereo noise model on a clean image (`[h, w]`, metres): readings below `near` become 0
 /// (invalid), depth-dependent Gaussian noise (std from `near_std` to `far_std`, growing with
-/// depth squared), occlusion blocks of a random constant depth, per-pixel dropouts; result
-/// clipped to [0, far].
+/// depth squared), occlusion blocks of a random constant depth (0 when nearer than `near`),
+/// per-pixel dropouts; result
+/// clipped to [0, far]. The per-pixel draws come from a fast generator seeded from `rng`
+/// (so the image is still a function of the seed): ChaCha cost a third of a frame's render.
 pub fn apply_noise(img: &mut [f32], h: usize, w: usize, cfg: &DepthConfig, rng: &mut StdRng) {
-    let unit = Normal::new(0.0f32, 1.0).unwrap();
+    let mut px = SmallRng::from_rng(rng);
     for x in img.iter_mut() {
         if *x < cfg.near {
             *x = 0.0;
@@ -424,7 +623,8 @@ pub fn apply_noise(img: &mut [f32], h: usize, w: usize, cfg: &DepthConfig, rng: 
         }
         let s = (*x / cfg.far).min(1.0);
         let std = cfg.near_std + (cfg.far_std - cfg.near_std) * s * s;
-        *x = (*x + std * unit.sample(rng)).clamp(0.0, cfg.far);
+        let n: f32 = px.sample(StandardNormal);
+        *x = (*x + std * n).clamp(0.0, cfg.far);
     }
     for _ in 0..cfg.max_blocks {
         if rng.random::<f32>() >= cfg.block_prob {
@@ -433,16 +633,18 @@ pub fn apply_noise(img: &mut [f32], h: usize, w: usize, cfg: &DepthConfig, rng: 
         let bh = ((h as f32 * rng.random_range(0.05..0.25f32)).ceil() as usize).clamp(1, h);
         let bw = ((w as f32 * rng.random_range(0.1..0.4f32)).ceil() as usize).clamp(1, w);
         let (i0, j0) = (rng.random_range(0..=h - bh), rng.random_range(0..=w - bw));
-        let value = rng.random_range(0.0..cfg.far);
+        // An occluder nearer than stereo's minimum reads 0, as the scene does.
+        let value = Some(rng.random_range(0.0..cfg.far)).filter(|&v| v >= cfg.near).unwrap_or(0.0);
         for i in i0..i0 + bh {
             img[i * w + j0..i * w + j0 + bw].fill(value);
         }
     }
-    if cfg.dropout_prob > 0.0 {
-        for x in img.iter_mut() {
-            if rng.random::<f32>() < cfg.dropout_prob {
-                *x = 0.0;
-            }
+    // Dropouts: the gaps between them are geometric, so only the dropped pixels cost a draw.
+    if let Some(gap) = (cfg.dropout_prob > 0.0).then(|| Geometric::new(cfg.dropout_prob.min(1.0) as f64).ok()).flatten() {
+        let mut k = gap.sample(&mut px);
+        while let Some(x) = usize::try_from(k).ok().and_then(|k| img.get_mut(k)) {
+            *x = 0.0;
+            k = k.saturating_add(1).saturating_add(gap.sample(&mut px));
         }
     }
 }
@@ -656,11 +858,17 @@ mod tests {
             let mut img = clean.clone();
             apply_noise(&mut img, h, w, &cfg, &mut rng);
             assert!(img.iter().all(|x| x.is_finite() && (0.0..=cfg.far).contains(x)));
-            for (k, (&a, &b)) in img.iter().zip(&clean).enumerate() {
-                if b < cfg.near {
-                    assert_eq!(a, 0.0, "too near for stereo is invalid");
+            diffs.extend(img.iter().zip(&clean).map(|(a, b)| a - b).enumerate());
+        }
+        // What the scene puts too near for stereo reads 0 (unless an occlusion block covers
+        // it, so here without blocks); an occluder that near reads 0 too.
+        for cfg in [DepthConfig { block_prob: 0.0, ..cfg.clone() }, DepthConfig { block_prob: 1.0, far: cfg.near * 1.5, ..cfg.clone() }] {
+            for _ in 0..50 {
+                let mut img = clean.clone();
+                apply_noise(&mut img, h, w, &cfg, &mut rng);
+                for (&a, &b) in img.iter().zip(&clean) {
+                    assert!(b >= cfg.near || a == 0.0 || (cfg.block_prob > 0.0 && a >= cfg.near), "too near for stereo is invalid: {b} read as {a}");
                 }
-                diffs.push((k, a - b));
             }
         }
         // Depth-dependent noise: far pixels scatter more than near ones (blocks and dropouts
