@@ -42,6 +42,7 @@ pub struct LearnerMetrics {
     loss: Family<Labels, FGauge>,
     psnet: Family<Labels, FGauge>,
     terrain_level: Family<Labels, FGauge>,
+    time_per_sample: Family<Labels, FGauge>,
 }
 
 impl LearnerMetrics {
@@ -58,6 +59,7 @@ impl LearnerMetrics {
             loss: Family::default(),
             psnet: Family::default(),
             terrain_level: Family::default(),
+            time_per_sample: Family::default(),
         };
         let r = r.sub_registry_with_prefix("gallop_learner");
         r.register("iteration", "PPO updates done", m.iteration.clone());
@@ -71,6 +73,11 @@ impl LearnerMetrics {
         r.register("loss", "PPO loss terms and diagnostics (label term)", m.loss.clone());
         r.register("psnet", "PS-Net auxiliary losses, trunk gradient norms and the collapse metric (label term)", m.psnet.clone());
         r.register("terrain_level", "Mean curriculum level per terrain type (label terrain)", m.terrain_level.clone());
+        r.register(
+            "time_per_sample_us",
+            "Microseconds per transition of the last batch: the actors' physics, sensing, inference and whole rollout, the learner's wait for the batch and its update (label part)",
+            m.time_per_sample.clone(),
+        );
         m
     }
 
@@ -97,6 +104,9 @@ impl LearnerMetrics {
         }
         for (k, v) in &l.terrain_level {
             self.terrain_level.get_or_create(&label("terrain", k)).set(*v);
+        }
+        for (part, us) in l.time_per_sample() {
+            self.time_per_sample.get_or_create(&label("part", &part)).set(us);
         }
     }
 }
@@ -171,6 +181,8 @@ struct ActorMetrics {
     env_steps_per_s: FGauge,
     chunks_sent: Counter,
     inference_s: Counter<f64, AtomicU64>,
+    physics_s: Counter<f64, AtomicU64>,
+    sensing_s: Counter<f64, AtomicU64>,
     reconnects: Counter,
     last: Mutex<(std::time::Instant, u64)>,
 }
@@ -183,6 +195,8 @@ impl ActorMetrics {
             env_steps_per_s: FGauge::default(),
             chunks_sent: Counter::default(),
             inference_s: Counter::default(),
+            physics_s: Counter::default(),
+            sensing_s: Counter::default(),
             reconnects: Counter::default(),
             last: Mutex::new((std::time::Instant::now(), 0)),
         };
@@ -191,6 +205,8 @@ impl ActorMetrics {
         r.register("env_steps_per_second", "Robot-steps per second since the previous scrape", m.env_steps_per_s.clone());
         r.register("chunks_sent", "Chunks handed to the ingest stream", m.chunks_sent.clone());
         r.register("inference_seconds", "Seconds spent running the policy", m.inference_s.clone());
+        r.register("physics_seconds", "Seconds spent stepping the physics", m.physics_s.clone());
+        r.register("sensing_seconds", "Seconds spent rendering the sensors", m.sensing_s.clone());
         r.register("reconnects", "Broker connections opened again after a failure", m.reconnects.clone());
         m
     }
@@ -201,10 +217,15 @@ impl ActorMetrics {
         advance(&self.env_steps, steps);
         advance(&self.chunks_sent, sum(|s| s.chunks_sent.load(Ordering::Relaxed)));
         advance(&self.reconnects, sum(|s| s.reconnects.load(Ordering::Relaxed)));
-        let inference = sum(|s| s.inference_us.load(Ordering::Relaxed)) as f64 * 1e-6;
-        let have = self.inference_s.get();
-        if inference > have {
-            self.inference_s.inc_by(inference - have);
+        for (c, us) in [
+            (&self.inference_s, sum(|s| s.inference_us.load(Ordering::Relaxed))),
+            (&self.physics_s, sum(|s| s.physics_us.load(Ordering::Relaxed))),
+            (&self.sensing_s, sum(|s| s.sensing_us.load(Ordering::Relaxed))),
+        ] {
+            let (total, have) = (us as f64 * 1e-6, c.get());
+            if total > have {
+                c.inc_by(total - have);
+            }
         }
         let mut last = self.last.lock().expect("metrics lock");
         let dt = last.0.elapsed().as_secs_f64();

@@ -55,6 +55,14 @@ fn frames_are_pooled_validated_and_gathered() {
     assert!(same >= t / 2, "frames repeat between refreshes: {same} of {t}");
     assert!(s.depth_index.iter().all(|&k| (k as usize) < s.num_depth_frames()));
     assert!(s.foot.iter().all(|x| x.is_finite()) && s.foot.len() == (t + 1) * b.n * 36);
+    // Each chunk says where its time went; the parts are thread time within the rollout's.
+    for c in &chunks {
+        let sums = &c.episodes.as_ref().unwrap().sums;
+        let part = |k: &str| sums.get(&format!("time_us.{k}")).copied().unwrap_or(-1.0);
+        let (physics, sensing, inference, rollout) = (part("physics"), part("sensing"), part("inference"), part("rollout"));
+        assert!(physics > 0.0 && sensing > 0.0 && inference > 0.0, "{sums:?}");
+        assert!(physics + sensing + inference <= rollout, "{sums:?}");
+    }
 }
 
 #[test]

@@ -25,6 +25,7 @@ use rand::{Rng, SeedableRng, rngs::StdRng};
 use rapier3d::math::{Rotation, Vector};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
+use std::time::Instant;
 
 /// `[env]`: task settings.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -345,6 +346,18 @@ pub struct VecEnv {
     rays: Option<TerrainRays>,
     frame_seq: u64,
     refresh_steps: u32,
+    /// Where this env's time went since it was built.
+    pub times: EnvTimes,
+}
+
+/// Seconds an env spent stepping the physics and rendering the sensors since it was built
+/// (the actors report them per chunk and to the metrics endpoint).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct EnvTimes {
+    /// The physics substeps (`sim.decimation` per step) with the drive law.
+    pub physics_s: f64,
+    /// Depth camera, cube map and foot depth, noise included.
+    pub sensing_s: f64,
 }
 
 impl VecEnv {
@@ -409,6 +422,7 @@ impl VecEnv {
             rays,
             frame_seq: 0,
             refresh_steps,
+            times: EnvTimes::default(),
         };
         for r in 0..cfg.num_envs {
             env.reset(r);
@@ -635,6 +649,15 @@ impl VecEnv {
     /// robot; always at a reset) a new camera frame and cube map, every step the foot depth,
     /// then delivers the camera frame that is old enough.
     fn sense(&mut self, r: usize, reset: bool) {
+        if self.slots[r].sensors.is_none() {
+            return;
+        }
+        let t0 = Instant::now();
+        self.render_sensors(r, reset);
+        self.times.sensing_s += t0.elapsed().as_secs_f64();
+    }
+
+    fn render_sensors(&mut self, r: usize, reset: bool) {
         let base = self.world.base_pose(r);
         let feet = self.world.feet_positions(r);
         let step = self.slots[r].step;
@@ -704,6 +727,7 @@ impl VecEnv {
             let target: [f32; NUM_JOINTS] = std::array::from_fn(|j| self.default_q[j] + self.scales[j] * a[j]);
             targets.push(target);
         }
+        let t_physics = Instant::now();
         for k in 0..self.world.cfg.decimation {
             for r in 0..n {
                 let d = self.slots[r].dynamics;
@@ -715,6 +739,7 @@ impl VecEnv {
             }
             self.world.step_physics();
         }
+        self.times.physics_s += t_physics.elapsed().as_secs_f64();
         for (r, t) in targets.into_iter().enumerate() {
             self.slots[r].prev_target = t;
         }

@@ -114,6 +114,7 @@ impl Rollout {
             self.state = vec![0.0; n * sd];
         }
         let start_state = self.state.clone();
+        let (t_start, times_start, policy_start) = (std::time::Instant::now(), self.env.times, self.policy_s);
         let mut obs = Vec::with_capacity(steps * n * POLICY_OBS_DIM);
         let mut privileged = Vec::with_capacity(steps * n * PRIVILEGED_OBS_DIM);
         let mut actions = Vec::with_capacity(steps * n * NUM_JOINTS);
@@ -175,7 +176,18 @@ impl Rollout {
         if let Some(p) = pools.as_mut() {
             p.record(&self.env, &self.last);
         }
-        let log = self.env.take_log();
+        let mut log = self.env.take_log();
+        // Where this chunk's time went, summed like the other diagnostics (the learner logs
+        // them per robot-step: microseconds per sample).
+        let times = self.env.times;
+        for (part, s) in [
+            ("physics", times.physics_s - times_start.physics_s),
+            ("sensing", times.sensing_s - times_start.sensing_s),
+            ("inference", self.policy_s - policy_start),
+            ("rollout", t_start.elapsed().as_secs_f64()),
+        ] {
+            log.sums.insert(format!("time_us.{part}"), s * 1e6);
+        }
         let mut chunk = TrajectoryChunk {
             actor_id: self.actor_id.clone(),
             chunk_seq: self.seq,

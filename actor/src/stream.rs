@@ -79,6 +79,10 @@ pub struct ActorStats {
     pub chunks_sent: AtomicU64,
     /// Microseconds spent running the policy.
     pub inference_us: AtomicU64,
+    /// Microseconds spent stepping the physics.
+    pub physics_us: AtomicU64,
+    /// Microseconds spent rendering the sensors.
+    pub sensing_us: AtomicU64,
     /// Broker connections opened again after a failure.
     pub reconnects: AtomicU64,
 }
@@ -258,13 +262,16 @@ pub async fn run_counted(broker: impl Into<Broker>, settings: ActorSettings, sta
                 let meta = gallop_record::metadata([("source", "actor".into()), ("actor_id", rollout.actor_id().into()), ("policy_version", version.to_string()), ("seed", settings.seed.to_string())]);
                 rollout.record = Some(crate::record::EnvRecorder::next_episode(&path, kin.clone(), 0, meta));
             }
-            let policy_s = rollout.policy_s;
+            let (policy_s, times) = (rollout.policy_s, rollout.env.times);
             let chunk = rollout.collect(policy, *version, settings.actor.chunk_steps).map_err(|e| ActorError::Rollout(e.to_string()))?;
             if stop2.load(Ordering::Relaxed) {
                 break;
             }
             stats.env_steps.fetch_add(u64::from(chunk.num_steps) * u64::from(chunk.num_envs), Ordering::Relaxed);
-            stats.inference_us.fetch_add(((rollout.policy_s - policy_s) * 1e6) as u64, Ordering::Relaxed);
+            let us = |s: f64| (s * 1e6) as u64;
+            stats.inference_us.fetch_add(us(rollout.policy_s - policy_s), Ordering::Relaxed);
+            stats.physics_us.fetch_add(us(rollout.env.times.physics_s - times.physics_s), Ordering::Relaxed);
+            stats.sensing_us.fetch_add(us(rollout.env.times.sensing_s - times.sensing_s), Ordering::Relaxed);
             stats.chunks_sent.fetch_add(1, Ordering::Relaxed);
             permit.send(chunk);
             for r in rollout.recorded.drain(..) {

@@ -91,6 +91,17 @@ pub struct IterationLog {
     pub broker: BTreeMap<String, u64>,
 }
 
+impl IterationLog {
+    /// Where the batch's time went, in microseconds per transition: the actors' physics,
+    /// sensing, inference and whole rollout (thread time, from the chunks' `time_us.*`
+    /// diagnostics), the learner's wait for the batch and its update, and the wall time.
+    pub fn time_per_sample(&self) -> Vec<(String, f64)> {
+        let per = |s: f64| s * 1e6 / self.batch_steps.max(1) as f64;
+        let actors = self.diag.iter().filter_map(|(k, v)| Some((k.strip_prefix("time_us.")?.to_string(), *v)));
+        actors.chain([("wait".into(), per(self.collect_s)), ("update".into(), per(self.learn_s)), ("wall".into(), per(self.collect_s + self.learn_s))]).collect()
+    }
+}
+
 /// PS-Net's part of an iteration log.
 #[derive(Debug, Clone, Serialize)]
 pub struct PsNetLog {

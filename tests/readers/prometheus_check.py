@@ -23,6 +23,9 @@ SERIES = [
     "gallop_broker_snapshots_published_total",
     "gallop_actor_env_steps_total",
     "gallop_actor_inference_seconds_total",
+    "gallop_actor_physics_seconds_total",
+    'gallop_learner_time_per_sample_us{part="physics"}',
+    'gallop_learner_time_per_sample_us{part="update"}',
 ]
 
 
