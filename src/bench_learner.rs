@@ -13,7 +13,7 @@
 //! `--network mlp` times the MLP actor-critic of the flat preset instead (what bounds the
 //! single-node loop's throughput on this machine): minibatch steps of the same forward, MSE
 //! loss, backward, clip and Adam on both sides, reported per PPO update of `flat.toml`
-//! (3072 transitions, 5 epochs x 4 minibatches).
+//! (its `chunks_per_update` chunks of `num_envs` x `chunk_steps`, its epochs x minibatches).
 use anyhow::{Context, Result, bail};
 use burn::optim::GradientsParams;
 use burn::tensor::{Int, Tensor, TensorData};
@@ -139,6 +139,40 @@ fn gallop_mlp_step(cfg: &LearnerConfig, b: usize, repeats: usize) -> f64 {
     median(times)
 }
 
+/// Median seconds of a whole `Ppo::update` (normalising, the pre-update pass, GAE, every
+/// epoch's minibatch steps, the normaliser update) on a synthetic batch of `t` x `n`: what
+/// the single-node loop's `learn_s` takes when nothing else runs.
+fn gallop_ppo_update(cfg: &LearnerConfig, t: usize, n: usize, repeats: usize) -> f64 {
+    let mut ppo = gallop_learner::ppo::Ppo::new(cfg.clone(), default_device());
+    let len = t * n;
+    let batch = gallop_learner::storage::Batch {
+        t,
+        n,
+        obs: rand(11, len * POLICY_OBS_DIM),
+        privileged: rand(12, len * PRIVILEGED_OBS_DIM),
+        actions: rand(13, len * NUM_JOINTS),
+        log_probs: rand(14, len).iter().map(|x| x - 8.0).collect(),
+        rewards: rand(15, len).iter().map(|x| 0.01 * x).collect(),
+        dones: (0..len).map(|i| f32::from(i % 997 == 0)).collect(),
+        timeouts: vec![0.0; len],
+        last_privileged: rand(16, n * PRIVILEGED_OBS_DIM),
+        last_obs: rand(17, n * POLICY_OBS_DIM),
+        state0: Vec::new(),
+        state_dim: 0,
+        stats: Default::default(),
+        sensors: None,
+    };
+    let times: Vec<f64> = (0..=repeats)
+        .map(|_| {
+            let t0 = Instant::now();
+            ppo.update(&batch);
+            t0.elapsed().as_secs_f64()
+        })
+        .skip(1)
+        .collect();
+    median(times)
+}
+
 /// Runs `bench/torch_peer.py` with `args` (plus the thread count); its median step time and
 /// torch version.
 fn torch_step(root: &Path, args: serde_json::Value) -> Result<(f64, String)> {
@@ -197,6 +231,8 @@ fn mlp(repeats: usize, peer: bool) -> Result<()> {
         println!("{:<34} {:>9.4} s/step {:>8.3} s/update {:>10.0} samples/s   (torch {ver})", "pytorch, same nets and batch", torch, torch * steps as f64, b as f64 / torch);
         println!("ratio gallop / pytorch (samples/s): {:.2}x", torch / g);
     }
+    let update = gallop_ppo_update(&cfg, flat.actor.chunk_steps, batch / flat.actor.chunk_steps, repeats.min(10));
+    println!("a whole gallop PPO update of {batch} transitions (pre-update pass, GAE, {steps} steps, normaliser), alone: {update:.3} s (the loop's learn_s against this)");
     Ok(())
 }
 

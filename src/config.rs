@@ -20,11 +20,16 @@ pub struct RunConfig {
     pub iterations: u64,
     /// Base seed; actor k uses seed + 1000 k. Default 1.
     pub seed: u64,
+    /// Single-node mode: the actors pause while the learner updates and publishes, so the
+    /// two take turns on the cores they share instead of fighting over them (the update
+    /// runs at its bench speed and every chunk is at most one version old). False: both run
+    /// at once, the rollout threads at `actor.nice`. Default true.
+    pub take_turns: bool,
 }
 
 impl Default for RunConfig {
     fn default() -> Self {
-        Self { iterations: 1500, seed: 1 }
+        Self { iterations: 1500, seed: 1, take_turns: true }
     }
 }
 

@@ -62,7 +62,9 @@ pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stoc
         for (k, v) in ep.reward_terms {
             *out.reward.entry(k).or_default() += v;
         }
-        for (k, v) in ep.sums {
+        // The chunks' `time_us.*` say where the loop's time went: not a property of the
+        // policy, and not the same twice, so not part of the evaluation.
+        for (k, v) in ep.sums.into_iter().filter(|(k, _)| !k.starts_with("time_us.")) {
             *out.diag.entry(k).or_default() += v;
         }
         for (k, v) in ep.terminations {

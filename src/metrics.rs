@@ -183,6 +183,8 @@ struct ActorMetrics {
     inference_s: Counter<f64, AtomicU64>,
     physics_s: Counter<f64, AtomicU64>,
     sensing_s: Counter<f64, AtomicU64>,
+    blocked_s: Counter<f64, AtomicU64>,
+    paused_s: Counter<f64, AtomicU64>,
     reconnects: Counter,
     last: Mutex<(std::time::Instant, u64)>,
 }
@@ -197,6 +199,8 @@ impl ActorMetrics {
             inference_s: Counter::default(),
             physics_s: Counter::default(),
             sensing_s: Counter::default(),
+            blocked_s: Counter::default(),
+            paused_s: Counter::default(),
             reconnects: Counter::default(),
             last: Mutex::new((std::time::Instant::now(), 0)),
         };
@@ -207,6 +211,8 @@ impl ActorMetrics {
         r.register("inference_seconds", "Seconds spent running the policy", m.inference_s.clone());
         r.register("physics_seconds", "Seconds spent stepping the physics", m.physics_s.clone());
         r.register("sensing_seconds", "Seconds spent rendering the sensors", m.sensing_s.clone());
+        r.register("blocked_seconds", "Seconds the rollout waited for room in the stream or for a first policy", m.blocked_s.clone());
+        r.register("paused_seconds", "Seconds the rollout paused for the learner's update (run.take_turns)", m.paused_s.clone());
         r.register("reconnects", "Broker connections opened again after a failure", m.reconnects.clone());
         m
     }
@@ -221,6 +227,8 @@ impl ActorMetrics {
             (&self.inference_s, sum(|s| s.inference_us.load(Ordering::Relaxed))),
             (&self.physics_s, sum(|s| s.physics_us.load(Ordering::Relaxed))),
             (&self.sensing_s, sum(|s| s.sensing_us.load(Ordering::Relaxed))),
+            (&self.blocked_s, sum(|s| s.blocked_us.load(Ordering::Relaxed))),
+            (&self.paused_s, sum(|s| s.paused_us.load(Ordering::Relaxed))),
         ] {
             let (total, have) = (us as f64 * 1e-6, c.get());
             if total > have {

@@ -75,7 +75,7 @@ pub fn robot_manifest(cfg: &GallopConfig) -> Result<Manifest> {
 
 /// Settings of actor number `k`.
 pub fn actor_settings(cfg: &GallopConfig, k: u64) -> ActorSettings {
-    ActorSettings { sim: cfg.sim.clone(), env: cfg.env.clone(), actor: cfg.actor.clone(), seed: cfg.run.seed + 1000 * k, record_dir: None, trust: Trust::default() }
+    ActorSettings { sim: cfg.sim.clone(), env: cfg.env.clone(), actor: cfg.actor.clone(), seed: cfg.run.seed + 1000 * k, record_dir: None, trust: Trust::default(), pause: None }
 }
 
 /// The snapshot keys the config trusts (`[security.signing] trusted`).
@@ -108,7 +108,7 @@ fn describe(cfg: &GallopConfig, l: &IterationLog) -> String {
     )
 }
 
-fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, stop: Arc<AtomicBool>, metrics: Option<Arc<Metrics>>) -> Result<tokio::task::JoinHandle<Result<()>>> {
+fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, stop: Arc<AtomicBool>, metrics: Option<Arc<Metrics>>, busy: Option<Arc<AtomicBool>>) -> Result<tokio::task::JoinHandle<Result<()>>> {
     let gate = start_promotion(&broker, &cfg, &run_dir)?;
     std::fs::create_dir_all(&run_dir).with_context(|| format!("create {}", run_dir.display()))?;
     gallop_proto::durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes()).context("write config.toml")?;
@@ -120,6 +120,7 @@ fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, res
         resume,
         config_toml: cfg.to_toml(),
         signer: signer(&cfg)?,
+        busy,
     };
     let handle = tokio::runtime::Handle::current();
     Ok(tokio::task::spawn_blocking(move || {
@@ -179,11 +180,13 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
     let (actor_stop, _) = tokio::sync::broadcast::channel::<()>(1);
     let mut actors = Vec::new();
     let mut actor_stats = Vec::new();
+    let turns = cfg.run.take_turns.then(|| Arc::new(AtomicBool::new(false)));
     for k in 0..cfg.actor.num_actors {
         let mut settings = actor_settings(&cfg, k as u64);
         // One actor records (`actor.record_every`) into the run folder.
         settings.record_dir = (k == 0).then(|| run_dir.join("episodes"));
         settings.trust = trust.clone();
+        settings.pause = turns.clone();
         let mut rx = actor_stop.subscribe();
         let broker = cfg.security.broker(&url, Role::Actor)?;
         let stats = Arc::new(ActorStats::default());
@@ -199,7 +202,7 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
     };
     let stop = Arc::new(AtomicBool::new(false));
     let dial = cfg.security.broker(&url, Role::Learner)?;
-    let learner = run_learner_blocking(dial, cfg, run_dir, resume, stop.clone(), metrics)?;
+    let learner = run_learner_blocking(dial, cfg, run_dir, resume, stop.clone(), metrics, turns)?;
     tokio::pin!(learner);
     tokio::pin!(shutdown);
     let result = tokio::select! {
@@ -227,7 +230,7 @@ pub async fn learner(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: O
     let stop = Arc::new(AtomicBool::new(false));
     let metrics = crate::metrics::start(metrics_listen.as_deref(), || Metrics::new(true, None, Vec::new())).await?;
     let broker = cfg.security.broker(&url, Role::Learner)?;
-    let handle = run_learner_blocking(broker, cfg, run_dir, resume, stop.clone(), metrics)?;
+    let handle = run_learner_blocking(broker, cfg, run_dir, resume, stop.clone(), metrics, None)?;
     tokio::pin!(handle);
     tokio::select! {
         r = &mut handle => r?,

@@ -62,6 +62,9 @@ fn frames_are_pooled_validated_and_gathered() {
         let (physics, sensing, inference, rollout) = (part("physics"), part("sensing"), part("inference"), part("rollout"));
         assert!(physics > 0.0 && sensing > 0.0 && inference > 0.0, "{sums:?}");
         assert!(physics + sensing + inference <= rollout, "{sums:?}");
+        // The thread's CPU time is within its wall time (and the clock is there on Linux).
+        let cpu = part("rollout_cpu");
+        assert!(cpu > 0.0 && cpu <= rollout * 1.01 + 100.0, "{sums:?}");
     }
 }
 
@@ -96,4 +99,33 @@ fn psnet_learner_updates_on_rollout_chunks() {
     let mut plain = batch.clone();
     plain.sensors = None;
     assert!(learner.update(&plain).unwrap_err().contains("env.sensors.enabled"));
+}
+
+/// Single-node turns (`run.take_turns`): while the learner's flag is up the rollout does not
+/// step, and the chunk says how long it paused.
+#[test]
+fn a_paused_rollout_waits_for_the_learner_and_counts_it() {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let busy = Arc::new(AtomicBool::new(true));
+    let flag = busy.clone();
+    let (ready_tx, ready) = std::sync::mpsc::channel();
+    let worker = std::thread::spawn(move || {
+        let mut ro = Rollout::new(VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &EnvConfig { num_envs: 2, ..Default::default() }, 1), "turns".into(), 1);
+        ro.pause = Some(flag);
+        let p = policy(2);
+        ready_tx.send(()).unwrap();
+        let chunk = ro.collect(&p, 1, 4).unwrap();
+        (chunk, ro.paused_s)
+    });
+    ready.recv().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    assert!(!worker.is_finished(), "the rollout stepped during the learner's turn");
+    busy.store(false, Ordering::Release);
+    let (chunk, paused_s) = worker.join().unwrap();
+    assert_eq!(chunk.num_steps, 4);
+    let sums = &chunk.episodes.as_ref().unwrap().sums;
+    let paused = sums["time_us.paused"];
+    assert!(paused_s >= 0.2 && (paused - paused_s * 1e6).abs() < 1.0, "{paused_s} {sums:?}");
+    assert!(paused <= sums["time_us.rollout"], "{sums:?}");
 }

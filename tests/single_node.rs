@@ -27,6 +27,13 @@ fn short_run_learns_then_resumes() {
     for key in ["surrogate", "value", "entropy", "kl", "learning_rate", "learning_rate_max", "grad_norm", "off_policy"] {
         assert!(m[0]["loss"].get(key).is_some(), "loss term {key} logged");
     }
+    // Turns (`run.take_turns`, on by default): the actors paused for the learner's updates,
+    // and every iteration says how long (µs per transition) next to the rest of the time.
+    for key in ["paused", "blocked", "rollout", "rollout_cpu", "physics", "inference"] {
+        assert!(m.iter().all(|l| l["diag"].get(format!("time_us.{key}")).is_some_and(|v| v.as_f64().unwrap() >= 0.0)), "time_us.{key} logged");
+    }
+    let paused: f64 = m.iter().map(|l| l["diag"]["time_us.paused"].as_f64().unwrap()).sum();
+    assert!(paused > 0.0, "the actors never paused for the learner");
     // Learning: the robots stop sitting on their shanks and start tracking. The mean step
     // reward of the last 20 iterations is clearly above that of the first ones (iterations
     // 2-11: the very first batch starts from freshly spawned, still standing robots).

@@ -15,6 +15,8 @@ use rand::{SeedableRng, rngs::StdRng};
 use rand_distr::{Distribution, StandardNormal};
 use std::collections::HashMap;
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 /// A chunk's pool of unique sensor frames and, per (step, env), the index into it.
 #[derive(Default)]
@@ -92,13 +94,18 @@ pub struct Rollout {
     /// What recordings ended: each finished file, or why one stopped (the recorder is
     /// dropped then). The caller drains it.
     pub recorded: Vec<Result<PathBuf, RecordError>>,
+    /// While set, the rollout waits before its next step (single-node mode: the learner in
+    /// the same process sets it for its update, so the two take turns on the cores).
+    pub pause: Option<Arc<AtomicBool>>,
+    /// Seconds spent waiting on `pause` since the rollout started.
+    pub paused_s: f64,
 }
 
 impl Rollout {
     /// Starts a rollout over `env`; `actor_id` is new per process start.
     pub fn new(env: VecEnv, actor_id: String, seed: u64) -> Self {
         let last = env.observe();
-        Self { env, last, state: Vec::new(), rng: StdRng::seed_from_u64(seed), actor_id, seq: 0, deterministic: false, policy_s: 0.0, z_c: Vec::new(), record: None, recorded: Vec::new() }
+        Self { env, last, state: Vec::new(), rng: StdRng::seed_from_u64(seed), actor_id, seq: 0, deterministic: false, policy_s: 0.0, z_c: Vec::new(), record: None, recorded: Vec::new(), pause: None, paused_s: 0.0 }
     }
 
     /// The id chunks carry.
@@ -114,7 +121,8 @@ impl Rollout {
             self.state = vec![0.0; n * sd];
         }
         let start_state = self.state.clone();
-        let (t_start, times_start, policy_start) = (std::time::Instant::now(), self.env.times, self.policy_s);
+        let (t_start, times_start, policy_start, paused_start) = (std::time::Instant::now(), self.env.times, self.policy_s, self.paused_s);
+        let cpu_start = thread_cpu_seconds();
         let mut obs = Vec::with_capacity(steps * n * POLICY_OBS_DIM);
         let mut privileged = Vec::with_capacity(steps * n * PRIVILEGED_OBS_DIM);
         let mut actions = Vec::with_capacity(steps * n * NUM_JOINTS);
@@ -122,6 +130,9 @@ impl Rollout {
         let mut pools = self.env.cfg.sensors.enabled.then(SensorPools::default);
         let mut depth = Vec::new();
         for _ in 0..steps {
+            if let Some(flag) = &self.pause {
+                self.paused_s += wait_while(flag);
+            }
             if let Some(p) = pools.as_mut() {
                 p.record(&self.env, &self.last);
             }
@@ -184,7 +195,11 @@ impl Rollout {
             ("physics", times.physics_s - times_start.physics_s),
             ("sensing", times.sensing_s - times_start.sensing_s),
             ("inference", self.policy_s - policy_start),
+            ("paused", self.paused_s - paused_start),
             ("rollout", t_start.elapsed().as_secs_f64()),
+            // The CPU the rollout thread got over that wall time: on a shared machine the
+            // gap to `rollout` is the time the scheduler gave to others (the learner).
+            ("rollout_cpu", thread_cpu_seconds() - cpu_start),
         ] {
             log.sums.insert(format!("time_us.{part}"), s * 1e6);
         }
@@ -213,6 +228,32 @@ impl Rollout {
         self.seq += 1;
         Ok(chunk)
     }
+}
+
+/// Sleeps while `flag` is set, in 1 ms naps (a pause lasts an update: tenths of a second);
+/// the seconds waited.
+fn wait_while(flag: &AtomicBool) -> f64 {
+    if !flag.load(Ordering::Acquire) {
+        return 0.0;
+    }
+    let t = std::time::Instant::now();
+    while flag.load(Ordering::Acquire) {
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    t.elapsed().as_secs_f64()
+}
+
+/// CPU seconds the calling thread has run (0 where the platform has no per-thread clock).
+pub fn thread_cpu_seconds() -> f64 {
+    #[cfg(target_os = "linux")]
+    {
+        let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        // SAFETY: writes only the timespec passed in.
+        if unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) } == 0 {
+            return t.tv_sec as f64 + t.tv_nsec as f64 * 1e-9;
+        }
+    }
+    0.0
 }
 
 fn episode_stats(log: EnvLog) -> EpisodeStats {

@@ -514,8 +514,9 @@ pub fn render_depth(qp: &RayScene, frame: Pose, cam: &Pinhole, far: f32, out: &m
     })
 }
 
-/// The ray of every pixel of `cam` at `frame` (directions as [`pinhole_dirs`]), in the
-/// order the sensors cast them: 8 x 8 pixel blocks, so that each group of rays cast
+/// The ray of every pixel of `cam` at `frame` (image right is -y, image up +z; each
+/// direction has unit component along the optical axis, so a time of impact is a depth), in
+/// the order the sensors cast them: 8 x 8 pixel blocks, so that each group of rays cast
 /// together looks at one patch; with each ray's row-major pixel index.
 pub fn pinhole_rays(frame: Pose, cam: &Pinhole) -> (Vec<usize>, Rays) {
     let (mut order, mut rays) = (Vec::new(), Rays::default());
@@ -544,20 +545,6 @@ fn fill_pinhole_rays(frame: Pose, cam: &Pinhole, order: &mut Vec<usize>, rays: &
             }
         }
     }
-}
-
-/// The world direction of every pixel of `cam` at `frame`, row-major, each with unit
-/// component along the optical axis (so a time of impact is a depth).
-pub fn pinhole_dirs(frame: Pose, cam: &Pinhole) -> impl Iterator<Item = Vector> + '_ {
-    let r = frame.rotation;
-    let (fwd, left, up) = (r * Vector::X, r * Vector::Y, r * Vector::Z);
-    (0..cam.height).flat_map(move |i| {
-        let v = ((i as f32 + 0.5) / cam.height as f32 * 2.0 - 1.0) * cam.tan_v;
-        (0..cam.width).map(move |j| {
-            let u = ((j as f32 + 0.5) / cam.width as f32 * 2.0 - 1.0) * cam.tan_h;
-            fwd - left * u - up * v
-        })
-    })
 }
 
 /// The cube map's pinhole (90 degrees each way).

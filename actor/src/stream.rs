@@ -68,6 +68,9 @@ pub struct ActorSettings {
     pub record_dir: Option<std::path::PathBuf>,
     /// The snapshot keys this actor trusts (`[security.signing] trusted`; empty: any).
     pub trust: gallop_proto::signing::Trust,
+    /// Single-node mode's turns (`run.take_turns`): set while the learner updates; the
+    /// rollout waits before its next step (see [`Rollout::pause`]). None: never waits.
+    pub pause: Option<Arc<AtomicBool>>,
 }
 
 /// Counters of a running actor, for the metrics endpoint (read with relaxed loads).
@@ -83,6 +86,11 @@ pub struct ActorStats {
     pub physics_us: AtomicU64,
     /// Microseconds spent rendering the sensors.
     pub sensing_us: AtomicU64,
+    /// Microseconds the rollout waited, for room in the stream (backpressure from the
+    /// broker's queue) or for a first policy, instead of simulating.
+    pub blocked_us: AtomicU64,
+    /// Microseconds the rollout paused for the learner's turn (`run.take_turns`).
+    pub paused_us: AtomicU64,
     /// Broker connections opened again after a failure.
     pub reconnects: AtomicU64,
 }
@@ -229,18 +237,24 @@ pub async fn run_counted(broker: impl Into<Broker>, settings: ActorSettings, sta
         lower_priority(settings.actor.nice);
         let env = VecEnv::new(&model, &settings.sim, &settings.env, settings.seed);
         let mut rollout = Rollout::new(env, id, settings.seed ^ 0x9e37_79b9);
+        rollout.pause = settings.pause.clone();
         let mut loaded: Option<(u64, Policy)> = None;
         let kin = crate::record::kinematics(&model);
         let mut recorded_upto: Option<u64> = None;
+        // Time waited since the last chunk went out: it goes with the next one.
+        let mut blocked_s = 0.0;
         while !stop2.load(Ordering::Relaxed) {
             // Wait for room before simulating: a chunk collected while the stream is
             // backed up would reach the broker a policy version late (and be dropped as stale).
+            let waiting = std::time::Instant::now();
             let Ok(permit) = runtime.block_on(chunk_tx.reserve()) else { break };
             let snap = policy_rx.borrow_and_update().clone();
             let Some(snap) = snap else {
                 std::thread::sleep(Duration::from_millis(20));
+                blocked_s += waiting.elapsed().as_secs_f64();
                 continue;
             };
+            blocked_s += waiting.elapsed().as_secs_f64();
             if loaded.as_ref().map(|(v, _)| *v) != Some(snap.version) {
                 match gallop_deploy::fetch::verify(&snap, &settings.trust, rollout.env.num_envs()) {
                     Ok(p) => loaded = Some((snap.version, p)),
@@ -262,16 +276,21 @@ pub async fn run_counted(broker: impl Into<Broker>, settings: ActorSettings, sta
                 let meta = gallop_record::metadata([("source", "actor".into()), ("actor_id", rollout.actor_id().into()), ("policy_version", version.to_string()), ("seed", settings.seed.to_string())]);
                 rollout.record = Some(crate::record::EnvRecorder::next_episode(&path, kin.clone(), 0, meta));
             }
-            let (policy_s, times) = (rollout.policy_s, rollout.env.times);
-            let chunk = rollout.collect(policy, *version, settings.actor.chunk_steps).map_err(|e| ActorError::Rollout(e.to_string()))?;
+            let (policy_s, times, paused_s) = (rollout.policy_s, rollout.env.times, rollout.paused_s);
+            let mut chunk = rollout.collect(policy, *version, settings.actor.chunk_steps).map_err(|e| ActorError::Rollout(e.to_string()))?;
             if stop2.load(Ordering::Relaxed) {
                 break;
+            }
+            if let Some(ep) = chunk.episodes.as_mut() {
+                ep.sums.insert("time_us.blocked".into(), blocked_s * 1e6);
             }
             stats.env_steps.fetch_add(u64::from(chunk.num_steps) * u64::from(chunk.num_envs), Ordering::Relaxed);
             let us = |s: f64| (s * 1e6) as u64;
             stats.inference_us.fetch_add(us(rollout.policy_s - policy_s), Ordering::Relaxed);
             stats.physics_us.fetch_add(us(rollout.env.times.physics_s - times.physics_s), Ordering::Relaxed);
             stats.sensing_us.fetch_add(us(rollout.env.times.sensing_s - times.sensing_s), Ordering::Relaxed);
+            stats.paused_us.fetch_add(us(rollout.paused_s - paused_s), Ordering::Relaxed);
+            stats.blocked_us.fetch_add(us(std::mem::take(&mut blocked_s)), Ordering::Relaxed);
             stats.chunks_sent.fetch_add(1, Ordering::Relaxed);
             permit.send(chunk);
             for r in rollout.recorded.drain(..) {

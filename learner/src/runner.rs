@@ -130,6 +130,26 @@ pub struct RunnerSettings {
     pub config_toml: String,
     /// Signs every published snapshot (`[security.signing] key`); None: unsigned.
     pub signer: Option<Arc<gallop_proto::signing::SigningKey>>,
+    /// Set while the update runs and publishes (single-node `run.take_turns`: the actors in
+    /// this process pause on it). None: nothing to tell.
+    pub busy: Option<Arc<AtomicBool>>,
+}
+
+/// The learner's turn on the cores: the flag is set while this lives, cleared when it drops
+/// (also when the update fails), so the actors never stay paused.
+struct Turn<'a>(&'a AtomicBool);
+
+impl<'a> Turn<'a> {
+    fn take(flag: &'a AtomicBool) -> Self {
+        flag.store(true, Ordering::Release);
+        Self(flag)
+    }
+}
+
+impl Drop for Turn<'_> {
+    fn drop(&mut self) {
+        self.0.store(false, Ordering::Release);
+    }
 }
 
 /// Opens `run_dir`'s layout, deleting the temp files of writes a crash cut short (the
@@ -234,12 +254,14 @@ pub fn run(broker: impl Into<gallop_proto::client::Broker>, settings: RunnerSett
         let Some(chunks) = rt.block_on(pull(&client, ppo.cfg().chunks_per_update, &stop))? else { break };
         let batch = Batch::from_chunks(&chunks)?;
         let t1 = Instant::now();
+        let turn = settings.busy.as_deref().map(Turn::take);
         let (loss, psnet) = ppo.update(&batch).map_err(RunnerError::Config)?;
         let learn_s = t1.elapsed().as_secs_f64();
         total_steps += batch.len() as u64;
         // Stopped while publishing: the iteration is still logged and checkpointed (by
         // `finish`), and the resumed learner publishes these weights first.
         let published = publish(&ppo)?.map(|(v, _)| v);
+        drop(turn);
         let st = &batch.stats;
         let per_step = |x: f64| x / (st.steps.max(1) as f64);
         let stats = rt

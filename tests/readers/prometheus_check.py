@@ -24,8 +24,10 @@ SERIES = [
     "gallop_actor_env_steps_total",
     "gallop_actor_inference_seconds_total",
     "gallop_actor_physics_seconds_total",
+    "gallop_actor_blocked_seconds_total",
     'gallop_learner_time_per_sample_us{part="physics"}',
     'gallop_learner_time_per_sample_us{part="update"}',
+    'gallop_learner_time_per_sample_us{part="rollout_cpu"}',
 ]
 
 
