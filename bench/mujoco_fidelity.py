@@ -50,6 +50,7 @@ DEFAULTS = {
     "resample_s": 10.0, "standing_fraction": 0.1, "min_lin_cmd": 0.2,
     "episode_length_s": 20.0, "max_tilt_gravity": 0.7,
     "ang_vel_scale": 0.25, "joint_vel_scale": 0.05, "history": 10, "capsules": False,
+    "obs_name": "obs", "state_name": "state_in", "actions_name": "actions",
 }
 
 
@@ -215,7 +216,8 @@ def main():
     episodes = 0
     for _ in range(total):
         obs = np.stack([r.hist.reshape(-1) for r in robots]).astype(np.float32)
-        act = sess.run(["actions"], {"obs": obs, "state_in": np.zeros((n, 0), np.float32)})[0].astype(np.float64)
+        feed = {a["obs_name"]: obs, a["state_name"]: np.zeros((n, 0), np.float32)}
+        act = sess.run([a["actions_name"]], feed)[0].astype(np.float64)
         for r, ac in zip(robots, act):
             ac = np.clip(np.nan_to_num(ac), -a["action_clip"], a["action_clip"])
             pd_step(model, r.d, a, r.q0 + r.scale * ac, qadr, dadr, acts, lim, substeps)

@@ -458,8 +458,12 @@ fn transfer(
     }
     let urdf = urdf_file()?;
     let e = &flat.env;
+    // The snapshot's own contract: its history length and tensor names (an imported policy
+    // takes fewer frames and names its tensors its own way).
+    let m = gallop_deploy::policy::Policy::load(&onnx, 1).with_context(|| format!("load {}", path.display()))?.manifest;
     for pdt in [flat.sim.dt, 0.001] {
         let args = json!({
+            "history": m.history_len, "obs_name": m.input_name, "state_name": m.state_input_name, "actions_name": m.output_name,
             "urdf": urdf.path(), "onnx": path.canonicalize()?, "robots": envs, "seconds": seconds, "seed": 1,
             "kp": flat.sim.kp, "kd": flat.sim.kd, "dt": flat.sim.dt, "decimation": flat.sim.decimation, "physics_dt": pdt,
             "default_leg_pose": e.default_leg_pose, "action_scale": e.action_scale, "action_clip": e.action_clip,

@@ -197,3 +197,23 @@ pub fn table(config: Option<&Path>, policies: &[std::path::PathBuf], seed: u64, 
     }
     Ok(())
 }
+
+/// `gallop import-policy`: a policy exported elsewhere (one observation input of its last k
+/// proprioceptive frames in Gallop's frame layout, one action output; e.g. the official
+/// Lite3 policy of DeepRoboticsLab/Lite3_rl_deploy) written as a Gallop snapshot, with the
+/// robot contract of `config` (default pose, action scales, PD gains, rates: those it was
+/// trained with) in its manifest and `std` as its declared action std. `gallop eval` and
+/// `gallop bench fidelity --policy` then run it; the rollout feeds it its newest k frames.
+pub fn import(config: Option<&Path>, onnx: &Path, out: &Path, std: f32) -> Result<()> {
+    let cfg = GallopConfig::load(config)?;
+    anyhow::ensure!(cfg.learner.network != "psnet", "import-policy takes a proprioceptive policy: the config's learner.network is psnet");
+    anyhow::ensure!(std > 0.0 && std.is_finite(), "--std {std}: must be positive");
+    let foreign = std::fs::read(onnx).with_context(|| format!("read {}", onnx.display()))?;
+    let manifest = crate::single_node::robot_manifest(&cfg)?;
+    let bytes = gallop_learner::export::adopt_onnx(&foreign, manifest, std.ln()).map_err(|e| anyhow::anyhow!("{}: {e}", onnx.display()))?;
+    let policy = Policy::load(&bytes, 1).with_context(|| format!("{}: the imported snapshot does not load", onnx.display()))?;
+    policy.run(&vec![0.0; policy.obs_dim()], &[]).with_context(|| format!("{}: the imported snapshot does not run", onnx.display()))?;
+    gallop_proto::durable::write_atomic(out, &bytes).with_context(|| format!("write {}", out.display()))?;
+    println!("{}: {} frame(s) of history, input {}, output {}", out.display(), policy.manifest.history_len, policy.manifest.input_name, policy.manifest.output_name);
+    Ok(())
+}

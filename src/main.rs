@@ -198,6 +198,24 @@ enum Cmd {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// A policy exported elsewhere (an ONNX with one input of its last k proprioceptive
+    /// frames in Gallop's layout and one action output, e.g. the official Lite3 policy) as a
+    /// Gallop snapshot with the config's robot contract, for `eval` and `bench fidelity`.
+    ImportPolicy {
+        /// The ONNX to import.
+        onnx: PathBuf,
+        /// The snapshot to write.
+        #[arg(long)]
+        out: PathBuf,
+        /// Config with the robot contract the policy was trained with (default pose, action
+        /// scales, PD gains, rates; default: the embedded flat-ground one).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// The action std the snapshot declares (the ONNX has none; only sampled
+        /// evaluation uses it).
+        #[arg(long, default_value_t = 0.1)]
+        std: f32,
+    },
     /// Benchmarks, each side by side with its peer in one run.
     Bench {
         #[command(subcommand)]
@@ -650,6 +668,7 @@ fn main() -> Result<()> {
             anyhow::ensure!(policy.len() == 1, "give one --policy (several only with --table)");
             eval::run(config.as_deref(), &policy[0], envs, seconds, stochastic, seed, record.as_deref())
         }
+        Cmd::ImportPolicy { onnx, out, config, std } => eval::import(config.as_deref(), &onnx, &out, std),
         Cmd::PlotRun { run, out } => {
             let out = out.unwrap_or_else(|| run.join("curves.png"));
             curves::plot_run(&run, &out)?;

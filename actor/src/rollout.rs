@@ -9,7 +9,7 @@ use gallop_record::RecordError;
 use gallop_deploy::policy::{Policy, PolicyError};
 use gallop_proto::action::gaussian_log_prob;
 use gallop_proto::codec::{f32_tensor, i32_tensor, u8_tensor};
-use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
+use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use gallop_proto::pb::{EpisodeStats, TrajectoryChunk};
 use rand::{SeedableRng, rngs::StdRng};
 use rand_distr::{Distribution, StandardNormal};
@@ -129,6 +129,7 @@ impl Rollout {
         let (mut logp, mut rewards, mut dones, mut timeouts) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut pools = self.env.cfg.sensors.enabled.then(SensorPools::default);
         let mut depth = Vec::new();
+        let mut short_obs = Vec::new();
         for _ in 0..steps {
             if let Some(flag) = &self.pause {
                 self.paused_s += wait_while(flag);
@@ -144,7 +145,8 @@ impl Rollout {
                 }
             }
             let t_policy = std::time::Instant::now();
-            let out = policy.run_with_depth(&self.last.obs, &depth, &self.state)?;
+            let input = newest_frames(&self.last.obs, n, policy.obs_dim(), &mut short_obs)?;
+            let out = policy.run_with_depth(input, &depth, &self.state)?;
             self.policy_s += t_policy.elapsed().as_secs_f64();
             let mut a = vec![0.0f32; n * NUM_JOINTS];
             for r in 0..n {
@@ -230,6 +232,24 @@ impl Rollout {
     }
 }
 
+/// The policy input of `n` robots for a policy that takes `dim` values each: the env's whole
+/// history (`obs`, oldest frame first) when that is what it takes, else the newest
+/// `dim / FRAME_DIM` frames of it (a policy trained elsewhere with a shorter history, e.g.
+/// one frame), gathered into `buf`.
+fn newest_frames<'a>(obs: &'a [f32], n: usize, dim: usize, buf: &'a mut Vec<f32>) -> Result<&'a [f32], PolicyError> {
+    if dim == POLICY_OBS_DIM {
+        return Ok(obs);
+    }
+    if dim == 0 || dim % FRAME_DIM != 0 || dim > POLICY_OBS_DIM {
+        return Err(PolicyError::Onnx(format!("the policy takes {dim} observation values per robot: not a whole number of {FRAME_DIM}-value frames, at most {POLICY_OBS_DIM}")));
+    }
+    buf.clear();
+    for r in obs.chunks_exact(POLICY_OBS_DIM).take(n) {
+        buf.extend_from_slice(&r[POLICY_OBS_DIM - dim..]);
+    }
+    Ok(buf)
+}
+
 /// Sleeps while `flag` is set, in 1 ms naps (a pause lasts an update: tenths of a second);
 /// the seconds waited.
 fn wait_while(flag: &AtomicBool) -> f64 {
@@ -268,5 +288,24 @@ fn episode_stats(log: EnvLog) -> EpisodeStats {
         level_sums: log.level_sums.into_iter().collect(),
         level_steps: log.level_steps.into_iter().collect(),
         curriculum: log.curriculum.into_iter().collect(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_shorter_history_gets_the_newest_frames() {
+        let n = 2;
+        let obs: Vec<f32> = (0..n * POLICY_OBS_DIM).map(|i| i as f32).collect();
+        let mut buf = Vec::new();
+        assert_eq!(newest_frames(&obs, n, POLICY_OBS_DIM, &mut buf).unwrap(), &obs[..]);
+        let one = newest_frames(&obs, n, FRAME_DIM, &mut buf).unwrap().to_vec();
+        assert_eq!(one.len(), n * FRAME_DIM);
+        assert_eq!(&one[..FRAME_DIM], &obs[POLICY_OBS_DIM - FRAME_DIM..POLICY_OBS_DIM]);
+        assert_eq!(&one[FRAME_DIM..], &obs[2 * POLICY_OBS_DIM - FRAME_DIM..]);
+        let e = newest_frames(&obs, n, 44, &mut buf).unwrap_err().to_string();
+        assert!(e.contains("44") && e.contains("frames"), "{e}");
     }
 }

@@ -234,6 +234,92 @@ pub fn export_onnx(model: &ActorCritic, obs_norm: Option<&Normalizer>, manifest:
     model_bytes(g.nodes, g.inits, inputs, outputs, manifest)
 }
 
+/// A policy exported elsewhere made a Gallop snapshot: an ONNX with one observation input
+/// `[B, k x FRAME_DIM]` (the last k frames of the same frame layout, oldest first; the
+/// official Lite3 policy takes one) and one action output `[B, 12]`. Its graph stays as it
+/// is; the empty recurrent state is passed through, `log_std` (the same for every joint) is
+/// a constant output, the batch dimension becomes symbolic (shape annotations inside the
+/// graph are dropped so a batch-1 export runs at any batch), and `manifest` goes in the
+/// metadata with the model's tensor names and `history_len = k`.
+pub fn adopt_onnx(foreign: &[u8], mut manifest: Manifest, log_std: f32) -> Result<Vec<u8>, String> {
+    use gallop_proto::obs_spec::{FRAME_DIM, HISTORY_LEN, NUM_JOINTS};
+    let mut model = ModelProto::decode(foreign).map_err(|e| format!("not an ONNX model: {e}"))?;
+    let graph = model.graph.as_mut().ok_or("the model has no graph")?;
+    let weights: std::collections::HashSet<String> = graph.initializer.iter().map(|t| t.name.clone()).collect();
+    graph.input.retain(|v| !weights.contains(&v.name));
+    let dims = |v: &ValueInfoProto| -> Vec<Option<i64>> {
+        let shape = v.r#type.as_ref().and_then(|t| match &t.value {
+            Some(type_proto::Value::TensorType(t)) => t.shape.as_ref(),
+            _ => None,
+        });
+        shape.map(|s| s.dim.iter().map(|d| match d.value {
+            Some(dimension::Value::DimValue(x)) => Some(x),
+            _ => None,
+        }).collect()).unwrap_or_default()
+    };
+    let [input] = graph.input.as_mut_slice() else {
+        return Err(format!("expected one input (the observation), found {}: {:?}", graph.input.len(), graph.input.iter().map(|v| &v.name).collect::<Vec<_>>()));
+    };
+    let [output] = graph.output.as_mut_slice() else {
+        return Err(format!("expected one output (the actions), found {}: {:?}", graph.output.len(), graph.output.iter().map(|v| &v.name).collect::<Vec<_>>()));
+    };
+    let obs_dim = match dims(input)[..] {
+        [_, Some(d)] if d > 0 && d as usize % FRAME_DIM == 0 && d as usize / FRAME_DIM <= HISTORY_LEN => d as usize,
+        ref d => return Err(format!("input {} has shape {d:?}: expected [batch, k x {FRAME_DIM}] with 1 <= k <= {HISTORY_LEN}", input.name)),
+    };
+    match dims(output)[..] {
+        [_, Some(d)] if d as usize == NUM_JOINTS => {}
+        ref d => return Err(format!("output {} has shape {d:?}: expected [batch, {NUM_JOINTS}]", output.name)),
+    }
+    *input = value_info(&input.name, &[None, Some(obs_dim)]);
+    *output = value_info(&output.name, &[None, Some(NUM_JOINTS)]);
+    let taken: std::collections::HashSet<&str> = graph.node.iter().flat_map(|n| n.output.iter().chain(&n.input)).map(String::as_str).chain(weights.iter().map(String::as_str)).collect();
+    if let Some(clash) = [names::STATE_IN, names::STATE_OUT, names::LOG_STD, "log_std_value"].into_iter().find(|n| taken.contains(n)) {
+        return Err(format!("the model already has a tensor named {clash}"));
+    }
+    manifest.input_name = input.name.clone();
+    manifest.output_name = output.name.clone();
+    graph.value_info.clear();
+    graph.initializer.push(initializer("log_std_value", &[NUM_JOINTS], &[log_std; NUM_JOINTS]));
+    graph.node.push(node("Identity", &["log_std_value"], names::LOG_STD, vec![]));
+    graph.node.push(node("Identity", &[names::STATE_IN], names::STATE_OUT, vec![]));
+    graph.input.push(value_info(names::STATE_IN, &[None, Some(0)]));
+    graph.output.push(value_info(names::STATE_OUT, &[None, Some(0)]));
+    graph.output.push(value_info(names::LOG_STD, &[Some(NUM_JOINTS)]));
+    manifest.state_input_name = names::STATE_IN.into();
+    manifest.state_output_name = names::STATE_OUT.into();
+    manifest.log_std_name = names::LOG_STD.into();
+    manifest.history_len = (obs_dim / FRAME_DIM) as u32;
+    manifest.recurrent_state_shape = vec![0];
+    model.metadata_props.retain(|p| p.key != MANIFEST_KEY);
+    model.metadata_props.push(StringStringEntryProto { key: MANIFEST_KEY.into(), value: serde_json::to_string(&manifest).expect("manifest serialises") });
+    Ok(model.encode_to_vec())
+}
+
+/// A one-layer policy `actions = obs W + b` (`w` is `[obs_dim, 12]` row-major) as another
+/// exporter writes it: batch fixed at 1, one input `obs`, one output `actions`, a shape
+/// annotation inside, no state, no log-std and no manifest. For tests of [`adopt_onnx`].
+pub fn foreign_linear_onnx(obs_dim: usize, w: &[f32], b: &[f32]) -> Vec<u8> {
+    let nodes = vec![node("MatMul", &["obs", "W"], "xw", vec![]), node("Add", &["xw", "b"], "actions", vec![])];
+    let graph = GraphProto {
+        name: "torch_jit".into(),
+        node: nodes,
+        initializer: vec![initializer("W", &[obs_dim, 12], w), initializer("b", &[12], b)],
+        input: vec![value_info("obs", &[Some(1), Some(obs_dim)])],
+        output: vec![value_info("actions", &[Some(1), Some(12)])],
+        value_info: vec![value_info("xw", &[Some(1), Some(12)])],
+        ..Default::default()
+    };
+    let model = ModelProto {
+        ir_version: 8,
+        opset_import: vec![OperatorSetIdProto { domain: String::new(), version: 17 }],
+        producer_name: "pytorch".into(),
+        graph: Some(graph),
+        ..Default::default()
+    };
+    model.encode_to_vec()
+}
+
 /// An opset-17 model of the given graph, with `manifest` in `metadata_props`, as bytes.
 pub(crate) fn model_bytes(nodes: Vec<NodeProto>, inits: Vec<TensorProto>, inputs: Vec<ValueInfoProto>, outputs: Vec<ValueInfoProto>, manifest: &Manifest) -> Vec<u8> {
     let graph = GraphProto { name: "gallop_policy".into(), node: nodes, initializer: inits, input: inputs, output: outputs, ..Default::default() };
