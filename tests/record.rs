@@ -75,7 +75,9 @@ fn episode_decodes_and_matches_the_simulation() {
     // The frame tree against the physics bodies, at every step.
     let kin = kinematics(&model);
     let mut link_err = Vec::new();
-    let steps = 120;
+    // 3.4 s at 50 Hz: the first episode starts at a random point of its 1.5 s (rsl_rl's
+    // init_at_random_ep_len), so it ends within 1.5 s and the next by 3 s, whatever the seed.
+    let steps = 170;
     for k in 1..=steps {
         let chunk = ro.collect(&p, 1, 1).unwrap();
         e.episode_ends += gallop_proto::codec::decode_u8(chunk.dones.as_ref(), &[1, 2]).unwrap()[0] as usize;
@@ -93,7 +95,7 @@ fn episode_decodes_and_matches_the_simulation() {
     assert!(ro.recorded.is_empty(), "a continuous recording ends only when told: {:?}", ro.recorded);
     ro.record.take().unwrap().finish().unwrap();
     assert!(path.exists() && !out.join(".episode.mcap.part").exists());
-    assert!(e.episode_ends >= 2, "1.5 s episodes over 2.4 s: {} ends", e.episode_ends);
+    assert!(e.episode_ends >= 2, "1.5 s episodes over 3.4 s: {} ends", e.episode_ends);
     // The impulse joints give a little under the random policy's impacts (rapier's solver,
     // 2 iterations): the URDF frames from the joint angles sit on the bodies to about a
     // millimetre, a centimetre or two at the worst impacts.
