@@ -224,12 +224,15 @@ fn broker_sigkilled_mid_publish_keeps_its_registry_consistent() {
         let leftovers: Vec<String> = std::fs::read_dir(registry).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
         let (b, a) = spawn_broker(registry, addr);
         assert_eq!(&a, addr);
+        // The new broker's own writes in flight (`.NAME.tmp-PID` with its pid) are not
+        // leftovers: the learner publishes again as soon as it reconnects.
+        let live = format!(".tmp-{}", b.0.id());
         broker = Some(b);
         let out = gallop().args(["policies", "--broker", url, "--verify"]).output().unwrap();
         assert!(out.status.success(), "kill {k}: {} (registry held {leftovers:?})", String::from_utf8_lossy(&out.stderr));
         let listed: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
         assert!(listed.iter().any(|p| p["tags"].as_array().unwrap().iter().any(|t| t == "latest")), "kill {k}: no latest");
-        let tmp: Vec<String> = std::fs::read_dir(registry).unwrap().flatten().chain(std::fs::read_dir(registry.join("blobs")).unwrap().flatten()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.contains(".tmp-")).collect();
+        let tmp: Vec<String> = std::fs::read_dir(registry).unwrap().flatten().chain(std::fs::read_dir(registry.join("blobs")).unwrap().flatten()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.contains(".tmp-") && !n.ends_with(&live)).collect();
         assert!(tmp.is_empty(), "kill {k}: temp files left after reopening: {tmp:?}");
     }
     let before = last_iteration(run);
