@@ -144,10 +144,20 @@ def neg_cos(a, b):
     return -F.cosine_similarity(a, b, dim=1, eps=1e-8).mean()
 
 
+def device(args):
+    """`device` ("cpu" or "cuda", the GPU Gallop's vulkan device runs on) and its sync: CUDA
+    runs asynchronously, so each clock read waits for the kernels queued before it."""
+    dev = torch.device(args.get("device", "cpu"))
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+    return dev, sync
+
+
 def mlp_main(args):
     """The MLP actor-critic (flat preset): minibatch steps of forward, MSE, backward, clip, Adam."""
     torch.set_num_threads(args["threads"])
     torch.manual_seed(0)
+    dev, sync = device(args)
+    torch.set_default_device(dev)
     actor = mlp(args["obs"], args["actor"], ACT)
     critic = mlp(args["priv"], args["critic"], 1)
     params = list(actor.parameters()) + list(critic.parameters())
@@ -157,12 +167,14 @@ def mlp_main(args):
     for k in range(reps + 1):
         obs, prv = torch.rand(b, args["obs"]) * 2 - 1, torch.rand(b, args["priv"]) * 2 - 1
         act_t, ret = torch.rand(b, ACT), torch.rand(b)
+        sync()
         t0 = time.perf_counter()
         loss = ((actor(obs) - act_t) ** 2).mean() + ((critic(prv).reshape(b) - ret) ** 2).mean()
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(params, 1.0)
         opt.step()
+        sync()
         if k > 0:
             times.append(time.perf_counter() - t0)
     times.sort()
@@ -176,6 +188,8 @@ def main():
     c, t, b, reps = args["cfg"], args["t"], args["b"], args["repeats"]
     torch.set_num_threads(args["threads"])
     torch.manual_seed(0)
+    dev, sync = device(args)
+    torch.set_default_device(dev)
     net = PsNet(c)
     opt = torch.optim.Adam(net.parameters(), lr=1e-4)
     n = t * b
@@ -190,6 +204,7 @@ def main():
         cube, foot = 1 + torch.rand(frames_n, 5, S, S) * 2 - 1, torch.rand(n, K) * 2 - 1
         nxt, vel, act_t, ret = torch.rand(n, FRAME), torch.rand(n, 3), torch.rand(n, ACT), torch.rand(n)
         front = cube[:, 0].reshape(frames_n, S * S).index_select(0, index)
+        sync()
         t0 = time.perf_counter()
         act, value, v, mu, lv, f_, zhc, z_c = net(frames, index, hist, torch.ones(n), torch.zeros(b, c["gru"]), t, prv, cube, foot)
         kl = (-0.5 * (1 + lv - mu ** 2 - lv.exp())).mean()
@@ -197,12 +212,15 @@ def main():
         loss = ((act - act_t) ** 2).mean() + ((value - ret) ** 2).mean() + kl + obs + ((v - vel) ** 2).mean() \
             + ((net.decode_front(f_) - front) ** 2).mean() \
             + neg_cos(net.predictor(z_c), zhc.detach()) + neg_cos(net.predictor(zhc), z_c.detach())
+        sync()
         t1 = time.perf_counter()
         opt.zero_grad()
         loss.backward()
+        sync()
         t2 = time.perf_counter()
         torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
         opt.step()
+        sync()
         if k > 0:
             times.append((t1 - t0, t2 - t1, time.perf_counter() - t2))
     med = lambda xs: sorted(xs)[len(xs) // 2]

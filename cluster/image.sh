@@ -6,13 +6,30 @@
 #
 #   cargo build --release && cluster/image.sh        # or: cluster/image.sh path/to/gallop
 #
+# The GPU learner's variant, `gallop:<version>-gpu` and `gallop:gpu`, from a `--features gpu`
+# build: the same, plus the Vulkan loader and libglvnd (Debian's libvulkan1 and libglvnd0,
+# fetched with `apt-get download`, no root needed); the NVIDIA container runtime mounts the
+# driver and its Vulkan ICD into the container (NVIDIA_DRIVER_CAPABILITIES asks for them).
+#
+#   cargo build --release --features gpu && cluster/image.sh --gpu
+#
 # Prints the image tags. No shell inside: health checks run `gallop health URL`.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
+gpu=""
+if [ "${1:-}" = "--gpu" ]; then gpu=1; shift; fi
 bin="${1:-$root/target/release/gallop}"
-[ -x "$bin" ] || { echo "image.sh: $bin not found; run cargo build --release first" >&2; exit 1; }
+[ -x "$bin" ] || { echo "image.sh: $bin not found; run cargo build --release${gpu:+ --features gpu} first" >&2; exit 1; }
 version="$("$bin" --version | awk '{print $2}')"
 uid=10001
+tags=(-t "gallop:$version" -t gallop:local)
+env_gpu=""
+if [ -n "$gpu" ]; then
+  tags=(-t "gallop:$version-gpu" -t gallop:gpu)
+  # The binary must hold the Vulkan device: a CPU-only build says so at `learner.device`.
+  "$bin" devices | cut -f1 | grep -qx vulkan || { echo "image.sh --gpu: $bin was built without --features gpu" >&2; exit 1; }
+  env_gpu="ENV NVIDIA_VISIBLE_DEVICES=all NVIDIA_DRIVER_CAPABILITIES=compute,graphics,utility"
+fi
 
 ctx="$(mktemp -d)"
 trap 'rm -rf "$ctx"' EXIT
@@ -25,6 +42,21 @@ ldd "$bin" | awk '/=> \//{print $3} /^\t\//{print $1}' | sort -u | while read -r
   cp -L "$lib" "$ctx/rootfs$lib"
 done
 cp -r "$root/configs" "$ctx/rootfs/configs"
+if [ -n "$gpu" ]; then
+  # wgpu opens libvulkan.so.1 at run time (ldd does not list it); NVIDIA's Vulkan ICD loads
+  # through libglvnd's dispatch library. Both from Debian, cached under target/.
+  debs="$root/target/gpu-debs"
+  mkdir -p "$debs"
+  if ! ls "$debs"/libvulkan1_*.deb "$debs"/libglvnd0_*.deb >/dev/null 2>&1; then
+    lists="$debs/lists"
+    mkdir -p "$lists/partial"
+    o=(-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists="$lists")
+    apt-get "${o[@]}" update -qq >/dev/null
+    (cd "$debs" && apt-get "${o[@]}" download -qq libvulkan1 libglvnd0)
+  fi
+  for deb in "$debs"/libvulkan1_*.deb "$debs"/libglvnd0_*.deb; do dpkg -x "$deb" "$ctx/rootfs"; done
+  rm -rf "$ctx/rootfs/usr/share/doc"
+fi
 # The user the containers run as (a name for tools that print one; the id is what counts).
 mkdir -p "$ctx/rootfs/etc"
 printf 'root:x:0:0::/:/sbin/nologin\ngallop:x:%s:%s::/data:/sbin/nologin\n' "$uid" "$uid" > "$ctx/rootfs/etc/passwd"
@@ -39,9 +71,10 @@ COPY --chown=$uid:$uid tmp/ /tmp/
 USER $uid:$uid
 WORKDIR /data
 ENV GALLOP_LOG=info
+$env_gpu
 ENTRYPOINT ["/usr/local/bin/gallop"]
 CMD ["--help"]
 LABEL org.opencontainers.image.title="gallop" org.opencontainers.image.version="$version"
 DOCKERFILE
-docker build -q -t "gallop:$version" -t gallop:local "$ctx" >"$ctx/build.log" 2>&1 || { cat "$ctx/build.log" >&2; exit 1; }
-echo "gallop:$version gallop:local ($(docker image inspect -f '{{.Size}}' gallop:local | awk '{printf "%.1f MB", $1/1e6}'))"
+docker build -q "${tags[@]}" "$ctx" >"$ctx/build.log" 2>&1 || { cat "$ctx/build.log" >&2; exit 1; }
+echo "${tags[1]} ${tags[3]} ($(docker image inspect -f '{{.Size}}' "${tags[3]}" | awk '{printf "%.1f MB", $1/1e6}'))"

@@ -92,6 +92,20 @@ sec=(--config "$secrets/host.toml")
 export GALLOP_CONFIG=cluster/test.toml GALLOP_BROKER_PORT=$port GALLOP_LOG=info GALLOP_IMAGE=gallop:local GALLOP_DEPLOY_TAG=robot-test GALLOP_SECRETS=$secrets
 url="https://127.0.0.1:$port"
 dc() { "${compose_bin[@]}" -p "$proj" -f "$root/compose.yaml" "$@"; }
+# The GPU learner's overlay resolves over compose.yaml: the learner alone takes the gpu image,
+# one NVIDIA GPU with the graphics capability (Vulkan) and configs/cluster/gpu.toml.
+"${compose_bin[@]}" -p "$proj" -f "$root/compose.yaml" -f "$root/cluster/compose.gpu.yaml" config 2>/dev/null | "$venv/bin/python" -c '
+import sys, yaml
+s = yaml.safe_load(sys.stdin)["services"]
+l = s["learner"]
+assert l["image"] == "gallop:gpu", l["image"]
+dev = l["deploy"]["resources"]["reservations"]["devices"][0]
+assert dev["driver"] == "nvidia" and {"gpu", "graphics", "compute"} <= set(dev["capabilities"]), dev
+assert "graphics" in l["environment"]["NVIDIA_DRIVER_CAPABILITIES"]
+assert "/configs/cluster/gpu.toml" in l["command"] and "/configs/cluster/secure.toml" in l["command"], l["command"]
+assert all(s[k]["image"] != "gallop:gpu" and "deploy" not in s[k] for k in s if k != "learner")
+' || fail "cluster/compose.gpu.yaml does not resolve to a GPU learner over compose.yaml"
+say "0. compose.gpu.yaml: the learner on gallop:gpu with an NVIDIA GPU (graphics + compute), the rest unchanged"
 cleanup() {
   rc=$?
   exec 1>&3 2>&3

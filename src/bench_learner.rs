@@ -10,20 +10,23 @@
 //! per unique frame vs once per transition), and the full PPO update it implies (98,304
 //! transitions x 5 epochs).
 //!
+//! `--device vulkan` (a `--features gpu` build) runs Gallop's side on the GPU and the peer on
+//! CUDA on the same card; `--envs 1024 --steps 24` is the paper's minibatch (98,304
+//! transitions in 4 minibatches), whose update time the last line prints.
+//!
 //! `--network mlp` times the MLP actor-critic of the flat preset instead (what bounds the
 //! single-node loop's throughput on this machine): minibatch steps of the same forward, MSE
 //! loss, backward, clip and Adam on both sides, reported per PPO update of `flat.toml`
 //! (its `chunks_per_update` chunks of `num_envs` x `chunk_steps`, its epochs x minibatches).
 use anyhow::{Context, Result, bail};
 use burn::optim::GradientsParams;
-use burn::tensor::{Int, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 use gallop_learner::optim::Adam;
 use gallop_learner::config::LearnerConfig;
 use gallop_learner::model::ActorCritic;
-use gallop_learner::ppo::default_device;
 use gallop_learner::psnet::{AuxTargets, LossWeights, Privileged, PsNet, PsNetConfig};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
@@ -63,9 +66,8 @@ impl Phases {
 
 /// Median seconds per training step over `repeats` (after one warm-up), with the depth CNN
 /// run once per unique frame (`pooled`) or once per transition.
-fn gallop_step(cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bool) -> Phases {
-    let d = default_device();
-    let mut net = PsNet::new(cfg, &d);
+fn gallop_step(d: &Device, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bool) -> Phases {
+    let mut net = PsNet::new(cfg, d);
     let mut adam = Adam::default();
     let n = t * b;
     let [h, w] = cfg.depth;
@@ -76,17 +78,17 @@ fn gallop_step(cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bo
     } else {
         (n, (0..n as i64).collect())
     };
-    let t2 = |v: Vec<f32>, r: usize, c: usize| Tensor::<2>::from_data(TensorData::new(v, [r, c]), &d);
-    let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), &d);
+    let t2 = |v: Vec<f32>, r: usize, c: usize| Tensor::<2>::from_data(TensorData::new(v, [r, c]), d);
+    let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), d);
     let weights = LossWeights::default();
     let mut times = Vec::new();
     for k in 0..=repeats {
-        let pool = Tensor::<3>::from_data(TensorData::new(rand(1, frames * h * w).iter().map(|x| 1.0 + x).collect::<Vec<_>>(), [frames, h, w]), &d);
-        let idx = Tensor::<1, Int>::from_data(TensorData::new(index.clone(), [n]), &d);
+        let pool = Tensor::<3>::from_data(TensorData::new(rand(1, frames * h * w).iter().map(|x| 1.0 + x).collect::<Vec<_>>(), [frames, h, w]), d);
+        let idx = Tensor::<1, Int>::from_data(TensorData::new(index.clone(), [n]), d);
         let hist = t2(rand(2, n * POLICY_OBS_DIM), n, POLICY_OBS_DIM);
         let prv = t2(rand(3, n * PRIVILEGED_OBS_DIM), n, PRIVILEGED_OBS_DIM);
         // Cube maps refresh with the camera: the same pool layout as the depth frames.
-        let cube = Tensor::<4>::from_data(TensorData::new(rand(4, frames * 5 * s * s).iter().map(|x| 1.0 + x).collect::<Vec<_>>(), [frames, 5, s, s]), &d);
+        let cube = Tensor::<4>::from_data(TensorData::new(rand(4, frames * 5 * s * s).iter().map(|x| 1.0 + x).collect::<Vec<_>>(), [frames, 5, s, s]), d);
         let foot = t2(rand(5, n * cfg.foot), n, cfg.foot);
         let targets = AuxTargets {
             next_frame: t2(rand(6, n * FRAME_DIM), n, FRAME_DIM),
@@ -98,7 +100,7 @@ fn gallop_step(cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bo
         let ret = t1(rand(9, n));
         let t0 = Instant::now();
         let tokens = net.encode_depth_pool(pool, idx.clone());
-        let (lat, _) = net.encode(hist.clone(), tokens, Tensor::zeros([b, cfg.gru], &d), t1(vec![1.0; n]), t);
+        let (lat, _) = net.encode(hist.clone(), tokens, Tensor::zeros([b, cfg.gru], d), t1(vec![1.0; n]), t);
         let mu = net.act(hist, &lat);
         let p = Privileged { s: prv, cube_pool: cube, cube_index: idx.clone(), foot };
         let v = net.critic.forward(&p);
@@ -117,17 +119,16 @@ fn gallop_step(cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bo
 
 /// Median seconds per MLP actor-critic minibatch step (forward both nets, MSE of the means
 /// and values against fixed targets, backward, global clip, Adam) at minibatch `b`.
-fn gallop_mlp_step(cfg: &LearnerConfig, b: usize, repeats: usize) -> f64 {
-    let d = default_device();
-    let mut net = ActorCritic::new(POLICY_OBS_DIM, PRIVILEGED_OBS_DIM, NUM_JOINTS, cfg, &d);
+fn gallop_mlp_step(d: &Device, cfg: &LearnerConfig, b: usize, repeats: usize) -> f64 {
+    let mut net = ActorCritic::new(POLICY_OBS_DIM, PRIVILEGED_OBS_DIM, NUM_JOINTS, cfg, d);
     let mut adam = Adam::default();
-    let t2 = |v: Vec<f32>, r: usize, c: usize| Tensor::<2>::from_data(TensorData::new(v, [r, c]), &d);
+    let t2 = |v: Vec<f32>, r: usize, c: usize| Tensor::<2>::from_data(TensorData::new(v, [r, c]), d);
     let mut times = Vec::new();
     for k in 0..=repeats {
         let obs = t2(rand(2 + k as u64, b * POLICY_OBS_DIM), b, POLICY_OBS_DIM);
         let prv = t2(rand(3, b * PRIVILEGED_OBS_DIM), b, PRIVILEGED_OBS_DIM);
         let act_target = t2(rand(8, b * NUM_JOINTS), b, NUM_JOINTS);
-        let ret = Tensor::<1>::from_data(TensorData::new(rand(9, b), [b]), &d);
+        let ret = Tensor::<1>::from_data(TensorData::new(rand(9, b), [b]), d);
         let t0 = Instant::now();
         let loss = (net.act(obs) - act_target).powi_scalar(2).mean() + (net.value(prv) - ret).powi_scalar(2).mean();
         let grads = GradientsParams::from_grads(loss.backward(), &net);
@@ -142,8 +143,8 @@ fn gallop_mlp_step(cfg: &LearnerConfig, b: usize, repeats: usize) -> f64 {
 /// Median seconds of a whole `Ppo::update` (normalising, the pre-update pass, GAE, every
 /// epoch's minibatch steps, the normaliser update) on a synthetic batch of `t` x `n`: what
 /// the single-node loop's `learn_s` takes when nothing else runs.
-fn gallop_ppo_update(cfg: &LearnerConfig, t: usize, n: usize, repeats: usize) -> f64 {
-    let mut ppo = gallop_learner::ppo::Ppo::new(cfg.clone(), default_device());
+fn gallop_ppo_update(d: &Device, cfg: &LearnerConfig, t: usize, n: usize, repeats: usize) -> f64 {
+    let mut ppo = gallop_learner::ppo::Ppo::new(cfg.clone(), d.clone());
     let len = t * n;
     let batch = gallop_learner::storage::Batch {
         t,
@@ -179,8 +180,18 @@ fn torch_step(root: &Path, args: serde_json::Value) -> Result<(f64, String)> {
     torch_run(root, args).map(|(v, ver)| (v["step_s"].as_f64().unwrap_or(f64::NAN), ver))
 }
 
-/// Runs the peer and returns its whole JSON answer and the torch version.
-fn torch_run(root: &Path, mut args: serde_json::Value) -> Result<(serde_json::Value, String)> {
+/// The checkout the bench reads `bench/` and `configs/` from: where it was built, or
+/// `GALLOP_ROOT` (a binary carried to another machine, e.g. a GPU one).
+fn repo_root() -> PathBuf {
+    std::env::var_os("GALLOP_ROOT").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+}
+
+/// Runs the peer and returns its whole JSON answer and the torch version. The peer's Python
+/// is the bench venv's, or `GALLOP_BENCH_PYTHON` (one with torch already, e.g. CUDA's).
+fn torch_run(root: &Path, args: serde_json::Value) -> Result<(serde_json::Value, String)> {
+    if let Some(py) = std::env::var_os("GALLOP_BENCH_PYTHON") {
+        return torch_exec(root, Path::new(&py), args);
+    }
     let py = root.join("target/bench-venv/bin/python");
     if !py.exists() {
         bail!("no bench venv (run `gallop bench sim` once, or create target/bench-venv)");
@@ -192,6 +203,10 @@ fn torch_run(root: &Path, mut args: serde_json::Value) -> Result<(serde_json::Va
             bail!("could not install torch into the bench venv");
         }
     }
+    torch_exec(root, &py, args)
+}
+
+fn torch_exec(root: &Path, py: &Path, mut args: serde_json::Value) -> Result<(serde_json::Value, String)> {
     args["threads"] = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).into();
     let out = Command::new(py).arg(root.join("bench/torch_peer.py")).arg(args.to_string()).output().context("run the PyTorch peer")?;
     if !out.status.success() {
@@ -202,18 +217,31 @@ fn torch_run(root: &Path, mut args: serde_json::Value) -> Result<(serde_json::Va
     Ok((v, ver))
 }
 
-/// Runs the learner benchmark (`network` "psnet" or "mlp") and prints both sides and their ratio.
-pub fn learner(network: &str, envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
+/// Gallop's side, as the bench prints it, and the device the PyTorch peer runs on.
+struct Side {
+    device: Device,
+    label: String,
+    peer_device: &'static str,
+}
+
+/// Runs the learner benchmark (`network` "psnet" or "mlp") on `device` (as `learner.device`)
+/// and prints both sides and their ratio.
+pub fn learner(network: &str, device: &str, envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
+    let side = Side {
+        device: gallop_learner::device::open(device).map_err(|e| anyhow::anyhow!("bench learner --device: {e}"))?,
+        label: if device == "cpu" { "gallop (burn flex)".into() } else { format!("gallop (burn {device})") },
+        peer_device: if device == "cpu" { "cpu" } else { "cuda" },
+    };
     match network {
-        "psnet" => psnet(envs, steps, repeats, peer),
-        "mlp" => mlp(repeats, peer),
+        "psnet" => psnet(&side, envs, steps, repeats, peer),
+        "mlp" => mlp(&side, repeats, peer),
         other => bail!("bench learner --network: `{other}` is neither \"psnet\" nor \"mlp\""),
     }
 }
 
 /// The MLP actor-critic of `configs/train/flat.toml`, per PPO update of that preset.
-fn mlp(repeats: usize, peer: bool) -> Result<()> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+fn mlp(side: &Side, repeats: usize, peer: bool) -> Result<()> {
+    let root = &repo_root();
     let flat = crate::config::GallopConfig::load(Some(&root.join("configs/train/flat.toml")))?;
     let cfg = flat.learner;
     let batch = cfg.chunks_per_update * flat.actor.chunk_steps * flat.env.num_envs;
@@ -223,27 +251,27 @@ fn mlp(repeats: usize, peer: bool) -> Result<()> {
         "gallop bench learner --network mlp: actor {:?} / critic {:?} ELU, minibatch {b} ({batch} transitions / {} minibatches), {steps} steps per update, median of {repeats}",
         cfg.actor_hidden, cfg.critic_hidden, cfg.num_mini_batches
     );
-    let g = gallop_mlp_step(&cfg, b, repeats);
-    println!("{:<34} {:>9.4} s/step {:>8.3} s/update {:>10.0} samples/s", "gallop (burn flex)", g, g * steps as f64, b as f64 / g);
+    let g = gallop_mlp_step(&side.device, &cfg, b, repeats);
+    println!("{:<34} {:>9.4} s/step {:>8.3} s/update {:>10.0} samples/s", side.label, g, g * steps as f64, b as f64 / g);
     if peer {
-        let args = serde_json::json!({"network": "mlp", "obs": POLICY_OBS_DIM, "priv": PRIVILEGED_OBS_DIM, "actor": cfg.actor_hidden, "critic": cfg.critic_hidden, "b": b, "repeats": repeats});
+        let args = serde_json::json!({"network": "mlp", "obs": POLICY_OBS_DIM, "priv": PRIVILEGED_OBS_DIM, "actor": cfg.actor_hidden, "critic": cfg.critic_hidden, "b": b, "repeats": repeats, "device": side.peer_device});
         let (torch, ver) = torch_step(root, args)?;
         println!("{:<34} {:>9.4} s/step {:>8.3} s/update {:>10.0} samples/s   (torch {ver})", "pytorch, same nets and batch", torch, torch * steps as f64, b as f64 / torch);
         println!("ratio gallop / pytorch (samples/s): {:.2}x", torch / g);
     }
-    let update = gallop_ppo_update(&cfg, flat.actor.chunk_steps, batch / flat.actor.chunk_steps, repeats.min(10));
+    let update = gallop_ppo_update(&side.device, &cfg, flat.actor.chunk_steps, batch / flat.actor.chunk_steps, repeats.min(10));
     println!("a whole gallop PPO update of {batch} transitions (pre-update pass, GAE, {steps} steps, normaliser), alone: {update:.3} s (the loop's learn_s against this)");
     Ok(())
 }
 
 /// PS-Net's full preset.
-fn psnet(envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+fn psnet(side: &Side, envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
+    let root = &repo_root();
     let cfg = PsNetConfig::default();
     let n = envs * steps;
     let params = {
         use burn::module::Module;
-        PsNet::new(&cfg, &default_device()).num_params()
+        PsNet::new(&cfg, &side.device).num_params()
     };
     // This machine's speed drifts over minutes, so the two sides alternate: each round times
     // 3 Gallop steps and then 3 PyTorch steps (each after a warm-up), and the ratio is the
@@ -254,9 +282,9 @@ fn psnet(envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
     let mut theirs: Vec<(f64, Option<Phases>)> = Vec::new();
     let mut ver = String::new();
     for _ in 0..rounds {
-        ours.push(gallop_step(&cfg, steps, envs, 3, true));
+        ours.push(gallop_step(&side.device, &cfg, steps, envs, 3, true));
         if peer {
-            let (v, version) = torch_run(root, serde_json::json!({"network": "psnet", "cfg": cfg, "t": steps, "b": envs, "repeats": 3}))?;
+            let (v, version) = torch_run(root, serde_json::json!({"network": "psnet", "cfg": cfg, "t": steps, "b": envs, "repeats": 3, "device": side.peer_device}))?;
             let torch = v["step_s"].as_f64().unwrap_or(f64::NAN);
             let phases = v["phases"].as_array().filter(|p| p.len() == 3).map(|p| {
                 let f = |i: usize| p[i].as_f64().unwrap_or(f64::NAN);
@@ -268,8 +296,8 @@ fn psnet(envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
     }
     let phases = Phases::median_of(&ours.iter().map(|p| [p.forward, p.backward, p.optim]).collect::<Vec<_>>());
     let pooled = median(ours.iter().map(|p| p.total).collect());
-    let unpooled = gallop_step(&cfg, steps, envs, 3, false).total;
-    println!("{:<34} {:>9.3} s/step {:>10.0} samples/s", "gallop (burn flex), frame pool", pooled, n as f64 / pooled);
+    let unpooled = gallop_step(&side.device, &cfg, steps, envs, 3, false).total;
+    println!("{:<34} {:>9.3} s/step {:>10.0} samples/s", format!("{}, frame pool", side.label), pooled, n as f64 / pooled);
     println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   pool gain {:.2}x", "gallop, one CNN pass per transition", unpooled, n as f64 / unpooled, unpooled / pooled);
     if peer {
         let torch = median(theirs.iter().map(|t| t.0).collect());

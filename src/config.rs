@@ -200,6 +200,23 @@ mod tests {
     }
 
     #[test]
+    fn the_gpu_overlay_loads_exactly_in_a_gpu_build() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let layers = [dir.join("train/flat.toml"), dir.join("cluster/secure.toml"), dir.join("cluster/gpu.toml")];
+        match GallopConfig::load_layers(&layers) {
+            Ok(cfg) => {
+                assert!(cfg!(feature = "gpu"), "a CPU-only build took learner.device = vulkan");
+                assert_eq!(cfg.learner.device, "vulkan");
+            }
+            Err(e) => {
+                let e = format!("{e:#}");
+                assert!(!cfg!(feature = "gpu"), "{e}");
+                assert!(e.contains("gpu.toml") && e.contains("learner.device") && e.contains("--features gpu"), "{e}");
+            }
+        }
+    }
+
+    #[test]
     fn errors_name_file_and_key() {
         let e = GallopConfig::parse("[learner]\nlearnin_rate = 1.0\n", "x.toml").unwrap_err().to_string();
         assert!(e.contains("x.toml") && e.contains("learnin_rate"), "{e}");

@@ -56,6 +56,9 @@ enum Cmd {
         #[arg(long)]
         metrics_listen: Option<String>,
     },
+    /// The learner devices this build has (`learner.device`), one per line with whether it
+    /// opens here: `cpu`, and `vulkan` in a `--features gpu` build.
+    Devices,
     /// grpc.health.v1 check of a server: exits 0 only when it is SERVING.
     Health {
         /// Server URL, e.g. http://127.0.0.1:50051.
@@ -483,6 +486,10 @@ enum BenchCmd {
         /// rounds' ratios are printed). MLP: measurements per side.
         #[arg(long, default_value_t = 3)]
         repeats: usize,
+        /// The learner device, as `learner.device`: "cpu", or "vulkan" in a `--features gpu`
+        /// build (the PyTorch peer then runs on CUDA).
+        #[arg(long, default_value = "cpu")]
+        device: String,
         /// Skip the PyTorch peer.
         #[arg(long)]
         no_peer: bool,
@@ -641,6 +648,15 @@ fn main() -> Result<()> {
                 Ok(())
             })
         }
+        Cmd::Devices => {
+            for name in gallop_learner::device::DEVICES {
+                match gallop_learner::device::open(name) {
+                    Ok(_) => println!("{name}\tok"),
+                    Err(e) => println!("{name}\t{e}"),
+                }
+            }
+            Ok(())
+        }
         Cmd::Certs { out, san } => {
             for f in certs::write(&out, &san)? {
                 println!("{}", f.display());
@@ -658,7 +674,7 @@ fn main() -> Result<()> {
             rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, run.metrics_listen, shutdown_signal()))
         }
         Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only, depth } } => bench::sim(robots, steps, repeats, !no_peer, (!physics_only).then_some(depth)),
-        Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, no_peer } } => bench_learner::learner(&network, envs, steps, repeats, !no_peer),
+        Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, device, no_peer } } => bench_learner::learner(&network, &device, envs, steps, repeats, !no_peer),
         Cmd::Bench { what: BenchCmd::Fidelity { config, policy, envs, seconds, repeats, no_speed, trace } } => bench_fidelity::fidelity(config.as_deref(), policy.as_deref(), envs, seconds, repeats, !no_speed, trace.as_deref()),
         Cmd::Bench { what: BenchCmd::Inference { iters, no_peer, profile } } => bench_inference::inference(iters, !no_peer, profile),
         Cmd::Eval { policy, config, envs, seconds, stochastic, seed, record, table: t } => {

@@ -55,6 +55,10 @@ pub struct LearnerConfig {
     /// The network: "mlp" (the MLP actor-critic on proprioception; plain PPO, the
     /// `baseline` ablation) or "psnet" (MOVE; needs the actors' sensors). Default "mlp".
     pub network: String,
+    /// Where the update runs: "cpu" (burn flex with the fused ops) or, in a build with
+    /// `--features gpu`, "vulkan" (burn wgpu on the best Vulkan adapter). A resumed run
+    /// takes the device its own config names. Default "cpu".
+    pub device: String,
     /// `[learner.psnet]`: PS-Net sizes (network = "psnet").
     pub psnet: PsNetConfig,
     /// `[learner.losses]`: weights of the reconstruction and contrastive terms.
@@ -87,6 +91,7 @@ impl Default for LearnerConfig {
             checkpoint_every: 50,
             seed: 1,
             network: "mlp".into(),
+            device: "cpu".into(),
             psnet: PsNetConfig::default(),
             losses: LossWeights::default(),
         }
@@ -102,6 +107,7 @@ impl LearnerConfig {
         if self.network == "psnet" {
             self.psnet.validate()?;
         }
+        crate::device::check(&self.device)?;
         if self.proximal_policy != "pre_update" && self.proximal_policy != "behaviour" {
             return Err(format!("learner.proximal_policy: `{}` is neither \"pre_update\" nor \"behaviour\"", self.proximal_policy));
         }

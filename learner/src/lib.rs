@@ -2,6 +2,8 @@
 //!
 //! rsl_rl's split by role:
 //! - [`config`]: `[learner]`, every hyperparameter with its default.
+//! - [`device`]: `learner.device`, the burn device the update runs on (CPU, or Vulkan with
+//!   `--features gpu`).
 //! - [`model`]: the networks (MLP actor-critic now; the PS-Net slots in behind the same
 //!   `forward` surface) and the empirical observation normaliser.
 //! - [`storage`]: trajectory chunks -> batch, GAE, minibatch generator.
@@ -22,6 +24,7 @@
 pub mod agent;
 pub mod checkpoint;
 pub mod config;
+pub mod device;
 pub mod export;
 pub mod export_psnet;
 pub mod fused;

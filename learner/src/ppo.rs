@@ -189,9 +189,9 @@ pub(crate) fn gather(src: &[f32], dim: usize, idx: &[usize]) -> Vec<f32> {
     out
 }
 
-/// The CPU autodiff device (burn's flex backend).
+/// The CPU autodiff device (burn's flex backend), [`crate::device::cpu`].
 pub fn default_device() -> Device {
-    Device::flex().autodiff()
+    crate::device::cpu()
 }
 
 impl Ppo {

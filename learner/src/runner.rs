@@ -196,14 +196,16 @@ fn save_checkpoint(run_dir: &Path, agent: &Agent, total_steps: u64) -> Result<()
 pub fn run(broker: impl Into<gallop_proto::client::Broker>, settings: RunnerSettings, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>, mut progress: impl FnMut(&IterationLog)) -> Result<Agent, RunnerError> {
     settings.learner.validate().map_err(RunnerError::Config)?;
     prepare_run_dir(&settings.run_dir)?;
+    let device = crate::device::open(&settings.learner.device).map_err(RunnerError::Config)?;
+    tracing::info!("learner: device {}", settings.learner.device);
     let (mut ppo, mut total_steps) = match &settings.resume {
         Some(path) => {
-            let (ppo, runner) = checkpoint::load(path, crate::ppo::default_device())?;
+            let (ppo, runner) = checkpoint::load(path, device)?;
             let steps = runner.get("total_steps").and_then(|v| v.as_u64()).unwrap_or(0);
             tracing::info!("learner: resumed {} at iteration {} (lr {:.2e})", path.display(), ppo.iteration(), ppo.lr());
             (ppo, steps)
         }
-        None => (Agent::new(settings.learner.clone(), crate::ppo::default_device()), 0),
+        None => (Agent::new(settings.learner.clone(), device), 0),
     };
     // The lazy channel spawns its connection task on `rt`.
     let channel = {

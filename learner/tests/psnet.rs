@@ -214,3 +214,42 @@ fn every_auxiliary_loss_decreases_on_a_fixed_batch() {
     }
     eprintln!("aux losses {first:?} -> {last:?}");
 }
+
+/// The loss and every gradient of one step on the small preset: the auxiliary terms, the
+/// action means and the value (what a PPO step backpropagates through).
+fn step_grads(net: &PsNet, cfg: &PsNetConfig, s: &Synth) -> (f32, Vec<Option<Vec<f32>>>) {
+    let d = default_device();
+    let (hist, frames, index, keep, prv, cube, foot, targets) = tensors(cfg, s, &d);
+    let tokens = net.encode_depth_pool(frames, index);
+    let (lat, _) = net.encode(hist.clone(), tokens, Tensor::zeros([s.b, cfg.gru], &d), keep, s.t);
+    let p = Privileged::unpooled(prv, cube, foot);
+    let w = LossWeights::default();
+    let aux = net.aux_losses(&lat, &targets, &p, &w);
+    let loss = net.act(hist, &lat).powi_scalar(2).mean() + net.critic.forward(&p).powi_scalar(2).mean() + aux.total(&w);
+    let value = loss.clone().into_scalar::<f32>();
+    let grads = GradientsParams::from_grads(loss.backward(), net);
+    (value, read_grads(net, &grads))
+}
+
+#[test]
+fn burns_own_ops_the_gpu_path_give_the_fused_loss_and_gradients() {
+    let cfg = PsNetConfig::small();
+    let net = PsNet::new(&cfg, &default_device());
+    let s = synth(&cfg, 10, 3);
+    let (la, ga) = step_grads(&net, &cfg, &s);
+    let (lb, gb) = gallop_learner::fused::reference_ops(|| step_grads(&net, &cfg, &s));
+    assert!((la - lb).abs() <= 1e-4 * la.abs().max(1.0), "loss: fused {la} vs burn's ops {lb}");
+    // Two paths (a vectorised exp against libm's, other summation orders) never agree to the
+    // bit over a whole network: equality would mean reference_ops switched nothing.
+    assert!(la != lb || ga != gb, "reference_ops ran the fused ops");
+    assert_eq!(ga.len(), gb.len());
+    for (i, (a, b)) in ga.iter().zip(&gb).enumerate() {
+        let (Some(a), Some(b)) = (a, b) else {
+            assert_eq!(a.is_some(), b.is_some(), "parameter {i}: a gradient on one path only");
+            continue;
+        };
+        let scale = a.iter().map(|x| x.abs()).fold(0.0f32, f32::max).max(1e-6);
+        let err = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(err <= 1e-3 * scale, "parameter {i}: gradients {err} apart (largest {scale})");
+    }
+}

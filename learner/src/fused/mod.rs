@@ -113,9 +113,27 @@ pub(super) enum On {
     Other,
 }
 
-/// Where one tensor lives.
+thread_local! {
+    static REFERENCE: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with every op of this module taking burn's own ops on this thread, as it does on
+/// a GPU device: the path `learner.device = "vulkan"` runs, checked on the CPU against the
+/// fused one (`tests/psnet.rs`, `tests/resume.rs`).
+pub fn reference_ops<R>(f: impl FnOnce() -> R) -> R {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            REFERENCE.with(|r| r.set(self.0));
+        }
+    }
+    let _restore = Restore(REFERENCE.with(|r| r.replace(true)));
+    f()
+}
+
+/// Where one tensor lives (`Other` also inside [`reference_ops`]).
 pub(super) fn kind_of<const D: usize>(t: &Tensor<D>) -> On {
-    if t.dtype() != DType::F32 {
+    if t.dtype() != DType::F32 || REFERENCE.with(|r| r.get()) {
         return On::Other;
     }
     match &t.clone().into_dispatch().kind {

@@ -1,0 +1,82 @@
+//! Where the learner runs: `learner.device` names a burn device, opened once per run.
+//!
+//! - `"cpu"` (default): burn's flex backend with autodiff, and the fused ops of
+//!   [`crate::fused`] (one-pass gemm, activations, attention, GRU scan) on its tensors.
+//! - `"vulkan"` (a build with `--features gpu`): burn's wgpu backend pinned to Vulkan
+//!   (SPIR-V kernels). The networks and losses are the same code: every fused op takes
+//!   burn's own ops for a tensor that is not on flex ([`crate::fused::kind_of`]), the path
+//!   `fused::reference_ops` runs on the CPU in the tests.
+//!
+//! Checkpoints hold host-side arrays and load onto whichever device the resuming run names;
+//! the ONNX export reads the weights back to the host, so a snapshot does not depend on the
+//! device that trained it. CUDA is not offered: cubecl-cuda 0.11 (under burn 0.22's `cuda`)
+//! always builds its LLVM PTX compiler, whose LLVM 23 comes from a download at build time
+//! (README, "GPU learner").
+use burn::tensor::Device;
+
+/// The device names this build accepts, in the order the docs list them.
+pub const DEVICES: &[&str] = if cfg!(feature = "gpu") { &["cpu", "vulkan"] } else { &["cpu"] };
+
+/// Checks a `learner.device` value without opening it: the error names the key, the value
+/// and, for a GPU device in a build without it, the feature to build with.
+pub fn check(name: &str) -> Result<(), String> {
+    match name {
+        "cpu" => Ok(()),
+        "vulkan" if cfg!(feature = "gpu") => Ok(()),
+        "vulkan" => Err("learner.device = \"vulkan\": this gallop was built without the GPU learner (build it with `cargo build --release --features gpu`)".into()),
+        other => Err(format!("learner.device: {other:?} is not one of {DEVICES:?}")),
+    }
+}
+
+/// The autodiff device `name` stands for (see [`check`] for the names).
+pub fn open(name: &str) -> Result<Device, String> {
+    check(name)?;
+    match name {
+        #[cfg(feature = "gpu")]
+        "vulkan" => open_vulkan(),
+        _ => Ok(cpu()),
+    }
+}
+
+/// The CPU autodiff device (burn's flex backend).
+pub fn cpu() -> Device {
+    Device::flex().autodiff()
+}
+
+/// The best Vulkan adapter wgpu finds (a discrete GPU first; `CUBECL_WGPU_DEFAULT_DEVICE`
+/// overrides), tried with one small tensor so a machine without one fails here, with its
+/// reason, instead of in the first update.
+#[cfg(feature = "gpu")]
+fn open_vulkan() -> Result<Device, String> {
+    use burn::tensor::{DeviceKind, Tensor, TensorData};
+    let device = Device::vulkan(DeviceKind::DefaultDevice).autodiff();
+    let probe = {
+        let d = device.clone();
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 2.0], [2]), &d).sum().into_scalar::<f32>()))
+    };
+    match probe {
+        Ok(x) if x == 3.0 => Ok(device),
+        Ok(x) => Err(format!("learner.device = \"vulkan\": the adapter computed 1 + 2 = {x}")),
+        Err(e) => {
+            let why = e.downcast_ref::<String>().cloned().or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
+            Err(format!("learner.device = \"vulkan\": no usable Vulkan adapter ({why}); a GPU container needs the NVIDIA runtime with the graphics capability (cluster/README.md)"))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_checked_with_the_key_in_the_error() {
+        assert!(check("cpu").is_ok());
+        assert!(open("cpu").is_ok());
+        let e = check("tpu").unwrap_err();
+        assert!(e.contains("learner.device") && e.contains("tpu"), "{e}");
+        if !cfg!(feature = "gpu") {
+            let e = open("vulkan").unwrap_err();
+            assert!(e.contains("--features gpu"), "{e}");
+        }
+    }
+}
