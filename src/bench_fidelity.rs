@@ -226,10 +226,11 @@ pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
     vec![
         (
             format!(
-                "gallop (config: {} drive, {:.0} Hz, {} iterations)",
+                "gallop (config: {} drive, {:.0} Hz, {} iterations x {} PGS)",
                 base.drive,
                 1.0 / base.dt,
-                base.solver_iterations
+                base.solver_iterations,
+                base.pgs_iterations
             ),
             base.clone(),
         ),
@@ -253,6 +254,13 @@ pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
             "gallop, 4 solver iterations".into(),
             SimConfig {
                 solver_iterations: 4,
+                ..base.clone()
+            },
+        ),
+        (
+            "gallop, 3 PGS sweeps per iteration".into(),
+            SimConfig {
+                pgs_iterations: 3,
                 ..base.clone()
             },
         ),
@@ -304,7 +312,7 @@ pub fn fidelity(
         1.0 / control_dt
     );
     println!(
-        "{:<9} {:<48} {:>9} {:>14} {:>9} {:>9} {:>9} {:>10}",
+        "{:<9} {:<56} {:>9} {:>14} {:>9} {:>9} {:>9} {:>10}",
         "scenario", "side", "z rms", "z end (ref)", "tilt rms", "xy end", "v rms", "tau rms"
     );
     for (i, sc) in scs.iter().enumerate() {
@@ -320,7 +328,7 @@ pub fn fidelity(
         ));
         for (k, (name, d)) in rows.iter().enumerate() {
             println!(
-                "{:<9} {name:<48} {:>6.1} mm {:>6.0} ({:>3.0}) mm {:>5.2} deg {:>6.1} cm {:>5.3} m/s {:>6.2} N m",
+                "{:<9} {name:<56} {:>6.1} mm {:>6.0} ({:>3.0}) mm {:>5.2} deg {:>6.1} cm {:>5.3} m/s {:>6.2} N m",
                 if k == 0 { sc.name } else { "" },
                 d.z_rms * 1e3,
                 d.z_end * 1e3,
@@ -357,7 +365,7 @@ pub fn fidelity(
             }
             let ratios: Vec<f64> = ours.iter().zip(&theirs).map(|(a, b)| a / b).collect();
             println!(
-                "{name:<48} {:>8.0} env-steps/s   mujoco at {:.0} Hz {:>8.0}   {:.2}x",
+                "{name:<56} {:>8.0} env-steps/s   mujoco at {:.0} Hz {:>8.0}   {:.2}x",
                 median(ours),
                 1.0 / s.dt,
                 median(theirs),
@@ -437,7 +445,7 @@ fn transfer(
         path.display()
     );
     println!(
-        "{:<48} {:>9} {:>9} {:>9} {:>7}",
+        "{:<56} {:>9} {:>9} {:>9} {:>7}",
         "sim", "tracking", "yaw", "episodes", "falls"
     );
     for (name, s) in vs {
@@ -452,7 +460,7 @@ fn transfer(
             .sum::<u32>();
         let eps = r.terminations.values().sum::<u32>();
         println!(
-            "{name:<48} {:>9.3} {:>9.3} {eps:>9} {falls:>7}",
+            "{name:<56} {:>9.3} {:>9.3} {eps:>9} {falls:>7}",
             r.tracking_lin_vel, r.tracking_ang_vel
         );
     }
@@ -478,7 +486,7 @@ fn transfer(
             .map(|m| m.values().filter_map(Value::as_u64).sum::<u64>())
             .unwrap_or(0);
         println!(
-            "{:<48} {:>9.3} {:>9.3} {:>9} {falls:>7}",
+            "{:<56} {:>9.3} {:>9.3} {:>9} {falls:>7}",
             format!(
                 "mujoco {}, PD at {:.0} Hz",
                 v["mujoco"].as_str().unwrap_or("?"),

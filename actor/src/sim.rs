@@ -57,11 +57,17 @@ pub struct SimConfig {
     /// barely moved. Default false: on walking robots the check costs more than it saves
     /// (1.03x the env-steps/s without it, `gallop bench sim`).
     pub contact_recycling: bool,
+    /// rapier's PGS sweeps inside each solver iteration (`num_internal_pgs_iterations`).
+    /// Default 1.
+    pub pgs_iterations: usize,
+    /// Natural frequency (Hz) of the contacts against fixed bodies (the ground and terrain):
+    /// how fast the solver pushes a penetrating foot out. rapier's default 60.
+    pub ground_contact_hz: f32,
 }
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 2, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into(), prediction_distance: 0.005, contact_recycling: false }
+        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 2, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into(), prediction_distance: 0.005, contact_recycling: false, pgs_iterations: 1, ground_contact_hz: 60.0 }
     }
 }
 
@@ -178,6 +184,8 @@ impl World {
         // length_unit is 1 (metres), so the normalized distance is the distance.
         physics.integration_parameters.normalized_prediction_distance = cfg.prediction_distance;
         physics.integration_parameters.contact_recycling = cfg.contact_recycling;
+        physics.integration_parameters.num_internal_pgs_iterations = cfg.pgs_iterations;
+        physics.integration_parameters.static_contact_softness.natural_frequency = cfg.ground_contact_hz;
         let (ground_body, ground) = physics.insert(
             RigidBodyBuilder::fixed(),
             // A half-space: contacts against it are a single support point per shape.
@@ -526,6 +534,19 @@ mod tests {
         assert_eq!(atan2_half_plane(-1.0, 0.0), -std::f32::consts::FRAC_PI_2);
         assert_eq!(atan2_half_plane(2.0, 0.0), std::f32::consts::FRAC_PI_2);
         assert!(atan2_half_plane(f32::NAN, 1.0).is_nan());
+    }
+
+    #[test]
+    fn the_solver_keys_reach_rapier() {
+        let cfg = SimConfig { solver_iterations: 3, pgs_iterations: 2, ground_contact_hz: 90.0, ..SimConfig::default() };
+        let p = &World::new(&RobotModel::lite3(), 1, &cfg).physics.integration_parameters;
+        assert_eq!((p.num_solver_iterations, p.num_internal_pgs_iterations), (3, 2));
+        assert_eq!(p.static_contact_softness.natural_frequency, 90.0);
+        // The defaults are rapier's own for what the presets do not set.
+        let d = rapier3d::dynamics::IntegrationParameters::default();
+        let p = &World::new(&RobotModel::lite3(), 1, &SimConfig::default()).physics.integration_parameters;
+        assert_eq!(p.num_internal_pgs_iterations, d.num_internal_pgs_iterations);
+        assert_eq!(p.static_contact_softness.natural_frequency, d.static_contact_softness.natural_frequency);
     }
 
     #[test]
