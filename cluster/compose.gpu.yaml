@@ -6,7 +6,7 @@
 # Needs the NVIDIA container toolkit on the host. The learner asks for one GPU with the
 # graphics capability besides compute: burn's Vulkan backend loads NVIDIA's Vulkan ICD, which
 # the runtime mounts only for `graphics`. configs/cluster/gpu.toml sets learner.device =
-# "vulkan"; `docker-compose run --rm learner devices` says whether the adapter opens.
+# "vulkan"; `docker-compose run --rm --no-deps learner devices` says whether the adapter opens.
 services:
   learner:
     image: ${GALLOP_GPU_IMAGE:-gallop:gpu}

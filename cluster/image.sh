@@ -7,9 +7,10 @@
 #   cargo build --release && cluster/image.sh        # or: cluster/image.sh path/to/gallop
 #
 # The GPU learner's variant, `gallop:<version>-gpu` and `gallop:gpu`, from a `--features gpu`
-# build: the same, plus the Vulkan loader and libglvnd (Debian's libvulkan1 and libglvnd0,
-# fetched with `apt-get download`, no root needed); the NVIDIA container runtime mounts the
-# driver and its Vulkan ICD into the container (NVIDIA_DRIVER_CAPABILITIES asks for them).
+# build: the same, plus the Vulkan loader, libglvnd and the X11 client libraries NVIDIA's
+# Vulkan ICD (libGLX_nvidia) links against (Debian packages, fetched with `apt-get download`,
+# no root needed); the NVIDIA container runtime mounts the driver and its ICD into the
+# container (NVIDIA_DRIVER_CAPABILITIES asks for them).
 #
 #   cargo build --release --features gpu && cluster/image.sh --gpu
 #
@@ -27,7 +28,7 @@ env_gpu=""
 if [ -n "$gpu" ]; then
   tags=(-t "gallop:$version-gpu" -t gallop:gpu)
   # The binary must hold the Vulkan device: a CPU-only build says so at `learner.device`.
-  "$bin" devices | cut -f1 | grep -qx vulkan || { echo "image.sh --gpu: $bin was built without --features gpu" >&2; exit 1; }
+  "$bin" devices --no-open | grep -qx vulkan || { echo "image.sh --gpu: $bin was built without --features gpu" >&2; exit 1; }
   env_gpu="ENV NVIDIA_VISIBLE_DEVICES=all NVIDIA_DRIVER_CAPABILITIES=compute,graphics,utility"
 fi
 
@@ -43,18 +44,20 @@ ldd "$bin" | awk '/=> \//{print $3} /^\t\//{print $1}' | sort -u | while read -r
 done
 cp -r "$root/configs" "$ctx/rootfs/configs"
 if [ -n "$gpu" ]; then
-  # wgpu opens libvulkan.so.1 at run time (ldd does not list it); NVIDIA's Vulkan ICD loads
-  # through libglvnd's dispatch library. Both from Debian, cached under target/.
+  # wgpu opens libvulkan.so.1 at run time (ldd does not list it); NVIDIA's Vulkan ICD,
+  # libGLX_nvidia, needs libglvnd's dispatch library and the X11 client libraries (without
+  # libXext the loader ignores the ICD). From Debian, cached under target/.
+  pkgs=(libvulkan1 libglvnd0 libx11-6 libxext6 libxcb1 libxau6 libxdmcp6 libbsd0 libmd0)
   debs="$root/target/gpu-debs"
   mkdir -p "$debs"
-  if ! ls "$debs"/libvulkan1_*.deb "$debs"/libglvnd0_*.deb >/dev/null 2>&1; then
+  if [ "$(ls "$debs"/*.deb 2>/dev/null | wc -l)" -lt ${#pkgs[@]} ]; then
     lists="$debs/lists"
     mkdir -p "$lists/partial"
     o=(-oAPT::Architecture=amd64 -oAPT::Architectures=amd64 -oDir::State::Lists="$lists")
     apt-get "${o[@]}" update -qq >/dev/null
-    (cd "$debs" && apt-get "${o[@]}" download -qq libvulkan1 libglvnd0)
+    (cd "$debs" && apt-get "${o[@]}" download -qq "${pkgs[@]}")
   fi
-  for deb in "$debs"/libvulkan1_*.deb "$debs"/libglvnd0_*.deb; do dpkg -x "$deb" "$ctx/rootfs"; done
+  for deb in "$debs"/*.deb; do dpkg -x "$deb" "$ctx/rootfs"; done
   rm -rf "$ctx/rootfs/usr/share/doc"
 fi
 # The user the containers run as (a name for tools that print one; the id is what counts).

@@ -98,6 +98,7 @@ fn gallop_step(d: &Device, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize
         };
         let act_target = t2(rand(8, n * NUM_JOINTS), n, NUM_JOINTS);
         let ret = t1(rand(9, n));
+        d.sync().ok();
         let t0 = Instant::now();
         let tokens = net.encode_depth_pool(pool, idx.clone());
         let (lat, _) = net.encode(hist.clone(), tokens, Tensor::zeros([b, cfg.gru], d), t1(vec![1.0; n]), t);
@@ -106,10 +107,14 @@ fn gallop_step(d: &Device, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize
         let v = net.critic.forward(&p);
         let aux = net.aux_losses(&lat, &targets, &p, &weights);
         let loss = (mu - act_target).powi_scalar(2).mean() + (v - ret).powi_scalar(2).mean() + aux.total(&weights);
+        // A GPU queues its work: each phase ends when the device has done it.
+        d.sync().ok();
         let t1 = Instant::now();
         let grads = GradientsParams::from_grads(loss.backward(), &net);
+        d.sync().ok();
         let t2 = Instant::now();
         net = adam.step(net, grads, 1e-4, 1.0).0;
+        d.sync().ok();
         if k > 0 {
             times.push([(t1 - t0).as_secs_f64(), (t2 - t1).as_secs_f64(), t2.elapsed().as_secs_f64()]);
         }

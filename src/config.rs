@@ -118,6 +118,9 @@ impl GallopConfig {
         if !(self.sim.dt > 0.0) || self.sim.decimation == 0 {
             bail!("sim.dt and sim.decimation must be positive");
         }
+        if self.sim.solver_iterations == 0 || self.sim.pgs_iterations == 0 || !(self.sim.ground_contact_hz > 0.0) {
+            bail!("sim.solver_iterations, sim.pgs_iterations and sim.ground_contact_hz must be positive");
+        }
         if self.learner.network == "psnet" {
             let (s, p) = (&self.env.sensors, &self.learner.psnet);
             if !s.enabled {
@@ -200,19 +203,14 @@ mod tests {
     }
 
     #[test]
-    fn the_gpu_overlay_loads_exactly_in_a_gpu_build() {
+    fn the_gpu_overlay_loads_everywhere_and_opens_in_a_gpu_build() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
         let layers = [dir.join("train/flat.toml"), dir.join("cluster/secure.toml"), dir.join("cluster/gpu.toml")];
-        match GallopConfig::load_layers(&layers) {
-            Ok(cfg) => {
-                assert!(cfg!(feature = "gpu"), "a CPU-only build took learner.device = vulkan");
-                assert_eq!(cfg.learner.device, "vulkan");
-            }
-            Err(e) => {
-                let e = format!("{e:#}");
-                assert!(!cfg!(feature = "gpu"), "{e}");
-                assert!(e.contains("gpu.toml") && e.contains("learner.device") && e.contains("--features gpu"), "{e}");
-            }
+        let cfg = GallopConfig::load_layers(&layers).unwrap();
+        assert_eq!(cfg.learner.device, "vulkan");
+        if !cfg!(feature = "gpu") {
+            let e = gallop_learner::device::open(&cfg.learner.device).unwrap_err();
+            assert!(e.contains("learner.device") && e.contains("--features gpu"), "{e}");
         }
     }
 

@@ -58,7 +58,11 @@ enum Cmd {
     },
     /// The learner devices this build has (`learner.device`), one per line with whether it
     /// opens here: `cpu`, and `vulkan` in a `--features gpu` build.
-    Devices,
+    Devices {
+        /// Only list them (no adapter is opened).
+        #[arg(long)]
+        no_open: bool,
+    },
     /// grpc.health.v1 check of a server: exits 0 only when it is SERVING.
     Health {
         /// Server URL, e.g. http://127.0.0.1:50051.
@@ -648,8 +652,12 @@ fn main() -> Result<()> {
                 Ok(())
             })
         }
-        Cmd::Devices => {
+        Cmd::Devices { no_open } => {
             for name in gallop_learner::device::DEVICES {
+                if no_open {
+                    println!("{name}");
+                    continue;
+                }
                 match gallop_learner::device::open(name) {
                     Ok(_) => println!("{name}\tok"),
                     Err(e) => println!("{name}\t{e}"),

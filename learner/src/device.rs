@@ -17,20 +17,22 @@ use burn::tensor::Device;
 /// The device names this build accepts, in the order the docs list them.
 pub const DEVICES: &[&str] = if cfg!(feature = "gpu") { &["cpu", "vulkan"] } else { &["cpu"] };
 
-/// Checks a `learner.device` value without opening it: the error names the key, the value
-/// and, for a GPU device in a build without it, the feature to build with.
+/// Every name `learner.device` takes, whatever this build holds: a config written for the
+/// GPU learner still loads in a CPU-only build (for `eval`, the actors, a resume elsewhere).
+pub const NAMES: &[&str] = &["cpu", "vulkan"];
+
+/// Checks a `learner.device` value without opening it: the error names the key and value.
 pub fn check(name: &str) -> Result<(), String> {
-    match name {
-        "cpu" => Ok(()),
-        "vulkan" if cfg!(feature = "gpu") => Ok(()),
-        "vulkan" => Err("learner.device = \"vulkan\": this gallop was built without the GPU learner (build it with `cargo build --release --features gpu`)".into()),
-        other => Err(format!("learner.device: {other:?} is not one of {DEVICES:?}")),
-    }
+    if NAMES.contains(&name) { Ok(()) } else { Err(format!("learner.device: {name:?} is not one of {NAMES:?}")) }
 }
 
-/// The autodiff device `name` stands for (see [`check`] for the names).
+/// The autodiff device `name` stands for; a GPU device in a build without it is an error
+/// naming the feature to build with.
 pub fn open(name: &str) -> Result<Device, String> {
     check(name)?;
+    if !DEVICES.contains(&name) {
+        return Err(format!("learner.device = {name:?}: this gallop was built without the GPU learner (build it with `cargo build --release --features gpu`)"));
+    }
     match name {
         #[cfg(feature = "gpu")]
         "vulkan" => open_vulkan(),
@@ -43,13 +45,15 @@ pub fn cpu() -> Device {
     Device::flex().autodiff()
 }
 
-/// The best Vulkan adapter wgpu finds (a discrete GPU first; `CUBECL_WGPU_DEFAULT_DEVICE`
-/// overrides), tried with one small tensor so a machine without one fails here, with its
-/// reason, instead of in the first update.
+/// The first discrete GPU on Vulkan, or the adapter `CUBECL_WGPU_DEFAULT_DEVICE` names
+/// (e.g. `DiscreteGpu(1)`), tried with one small tensor so a machine without one fails here,
+/// with its reason, instead of in the first update. Not wgpu's default pick: with no GPU
+/// driver that is a software renderer (lavapipe), which crashes on burn's kernels.
 #[cfg(feature = "gpu")]
 fn open_vulkan() -> Result<Device, String> {
     use burn::tensor::{DeviceKind, Tensor, TensorData};
-    let device = Device::vulkan(DeviceKind::DefaultDevice).autodiff();
+    let kind = if std::env::var_os("CUBECL_WGPU_DEFAULT_DEVICE").is_some() { DeviceKind::DefaultDevice } else { DeviceKind::DiscreteGpu(0) };
+    let device = Device::vulkan(kind).autodiff();
     let probe = {
         let d = device.clone();
         std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 2.0], [2]), &d).sum().into_scalar::<f32>()))
@@ -74,6 +78,7 @@ mod tests {
         assert!(open("cpu").is_ok());
         let e = check("tpu").unwrap_err();
         assert!(e.contains("learner.device") && e.contains("tpu"), "{e}");
+        assert!(check("vulkan").is_ok(), "every build reads a GPU config");
         if !cfg!(feature = "gpu") {
             let e = open("vulkan").unwrap_err();
             assert!(e.contains("--features gpu"), "{e}");

@@ -44,10 +44,16 @@ fn an_update_on_burns_own_ops_equals_the_fused_update() {
 }
 
 #[test]
-fn the_device_key_is_checked_before_a_run() {
+fn the_device_key_is_checked_and_a_missing_device_named() {
     let bad = LearnerConfig { device: "tpu".into(), ..common::small_config() };
     let e = bad.validate().unwrap_err();
     assert!(e.contains("learner.device") && e.contains("tpu"), "{e}");
+    // A GPU config is valid everywhere (eval, actors and resumes read it); opening the
+    // device is what needs the gpu build.
     let gpu = LearnerConfig { device: "vulkan".into(), ..common::small_config() };
-    assert_eq!(gpu.validate().is_ok(), cfg!(feature = "gpu"), "vulkan is there exactly in a gpu build");
+    gpu.validate().unwrap();
+    if !cfg!(feature = "gpu") {
+        let e = device::open("vulkan").unwrap_err();
+        assert!(e.contains("--features gpu"), "{e}");
+    }
 }

@@ -137,7 +137,7 @@ mod tests {
     /// Values and gradients of the fused ops against burn's own, with and without autodiff.
     #[test]
     fn fused_activations_match_burn_forward_and_backward() {
-        let device = Device::default().autodiff();
+        let device = Device::flex().autodiff();
         let vals: Vec<f32> = (0..600).map(|i| (i as f32 - 300.0) * 0.037).collect();
         for act in [Act::Elu, Act::Sigmoid, Act::Tanh] {
             let x = Tensor::<2>::from_data(TensorData::new(vals.clone(), [20, 30]), &device).require_grad();
@@ -157,7 +157,7 @@ mod tests {
                 assert!((gx[i] - gxr[i]).abs() <= 2e-5 * gxr[i].abs().max(1.0), "{act:?} grad {i}: {} vs {}", gx[i], gxr[i]);
             }
             // Without autodiff.
-            let plain = Tensor::<2>::from_data(TensorData::new(vals.clone(), [20, 30]), &Device::default());
+            let plain = Tensor::<2>::from_data(TensorData::new(vals.clone(), [20, 30]), &Device::flex());
             let p = apply(act, plain.clone()).into_data().try_to_vec::<f32>().unwrap();
             let pr = act.reference(plain).into_data().try_to_vec::<f32>().unwrap();
             assert!(p.iter().zip(&pr).all(|(a, b)| (a - b).abs() <= 2e-6 * b.abs().max(1.0)), "{act:?} without autodiff");

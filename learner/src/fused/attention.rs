@@ -168,7 +168,7 @@ mod tests {
     /// self-attention and for a one-token query (cross-attention).
     #[test]
     fn fused_attention_matches_burn() {
-        let device = Device::default().autodiff();
+        let device = Device::flex().autodiff();
         for (lq, lk) in [(7, 7), (1, 9)] {
             let (b, d, heads) = (3, 16, 4);
             let mk = |n: usize, seed: usize| {

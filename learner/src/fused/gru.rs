@@ -159,9 +159,14 @@ pub fn gru_scan(gx: Tensor<2>, h0: Tensor<2>, wh: &Linear, keep: &Tensor<1>, t: 
     assert_eq!(h0.dims(), [b, h], "gru: h0 shape");
     let w = wh.weight.val();
     let bias = wh.bias.as_ref().map(|b| b.val())?;
+    let place = on(&[kind_of(&gx), kind_of(&h0), kind_of(&w), kind_of(&bias)]);
+    if matches!(place, On::Other) {
+        return None;
+    }
+    // Read back only on flex (on a GPU this would be a blocking copy per forward).
     let keep = keep.clone().into_data().try_to_vec::<f32>().ok()?;
     assert_eq!(keep.len(), n, "gru: keep length");
-    match on(&[kind_of(&gx), kind_of(&h0), kind_of(&w), kind_of(&bias)]) {
+    match place {
         On::Flex => {
             let [gx, h0, w] = [gx, h0, w].map(flex);
             let bias = flex(bias);
@@ -195,7 +200,7 @@ mod tests {
     #[test]
     fn fused_gru_matches_the_step_loop() {
         use crate::psnet::MaskedGru;
-        let device = Device::default().autodiff();
+        let device = Device::flex().autodiff();
         let (t, b, hd) = (5, 3, 6);
         let gru = MaskedGru::new(4, hd, &device);
         let gxv: Vec<f32> = (0..t * b * 3 * hd).map(|i| ((i * 7919 % 97) as f32 - 48.0) * 0.04).collect();

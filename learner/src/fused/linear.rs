@@ -160,7 +160,7 @@ mod tests {
     /// a bias, and without autodiff.
     #[test]
     fn fused_linear_matches_burn_linear() {
-        let device = Device::default().autodiff();
+        let device = Device::flex().autodiff();
         for bias in [true, false] {
             let layer = LinearConfig::new(24, 40).with_bias(bias).init(&device);
             let vals: Vec<f32> = (0..3 * 24 * 7).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.02).collect();
@@ -184,8 +184,8 @@ mod tests {
             if let (Some(x), Some(y)) = (&a.3, &b.3) {
                 close(x, y, 1e-4, "db");
             }
-            let plain = LinearConfig::new(24, 40).with_bias(bias).init(&Device::default());
-            let x = Tensor::<2>::from_data(TensorData::new(vals[..24 * 7 * 2].to_vec(), [14, 24]), &Device::default());
+            let plain = LinearConfig::new(24, 40).with_bias(bias).init(&Device::flex());
+            let x = Tensor::<2>::from_data(TensorData::new(vals[..24 * 7 * 2].to_vec(), [14, 24]), &Device::flex());
             close(&linear(&plain, x.clone()).into_data().try_to_vec::<f32>().unwrap(), &plain.forward(x).into_data().try_to_vec::<f32>().unwrap(), 1e-5, "y without autodiff");
         }
     }

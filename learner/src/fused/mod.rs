@@ -119,7 +119,7 @@ thread_local! {
 
 /// Runs `f` with every op of this module taking burn's own ops on this thread, as it does on
 /// a GPU device: the path `learner.device = "vulkan"` runs, checked on the CPU against the
-/// fused one (`tests/psnet.rs`, `tests/resume.rs`).
+/// fused one (`tests/psnet.rs`, `tests/device.rs`).
 pub fn reference_ops<R>(f: impl FnOnce() -> R) -> R {
     struct Restore(bool);
     impl Drop for Restore {

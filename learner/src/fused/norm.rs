@@ -173,7 +173,7 @@ mod tests {
     /// The fused LayerNorm against burn's: output and the gradients of input, gamma and beta.
     #[test]
     fn fused_layer_norm_matches_burn() {
-        let device = Device::default().autodiff();
+        let device = Device::flex().autodiff();
         let mut norm = layer_norm_layer(16, &device);
         // Non-trivial gamma and beta (burn starts them at 1 and 0).
         norm.gamma = burn::module::Param::from_tensor(Tensor::from_data(TensorData::new((0..16).map(|i| 0.5 + i as f32 * 0.1).collect::<Vec<f32>>(), [16]), &device));
