@@ -222,6 +222,10 @@ mod tests {
         assert!(e.contains("y.toml") && e.contains("num_envs"), "{e}");
         let e = GallopConfig::parse("[learner]\nschedule = \"cosine\"\n", "z.toml").unwrap_err();
         assert!(format!("{e:#}").contains("learner.schedule"), "{e:#}");
+        for bad in ["history_frames = 0", "history_frames = 11", "network = \"psnet\"\nhistory_frames = 1"] {
+            let e = GallopConfig::parse(&format!("[learner]\n{bad}\n"), "h.toml").unwrap_err();
+            assert!(format!("{e:#}").contains("learner.history_frames"), "{bad}: {e:#}");
+        }
         let e = GallopConfig::parse("[learner]\nlearning_rate = nan\n", "n.toml").unwrap_err();
         assert!(format!("{e:#}").contains("learner.learning_rate: not a finite number"), "{e:#}");
         let e = GallopConfig::parse("[env.rewards]\ncollision = -inf\n", "i.toml").unwrap_err();

@@ -225,6 +225,13 @@ fn snapshots_are_verified_and_checked_before_use() {
     let mut m = test_manifest(vec![0]);
     m.control_dt = 0.01;
     assert!(check_manifest(&m).unwrap_err().contains("control_dt"));
+    // A policy may read fewer frames than the builder keeps (one, like the official
+    // policy), not none and not more.
+    let mut m = test_manifest(vec![0]);
+    for (frames, ok) in [(1, true), (10, true), (0, false), (11, false)] {
+        m.history_len = frames;
+        assert_eq!(check_manifest(&m).is_ok(), ok, "history_len {frames}: {:?}", check_manifest(&m));
+    }
 }
 
 #[test]

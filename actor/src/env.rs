@@ -773,6 +773,7 @@ impl VecEnv {
             let s = &mut self.slots[r];
             let air = reward::step_air_times(&mut s.air_time, &mut s.foot_contact, contact, self.control_dt);
             let s = &self.slots[r];
+            let height = st.pos.z - s.start.z + self.cfg.init_height;
             let inputs = RewardInputs {
                 command: s.command,
                 lin_vel_b: [v.x, v.y, v.z],
@@ -784,6 +785,7 @@ impl VecEnv {
                 actions: [&s.actions[0], &s.actions[1], &s.actions[2]],
                 collisions,
                 feet_air_time: air,
+                base_height: height,
             };
             let terms = reward::terms(&inputs, &weights, self.control_dt);
             let mut total: f32 = terms.iter().sum();
@@ -798,7 +800,7 @@ impl VecEnv {
             *self.log.sums.entry("ang_vel_error".into()).or_default() += (s.command[2] - w.z).abs() as f64;
             self.slots[r].terms = terms;
             let s = &self.slots[r];
-            *self.log.sums.entry("base_height".into()).or_default() += (st.pos.z - s.start.z + self.cfg.init_height) as f64;
+            *self.log.sums.entry("base_height".into()).or_default() += height as f64;
             if let Some(t) = &self.terrain {
                 let kind = &t.cfg.types[s.column];
                 *self.log.level_sums.entry(kind.clone()).or_default() += s.level as f64;

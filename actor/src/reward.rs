@@ -30,6 +30,8 @@ pub struct RewardInputs<'a> {
     /// Σ over the feet that touched down this step of (air time - 0.5 s) (legged_gym's
     /// `feet_air_time` before the command gate; the env tracks the air times).
     pub feet_air_time: f32,
+    /// Height of the base above the ground at its episode's start point.
+    pub base_height: f32,
 }
 
 /// `[env.rewards]`: the weight of each term (0 disables it).
@@ -60,6 +62,12 @@ pub struct RewardWeights {
     /// (legged_gym's `feet_air_time`: steps of more than half a second pay, shuffling costs).
     /// Not a PIE term. Default 0.
     pub feet_air_time: f32,
+    /// (h - `base_height_target`)^2 for the base's height h (legged_gym's `base_height`; the
+    /// Lite3's legged_gym config weighs it -1 at 0.32 m). At kp 30 a policy drifts into a
+    /// crouch that is hard to walk out of. Not a PIE term. Default 0.
+    pub base_height: f32,
+    /// The height `base_height` asks for, in metres. Default 0.32.
+    pub base_height_target: f32,
 }
 
 impl Default for RewardWeights {
@@ -76,12 +84,14 @@ impl Default for RewardWeights {
             action_rate: -0.01,
             smoothness: -0.01,
             feet_air_time: 0.0,
+            base_height: 0.0,
+            base_height_target: 0.32,
         }
     }
 }
 
 /// Term names, in the order [`terms`] returns them.
-pub const TERM_NAMES: [&str; 11] = [
+pub const TERM_NAMES: [&str; 12] = [
     "tracking_lin_vel",
     "tracking_ang_vel",
     "lin_vel_z",
@@ -93,6 +103,7 @@ pub const TERM_NAMES: [&str; 11] = [
     "action_rate",
     "smoothness",
     "feet_air_time",
+    "base_height",
 ];
 
 /// The tracking error's sharpness: exp(-err^2 / σ) with σ = 0.25.
@@ -165,8 +176,13 @@ pub fn feet_air_time(i: &RewardInputs) -> f32 {
     if (i.command[0] * i.command[0] + i.command[1] * i.command[1]).sqrt() > 0.1 { i.feet_air_time } else { 0.0 }
 }
 
+/// Squared distance of the base from its target height.
+pub fn base_height(i: &RewardInputs, target: f32) -> f32 {
+    sq(i.base_height - target)
+}
+
 /// Every term, already multiplied by its weight and `dt`, in [`TERM_NAMES`] order.
-pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 11] {
+pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 12] {
     [
         w.tracking_lin_vel * tracking_lin_vel(i),
         w.tracking_ang_vel * tracking_ang_vel(i),
@@ -179,6 +195,7 @@ pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 11] {
         w.action_rate * action_rate(i),
         w.smoothness * smoothness(i),
         w.feet_air_time * feet_air_time(i),
+        w.base_height * base_height(i, w.base_height_target),
     ]
     .map(|t| t * dt)
 }
@@ -201,6 +218,7 @@ mod tests {
             actions: [&z, &z, &z],
             collisions: 0,
             feet_air_time: 0.0,
+            base_height: 0.2,
         };
         let t = terms(&i, &RewardWeights::default(), 0.02);
         assert!((t[0] - 1.5 * 0.02).abs() < 1e-6);
@@ -211,6 +229,10 @@ mod tests {
         assert_eq!(feet_air_time(&RewardInputs { feet_air_time: 0.3, ..i }), 0.3);
         assert_eq!(feet_air_time(&RewardInputs { feet_air_time: 0.3, command: [0.05, 0.0, 0.5], ..i }), 0.0);
         assert!((tracking_lin_vel(&slow) - (-1.0f32).exp()).abs() < 1e-6);
+        // A crouch 0.12 m under the target costs weight x 0.0144 x dt; at the target, nothing.
+        let w = RewardWeights { base_height: -5.0, ..Default::default() };
+        assert!((terms(&i, &w, 0.02)[11] - -5.0 * 0.0144 * 0.02).abs() < 1e-7);
+        assert_eq!(terms(&RewardInputs { base_height: 0.32, ..i }, &w, 0.02)[11], 0.0);
     }
 
     #[test]

@@ -244,9 +244,7 @@ fn newest_frames<'a>(obs: &'a [f32], n: usize, dim: usize, buf: &'a mut Vec<f32>
         return Err(PolicyError::Onnx(format!("the policy takes {dim} observation values per robot: not a whole number of {FRAME_DIM}-value frames, at most {POLICY_OBS_DIM}")));
     }
     buf.clear();
-    for r in obs.chunks_exact(POLICY_OBS_DIM).take(n) {
-        buf.extend_from_slice(&r[POLICY_OBS_DIM - dim..]);
-    }
+    gallop_proto::obs_spec::extend_newest_frames(buf, &obs[..(n * POLICY_OBS_DIM).min(obs.len())], dim);
     Ok(buf)
 }
 

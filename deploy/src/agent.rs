@@ -407,7 +407,7 @@ impl Controller {
                         Some((d, _)) if self.policy.depth_len() > 0 => d,
                         _ => &[],
                     };
-                    match self.policy.run_with_depth(self.obs.policy_input(), depth, &self.state) {
+                    match self.policy.run_with_depth(self.obs.newest(self.policy.manifest.history_len as usize), depth, &self.state) {
                         Ok(out) => {
                             self.state = out.state;
                             self.apply_action(t, &out.actions);

@@ -30,8 +30,11 @@ pub fn check_manifest(m: &Manifest) -> Result<(), String> {
     if (m.control_dt - 0.02).abs() > 1e-4 {
         return Err(format!("manifest control_dt {} s: this agent runs the 50 Hz (0.02 s) loop", m.control_dt));
     }
-    if m.obs_layout != frame_layout(&DEFAULT_SCALES) || m.history_len as usize != HISTORY_LEN {
-        return Err(format!("manifest obs_layout / history_len ({}) differ from the observation builder's", m.history_len));
+    if m.obs_layout != frame_layout(&DEFAULT_SCALES) {
+        return Err("manifest obs_layout differs from the observation builder's frame".into());
+    }
+    if m.history_len == 0 || m.history_len as usize > HISTORY_LEN {
+        return Err(format!("manifest history_len {}: the observation builder keeps 1 to {HISTORY_LEN} frames", m.history_len));
     }
     Ok(())
 }

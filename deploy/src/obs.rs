@@ -71,6 +71,12 @@ impl ObsBuilder {
     pub fn latest(&self) -> &[f32] {
         &self.history[POLICY_OBS_DIM - FRAME_DIM..]
     }
+
+    /// The newest `frames` frames (oldest first): the input of a policy whose manifest says
+    /// `history_len = frames` (at most the whole history).
+    pub fn newest(&self, frames: usize) -> &[f32] {
+        &self.history[POLICY_OBS_DIM - frames.min(HISTORY_LEN) * FRAME_DIM..]
+    }
 }
 
 /// Unit gravity in the body frame from a body-to-world quaternion (x, y, z, w).
@@ -108,6 +114,10 @@ mod tests {
         b.push(&g);
         assert_eq!(b.latest()[0], 9.0);
         assert_eq!(b.policy_input()[(HISTORY_LEN - 2) * FRAME_DIM], 1.0);
+        // A shorter-history policy's input: the newest frames, oldest first.
+        assert_eq!(b.newest(1), b.latest());
+        assert_eq!((b.newest(2).len(), b.newest(2)[0], b.newest(2)[FRAME_DIM]), (2 * FRAME_DIM, 1.0, 9.0));
+        assert_eq!(b.newest(HISTORY_LEN), b.policy_input());
     }
 
     #[test]

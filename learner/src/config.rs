@@ -59,6 +59,11 @@ pub struct LearnerConfig {
     /// `--features gpu`, "vulkan" (burn wgpu on the best Vulkan adapter). A resumed run
     /// takes the device its own config names. Default "cpu".
     pub device: String,
+    /// Frames of the observation history the MLP actor reads, the newest ones (1 to the
+    /// actors' 10). Fewer inputs learn faster on flat ground; the snapshot's manifest says
+    /// how many (its `history_len`), and actors and the deploy agent feed it that many.
+    /// PS-Net reads the whole history. Default 10.
+    pub history_frames: usize,
     /// `[learner.psnet]`: PS-Net sizes (network = "psnet").
     pub psnet: PsNetConfig,
     /// `[learner.losses]`: weights of the reconstruction and contrastive terms.
@@ -92,6 +97,7 @@ impl Default for LearnerConfig {
             seed: 1,
             network: "mlp".into(),
             device: "cpu".into(),
+            history_frames: gallop_proto::obs_spec::HISTORY_LEN,
             psnet: PsNetConfig::default(),
             losses: LossWeights::default(),
         }
@@ -106,6 +112,13 @@ impl LearnerConfig {
         }
         if self.network == "psnet" {
             self.psnet.validate()?;
+        }
+        let frames = gallop_proto::obs_spec::HISTORY_LEN;
+        if self.history_frames == 0 || self.history_frames > frames {
+            return Err(format!("learner.history_frames: {} is not between 1 and the actors' {frames} frames", self.history_frames));
+        }
+        if self.network == "psnet" && self.history_frames != frames {
+            return Err(format!("learner.history_frames: PS-Net reads the whole history ({frames} frames), not {}", self.history_frames));
         }
         crate::device::check(&self.device)?;
         if self.proximal_policy != "pre_update" && self.proximal_policy != "behaviour" {

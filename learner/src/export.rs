@@ -205,9 +205,11 @@ impl Graph {
     }
 }
 
-/// Serialises the deployable policy: normaliser + actor MLP + log-std, with `manifest`.
+/// Serialises the deployable policy: normaliser + actor MLP + log-std, with `manifest`
+/// (its `history_len` set to the frames the actor reads).
 pub fn export_onnx(model: &ActorCritic, obs_norm: Option<&Normalizer>, manifest: &Manifest) -> Vec<u8> {
     let obs_dim = model.actor.layers[0].weight.val().dims()[0];
+    let manifest = &Manifest { history_len: (obs_dim / gallop_proto::obs_spec::FRAME_DIM) as u32, ..manifest.clone() };
     let mut g = Graph::new();
     let mut x = names::OBS.to_string();
     if let Some(n) = obs_norm {

@@ -13,7 +13,7 @@ use crate::storage::{self, Batch};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
-use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
+use gallop_proto::obs_spec::{extend_newest_frames, FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use serde::Serialize;
 
 pub use gallop_proto::action::HALF_LOG_2PI;
@@ -198,13 +198,14 @@ impl Ppo {
     /// A fresh learner.
     pub fn new(cfg: LearnerConfig, device: Device) -> Self {
         device.seed(cfg.seed);
-        let model = ActorCritic::new(POLICY_OBS_DIM, PRIVILEGED_OBS_DIM, NUM_JOINTS, &cfg, &device);
+        let obs_dim = cfg.history_frames * FRAME_DIM;
+        let model = ActorCritic::new(obs_dim, PRIVILEGED_OBS_DIM, NUM_JOINTS, &cfg, &device);
         Self {
             model,
             adam: Adam::default(),
             lr: cfg.learning_rate,
             rng: SplitMix64::new(cfg.seed),
-            obs_norm: Normalizer::new(POLICY_OBS_DIM),
+            obs_norm: Normalizer::new(obs_dim),
             priv_norm: Normalizer::new(PRIVILEGED_OBS_DIM),
             iteration: 0,
             device,
@@ -212,8 +213,24 @@ impl Ppo {
         }
     }
 
+    /// Values per row of the actor's input: the newest `history_frames` frames.
+    pub fn obs_dim(&self) -> usize {
+        self.cfg.history_frames * FRAME_DIM
+    }
+
+    /// The actor's input of each row of `obs` (whole histories, `POLICY_OBS_DIM` each).
+    fn actor_input(&self, obs: &[f32]) -> Vec<f32> {
+        if self.obs_dim() == POLICY_OBS_DIM {
+            return obs.to_vec();
+        }
+        let mut out = Vec::with_capacity(obs.len() / POLICY_OBS_DIM * self.obs_dim());
+        extend_newest_frames(&mut out, obs, self.obs_dim());
+        out
+    }
+
     /// Forward without gradients, in chunks: (means `[B, 12]`, values `[B]`).
     fn evaluate(&self, obs: &[f32], privileged: &[f32]) -> (Vec<f32>, Vec<f32>) {
+        let od = self.obs_dim();
         let m = self.model.valid();
         let device = m.log_std.val().device();
         let b = privileged.len() / PRIVILEGED_OBS_DIM;
@@ -221,7 +238,7 @@ impl Ppo {
         for s in (0..b).step_by(4096) {
             let e = (s + 4096).min(b);
             if !obs.is_empty() {
-                mu.extend(host(m.act(tensor2(obs[s * POLICY_OBS_DIM..e * POLICY_OBS_DIM].to_vec(), e - s, POLICY_OBS_DIM, &device))));
+                mu.extend(host(m.act(tensor2(obs[s * od..e * od].to_vec(), e - s, od, &device))));
             }
             v.extend(host(m.value(tensor2(privileged[s * PRIVILEGED_OBS_DIM..e * PRIVILEGED_OBS_DIM].to_vec(), e - s, PRIVILEGED_OBS_DIM, &device))));
         }
@@ -233,7 +250,9 @@ impl Ppo {
         let cfg = self.cfg.clone();
         let n = batch.len();
         // Inputs, normalised with the statistics the behaviour policy used.
-        let mut obs = batch.obs.clone();
+        let od = self.obs_dim();
+        let raw_obs = self.actor_input(&batch.obs);
+        let mut obs = raw_obs.clone();
         let mut prv = batch.privileged.clone();
         let mut last_prv = batch.last_privileged.clone();
         if cfg.normalize_observations {
@@ -258,7 +277,7 @@ impl Ppo {
             for mb in storage::minibatches(&perm, cfg.num_mini_batches) {
                 let b = mb.len();
                 let d = &self.device;
-                let obs_t = tensor2(gather(&obs, POLICY_OBS_DIM, mb), b, POLICY_OBS_DIM, d);
+                let obs_t = tensor2(gather(&obs, od, mb), b, od, d);
                 let prv_t = tensor2(gather(&prv, PRIVILEGED_OBS_DIM, mb), b, PRIVILEGED_OBS_DIM, d);
                 let act_t = tensor2(gather(&batch.actions, NUM_JOINTS, mb), b, NUM_JOINTS, d);
                 let old = OldPolicy { logp: tensor1(gather(&old_logp, 1, mb), d), weight: tensor1(gather(&weight, 1, mb), d) };
@@ -305,7 +324,7 @@ impl Ppo {
         st.learning_rate = self.lr;
         st.action_std = host(self.model.log_std()).iter().map(|l| l.exp()).sum::<f32>() / NUM_JOINTS as f32;
         if cfg.normalize_observations {
-            self.obs_norm.update(&batch.obs);
+            self.obs_norm.update(&raw_obs);
             self.priv_norm.update(&batch.privileged);
         }
         self.iteration += 1;

@@ -75,3 +75,32 @@ fn a_foreign_policy_is_adopted_unchanged() {
     let own = export_onnx(&Ppo::new(common::small_config(), default_device()).model, None, &lite3_manifest());
     assert!(adopt_onnx(&own, lite3_manifest(), 0.0).unwrap_err().contains("expected one input"));
 }
+
+/// An actor that reads the newest frames only (`history_frames`): its update trains on the
+/// newest frames of each stored history, its snapshot takes `[B, k x 45]` and says
+/// `history_len = k`, and tract runs it like the learner does on those frames.
+#[test]
+fn a_short_history_actor_exports_the_frames_it_reads() {
+    use gallop_proto::obs_spec::FRAME_DIM;
+    let cfg = gallop_learner::config::LearnerConfig { history_frames: 3, ..common::small_config() };
+    let mut ppo = Ppo::new(cfg, default_device());
+    assert_eq!(ppo.obs_dim(), 3 * FRAME_DIM);
+    let batch = common::synthetic_batch(8, 6, 1);
+    let stats = ppo.update(&batch);
+    assert!(stats.kl.is_finite() && stats.kl > 0.0, "the update moved the policy: {stats:?}");
+    assert_eq!(ppo.obs_norm.mean.len(), 3 * FRAME_DIM, "the normaliser sees what the actor reads");
+    let onnx = export_onnx(&ppo.model, Some(&ppo.obs_norm), &lite3_manifest());
+    let rows = 4;
+    let policy = Policy::load(&onnx, rows).expect("tract loads the export");
+    assert_eq!((policy.obs_dim(), policy.manifest.history_len), (3 * FRAME_DIM, 3));
+    gallop_deploy::fetch::check_manifest(&policy.manifest).expect("the deploy agent takes a 3-frame policy");
+    let full = common::synthetic_batch(1, rows, 9).obs;
+    let mut newest = Vec::new();
+    gallop_proto::obs_spec::extend_newest_frames(&mut newest, &full, 3 * FRAME_DIM);
+    let out = policy.run(&newest, &[]).unwrap();
+    let want = reference_forward(&ppo.model, Some(&ppo.obs_norm), &newest);
+    let max = out.actions.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(max <= 1e-4, "max abs diff {max}");
+    // Whole histories are not what it takes.
+    assert!(policy.run(&full, &[]).is_err());
+}

@@ -15,6 +15,15 @@ pub const FRAME_DIM: usize = 45;
 pub const HISTORY_LEN: usize = 10;
 /// Size of the policy input (history flattened).
 pub const POLICY_OBS_DIM: usize = FRAME_DIM * HISTORY_LEN;
+/// The newest `dim` values of each [`POLICY_OBS_DIM`]-value row of `obs` (the last
+/// `dim / FRAME_DIM` frames: the input of a policy that reads a shorter history), appended
+/// to `out`.
+pub fn extend_newest_frames(out: &mut Vec<f32>, obs: &[f32], dim: usize) {
+    for row in obs.chunks_exact(POLICY_OBS_DIM) {
+        out.extend_from_slice(&row[POLICY_OBS_DIM - dim..]);
+    }
+}
+
 /// Size of the privileged observation s_t = [o_t, v_t].
 pub const PRIVILEGED_OBS_DIM: usize = FRAME_DIM + 3;
 
