@@ -771,7 +771,7 @@ impl VecEnv {
             let base_contact = h.torso.iter().any(|&c| self.world.touches_ground(c));
             let contact: [bool; 4] = std::array::from_fn(|k| self.world.touches_ground(h.feet[k]));
             let s = &mut self.slots[r];
-            let air = reward::step_air_times(&mut s.air_time, &mut s.foot_contact, contact, self.control_dt);
+            let air = reward::step_air_times(&mut s.air_time, &mut s.foot_contact, contact, self.control_dt, self.cfg.rewards.feet_air_time_threshold);
             let s = &self.slots[r];
             let height = st.pos.z - s.start.z + self.cfg.init_height;
             let inputs = RewardInputs {

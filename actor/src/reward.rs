@@ -27,7 +27,7 @@ pub struct RewardInputs<'a> {
     pub actions: [&'a [f32; 12]; 3],
     /// Number of non-foot bodies touching the ground.
     pub collisions: u32,
-    /// Σ over the feet that touched down this step of (air time - 0.5 s) (legged_gym's
+    /// Σ over the feet that touched down this step of (air time - threshold) (legged_gym's
     /// `feet_air_time` before the command gate; the env tracks the air times).
     pub feet_air_time: f32,
     /// Height of the base above the ground at its episode's start point.
@@ -58,10 +58,14 @@ pub struct RewardWeights {
     pub action_rate: f32,
     /// |a_t - 2 a_{t-1} + a_{t-2}|^2. Default -0.01.
     pub smoothness: f32,
-    /// Σ_touchdowns (t_air - 0.5 s) while the horizontal command is above 0.1 m/s
-    /// (legged_gym's `feet_air_time`: steps of more than half a second pay, shuffling costs).
-    /// Not a PIE term. Default 0.
+    /// Σ_touchdowns (t_air - `feet_air_time_threshold`) while the horizontal command is above
+    /// 0.1 m/s (legged_gym's `feet_air_time`: steps longer than the threshold pay, shuffling
+    /// costs). Not a PIE term. Default 0.
     pub feet_air_time: f32,
+    /// The swing time `feet_air_time` pays from, in seconds. legged_gym's 0.5 s suits
+    /// ANYmal; the Lite3's trot (DEEP Robotics' gait reward cycles in 0.425 s) swings each
+    /// foot for about 0.2 s. Default 0.5.
+    pub feet_air_time_threshold: f32,
     /// (h - `base_height_target`)^2 for the base's height h (legged_gym's `base_height`; the
     /// Lite3's legged_gym config weighs it -1 at 0.32 m). At kp 30 a policy drifts into a
     /// crouch that is hard to walk out of. Not a PIE term. Default 0.
@@ -84,6 +88,7 @@ impl Default for RewardWeights {
             action_rate: -0.01,
             smoothness: -0.01,
             feet_air_time: 0.0,
+            feet_air_time_threshold: 0.5,
             base_height: 0.0,
             base_height_target: 0.32,
         }
@@ -155,15 +160,15 @@ pub fn smoothness(i: &RewardInputs) -> f32 {
 }
 
 /// Advances the per-foot air times by one policy step of `dt` given this step's foot
-/// contacts; returns Σ over touchdowns of (air time - 0.5 s), the input of
+/// contacts; returns Σ over touchdowns of (air time - `threshold`), the input of
 /// [`feet_air_time`]. legged_gym's rule: a touchdown is contact now or at the last step
 /// (contacts flicker on hard ground) after time in the air.
-pub fn step_air_times(air: &mut [f32; 4], last_contact: &mut [bool; 4], contact: [bool; 4], dt: f32) -> f32 {
+pub fn step_air_times(air: &mut [f32; 4], last_contact: &mut [bool; 4], contact: [bool; 4], dt: f32, threshold: f32) -> f32 {
     let mut sum = 0.0;
     for k in 0..4 {
         let touch = contact[k] || last_contact[k];
         if touch && air[k] > 0.0 {
-            sum += air[k] + dt - 0.5;
+            sum += air[k] + dt - threshold;
         }
         air[k] = if touch { 0.0 } else { air[k] + dt };
         last_contact[k] = contact[k];
@@ -239,16 +244,23 @@ mod tests {
     fn air_time_pays_at_touchdown() {
         let (mut air, mut last) = ([0.0f32; 4], [true; 4]);
         // Foot 0 lifts: one step still counts as contact (the filter), then 35 steps in the air.
-        assert_eq!(step_air_times(&mut air, &mut last, [false, true, true, true], 0.02), 0.0);
+        assert_eq!(step_air_times(&mut air, &mut last, [false, true, true, true], 0.02, 0.5), 0.0);
         assert_eq!(air[0], 0.0);
         for _ in 0..35 {
-            assert_eq!(step_air_times(&mut air, &mut last, [false, true, true, true], 0.02), 0.0);
+            assert_eq!(step_air_times(&mut air, &mut last, [false, true, true, true], 0.02, 0.5), 0.0);
         }
         assert!((air[0] - 0.7).abs() < 1e-5);
         // Touchdown: 0.7 + 0.02 - 0.5 paid once, then the clock is back at zero.
-        let r = step_air_times(&mut air, &mut last, [true; 4], 0.02);
+        let r = step_air_times(&mut air, &mut last, [true; 4], 0.02, 0.5);
         assert!((r - 0.22).abs() < 1e-5, "{r}");
         assert_eq!(air, [0.0; 4]);
-        assert_eq!(step_air_times(&mut air, &mut last, [true; 4], 0.02), 0.0);
+        assert_eq!(step_air_times(&mut air, &mut last, [true; 4], 0.02, 0.5), 0.0);
+        // A 0.2 s swing costs at legged_gym's threshold and pays at 0.15 s.
+        let swing = |threshold| {
+            let (mut air, mut last) = ([0.0f32; 4], [true; 4]);
+            (0..11).for_each(|_| _ = step_air_times(&mut air, &mut last, [false, true, true, true], 0.02, threshold));
+            step_air_times(&mut air, &mut last, [true; 4], 0.02, threshold)
+        };
+        assert!((swing(0.5) - -0.28).abs() < 1e-5 && (swing(0.15) - 0.07).abs() < 1e-5, "{} {}", swing(0.5), swing(0.15));
     }
 }
