@@ -157,7 +157,7 @@ fn episode_decodes_and_matches_the_simulation() {
             "gallop.record.Reward" => {
                 let r = pb::Reward::decode(data).unwrap();
                 let sum: f32 = r.terms.iter().map(|t| t.value).sum();
-                assert_eq!(r.terms.len(), 11);
+                assert_eq!(r.terms.len(), gallop_actor::reward::TERM_NAMES.len());
                 assert!((sum.max(0.0) - r.total).abs() < 1e-4 || (sum - r.total).abs() < 1e-4, "total {} vs terms {sum}", r.total);
             }
             other => panic!("unexpected schema {other} on {}", ch.topic),
