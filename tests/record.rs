@@ -47,6 +47,8 @@ struct Expected {
     pos: Vec<[f32; 3]>,
     episode_ends: usize,
     topics: Vec<String>,
+    /// The reward terms each `Reward` message carries.
+    reward_terms: usize,
 }
 
 fn sample(ro: &Rollout, t: f64, e: &mut Expected) {
@@ -183,6 +185,7 @@ fn episode_decodes_and_matches_the_simulation() {
         assert_eq!(p, pe, "base at {t} s");
     }
     e.topics = want.into_iter().collect();
+    e.reward_terms = gallop_actor::reward::TERM_NAMES.len();
     std::fs::write(out.join("expected.json"), serde_json::to_vec(&e).unwrap()).unwrap();
 }
 

@@ -43,7 +43,7 @@ def main(fixture: Path) -> None:
             elif name == "foxglove.Log":
                 logs.append(decoded.message)
             elif name == "gallop.record.Reward":
-                assert len(decoded.terms) == 11
+                assert len(decoded.terms) == expected["reward_terms"], f"{len(decoded.terms)} reward terms"
     assert sorted(channels) == sorted(expected["topics"]), f"topics {sorted(channels)}"
     for topic in channels:
         assert counts[topic] > 0, f"{topic}: no message decoded"
