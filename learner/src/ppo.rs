@@ -15,6 +15,7 @@ use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
 use gallop_proto::obs_spec::{extend_newest_frames, FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use serde::Serialize;
+use std::borrow::Cow;
 
 pub use gallop_proto::action::HALF_LOG_2PI;
 
@@ -218,14 +219,15 @@ impl Ppo {
         self.cfg.history_frames * FRAME_DIM
     }
 
-    /// The actor's input of each row of `obs` (whole histories, `POLICY_OBS_DIM` each).
-    fn actor_input(&self, obs: &[f32]) -> Vec<f32> {
+    /// The actor's input of each row of `obs` (whole histories, `POLICY_OBS_DIM` each):
+    /// `obs` itself when the actor reads the whole history.
+    fn actor_input<'a>(&self, obs: &'a [f32]) -> Cow<'a, [f32]> {
         if self.obs_dim() == POLICY_OBS_DIM {
-            return obs.to_vec();
+            return Cow::Borrowed(obs);
         }
         let mut out = Vec::with_capacity(obs.len() / POLICY_OBS_DIM * self.obs_dim());
         extend_newest_frames(&mut out, obs, self.obs_dim());
-        out
+        Cow::Owned(out)
     }
 
     /// Forward without gradients, in chunks: (means `[B, 12]`, values `[B]`).
@@ -252,7 +254,7 @@ impl Ppo {
         // Inputs, normalised with the statistics the behaviour policy used.
         let od = self.obs_dim();
         let raw_obs = self.actor_input(&batch.obs);
-        let mut obs = raw_obs.clone();
+        let mut obs = raw_obs.to_vec();
         let mut prv = batch.privileged.clone();
         let mut last_prv = batch.last_privileged.clone();
         if cfg.normalize_observations {
