@@ -134,6 +134,8 @@ pub struct TableOptions {
     pub plot: Option<std::path::PathBuf>,
     /// `K/N`.
     pub shard: Option<String>,
+    /// Only these skills' rows (overrides `table.skills` when not empty).
+    pub skills: Vec<String>,
     /// The shard file.
     pub out: Option<std::path::PathBuf>,
     /// Shard files to merge.
@@ -149,7 +151,11 @@ fn parse_shard(s: &str) -> Result<(usize, usize)> {
 /// `gallop eval --table`: runs (or merges) the table, prints it, writes the files asked for.
 pub fn table(config: Option<&Path>, policies: &[std::path::PathBuf], seed: u64, opt: &TableOptions) -> Result<()> {
     use crate::table;
-    let cfg = GallopConfig::load(config)?;
+    let mut cfg = GallopConfig::load(config)?;
+    if !opt.skills.is_empty() {
+        cfg.table.skills = opt.skills.clone();
+        cfg.table.validate().map_err(|e| anyhow::anyhow!("--skill: {e}"))?;
+    }
     let started = std::time::Instant::now();
     let run = if !opt.merge.is_empty() {
         anyhow::ensure!(policies.is_empty() && opt.shard.is_none(), "--merge combines shard files: give no --policy or --shard with it");

@@ -366,11 +366,15 @@ struct TableArgs {
     /// Table: combine these shard files (instead of running).
     #[arg(long, num_args = 1..)]
     merge: Vec<PathBuf>,
+    /// Table: run only this skill's rows (the paper's name, e.g. "Crawl"; repeat for
+    /// several). Overrides `table.skills`.
+    #[arg(long)]
+    skill: Vec<String>,
 }
 
 impl From<TableArgs> for eval::TableOptions {
     fn from(t: TableArgs) -> Self {
-        Self { robots: t.robots, paper: t.paper, json: t.json, csv: t.csv, plot: t.plot, shard: t.shard, out: t.out, merge: t.merge }
+        Self { robots: t.robots, paper: t.paper, json: t.json, csv: t.csv, plot: t.plot, shard: t.shard, out: t.out, merge: t.merge, skills: t.skill }
     }
 }
 

@@ -51,6 +51,9 @@ pub struct TableConfig {
     pub camera_offset_max: f32,
     /// Camera-offset Traversal: its terrain. Default "stairs_up".
     pub camera_offset_terrain: String,
+    /// The skills (rows, by the paper's names, e.g. "Crawl") to run; empty runs every row.
+    /// `eval --table --skill NAME` sets it. Default empty.
+    pub skills: Vec<String>,
 }
 
 impl Default for TableConfig {
@@ -66,6 +69,7 @@ impl Default for TableConfig {
             overhang_clearance: [0.45, 0.2],
             camera_offset_max: 0.2,
             camera_offset_terrain: "stairs_up".into(),
+            skills: Vec::new(),
         }
     }
 }
@@ -81,6 +85,14 @@ impl TableConfig {
         }
         if !gallop_actor::terrain::TERRAIN_TYPES.contains(&self.camera_offset_terrain.as_str()) {
             return Err(format!("table.camera_offset_terrain: unknown terrain {:?}", self.camera_offset_terrain));
+        }
+        let known = all_rows(self);
+        for s in &self.skills {
+            if !known.iter().any(|r| r.skill.eq_ignore_ascii_case(s)) {
+                let mut names: Vec<_> = known.iter().map(|r| r.skill).collect();
+                names.dedup();
+                return Err(format!("table.skills: unknown skill {s:?} (known: {})", names.join(", ")));
+            }
         }
         Ok(())
     }
@@ -106,18 +118,30 @@ pub struct Row {
     pub direction: &'static str,
     /// Terrain type of its tiles.
     pub terrain: String,
+    /// Its place in the paper's table: a unit's seed comes from it, so a row scores the
+    /// same whether or not `skills` leaves the others out.
+    pub index: usize,
     dirs: &'static [&'static str],
     variant: Variant,
 }
 
-/// The rows, in the paper's order.
+/// The rows the config selects (`skills`; all when empty), in the paper's order.
 pub fn rows(tc: &TableConfig) -> Vec<Row> {
-    let row = |skill, direction, terrain: &str, dirs, variant| Row { skill, direction, terrain: terrain.to_string(), dirs, variant };
+    let mut rows = all_rows(tc);
+    if !tc.skills.is_empty() {
+        rows.retain(|r| tc.skills.iter().any(|s| r.skill.eq_ignore_ascii_case(s)));
+    }
+    rows
+}
+
+/// Every row of the paper's table, in its order.
+fn all_rows(tc: &TableConfig) -> Vec<Row> {
+    let row = |skill, direction, terrain: &str, dirs, variant| Row { skill, direction, terrain: terrain.to_string(), index: 0, dirs, variant };
     const FWD: &[&str] = &["forward"];
     const LAT: &[&str] = &["left", "right"];
     const BWD: &[&str] = &["backward"];
     const OMNI: &[&str] = &["forward", "backward", "left", "right"];
-    vec![
+    let mut rows = vec![
         row("High Jump", "forward", "platform", FWD, Variant::Nominal),
         row("Long Jump", "forward", "gap", FWD, Variant::Nominal),
         row("Stairs Traversal", "forward", "stairs_up", FWD, Variant::Nominal),
@@ -128,7 +152,11 @@ pub fn rows(tc: &TableConfig) -> Vec<Row> {
         row("Crawl", "backward", "overhang", BWD, Variant::Nominal),
         row("Blind Crawl", "omnidirectional", "overhang", OMNI, Variant::Blind),
         row("Camera-offset Traversal", "forward", &tc.camera_offset_terrain, FWD, Variant::Offset),
-    ]
+    ];
+    for (i, r) in rows.iter_mut().enumerate() {
+        r.index = i;
+    }
+    rows
 }
 
 /// How one robot's episode ended (or that it has not).
@@ -385,9 +413,9 @@ pub fn load_policies(paths: &[PathBuf]) -> Result<Vec<(String, Vec<u8>, String)>
 /// The units (row, policy, level) a run (or shard) does, in order.
 pub fn plan(tc: &TableConfig, policies: usize, robots: usize, shard: Option<(usize, usize)>) -> Vec<(usize, usize, usize)> {
     let mut units = Vec::new();
-    for ri in 0..rows(tc).len() {
+    for (ri, row) in rows(tc).iter().enumerate() {
         for l in 0..tc.levels {
-            if robots_at(robots, tc.levels, l) == 0 || shard.is_some_and(|(k, n)| (ri * tc.levels + l) % n != k) {
+            if robots_at(robots, tc.levels, l) == 0 || shard.is_some_and(|(k, n)| (row.index * tc.levels + l) % n != k) {
                 continue;
             }
             units.extend((0..policies).map(|pi| (ri, pi, l)));
@@ -417,7 +445,7 @@ pub fn run(cfg: &GallopConfig, policies: &[(String, Vec<u8>, String)], robots: u
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(&(ri, pi, l)) = units.get(i) else { break };
-                    let r = run_unit(cfg, &model, &rows[ri], l, robots_at(robots, tc.levels, l), &policies[pi].1, unit_seed(seed, ri, l));
+                    let r = run_unit(cfg, &model, &rows[ri], l, robots_at(robots, tc.levels, l), &policies[pi].1, unit_seed(seed, rows[ri].index, l));
                     results.lock().expect("results lock")[i] = Some(r);
                     progress(done.fetch_add(1, Ordering::Relaxed) + 1, units.len());
                 }
@@ -535,11 +563,11 @@ pub struct ReferenceRow {
     pub success: f64,
 }
 
-/// Loads `--paper FILE`; every entry must name a row.
+/// Loads `--paper FILE`; every entry must name a row of the paper's table (run or not).
 pub fn load_reference(path: &Path, tc: &TableConfig) -> Result<Reference> {
     let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
     let r: Reference = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    let known = rows(tc);
+    let known = all_rows(tc);
     for (i, e) in r.row.iter().enumerate() {
         ensure!(known.iter().any(|k| k.skill == e.skill && k.direction == e.direction), "{}: row[{i}]: no row {:?} / {:?} (rows: {})", path.display(), e.skill, e.direction, known.iter().map(|k| format!("{} / {}", k.skill, k.direction)).collect::<Vec<_>>().join(", "));
         ensure!((0.0..=1.0).contains(&e.success), "{}: row[{i}].success must be in [0, 1]", path.display());
@@ -736,6 +764,19 @@ mod tests {
         let z: Vec<f32> = (0..2 * d).flat_map(|k| (0..d).map(move |c| if c == k / 2 { if k % 2 == 0 { 1.0 } else { -1.0 } } else { 0.0 })).collect();
         spread.add(&z, 0..2 * d);
         assert!((spread.collapse() - 1.0 / (d as f64).sqrt()).abs() < 1e-9, "{}", spread.collapse());
+    }
+
+    #[test]
+    fn skills_select_their_rows_and_an_unknown_one_is_refused() {
+        let mut tc = TableConfig { skills: vec!["crawl".into()], ..TableConfig::default() };
+        assert!(tc.validate().is_ok());
+        let picked: Vec<_> = rows(&tc).iter().map(|r| (r.skill, r.direction)).collect();
+        assert_eq!(picked, [("Crawl", "forward"), ("Crawl", "lateral"), ("Crawl", "backward")], "Blind Crawl is its own skill");
+        assert_eq!(plan(&tc, 2, 100, None).len(), 3 * 10 * 2);
+        assert_eq!(rows(&TableConfig::default()).len(), 10);
+        tc.skills = vec!["Crawling".into()];
+        let e = tc.validate().unwrap_err();
+        assert!(e.contains("table.skills") && e.contains("\"Crawling\"") && e.contains("Blind Crawl"), "{e}");
     }
 
     #[test]

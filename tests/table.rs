@@ -1,6 +1,7 @@
 //! `gallop eval --table` end to end: every row of the paper's layout is there for every
 //! policy, a policy that stands still scores 0 everywhere, the same seed gives the same table,
-//! shards merge into the unsharded table, and the JSON, CSV, PNG and reference column are
+//! shards merge into the unsharded table, one skill's rows alone score as in the whole
+//! table, and the JSON, CSV, PNG and reference column are
 //! written.
 mod common;
 use common::gallop;
@@ -65,6 +66,11 @@ fn table_has_every_row_is_deterministic_and_shards_merge() {
         v
     };
     assert_eq!(strip("a.json"), strip("b.json"), "same seed, same table");
+    // One skill's rows alone score as they do in the whole table.
+    table(d, &["--skill", "Crawl", "--json", &p("c.json")]);
+    let (whole, crawl) = (strip("b.json"), strip("c.json"));
+    let in_whole: Vec<_> = whole["rows"].as_array().unwrap().iter().filter(|r| r["skill"] == "Crawl").cloned().collect();
+    assert_eq!(crawl["rows"].as_array().unwrap(), &in_whole, "--skill Crawl: its three rows, as in the whole table");
     table(d, &["--shard", "0/3", "--out", &p("s0.json")]);
     table(d, &["--shard", "1/3", "--out", &p("s1.json")]);
     table(d, &["--shard", "2/3", "--out", &p("s2.json")]);
