@@ -174,7 +174,13 @@ pub fn line_chart(path: &Path, title: &str, xlabel: &str, panels: &[(String, [f6
     let mut c = Canvas::new(w, h);
     let ink = [30, 30, 30];
     c.text(10, 10, title, s, ink);
-    let x_max = panels.iter().flat_map(|p| p.2.iter()).flat_map(|l| l.points.iter().map(|q| q.0)).fold(1.0f64, f64::max);
+    let xs = || panels.iter().flat_map(|p| p.2.iter()).flat_map(|l| l.points.iter().map(|q| q.0));
+    // A run resumed from another starts its axis at its own first iteration.
+    let x_max = xs().fold(1.0f64, f64::max);
+    let x_min = match xs().fold(f64::INFINITY, f64::min) {
+        m if m <= 1.0 || m >= x_max => 0.0,
+        m => m.floor(),
+    };
     for (pi, (name, [lo, hi], lines)) in panels.iter().enumerate() {
         let y0 = 40 + pi * (panel_h + 50) + 20;
         c.text(left, y0 - 18, name, s, ink);
@@ -188,7 +194,7 @@ pub fn line_chart(path: &Path, title: &str, xlabel: &str, panels: &[(String, [f6
         for (li, line) in lines.iter().enumerate() {
             let rgb = PALETTE[li % PALETTE.len()];
             let px = |(x, y): (f64, f64)| -> (usize, usize) {
-                let fx = (x / x_max).clamp(0.0, 1.0);
+                let fx = ((x - x_min) / (x_max - x_min)).clamp(0.0, 1.0);
                 let fy = ((y - lo) / span).clamp(0.0, 1.0);
                 (left + (fx * (plot_w - 1) as f64) as usize, y0 + panel_h - (fy * panel_h as f64) as usize)
             };
@@ -207,7 +213,7 @@ pub fn line_chart(path: &Path, title: &str, xlabel: &str, panels: &[(String, [f6
             c.text(left + plot_w + 32, ly + 2, &line.name, 1, ink);
         }
     }
-    c.text(left + plot_w / 2 - 40, h - 24, &format!("{xlabel} (0-{x_max:.0})"), s, ink);
+    c.text(left + plot_w / 2 - 40, h - 24, &format!("{xlabel} ({x_min:.0}-{x_max:.0})"), s, ink);
     write_png(path, &c)
 }
 
