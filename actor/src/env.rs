@@ -256,9 +256,8 @@ struct EnvSlot {
     prev_target: [f32; NUM_JOINTS],
     push_timer: u32,
     sensors: Option<SensorSlot>,
-    /// Per foot: seconds since it last touched the ground, and whether it touched last step.
-    air_time: [f32; 4],
-    foot_contact: [bool; 4],
+    /// Per foot: time in the air and on the ground (the air-time and gait terms).
+    feet: reward::FeetClock,
     /// The last step's reward terms ([`TERM_NAMES`] order) and, if it ended the episode,
     /// the cause (recordings read them).
     terms: [f32; TERM_NAMES.len()],
@@ -390,8 +389,7 @@ impl VecEnv {
                 heading: None,
                 dynamics: nominal,
                 prev_target: default_q,
-                air_time: [0.0; 4],
-                foot_contact: [false; 4],
+                feet: reward::FeetClock::standing(),
                 terms: [0.0; TERM_NAMES.len()],
                 ended: None,
                 push_timer: 0,
@@ -635,8 +633,7 @@ impl VecEnv {
         s.ret = 0.0;
         s.cmd_timer = 0;
         s.dq_prev = p.dq;
-        s.air_time = [0.0; 4];
-        s.foot_contact = [true; 4];
+        s.feet = reward::FeetClock::standing();
         let f = s.obs.frame(&p, s.command, &s.actions[0]);
         s.obs.reset(&f);
         if let Some(ss) = &mut self.slots[r].sensors {
@@ -771,7 +768,8 @@ impl VecEnv {
             let base_contact = h.torso.iter().any(|&c| self.world.touches_ground(c));
             let contact: [bool; 4] = std::array::from_fn(|k| self.world.touches_ground(h.feet[k]));
             let s = &mut self.slots[r];
-            let air = reward::step_air_times(&mut s.air_time, &mut s.foot_contact, contact, self.control_dt, self.cfg.rewards.feet_air_time_threshold);
+            let air = s.feet.step(contact, self.control_dt, weights.feet_air_time_threshold);
+            let gait = if weights.feet_gait != 0.0 { s.feet.trot(weights.feet_gait_std, weights.feet_gait_max_err) } else { 0.0 };
             let s = &self.slots[r];
             let height = st.pos.z - s.start.z + self.cfg.init_height;
             let inputs = RewardInputs {
@@ -785,6 +783,7 @@ impl VecEnv {
                 actions: [&s.actions[0], &s.actions[1], &s.actions[2]],
                 collisions,
                 feet_air_time: air,
+                feet_gait: gait,
                 base_height: height,
             };
             let terms = reward::terms(&inputs, &weights, self.control_dt);

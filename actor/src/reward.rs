@@ -30,6 +30,9 @@ pub struct RewardInputs<'a> {
     /// Σ over the feet that touched down this step of (air time - threshold) (legged_gym's
     /// `feet_air_time` before the command gate; the env tracks the air times).
     pub feet_air_time: f32,
+    /// [`FeetClock::trot`] of this step: how much the feet move as a trot (1: diagonal pairs
+    /// lift and land together, alternating; near 0 standing or out of phase).
+    pub feet_gait: f32,
     /// Height of the base above the ground at its episode's start point.
     pub base_height: f32,
 }
@@ -72,6 +75,16 @@ pub struct RewardWeights {
     pub base_height: f32,
     /// The height `base_height` asks for, in metres. Default 0.32.
     pub base_height_target: f32,
+    /// [`FeetClock::trot`] while the horizontal command is above 0.1 m/s: the diagonal pairs
+    /// (FL + HR, FR + HL) in phase and the two pairs in antiphase. The Lite3's official
+    /// IsaacLab trainer weighs its `feet_gait` 0.5 (against 4.0 for tracking) on the same
+    /// pairs. Not a PIE term. Default 0.
+    pub feet_gait: f32,
+    /// The gait term's tolerance: each factor is exp(-Σ err^2 / this), err in seconds.
+    /// Default 0.1.
+    pub feet_gait_std: f32,
+    /// A timing error counts up to this many seconds. Default 0.2.
+    pub feet_gait_max_err: f32,
 }
 
 impl Default for RewardWeights {
@@ -91,12 +104,15 @@ impl Default for RewardWeights {
             feet_air_time_threshold: 0.5,
             base_height: 0.0,
             base_height_target: 0.32,
+            feet_gait: 0.0,
+            feet_gait_std: 0.1,
+            feet_gait_max_err: 0.2,
         }
     }
 }
 
 /// Term names, in the order [`terms`] returns them.
-pub const TERM_NAMES: [&str; 12] = [
+pub const TERM_NAMES: [&str; 13] = [
     "tracking_lin_vel",
     "tracking_ang_vel",
     "lin_vel_z",
@@ -109,6 +125,7 @@ pub const TERM_NAMES: [&str; 12] = [
     "smoothness",
     "feet_air_time",
     "base_height",
+    "feet_gait",
 ];
 
 /// The tracking error's sharpness: exp(-err^2 / σ) with σ = 0.25.
@@ -159,26 +176,69 @@ pub fn smoothness(i: &RewardInputs) -> f32 {
     (0..12).map(|k| sq(i.actions[0][k] - 2.0 * i.actions[1][k] + i.actions[2][k])).sum()
 }
 
-/// Advances the per-foot air times by one policy step of `dt` given this step's foot
-/// contacts; returns Σ over touchdowns of (air time - `threshold`), the input of
-/// [`feet_air_time`]. legged_gym's rule: a touchdown is contact now or at the last step
-/// (contacts flicker on hard ground) after time in the air.
-pub fn step_air_times(air: &mut [f32; 4], last_contact: &mut [bool; 4], contact: [bool; 4], dt: f32, threshold: f32) -> f32 {
-    let mut sum = 0.0;
-    for k in 0..4 {
-        let touch = contact[k] || last_contact[k];
-        if touch && air[k] > 0.0 {
-            sum += air[k] + dt - threshold;
-        }
-        air[k] = if touch { 0.0 } else { air[k] + dt };
-        last_contact[k] = contact[k];
+/// Each foot's time in the air and on the ground, advanced once per policy step.
+/// legged_gym's rule: a foot touches when in contact now or at the last step (contacts flicker
+/// on hard ground).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeetClock {
+    /// Seconds since the foot last touched (0 while it touches).
+    pub air: [f32; 4],
+    /// Seconds since the foot touched down (0 while it is in the air).
+    pub stance: [f32; 4],
+    last_contact: [bool; 4],
+}
+
+/// The trot's diagonal pairs (FL + HR, FR + HL) in the Lite3's leg order FL, FR, HL, HR.
+pub const TROT_PAIRS: [[usize; 2]; 2] = [[0, 3], [1, 2]];
+
+impl FeetClock {
+    /// All four feet on the ground (a reset: a second of stance, so a robot that stands on
+    /// after it does not score as a trot's touchdown).
+    pub fn standing() -> Self {
+        Self { air: [0.0; 4], stance: [1.0; 4], last_contact: [true; 4] }
     }
-    sum
+
+    /// Advances by one policy step of `dt` given this step's foot contacts; returns Σ over
+    /// touchdowns of (air time - `threshold`), the input of [`feet_air_time`].
+    pub fn step(&mut self, contact: [bool; 4], dt: f32, threshold: f32) -> f32 {
+        let mut sum = 0.0;
+        for k in 0..4 {
+            let touch = contact[k] || self.last_contact[k];
+            if touch && self.air[k] > 0.0 {
+                sum += self.air[k] + dt - threshold;
+            }
+            self.air[k] = if touch { 0.0 } else { self.air[k] + dt };
+            self.stance[k] = if touch { self.stance[k] + dt } else { 0.0 };
+            self.last_contact[k] = contact[k];
+        }
+        sum
+    }
+
+    /// How much the feet move as a trot, in (0, 1]: the product of exp(-e / `std`) over
+    /// the two diagonal pairs in sync (e: the squared differences of their air times and of
+    /// their stance times) and the four cross-pair couples out of phase (e: the squared
+    /// differences between one foot's air time and the other's stance time), each squared
+    /// error capped at `max_err`^2. A robot standing still scores exp(-8 max_err^2 / std).
+    pub fn trot(&self, std: f32, max_err: f32) -> f32 {
+        let cap = max_err * max_err;
+        let e = |x: f32, y: f32| sq(x - y).min(cap);
+        let (a, s) = (&self.air, &self.stance);
+        let sync = |[i, j]: [usize; 2]| e(a[i], a[j]) + e(s[i], s[j]);
+        let anti = |i: usize, j: usize| e(a[i], s[j]) + e(s[i], a[j]);
+        let [p, q] = TROT_PAIRS;
+        let err = sync(p) + sync(q) + anti(p[0], q[0]) + anti(p[0], q[1]) + anti(p[1], q[0]) + anti(p[1], q[1]);
+        (-err / std).exp()
+    }
 }
 
 /// Touchdowns after more than half a second in the air, gated on a moving command.
 pub fn feet_air_time(i: &RewardInputs) -> f32 {
     if (i.command[0] * i.command[0] + i.command[1] * i.command[1]).sqrt() > 0.1 { i.feet_air_time } else { 0.0 }
+}
+
+/// The trot score, gated on a moving command like [`feet_air_time`].
+pub fn feet_gait(i: &RewardInputs) -> f32 {
+    if (i.command[0] * i.command[0] + i.command[1] * i.command[1]).sqrt() > 0.1 { i.feet_gait } else { 0.0 }
 }
 
 /// Squared distance of the base from its target height.
@@ -187,7 +247,7 @@ pub fn base_height(i: &RewardInputs, target: f32) -> f32 {
 }
 
 /// Every term, already multiplied by its weight and `dt`, in [`TERM_NAMES`] order.
-pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 12] {
+pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 13] {
     [
         w.tracking_lin_vel * tracking_lin_vel(i),
         w.tracking_ang_vel * tracking_ang_vel(i),
@@ -201,6 +261,7 @@ pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 12] {
         w.smoothness * smoothness(i),
         w.feet_air_time * feet_air_time(i),
         w.base_height * base_height(i, w.base_height_target),
+        w.feet_gait * feet_gait(i),
     ]
     .map(|t| t * dt)
 }
@@ -223,6 +284,7 @@ mod tests {
             actions: [&z, &z, &z],
             collisions: 0,
             feet_air_time: 0.0,
+            feet_gait: 0.0,
             base_height: 0.2,
         };
         let t = terms(&i, &RewardWeights::default(), 0.02);
@@ -242,25 +304,70 @@ mod tests {
 
     #[test]
     fn air_time_pays_at_touchdown() {
-        let (mut air, mut last) = ([0.0f32; 4], [true; 4]);
+        let mut c = FeetClock::standing();
         // Foot 0 lifts: one step still counts as contact (the filter), then 35 steps in the air.
-        assert_eq!(step_air_times(&mut air, &mut last, [false, true, true, true], 0.02, 0.5), 0.0);
-        assert_eq!(air[0], 0.0);
+        assert_eq!(c.step([false, true, true, true], 0.02, 0.5), 0.0);
+        assert_eq!(c.air[0], 0.0);
         for _ in 0..35 {
-            assert_eq!(step_air_times(&mut air, &mut last, [false, true, true, true], 0.02, 0.5), 0.0);
+            assert_eq!(c.step([false, true, true, true], 0.02, 0.5), 0.0);
         }
-        assert!((air[0] - 0.7).abs() < 1e-5);
+        assert!((c.air[0] - 0.7).abs() < 1e-5);
+        assert_eq!(c.stance[0], 0.0);
         // Touchdown: 0.7 + 0.02 - 0.5 paid once, then the clock is back at zero.
-        let r = step_air_times(&mut air, &mut last, [true; 4], 0.02, 0.5);
+        let r = c.step([true; 4], 0.02, 0.5);
         assert!((r - 0.22).abs() < 1e-5, "{r}");
-        assert_eq!(air, [0.0; 4]);
-        assert_eq!(step_air_times(&mut air, &mut last, [true; 4], 0.02, 0.5), 0.0);
+        assert_eq!(c.air, [0.0; 4]);
+        assert_eq!(c.step([true; 4], 0.02, 0.5), 0.0);
+        assert!((c.stance[0] - 0.04).abs() < 1e-6);
         // A 0.2 s swing costs at legged_gym's threshold and pays at 0.15 s.
         let swing = |threshold| {
-            let (mut air, mut last) = ([0.0f32; 4], [true; 4]);
-            (0..11).for_each(|_| _ = step_air_times(&mut air, &mut last, [false, true, true, true], 0.02, threshold));
-            step_air_times(&mut air, &mut last, [true; 4], 0.02, threshold)
+            let mut c = FeetClock::standing();
+            (0..11).for_each(|_| _ = c.step([false, true, true, true], 0.02, threshold));
+            c.step([true; 4], 0.02, threshold)
         };
         assert!((swing(0.5) - -0.28).abs() < 1e-5 && (swing(0.15) - 0.07).abs() < 1e-5, "{} {}", swing(0.5), swing(0.15));
+    }
+
+    /// Runs a gait of 0.2 s half-cycles for 2 s: `pattern(half)` gives the contacts.
+    fn gait_score(pattern: impl Fn(usize) -> [bool; 4]) -> f32 {
+        let mut c = FeetClock::standing();
+        let mut scores = Vec::new();
+        for step in 0..100 {
+            c.step(pattern(step / 10), 0.02, 0.25);
+            scores.push(c.trot(0.1, 0.2));
+        }
+        scores[50..].iter().sum::<f32>() / 50.0
+    }
+
+    #[test]
+    fn a_trot_scores_high_and_standing_pacing_or_bounding_low() {
+        let trot = gait_score(|h| if h % 2 == 0 { [false, true, true, false] } else { [true, false, false, true] });
+        let pace = gait_score(|h| if h % 2 == 0 { [false, true, false, true] } else { [true, false, true, false] });
+        let bound = gait_score(|h| if h % 2 == 0 { [false, false, true, true] } else { [true, true, false, false] });
+        let stand = gait_score(|_| [true; 4]);
+        assert!(trot > 0.5, "trot {trot}");
+        assert!(pace < 0.05 && bound < 0.05, "pace {pace} bound {bound}");
+        // Standing: exp(-8 x 0.2^2 / 0.1).
+        assert!((stand - (-3.2f32).exp()).abs() < 1e-5, "stand {stand}");
+        assert!(trot > 10.0 * stand);
+        // Gated on a moving command, weighted and scaled by dt like every term.
+        let z = [0.0; 12];
+        let i = RewardInputs {
+            command: [0.5, 0.0, 0.0],
+            lin_vel_b: [0.0; 3],
+            ang_vel_b: [0.0; 3],
+            gravity_b: [0.0, 0.0, -1.0],
+            joint_acc: &z,
+            joint_vel: &z,
+            torques: &z,
+            actions: [&z, &z, &z],
+            collisions: 0,
+            feet_air_time: 0.0,
+            feet_gait: 0.8,
+            base_height: 0.32,
+        };
+        let w = RewardWeights { feet_gait: 0.5, ..Default::default() };
+        assert!((terms(&i, &w, 0.02)[12] - 0.5 * 0.8 * 0.02).abs() < 1e-7);
+        assert_eq!(terms(&RewardInputs { command: [0.05, 0.0, 0.5], ..i }, &w, 0.02)[12], 0.0);
     }
 }
