@@ -233,12 +233,17 @@ impl FeetClock {
 
 /// Touchdowns after more than half a second in the air, gated on a moving command.
 pub fn feet_air_time(i: &RewardInputs) -> f32 {
-    if (i.command[0] * i.command[0] + i.command[1] * i.command[1]).sqrt() > 0.1 { i.feet_air_time } else { 0.0 }
+    if moving(i) { i.feet_air_time } else { 0.0 }
+}
+
+/// The horizontal command asks for more than 0.1 m/s (the gate of the gait terms).
+fn moving(i: &RewardInputs) -> bool {
+    i.command[0].hypot(i.command[1]) > 0.1
 }
 
 /// The trot score, gated on a moving command like [`feet_air_time`].
 pub fn feet_gait(i: &RewardInputs) -> f32 {
-    if (i.command[0] * i.command[0] + i.command[1] * i.command[1]).sqrt() > 0.1 { i.feet_gait } else { 0.0 }
+    if moving(i) { i.feet_gait } else { 0.0 }
 }
 
 /// Squared distance of the base from its target height.
@@ -270,23 +275,28 @@ pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 13] {
 mod tests {
     use super::*;
 
-    #[test]
-    fn perfect_tracking_earns_the_maximum() {
-        let z = [0.0; 12];
-        let i = RewardInputs {
-            command: [1.0, 0.0, 0.5],
-            lin_vel_b: [1.0, 0.0, 0.0],
-            ang_vel_b: [0.0, 0.0, 0.5],
+    /// A robot standing level at the target height, every joint still, no command.
+    fn at_rest(z: &[f32; 12]) -> RewardInputs<'_> {
+        RewardInputs {
+            command: [0.0; 3],
+            lin_vel_b: [0.0; 3],
+            ang_vel_b: [0.0; 3],
             gravity_b: [0.0, 0.0, -1.0],
-            joint_acc: &z,
-            joint_vel: &z,
-            torques: &z,
-            actions: [&z, &z, &z],
+            joint_acc: z,
+            joint_vel: z,
+            torques: z,
+            actions: [z, z, z],
             collisions: 0,
             feet_air_time: 0.0,
             feet_gait: 0.0,
-            base_height: 0.2,
-        };
+            base_height: 0.32,
+        }
+    }
+
+    #[test]
+    fn perfect_tracking_earns_the_maximum() {
+        let z = [0.0; 12];
+        let i = RewardInputs { command: [1.0, 0.0, 0.5], lin_vel_b: [1.0, 0.0, 0.0], ang_vel_b: [0.0, 0.0, 0.5], base_height: 0.2, ..at_rest(&z) };
         let t = terms(&i, &RewardWeights::default(), 0.02);
         assert!((t[0] - 1.5 * 0.02).abs() < 1e-6);
         assert!((t[1] - 0.5 * 0.02).abs() < 1e-6);
@@ -353,20 +363,7 @@ mod tests {
         assert!(trot > 10.0 * stand);
         // Gated on a moving command, weighted and scaled by dt like every term.
         let z = [0.0; 12];
-        let i = RewardInputs {
-            command: [0.5, 0.0, 0.0],
-            lin_vel_b: [0.0; 3],
-            ang_vel_b: [0.0; 3],
-            gravity_b: [0.0, 0.0, -1.0],
-            joint_acc: &z,
-            joint_vel: &z,
-            torques: &z,
-            actions: [&z, &z, &z],
-            collisions: 0,
-            feet_air_time: 0.0,
-            feet_gait: 0.8,
-            base_height: 0.32,
-        };
+        let i = RewardInputs { command: [0.5, 0.0, 0.0], feet_gait: 0.8, ..at_rest(&z) };
         let w = RewardWeights { feet_gait: 0.5, ..Default::default() };
         assert!((terms(&i, &w, 0.02)[12] - 0.5 * 0.8 * 0.02).abs() < 1e-7);
         assert_eq!(terms(&RewardInputs { command: [0.05, 0.0, 0.5], ..i }, &w, 0.02)[12], 0.0);
