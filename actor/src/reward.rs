@@ -231,7 +231,7 @@ impl FeetClock {
     }
 }
 
-/// Touchdowns after more than half a second in the air, gated on a moving command.
+/// Touchdowns after more than `feet_air_time_threshold` in the air, gated on a moving command.
 pub fn feet_air_time(i: &RewardInputs) -> f32 {
     if moving(i) { i.feet_air_time } else { 0.0 }
 }
