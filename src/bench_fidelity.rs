@@ -223,6 +223,8 @@ fn difference(a: &[Sample], r: &[Sample]) -> Difference {
 /// The Gallop variants the bench compares: the config's physics and one change each.
 pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
     let control = base.dt * base.decimation as f32;
+    // The other of the two budgets in question: the Lite3 trainer's 4, or the cheaper 2.
+    let other_budget = if base.solver_iterations >= 4 { 2 } else { 4 };
     vec![
         (
             format!(
@@ -251,9 +253,9 @@ pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
             },
         ),
         (
-            "gallop, 4 solver iterations".into(),
+            format!("gallop, {other_budget} solver iterations"),
             SimConfig {
-                solver_iterations: 4,
+                solver_iterations: other_budget,
                 ..base.clone()
             },
         ),

@@ -24,8 +24,12 @@ pub struct SimConfig {
     pub kp: f32,
     /// Joint damping kd (N m s / rad). Default 1.
     pub kd: f32,
-    /// Solver iterations per physics step (rapier's TGS substeps). Default 2: 4 -> 2 is
-    /// 1.3x the env-steps/s, and the robot stands and walks the same (the sim tests).
+    /// Solver iterations per physics step (rapier's TGS substeps). Default 2, the cheap
+    /// budget the small test configs use (~1.35x the env-steps/s of 4, `gallop bench
+    /// fidelity`). The presets set 4, the Lite3 official trainer's (PhysX, 4 position
+    /// iterations): at 2 the joints' and feet's velocity solve is left unconverged, the
+    /// official policy fell in 24 of 115 episodes against 2 of 101 at 4, and the flat
+    /// preset needed more samples to walk (README, sim fidelity).
     pub solver_iterations: usize,
     /// Ground friction coefficient. Default 1.0.
     pub friction: f32,
