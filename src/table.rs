@@ -789,6 +789,18 @@ mod tests {
     }
 
     #[test]
+    fn a_shard_file_keeps_every_bit_of_its_cells() {
+        // serde_json's default float parser is off by an ulp on about one decimal in ten
+        // (this value among them): merged shards then differed from the unsharded table in
+        // the last digit. The workspace builds it with `float_roundtrip`.
+        let x = 0.0009200217987060547_f64;
+        let cell = Cell { progress_sum: x, z_c: Some(ZcMoments { n: 3, sum: vec![x / 3.0], sq: vec![x * x] }), ..Default::default() };
+        let back: Cell = serde_json::from_str(&serde_json::to_string(&cell).unwrap()).unwrap();
+        assert_eq!(back.progress_sum.to_bits(), x.to_bits());
+        assert_eq!(back, cell);
+    }
+
+    #[test]
     fn summaries_split_the_harder_half() {
         let cell = |l: usize, s: u32| Some(Cell { difficulty: l as f32 / 3.0, robots: 10, successes: s, progress_sum: s as f64, ..Default::default() });
         let sum = summarise(&[cell(0, 10), cell(1, 6), cell(2, 2), cell(3, 0)]);

@@ -24,12 +24,11 @@ pub struct SimConfig {
     pub kp: f32,
     /// Joint damping kd (N m s / rad). Default 1.
     pub kd: f32,
-    /// Solver iterations per physics step (rapier's TGS substeps). Default 2, the cheap
-    /// budget the small test configs use (~1.35x the env-steps/s of 4, `gallop bench
-    /// fidelity`). The presets set 4, the Lite3 official trainer's (PhysX, 4 position
-    /// iterations): at 2 the joints' and feet's velocity solve is left unconverged, the
-    /// official policy fell in 24 of 115 episodes against 2 of 101 at 4, and the flat
-    /// preset needed more samples to walk (README, sim fidelity).
+    /// Solver iterations per physics step (rapier's TGS substeps). Default 4, the Lite3
+    /// official trainer's (PhysX, 4 position iterations): at 2 (~1.35x the env-steps/s,
+    /// `gallop bench fidelity`) the joints' and feet's velocity solve is left unconverged,
+    /// the official policy fell in 24 of 115 episodes against 2 of 101 at 4, and the flat
+    /// preset needed 1.25-1.9x the samples to walk (README, sim fidelity).
     pub solver_iterations: usize,
     /// Ground friction coefficient. Default 1.0.
     pub friction: f32,
@@ -71,7 +70,7 @@ pub struct SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 2, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into(), prediction_distance: 0.005, contact_recycling: false, pgs_iterations: 1, ground_contact_hz: 60.0 }
+        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 4, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into(), prediction_distance: 0.005, contact_recycling: false, pgs_iterations: 1, ground_contact_hz: 60.0 }
     }
 }
 
