@@ -28,7 +28,8 @@ pub struct SimConfig {
     /// official trainer's (PhysX, 4 position iterations): at 2 (~1.35x the env-steps/s,
     /// `gallop bench fidelity`) the joints' and feet's velocity solve is left unconverged,
     /// the official policy fell in 24 of 115 episodes against 2 of 101 at 4, and the flat
-    /// preset needed 1.25-1.9x the samples to walk (README, sim fidelity).
+    /// preset needed more samples to walk (median 6.93 M against 5.27 M over five seeds;
+    /// README, sim fidelity).
     pub solver_iterations: usize,
     /// Ground friction coefficient. Default 1.0.
     pub friction: f32,
