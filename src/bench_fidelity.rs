@@ -223,8 +223,16 @@ fn difference(a: &[Sample], r: &[Sample]) -> Difference {
 /// The Gallop variants the bench compares: the config's physics and one change each.
 pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
     let control = base.dt * base.decimation as f32;
-    // The other of the two budgets in question: the Lite3 trainer's 4, or the cheaper 2.
-    let other_budget = if base.solver_iterations >= 4 { 2 } else { 4 };
+    let at = |dt: f32| SimConfig { dt, decimation: (control / dt).round() as u32, ..base.clone() };
+    // The other rate in question: at the default 400 Hz, the 200 Hz and 4 iterations the
+    // presets had until 2026-12-22 (legged_gym's and the Lite3 trainer's rate); elsewhere 400 Hz.
+    let other_rate = if (base.dt - 0.0025).abs() < 1e-6 {
+        ("gallop, PD at 200 Hz, 4 iterations (the presets until 2026-12-22)".to_string(), SimConfig { solver_iterations: 4, pgs_iterations: 1, ..at(0.005) })
+    } else {
+        ("gallop, PD at 400 Hz (dt 0.0025)".to_string(), at(0.0025))
+    };
+    // The same solver work spent the other way: substeps instead of sweeps, or back.
+    let (iterations, sweeps) = if (base.solver_iterations, base.pgs_iterations) == (2, 1) { (1, 2) } else { (2, 1) };
     vec![
         (
             format!(
@@ -236,26 +244,13 @@ pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
             ),
             base.clone(),
         ),
+        other_rate,
+        ("gallop, PD at 1 kHz (dt 0.001)".into(), at(0.001)),
         (
-            "gallop, PD at 400 Hz (dt 0.0025)".into(),
+            format!("gallop, {iterations} solver iterations x {sweeps} PGS"),
             SimConfig {
-                dt: 0.0025,
-                decimation: (control / 0.0025).round() as u32,
-                ..base.clone()
-            },
-        ),
-        (
-            "gallop, PD at 1 kHz (dt 0.001)".into(),
-            SimConfig {
-                dt: 0.001,
-                decimation: (control / 0.001).round() as u32,
-                ..base.clone()
-            },
-        ),
-        (
-            format!("gallop, {other_budget} solver iterations"),
-            SimConfig {
-                solver_iterations: other_budget,
+                solver_iterations: iterations,
+                pgs_iterations: sweeps,
                 ..base.clone()
             },
         ),

@@ -4,8 +4,9 @@
 //! per-robot handles (13 bodies, 12 revolute impulse joints with limits). Joint targets go
 //! in through [`World::set_targets`]; each [`World::step_physics`] applies the drive law of
 //! the real Lite3, τ = kp (q* - q) - kd q̇ clamped to the URDF effort, as torques on both
-//! bodies of every joint ("pd" drive; explicit, stable while kd·dt/I < 2, which holds for
-//! kd ≤ ~1.5 at dt 0.005), or through rapier's force-based motors ("motor" drive). No globals.
+//! bodies of every joint ("pd" drive; explicit, stable while kd·dt/I < 2: at kd 1 the knee
+//! sits near that limit at dt 0.005 and at half of it at the default 0.0025), or through
+//! rapier's force-based motors ("motor" drive). No globals.
 use crate::robot::{RobotModel, Shape};
 use gallop_proto::obs_spec::NUM_JOINTS;
 use rapier3d::prelude::*;
@@ -16,20 +17,23 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimConfig {
-    /// Physics step in seconds. Default 0.005.
+    /// Physics step in seconds, and so the PD's rate. Default 0.0025 (400 Hz). The Lite3's
+    /// drive closes its loop at 20 kHz; at 200 Hz (0.005, legged_gym's and the Lite3
+    /// trainer's rate) kd·dt/I of the knee is about 2, the explicit PD's stability limit:
+    /// the joint torques of `gallop bench fidelity`'s scripted trajectories strayed 1.3-17x
+    /// further from MuJoCo's at 1 kHz than at 400 Hz (with 4 iterations at 200 Hz), and the
+    /// flat preset needed more samples to walk (README, sim fidelity).
     pub dt: f32,
-    /// Physics steps per policy step. Default 4 (50 Hz policy).
+    /// Physics steps per policy step. Default 8 (50 Hz policy at the default dt).
     pub decimation: u32,
     /// Joint stiffness kp (N m / rad). Default 30.
     pub kp: f32,
     /// Joint damping kd (N m s / rad). Default 1.
     pub kd: f32,
-    /// Solver iterations per physics step (rapier's TGS substeps). Default 4, the Lite3
-    /// official trainer's (PhysX, 4 position iterations): at 2 (~1.35x the env-steps/s,
-    /// `gallop bench fidelity`) the joints' and feet's velocity solve is left unconverged,
-    /// the official policy fell in 24 of 115 episodes against 2 of 101 at 4, and the flat
-    /// preset needed more samples to walk (median 6.93 M against 5.27 M over five seeds;
-    /// README, sim fidelity).
+    /// Solver iterations per physics step (rapier's TGS substeps). Default 2. At the default
+    /// 400 Hz that is enough: the official Lite3 policy fell in none of 100 episodes. At
+    /// 200 Hz it is not: there it fell in 24 of 115 at 2 iterations and 2 of 101 at 4
+    /// (README, sim fidelity).
     pub solver_iterations: usize,
     /// Ground friction coefficient. Default 1.0.
     pub friction: f32,
@@ -62,7 +66,9 @@ pub struct SimConfig {
     /// (1.03x the env-steps/s without it, `gallop bench sim`).
     pub contact_recycling: bool,
     /// rapier's PGS sweeps inside each solver iteration (`num_internal_pgs_iterations`).
-    /// Default 1.
+    /// Default 1. At 400 Hz, 1 iteration x 2 sweeps ran ~1.2x the env-steps/s of 2 x 1 with
+    /// the same fidelity (`gallop bench fidelity`), but the flat preset needed 2.03 M
+    /// samples to walk against 1.42 M (seed 14).
     pub pgs_iterations: usize,
     /// Natural frequency (Hz) of the contacts against fixed bodies (the ground and terrain):
     /// how fast the solver pushes a penetrating foot out. rapier's default 60.
@@ -71,7 +77,7 @@ pub struct SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { dt: 0.005, decimation: 4, kp: 30.0, kd: 1.0, solver_iterations: 4, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into(), prediction_distance: 0.005, contact_recycling: false, pgs_iterations: 1, ground_contact_hz: 60.0 }
+        Self { dt: 0.0025, decimation: 8, kp: 30.0, kd: 1.0, solver_iterations: 2, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into(), prediction_distance: 0.005, contact_recycling: false, pgs_iterations: 1, ground_contact_hz: 60.0 }
     }
 }
 
