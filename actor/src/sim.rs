@@ -20,7 +20,7 @@ pub struct SimConfig {
     /// Physics step in seconds, and so the PD's rate. Default 0.0025 (400 Hz). The Lite3's
     /// drive closes its loop at 20 kHz; at 200 Hz (0.005, legged_gym's and the Lite3
     /// trainer's rate) kd·dt/I of the knee is about 2, the explicit PD's stability limit:
-    /// the joint torques of `gallop bench fidelity`'s scripted trajectories strayed 1.3-17x
+    /// the joint torques of `gallop bench fidelity`'s scripted trajectories strayed 1.2-17x
     /// further from MuJoCo's at 1 kHz than at 400 Hz (with 4 iterations at 200 Hz), and the
     /// flat preset needed more samples to walk (README, sim fidelity).
     pub dt: f32,
