@@ -205,15 +205,19 @@ pub(crate) fn median(mut v: Vec<f64>) -> f64 {
 /// depth camera's resolution) the sensing section too.
 pub fn sim(robots: usize, steps: usize, repeats: usize, peer: bool, sensing_at: Option<[usize; 2]>) -> Result<()> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    println!("gallop bench sim: {robots} robots x {steps} policy steps (dt 0.005, decimation 4, kp 30, kd 1), one core, median of {repeats}");
+    let sim = SimConfig::default();
+    println!(
+        "gallop bench sim: {robots} robots x {steps} policy steps (dt {}, decimation {}, {} solver iterations, kp {}, kd {}), one core, median of {repeats}",
+        sim.dt, sim.decimation, sim.solver_iterations, sim.kp, sim.kd
+    );
     println!("{:<12} {:>16} {:>16} {:>8}", "terrain", "gallop (rapier)", "mujoco", "ratio");
     for (name, stairs) in [("flat", false), ("box-stairs", true)] {
         // Interleaved (ours, theirs, ours, ...): the machine's noise hits both sides alike.
         let (mut ours, mut theirs, mut ver) = (Vec::new(), Vec::new(), "-".to_string());
         for _ in 0..repeats {
-            ours.push(rust_side(&SimConfig::default(), robots, steps, stairs));
+            ours.push(rust_side(&sim, robots, steps, stairs));
             if peer {
-                let (r, v) = mujoco_side(root, &SimConfig::default(), robots, steps, stairs)?;
+                let (r, v) = mujoco_side(root, &sim, robots, steps, stairs)?;
                 theirs.push(r);
                 ver = v;
             }

@@ -224,12 +224,13 @@ fn difference(a: &[Sample], r: &[Sample]) -> Difference {
 pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
     let control = base.dt * base.decimation as f32;
     let at = |dt: f32| SimConfig { dt, decimation: (control / dt).round() as u32, ..base.clone() };
-    // The other rate in question: at the default 400 Hz, the 200 Hz and 4 iterations the
-    // presets had until 2026-12-22 (legged_gym's and the Lite3 trainer's rate); elsewhere 400 Hz.
-    let other_rate = if (base.dt - 0.0025).abs() < 1e-6 {
+    // The other rate in question: at the default's, the 200 Hz and 4 iterations the presets
+    // had until 2026-12-22 (legged_gym's and the Lite3 trainer's rate); elsewhere the default's.
+    let default_dt = SimConfig::default().dt;
+    let other_rate = if base.dt == default_dt {
         ("gallop, PD at 200 Hz, 4 iterations (the presets until 2026-12-22)".to_string(), SimConfig { solver_iterations: 4, pgs_iterations: 1, ..at(0.005) })
     } else {
-        ("gallop, PD at 400 Hz (dt 0.0025)".to_string(), at(0.0025))
+        (format!("gallop, PD at {:.0} Hz (the default)", 1.0 / default_dt), at(default_dt))
     };
     // The same solver work spent the other way: substeps instead of sweeps, or back.
     let (iterations, sweeps) = if (base.solver_iterations, base.pgs_iterations) == (2, 1) { (1, 2) } else { (2, 1) };

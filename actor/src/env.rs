@@ -1053,7 +1053,8 @@ mod tests {
         cfg.domain_rand.push_interval_s = 0.2;
         let mut e = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 5);
         let delays: Vec<u32> = e.slots.iter().map(|s| s.dynamics.delay).collect();
-        assert!(delays.iter().all(|&d| d <= 3), "0-15 ms is 0-3 physics steps: {delays:?}");
+        let most = (0.015 / SimConfig::default().dt).round() as u32;
+        assert!(delays.iter().all(|&d| d <= most), "0-15 ms is 0-{most} physics steps: {delays:?}");
         let kps: Vec<f32> = e.slots.iter().map(|s| s.dynamics.kp).collect();
         assert!(kps.iter().all(|&k| (27.0..=33.0).contains(&k)) && kps.windows(2).any(|p| p[0] != p[1]), "{kps:?}");
         for _ in 0..50 {

@@ -56,7 +56,7 @@ pub struct SimConfig {
     /// stiffness at kp 30 let the hind legs fold under the robot's weight).
     pub drive: String,
     /// Contact prediction distance (m): rapier creates contact points for shapes closer than
-    /// this, before they touch. Default 0.005: one 5 ms step of a foot landing at 1 m/s.
+    /// this, before they touch. Default 0.005: 5 ms (two default steps) of a foot landing at 1 m/s.
     /// legged_gym's PhysX contact offset is 0.01 and MuJoCo's default margin 0. Against
     /// 0.005, 0.01 gave 0.97x the env-steps/s and rapier's defaults (0.02, recycling on)
     /// 0.92x (`gallop bench sim`).
