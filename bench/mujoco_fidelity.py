@@ -44,6 +44,9 @@ DEFAULTS = {
     # impratio 100): with the defaults (pyramidal, 1) MuJoCo's soft friction lets a standing
     # Lite3's feet creep outward until its hind legs fold (-20 deg pitch after 1.4 s at kp 30).
     "cone": "elliptic", "impratio": 100.0,
+    # Contact softness of every geom, MuJoCo's solref (time constant s, damping ratio) and
+    # solimp; None keeps MuJoCo's defaults ((0.02, 1) and (0.9, 0.95, 0.001, 0.5, 2)).
+    "solref": None, "solimp": None,
     "default_leg_pose": [0.0, -0.65, 1.3], "action_scale": [0.125, 0.25, 0.25], "action_clip": 100.0,
     "init_height": 0.34, "reset_joint_noise": 0.05, "reset_tilt": 0.05, "reset_lin_vel": 0.1,
     "lin_vel_x": [-1.0, 1.0], "lin_vel_y": [-0.6, 0.6], "ang_vel_z": [-1.0, 1.0],
@@ -139,6 +142,10 @@ def setup(a):
                             "rk4": mujoco.mjtIntegrator.mjINT_RK4}[a["integrator"]]
     model.opt.cone = {"elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC, "pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL}[a["cone"]]
     model.opt.impratio = a["impratio"]
+    if a["solref"] is not None:
+        model.geom_solref[:] = a["solref"]
+    if a["solimp"] is not None:
+        model.geom_solimp[:, :len(a["solimp"])] = a["solimp"]
     jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in JOINTS]
     # actuators were added in the URDF's joint order: map them to JOINTS by their target
     trn = [int(model.actuator_trnid[i, 0]) for i in range(model.nu)]
