@@ -423,7 +423,27 @@ fn print_trace(sc: &Scenario, g: &[Sample], r: &[Sample], control_dt: f32) {
     }
 }
 
-/// The policy on flat ground in each Gallop variant and in MuJoCo at 200 Hz and 1 kHz.
+/// Falls as "N (tilt a, base b)" from termination counts by cause (time-outs are not falls).
+fn falls_cell<'a>(by_cause: impl IntoIterator<Item = (&'a str, u64)>) -> String {
+    let (mut tilt, mut base, mut other) = (0, 0, 0);
+    for (cause, n) in by_cause {
+        match cause {
+            "time_out" => {}
+            "bad_orientation" => tilt += n,
+            "base_contact" => base += n,
+            _ => other += n,
+        }
+    }
+    let all = tilt + base + other;
+    if all == 0 {
+        return "0".into();
+    }
+    let more = if other > 0 { format!(", other {other}") } else { String::new() };
+    format!("{all} (tilt {tilt}, base {base}{more})")
+}
+
+/// The policy on flat ground in each Gallop variant and in MuJoCo: its PD at the config's
+/// rate and at 1 kHz, and at the config's rate with MuJoCo's stiffest contacts.
 fn transfer(
     root: &Path,
     cfg: &GallopConfig,
@@ -443,22 +463,17 @@ fn transfer(
         path.display()
     );
     println!(
-        "{:<56} {:>9} {:>9} {:>9} {:>7}",
-        "sim", "tracking", "yaw", "episodes", "falls"
+        "{:<56} {:>9} {:>9} {:>9}  falls",
+        "sim", "tracking", "yaw", "episodes"
     );
     for (name, s) in vs {
         let mut c = flat.clone();
         c.sim = s.clone();
         let r = crate::eval::evaluate(&c, &onnx, envs, seconds, false, 1, None, |_, _| {})?;
-        let falls = r
-            .terminations
-            .iter()
-            .filter(|(k, _)| k.as_str() != "time_out")
-            .map(|(_, v)| v)
-            .sum::<u32>();
         let eps = r.terminations.values().sum::<u32>();
+        let falls = falls_cell(r.terminations.iter().map(|(k, v)| (k.as_str(), u64::from(*v))));
         println!(
-            "{name:<56} {:>9.3} {:>9.3} {eps:>9} {falls:>7}",
+            "{name:<56} {:>9.3} {:>9.3} {eps:>9}  {falls}",
             r.tracking_lin_vel, r.tracking_ang_vel
         );
     }
@@ -467,11 +482,17 @@ fn transfer(
     // The snapshot's own contract: its history length and tensor names (an imported policy
     // takes fewer frames and names its tensors its own way).
     let m = gallop_deploy::policy::Policy::load(&onnx, 1).with_context(|| format!("load {}", path.display()))?.manifest;
-    for pdt in [flat.sim.dt, 0.001] {
+    let pdt = flat.sim.dt;
+    // MuJoCo's contacts are soft by default (solref: a 20 ms time constant); the stiffest
+    // it allows is a time constant of two physics steps, nearer rapier's velocity-level
+    // contacts.
+    let stiff = json!([2.0 * pdt, 1.0]);
+    for (pdt, solref, what) in [(pdt, Value::Null, ""), (0.001, Value::Null, ""), (pdt, stiff, ", stiff contacts (solref 2 dt)")] {
         let args = json!({
             "history": m.history_len, "obs_name": m.input_name, "state_name": m.state_input_name, "actions_name": m.output_name,
             "urdf": urdf.path(), "onnx": path.canonicalize()?, "robots": envs, "seconds": seconds, "seed": 1,
             "kp": flat.sim.kp, "kd": flat.sim.kd, "dt": flat.sim.dt, "decimation": flat.sim.decimation, "physics_dt": pdt,
+            "solref": solref,
             "default_leg_pose": e.default_leg_pose, "action_scale": e.action_scale, "action_clip": e.action_clip,
             "init_height": e.init_height, "reset_joint_noise": e.reset_joint_noise, "reset_tilt": e.reset_tilt, "reset_lin_vel": e.reset_lin_vel,
             "lin_vel_x": e.lin_vel_x, "lin_vel_y": e.lin_vel_y, "ang_vel_z": e.ang_vel_z, "resample_s": e.resample_s,
@@ -479,24 +500,19 @@ fn transfer(
             "max_tilt_gravity": e.max_tilt_gravity,
         });
         let v = run_peer(root, "mujoco_fidelity.py", &args)?;
-        let falls = v["falls"]
-            .as_object()
-            .map(|m| m.values().filter_map(Value::as_u64).sum::<u64>())
-            .unwrap_or(0);
+        let falls = falls_cell(
+            v["falls"].as_object().into_iter().flatten().map(|(k, n)| (k.as_str(), n.as_u64().unwrap_or(0))),
+        );
         println!(
-            "{:<56} {:>9.3} {:>9.3} {:>9} {falls:>7}",
-            format!(
-                "mujoco {}, PD at {:.0} Hz",
-                v["mujoco"].as_str().unwrap_or("?"),
-                1.0 / pdt
-            ),
+            "{:<56} {:>9.3} {:>9.3} {:>9}  {falls}",
+            format!("mujoco {}, PD at {:.0} Hz{what}", v["mujoco"].as_str().unwrap_or("?"), 1.0 / pdt),
             v["tracking_lin_vel"].as_f64().unwrap_or(f64::NAN),
             v["tracking_ang_vel"].as_f64().unwrap_or(f64::NAN),
             v["episodes"].as_u64().unwrap_or(0),
         );
     }
     println!(
-        "(episodes: those that ended, time-outs included; falls: bad orientation or base contact)"
+        "(episodes: those that ended, time-outs included; falls: bad orientation (tilt) or base contact)"
     );
     Ok(())
 }
@@ -504,6 +520,13 @@ fn transfer(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn falls_count_every_cause_but_time_outs() {
+        assert_eq!(falls_cell([("time_out", 30)]), "0");
+        assert_eq!(falls_cell([("time_out", 30), ("bad_orientation", 1), ("base_contact", 2)]), "3 (tilt 1, base 2)");
+        assert_eq!(falls_cell([("base_contact", 1), ("nan_state", 2)]), "3 (tilt 0, base 1, other 2)");
+    }
 
     #[test]
     fn identical_trajectories_differ_by_nothing_and_a_drop_lands_standing() {
