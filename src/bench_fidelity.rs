@@ -9,10 +9,11 @@
 //!    forward kick: friction), trot (an open-loop gait replay of joint targets). Per
 //!    scenario and Gallop variant, the difference to MuJoCo with its PD at 1 kHz (the
 //!    reference: the real drive closes its loop at 20 kHz) in base height, tilt, end
-//!    position, body velocity and joint torques, and MuJoCo at Gallop's 200 Hz for scale.
+//!    position, body velocity and joint torques, and MuJoCo at the config's rate for scale.
 //! 2. The physics speed of each variant (env-steps/s, 16 robots, flat), next to MuJoCo's.
 //! 3. With `--policy`: the snapshot walking on `--config`'s flat task in Gallop (each
-//!    variant) and in MuJoCo, with velocity tracking and falls.
+//!    variant) and in MuJoCo (its PD at the config's rate and at 1 kHz, and with its
+//!    stiffest contacts), with velocity tracking and falls by cause.
 use anyhow::{Context, Result};
 use gallop_actor::robot::RobotModel;
 use gallop_actor::sim::{SimConfig, World};
