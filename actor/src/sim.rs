@@ -67,8 +67,8 @@ pub struct SimConfig {
     pub contact_recycling: bool,
     /// rapier's PGS sweeps inside each solver iteration (`num_internal_pgs_iterations`).
     /// Default 1. At 400 Hz, 1 iteration x 2 sweeps ran ~1.2x the env-steps/s of 2 x 1 with
-    /// the same fidelity (`gallop bench fidelity`), but the flat preset needed 2.03 M
-    /// samples to walk against 1.42 M (seed 14).
+    /// the same fidelity (`gallop bench fidelity`); over five seeds the flat preset walked
+    /// after as many samples (median 1.70 M against 1.71 M, README, sim fidelity).
     pub pgs_iterations: usize,
     /// Natural frequency (Hz) of the contacts against fixed bodies (the ground and terrain):
     /// how fast the solver pushes a penetrating foot out. rapier's default 60.
