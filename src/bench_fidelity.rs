@@ -15,6 +15,7 @@
 //!    variant) and in MuJoCo (its PD at the config's rate and at 1 kHz, and with its
 //!    stiffest contacts), with velocity tracking and falls by cause.
 use anyhow::{Context, Result};
+use gallop_actor::env::TERMINATIONS;
 use gallop_actor::robot::RobotModel;
 use gallop_actor::sim::{SimConfig, World};
 use gallop_proto::obs_spec::NUM_JOINTS;
@@ -426,13 +427,15 @@ fn print_trace(sc: &Scenario, g: &[Sample], r: &[Sample], control_dt: f32) {
 
 /// Falls as "N (tilt a, base b)" from termination counts by cause (time-outs are not falls).
 fn falls_cell<'a>(by_cause: impl IntoIterator<Item = (&'a str, u64)>) -> String {
+    let [orientation, contact, time_out] = TERMINATIONS;
     let (mut tilt, mut base, mut other) = (0, 0, 0);
     for (cause, n) in by_cause {
-        match cause {
-            "time_out" => {}
-            "bad_orientation" => tilt += n,
-            "base_contact" => base += n,
-            _ => other += n,
+        if cause == orientation {
+            tilt += n;
+        } else if cause == contact {
+            base += n;
+        } else if cause != time_out {
+            other += n;
         }
     }
     let all = tilt + base + other;
@@ -483,12 +486,12 @@ fn transfer(
     // The snapshot's own contract: its history length and tensor names (an imported policy
     // takes fewer frames and names its tensors its own way).
     let m = gallop_deploy::policy::Policy::load(&onnx, 1).with_context(|| format!("load {}", path.display()))?.manifest;
-    let pdt = flat.sim.dt;
+    let own = flat.sim.dt;
     // MuJoCo's contacts are soft by default (solref: a 20 ms time constant); the stiffest
     // it allows is a time constant of two physics steps, nearer rapier's velocity-level
     // contacts.
-    let stiff = json!([2.0 * pdt, 1.0]);
-    for (pdt, solref, what) in [(pdt, Value::Null, ""), (0.001, Value::Null, ""), (pdt, stiff, ", stiff contacts (solref 2 dt)")] {
+    let stiff = json!([2.0 * own, 1.0]);
+    for (pdt, solref, what) in [(own, Value::Null, ""), (0.001, Value::Null, ""), (own, stiff, ", stiff contacts (solref 2 dt)")] {
         let args = json!({
             "history": m.history_len, "obs_name": m.input_name, "state_name": m.state_input_name, "actions_name": m.output_name,
             "urdf": urdf.path(), "onnx": path.canonicalize()?, "robots": envs, "seconds": seconds, "seed": 1,
