@@ -203,12 +203,12 @@ pub(crate) fn median(mut v: Vec<f64>) -> f64 {
 
 /// Runs the sim benchmark and prints both sides and their ratio; with `sensing_at` (the
 /// depth camera's resolution) the sensing section too.
-pub fn sim(robots: usize, steps: usize, repeats: usize, peer: bool, sensing_at: Option<[usize; 2]>) -> Result<()> {
+pub fn sim(config: Option<&Path>, robots: usize, steps: usize, repeats: usize, peer: bool, sensing_at: Option<[usize; 2]>) -> Result<()> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let sim = SimConfig::default();
+    let sim = crate::config::GallopConfig::load(config)?.sim;
     println!(
-        "gallop bench sim: {robots} robots x {steps} policy steps (dt {}, decimation {}, {} solver iterations, kp {}, kd {}), one core, median of {repeats}",
-        sim.dt, sim.decimation, sim.solver_iterations, sim.kp, sim.kd
+        "gallop bench sim: {robots} robots x {steps} policy steps (dt {}, decimation {}, {} solver iterations x {} PGS, kp {}, kd {}), one core, median of {repeats}",
+        sim.dt, sim.decimation, sim.solver_iterations, sim.pgs_iterations, sim.kp, sim.kd
     );
     println!("{:<12} {:>16} {:>16} {:>8}", "terrain", "gallop (rapier)", "mujoco", "ratio");
     for (name, stairs) in [("flat", false), ("box-stairs", true)] {

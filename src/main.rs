@@ -440,6 +440,10 @@ enum BenchCmd {
         /// default; the test preset's is 24x32).
         #[arg(long, default_value = "48x64", value_parser = parse_resolution)]
         depth: [usize; 2],
+        /// Config whose `[sim]` both sides of the flat and box-stairs rows use (the keys'
+        /// defaults without it).
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// Gallop's physics next to MuJoCo's on the same URDF: scripted trajectories (stand, drop,
     /// push, slide, trot), the speed of each fidelity option, and with --policy a snapshot
@@ -685,7 +689,7 @@ fn main() -> Result<()> {
             let (cfg, run_dir, resume_ckpt) = run.resolve()?;
             rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, run.metrics_listen, shutdown_signal()))
         }
-        Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only, depth } } => bench::sim(robots, steps, repeats, !no_peer, (!physics_only).then_some(depth)),
+        Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only, depth, config } } => bench::sim(config.as_deref(), robots, steps, repeats, !no_peer, (!physics_only).then_some(depth)),
         Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, device, no_peer } } => bench_learner::learner(&network, &device, envs, steps, repeats, !no_peer),
         Cmd::Bench { what: BenchCmd::Fidelity { config, policy, envs, seconds, repeats, no_speed, trace } } => bench_fidelity::fidelity(config.as_deref(), policy.as_deref(), envs, seconds, repeats, !no_speed, trace.as_deref()),
         Cmd::Bench { what: BenchCmd::Inference { iters, no_peer, profile } } => bench_inference::inference(iters, !no_peer, profile),

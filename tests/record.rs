@@ -99,7 +99,7 @@ fn episode_decodes_and_matches_the_simulation() {
     assert!(path.exists() && !out.join(".episode.mcap.part").exists());
     assert!(e.episode_ends >= 2, "1.5 s episodes over 3.4 s: {} ends", e.episode_ends);
     // The impulse joints give a little under the random policy's impacts (rapier's solver,
-    // 2 iterations): the URDF frames from the joint angles sit on the bodies to about a
+    // 1 iteration x 2 PGS sweeps): the URDF frames from the joint angles sit on the bodies to about a
     // millimetre, a centimetre or two at the worst impacts.
     link_err.sort_by(f32::total_cmp);
     let (median, worst) = (link_err[link_err.len() / 2], link_err[link_err.len() - 1]);

@@ -30,10 +30,10 @@ pub struct SimConfig {
     pub kp: f32,
     /// Joint damping kd (N m s / rad). Default 1.
     pub kd: f32,
-    /// Solver iterations per physics step (rapier's TGS substeps). Default 2. At the default
-    /// 400 Hz that is enough: the official Lite3 policy fell in none of 100 episodes. At
-    /// 200 Hz it is not: there it fell in 24 of 115 at 2 iterations and 2 of 101 at 4
-    /// (README, sim fidelity).
+    /// Solver iterations per physics step (rapier's TGS substeps). Default 1, with 2 PGS
+    /// sweeps each (`pgs_iterations`). At the default 400 Hz that is enough: the official
+    /// Lite3 policy fell in none of 100 episodes (none at 2 x 1 either). At 200 Hz it is not:
+    /// there it fell in 24 of 115 at 2 iterations and 2 of 101 at 4 (README, sim fidelity).
     pub solver_iterations: usize,
     /// Ground friction coefficient. Default 1.0.
     pub friction: f32,
@@ -66,18 +66,26 @@ pub struct SimConfig {
     /// (1.03x the env-steps/s without it, `gallop bench sim`).
     pub contact_recycling: bool,
     /// rapier's PGS sweeps inside each solver iteration (`num_internal_pgs_iterations`).
-    /// Default 1. At 400 Hz, 1 iteration x 2 sweeps ran ~1.2x the env-steps/s of 2 x 1 with
-    /// the same fidelity (`gallop bench fidelity`); over five seeds the flat preset walked
-    /// after as many samples (median 1.70 M against 1.71 M, README, sim fidelity).
+    /// Default 2 (with 1 iteration; the default until 2026-12-22 was 2 iterations x 1). At
+    /// 400 Hz, 1 iteration x 2 sweeps runs ~1.2-1.3x the env-steps/s of 2 x 1 with the same
+    /// fidelity (`gallop bench fidelity`), and over five seeds the flat preset walked after as
+    /// many samples (median 1.70 M against 1.71 M, README, sim fidelity).
     pub pgs_iterations: usize,
     /// Natural frequency (Hz) of the contacts against fixed bodies (the ground and terrain):
     /// how fast the solver pushes a penetrating foot out. rapier's default 60.
     pub ground_contact_hz: f32,
+    /// rapier's unbiased (relax) passes after each solver iteration
+    /// (`num_internal_stabilization_iterations`): velocity sweeps without the position-error
+    /// bias, which keep the correction from adding energy. Default 1 (rapier's).
+    pub stabilization_iterations: usize,
+    /// Warm-start the joint constraints with the previous step's impulses, as the contacts
+    /// are (rapier's `warmstart_joints`). Default false (rapier's).
+    pub warmstart_joints: bool,
 }
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { dt: 0.0025, decimation: 8, kp: 30.0, kd: 1.0, solver_iterations: 2, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into(), prediction_distance: 0.005, contact_recycling: false, pgs_iterations: 1, ground_contact_hz: 60.0 }
+        Self { dt: 0.0025, decimation: 8, kp: 30.0, kd: 1.0, solver_iterations: 1, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into(), prediction_distance: 0.005, contact_recycling: false, pgs_iterations: 2, ground_contact_hz: 60.0, stabilization_iterations: 1, warmstart_joints: false }
     }
 }
 
@@ -196,6 +204,8 @@ impl World {
         physics.integration_parameters.contact_recycling = cfg.contact_recycling;
         physics.integration_parameters.num_internal_pgs_iterations = cfg.pgs_iterations;
         physics.integration_parameters.static_contact_softness.natural_frequency = cfg.ground_contact_hz;
+        physics.integration_parameters.num_internal_stabilization_iterations = cfg.stabilization_iterations;
+        physics.integration_parameters.warmstart_joints = cfg.warmstart_joints;
         let (ground_body, ground) = physics.insert(
             RigidBodyBuilder::fixed(),
             // A half-space: contacts against it are a single support point per shape.
@@ -548,15 +558,16 @@ mod tests {
 
     #[test]
     fn the_solver_keys_reach_rapier() {
-        let cfg = SimConfig { solver_iterations: 3, pgs_iterations: 2, ground_contact_hz: 90.0, ..SimConfig::default() };
+        let cfg = SimConfig { solver_iterations: 3, pgs_iterations: 3, ground_contact_hz: 90.0, stabilization_iterations: 0, warmstart_joints: true, ..SimConfig::default() };
         let p = &World::new(&RobotModel::lite3(), 1, &cfg).physics.integration_parameters;
-        assert_eq!((p.num_solver_iterations, p.num_internal_pgs_iterations), (3, 2));
+        assert_eq!((p.num_solver_iterations, p.num_internal_pgs_iterations, p.num_internal_stabilization_iterations), (3, 3, 0));
         assert_eq!(p.static_contact_softness.natural_frequency, 90.0);
+        assert!(p.warmstart_joints);
         // The defaults are rapier's own for what the presets do not set.
         let d = rapier3d::dynamics::IntegrationParameters::default();
         let p = &World::new(&RobotModel::lite3(), 1, &SimConfig::default()).physics.integration_parameters;
-        assert_eq!(p.num_internal_pgs_iterations, d.num_internal_pgs_iterations);
         assert_eq!(p.static_contact_softness.natural_frequency, d.static_contact_softness.natural_frequency);
+        assert_eq!((p.num_internal_stabilization_iterations, p.warmstart_joints), (d.num_internal_stabilization_iterations, d.warmstart_joints));
     }
 
     #[test]
@@ -607,5 +618,34 @@ mod tests {
         for f in w.robots[0].feet {
             assert!(w.touches_ground(f));
         }
+    }
+
+    /// The vendored rapier skips a pair of the ground half-space and a collider far above it
+    /// (vendor/README.md, patch 3): a torso that was far from the ground must still get its
+    /// contact the moment the ground comes within the prediction distance, and lose it again.
+    #[test]
+    fn a_limb_far_above_the_ground_gets_its_contact_when_the_ground_comes_near() {
+        let cfg = SimConfig::default();
+        let mut w = World::new(&RobotModel::lite3(), 1, &cfg);
+        let q0 = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
+        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &q0, Vector::ZERO, Vector::ZERO);
+        w.refresh_queries(); // moves the colliders onto the teleported bodies
+        let torso = w.robots[0].torso[0];
+        let bottom = w.physics.colliders[torso].compute_aabb().mins.z;
+        assert!(bottom > 0.8, "the torso's bottom at {bottom} m");
+        let touches_at = |w: &mut World, z: f32| {
+            w.set_ground_z(z);
+            w.refresh_queries();
+            w.touches_ground(torso)
+        };
+        for _ in 0..2 {
+            assert!(!touches_at(&mut w, 0.0), "1 m above the ground");
+            // Twice the prediction distance below: still no contact.
+            assert!(!touches_at(&mut w, bottom - 2.0 * cfg.prediction_distance));
+            // Half of it below: a predicted contact.
+            assert!(touches_at(&mut w, bottom - 0.5 * cfg.prediction_distance), "ground {} m below the torso", 0.5 * cfg.prediction_distance);
+            assert!(touches_at(&mut w, bottom + 0.01), "torso 1 cm into the ground");
+        }
+        assert!(!touches_at(&mut w, 0.0), "contact lost when the ground goes back");
     }
 }
