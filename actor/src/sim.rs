@@ -648,4 +648,31 @@ mod tests {
         }
         assert!(!touches_at(&mut w, 0.0), "contact lost when the ground goes back");
     }
+
+    #[test]
+    fn the_broad_phase_pairs_the_ground_only_with_colliders_near_it() {
+        // rapier patch 4 (vendor/README.md): the ground half-space's broad-phase box ends at
+        // its plane, so a standing robot's torso, hips and thighs get no pair with it.
+        let cfg = SimConfig::default();
+        let mut w = World::new(&RobotModel::lite3(), 1, &cfg);
+        let q0 = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
+        let ground_pairs = |w: &World| w.physics.narrow_phase.contact_pairs_with(w.ground).count();
+        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &q0, Vector::ZERO, Vector::ZERO);
+        w.refresh_queries();
+        assert_eq!(ground_pairs(&w), 0, "a robot 1 m up is paired with the ground");
+        w.teleport(0, Vector::new(0.0, 0.0, 0.32), Rotation::IDENTITY, &q0, Vector::ZERO, Vector::ZERO);
+        w.set_targets(0, &q0, &[cfg.kp; NUM_JOINTS], &[cfg.kd; NUM_JOINTS], 1.0);
+        for _ in 0..200 {
+            w.step_physics();
+        }
+        let colliders = w.robots[0].torso.len() + w.robots[0].limbs.len() + w.robots[0].feet.len();
+        let paired = ground_pairs(&w);
+        assert!(w.robots[0].feet.iter().all(|&f| w.touches_ground(f)), "a foot in the air");
+        assert!(paired >= 4 && paired < colliders / 2, "{paired} of {colliders} colliders paired with the ground");
+        // Moving the plane up to the torso pairs it again, as the broad phase is told.
+        let torso = w.robots[0].torso[0];
+        w.set_ground_z(w.physics.colliders[torso].compute_aabb().mins.z + 0.01);
+        w.refresh_queries();
+        assert!(w.touches_ground(torso), "the torso missed the raised ground");
+    }
 }
