@@ -538,6 +538,9 @@ fn atan2_half_plane(y: f32, x: f32) -> f32 {
 mod tests {
     use super::*;
 
+    /// The Lite3's default joint pose, every leg at (HipX 0, HipY -0.65, Knee 1.3).
+    const STAND: [f32; NUM_JOINTS] = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
+
     #[test]
     fn atan2_half_plane_matches_libm() {
         let mut worst = 0.0f32;
@@ -574,8 +577,7 @@ mod tests {
     fn a_push_adds_its_velocity_to_the_whole_robot() {
         let model = RobotModel::lite3();
         let mut w = World::new(&model, 1, &SimConfig::default());
-        let q0 = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
-        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &q0, Vector::new(0.2, 0.0, 0.0), Vector::ZERO);
+        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &STAND, Vector::new(0.2, 0.0, 0.0), Vector::ZERO);
         let momentum = |w: &World| w.robots[0].bodies.iter().map(|&b| w.physics.bodies[b].linvel() * w.physics.bodies[b].mass()).fold(Vector::ZERO, |a, b| a + b);
         let mass: f32 = w.robots[0].bodies.iter().map(|&b| w.physics.bodies[b].mass()).sum();
         let before = momentum(&w);
@@ -596,13 +598,12 @@ mod tests {
         let model = RobotModel::lite3();
         let cfg = SimConfig::default();
         let mut w = World::new(&model, 1, &cfg);
-        let q0 = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
-        w.teleport(0, Vector::new(0.0, 0.0, 0.36), Rotation::IDENTITY, &q0, Vector::ZERO, Vector::ZERO);
+        w.teleport(0, Vector::new(0.0, 0.0, 0.36), Rotation::IDENTITY, &STAND, Vector::ZERO, Vector::ZERO);
         let s = w.state(0);
         for j in 0..12 {
-            assert!((s.q[j] - q0[j]).abs() < 1e-4, "joint {j}: {} vs {}", s.q[j], q0[j]);
+            assert!((s.q[j] - STAND[j]).abs() < 1e-4, "joint {j}: {} vs {}", s.q[j], STAND[j]);
         }
-        w.set_targets(0, &q0, &[30.0; 12], &[1.0; 12], 1.0);
+        w.set_targets(0, &STAND, &[30.0; 12], &[1.0; 12], 1.0);
         for _ in 0..400 {
             w.step_physics();
         }
@@ -613,7 +614,7 @@ mod tests {
         let g = gallop_deploy::obs::gravity_in_body([s.rot.x, s.rot.y, s.rot.z, s.rot.w]);
         assert!(g[2] < -0.95, "tilted: {g:?}");
         for j in 0..12 {
-            assert!((s.q[j] - q0[j]).abs() < 0.3, "joint {j}: {:?} vs {:?} (z {})", s.q, q0, s.pos.z);
+            assert!((s.q[j] - STAND[j]).abs() < 0.3, "joint {j}: {:?} vs {:?} (z {})", s.q, STAND, s.pos.z);
         }
         for f in w.robots[0].feet {
             assert!(w.touches_ground(f));
@@ -627,8 +628,7 @@ mod tests {
     fn a_limb_far_above_the_ground_gets_its_contact_when_the_ground_comes_near() {
         let cfg = SimConfig::default();
         let mut w = World::new(&RobotModel::lite3(), 1, &cfg);
-        let q0 = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
-        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &q0, Vector::ZERO, Vector::ZERO);
+        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &STAND, Vector::ZERO, Vector::ZERO);
         w.refresh_queries(); // moves the colliders onto the teleported bodies
         let torso = w.robots[0].torso[0];
         let bottom = w.physics.colliders[torso].compute_aabb().mins.z;
@@ -655,13 +655,12 @@ mod tests {
         // its plane, so a standing robot's torso, hips and thighs get no pair with it.
         let cfg = SimConfig::default();
         let mut w = World::new(&RobotModel::lite3(), 1, &cfg);
-        let q0 = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
         let ground_pairs = |w: &World| w.physics.narrow_phase.contact_pairs_with(w.ground).count();
-        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &q0, Vector::ZERO, Vector::ZERO);
+        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &STAND, Vector::ZERO, Vector::ZERO);
         w.refresh_queries();
         assert_eq!(ground_pairs(&w), 0, "a robot 1 m up is paired with the ground");
-        w.teleport(0, Vector::new(0.0, 0.0, 0.32), Rotation::IDENTITY, &q0, Vector::ZERO, Vector::ZERO);
-        w.set_targets(0, &q0, &[cfg.kp; NUM_JOINTS], &[cfg.kd; NUM_JOINTS], 1.0);
+        w.teleport(0, Vector::new(0.0, 0.0, 0.32), Rotation::IDENTITY, &STAND, Vector::ZERO, Vector::ZERO);
+        w.set_targets(0, &STAND, &[cfg.kp; NUM_JOINTS], &[cfg.kd; NUM_JOINTS], 1.0);
         for _ in 0..200 {
             w.step_physics();
         }
