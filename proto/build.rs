@@ -19,7 +19,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .type_attribute("gallop.v1.PolicyInfo", "#[derive(serde::Serialize)]")
         .type_attribute("gallop.v1.BrokerStats", "#[derive(serde::Serialize)]")
         // Kept in the registry's index.json (and shown in List).
-        .type_attribute("gallop.v1.Promotion", "#[derive(serde::Serialize, serde::Deserialize)] #[serde(default)]")
+        .type_attribute(
+            "gallop.v1.Promotion",
+            "#[derive(serde::Serialize, serde::Deserialize)] #[serde(default)]",
+        )
         .compile_fds(fds)?;
     Ok(())
 }

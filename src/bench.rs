@@ -87,10 +87,14 @@ fn ray_bundles(env: &VecEnv) -> Vec<Bundle> {
         let base = env.world.base_pose(r);
         let frame = base * cam.mount;
         let fwd = base.rotation * Vector::X;
-        let frames = std::iter::once((frame, cam.pinhole)).chain(sensors::cube_frames(base.translation, fwd.y.atan2(fwd.x)).map(|f| (f, cube)));
+        let frames = std::iter::once((frame, cam.pinhole))
+            .chain(sensors::cube_frames(base.translation, fwd.y.atan2(fwd.x)).map(|f| (f, cube)));
         for (frame, pinhole) in frames {
             let rays = sensors::pinhole_rays(frame, &pinhole).1;
-            out.push((frame.translation, (0..rays.len()).map(|i| rays.get(i).dir.normalize()).collect()));
+            out.push((
+                frame.translation,
+                (0..rays.len()).map(|i| rays.get(i).dir.normalize()).collect(),
+            ));
         }
     }
     out
@@ -98,7 +102,13 @@ fn ray_bundles(env: &VecEnv) -> Vec<Bundle> {
 
 /// Casts every bundle `repeats` times with `qp`, as the sensors do (`cast_bundle`) or
 /// `one_by_one`; rays/s and the distances.
-fn rust_rays(qp: &RayScene, bundles: &[Bundle], cutoff: f32, repeats: usize, one_by_one: bool) -> (f64, Vec<f32>) {
+fn rust_rays(
+    qp: &RayScene,
+    bundles: &[Bundle],
+    cutoff: f32,
+    repeats: usize,
+    one_by_one: bool,
+) -> (f64, Vec<f32>) {
     let bundles: Vec<Rays> = bundles
         .iter()
         .map(|(o, dirs)| {
@@ -128,17 +138,34 @@ fn rust_rays(qp: &RayScene, bundles: &[Bundle], cutoff: f32, repeats: usize, one
 }
 
 /// The same bundles against the same boxes in MuJoCo: rays/s, distances, version, geoms.
-fn mujoco_rays(root: &Path, env: &VecEnv, bundles: &[Bundle], cutoff: f32, repeats: usize) -> Result<(f64, Vec<f32>, String, u64)> {
+fn mujoco_rays(
+    root: &Path,
+    env: &VecEnv,
+    bundles: &[Bundle],
+    cutoff: f32,
+    repeats: usize,
+) -> Result<(f64, Vec<f32>, String, u64)> {
     let t = env.terrain().expect("terrain on");
-    let boxes: Vec<[f32; 6]> = t.boxes().map(|b| [b.center[0], b.center[1], b.center[2], b.half[0], b.half[1], b.half[2]]).collect();
+    let boxes: Vec<[f32; 6]> = t
+        .boxes()
+        .map(|b| [b.center[0], b.center[1], b.center[2], b.half[0], b.half[1], b.half[2]])
+        .collect();
     let bundles: Vec<_> = bundles
         .iter()
         .map(|(o, d)| serde_json::json!({"origin": [o.x, o.y, o.z], "dirs": d.iter().flat_map(|v| [v.x, v.y, v.z]).collect::<Vec<f32>>()}))
         .collect();
     let args = serde_json::json!({"mode": "rays", "ground_z": -t.cfg.pit_depth, "boxes": boxes, "bundles": bundles, "cutoff": cutoff, "repeats": repeats});
     let v = run_peer(root, "mujoco_peer.py", &args)?;
-    let dist = v["dist"].as_array().map(|a| a.iter().map(|x| x.as_f64().unwrap_or(-1.0) as f32).collect()).unwrap_or_default();
-    Ok((v["rays_per_s"].as_f64().unwrap_or(0.0), dist, v["mujoco"].as_str().unwrap_or("?").to_string(), v["ngeom"].as_u64().unwrap_or(0)))
+    let dist = v["dist"]
+        .as_array()
+        .map(|a| a.iter().map(|x| x.as_f64().unwrap_or(-1.0) as f32).collect())
+        .unwrap_or_default();
+    Ok((
+        v["rays_per_s"].as_f64().unwrap_or(0.0),
+        dist,
+        v["mujoco"].as_str().unwrap_or("?").to_string(),
+        v["ngeom"].as_u64().unwrap_or(0),
+    ))
 }
 
 /// The peers' venv (`target/bench-venv`), created on first use, with `packages` from PyPI
@@ -152,10 +179,24 @@ fn venv_python(root: &Path, packages: &[&str]) -> Result<PathBuf> {
             bail!("could not create {}", venv.display());
         }
     }
-    let missing: Vec<&str> = packages.iter().copied().filter(|p| !Command::new(&py).args(["-c", &format!("import {p}")]).output().is_ok_and(|o| o.status.success())).collect();
+    let missing: Vec<&str> = packages
+        .iter()
+        .copied()
+        .filter(|p| {
+            !Command::new(&py)
+                .args(["-c", &format!("import {p}")])
+                .output()
+                .is_ok_and(|o| o.status.success())
+        })
+        .collect();
     if !missing.is_empty() {
         eprintln!("bench: installing {} into {} from PyPI...", missing.join(", "), venv.display());
-        if !Command::new(venv.join("bin/pip")).args(["install", "-q"]).args(&missing).status()?.success() {
+        if !Command::new(venv.join("bin/pip"))
+            .args(["install", "-q"])
+            .args(&missing)
+            .status()?
+            .success()
+        {
             bail!("could not install {} into {}", missing.join(", "), venv.display());
         }
     }
@@ -165,11 +206,19 @@ fn venv_python(root: &Path, packages: &[&str]) -> Result<PathBuf> {
 /// Runs `bench/<script>` from the venv with `args` (as a JSON file) and parses the JSON
 /// line it prints. The packages the scripts need: mujoco, and onnxruntime for the
 /// fidelity peer's policies.
-pub(crate) fn run_peer(root: &Path, script: &str, args: &serde_json::Value) -> Result<serde_json::Value> {
+pub(crate) fn run_peer(
+    root: &Path,
+    script: &str,
+    args: &serde_json::Value,
+) -> Result<serde_json::Value> {
     let py = venv_python(root, &["mujoco", "onnxruntime"])?;
     let file = tempfile::Builder::new().prefix("gallop-peer-").suffix(".json").tempfile()?;
     std::fs::write(file.path(), args.to_string())?;
-    let out = Command::new(py).arg(root.join("bench").join(script)).arg(format!("@{}", file.path().display())).output().with_context(|| format!("run bench/{script}"))?;
+    let out = Command::new(py)
+        .arg(root.join("bench").join(script))
+        .arg(format!("@{}", file.path().display()))
+        .output()
+        .with_context(|| format!("run bench/{script}"))?;
     if !out.status.success() {
         bail!("bench/{script} failed: {}", String::from_utf8_lossy(&out.stderr));
     }
@@ -184,7 +233,13 @@ pub(crate) fn urdf_file() -> Result<tempfile::NamedTempFile> {
 }
 
 /// MuJoCo's env-steps/s on the same robots, dt and decimation as `sim`; its version.
-pub(crate) fn mujoco_side(root: &Path, sim: &SimConfig, robots: usize, steps: usize, stairs: bool) -> Result<(f64, String)> {
+pub(crate) fn mujoco_side(
+    root: &Path,
+    sim: &SimConfig,
+    robots: usize,
+    steps: usize,
+    stairs: bool,
+) -> Result<(f64, String)> {
     let urdf = urdf_file()?;
     let boxes: Option<Vec<[f32; 6]>> = stairs.then(|| stairs_boxes(0.0, 0.0));
     let args = serde_json::json!({
@@ -192,7 +247,10 @@ pub(crate) fn mujoco_side(root: &Path, sim: &SimConfig, robots: usize, steps: us
         "dt": sim.dt, "decimation": sim.decimation, "stairs": boxes, "capsules": sim.cylinders_as_capsules,
     });
     let v = run_peer(root, "mujoco_peer.py", &args)?;
-    Ok((v["env_steps_per_s"].as_f64().unwrap_or(0.0), v["mujoco"].as_str().unwrap_or("?").to_string()))
+    Ok((
+        v["env_steps_per_s"].as_f64().unwrap_or(0.0),
+        v["mujoco"].as_str().unwrap_or("?").to_string(),
+    ))
 }
 
 /// The median of `v` (the upper one for an even count); every bench reports these.
@@ -203,7 +261,14 @@ pub(crate) fn median(mut v: Vec<f64>) -> f64 {
 
 /// Runs the sim benchmark and prints both sides and their ratio; with `sensing_at` (the
 /// depth camera's resolution) the sensing section too.
-pub fn sim(config: Option<&Path>, robots: usize, steps: usize, repeats: usize, peer: bool, sensing_at: Option<[usize; 2]>) -> Result<()> {
+pub fn sim(
+    config: Option<&Path>,
+    robots: usize,
+    steps: usize,
+    repeats: usize,
+    peer: bool,
+    sensing_at: Option<[usize; 2]>,
+) -> Result<()> {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let sim = crate::config::GallopConfig::load(config)?.sim;
     println!(
@@ -225,7 +290,9 @@ pub fn sim(config: Option<&Path>, robots: usize, steps: usize, repeats: usize, p
         let ratios: Vec<f64> = ours.iter().zip(&theirs).map(|(a, b)| a / b).collect();
         let (ours, theirs) = (median(ours), if peer { median(theirs) } else { f64::NAN });
         let ratio = if peer { median(ratios) } else { f64::NAN };
-        println!("{name:<12} {ours:>12.0} /s {theirs:>12.0} /s {ratio:>7.2}x   (mujoco {ver}; ratio: median of the {repeats} interleaved pairs)");
+        println!(
+            "{name:<12} {ours:>12.0} /s {theirs:>12.0} /s {ratio:>7.2}x   (mujoco {ver}; ratio: median of the {repeats} interleaved pairs)"
+        );
     }
     match sensing_at {
         Some(depth) => sensing(root, robots, steps, repeats, peer, depth),
@@ -234,7 +301,14 @@ pub fn sim(config: Option<&Path>, robots: usize, steps: usize, repeats: usize, p
 }
 
 /// Sensing cost on the curriculum grid, and ray-cast throughput next to `mj_multiRay`.
-fn sensing(root: &Path, robots: usize, steps: usize, repeats: usize, peer: bool, depth: [usize; 2]) -> Result<()> {
+fn sensing(
+    root: &Path,
+    robots: usize,
+    steps: usize,
+    repeats: usize,
+    peer: bool,
+    depth: [usize; 2],
+) -> Result<()> {
     let probe = terrain_env(robots, true, depth);
     let t = probe.terrain().expect("terrain on");
     let s = &probe.cfg.sensors;
@@ -254,22 +328,40 @@ fn sensing(root: &Path, robots: usize, steps: usize, repeats: usize, peer: bool,
     );
     // Interleaved pairs, so that drift on a shared machine hits both sides alike; the
     // overhead is the median of the per-pair ratios.
-    let pairs: Vec<(f64, f64)> = (0..repeats).map(|_| (random_steps(&mut terrain_env(robots, false, depth), steps), random_steps(&mut terrain_env(robots, true, depth), steps))).collect();
+    let pairs: Vec<(f64, f64)> = (0..repeats)
+        .map(|_| {
+            (
+                random_steps(&mut terrain_env(robots, false, depth), steps),
+                random_steps(&mut terrain_env(robots, true, depth), steps),
+            )
+        })
+        .collect();
     let physics = median(pairs.iter().map(|p| p.0).collect());
     let full = median(pairs.iter().map(|p| p.1).collect());
     let overhead = median(pairs.iter().map(|p| p.0 / p.1 - 1.0).collect());
     println!("{:<22} {physics:>10.0} env-steps/s", "physics only");
-    println!("{:<22} {full:>10.0} env-steps/s   sensing adds {:.0}% to the step (median of {repeats} interleaved pairs; goal <= 50%)", "all sensors on", overhead * 100.0);
+    println!(
+        "{:<22} {full:>10.0} env-steps/s   sensing adds {:.0}% to the step (median of {repeats} interleaved pairs; goal <= 50%)",
+        "all sensors on",
+        overhead * 100.0
+    );
     let bundles = ray_bundles(&probe);
     let cutoff = s.depth.far;
     let nrays: usize = bundles.iter().map(|b| b.1.len()).sum();
     let rep = 20;
-    let runs: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&probe.ray_scene(), &bundles, cutoff, rep, false)).collect();
+    let runs: Vec<(f64, Vec<f32>)> =
+        (0..repeats).map(|_| rust_rays(&probe.ray_scene(), &bundles, cutoff, rep, false)).collect();
     let ours = median(runs.iter().map(|r| r.0).collect());
-    let single: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&probe.ray_scene(), &bundles, cutoff, rep, true)).collect();
+    let single: Vec<(f64, Vec<f32>)> =
+        (0..repeats).map(|_| rust_rays(&probe.ray_scene(), &bundles, cutoff, rep, true)).collect();
     let pipeline = RayScene::pipeline(&probe.world.physics);
-    let via_pipeline: Vec<(f64, Vec<f32>)> = (0..repeats).map(|_| rust_rays(&pipeline, &bundles, cutoff, rep, true)).collect();
-    let same = |other: &[f32]| runs[0].1.iter().zip(other).filter(|(a, b)| (*a - *b).abs() < 1e-3).count() as f64 / nrays as f64 * 100.0;
+    let via_pipeline: Vec<(f64, Vec<f32>)> =
+        (0..repeats).map(|_| rust_rays(&pipeline, &bundles, cutoff, rep, true)).collect();
+    let same = |other: &[f32]| {
+        runs[0].1.iter().zip(other).filter(|(a, b)| (*a - *b).abs() < 1e-3).count() as f64
+            / nrays as f64
+            * 100.0
+    };
     let rate = |r: &[(f64, Vec<f32>)]| median(r.iter().map(|r| r.0).collect());
     println!(
         "rays, one by one: rapier query pipeline (robots excluded) {:.2} M rays/s, terrain BVH {:.2} M rays/s; as the sensors cast them (bundles) {:.2} M rays/s ({:.1}x the BVH one by one); same hits for {:.1}% / {:.1}% of rays",
@@ -284,11 +376,13 @@ fn sensing(root: &Path, robots: usize, steps: usize, repeats: usize, peer: bool,
         println!("ray casts ({nrays} rays x {rep}): gallop {:.2} M rays/s", ours / 1e6);
         return Ok(());
     }
-    let peer_runs: Result<Vec<_>> = (0..repeats).map(|_| mujoco_rays(root, &probe, &bundles, cutoff, rep)).collect();
+    let peer_runs: Result<Vec<_>> =
+        (0..repeats).map(|_| mujoco_rays(root, &probe, &bundles, cutoff, rep)).collect();
     let peer_runs = peer_runs?;
     let theirs = median(peer_runs.iter().map(|r| r.0).collect());
     let (ver, ngeom) = (peer_runs[0].2.clone(), peer_runs[0].3);
-    let diffs: Vec<f64> = runs[0].1.iter().zip(&peer_runs[0].1).map(|(a, b)| (a - b).abs() as f64).collect();
+    let diffs: Vec<f64> =
+        runs[0].1.iter().zip(&peer_runs[0].1).map(|(a, b)| (a - b).abs() as f64).collect();
     let agree = diffs.iter().filter(|&&d| d < 0.01).count() as f64 / diffs.len().max(1) as f64;
     println!(
         "ray casts ({nrays} rays x {rep}): gallop {:.2} M rays/s, mujoco mj_multiRay {:.2} M rays/s ({ngeom} geoms, mujoco {ver}), ratio {:.2}x; hits within 1 cm: {:.1}%",

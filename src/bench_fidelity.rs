@@ -49,11 +49,7 @@ fn scenarios(q0: [f32; NUM_JOINTS], z0: f32, control_dt: f32) -> Vec<Scenario> {
         let mut q = q0;
         for leg in 0..4 {
             let phase = 2.0 * std::f32::consts::PI * 2.0 * t
-                + if leg == 0 || leg == 3 {
-                    0.0
-                } else {
-                    std::f32::consts::PI
-                };
+                + if leg == 0 || leg == 3 { 0.0 } else { std::f32::consts::PI };
             q[3 * leg + 1] -= 0.2 * phase.sin();
             q[3 * leg + 2] += 0.45 * phase.cos().max(0.0);
         }
@@ -208,10 +204,7 @@ fn difference(a: &[Sample], r: &[Sample]) -> Difference {
         (a.iter().zip(r).map(|(x, y)| f(x, y)).sum::<f64>() / n as f64).sqrt()
     };
     let tail = &a[a.len().saturating_sub(10)..];
-    let (ea, er) = (
-        a.last().copied().unwrap_or([0.0; 21]),
-        r.last().copied().unwrap_or([0.0; 21]),
-    );
+    let (ea, er) = (a.last().copied().unwrap_or([0.0; 21]), r.last().copied().unwrap_or([0.0; 21]));
     Difference {
         z_rms: rms(&|x, y| (x[2] - y[2]).powi(2)),
         z_end: tail.iter().map(|s| s[2]).sum::<f64>() / tail.len().max(1) as f64,
@@ -230,12 +223,16 @@ pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
     // had until 2026-12-22 (legged_gym's and the Lite3 trainer's rate); elsewhere the default's.
     let default_dt = SimConfig::default().dt;
     let other_rate = if base.dt == default_dt {
-        ("gallop, PD at 200 Hz, 4 iterations (the presets until 2026-12-22)".to_string(), SimConfig { solver_iterations: 4, pgs_iterations: 1, ..at(0.005) })
+        (
+            "gallop, PD at 200 Hz, 4 iterations (the presets until 2026-12-22)".to_string(),
+            SimConfig { solver_iterations: 4, pgs_iterations: 1, ..at(0.005) },
+        )
     } else {
         (format!("gallop, PD at {:.0} Hz (the default)", 1.0 / default_dt), at(default_dt))
     };
     // The same solver work spent the other way: substeps instead of sweeps, or back.
-    let (iterations, sweeps) = if (base.solver_iterations, base.pgs_iterations) == (2, 1) { (1, 2) } else { (2, 1) };
+    let (iterations, sweeps) =
+        if (base.solver_iterations, base.pgs_iterations) == (2, 1) { (1, 2) } else { (2, 1) };
     vec![
         (
             format!(
@@ -251,36 +248,22 @@ pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
         ("gallop, PD at 1 kHz (dt 0.001)".into(), at(0.001)),
         (
             format!("gallop, {iterations} solver iterations x {sweeps} PGS"),
-            SimConfig {
-                solver_iterations: iterations,
-                pgs_iterations: sweeps,
-                ..base.clone()
-            },
+            SimConfig { solver_iterations: iterations, pgs_iterations: sweeps, ..base.clone() },
         ),
         (
             "gallop, 3 PGS sweeps per iteration".into(),
-            SimConfig {
-                pgs_iterations: 3,
-                ..base.clone()
-            },
+            SimConfig { pgs_iterations: 3, ..base.clone() },
         ),
         (
             "gallop, motor drive (implicit)".into(),
             SimConfig {
-                drive: if base.drive == "motor" {
-                    "pd".into()
-                } else {
-                    "motor".into()
-                },
+                drive: if base.drive == "motor" { "pd".into() } else { "motor".into() },
                 ..base.clone()
             },
         ),
         (
             "gallop, URDF cylinders".into(),
-            SimConfig {
-                cylinders_as_capsules: !base.cylinders_as_capsules,
-                ..base.clone()
-            },
+            SimConfig { cylinders_as_capsules: !base.cylinders_as_capsules, ..base.clone() },
         ),
     ]
 }
@@ -322,10 +305,7 @@ pub fn fidelity(
             .iter()
             .map(|(name, s)| (name.clone(), difference(&gallop_run(&model, s, sc), r)))
             .collect();
-        rows.push((
-            format!("mujoco, PD at {:.0} Hz", 1.0 / sim.dt),
-            difference(&same_rate[i], r),
-        ));
+        rows.push((format!("mujoco, PD at {:.0} Hz", 1.0 / sim.dt), difference(&same_rate[i], r)));
         for (k, (name, d)) in rows.iter().enumerate() {
             println!(
                 "{:<9} {name:<56} {:>6.1} mm {:>6.0} ({:>3.0}) mm {:>5.2} deg {:>6.1} cm {:>5.3} m/s {:>6.2} N m",
@@ -345,12 +325,7 @@ pub fn fidelity(
             .iter()
             .position(|s| s.name == name)
             .with_context(|| format!("--trace {name}: no such scenario"))?;
-        print_trace(
-            &scs[i],
-            &gallop_run(&model, &sim, &scs[i]),
-            &reference[i],
-            control_dt,
-        );
+        print_trace(&scs[i], &gallop_run(&model, &sim, &scs[i]), &reference[i], control_dt);
     }
     if speed {
         println!();
@@ -409,13 +384,7 @@ fn print_trace(sc: &Scenario, g: &[Sample], r: &[Sample], control_dt: f32) {
             knee(b)
         );
     }
-    let fmt = |s: &Sample| {
-        s[9..]
-            .iter()
-            .map(|t| format!("{t:6.1}"))
-            .collect::<Vec<_>>()
-            .join(" ")
-    };
+    let fmt = |s: &Sample| s[9..].iter().map(|t| format!("{t:6.1}")).collect::<Vec<_>>().join(" ");
     if let (Some(a), Some(b)) = (g.last(), r.last()) {
         println!(
             "joint torques at the end (FL FR HL HR x HipX HipY Knee), N m:\n  gallop {}\n  mujoco {}",
@@ -466,10 +435,7 @@ fn transfer(
         "policy transfer: {} on flat ground, {envs} robots x {seconds} s, mean actions, the config's commands and resets",
         path.display()
     );
-    println!(
-        "{:<56} {:>9} {:>9} {:>9}  falls",
-        "sim", "tracking", "yaw", "episodes"
-    );
+    println!("{:<56} {:>9} {:>9} {:>9}  falls", "sim", "tracking", "yaw", "episodes");
     for (name, s) in vs {
         let mut c = flat.clone();
         c.sim = s.clone();
@@ -485,13 +451,19 @@ fn transfer(
     let e = &flat.env;
     // The snapshot's own contract: its history length and tensor names (an imported policy
     // takes fewer frames and names its tensors its own way).
-    let m = gallop_deploy::policy::Policy::load(&onnx, 1).with_context(|| format!("load {}", path.display()))?.manifest;
+    let m = gallop_deploy::policy::Policy::load(&onnx, 1)
+        .with_context(|| format!("load {}", path.display()))?
+        .manifest;
     let own = flat.sim.dt;
     // MuJoCo's contacts are soft by default (solref: a 20 ms time constant); the stiffest
     // it allows is a time constant of two physics steps, nearer rapier's velocity-level
     // contacts.
     let stiff = json!([2.0 * own, 1.0]);
-    for (pdt, solref, what) in [(own, Value::Null, ""), (0.001, Value::Null, ""), (own, stiff, ", stiff contacts (solref 2 dt)")] {
+    for (pdt, solref, what) in [
+        (own, Value::Null, ""),
+        (0.001, Value::Null, ""),
+        (own, stiff, ", stiff contacts (solref 2 dt)"),
+    ] {
         let args = json!({
             "history": m.history_len, "obs_name": m.input_name, "state_name": m.state_input_name, "actions_name": m.output_name,
             "urdf": urdf.path(), "onnx": path.canonicalize()?, "robots": envs, "seconds": seconds, "seed": 1,
@@ -505,11 +477,19 @@ fn transfer(
         });
         let v = run_peer(root, "mujoco_fidelity.py", &args)?;
         let falls = falls_cell(
-            v["falls"].as_object().into_iter().flatten().map(|(k, n)| (k.as_str(), n.as_u64().unwrap_or(0))),
+            v["falls"]
+                .as_object()
+                .into_iter()
+                .flatten()
+                .map(|(k, n)| (k.as_str(), n.as_u64().unwrap_or(0))),
         );
         println!(
             "{:<56} {:>9.3} {:>9.3} {:>9}  {falls}",
-            format!("mujoco {}, PD at {:.0} Hz{what}", v["mujoco"].as_str().unwrap_or("?"), 1.0 / pdt),
+            format!(
+                "mujoco {}, PD at {:.0} Hz{what}",
+                v["mujoco"].as_str().unwrap_or("?"),
+                1.0 / pdt
+            ),
             v["tracking_lin_vel"].as_f64().unwrap_or(f64::NAN),
             v["tracking_ang_vel"].as_f64().unwrap_or(f64::NAN),
             v["episodes"].as_u64().unwrap_or(0),
@@ -528,37 +508,33 @@ mod tests {
     #[test]
     fn falls_count_every_cause_but_time_outs() {
         assert_eq!(falls_cell([("time_out", 30)]), "0");
-        assert_eq!(falls_cell([("time_out", 30), ("bad_orientation", 1), ("base_contact", 2)]), "3 (tilt 1, base 2)");
-        assert_eq!(falls_cell([("base_contact", 1), ("nan_state", 2)]), "3 (tilt 0, base 1, other 2)");
+        assert_eq!(
+            falls_cell([("time_out", 30), ("bad_orientation", 1), ("base_contact", 2)]),
+            "3 (tilt 1, base 2)"
+        );
+        assert_eq!(
+            falls_cell([("base_contact", 1), ("nan_state", 2)]),
+            "3 (tilt 0, base 1, other 2)"
+        );
     }
 
     #[test]
     fn identical_trajectories_differ_by_nothing_and_a_drop_lands_standing() {
         let model = RobotModel::lite3();
         let sim = SimConfig::default();
-        let q0 = [
-            0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3,
-        ];
+        let q0 = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
         let scs = scenarios(q0, 0.34, 0.02);
         let names: Vec<_> = scs.iter().map(|s| s.name).collect();
         assert_eq!(names, ["stand", "drop", "push", "slide", "trot"]);
         let drop = gallop_run(&model, &sim, &scs[1]);
         assert_eq!(drop.len(), 75);
         let d = difference(&drop, &drop);
-        assert_eq!(
-            (d.z_rms, d.tilt_rms, d.xy_end, d.v_rms, d.tau_rms),
-            (0.0, 0.0, 0.0, 0.0, 0.0)
-        );
+        assert_eq!((d.z_rms, d.tilt_rms, d.xy_end, d.v_rms, d.tau_rms), (0.0, 0.0, 0.0, 0.0, 0.0));
         // Dropped from 0.5 m it lands and stands: the base settles between 0.2 and 0.4 m,
         // upright (kp 30 lets it pitch a few degrees nose-up).
         assert!((0.2..0.4).contains(&d.z_end), "{d:?}");
         let end = drop.last().unwrap();
-        assert!(
-            end[3].abs() < 0.5 && end[4].abs() < 0.5,
-            "roll {} pitch {}",
-            end[3],
-            end[4]
-        );
+        assert!(end[3].abs() < 0.5 && end[4].abs() < 0.5, "roll {} pitch {}", end[3], end[4]);
         // The slide's kick (before step 25) moves the robot forward.
         let slide = gallop_run(&model, &sim, &scs[3]);
         assert!(

@@ -38,7 +38,9 @@ fn tract_latency(onnx: &[u8], iters: usize) -> Result<f64> {
     let mut t = Vec::with_capacity(iters);
     for _ in 0..iters {
         let t0 = Instant::now();
-        std::hint::black_box(p.run_with_depth(&obs, &depth, &state).map_err(|e| anyhow::anyhow!("{e}"))?);
+        std::hint::black_box(
+            p.run_with_depth(&obs, &depth, &state).map_err(|e| anyhow::anyhow!("{e}"))?,
+        );
         t.push(t0.elapsed().as_secs_f64());
     }
     Ok(median(t))
@@ -55,19 +57,30 @@ fn ort_latency(root: &Path, onnx: &[u8], iters: usize) -> Result<(f64, String)> 
     }
     if !Command::new(&py).args(["-c", "import onnxruntime"]).status()?.success() {
         eprintln!("bench: installing PyPI onnxruntime into {} (first run only)...", venv.display());
-        if !Command::new(venv.join("bin/pip")).args(["install", "-q", "onnxruntime", "numpy"]).status()?.success() {
+        if !Command::new(venv.join("bin/pip"))
+            .args(["install", "-q", "onnxruntime", "numpy"])
+            .status()?
+            .success()
+        {
             bail!("could not install onnxruntime");
         }
     }
     let file = std::env::temp_dir().join(format!("gallop-bench-{}.onnx", std::process::id()));
     std::fs::write(&file, onnx)?;
-    let out = Command::new(py).arg(root.join("bench/ort_peer.py")).arg(serde_json::json!({"onnx": file, "iters": iters}).to_string()).output().context("run the onnxruntime peer")?;
+    let out = Command::new(py)
+        .arg(root.join("bench/ort_peer.py"))
+        .arg(serde_json::json!({"onnx": file, "iters": iters}).to_string())
+        .output()
+        .context("run the onnxruntime peer")?;
     std::fs::remove_file(&file).ok();
     if !out.status.success() {
         bail!("onnxruntime peer failed: {}", String::from_utf8_lossy(&out.stderr));
     }
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).context("peer output")?;
-    Ok((v["median_s"].as_f64().unwrap_or(f64::NAN), v["onnxruntime"].as_str().unwrap_or("?").to_string()))
+    Ok((
+        v["median_s"].as_f64().unwrap_or(f64::NAN),
+        v["onnxruntime"].as_str().unwrap_or("?").to_string(),
+    ))
 }
 
 /// Where tract's time goes: mean milliseconds per call by op kind, then the slowest nodes
@@ -96,8 +109,10 @@ fn print_profile(onnx: &[u8], iters: usize) -> Result<()> {
 /// Median seconds of the agent's policy ticks (state in -> joint command out).
 fn loop_latency(onnx: &[u8], ticks: usize) -> Result<f64> {
     let p = Policy::load(onnx, 1).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let mut c = Controller::new(AgentConfig { standup_s: 0.01, settle_s: 0.0, ..Default::default() }, p);
-    let s = RobotState { q: std::array::from_fn(|j| [0.0, -0.65, 1.3][j % 3]), ..Default::default() };
+    let mut c =
+        Controller::new(AgentConfig { standup_s: 0.01, settle_s: 0.0, ..Default::default() }, p);
+    let s =
+        RobotState { q: std::array::from_fn(|j| [0.0, -0.65, 1.3][j % 3]), ..Default::default() };
     let mut t = 0.0;
     while c.phase != Phase::Policy {
         c.tick(t, Some((&s, 1.0)));
@@ -131,10 +146,18 @@ pub fn inference(iters: usize, peer: bool, profile: bool) -> Result<()> {
     };
     println!("gallop bench inference: batch 1, one core, median of {iters} calls");
     println!("{:<36} {:>12} {:>14} {:>8}", "snapshot", "tract", "onnxruntime", "ratio");
-    for (name, onnx) in [("MLP 512-256-128 (flat)", &mlp), ("PS-Net full preset (48x64 depth)", &psnet)] {
+    for (name, onnx) in
+        [("MLP 512-256-128 (flat)", &mlp), ("PS-Net full preset (48x64 depth)", &psnet)]
+    {
         let ours = tract_latency(onnx, iters)?;
-        let (theirs, ver) = if peer { ort_latency(root, onnx, iters)? } else { (f64::NAN, "-".into()) };
-        println!("{name:<36} {:>9.3} ms {:>11.3} ms {:>7.2}x   (onnxruntime {ver}; goals <= 1 ms, <= 1.5x)", ours * 1e3, theirs * 1e3, ours / theirs);
+        let (theirs, ver) =
+            if peer { ort_latency(root, onnx, iters)? } else { (f64::NAN, "-".into()) };
+        println!(
+            "{name:<36} {:>9.3} ms {:>11.3} ms {:>7.2}x   (onnxruntime {ver}; goals <= 1 ms, <= 1.5x)",
+            ours * 1e3,
+            theirs * 1e3,
+            ours / theirs
+        );
         if profile {
             print_profile(onnx, iters)?;
         }

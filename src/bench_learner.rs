@@ -21,9 +21,9 @@
 use anyhow::{Context, Result, bail};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use gallop_learner::optim::Adam;
 use gallop_learner::config::LearnerConfig;
 use gallop_learner::model::ActorCritic;
+use gallop_learner::optim::Adam;
 use gallop_learner::psnet::{AuxTargets, LossWeights, Privileged, PsNet, PsNetConfig};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use std::path::{Path, PathBuf};
@@ -52,21 +52,38 @@ struct Phases {
 impl Phases {
     fn median_of(runs: &[[f64; 3]]) -> Self {
         let col = |i: usize| median(runs.iter().map(|r| r[i]).collect());
-        Self { total: median(runs.iter().map(|r| r.iter().sum()).collect()), forward: col(0), backward: col(1), optim: col(2) }
+        Self {
+            total: median(runs.iter().map(|r| r.iter().sum()).collect()),
+            forward: col(0),
+            backward: col(1),
+            optim: col(2),
+        }
     }
 
     fn line(&self) -> String {
         let pct = |x: f64| 100.0 * x / (self.forward + self.backward + self.optim);
         format!(
             "forward {:.3} s ({:.0}%), backward {:.3} s ({:.0}%), clip + Adam {:.3} s ({:.0}%)",
-            self.forward, pct(self.forward), self.backward, pct(self.backward), self.optim, pct(self.optim)
+            self.forward,
+            pct(self.forward),
+            self.backward,
+            pct(self.backward),
+            self.optim,
+            pct(self.optim)
         )
     }
 }
 
 /// Median seconds per training step over `repeats` (after one warm-up), with the depth CNN
 /// run once per unique frame (`pooled`) or once per transition.
-fn gallop_step(d: &Device, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize, pooled: bool) -> Phases {
+fn gallop_step(
+    d: &Device,
+    cfg: &PsNetConfig,
+    t: usize,
+    b: usize,
+    repeats: usize,
+    pooled: bool,
+) -> Phases {
     let mut net = PsNet::new(cfg, d);
     let mut adam = Adam::default();
     let n = t * b;
@@ -78,17 +95,30 @@ fn gallop_step(d: &Device, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize
     } else {
         (n, (0..n as i64).collect())
     };
-    let t2 = |v: Vec<f32>, r: usize, c: usize| Tensor::<2>::from_data(TensorData::new(v, [r, c]), d);
+    let t2 =
+        |v: Vec<f32>, r: usize, c: usize| Tensor::<2>::from_data(TensorData::new(v, [r, c]), d);
     let t1 = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v.clone(), [v.len()]), d);
     let weights = LossWeights::default();
     let mut times = Vec::new();
     for k in 0..=repeats {
-        let pool = Tensor::<3>::from_data(TensorData::new(rand(1, frames * h * w).iter().map(|x| 1.0 + x).collect::<Vec<_>>(), [frames, h, w]), d);
+        let pool = Tensor::<3>::from_data(
+            TensorData::new(
+                rand(1, frames * h * w).iter().map(|x| 1.0 + x).collect::<Vec<_>>(),
+                [frames, h, w],
+            ),
+            d,
+        );
         let idx = Tensor::<1, Int>::from_data(TensorData::new(index.clone(), [n]), d);
         let hist = t2(rand(2, n * POLICY_OBS_DIM), n, POLICY_OBS_DIM);
         let prv = t2(rand(3, n * PRIVILEGED_OBS_DIM), n, PRIVILEGED_OBS_DIM);
         // Cube maps refresh with the camera: the same pool layout as the depth frames.
-        let cube = Tensor::<4>::from_data(TensorData::new(rand(4, frames * 5 * s * s).iter().map(|x| 1.0 + x).collect::<Vec<_>>(), [frames, 5, s, s]), d);
+        let cube = Tensor::<4>::from_data(
+            TensorData::new(
+                rand(4, frames * 5 * s * s).iter().map(|x| 1.0 + x).collect::<Vec<_>>(),
+                [frames, 5, s, s],
+            ),
+            d,
+        );
         let foot = t2(rand(5, n * cfg.foot), n, cfg.foot);
         let targets = AuxTargets {
             next_frame: t2(rand(6, n * FRAME_DIM), n, FRAME_DIM),
@@ -101,12 +131,15 @@ fn gallop_step(d: &Device, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize
         d.sync().ok();
         let t0 = Instant::now();
         let tokens = net.encode_depth_pool(pool, idx.clone());
-        let (lat, _) = net.encode(hist.clone(), tokens, Tensor::zeros([b, cfg.gru], d), t1(vec![1.0; n]), t);
+        let (lat, _) =
+            net.encode(hist.clone(), tokens, Tensor::zeros([b, cfg.gru], d), t1(vec![1.0; n]), t);
         let mu = net.act(hist, &lat);
         let p = Privileged { s: prv, cube_pool: cube, cube_index: idx.clone(), foot };
         let v = net.critic.forward(&p);
         let aux = net.aux_losses(&lat, &targets, &p, &weights);
-        let loss = (mu - act_target).powi_scalar(2).mean() + (v - ret).powi_scalar(2).mean() + aux.total(&weights);
+        let loss = (mu - act_target).powi_scalar(2).mean()
+            + (v - ret).powi_scalar(2).mean()
+            + aux.total(&weights);
         // A GPU queues its work: each phase ends when the device has done it.
         d.sync().ok();
         let t1 = Instant::now();
@@ -116,7 +149,11 @@ fn gallop_step(d: &Device, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize
         net = adam.step(net, grads, 1e-4, 1.0).0;
         d.sync().ok();
         if k > 0 {
-            times.push([(t1 - t0).as_secs_f64(), (t2 - t1).as_secs_f64(), t2.elapsed().as_secs_f64()]);
+            times.push([
+                (t1 - t0).as_secs_f64(),
+                (t2 - t1).as_secs_f64(),
+                t2.elapsed().as_secs_f64(),
+            ]);
         }
     }
     Phases::median_of(&times)
@@ -127,7 +164,8 @@ fn gallop_step(d: &Device, cfg: &PsNetConfig, t: usize, b: usize, repeats: usize
 fn gallop_mlp_step(d: &Device, cfg: &LearnerConfig, b: usize, repeats: usize) -> f64 {
     let mut net = ActorCritic::new(POLICY_OBS_DIM, PRIVILEGED_OBS_DIM, NUM_JOINTS, cfg, d);
     let mut adam = Adam::default();
-    let t2 = |v: Vec<f32>, r: usize, c: usize| Tensor::<2>::from_data(TensorData::new(v, [r, c]), d);
+    let t2 =
+        |v: Vec<f32>, r: usize, c: usize| Tensor::<2>::from_data(TensorData::new(v, [r, c]), d);
     let mut times = Vec::new();
     for k in 0..=repeats {
         let obs = t2(rand(2 + k as u64, b * POLICY_OBS_DIM), b, POLICY_OBS_DIM);
@@ -135,7 +173,8 @@ fn gallop_mlp_step(d: &Device, cfg: &LearnerConfig, b: usize, repeats: usize) ->
         let act_target = t2(rand(8, b * NUM_JOINTS), b, NUM_JOINTS);
         let ret = Tensor::<1>::from_data(TensorData::new(rand(9, b), [b]), d);
         let t0 = Instant::now();
-        let loss = (net.act(obs) - act_target).powi_scalar(2).mean() + (net.value(prv) - ret).powi_scalar(2).mean();
+        let loss = (net.act(obs) - act_target).powi_scalar(2).mean()
+            + (net.value(prv) - ret).powi_scalar(2).mean();
         let grads = GradientsParams::from_grads(loss.backward(), &net);
         net = adam.step(net, grads, 1e-4, 1.0).0;
         if k > 0 {
@@ -188,7 +227,9 @@ fn torch_step(root: &Path, args: serde_json::Value) -> Result<(f64, String)> {
 /// The checkout the bench reads `bench/` and `configs/` from: where it was built, or
 /// `GALLOP_ROOT` (a binary carried to another machine, e.g. a GPU one).
 fn repo_root() -> PathBuf {
-    std::env::var_os("GALLOP_ROOT").map(PathBuf::from).unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
+    std::env::var_os("GALLOP_ROOT")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
 }
 
 /// Runs the peer and returns its whole JSON answer and the torch version. The peer's Python
@@ -204,16 +245,28 @@ fn torch_run(root: &Path, args: serde_json::Value) -> Result<(serde_json::Value,
     let ok = Command::new(&py).args(["-c", "import torch"]).status()?.success();
     if !ok {
         eprintln!("bench: installing PyPI torch into target/bench-venv (first run only, ~5 GB)...");
-        if !Command::new(root.join("target/bench-venv/bin/pip")).args(["install", "-q", "torch"]).status()?.success() {
+        if !Command::new(root.join("target/bench-venv/bin/pip"))
+            .args(["install", "-q", "torch"])
+            .status()?
+            .success()
+        {
             bail!("could not install torch into the bench venv");
         }
     }
     torch_exec(root, &py, args)
 }
 
-fn torch_exec(root: &Path, py: &Path, mut args: serde_json::Value) -> Result<(serde_json::Value, String)> {
+fn torch_exec(
+    root: &Path,
+    py: &Path,
+    mut args: serde_json::Value,
+) -> Result<(serde_json::Value, String)> {
     args["threads"] = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).into();
-    let out = Command::new(py).arg(root.join("bench/torch_peer.py")).arg(args.to_string()).output().context("run the PyTorch peer")?;
+    let out = Command::new(py)
+        .arg(root.join("bench/torch_peer.py"))
+        .arg(args.to_string())
+        .output()
+        .context("run the PyTorch peer")?;
     if !out.status.success() {
         bail!("PyTorch peer failed: {}", String::from_utf8_lossy(&out.stderr));
     }
@@ -231,10 +284,22 @@ struct Side {
 
 /// Runs the learner benchmark (`network` "psnet" or "mlp") on `device` (as `learner.device`)
 /// and prints both sides and their ratio.
-pub fn learner(network: &str, device: &str, envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
+pub fn learner(
+    network: &str,
+    device: &str,
+    envs: usize,
+    steps: usize,
+    repeats: usize,
+    peer: bool,
+) -> Result<()> {
     let side = Side {
-        device: gallop_learner::device::open(device).map_err(|e| anyhow::anyhow!("bench learner --device: {e}"))?,
-        label: if device == "cpu" { "gallop (burn flex)".into() } else { format!("gallop (burn {device})") },
+        device: gallop_learner::device::open(device)
+            .map_err(|e| anyhow::anyhow!("bench learner --device: {e}"))?,
+        label: if device == "cpu" {
+            "gallop (burn flex)".into()
+        } else {
+            format!("gallop (burn {device})")
+        },
         peer_device: if device == "cpu" { "cpu" } else { "cuda" },
     };
     match network {
@@ -257,15 +322,35 @@ fn mlp(side: &Side, repeats: usize, peer: bool) -> Result<()> {
         cfg.actor_hidden, cfg.critic_hidden, cfg.num_mini_batches
     );
     let g = gallop_mlp_step(&side.device, &cfg, b, repeats);
-    println!("{:<34} {:>9.4} s/step {:>8.3} s/update {:>10.0} samples/s", side.label, g, g * steps as f64, b as f64 / g);
+    println!(
+        "{:<34} {:>9.4} s/step {:>8.3} s/update {:>10.0} samples/s",
+        side.label,
+        g,
+        g * steps as f64,
+        b as f64 / g
+    );
     if peer {
         let args = serde_json::json!({"network": "mlp", "obs": POLICY_OBS_DIM, "priv": PRIVILEGED_OBS_DIM, "actor": cfg.actor_hidden, "critic": cfg.critic_hidden, "b": b, "repeats": repeats, "device": side.peer_device});
         let (torch, ver) = torch_step(root, args)?;
-        println!("{:<34} {:>9.4} s/step {:>8.3} s/update {:>10.0} samples/s   (torch {ver})", "pytorch, same nets and batch", torch, torch * steps as f64, b as f64 / torch);
+        println!(
+            "{:<34} {:>9.4} s/step {:>8.3} s/update {:>10.0} samples/s   (torch {ver})",
+            "pytorch, same nets and batch",
+            torch,
+            torch * steps as f64,
+            b as f64 / torch
+        );
         println!("ratio gallop / pytorch (samples/s): {:.2}x", torch / g);
     }
-    let update = gallop_ppo_update(&side.device, &cfg, flat.actor.chunk_steps, batch / flat.actor.chunk_steps, repeats.min(10));
-    println!("a whole gallop PPO update of {batch} transitions (pre-update pass, GAE, {steps} steps, normaliser), alone: {update:.3} s (the loop's learn_s against this)");
+    let update = gallop_ppo_update(
+        &side.device,
+        &cfg,
+        flat.actor.chunk_steps,
+        batch / flat.actor.chunk_steps,
+        repeats.min(10),
+    );
+    println!(
+        "a whole gallop PPO update of {batch} transitions (pre-update pass, GAE, {steps} steps, normaliser), alone: {update:.3} s (the loop's learn_s against this)"
+    );
     Ok(())
 }
 
@@ -282,14 +367,19 @@ fn psnet(side: &Side, envs: usize, steps: usize, repeats: usize, peer: bool) -> 
     // 3 Gallop steps and then 3 PyTorch steps (each after a warm-up), and the ratio is the
     // median of the rounds' ratios.
     let rounds = repeats.max(1);
-    println!("gallop bench learner: PS-Net full preset ({params} parameters), {envs} sequences x {steps} steps = {n} transitions per step, {rounds} alternating rounds of 3 steps a side");
+    println!(
+        "gallop bench learner: PS-Net full preset ({params} parameters), {envs} sequences x {steps} steps = {n} transitions per step, {rounds} alternating rounds of 3 steps a side"
+    );
     let mut ours = Vec::new();
     let mut theirs: Vec<(f64, Option<Phases>)> = Vec::new();
     let mut ver = String::new();
     for _ in 0..rounds {
         ours.push(gallop_step(&side.device, &cfg, steps, envs, 3, true));
         if peer {
-            let (v, version) = torch_run(root, serde_json::json!({"network": "psnet", "cfg": cfg, "t": steps, "b": envs, "repeats": 3, "device": side.peer_device}))?;
+            let (v, version) = torch_run(
+                root,
+                serde_json::json!({"network": "psnet", "cfg": cfg, "t": steps, "b": envs, "repeats": 3, "device": side.peer_device}),
+            )?;
             let torch = v["step_s"].as_f64().unwrap_or(f64::NAN);
             let phases = v["phases"].as_array().filter(|p| p.len() == 3).map(|p| {
                 let f = |i: usize| p[i].as_f64().unwrap_or(f64::NAN);
@@ -299,18 +389,41 @@ fn psnet(side: &Side, envs: usize, steps: usize, repeats: usize, peer: bool) -> 
             ver = version;
         }
     }
-    let phases = Phases::median_of(&ours.iter().map(|p| [p.forward, p.backward, p.optim]).collect::<Vec<_>>());
+    let phases = Phases::median_of(
+        &ours.iter().map(|p| [p.forward, p.backward, p.optim]).collect::<Vec<_>>(),
+    );
     let pooled = median(ours.iter().map(|p| p.total).collect());
     let unpooled = gallop_step(&side.device, &cfg, steps, envs, 3, false).total;
-    println!("{:<34} {:>9.3} s/step {:>10.0} samples/s", format!("{}, frame pool", side.label), pooled, n as f64 / pooled);
-    println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   pool gain {:.2}x", "gallop, one CNN pass per transition", unpooled, n as f64 / unpooled, unpooled / pooled);
+    println!(
+        "{:<34} {:>9.3} s/step {:>10.0} samples/s",
+        format!("{}, frame pool", side.label),
+        pooled,
+        n as f64 / pooled
+    );
+    println!(
+        "{:<34} {:>9.3} s/step {:>10.0} samples/s   pool gain {:.2}x",
+        "gallop, one CNN pass per transition",
+        unpooled,
+        n as f64 / unpooled,
+        unpooled / pooled
+    );
     if peer {
         let torch = median(theirs.iter().map(|t| t.0).collect());
         let ratio = median(ours.iter().zip(&theirs).map(|(g, t)| t.0 / g.total).collect());
-        println!("{:<34} {:>9.3} s/step {:>10.0} samples/s   (torch {ver})", "pytorch, same net and batch", torch, n as f64 / torch);
-        println!("ratio gallop / pytorch (samples/s): {ratio:.2}x, median of {rounds} rounds (goal >= 1.0x)");
+        println!(
+            "{:<34} {:>9.3} s/step {:>10.0} samples/s   (torch {ver})",
+            "pytorch, same net and batch",
+            torch,
+            n as f64 / torch
+        );
+        println!(
+            "ratio gallop / pytorch (samples/s): {ratio:.2}x, median of {rounds} rounds (goal >= 1.0x)"
+        );
         println!("where the time goes, gallop:  {}", phases.line());
-        let tp: Vec<[f64; 3]> = theirs.iter().filter_map(|t| t.1.as_ref().map(|p| [p.forward, p.backward, p.optim])).collect();
+        let tp: Vec<[f64; 3]> = theirs
+            .iter()
+            .filter_map(|t| t.1.as_ref().map(|p| [p.forward, p.backward, p.optim]))
+            .collect();
         if !tp.is_empty() {
             println!("where the time goes, pytorch: {}", Phases::median_of(&tp).line());
         }
@@ -318,6 +431,8 @@ fn psnet(side: &Side, envs: usize, steps: usize, repeats: usize, peer: bool) -> 
         println!("where the time goes, gallop:  {}", phases.line());
     }
     let update = 98_304.0 * 5.0 / (n as f64 / pooled);
-    println!("a PPO update of 98,304 transitions x 5 epochs at this rate: {update:.0} s (goal <= 60 s)");
+    println!(
+        "a PPO update of 98,304 transitions x 5 epochs at this rate: {update:.0} s (goal <= 60 s)"
+    );
     Ok(())
 }

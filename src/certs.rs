@@ -8,23 +8,33 @@
 use anyhow::{Context, Result};
 use gallop_proto::security::Role;
 use gallop_proto::signing::{SigningKey, random_32};
-use rcgen::{BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose};
+use rcgen::{
+    BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair,
+    KeyUsagePurpose,
+};
 use std::path::{Path, PathBuf};
 
 /// Writes `text` to `path` (write, fsync, rename); `secret` files get mode 0600.
 fn write_file(path: &Path, text: &str, secret: bool) -> Result<PathBuf> {
-    gallop_proto::durable::write_atomic(path, text.as_bytes()).with_context(|| format!("write {}", path.display()))?;
+    gallop_proto::durable::write_atomic(path, text.as_bytes())
+        .with_context(|| format!("write {}", path.display()))?;
     #[cfg(unix)]
     if secret {
         use std::os::unix::fs::PermissionsExt;
-        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600)).with_context(|| format!("chmod {}", path.display()))?;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o600))
+            .with_context(|| format!("chmod {}", path.display()))?;
     }
     #[cfg(not(unix))]
     let _ = secret;
     Ok(path.to_path_buf())
 }
 
-fn leaf(names: Vec<String>, cn: &str, usages: Vec<ExtendedKeyUsagePurpose>, issuer: &Issuer<'_, KeyPair>) -> Result<(String, String)> {
+fn leaf(
+    names: Vec<String>,
+    cn: &str,
+    usages: Vec<ExtendedKeyUsagePurpose>,
+    issuer: &Issuer<'_, KeyPair>,
+) -> Result<(String, String)> {
     let mut params = CertificateParams::new(names).context("certificate names")?;
     params.distinguished_name.push(DnType::CommonName, cn);
     params.use_authority_key_identifier_extension = true;
@@ -37,11 +47,16 @@ fn leaf(names: Vec<String>, cn: &str, usages: Vec<ExtendedKeyUsagePurpose>, issu
 
 /// `gallop certs --out DIR --san NAME...`: the files written.
 pub fn write(out: &Path, san: &[String]) -> Result<Vec<PathBuf>> {
-    std::fs::create_dir_all(out.join("tokens")).with_context(|| format!("create {}", out.display()))?;
+    std::fs::create_dir_all(out.join("tokens"))
+        .with_context(|| format!("create {}", out.display()))?;
     let mut ca = CertificateParams::new(Vec::<String>::new())?;
     ca.is_ca = IsCa::Ca(BasicConstraints::Constrained(0));
     ca.distinguished_name.push(DnType::CommonName, "Gallop test CA");
-    ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign, KeyUsagePurpose::DigitalSignature];
+    ca.key_usages = vec![
+        KeyUsagePurpose::KeyCertSign,
+        KeyUsagePurpose::CrlSign,
+        KeyUsagePurpose::DigitalSignature,
+    ];
     let ca_key = KeyPair::generate()?;
     let ca_cert = ca.self_signed(&ca_key)?;
     let issuer = Issuer::new(ca, ca_key);
@@ -52,8 +67,18 @@ pub fn write(out: &Path, san: &[String]) -> Result<Vec<PathBuf>> {
         }
     }
     // The broker's certificate also serves as a client identity in single-node mode.
-    let (broker_pem, broker_key) = leaf(names, "gallop broker", vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth], &issuer)?;
-    let (client_pem, client_key) = leaf(vec!["gallop-client".into()], "gallop client", vec![ExtendedKeyUsagePurpose::ClientAuth], &issuer)?;
+    let (broker_pem, broker_key) = leaf(
+        names,
+        "gallop broker",
+        vec![ExtendedKeyUsagePurpose::ServerAuth, ExtendedKeyUsagePurpose::ClientAuth],
+        &issuer,
+    )?;
+    let (client_pem, client_key) = leaf(
+        vec!["gallop-client".into()],
+        "gallop client",
+        vec![ExtendedKeyUsagePurpose::ClientAuth],
+        &issuer,
+    )?;
     let mut files = vec![
         write_file(&out.join("ca.pem"), &ca_cert.pem(), false)?,
         write_file(&out.join("broker.pem"), &broker_pem, false)?,
@@ -62,7 +87,11 @@ pub fn write(out: &Path, san: &[String]) -> Result<Vec<PathBuf>> {
         write_file(&out.join("client.key"), &client_key, true)?,
     ];
     for role in Role::ALL {
-        files.push(write_file(&out.join("tokens").join(format!("{}.token", role.name())), &format!("{}\n", hex::encode(random_32())), true)?);
+        files.push(write_file(
+            &out.join("tokens").join(format!("{}.token", role.name())),
+            &format!("{}\n", hex::encode(random_32())),
+            true,
+        )?);
     }
     Ok(files)
 }

@@ -108,11 +108,17 @@ const REFERENCE: [u8; 3] = [150, 150, 150];
 /// Writes the report's success rates as a bar chart.
 pub fn bar_chart(path: &Path, rep: &Report) -> std::io::Result<()> {
     let s = 2; // font scale
-    let mut names: Vec<(String, [u8; 3])> = rep.policies.iter().enumerate().map(|(i, p)| (p.0.clone(), PALETTE[i % PALETTE.len()])).collect();
+    let mut names: Vec<(String, [u8; 3])> = rep
+        .policies
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (p.0.clone(), PALETTE[i % PALETTE.len()]))
+        .collect();
     if let Some(r) = &rep.reference {
         names.push((r.clone(), REFERENCE));
     }
-    let labels: Vec<String> = rep.rows.iter().map(|r| format!("{} ({})", r.skill, r.direction)).collect();
+    let labels: Vec<String> =
+        rep.rows.iter().map(|r| format!("{} ({})", r.skill, r.direction)).collect();
     let label_w = labels.iter().map(|l| l.len()).max().unwrap_or(0) * 6 * s + 16;
     let (plot_w, bar_h, gap) = (500usize, 12usize, 14usize);
     let group_h = names.len() * bar_h + gap;
@@ -138,7 +144,12 @@ pub fn bar_chart(path: &Path, rep: &Report) -> std::io::Result<()> {
     for (ri, (row, label)) in rep.rows.iter().zip(&labels).enumerate() {
         let gy = y0 + ri * group_h;
         c.text(8, gy + (names.len() * bar_h).saturating_sub(7 * s) / 2, label, s, ink);
-        let values: Vec<Option<f64>> = row.results.iter().map(|x| Some(x.success)).chain(rep.reference.as_ref().map(|_| row.reference)).collect();
+        let values: Vec<Option<f64>> = row
+            .results
+            .iter()
+            .map(|x| Some(x.success))
+            .chain(rep.reference.as_ref().map(|_| row.reference))
+            .collect();
         for (bi, v) in values.iter().enumerate() {
             let y = gy + bi * bar_h;
             let rgb = names[bi].1;
@@ -166,7 +177,12 @@ pub struct Series {
 
 /// Stacked line panels sharing the x axis (`xlabel`): each panel a title, a y range and its
 /// series, drawn as connected points in the palette's colours.
-pub fn line_chart(path: &Path, title: &str, xlabel: &str, panels: &[(String, [f64; 2], Vec<Series>)]) -> std::io::Result<()> {
+pub fn line_chart(
+    path: &Path,
+    title: &str,
+    xlabel: &str,
+    panels: &[(String, [f64; 2], Vec<Series>)],
+) -> std::io::Result<()> {
     let s = 2;
     let (left, plot_w, panel_h, legend_w) = (70usize, 640usize, 220usize, 260usize);
     let w = left + plot_w + legend_w;
@@ -187,7 +203,13 @@ pub fn line_chart(path: &Path, title: &str, xlabel: &str, panels: &[(String, [f6
         for k in 0..=4 {
             let y = y0 + panel_h - panel_h * k / 4;
             c.rect(left, y, plot_w, 1, [215, 215, 215]);
-            c.text(4, y.saturating_sub(3), &format!("{:.2}", lo + (hi - lo) * k as f64 / 4.0), 1, ink);
+            c.text(
+                4,
+                y.saturating_sub(3),
+                &format!("{:.2}", lo + (hi - lo) * k as f64 / 4.0),
+                1,
+                ink,
+            );
         }
         c.rect(left, y0, 1, panel_h + 1, ink);
         let span = (hi - lo).max(1e-12);
@@ -196,7 +218,10 @@ pub fn line_chart(path: &Path, title: &str, xlabel: &str, panels: &[(String, [f6
             let px = |(x, y): (f64, f64)| -> (usize, usize) {
                 let fx = ((x - x_min) / (x_max - x_min)).clamp(0.0, 1.0);
                 let fy = ((y - lo) / span).clamp(0.0, 1.0);
-                (left + (fx * (plot_w - 1) as f64) as usize, y0 + panel_h - (fy * panel_h as f64) as usize)
+                (
+                    left + (fx * (plot_w - 1) as f64) as usize,
+                    y0 + panel_h - (fy * panel_h as f64) as usize,
+                )
             };
             // Segments as dense dots between consecutive points.
             for pair in line.points.windows(2) {

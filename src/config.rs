@@ -61,7 +61,8 @@ pub struct GallopConfig {
 impl GallopConfig {
     /// Parses `text`; `origin` names the file in errors.
     pub fn parse(text: &str, origin: &str) -> Result<Self> {
-        let cfg: GallopConfig = toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        let cfg: GallopConfig =
+            toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
         cfg.validate().with_context(|| origin.to_string())?;
         Ok(cfg)
     }
@@ -75,7 +76,8 @@ impl GallopConfig {
             Some(p) => {
                 let value = load_merged(p, 0)?;
                 let origin = p.display().to_string();
-                let cfg: GallopConfig = value.try_into().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+                let cfg: GallopConfig =
+                    value.try_into().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
                 cfg.validate().with_context(|| origin.clone())?;
                 Ok(cfg)
             }
@@ -102,7 +104,9 @@ impl GallopConfig {
 
     /// Value checks serde cannot express; errors name the key.
     pub fn validate(&self) -> Result<()> {
-        if let Some(key) = toml::Value::try_from(self).ok().as_ref().and_then(|v| non_finite_key(v, "")) {
+        if let Some(key) =
+            toml::Value::try_from(self).ok().as_ref().and_then(|v| non_finite_key(v, ""))
+        {
             bail!("{key}: not a finite number (nan and inf are not settings)");
         }
         self.learner.validate().map_err(|e| anyhow::anyhow!(e))?;
@@ -118,18 +122,31 @@ impl GallopConfig {
         if !(self.sim.dt > 0.0) || self.sim.decimation == 0 {
             bail!("sim.dt and sim.decimation must be positive");
         }
-        if self.sim.solver_iterations == 0 || self.sim.pgs_iterations == 0 || !(self.sim.ground_contact_hz > 0.0) {
-            bail!("sim.solver_iterations, sim.pgs_iterations and sim.ground_contact_hz must be positive");
+        if self.sim.solver_iterations == 0
+            || self.sim.pgs_iterations == 0
+            || !(self.sim.ground_contact_hz > 0.0)
+        {
+            bail!(
+                "sim.solver_iterations, sim.pgs_iterations and sim.ground_contact_hz must be positive"
+            );
         }
         if self.learner.network == "psnet" {
             let (s, p) = (&self.env.sensors, &self.learner.psnet);
             if !s.enabled {
                 bail!("learner.network = \"psnet\" needs env.sensors.enabled = true");
             }
-            if p.depth != s.depth.resolution || p.cube != s.cube.resolution || p.foot != s.foot.len() {
+            if p.depth != s.depth.resolution
+                || p.cube != s.cube.resolution
+                || p.foot != s.foot.len()
+            {
                 bail!(
                     "learner.psnet sizes (depth {:?}, cube {}, foot {}) must match env.sensors (depth.resolution {:?}, cube.resolution {}, foot {})",
-                    p.depth, p.cube, p.foot, s.depth.resolution, s.cube.resolution, s.foot.len()
+                    p.depth,
+                    p.cube,
+                    p.foot,
+                    s.depth.resolution,
+                    s.cube.resolution,
+                    s.foot.len()
                 );
             }
         }
@@ -148,7 +165,9 @@ fn non_finite_key(v: &toml::Value, at: &str) -> Option<String> {
     match v {
         toml::Value::Float(x) if !x.is_finite() => Some(at.to_string()),
         toml::Value::Table(t) => t.iter().find_map(|(k, v)| non_finite_key(v, &join(k))),
-        toml::Value::Array(a) => a.iter().enumerate().find_map(|(i, v)| non_finite_key(v, &format!("{at}[{i}]"))),
+        toml::Value::Array(a) => {
+            a.iter().enumerate().find_map(|(i, v)| non_finite_key(v, &format!("{at}[{i}]")))
+        }
         _ => None,
     }
 }
@@ -158,12 +177,17 @@ fn load_merged(path: &Path, depth: usize) -> Result<toml::Table> {
     if depth > 8 {
         bail!("{}: extends chain deeper than 8 (a cycle?)", path.display());
     }
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
-    let mut table: toml::Table = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let mut table: toml::Table =
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let Some(base) = table.remove("extends") else { return Ok(table) };
-    let Some(base) = base.as_str() else { bail!("{}: extends must be a file name", path.display()) };
+    let Some(base) = base.as_str() else {
+        bail!("{}: extends must be a file name", path.display())
+    };
     let base_path = path.parent().unwrap_or(Path::new(".")).join(base);
-    let mut merged = load_merged(&base_path, depth + 1).with_context(|| format!("{}: extends {base}", path.display()))?;
+    let mut merged = load_merged(&base_path, depth + 1)
+        .with_context(|| format!("{}: extends {base}", path.display()))?;
     merge(&mut merged, table);
     Ok(merged)
 }
@@ -205,7 +229,11 @@ mod tests {
     #[test]
     fn the_gpu_overlay_loads_everywhere_and_opens_in_a_gpu_build() {
         let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
-        let layers = [dir.join("train/flat.toml"), dir.join("cluster/secure.toml"), dir.join("cluster/gpu.toml")];
+        let layers = [
+            dir.join("train/flat.toml"),
+            dir.join("cluster/secure.toml"),
+            dir.join("cluster/gpu.toml"),
+        ];
         let cfg = GallopConfig::load_layers(&layers).unwrap();
         assert_eq!(cfg.learner.device, "vulkan");
         if !cfg!(feature = "gpu") {
@@ -216,13 +244,18 @@ mod tests {
 
     #[test]
     fn errors_name_file_and_key() {
-        let e = GallopConfig::parse("[learner]\nlearnin_rate = 1.0\n", "x.toml").unwrap_err().to_string();
+        let e = GallopConfig::parse("[learner]\nlearnin_rate = 1.0\n", "x.toml")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("x.toml") && e.contains("learnin_rate"), "{e}");
-        let e = GallopConfig::parse("[env]\nnum_envs = \"many\"\n", "y.toml").unwrap_err().to_string();
+        let e =
+            GallopConfig::parse("[env]\nnum_envs = \"many\"\n", "y.toml").unwrap_err().to_string();
         assert!(e.contains("y.toml") && e.contains("num_envs"), "{e}");
         let e = GallopConfig::parse("[learner]\nschedule = \"cosine\"\n", "z.toml").unwrap_err();
         assert!(format!("{e:#}").contains("learner.schedule"), "{e:#}");
-        for bad in ["history_frames = 0", "history_frames = 11", "network = \"psnet\"\nhistory_frames = 1"] {
+        for bad in
+            ["history_frames = 0", "history_frames = 11", "network = \"psnet\"\nhistory_frames = 1"]
+        {
             let e = GallopConfig::parse(&format!("[learner]\n{bad}\n"), "h.toml").unwrap_err();
             assert!(format!("{e:#}").contains("learner.history_frames"), "{bad}: {e:#}");
         }
@@ -236,8 +269,13 @@ mod tests {
     fn extends_merges_key_by_key() {
         let dir = std::env::temp_dir().join(format!("gallop-extends-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(dir.join("base.toml"), "[env]\nnum_envs = 7\nepisode_length_s = 3.0\n[learner]\nseed = 4\n").unwrap();
-        std::fs::write(dir.join("child.toml"), "extends = \"base.toml\"\n[env]\nnum_envs = 2\n").unwrap();
+        std::fs::write(
+            dir.join("base.toml"),
+            "[env]\nnum_envs = 7\nepisode_length_s = 3.0\n[learner]\nseed = 4\n",
+        )
+        .unwrap();
+        std::fs::write(dir.join("child.toml"), "extends = \"base.toml\"\n[env]\nnum_envs = 2\n")
+            .unwrap();
         let c = GallopConfig::load(Some(&dir.join("child.toml"))).unwrap();
         assert_eq!((c.env.num_envs, c.env.episode_length_s, c.learner.seed), (2, 3.0, 4));
         std::fs::write(dir.join("bad.toml"), "extends = \"missing.toml\"\n").unwrap();

@@ -36,7 +36,16 @@ pub struct EvalResult {
 
 /// Runs `policy` (ONNX bytes) on `cfg`'s task with `envs` robots for `seconds` of sim time;
 /// with `record`, robot 0's run goes into that MCAP file.
-pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stochastic: bool, seed: u64, record: Option<&Path>, mut progress: impl FnMut(f32, f64)) -> Result<EvalResult> {
+pub fn evaluate(
+    cfg: &GallopConfig,
+    onnx: &[u8],
+    envs: usize,
+    seconds: f32,
+    stochastic: bool,
+    seed: u64,
+    record: Option<&Path>,
+    mut progress: impl FnMut(f32, f64),
+) -> Result<EvalResult> {
     let mut env_cfg = cfg.env.clone();
     env_cfg.num_envs = envs;
     let model = gallop_actor::stream::load_model(&cfg.sim)?;
@@ -45,8 +54,14 @@ pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stoc
     let mut rollout = Rollout::new(env, "eval".into(), seed);
     rollout.deterministic = !stochastic;
     if let Some(path) = record {
-        let meta = gallop_record::metadata([("source", "eval".into()), ("seed", seed.to_string()), ("stochastic", stochastic.to_string()), ("config", cfg.to_toml())]);
-        rollout.record = Some(EnvRecorder::continuous(path, kinematics(&model), &rollout.env, 0, meta)?);
+        let meta = gallop_record::metadata([
+            ("source", "eval".into()),
+            ("seed", seed.to_string()),
+            ("stochastic", stochastic.to_string()),
+            ("config", cfg.to_toml()),
+        ]);
+        rollout.record =
+            Some(EnvRecorder::continuous(path, kinematics(&model), &rollout.env, 0, meta)?);
     }
     let policy_dt = rollout.env.control_dt();
     let total = (seconds / policy_dt).ceil() as usize;
@@ -91,11 +106,22 @@ pub fn evaluate(cfg: &GallopConfig, onnx: &[u8], envs: usize, seconds: f32, stoc
 }
 
 /// `gallop eval`: loads the config and snapshot, evaluates, prints.
-pub fn run(config: Option<&Path>, policy: &Path, envs: usize, seconds: f32, stochastic: bool, seed: u64, record: Option<&Path>) -> Result<()> {
+pub fn run(
+    config: Option<&Path>,
+    policy: &Path,
+    envs: usize,
+    seconds: f32,
+    stochastic: bool,
+    seed: u64,
+    record: Option<&Path>,
+) -> Result<()> {
     let cfg = GallopConfig::load(config)?;
     let onnx = std::fs::read(policy).with_context(|| format!("read {}", policy.display()))?;
-    let mut bar = crate::progress::Progress::new("gallop eval", "simulated s", seconds.ceil() as u64, 0);
-    let r = evaluate(&cfg, &onnx, envs, seconds, stochastic, seed, record, |t, track| bar.update(t as u64, format!("| tracking {track:.2} of max")))?;
+    let mut bar =
+        crate::progress::Progress::new("gallop eval", "simulated s", seconds.ceil() as u64, 0);
+    let r = evaluate(&cfg, &onnx, envs, seconds, stochastic, seed, record, |t, track| {
+        bar.update(t as u64, format!("| tracking {track:.2} of max"))
+    })?;
     bar.finish();
     println!(
         "gallop eval: {} on {} robots x {seconds} s ({}), {} robot-steps",
@@ -104,7 +130,10 @@ pub fn run(config: Option<&Path>, policy: &Path, envs: usize, seconds: f32, stoc
         if stochastic { "sampling actions" } else { "mean actions" },
         r.steps
     );
-    println!("velocity tracking: {:.3} of its maximum; yaw-rate tracking: {:.3}", r.tracking_lin_vel, r.tracking_ang_vel);
+    println!(
+        "velocity tracking: {:.3} of its maximum; yaw-rate tracking: {:.3}",
+        r.tracking_lin_vel, r.tracking_ang_vel
+    );
     for (k, v) in &r.diag {
         println!("  {k:<20} {v:>10.4}");
     }
@@ -149,7 +178,12 @@ fn parse_shard(s: &str) -> Result<(usize, usize)> {
 }
 
 /// `gallop eval --table`: runs (or merges) the table, prints it, writes the files asked for.
-pub fn table(config: Option<&Path>, policies: &[std::path::PathBuf], seed: u64, opt: &TableOptions) -> Result<()> {
+pub fn table(
+    config: Option<&Path>,
+    policies: &[std::path::PathBuf],
+    seed: u64,
+    opt: &TableOptions,
+) -> Result<()> {
     use crate::table;
     let mut cfg = GallopConfig::load(config)?;
     if !opt.skills.is_empty() {
@@ -158,45 +192,69 @@ pub fn table(config: Option<&Path>, policies: &[std::path::PathBuf], seed: u64, 
     }
     let started = std::time::Instant::now();
     let run = if !opt.merge.is_empty() {
-        anyhow::ensure!(policies.is_empty() && opt.shard.is_none(), "--merge combines shard files: give no --policy or --shard with it");
+        anyhow::ensure!(
+            policies.is_empty() && opt.shard.is_none(),
+            "--merge combines shard files: give no --policy or --shard with it"
+        );
         let shards = opt
             .merge
             .iter()
             .map(|p| -> Result<table::TableRun> {
-                let text = std::fs::read_to_string(p).with_context(|| format!("read {}", p.display()))?;
-                serde_json::from_str(&text).with_context(|| format!("{}: not a table shard file", p.display()))
+                let text =
+                    std::fs::read_to_string(p).with_context(|| format!("read {}", p.display()))?;
+                serde_json::from_str(&text)
+                    .with_context(|| format!("{}: not a table shard file", p.display()))
             })
             .collect::<Result<Vec<_>>>()?;
         table::merge(shards)?
     } else {
         anyhow::ensure!(!policies.is_empty(), "--table needs at least one --policy");
         let shard = opt.shard.as_deref().map(parse_shard).transpose()?;
-        anyhow::ensure!(shard.is_none() || opt.out.is_some(), "--shard writes a shard file: give --out FILE");
+        anyhow::ensure!(
+            shard.is_none() || opt.out.is_some(),
+            "--shard writes a shard file: give --out FILE"
+        );
         let loaded = table::load_policies(policies)?;
         let units = table::plan(&cfg.table, loaded.len(), opt.robots, shard).len();
-        let bar = std::sync::Mutex::new(crate::progress::Progress::new("gallop eval --table", "units", units as u64, 0));
+        let bar = std::sync::Mutex::new(crate::progress::Progress::new(
+            "gallop eval --table",
+            "units",
+            units as u64,
+            0,
+        ));
         let run = table::run(&cfg, &loaded, opt.robots, seed, shard, |done, total| {
-            bar.lock().expect("bar").update(done as u64, format!("| {done}/{total} (policy, row, level) units"));
+            bar.lock()
+                .expect("bar")
+                .update(done as u64, format!("| {done}/{total} (policy, row, level) units"));
         })?;
         bar.into_inner().expect("bar").finish();
         if let Some(out) = &opt.out {
-            gallop_proto::durable::write_atomic(out, serde_json::to_string(&run)?.as_bytes()).with_context(|| format!("write {}", out.display()))?;
+            gallop_proto::durable::write_atomic(out, serde_json::to_string(&run)?.as_bytes())
+                .with_context(|| format!("write {}", out.display()))?;
             if shard.is_some() {
-                eprintln!("gallop eval --table: shard {} written to {} in {:.0} s", opt.shard.as_deref().unwrap_or_default(), out.display(), started.elapsed().as_secs_f64());
+                eprintln!(
+                    "gallop eval --table: shard {} written to {} in {:.0} s",
+                    opt.shard.as_deref().unwrap_or_default(),
+                    out.display(),
+                    started.elapsed().as_secs_f64()
+                );
                 return Ok(());
             }
         }
         run
     };
-    let reference = opt.paper.as_deref().map(|p| table::load_reference(p, &run.table)).transpose()?;
+    let reference =
+        opt.paper.as_deref().map(|p| table::load_reference(p, &run.table)).transpose()?;
     let rep = table::report(&run, reference.as_ref());
     print!("{}", table::render(&rep));
     println!("({:.0} s)", started.elapsed().as_secs_f64());
     if let Some(p) = &opt.json {
-        gallop_proto::durable::write_atomic(p, serde_json::to_string_pretty(&rep)?.as_bytes()).with_context(|| format!("write {}", p.display()))?;
+        gallop_proto::durable::write_atomic(p, serde_json::to_string_pretty(&rep)?.as_bytes())
+            .with_context(|| format!("write {}", p.display()))?;
     }
     if let Some(p) = &opt.csv {
-        gallop_proto::durable::write_atomic(p, table::csv(&rep).as_bytes()).with_context(|| format!("write {}", p.display()))?;
+        gallop_proto::durable::write_atomic(p, table::csv(&rep).as_bytes())
+            .with_context(|| format!("write {}", p.display()))?;
     }
     if let Some(p) = &opt.plot {
         crate::chart::bar_chart(p, &rep).with_context(|| format!("write {}", p.display()))?;
@@ -212,14 +270,28 @@ pub fn table(config: Option<&Path>, policies: &[std::path::PathBuf], seed: u64, 
 /// `gallop bench fidelity --policy` then run it; the rollout feeds it its newest k frames.
 pub fn import(config: Option<&Path>, onnx: &Path, out: &Path, std: f32) -> Result<()> {
     let cfg = GallopConfig::load(config)?;
-    anyhow::ensure!(cfg.learner.network != "psnet", "import-policy takes a proprioceptive policy: the config's learner.network is psnet");
+    anyhow::ensure!(
+        cfg.learner.network != "psnet",
+        "import-policy takes a proprioceptive policy: the config's learner.network is psnet"
+    );
     anyhow::ensure!(std > 0.0 && std.is_finite(), "--std {std}: must be positive");
     let foreign = std::fs::read(onnx).with_context(|| format!("read {}", onnx.display()))?;
     let manifest = crate::single_node::robot_manifest(&cfg)?;
-    let bytes = gallop_learner::export::adopt_onnx(&foreign, manifest, std.ln()).map_err(|e| anyhow::anyhow!("{}: {e}", onnx.display()))?;
-    let policy = Policy::load(&bytes, 1).with_context(|| format!("{}: the imported snapshot does not load", onnx.display()))?;
-    policy.run(&vec![0.0; policy.obs_dim()], &[]).with_context(|| format!("{}: the imported snapshot does not run", onnx.display()))?;
-    gallop_proto::durable::write_atomic(out, &bytes).with_context(|| format!("write {}", out.display()))?;
-    println!("{}: {} frame(s) of history, input {}, output {}", out.display(), policy.manifest.history_len, policy.manifest.input_name, policy.manifest.output_name);
+    let bytes = gallop_learner::export::adopt_onnx(&foreign, manifest, std.ln())
+        .map_err(|e| anyhow::anyhow!("{}: {e}", onnx.display()))?;
+    let policy = Policy::load(&bytes, 1)
+        .with_context(|| format!("{}: the imported snapshot does not load", onnx.display()))?;
+    policy
+        .run(&vec![0.0; policy.obs_dim()], &[])
+        .with_context(|| format!("{}: the imported snapshot does not run", onnx.display()))?;
+    gallop_proto::durable::write_atomic(out, &bytes)
+        .with_context(|| format!("write {}", out.display()))?;
+    println!(
+        "{}: {} frame(s) of history, input {}, output {}",
+        out.display(),
+        policy.manifest.history_len,
+        policy.manifest.input_name,
+        policy.manifest.output_name
+    );
     Ok(())
 }

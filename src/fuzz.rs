@@ -25,7 +25,13 @@ use gallop_proto::pb::{PolicySnapshot, Tensor, TrajectoryChunk};
 use std::sync::OnceLock;
 
 /// The targets, by name (`fuzz/fuzz_targets/<name>.rs`, `fuzz/corpus/<name>/`).
-pub const TARGETS: [(&str, fn(&[u8])); 5] = [("chunk", chunk), ("snapshot", snapshot), ("udp", udp), ("config", config), ("registry", registry)];
+pub const TARGETS: [(&str, fn(&[u8])); 5] = [
+    ("chunk", chunk),
+    ("snapshot", snapshot),
+    ("udp", udp),
+    ("config", config),
+    ("registry", registry),
+];
 
 // --- chunk ---------------------------------------------------------------------------------
 
@@ -42,7 +48,11 @@ fn tensor(u: &mut Unstructured, shape: &[usize], dtype: i32) -> arbitrary::Resul
     }
     let dtype = if u.ratio(1, 30)? { u.int_in_range(0..=4)? } else { dtype };
     let elem = if dtype == gallop_proto::pb::DType::DtypeU8 as i32 { 1 } else { 4 };
-    let n = shape.iter().try_fold(1usize, |a, &d| a.checked_mul(usize::try_from(d).ok()?)).unwrap_or(0).min(1 << 16);
+    let n = shape
+        .iter()
+        .try_fold(1usize, |a, &d| a.checked_mul(usize::try_from(d).ok()?))
+        .unwrap_or(0)
+        .min(1 << 16);
     // Mostly clean tensors (so validation is passed and the learner reached), some with
     // NaN, infinities, huge or out-of-range values.
     let clean = !u.ratio(1, 8)?;
@@ -54,7 +64,19 @@ fn tensor(u: &mut Unstructured, shape: &[usize], dtype: i32) -> arbitrary::Resul
             let v: i32 = if clean { 0 } else { *u.choose(&[1, 2, -1, i32::MAX, i32::MIN])? };
             data.extend_from_slice(&v.to_le_bytes());
         } else {
-            let v = if clean { *u.choose(&[0.0f32, 0.5, 1.0, 2.0])? } else { *u.choose(&[f32::NAN, f32::INFINITY, -f32::INFINITY, 3.0e38, -1.0, -0.0, f32::MIN_POSITIVE])? };
+            let v = if clean {
+                *u.choose(&[0.0f32, 0.5, 1.0, 2.0])?
+            } else {
+                *u.choose(&[
+                    f32::NAN,
+                    f32::INFINITY,
+                    -f32::INFINITY,
+                    3.0e38,
+                    -1.0,
+                    -0.0,
+                    f32::MIN_POSITIVE,
+                ])?
+            };
             data.extend_from_slice(&v.to_le_bytes());
         }
     }
@@ -89,7 +111,8 @@ fn arbitrary_chunk(u: &mut Unstructured) -> arbitrary::Result<TrajectoryChunk> {
         ..Default::default()
     };
     if u.ratio(1, 3)? {
-        let (fr, g, s, k) = (u.int_in_range(0..=2)? as usize, u.int_in_range(0..=2)? as usize, 2, 4);
+        let (fr, g, s, k) =
+            (u.int_in_range(0..=2)? as usize, u.int_in_range(0..=2)? as usize, 2, 4);
         c.depth_frames = tensor(u, &[fr, 2, 3], f)?;
         c.depth_index = tensor(u, &[t + 1, n], i)?;
         c.cube_frames = tensor(u, &[g, 5, s, s], f)?;
@@ -110,7 +133,10 @@ pub fn zero_chunk(t: usize, n: usize) -> TrajectoryChunk {
         num_steps: t as u32,
         num_envs: n as u32,
         observations: Some(f32_tensor(&z(t * n * POLICY_OBS_DIM), &[t, n, POLICY_OBS_DIM])),
-        privileged_observations: Some(f32_tensor(&z(t * n * PRIVILEGED_OBS_DIM), &[t, n, PRIVILEGED_OBS_DIM])),
+        privileged_observations: Some(f32_tensor(
+            &z(t * n * PRIVILEGED_OBS_DIM),
+            &[t, n, PRIVILEGED_OBS_DIM],
+        )),
         actions: Some(f32_tensor(&z(t * n * NUM_JOINTS), &[t, n, NUM_JOINTS])),
         log_probs: Some(f32_tensor(&z(t * n), &[t, n])),
         rewards: Some(f32_tensor(&z(t * n), &[t, n])),
@@ -118,7 +144,10 @@ pub fn zero_chunk(t: usize, n: usize) -> TrajectoryChunk {
         timeouts: Some(u8_tensor(&last, &[t, n])),
         recurrent_state: Some(f32_tensor(&[], &[n, 0])),
         last_observations: Some(f32_tensor(&z(n * POLICY_OBS_DIM), &[n, POLICY_OBS_DIM])),
-        last_privileged_observations: Some(f32_tensor(&z(n * PRIVILEGED_OBS_DIM), &[n, PRIVILEGED_OBS_DIM])),
+        last_privileged_observations: Some(f32_tensor(
+            &z(n * PRIVILEGED_OBS_DIM),
+            &[n, PRIVILEGED_OBS_DIM],
+        )),
         ..Default::default()
     }
 }
@@ -143,9 +172,13 @@ pub fn chunk(data: &[u8]) {
         }
         let _ = gallop_broker::ingest::chunk_bytes(&c);
         // What the broker accepts, the learner takes, and it is all finite.
-        let b = gallop_learner::storage::Batch::from_chunks(std::slice::from_ref(&c)).unwrap_or_else(|e| panic!("validated chunk refused by the learner: {e}"));
+        let b = gallop_learner::storage::Batch::from_chunks(std::slice::from_ref(&c))
+            .unwrap_or_else(|e| panic!("validated chunk refused by the learner: {e}"));
         assert_eq!(b.len(), (c.num_steps * c.num_envs) as usize);
-        assert!(b.rewards.iter().chain(&b.obs).chain(&b.actions).all(|x| x.is_finite()), "non-finite value in a validated batch");
+        assert!(
+            b.rewards.iter().chain(&b.obs).chain(&b.actions).all(|x| x.is_finite()),
+            "non-finite value in a validated batch"
+        );
     }
 }
 
@@ -159,7 +192,10 @@ pub fn standing_onnx() -> &'static [u8] {
         use gallop_learner::config::LearnerConfig;
         use gallop_learner::export::{export_onnx, test_manifest};
         use gallop_learner::ppo::{Ppo, default_device};
-        let mut ppo = Ppo::new(LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() }, default_device());
+        let mut ppo = Ppo::new(
+            LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() },
+            default_device(),
+        );
         let last = ppo.model.actor.layers.last_mut().unwrap();
         last.weight = Param::from_tensor(last.weight.val().zeros_like());
         last.bias = last.bias.take().map(|b| Param::from_tensor(b.val().zeros_like()));
@@ -171,10 +207,13 @@ pub fn standing_onnx() -> &'static [u8] {
 }
 
 fn trust() -> &'static (gallop_proto::signing::SigningKey, gallop_proto::signing::Trust) {
-    static KEY: OnceLock<(gallop_proto::signing::SigningKey, gallop_proto::signing::Trust)> = OnceLock::new();
+    static KEY: OnceLock<(gallop_proto::signing::SigningKey, gallop_proto::signing::Trust)> =
+        OnceLock::new();
     KEY.get_or_init(|| {
-        let key = gallop_proto::signing::SigningKey::from_hex(&"7".repeat(64), "fuzz").expect("a valid seed");
-        let trust = gallop_proto::signing::Trust::from_public_hex(&[key.public_hex().as_str()]).expect("its public key");
+        let key = gallop_proto::signing::SigningKey::from_hex(&"7".repeat(64), "fuzz")
+            .expect("a valid seed");
+        let trust = gallop_proto::signing::Trust::from_public_hex(&[key.public_hex().as_str()])
+            .expect("its public key");
         (key, trust)
     })
 }
@@ -199,7 +238,13 @@ pub fn snapshot(data: &[u8]) {
     });
     let Some((&mode, onnx)) = data.split_first() else { return };
     let (key, trust) = trust();
-    let mut s = PolicySnapshot { version: 1, sha256: gallop_proto::snapshot::sha256_hex(onnx), onnx: onnx.to_vec(), iteration: 1, ..Default::default() };
+    let mut s = PolicySnapshot {
+        version: 1,
+        sha256: gallop_proto::snapshot::sha256_hex(onnx),
+        onnx: onnx.to_vec(),
+        iteration: 1,
+        ..Default::default()
+    };
     match mode % 3 {
         0 => key.sign(&mut s),
         1 => {}
@@ -214,7 +259,11 @@ pub fn snapshot(data: &[u8]) {
     }
     if let Ok(p) = verdict {
         // A snapshot the agent accepts runs: one step on a zero observation.
-        let out = p.run_with_depth(&vec![0.0; POLICY_OBS_DIM], &vec![0.0; p.depth_len()], &vec![0.0; p.state_dim()]);
+        let out = p.run_with_depth(
+            &vec![0.0; POLICY_OBS_DIM],
+            &vec![0.0; p.depth_len()],
+            &vec![0.0; p.state_dim()],
+        );
         if let Ok(out) = out {
             assert_eq!(out.actions.len(), NUM_JOINTS);
         }
@@ -231,7 +280,11 @@ fn standing_policy() -> &'static Policy {
 /// A plausible standing state, then the fields `u` picks set to hostile values.
 fn hostile_state(u: &mut Unstructured, tick: u32) -> arbitrary::Result<RobotState> {
     let m = &standing_policy().manifest;
-    let mut s = RobotState { tick, q: std::array::from_fn(|j| m.default_joint_pos[j]), ..Default::default() };
+    let mut s = RobotState {
+        tick,
+        q: std::array::from_fn(|j| m.default_joint_pos[j]),
+        ..Default::default()
+    };
     let palette = [f32::NAN, f32::INFINITY, -f32::INFINITY, 89.0, -89.0, 31.0, 46.0, 1e30, 0.0];
     for _ in 0..u.int_in_range(0..=3)? {
         let v = palette[u.choose_index(palette.len())?];
@@ -278,15 +331,25 @@ pub fn udp(data: &[u8]) {
         t += step as f64 * 1e-3;
         tick = tick.wrapping_add(step as u32);
         let bytes = match u.int_in_range(0..=7u8).unwrap_or(0) {
-            0 | 1 => Some(protocol::encode(&Message::State(Box::new(hostile_state(&mut u, tick).unwrap_or_default())))),
-            2 => Some(protocol::encode(&Message::State(Box::new(RobotState { tick, ..hostile_state(&mut Unstructured::new(&[]), tick).unwrap_or_default() })))),
+            0 | 1 => Some(protocol::encode(&Message::State(Box::new(
+                hostile_state(&mut u, tick).unwrap_or_default(),
+            )))),
+            2 => Some(protocol::encode(&Message::State(Box::new(RobotState {
+                tick,
+                ..hostile_state(&mut Unstructured::new(&[]), tick).unwrap_or_default()
+            })))),
             3 if !sent.is_empty() => u.choose(&sent).ok().cloned(),
             4 => {
                 let back = u.int_in_range(1..=500u32).unwrap_or(1);
-                Some(protocol::encode(&Message::State(Box::new(hostile_state(&mut Unstructured::new(&[]), tick.wrapping_sub(back)).unwrap_or_default()))))
+                Some(protocol::encode(&Message::State(Box::new(
+                    hostile_state(&mut Unstructured::new(&[]), tick.wrapping_sub(back))
+                        .unwrap_or_default(),
+                ))))
             }
             5 => {
-                let mut b = protocol::encode(&Message::State(Box::new(hostile_state(&mut u, tick).unwrap_or_default())));
+                let mut b = protocol::encode(&Message::State(Box::new(
+                    hostile_state(&mut u, tick).unwrap_or_default(),
+                )));
                 let cut = u.choose_index(b.len()).unwrap_or(0);
                 if u.ratio(1, 2).unwrap_or(true) {
                     b.truncate(cut);
@@ -303,10 +366,21 @@ pub fn udp(data: &[u8]) {
         };
         if let Some(b) = bytes {
             if let Ok(Message::State(s)) = protocol::parse(&b) {
-                let finite = s.rpy_deg.iter().chain(&s.omega).chain(&s.q).chain(&s.dq).all(|x| x.is_finite());
+                let finite = s
+                    .rpy_deg
+                    .iter()
+                    .chain(&s.omega)
+                    .chain(&s.q)
+                    .chain(&s.dq)
+                    .all(|x| x.is_finite());
                 let newer = newest_tick.is_none_or(|n| (s.tick.wrapping_sub(n) as i32) > 0);
                 let accepted = intake.accept(&s).is_ok();
-                assert_eq!(accepted, finite && newer, "intake verdict for tick {} after {newest_tick:?}", s.tick);
+                assert_eq!(
+                    accepted,
+                    finite && newer,
+                    "intake verdict for tick {} after {newest_tick:?}",
+                    s.tick
+                );
                 if accepted {
                     newest_tick = Some(s.tick);
                     latest = Some((*s, t));
@@ -318,10 +392,15 @@ pub fn udp(data: &[u8]) {
         let seen = latest.as_ref().map(|(s, at)| (s, ((t - at) * 1000.0) as f32));
         let out = c.tick(t, seen);
         if damped {
-            assert!(matches!(c.phase, Phase::Damping(_) | Phase::Release { .. } | Phase::Done), "left the damping latch: {:?}", c.phase);
+            assert!(
+                matches!(c.phase, Phase::Damping(_) | Phase::Release { .. } | Phase::Done),
+                "left the damping latch: {:?}",
+                c.phase
+            );
         }
         damped |= matches!(c.phase, Phase::Damping(_));
-        let active = matches!(before, Phase::StandUp { .. } | Phase::Policy) || matches!(c.phase, Phase::StandUp { .. } | Phase::Policy);
+        let active = matches!(before, Phase::StandUp { .. } | Phase::Policy)
+            || matches!(c.phase, Phase::StandUp { .. } | Phase::Policy);
         let unsafe_now = match seen {
             None => true,
             Some((s, age)) => safety_fault(s, age, &cfg).is_some(),
@@ -329,11 +408,30 @@ pub fn udp(data: &[u8]) {
         for msg in &out {
             let Message::JointCommand(cmds) = msg else { continue };
             for (j, k) in cmds.iter().enumerate() {
-                assert!(k.position.is_finite() && k.velocity.is_finite() && k.torque.is_finite() && k.kp.is_finite() && k.kd.is_finite(), "non-finite command {k:?}");
-                assert!(k.kp >= 0.0 && k.kp <= max_kp && k.kd >= 0.0 && k.kd <= max_kd, "gains {k:?}");
+                assert!(
+                    k.position.is_finite()
+                        && k.velocity.is_finite()
+                        && k.torque.is_finite()
+                        && k.kp.is_finite()
+                        && k.kd.is_finite(),
+                    "non-finite command {k:?}"
+                );
+                assert!(
+                    k.kp >= 0.0 && k.kp <= max_kp && k.kd >= 0.0 && k.kd <= max_kd,
+                    "gains {k:?}"
+                );
                 if k.kp > 0.0 {
-                    assert!(k.position >= m.joint_lower[j] && k.position <= m.joint_upper[j], "joint {j} target {} outside its limits", k.position);
-                    assert!(!(active && unsafe_now), "stiff command in {:?} with an unsafe state ({:?})", c.phase, seen.map(|(s, a)| (s.rpy_deg, a)));
+                    assert!(
+                        k.position >= m.joint_lower[j] && k.position <= m.joint_upper[j],
+                        "joint {j} target {} outside its limits",
+                        k.position
+                    );
+                    assert!(
+                        !(active && unsafe_now),
+                        "stiff command in {:?} with an unsafe state ({:?})",
+                        c.phase,
+                        seen.map(|(s, a)| (s.rpy_deg, a))
+                    );
                 }
             }
         }
@@ -346,7 +444,8 @@ pub fn udp(data: &[u8]) {
 pub fn config(data: &[u8]) {
     let Ok(text) = std::str::from_utf8(data) else { return };
     let Ok(cfg) = crate::config::GallopConfig::parse(text, "fuzz.toml") else { return };
-    let again = crate::config::GallopConfig::parse(&cfg.to_toml(), "round trip").unwrap_or_else(|e| panic!("a loaded config does not load again from its own TOML: {e:#}"));
+    let again = crate::config::GallopConfig::parse(&cfg.to_toml(), "round trip")
+        .unwrap_or_else(|e| panic!("a loaded config does not load again from its own TOML: {e:#}"));
     assert!(again == cfg, "the config changed in a round trip");
 }
 
@@ -357,7 +456,13 @@ pub fn registry(data: &[u8]) {
     use gallop_broker::registry::Registry;
     static DIR: OnceLock<tempfile::TempDir> = OnceLock::new();
     // In memory where the machine has it: every publish fsyncs.
-    let dir = DIR.get_or_init(|| tempfile::tempdir_in("/dev/shm").or_else(|_| tempfile::tempdir()).expect("a temp folder")).path();
+    let dir = DIR
+        .get_or_init(|| {
+            tempfile::tempdir_in("/dev/shm")
+                .or_else(|_| tempfile::tempdir())
+                .expect("a temp folder")
+        })
+        .path();
     let _ = std::fs::remove_dir_all(dir.join("blobs"));
     std::fs::write(dir.join("index.json"), data).expect("write the index");
     let Ok(mut r) = Registry::open(dir) else { return };
@@ -374,10 +479,17 @@ pub fn registry(data: &[u8]) {
     let snap = PolicySnapshot { onnx: b"fuzz".to_vec(), iteration: u64::MAX, ..Default::default() };
     match r.publish(&snap) {
         Ok(info) => {
-            assert!(info.version > before || before == u64::MAX, "publish went back from {before} to {}", info.version);
+            assert!(
+                info.version > before || before == u64::MAX,
+                "publish went back from {before} to {}",
+                info.version
+            );
             assert_eq!(r.get(info.version).map(|s| s.onnx).ok(), Some(b"fuzz".to_vec()));
         }
-        Err(e) => assert!(before == u64::MAX || matches!(e, gallop_broker::registry::RegistryError::Io { .. }), "publish into an opened registry failed: {e}"),
+        Err(e) => assert!(
+            before == u64::MAX || matches!(e, gallop_broker::registry::RegistryError::Io { .. }),
+            "publish into an opened registry failed: {e}"
+        ),
     }
 }
 
@@ -386,7 +498,9 @@ mod tests {
     #[test]
     fn the_harnesses_take_empty_and_trivial_inputs() {
         for (name, f) in super::TARGETS {
-            for input in [&b""[..], b"\0", b"\x01\xff\xff\xff\xff", b"[run]\niterations = 1\n", b"{}"] {
+            for input in
+                [&b""[..], b"\0", b"\x01\xff\xff\xff\xff", b"[run]\niterations = 1\n", b"{}"]
+            {
                 eprintln!("{name}: {input:?}");
                 f(input);
             }

@@ -14,7 +14,10 @@
 //!
 //! The pieces live in the `gallop` library (`src/lib.rs`), so the fuzz targets (`fuzz/`) and
 //! the tests can call them; this file is only the CLI.
-use gallop::{bench, bench_fidelity, bench_inference, bench_learner, certs, config, curves, eval, metrics, ops, progress, promote, single_node};
+use gallop::{
+    bench, bench_fidelity, bench_inference, bench_learner, certs, config, curves, eval, metrics,
+    ops, progress, promote, single_node,
+};
 
 use anyhow::{Context, Result};
 
@@ -30,7 +33,11 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 #[derive(Parser)]
-#[command(name = "gallop", version, about = "Distributed actor-learner training of the MOVE policy for the DEEP Robotics Lite3")]
+#[command(
+    name = "gallop",
+    version,
+    about = "Distributed actor-learner training of the MOVE policy for the DEEP Robotics Lite3"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -374,7 +381,17 @@ struct TableArgs {
 
 impl From<TableArgs> for eval::TableOptions {
     fn from(t: TableArgs) -> Self {
-        Self { robots: t.robots, paper: t.paper, json: t.json, csv: t.csv, plot: t.plot, shard: t.shard, out: t.out, merge: t.merge, skills: t.skill }
+        Self {
+            robots: t.robots,
+            paper: t.paper,
+            json: t.json,
+            csv: t.csv,
+            plot: t.plot,
+            shard: t.shard,
+            out: t.out,
+            merge: t.merge,
+            skills: t.skill,
+        }
     }
 }
 
@@ -413,7 +430,12 @@ impl RunArgs {
             eprintln!("gallop: resuming the run in {}", dir.display());
             self.resume = Some(dir.clone());
         }
-        single_node::resolve(&self.config, self.run_dir.clone(), self.iterations, self.resume.clone())
+        single_node::resolve(
+            &self.config,
+            self.run_dir.clone(),
+            self.iterations,
+            self.resume.clone(),
+        )
     }
 }
 
@@ -524,12 +546,18 @@ fn admin(config: Vec<PathBuf>, url: &str) -> Result<gallop_proto::client::Broker
 }
 
 fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_env("GALLOP_LOG").unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,gallop::promote=info"));
+    let filter = tracing_subscriber::EnvFilter::try_from_env("GALLOP_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,gallop::promote=info"));
     // Colour codes only on a terminal: container logs and files get plain text.
     let ansi = std::io::IsTerminal::is_terminal(&std::io::stderr());
     // A log that cannot be written (its pipe closed) is dropped; by default tracing reports
     // that with eprint!, which panics on the same closed stderr.
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(|| progress::LogWriter).with_ansi(ansi).log_internal_errors(false).init();
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(|| progress::LogWriter)
+        .with_ansi(ansi)
+        .log_internal_errors(false)
+        .init();
 }
 
 /// Resolves on ctrl-c (SIGINT) or SIGTERM (`docker stop`, Kubernetes): every command's
@@ -576,9 +604,12 @@ fn check_cpu() -> Result<()> {
     #[cfg(target_arch = "x86_64")]
     {
         use std::arch::x86_64::{__cpuid, __cpuid_count};
-        let (fma, avx2) = (__cpuid(1).ecx & (1 << 12) != 0, __cpuid_count(7, 0).ebx & (1 << 5) != 0);
+        let (fma, avx2) =
+            (__cpuid(1).ecx & (1 << 12) != 0, __cpuid_count(7, 0).ebx & (1 << 5) != 0);
         if !(fma && avx2) {
-            anyhow::bail!("this gallop build needs a CPU with AVX2 and FMA (x86-64-v3, set in .cargo/config.toml); rebuild with RUSTFLAGS=\"-C target-cpu=native\" for this machine");
+            anyhow::bail!(
+                "this gallop build needs a CPU with AVX2 and FMA (x86-64-v3, set in .cargo/config.toml); rebuild with RUSTFLAGS=\"-C target-cpu=native\" for this machine"
+            );
         }
     }
     Ok(())
@@ -589,7 +620,11 @@ fn check_cpu() -> Result<()> {
 /// Kubernetes spec must not simulate the same episodes.
 fn fresh_seed() -> u64 {
     let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
-    gallop_learner::rng::SplitMix64::new((t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32)).next_u64() % 1_000_000
+    gallop_learner::rng::SplitMix64::new(
+        (t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32),
+    )
+    .next_u64()
+        % 1_000_000
 }
 
 fn main() -> Result<()> {
@@ -601,7 +636,12 @@ fn main() -> Result<()> {
     // step by ~18%. The others (broker, actors, deploy) return it at once: a broker under 64
     // streams held 140 MB with mimalloc's default delay, 103 MB with none, for a 16 MB queue
     // (`tests/load.rs`), at the same ingest rate.
-    let purge_delay = if matches!(cli.cmd, Cmd::Train(_) | Cmd::Learner { .. } | Cmd::Bench { .. }) { -1 } else { 0 };
+    let purge_delay = if matches!(cli.cmd, Cmd::Train(_) | Cmd::Learner { .. } | Cmd::Bench { .. })
+    {
+        -1
+    } else {
+        0
+    };
     // SAFETY: sets a process-wide allocator option before any thread is started.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, purge_delay) };
     init_tracing();
@@ -609,21 +649,45 @@ fn main() -> Result<()> {
     match cli.cmd {
         Cmd::Train(mut run) => {
             let (cfg, run_dir, resume_ckpt) = run.resolve()?;
-            rt.block_on(single_node::train(cfg, run_dir, resume_ckpt, run.metrics_listen, shutdown_signal()))
+            rt.block_on(single_node::train(
+                cfg,
+                run_dir,
+                resume_ckpt,
+                run.metrics_listen,
+                shutdown_signal(),
+            ))
         }
         Cmd::Broker { config, listen, registry, metrics_listen } => {
             let cfg = GallopConfig::load_layers(&config)?;
             let addr = listen.unwrap_or(cfg.broker.listen.clone());
-            let registry = registry.unwrap_or_else(|| PathBuf::from(if cfg.broker.registry_dir.is_empty() { "registry" } else { &cfg.broker.registry_dir }));
+            let registry = registry.unwrap_or_else(|| {
+                PathBuf::from(if cfg.broker.registry_dir.is_empty() {
+                    "registry"
+                } else {
+                    &cfg.broker.registry_dir
+                })
+            });
             rt.block_on(async move {
-                let listener = tokio::net::TcpListener::bind(&addr).await.with_context(|| format!("bind {addr}"))?;
+                let listener = tokio::net::TcpListener::bind(&addr)
+                    .await
+                    .with_context(|| format!("bind {addr}"))?;
                 eprintln!("gallop broker listening on {}", listener.local_addr()?);
                 let (ready_tx, ready) = tokio::sync::oneshot::channel();
-                let server = gallop_broker::server::run(listener, cfg.broker, &cfg.security, &registry, |shared| drop(ready_tx.send(shared)), shutdown_signal());
+                let server = gallop_broker::server::run(
+                    listener,
+                    cfg.broker,
+                    &cfg.security,
+                    &registry,
+                    |shared| drop(ready_tx.send(shared)),
+                    shutdown_signal(),
+                );
                 // The broker's counters exist once it runs: the endpoint starts when it is ready.
                 let with_metrics = async {
                     if let Ok(shared) = ready.await {
-                        metrics::start(metrics_listen.as_deref(), || metrics::Metrics::new(false, Some(shared), Vec::new())).await?;
+                        metrics::start(metrics_listen.as_deref(), || {
+                            metrics::Metrics::new(false, Some(shared), Vec::new())
+                        })
+                        .await?;
                     }
                     std::future::pending::<Result<()>>().await
                 };
@@ -638,23 +702,42 @@ fn main() -> Result<()> {
             // Health is open: TLS settings only, no token.
             let mut security = GallopConfig::load_layers(&config)?.security;
             security.tokens = Default::default();
-            rt.block_on(ops::health(&security.broker(&url, Role::Admin)?, &service, std::time::Duration::from_secs_f64(timeout_s)))
+            rt.block_on(ops::health(
+                &security.broker(&url, Role::Admin)?,
+                &service,
+                std::time::Duration::from_secs_f64(timeout_s),
+            ))
         }
-        Cmd::Policies { broker, verify, config } => rt.block_on(ops::policies(&admin(config, &broker)?, verify)),
+        Cmd::Policies { broker, verify, config } => {
+            rt.block_on(ops::policies(&admin(config, &broker)?, verify))
+        }
         Cmd::Stats { broker, config } => rt.block_on(ops::stats(&admin(config, &broker)?)),
-        Cmd::Tag { broker, tag, version, config } => rt.block_on(ops::tag(&admin(config, &broker)?, &tag, version)),
+        Cmd::Tag { broker, tag, version, config } => {
+            rt.block_on(ops::tag(&admin(config, &broker)?, &tag, version))
+        }
         Cmd::Promote { broker, version, reason, force, config } => {
             let cfg = GallopConfig::load_layers(&config)?;
             let dial = cfg.security.broker(&broker, Role::Admin)?;
             rt.block_on(async {
                 if force {
-                    anyhow::ensure!(!reason.trim().is_empty(), "--force needs --reason (it is kept with the record)");
+                    anyhow::ensure!(
+                        !reason.trim().is_empty(),
+                        "--force needs --reason (it is kept with the record)"
+                    );
                     let info = promote::force(&dial, version, &reason).await?;
                     println!("{}", serde_json::to_string(&info)?);
                     return Ok(());
                 }
                 let trust = single_node::trust(&cfg)?;
-                let o = promote::gate(&dial, &cfg, &trust, gallop_proto::pb::get_policy_request::Selector::Version(version), &reason, &mut Default::default()).await?;
+                let o = promote::gate(
+                    &dial,
+                    &cfg,
+                    &trust,
+                    gallop_proto::pb::get_policy_request::Selector::Version(version),
+                    &reason,
+                    &mut Default::default(),
+                )
+                .await?;
                 println!("{}", serde_json::to_string(&o)?);
                 anyhow::ensure!(o.promoted, "version {version} not promoted: {}", o.reason);
                 Ok(())
@@ -687,20 +770,60 @@ fn main() -> Result<()> {
         }
         Cmd::Learner { broker, mut run } => {
             let (cfg, run_dir, resume_ckpt) = run.resolve()?;
-            rt.block_on(single_node::learner(broker, cfg, run_dir, resume_ckpt, run.metrics_listen, shutdown_signal()))
+            rt.block_on(single_node::learner(
+                broker,
+                cfg,
+                run_dir,
+                resume_ckpt,
+                run.metrics_listen,
+                shutdown_signal(),
+            ))
         }
-        Cmd::Bench { what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only, depth, config } } => bench::sim(config.as_deref(), robots, steps, repeats, !no_peer, (!physics_only).then_some(depth)),
-        Cmd::Bench { what: BenchCmd::Learner { network, envs, steps, repeats, device, no_peer } } => bench_learner::learner(&network, &device, envs, steps, repeats, !no_peer),
-        Cmd::Bench { what: BenchCmd::Fidelity { config, policy, envs, seconds, repeats, no_speed, trace } } => bench_fidelity::fidelity(config.as_deref(), policy.as_deref(), envs, seconds, repeats, !no_speed, trace.as_deref()),
-        Cmd::Bench { what: BenchCmd::Inference { iters, no_peer, profile } } => bench_inference::inference(iters, !no_peer, profile),
+        Cmd::Bench {
+            what: BenchCmd::Sim { robots, steps, repeats, no_peer, physics_only, depth, config },
+        } => bench::sim(
+            config.as_deref(),
+            robots,
+            steps,
+            repeats,
+            !no_peer,
+            (!physics_only).then_some(depth),
+        ),
+        Cmd::Bench {
+            what: BenchCmd::Learner { network, envs, steps, repeats, device, no_peer },
+        } => bench_learner::learner(&network, &device, envs, steps, repeats, !no_peer),
+        Cmd::Bench {
+            what: BenchCmd::Fidelity { config, policy, envs, seconds, repeats, no_speed, trace },
+        } => bench_fidelity::fidelity(
+            config.as_deref(),
+            policy.as_deref(),
+            envs,
+            seconds,
+            repeats,
+            !no_speed,
+            trace.as_deref(),
+        ),
+        Cmd::Bench { what: BenchCmd::Inference { iters, no_peer, profile } } => {
+            bench_inference::inference(iters, !no_peer, profile)
+        }
         Cmd::Eval { policy, config, envs, seconds, stochastic, seed, record, table: t } => {
             if t.table || !t.merge.is_empty() {
                 return eval::table(config.as_deref(), &policy, seed, &t.into());
             }
             anyhow::ensure!(policy.len() == 1, "give one --policy (several only with --table)");
-            eval::run(config.as_deref(), &policy[0], envs, seconds, stochastic, seed, record.as_deref())
+            eval::run(
+                config.as_deref(),
+                &policy[0],
+                envs,
+                seconds,
+                stochastic,
+                seed,
+                record.as_deref(),
+            )
         }
-        Cmd::ImportPolicy { onnx, out, config, std } => eval::import(config.as_deref(), &onnx, &out, std),
+        Cmd::ImportPolicy { onnx, out, config, std } => {
+            eval::import(config.as_deref(), &onnx, &out, std)
+        }
         Cmd::PlotRun { run, out } => {
             let out = out.unwrap_or_else(|| run.join("curves.png"));
             curves::plot_run(&run, &out)?;
@@ -709,24 +832,43 @@ fn main() -> Result<()> {
         }
         Cmd::RenderSensors { terrain, difficulty, out, config } => {
             let cfg = GallopConfig::load(config.as_deref())?;
-            let files = gallop_actor::render::render_sensors(&cfg.env, &cfg.sim, &terrain, difficulty, &out).map_err(anyhow::Error::msg)?;
+            let files = gallop_actor::render::render_sensors(
+                &cfg.env, &cfg.sim, &terrain, difficulty, &out,
+            )
+            .map_err(anyhow::Error::msg)?;
             for f in files {
                 println!("{}", f.display());
             }
             Ok(())
         }
-        Cmd::Deploy { policy, broker, tag, sha256, robot, state_listen, command, command_listen, depth_listen, depth_file, max_state_age_ms, record, config } => {
+        Cmd::Deploy {
+            policy,
+            broker,
+            tag,
+            sha256,
+            robot,
+            state_listen,
+            command,
+            command_listen,
+            depth_listen,
+            depth_file,
+            max_state_age_ms,
+            record,
+            config,
+        } => {
             anyhow::ensure!(command.len() == 3, "--command takes v_x,v_y,yaw_rate");
             let stop = stop_flag(&rt);
             let (p, updates) = match (policy, broker) {
                 (Some(file), None) => {
-                    let bytes = std::fs::read(&file).with_context(|| format!("{}: cannot read", file.display()))?;
+                    let bytes = std::fs::read(&file)
+                        .with_context(|| format!("{}: cannot read", file.display()))?;
                     let p = match sha256 {
                         Some(d) => gallop_deploy::policy::Policy::load_verified(&bytes, &d, 1),
                         None => gallop_deploy::policy::Policy::load(&bytes, 1),
                     }
                     .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
-                    gallop_deploy::fetch::check_manifest(&p.manifest).map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
+                    gallop_deploy::fetch::check_manifest(&p.manifest)
+                        .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
                     (p, None)
                 }
                 (None, Some(url)) => {
@@ -738,7 +880,16 @@ fn main() -> Result<()> {
                     }
                     let (tx, rx) = std::sync::mpsc::channel();
                     let s3 = stop.clone();
-                    std::thread::spawn(move || gallop_deploy::fetch::watch(broker, tag, trust, tx, s3, std::time::Duration::from_secs(2)));
+                    std::thread::spawn(move || {
+                        gallop_deploy::fetch::watch(
+                            broker,
+                            tag,
+                            trust,
+                            tx,
+                            s3,
+                            std::time::Duration::from_secs(2),
+                        )
+                    });
                     eprintln!("deploy: waiting for the first verified snapshot...");
                     let (v, p) = rx.recv().context("policy watch ended before any snapshot")?;
                     eprintln!("deploy: running snapshot v{v}");
@@ -746,26 +897,63 @@ fn main() -> Result<()> {
                 }
                 _ => anyhow::bail!("give exactly one of --policy FILE or --broker URL"),
             };
-            anyhow::ensure!(max_state_age_ms.is_finite() && max_state_age_ms > 0.0, "--max-state-age-ms must be positive");
-            let cfg = gallop_deploy::agent::AgentConfig { robot, state_listen, command: [command[0], command[1], command[2]], command_listen, max_state_age_ms, ..Default::default() };
+            anyhow::ensure!(
+                max_state_age_ms.is_finite() && max_state_age_ms > 0.0,
+                "--max-state-age-ms must be positive"
+            );
+            let cfg = gallop_deploy::agent::AgentConfig {
+                robot,
+                state_listen,
+                command: [command[0], command[1], command[2]],
+                command_listen,
+                max_state_age_ms,
+                ..Default::default()
+            };
             let depth = match (depth_listen, depth_file) {
                 (Some(a), None) => Some(gallop_deploy::depth::DepthSource::udp(&a)?),
                 (None, Some(f)) => {
                     let s = &p.manifest.depth_shape;
-                    anyhow::ensure!(s.len() == 2, "--depth-file: the snapshot takes no depth input");
-                    Some(gallop_deploy::depth::DepthSource::file(&f, s[0] as usize, s[1] as usize, 10.0).map_err(anyhow::Error::msg)?)
+                    anyhow::ensure!(
+                        s.len() == 2,
+                        "--depth-file: the snapshot takes no depth input"
+                    );
+                    Some(
+                        gallop_deploy::depth::DepthSource::file(
+                            &f,
+                            s[0] as usize,
+                            s[1] as usize,
+                            10.0,
+                        )
+                        .map_err(anyhow::Error::msg)?,
+                    )
                 }
                 (None, None) => None,
                 _ => anyhow::bail!("give at most one of --depth-listen and --depth-file"),
             };
-            anyhow::ensure!(p.depth_len() == 0 || depth.is_some(), "this snapshot is a vision policy: give --depth-listen or --depth-file");
+            anyhow::ensure!(
+                p.depth_len() == 0 || depth.is_some(),
+                "this snapshot is a vision policy: give --depth-listen or --depth-file"
+            );
             let record = match record {
                 Some(path) => {
-                    let kin = gallop_actor::record::kinematics(&gallop_actor::robot::RobotModel::lite3());
-                    let meta = gallop_record::metadata([("source", "deploy".into()), ("robot", cfg.robot.clone())]);
+                    let kin =
+                        gallop_actor::record::kinematics(&gallop_actor::robot::RobotModel::lite3());
+                    let meta = gallop_record::metadata([
+                        ("source", "deploy".into()),
+                        ("robot", cfg.robot.clone()),
+                    ]);
                     // Vision policies: the camera the manifest names ([hfov, vfov, x, y, z, pitch, ...]).
                     let (d, c) = (&p.manifest.depth_shape, &p.manifest.camera);
-                    let camera = (d.len() == 2 && c.len() >= 6).then(|| gallop_record::Camera::from_fov(d[0], d[1], c[0], c[1], [c[2], c[3], c[4]], c[5]));
+                    let camera = (d.len() == 2 && c.len() >= 6).then(|| {
+                        gallop_record::Camera::from_fov(
+                            d[0],
+                            d[1],
+                            c[0],
+                            c[1],
+                            [c[2], c[3], c[4]],
+                            c[5],
+                        )
+                    });
                     Some(gallop_record::Recorder::create(&path, kin, camera, meta)?)
                 }
                 None => None,
@@ -779,12 +967,36 @@ fn main() -> Result<()> {
             }
             Ok(())
         }
-        Cmd::SimRobot { listen, state_to, rate, terrain, difficulty, depth_to, depth_resolution, record } => {
+        Cmd::SimRobot {
+            listen,
+            state_to,
+            rate,
+            terrain,
+            difficulty,
+            depth_to,
+            depth_resolution,
+            record,
+        } => {
             anyhow::ensure!(depth_resolution.len() == 2, "--depth-resolution takes H,W");
-            let depth = gallop_actor::sensors::DepthConfig { resolution: [depth_resolution[0], depth_resolution[1]], ..Default::default() };
-            let cfg = gallop_actor::sim_robot::SimRobotConfig { listen, state_to, rate_hz: rate, terrain: terrain.map(|t| (t, difficulty)), depth_to, depth, record, ..Default::default() };
+            let depth = gallop_actor::sensors::DepthConfig {
+                resolution: [depth_resolution[0], depth_resolution[1]],
+                ..Default::default()
+            };
+            let cfg = gallop_actor::sim_robot::SimRobotConfig {
+                listen,
+                state_to,
+                rate_hz: rate,
+                terrain: terrain.map(|t| (t, difficulty)),
+                depth_to,
+                depth,
+                record,
+                ..Default::default()
+            };
             let stop = stop_flag(&rt);
-            eprintln!("gallop sim-robot: commands on {}, state to {} at {} Hz", cfg.listen, cfg.state_to, cfg.rate_hz);
+            eprintln!(
+                "gallop sim-robot: commands on {}, state to {} at {} Hz",
+                cfg.listen, cfg.state_to, cfg.rate_hz
+            );
             gallop_actor::sim_robot::run(&cfg, stop, gallop_actor::sim_robot::new_status())?;
             Ok(())
         }
@@ -797,8 +1009,12 @@ fn main() -> Result<()> {
             let broker = cfg.security.broker(&broker, Role::Actor)?;
             rt.block_on(async {
                 let stats = Arc::new(gallop_actor::stream::ActorStats::default());
-                metrics::start(metrics_listen.as_deref(), || metrics::Metrics::new(false, None, vec![stats.clone()])).await?;
-                gallop_actor::stream::run_counted(broker, settings, stats, shutdown_signal()).await?;
+                metrics::start(metrics_listen.as_deref(), || {
+                    metrics::Metrics::new(false, None, vec![stats.clone()])
+                })
+                .await?;
+                gallop_actor::stream::run_counted(broker, settings, stats, shutdown_signal())
+                    .await?;
                 anyhow::Ok(())
             })?;
             Ok(())

@@ -64,15 +64,43 @@ impl LearnerMetrics {
         let r = r.sub_registry_with_prefix("gallop_learner");
         r.register("iteration", "PPO updates done", m.iteration.clone());
         r.register("samples", "Transitions trained on", m.samples.clone());
-        r.register("steps_per_second", "Transitions per second of the last iteration (collection + update)", m.steps_per_s.clone());
-        r.register("collect_seconds", "Seconds the last iteration waited for its batch", m.collect_s.clone());
+        r.register(
+            "steps_per_second",
+            "Transitions per second of the last iteration (collection + update)",
+            m.steps_per_s.clone(),
+        );
+        r.register(
+            "collect_seconds",
+            "Seconds the last iteration waited for its batch",
+            m.collect_s.clone(),
+        );
         r.register("update_seconds", "Seconds per PPO update", m.update_s.clone());
-        r.register("tracking_fraction", "Velocity tracking of the exploring policy as a fraction of its maximum", m.tracking.clone());
-        r.register("policy_lag", "Versions between the oldest behaviour policy in the batch and the one trained", m.policy_lag.clone());
-        r.register("reward", "Reward term, weighted and x dt, mean per step (label term)", m.reward.clone());
+        r.register(
+            "tracking_fraction",
+            "Velocity tracking of the exploring policy as a fraction of its maximum",
+            m.tracking.clone(),
+        );
+        r.register(
+            "policy_lag",
+            "Versions between the oldest behaviour policy in the batch and the one trained",
+            m.policy_lag.clone(),
+        );
+        r.register(
+            "reward",
+            "Reward term, weighted and x dt, mean per step (label term)",
+            m.reward.clone(),
+        );
         r.register("loss", "PPO loss terms and diagnostics (label term)", m.loss.clone());
-        r.register("psnet", "PS-Net auxiliary losses, trunk gradient norms and the collapse metric (label term)", m.psnet.clone());
-        r.register("terrain_level", "Mean curriculum level per terrain type (label terrain)", m.terrain_level.clone());
+        r.register(
+            "psnet",
+            "PS-Net auxiliary losses, trunk gradient norms and the collapse metric (label term)",
+            m.psnet.clone(),
+        );
+        r.register(
+            "terrain_level",
+            "Mean curriculum level per terrain type (label terrain)",
+            m.terrain_level.clone(),
+        );
         r.register(
             "time_per_sample_us",
             "Microseconds per transition of the last batch: the actors' physics, sensing, inference and whole rollout, the learner's wait for the batch and its update (label part)",
@@ -98,7 +126,9 @@ impl LearnerMetrics {
             self.loss.get_or_create(&label("term", &k)).set(v);
         }
         if let Some(p) = &l.psnet {
-            for (k, v) in gallop_learner::tensorboard::flatten(&serde_json::to_value(p).unwrap_or_default()) {
+            for (k, v) in
+                gallop_learner::tensorboard::flatten(&serde_json::to_value(p).unwrap_or_default())
+            {
                 self.psnet.get_or_create(&label("term", &k)).set(v);
             }
         }
@@ -143,15 +173,35 @@ impl BrokerMetrics {
         };
         let r = r.sub_registry_with_prefix("gallop_broker");
         r.register("chunks_accepted", "Chunks validated and queued", m.accepted.clone());
-        r.register("chunks_rejected", "Chunks rejected by validation (label reason: field:kind)", m.rejected.clone());
+        r.register(
+            "chunks_rejected",
+            "Chunks rejected by validation (label reason: field:kind)",
+            m.rejected.clone(),
+        );
         r.register("calls_denied", "Calls refused at the edge (label reason: unauthenticated, permission_denied:role:method)", m.denied.clone());
         r.register("chunks_stale", "Chunks dropped at pull for policy lag", m.stale.clone());
         r.register("queue_bytes", "Chunk payload bytes queued", m.queue_bytes.clone());
         r.register("queue_chunks", "Chunks queued", m.queue_chunks.clone());
-        r.register("connected_actors", "Ingest streams open (one per connected actor)", m.connected.clone());
-        r.register("ingest_bytes", "Payload bytes of accepted chunks (rate() is the ingest rate)", m.ingest_bytes.clone());
-        r.register("snapshots_published", "Policy snapshots published since start", m.published.clone());
-        r.register("latest_version", "Newest snapshot version in the registry", m.latest_version.clone());
+        r.register(
+            "connected_actors",
+            "Ingest streams open (one per connected actor)",
+            m.connected.clone(),
+        );
+        r.register(
+            "ingest_bytes",
+            "Payload bytes of accepted chunks (rate() is the ingest rate)",
+            m.ingest_bytes.clone(),
+        );
+        r.register(
+            "snapshots_published",
+            "Policy snapshots published since start",
+            m.published.clone(),
+        );
+        r.register(
+            "latest_version",
+            "Newest snapshot version in the registry",
+            m.latest_version.clone(),
+        );
         m
     }
 
@@ -206,19 +256,37 @@ impl ActorMetrics {
         };
         let r = r.sub_registry_with_prefix("gallop_actor");
         r.register("env_steps", "Robot-steps simulated", m.env_steps.clone());
-        r.register("env_steps_per_second", "Robot-steps per second since the previous scrape", m.env_steps_per_s.clone());
+        r.register(
+            "env_steps_per_second",
+            "Robot-steps per second since the previous scrape",
+            m.env_steps_per_s.clone(),
+        );
         r.register("chunks_sent", "Chunks handed to the ingest stream", m.chunks_sent.clone());
         r.register("inference_seconds", "Seconds spent running the policy", m.inference_s.clone());
         r.register("physics_seconds", "Seconds spent stepping the physics", m.physics_s.clone());
         r.register("sensing_seconds", "Seconds spent rendering the sensors", m.sensing_s.clone());
-        r.register("blocked_seconds", "Seconds the rollout waited for room in the stream or for a first policy", m.blocked_s.clone());
-        r.register("paused_seconds", "Seconds the rollout paused for the learner's update (run.take_turns)", m.paused_s.clone());
-        r.register("reconnects", "Broker connections opened again after a failure", m.reconnects.clone());
+        r.register(
+            "blocked_seconds",
+            "Seconds the rollout waited for room in the stream or for a first policy",
+            m.blocked_s.clone(),
+        );
+        r.register(
+            "paused_seconds",
+            "Seconds the rollout paused for the learner's update (run.take_turns)",
+            m.paused_s.clone(),
+        );
+        r.register(
+            "reconnects",
+            "Broker connections opened again after a failure",
+            m.reconnects.clone(),
+        );
         m
     }
 
     fn refresh(&self) {
-        let sum = |f: fn(&gallop_actor::stream::ActorStats) -> u64| self.stats.iter().map(|s| f(s)).sum::<u64>();
+        let sum = |f: fn(&gallop_actor::stream::ActorStats) -> u64| {
+            self.stats.iter().map(|s| f(s)).sum::<u64>()
+        };
         let steps = sum(|s| s.env_steps.load(Ordering::Relaxed));
         advance(&self.env_steps, steps);
         advance(&self.chunks_sent, sum(|s| s.chunks_sent.load(Ordering::Relaxed)));
@@ -255,7 +323,11 @@ pub struct Metrics {
 
 impl Metrics {
     /// Families for the parts this process runs.
-    pub fn new(learner: bool, broker: Option<Arc<gallop_broker::grpc::Shared>>, actors: Vec<Arc<gallop_actor::stream::ActorStats>>) -> Self {
+    pub fn new(
+        learner: bool,
+        broker: Option<Arc<gallop_broker::grpc::Shared>>,
+        actors: Vec<Arc<gallop_actor::stream::ActorStats>>,
+    ) -> Self {
         let mut registry = Registry::default();
         let learner = learner.then(|| LearnerMetrics::register(&mut registry));
         let broker = broker.map(|b| BrokerMetrics::register(&mut registry, b));
@@ -278,7 +350,10 @@ impl Metrics {
 }
 
 /// With `listen` given, builds the metrics and serves them there; None without.
-pub async fn start(listen: Option<&str>, make: impl FnOnce() -> Metrics) -> Result<Option<Arc<Metrics>>> {
+pub async fn start(
+    listen: Option<&str>,
+    make: impl FnOnce() -> Metrics,
+) -> Result<Option<Arc<Metrics>>> {
     let Some(addr) = listen else { return Ok(None) };
     let metrics = Arc::new(make());
     serve(addr, metrics.clone()).await?;
@@ -287,13 +362,23 @@ pub async fn start(listen: Option<&str>, make: impl FnOnce() -> Metrics) -> Resu
 
 /// Serves `GET /metrics` on `addr` until the process ends; returns the bound address.
 async fn serve(addr: &str, metrics: Arc<Metrics>) -> Result<std::net::SocketAddr> {
-    let listener = tokio::net::TcpListener::bind(addr).await.with_context(|| format!("--metrics-listen {addr}: cannot bind"))?;
+    let listener = tokio::net::TcpListener::bind(addr)
+        .await
+        .with_context(|| format!("--metrics-listen {addr}: cannot bind"))?;
     let bound = listener.local_addr()?;
     let app = axum::Router::new().route(
         "/metrics",
         axum::routing::get(move || {
             let m = metrics.clone();
-            async move { ([(axum::http::header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], m.render()) }
+            async move {
+                (
+                    [(
+                        axum::http::header::CONTENT_TYPE,
+                        "application/openmetrics-text; version=1.0.0; charset=utf-8",
+                    )],
+                    m.render(),
+                )
+            }
         }),
     );
     tokio::spawn(async move {
@@ -321,7 +406,15 @@ mod tests {
         assert!(shared.admit("/gallop.v1.Trajectories/Publish", Some(b"Bearer a")).is_err());
         assert!(shared.admit("/gallop.v1.Trajectories/Ingest", Some(b"Bearer a")).is_ok());
         let text = m.render();
-        assert!(text.contains("gallop_broker_calls_denied_total{reason=\"unauthenticated\"} 1"), "{text}");
-        assert!(text.contains("gallop_broker_calls_denied_total{reason=\"permission_denied:actor:Publish\"} 1"), "{text}");
+        assert!(
+            text.contains("gallop_broker_calls_denied_total{reason=\"unauthenticated\"} 1"),
+            "{text}"
+        );
+        assert!(
+            text.contains(
+                "gallop_broker_calls_denied_total{reason=\"permission_denied:actor:Publish\"} 1"
+            ),
+            "{text}"
+        );
     }
 }

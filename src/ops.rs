@@ -15,7 +15,9 @@ use gallop_proto::MAX_MESSAGE_BYTES;
 use gallop_proto::client::{Broker, Channel};
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
-use gallop_proto::pb::{GetPolicyRequest, ListRequest, SetTagRequest, StatsRequest, get_policy_request};
+use gallop_proto::pb::{
+    GetPolicyRequest, ListRequest, SetTagRequest, StatsRequest, get_policy_request,
+};
 use std::time::Duration;
 use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;
@@ -32,7 +34,10 @@ pub(crate) async fn connect(broker: &Broker, timeout: Duration) -> Result<Channe
 pub async fn health(broker: &Broker, service: &str, timeout: Duration) -> Result<()> {
     let url = &broker.url;
     let mut client = HealthClient::new(connect(broker, timeout).await?);
-    let reply = client.check(HealthCheckRequest { service: service.to_string() }).await.with_context(|| format!("{url}: health check of {service:?}"))?;
+    let reply = client
+        .check(HealthCheckRequest { service: service.to_string() })
+        .await
+        .with_context(|| format!("{url}: health check of {service:?}"))?;
     let status = reply.into_inner().status();
     if status != ServingStatus::Serving {
         bail!("{url}: {service:?} is {}", status.as_str_name());
@@ -47,18 +52,31 @@ pub async fn policies(broker: &Broker, verify: bool) -> Result<()> {
     let url = &broker.url;
     let ch = connect(broker, Duration::from_secs(10)).await?;
     let mut client = PolicyFetchClient::new(ch).max_decoding_message_size(MAX_MESSAGE_BYTES);
-    let list = client.list(ListRequest {}).await.with_context(|| format!("{url}: List"))?.into_inner().policies;
+    let list = client
+        .list(ListRequest {})
+        .await
+        .with_context(|| format!("{url}: List"))?
+        .into_inner()
+        .policies;
     let mut bad = 0;
     for info in &list {
         let mut line = serde_json::to_value(info)?;
         if verify {
-            let got = client.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Version(info.version)) }).await;
+            let got = client
+                .get(GetPolicyRequest {
+                    selector: Some(get_policy_request::Selector::Version(info.version)),
+                })
+                .await;
             let ok = match got {
                 Ok(s) => {
                     let s = s.into_inner();
-                    gallop_proto::snapshot::sha256_hex(&s.onnx) == info.sha256 && s.sha256 == info.sha256
+                    gallop_proto::snapshot::sha256_hex(&s.onnx) == info.sha256
+                        && s.sha256 == info.sha256
                 }
-                Err(e) if e.code() == tonic::Code::NotFound && !still_listed(&mut client, info.version).await? => {
+                Err(e)
+                    if e.code() == tonic::Code::NotFound
+                        && !still_listed(&mut client, info.version).await? =>
+                {
                     // Retention dropped it since the List (a learner publishing meanwhile).
                     continue;
                 }
@@ -80,14 +98,21 @@ pub async fn policies(broker: &Broker, verify: bool) -> Result<()> {
 
 /// Whether the registry lists `version` now.
 async fn still_listed(client: &mut PolicyFetchClient<Channel>, version: u64) -> Result<bool> {
-    Ok(client.list(ListRequest {}).await?.into_inner().policies.iter().any(|p| p.version == version))
+    Ok(client
+        .list(ListRequest {})
+        .await?
+        .into_inner()
+        .policies
+        .iter()
+        .any(|p| p.version == version))
 }
 
 /// Prints the broker's counters as one JSON object.
 pub async fn stats(broker: &Broker) -> Result<()> {
     let url = &broker.url;
     let mut client = TrajectoriesClient::new(connect(broker, Duration::from_secs(10)).await?);
-    let s = client.stats(StatsRequest {}).await.with_context(|| format!("{url}: Stats"))?.into_inner();
+    let s =
+        client.stats(StatsRequest {}).await.with_context(|| format!("{url}: Stats"))?.into_inner();
     println!("{}", serde_json::to_string(&s)?);
     Ok(())
 }
@@ -96,7 +121,11 @@ pub async fn stats(broker: &Broker) -> Result<()> {
 pub async fn tag(broker: &Broker, tag: &str, version: u64) -> Result<()> {
     let url = &broker.url;
     let mut client = PolicyFetchClient::new(connect(broker, Duration::from_secs(10)).await?);
-    let info = client.set_tag(SetTagRequest { tag: tag.to_string(), version }).await.with_context(|| format!("{url}: SetTag {tag} -> v{version}"))?.into_inner();
+    let info = client
+        .set_tag(SetTagRequest { tag: tag.to_string(), version })
+        .await
+        .with_context(|| format!("{url}: SetTag {tag} -> v{version}"))?
+        .into_inner();
     println!("{}", serde_json::to_string(&info)?);
     Ok(())
 }

@@ -46,7 +46,13 @@ impl Progress {
     pub fn new(what: &'static str, unit: &'static str, total: u64, start: u64) -> Self {
         let bar = std::io::IsTerminal::is_terminal(&std::io::stderr()).then(|| {
             let b = ProgressBar::new(total);
-            b.set_style(ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} ETA {eta} {msg}").expect("template").progress_chars("=> "));
+            b.set_style(
+                ProgressStyle::with_template(
+                    "{elapsed_precise} [{bar:30}] {pos}/{len} ETA {eta} {msg}",
+                )
+                .expect("template")
+                .progress_chars("=> "),
+            );
             b.set_position(start);
             b
         });
@@ -69,8 +75,18 @@ impl Progress {
         self.last_plain = Some(Instant::now());
         let el = self.started.elapsed().as_secs_f64();
         let done = pos.saturating_sub(self.start_pos) as f64;
-        let eta = if done > 0.0 { clock(el / done * self.total.saturating_sub(pos) as f64) } else { "-".into() };
-        eprintln!("{}: {pos}/{} {} | {} in, ETA {eta} {msg}", self.what, self.total, self.unit, clock(el));
+        let eta = if done > 0.0 {
+            clock(el / done * self.total.saturating_sub(pos) as f64)
+        } else {
+            "-".into()
+        };
+        eprintln!(
+            "{}: {pos}/{} {} | {} in, ETA {eta} {msg}",
+            self.what,
+            self.total,
+            self.unit,
+            clock(el)
+        );
     }
 
     /// Leaves the bar (or a last line) on screen.

@@ -13,7 +13,9 @@ use crate::config::GallopConfig;
 use anyhow::{Context, Result, bail};
 use gallop_proto::client::Broker;
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
-use gallop_proto::pb::{GetPolicyRequest, PolicyInfo, PolicySnapshot, PromoteRequest, get_policy_request};
+use gallop_proto::pb::{
+    GetPolicyRequest, PolicyInfo, PolicySnapshot, PromoteRequest, get_policy_request,
+};
 use gallop_proto::signing::Trust;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -46,7 +48,15 @@ pub struct PromotionConfig {
 
 impl Default for PromotionConfig {
     fn default() -> Self {
-        Self { every: 100, method: "tracking".into(), envs: 16, seconds: 20.0, seed: 777, min_score: 0.5, margin: 0.01 }
+        Self {
+            every: 100,
+            method: "tracking".into(),
+            envs: 16,
+            seconds: 20.0,
+            seed: 777,
+            min_score: 0.5,
+            margin: 0.01,
+        }
     }
 }
 
@@ -54,7 +64,10 @@ impl PromotionConfig {
     /// Why these settings cannot work, naming the key.
     pub fn validate(&self) -> Result<(), String> {
         if !["tracking", "table"].contains(&self.method.as_str()) {
-            return Err(format!("promotion.method = {:?}: use \"tracking\" or \"table\"", self.method));
+            return Err(format!(
+                "promotion.method = {:?}: use \"tracking\" or \"table\"",
+                self.method
+            ));
         }
         if self.envs == 0 {
             return Err("promotion.envs must be at least 1".into());
@@ -71,8 +84,13 @@ impl PromotionConfig {
     /// What the scores measure, kept with the promotion record.
     pub fn metric(&self) -> String {
         match self.method.as_str() {
-            "table" => format!("table I mean success, {} robots per row, seed {}", self.envs, self.seed),
-            _ => format!("tracking_lin_vel of max, {} robots x {} s, mean actions, seed {}", self.envs, self.seconds, self.seed),
+            "table" => {
+                format!("table I mean success, {} robots per row, seed {}", self.envs, self.seed)
+            }
+            _ => format!(
+                "tracking_lin_vel of max, {} robots x {} s, mean actions, seed {}",
+                self.envs, self.seconds, self.seed
+            ),
         }
     }
 }
@@ -83,16 +101,36 @@ pub fn evaluate(cfg: &GallopConfig, policies: &[&[u8]]) -> Result<Vec<f64>> {
     let pc = &cfg.promotion;
     match pc.method.as_str() {
         "table" => {
-            let named: Vec<(String, Vec<u8>, String)> = policies.iter().enumerate().map(|(k, b)| (format!("p{k}"), b.to_vec(), gallop_proto::snapshot::sha256_hex(b))).collect();
+            let named: Vec<(String, Vec<u8>, String)> = policies
+                .iter()
+                .enumerate()
+                .map(|(k, b)| (format!("p{k}"), b.to_vec(), gallop_proto::snapshot::sha256_hex(b)))
+                .collect();
             let run = crate::table::run(cfg, &named, pc.envs, pc.seed, None, |_, _| {})?;
             Ok((0..policies.len())
                 .map(|p| {
                     let rows = &run.cells;
-                    rows.iter().map(|r| crate::table::summarise(&r[p]).success).sum::<f64>() / rows.len().max(1) as f64
+                    rows.iter().map(|r| crate::table::summarise(&r[p]).success).sum::<f64>()
+                        / rows.len().max(1) as f64
                 })
                 .collect())
         }
-        _ => policies.iter().map(|b| Ok(crate::eval::evaluate(cfg, b, pc.envs, pc.seconds, false, pc.seed, None, |_, _| {})?.tracking_lin_vel)).collect(),
+        _ => policies
+            .iter()
+            .map(|b| {
+                Ok(crate::eval::evaluate(
+                    cfg,
+                    b,
+                    pc.envs,
+                    pc.seconds,
+                    false,
+                    pc.seed,
+                    None,
+                    |_, _| {},
+                )?
+                .tracking_lin_vel)
+            })
+            .collect(),
     }
 }
 
@@ -105,7 +143,10 @@ pub fn decide(pc: &PromotionConfig, candidate: f64, incumbent: Option<f64>) -> R
     if let Some(inc) = incumbent
         && !(candidate > inc + pc.margin)
     {
-        return Err(format!("scores {candidate:.4}, not above the promoted one's {inc:.4} + promotion.margin {}", pc.margin));
+        return Err(format!(
+            "scores {candidate:.4}, not above the promoted one's {inc:.4} + promotion.margin {}",
+            pc.margin
+        ));
     }
     Ok(())
 }
@@ -132,11 +173,18 @@ pub struct Outcome {
 /// Scores by digest: the incumbent's score is measured once, not at every evaluation.
 pub type ScoreCache = BTreeMap<String, f64>;
 
-async fn fetch_client(broker: &Broker, timeout: Duration) -> Result<PolicyFetchClient<gallop_proto::client::Channel>> {
-    Ok(PolicyFetchClient::new(crate::ops::connect(broker, timeout).await?).max_decoding_message_size(gallop_proto::MAX_MESSAGE_BYTES))
+async fn fetch_client(
+    broker: &Broker,
+    timeout: Duration,
+) -> Result<PolicyFetchClient<gallop_proto::client::Channel>> {
+    Ok(PolicyFetchClient::new(crate::ops::connect(broker, timeout).await?)
+        .max_decoding_message_size(gallop_proto::MAX_MESSAGE_BYTES))
 }
 
-async fn get(client: &mut PolicyFetchClient<gallop_proto::client::Channel>, selector: get_policy_request::Selector) -> Result<Option<PolicySnapshot>> {
+async fn get(
+    client: &mut PolicyFetchClient<gallop_proto::client::Channel>,
+    selector: get_policy_request::Selector,
+) -> Result<Option<PolicySnapshot>> {
     match client.get(GetPolicyRequest { selector: Some(selector.clone()) }).await {
         Ok(r) => Ok(Some(r.into_inner())),
         Err(e) if e.code() == tonic::Code::NotFound => Ok(None),
@@ -146,7 +194,10 @@ async fn get(client: &mut PolicyFetchClient<gallop_proto::client::Channel>, sele
 
 /// Runs `f` on a thread of its own at the actors' lower priority, so an evaluation on the
 /// learner's machine does not slow the update.
-async fn off_thread<T: Send + 'static>(nice: i32, f: impl FnOnce() -> T + Send + 'static) -> Result<T> {
+async fn off_thread<T: Send + 'static>(
+    nice: i32,
+    f: impl FnOnce() -> T + Send + 'static,
+) -> Result<T> {
     let (tx, rx) = tokio::sync::oneshot::channel();
     std::thread::Builder::new().name("promotion-eval".into()).spawn(move || {
         gallop_actor::stream::lower_priority(nice);
@@ -158,29 +209,54 @@ async fn off_thread<T: Send + 'static>(nice: i32, f: impl FnOnce() -> T + Send +
 /// Evaluates the snapshot `candidate` names (a version, or `latest`) against the promoted
 /// one and promotes it if it wins (see the module docs). `reason` is added to the record. Err only when something failed (broker,
 /// verification, evaluation); a candidate that loses is an Ok outcome with `promoted: false`.
-pub async fn gate(broker: &Broker, cfg: &GallopConfig, trust: &Trust, candidate: get_policy_request::Selector, reason: &str, cache: &mut ScoreCache) -> Result<Outcome> {
+pub async fn gate(
+    broker: &Broker,
+    cfg: &GallopConfig,
+    trust: &Trust,
+    candidate: get_policy_request::Selector,
+    reason: &str,
+    cache: &mut ScoreCache,
+) -> Result<Outcome> {
     use get_policy_request::Selector;
     let mut client = fetch_client(broker, Duration::from_secs(30)).await?;
-    let candidate = get(&mut client, candidate.clone()).await?.with_context(|| format!("{}: no snapshot for {candidate:?}", broker.url))?;
+    let candidate = get(&mut client, candidate.clone())
+        .await?
+        .with_context(|| format!("{}: no snapshot for {candidate:?}", broker.url))?;
     let version = candidate.version;
-    let incumbent = get(&mut client, Selector::Tag(gallop_broker::registry::PROMOTED.into())).await?;
+    let incumbent =
+        get(&mut client, Selector::Tag(gallop_broker::registry::PROMOTED.into())).await?;
     for s in std::iter::once(&candidate).chain(&incumbent) {
-        gallop_deploy::fetch::verify(s, trust, 1).map_err(|e| anyhow::anyhow!("refused at intake: {e}"))?;
+        gallop_deploy::fetch::verify(s, trust, 1)
+            .map_err(|e| anyhow::anyhow!("refused at intake: {e}"))?;
     }
     let pc = cfg.promotion.clone();
     let metric = pc.metric();
-    let mut outcome = Outcome { version, iteration: candidate.iteration, score: 0.0, incumbent: None, promoted: false, reason: String::new(), metric: metric.clone() };
+    let mut outcome = Outcome {
+        version,
+        iteration: candidate.iteration,
+        score: 0.0,
+        incumbent: None,
+        promoted: false,
+        reason: String::new(),
+        metric: metric.clone(),
+    };
     if incumbent.as_ref().is_some_and(|i| i.version == version) {
         outcome.reason = "already promoted".into();
         return Ok(outcome);
     }
     // Evaluate what is not cached yet, both in one run.
     let key = |s: &PolicySnapshot| format!("{}|{metric}", s.sha256);
-    let mut todo: Vec<&PolicySnapshot> = std::iter::once(&candidate).chain(&incumbent).filter(|s| !cache.contains_key(&key(s))).collect();
+    let mut todo: Vec<&PolicySnapshot> = std::iter::once(&candidate)
+        .chain(&incumbent)
+        .filter(|s| !cache.contains_key(&key(s)))
+        .collect();
     todo.dedup_by_key(|s| key(s));
     let bytes: Vec<Vec<u8>> = todo.iter().map(|s| s.onnx.clone()).collect();
     let (c, nice) = (cfg.clone(), cfg.actor.nice);
-    let scores = off_thread(nice, move || evaluate(&c, &bytes.iter().map(|b| b.as_slice()).collect::<Vec<_>>())).await??;
+    let scores = off_thread(nice, move || {
+        evaluate(&c, &bytes.iter().map(|b| b.as_slice()).collect::<Vec<_>>())
+    })
+    .await??;
     for (s, score) in todo.iter().zip(scores) {
         cache.insert(key(s), score);
     }
@@ -190,13 +266,28 @@ pub async fn gate(broker: &Broker, cfg: &GallopConfig, trust: &Trust, candidate:
         outcome.reason = why;
         return Ok(outcome);
     }
-    let note = format!("passed min_score {} and margin {}{}{reason}", pc.min_score, pc.margin, if reason.is_empty() { "" } else { "; " });
+    let note = format!(
+        "passed min_score {} and margin {}{}{reason}",
+        pc.min_score,
+        pc.margin,
+        if reason.is_empty() { "" } else { "; " }
+    );
     let (inc_version, inc_score) = outcome.incumbent.unwrap_or((0, 0.0));
-    let req = PromoteRequest { version, incumbent: inc_version, metric, score: outcome.score, incumbent_score: inc_score, reason: note, force: false };
+    let req = PromoteRequest {
+        version,
+        incumbent: inc_version,
+        metric,
+        score: outcome.score,
+        incumbent_score: inc_score,
+        reason: note,
+        force: false,
+    };
     match client.promote(req).await {
         Ok(_) => outcome.promoted = true,
         // The gate at the broker disagreed (another promotion raced this one).
-        Err(e) if e.code() == tonic::Code::FailedPrecondition => outcome.reason = e.message().to_string(),
+        Err(e) if e.code() == tonic::Code::FailedPrecondition => {
+            outcome.reason = e.message().to_string()
+        }
         Err(e) => bail!("{}: Promote v{version}: {}: {}", broker.url, e.code(), e.message()),
     }
     Ok(outcome)
@@ -206,9 +297,27 @@ pub async fn gate(broker: &Broker, cfg: &GallopConfig, trust: &Trust, candidate:
 /// rollback); the record says it was forced and why.
 pub async fn force(broker: &Broker, version: u64, reason: &str) -> Result<PolicyInfo> {
     let mut client = fetch_client(broker, Duration::from_secs(10)).await?;
-    let incumbent = get(&mut client, get_policy_request::Selector::Tag(gallop_broker::registry::PROMOTED.into())).await?.map_or(0, |s| s.version);
-    let req = PromoteRequest { version, incumbent, reason: reason.to_string(), force: true, ..Default::default() };
-    let info = client.promote(req).await.map_err(|e| anyhow::anyhow!("{}: Promote v{version} (forced): {}: {}", broker.url, e.code(), e.message()))?;
+    let incumbent = get(
+        &mut client,
+        get_policy_request::Selector::Tag(gallop_broker::registry::PROMOTED.into()),
+    )
+    .await?
+    .map_or(0, |s| s.version);
+    let req = PromoteRequest {
+        version,
+        incumbent,
+        reason: reason.to_string(),
+        force: true,
+        ..Default::default()
+    };
+    let info = client.promote(req).await.map_err(|e| {
+        anyhow::anyhow!(
+            "{}: Promote v{version} (forced): {}: {}",
+            broker.url,
+            e.code(),
+            e.message()
+        )
+    })?;
     Ok(info.into_inner())
 }
 
@@ -218,7 +327,13 @@ pub async fn force(broker: &Broker, version: u64, reason: &str) -> Result<Policy
 /// the sender. Each outcome is logged and appended to `log` (`promotions.jsonl` in the run
 /// folder); a failure is logged and the next due iteration tries again: the gate never
 /// stops training.
-pub async fn follow(broker: Broker, cfg: GallopConfig, trust: Trust, log: PathBuf, mut iterations: tokio::sync::watch::Receiver<u64>) {
+pub async fn follow(
+    broker: Broker,
+    cfg: GallopConfig,
+    trust: Trust,
+    log: PathBuf,
+    mut iterations: tokio::sync::watch::Receiver<u64>,
+) {
     let every = cfg.promotion.every;
     let mut cache = ScoreCache::new();
     // A fresh policy is not worth an evaluation: the first comes `every` iterations in.
@@ -235,11 +350,30 @@ pub async fn follow(broker: Broker, cfg: GallopConfig, trust: Trust, log: PathBu
         };
         next_at = it + every;
         let round = async {
-            let o = gate(&broker, &cfg, &trust, get_policy_request::Selector::Tag("latest".into()), "automatic, by the learner", &mut cache).await?;
+            let o = gate(
+                &broker,
+                &cfg,
+                &trust,
+                get_policy_request::Selector::Tag("latest".into()),
+                "automatic, by the learner",
+                &mut cache,
+            )
+            .await?;
             if o.promoted {
-                tracing::info!("promotion: version {} (iteration {}) promoted, score {:.4} vs {:?}", o.version, o.iteration, o.score, o.incumbent);
+                tracing::info!(
+                    "promotion: version {} (iteration {}) promoted, score {:.4} vs {:?}",
+                    o.version,
+                    o.iteration,
+                    o.score,
+                    o.incumbent
+                );
             } else {
-                tracing::info!("promotion: version {} (iteration {}) kept back: {}", o.version, o.iteration, o.reason);
+                tracing::info!(
+                    "promotion: version {} (iteration {}) kept back: {}",
+                    o.version,
+                    o.iteration,
+                    o.reason
+                );
             }
             append_line(&log, &serde_json::to_string(&o)?)
         };
@@ -251,7 +385,11 @@ pub async fn follow(broker: Broker, cfg: GallopConfig, trust: Trust, log: PathBu
 
 fn append_line(path: &std::path::Path, line: &str) -> Result<()> {
     use std::io::Write;
-    let mut f = std::fs::OpenOptions::new().create(true).append(true).open(path).with_context(|| format!("open {}", path.display()))?;
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .with_context(|| format!("open {}", path.display()))?;
     writeln!(f, "{line}").with_context(|| format!("write {}", path.display()))
 }
 
@@ -267,7 +405,10 @@ mod tests {
         assert!(decide(&pc, f64::NAN, None).is_err());
         assert!(decide(&pc, 0.7, Some(0.6)).is_ok());
         assert!(decide(&pc, 0.61, Some(0.6)).unwrap_err().contains("margin"));
-        assert!(decide(&pc, 0.6 + 0.02, Some(0.6)).is_err(), "equal to incumbent + margin does not beat it");
+        assert!(
+            decide(&pc, 0.6 + 0.02, Some(0.6)).is_err(),
+            "equal to incumbent + margin does not beat it"
+        );
     }
 
     #[test]
@@ -275,7 +416,17 @@ mod tests {
         assert!(PromotionConfig::default().validate().is_ok());
         let bad = PromotionConfig { method: "vibes".into(), ..Default::default() };
         assert!(bad.validate().unwrap_err().contains("promotion.method"));
-        assert!(PromotionConfig { envs: 0, ..Default::default() }.validate().unwrap_err().contains("promotion.envs"));
-        assert!(PromotionConfig { margin: -1.0, ..Default::default() }.validate().unwrap_err().contains("promotion.margin"));
+        assert!(
+            PromotionConfig { envs: 0, ..Default::default() }
+                .validate()
+                .unwrap_err()
+                .contains("promotion.envs")
+        );
+        assert!(
+            PromotionConfig { margin: -1.0, ..Default::default() }
+                .validate()
+                .unwrap_err()
+                .contains("promotion.margin")
+        );
     }
 }

@@ -1,17 +1,17 @@
 //! Wiring: single-node training and the learner process.
 use crate::config::GallopConfig;
+use crate::metrics::Metrics;
+use crate::progress::Progress;
 use anyhow::{Context, Result};
 use gallop_actor::robot::RobotModel;
 use gallop_actor::stream::ActorSettings;
+use gallop_actor::stream::ActorStats;
 use gallop_learner::export::{ManifestInputs, manifest};
 use gallop_learner::runner::{IterationLog, RunnerSettings};
 use gallop_proto::client::Broker;
 use gallop_proto::pb::Manifest;
 use gallop_proto::security::Role;
 use gallop_proto::signing::{SigningKey, Trust};
-use crate::metrics::Metrics;
-use crate::progress::Progress;
-use gallop_actor::stream::ActorStats;
 use std::future::Future;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -19,9 +19,16 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Config, run folder and checkpoint from the CLI flags. `--resume DIR` reuses DIR's saved
 /// config (unless `--config` overrides it) and its `checkpoints/latest.bin`.
-pub fn resolve(config: &[PathBuf], run_dir: Option<PathBuf>, iterations: Option<u64>, resume: Option<PathBuf>) -> Result<(GallopConfig, PathBuf, Option<PathBuf>)> {
+pub fn resolve(
+    config: &[PathBuf],
+    run_dir: Option<PathBuf>,
+    iterations: Option<u64>,
+    resume: Option<PathBuf>,
+) -> Result<(GallopConfig, PathBuf, Option<PathBuf>)> {
     let mut cfg = match &resume {
-        Some(dir) if config.is_empty() && dir.join("config.toml").exists() => GallopConfig::load(Some(&dir.join("config.toml")))?,
+        Some(dir) if config.is_empty() && dir.join("config.toml").exists() => {
+            GallopConfig::load(Some(&dir.join("config.toml")))?
+        }
         _ => GallopConfig::load_layers(config)?,
     };
     if let Some(n) = iterations {
@@ -30,13 +37,20 @@ pub fn resolve(config: &[PathBuf], run_dir: Option<PathBuf>, iterations: Option<
     let ckpt = match &resume {
         Some(dir) => {
             let p = dir.join("checkpoints/latest.bin");
-            anyhow::ensure!(p.exists(), "--resume {}: no checkpoints/latest.bin there", dir.display());
+            anyhow::ensure!(
+                p.exists(),
+                "--resume {}: no checkpoints/latest.bin there",
+                dir.display()
+            );
             Some(p)
         }
         None => None,
     };
     let run_dir = run_dir.or(resume).unwrap_or_else(|| {
-        let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_secs();
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default()
+            .as_secs();
         PathBuf::from(format!("runs/{t}"))
     });
     Ok((cfg, run_dir, ckpt))
@@ -68,14 +82,31 @@ pub fn robot_manifest(cfg: &GallopConfig) -> Result<Manifest> {
         let d = &cfg.env.sensors.depth;
         m.depth_input_name = gallop_learner::export_psnet::DEPTH.into();
         m.depth_shape = d.resolution.iter().map(|&x| x as u32).collect();
-        m.camera = vec![d.hfov_deg, d.vfov_deg, d.pos[0], d.pos[1], d.pos[2], d.pitch_deg, d.far, d.refresh_hz];
+        m.camera = vec![
+            d.hfov_deg,
+            d.vfov_deg,
+            d.pos[0],
+            d.pos[1],
+            d.pos[2],
+            d.pitch_deg,
+            d.far,
+            d.refresh_hz,
+        ];
     }
     Ok(m)
 }
 
 /// Settings of actor number `k`.
 pub fn actor_settings(cfg: &GallopConfig, k: u64) -> ActorSettings {
-    ActorSettings { sim: cfg.sim.clone(), env: cfg.env.clone(), actor: cfg.actor.clone(), seed: cfg.run.seed + 1000 * k, record_dir: None, trust: Trust::default(), pause: None }
+    ActorSettings {
+        sim: cfg.sim.clone(),
+        env: cfg.env.clone(),
+        actor: cfg.actor.clone(),
+        seed: cfg.run.seed + 1000 * k,
+        record_dir: None,
+        trust: Trust::default(),
+        pause: None,
+    }
 }
 
 /// The snapshot keys the config trusts (`[security.signing] trusted`).
@@ -87,14 +118,19 @@ pub fn trust(cfg: &GallopConfig) -> Result<Trust> {
 pub fn signer(cfg: &GallopConfig) -> Result<Option<Arc<SigningKey>>> {
     let Some(secret) = &cfg.security.signing.key else { return Ok(None) };
     let text = secret.lines("signing.key")?.join("");
-    let origin = if secret.file.is_empty() { format!("${}", secret.env) } else { secret.file.clone() };
+    let origin =
+        if secret.file.is_empty() { format!("${}", secret.env) } else { secret.file.clone() };
     Ok(Some(Arc::new(SigningKey::from_hex(&text, &origin)?)))
 }
 
 /// The training log's velocity tracking as a fraction of its maximum (weight x control dt
 /// per step): the number the README quotes ("walks at 0.8").
-pub fn tracking_fraction(cfg: &GallopConfig, reward: &std::collections::BTreeMap<String, f64>) -> f64 {
-    let max = cfg.env.rewards.tracking_lin_vel as f64 * (cfg.sim.dt * cfg.sim.decimation as f32) as f64;
+pub fn tracking_fraction(
+    cfg: &GallopConfig,
+    reward: &std::collections::BTreeMap<String, f64>,
+) -> f64 {
+    let max =
+        cfg.env.rewards.tracking_lin_vel as f64 * (cfg.sim.dt * cfg.sim.decimation as f32) as f64;
     reward.get("tracking_lin_vel").copied().unwrap_or(0.0) / max.max(1e-12)
 }
 
@@ -108,10 +144,19 @@ fn describe(cfg: &GallopConfig, l: &IterationLog) -> String {
     )
 }
 
-fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, stop: Arc<AtomicBool>, metrics: Option<Arc<Metrics>>, busy: Option<Arc<AtomicBool>>) -> Result<tokio::task::JoinHandle<Result<()>>> {
+fn run_learner_blocking(
+    broker: Broker,
+    cfg: GallopConfig,
+    run_dir: PathBuf,
+    resume: Option<PathBuf>,
+    stop: Arc<AtomicBool>,
+    metrics: Option<Arc<Metrics>>,
+    busy: Option<Arc<AtomicBool>>,
+) -> Result<tokio::task::JoinHandle<Result<()>>> {
     let gate = start_promotion(&broker, &cfg, &run_dir)?;
     std::fs::create_dir_all(&run_dir).with_context(|| format!("create {}", run_dir.display()))?;
-    gallop_proto::durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes()).context("write config.toml")?;
+    gallop_proto::durable::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())
+        .context("write config.toml")?;
     let settings = RunnerSettings {
         learner: cfg.learner.clone(),
         manifest: robot_manifest(&cfg)?,
@@ -127,7 +172,9 @@ fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, res
         let mut pb: Option<Progress> = None;
         let total = settings.iterations;
         let ppo = gallop_learner::runner::run(broker, settings, handle, stop, |log| {
-            let bar = pb.get_or_insert_with(|| Progress::new("gallop train", "iterations", total, log.iteration.saturating_sub(1)));
+            let bar = pb.get_or_insert_with(|| {
+                Progress::new("gallop train", "iterations", total, log.iteration.saturating_sub(1))
+            });
             bar.update(log.iteration, describe(&cfg, log));
             if let Some(m) = metrics.as_ref().and_then(|m| m.learner.as_ref()) {
                 m.observe(log, tracking_fraction(&cfg, &log.reward));
@@ -147,19 +194,35 @@ fn run_learner_blocking(broker: Broker, cfg: GallopConfig, run_dir: PathBuf, res
 /// The learner's automatic promotion (`[promotion] every` > 0) as a task beside it, logging
 /// to `RUN/promotions.jsonl`: the learner sends its iteration after each publish, and the
 /// gate stops when that sender drops (the learner ended).
-fn start_promotion(broker: &Broker, cfg: &GallopConfig, run_dir: &std::path::Path) -> Result<Option<tokio::sync::watch::Sender<u64>>> {
+fn start_promotion(
+    broker: &Broker,
+    cfg: &GallopConfig,
+    run_dir: &std::path::Path,
+) -> Result<Option<tokio::sync::watch::Sender<u64>>> {
     if cfg.promotion.every == 0 {
         return Ok(None);
     }
     let (tx, rx) = tokio::sync::watch::channel(0);
-    tokio::spawn(crate::promote::follow(broker.clone(), cfg.clone(), trust(cfg)?, run_dir.join("promotions.jsonl"), rx));
+    tokio::spawn(crate::promote::follow(
+        broker.clone(),
+        cfg.clone(),
+        trust(cfg)?,
+        run_dir.join("promotions.jsonl"),
+        rx,
+    ));
     Ok(Some(tx))
 }
 
 /// Single-node training: broker, learner and actors in this process over loopback gRPC;
 /// with `metrics_listen`, one metrics endpoint for all three. `[security]` applies as in a
 /// cluster (tokens per role, TLS when the broker has a certificate, signed snapshots).
-pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, metrics_listen: Option<String>, shutdown: impl Future<Output = ()>) -> Result<()> {
+pub async fn train(
+    cfg: GallopConfig,
+    run_dir: PathBuf,
+    resume: Option<PathBuf>,
+    metrics_listen: Option<String>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<()> {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
     let scheme = if cfg.security.tls.cert.is_empty() { "http" } else { "https" };
     // TLS verifies the broker's name: its certificate names localhost (`gallop certs`).
@@ -168,13 +231,24 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
     let security = cfg.security.clone();
     let trust = trust(&cfg)?;
     let (broker_stop, broker_rx) = tokio::sync::oneshot::channel::<()>();
-    let registry = if cfg.broker.registry_dir.is_empty() { run_dir.join("registry") } else { PathBuf::from(&cfg.broker.registry_dir) };
+    let registry = if cfg.broker.registry_dir.is_empty() {
+        run_dir.join("registry")
+    } else {
+        PathBuf::from(&cfg.broker.registry_dir)
+    };
     let broker_cfg = cfg.broker.clone();
     let (ready_tx, ready) = tokio::sync::oneshot::channel();
     let broker = tokio::spawn(async move {
-        gallop_broker::server::run(listener, broker_cfg, &security, &registry, |shared| drop(ready_tx.send(shared)), async {
-            let _ = broker_rx.await;
-        })
+        gallop_broker::server::run(
+            listener,
+            broker_cfg,
+            &security,
+            &registry,
+            |shared| drop(ready_tx.send(shared)),
+            async {
+                let _ = broker_rx.await;
+            },
+        )
         .await
     });
     let (actor_stop, _) = tokio::sync::broadcast::channel::<()>(1);
@@ -191,12 +265,18 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
         let broker = cfg.security.broker(&url, Role::Actor)?;
         let stats = Arc::new(ActorStats::default());
         actor_stats.push(stats.clone());
-        actors.push(tokio::spawn(async move { gallop_actor::stream::run_counted(broker, settings, stats, async move { let _ = rx.recv().await; }).await }));
+        actors.push(tokio::spawn(async move {
+            gallop_actor::stream::run_counted(broker, settings, stats, async move {
+                let _ = rx.recv().await;
+            })
+            .await
+        }));
     }
     let metrics = match metrics_listen {
         Some(addr) => {
             let shared = ready.await.context("the broker did not start")?;
-            crate::metrics::start(Some(&addr), || Metrics::new(true, Some(shared), actor_stats)).await?
+            crate::metrics::start(Some(&addr), || Metrics::new(true, Some(shared), actor_stats))
+                .await?
         }
         None => None,
     };
@@ -226,9 +306,18 @@ pub async fn train(cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>,
 }
 
 /// The learner as its own process.
-pub async fn learner(url: String, cfg: GallopConfig, run_dir: PathBuf, resume: Option<PathBuf>, metrics_listen: Option<String>, shutdown: impl Future<Output = ()>) -> Result<()> {
+pub async fn learner(
+    url: String,
+    cfg: GallopConfig,
+    run_dir: PathBuf,
+    resume: Option<PathBuf>,
+    metrics_listen: Option<String>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
-    let metrics = crate::metrics::start(metrics_listen.as_deref(), || Metrics::new(true, None, Vec::new())).await?;
+    let metrics =
+        crate::metrics::start(metrics_listen.as_deref(), || Metrics::new(true, None, Vec::new()))
+            .await?;
     let broker = cfg.security.broker(&url, Role::Learner)?;
     let handle = run_learner_blocking(broker, cfg, run_dir, resume, stop.clone(), metrics, None)?;
     tokio::pin!(handle);

@@ -84,14 +84,20 @@ impl TableConfig {
             return Err("table.time_limit_s must be positive".into());
         }
         if !gallop_actor::terrain::TERRAIN_TYPES.contains(&self.camera_offset_terrain.as_str()) {
-            return Err(format!("table.camera_offset_terrain: unknown terrain {:?}", self.camera_offset_terrain));
+            return Err(format!(
+                "table.camera_offset_terrain: unknown terrain {:?}",
+                self.camera_offset_terrain
+            ));
         }
         let known = all_rows(self);
         for s in &self.skills {
             if !known.iter().any(|r| r.skill.eq_ignore_ascii_case(s)) {
                 let mut names: Vec<_> = known.iter().map(|r| r.skill).collect();
                 names.dedup();
-                return Err(format!("table.skills: unknown skill {s:?} (known: {})", names.join(", ")));
+                return Err(format!(
+                    "table.skills: unknown skill {s:?} (known: {})",
+                    names.join(", ")
+                ));
             }
         }
         Ok(())
@@ -136,7 +142,14 @@ pub fn rows(tc: &TableConfig) -> Vec<Row> {
 
 /// Every row of the paper's table, in its order.
 fn all_rows(tc: &TableConfig) -> Vec<Row> {
-    let row = |skill, direction, terrain: &str, dirs, variant| Row { skill, direction, terrain: terrain.to_string(), index: 0, dirs, variant };
+    let row = |skill, direction, terrain: &str, dirs, variant| Row {
+        skill,
+        direction,
+        terrain: terrain.to_string(),
+        index: 0,
+        dirs,
+        variant,
+    };
     const FWD: &[&str] = &["forward"];
     const LAT: &[&str] = &["left", "right"];
     const BWD: &[&str] = &["backward"];
@@ -177,7 +190,13 @@ pub enum Outcome {
 /// Judges a robot after a step: `ended` is the env's termination of this step (then the
 /// robot has been reset already and its position says nothing), `timed_out` whether that
 /// was the time limit; else its base position `pos` on `tile`.
-pub fn judge(tile: &Tile, tc: &TerrainConfig, pos: [f32; 3], ended: bool, timed_out: bool) -> Outcome {
+pub fn judge(
+    tile: &Tile,
+    tc: &TerrainConfig,
+    pos: [f32; 3],
+    ended: bool,
+    timed_out: bool,
+) -> Outcome {
     if ended {
         return if timed_out { Outcome::TimedOut } else { Outcome::Fell };
     }
@@ -263,7 +282,12 @@ impl ZcMoments {
             return 0.0;
         }
         let n = self.n as f64;
-        self.sum.iter().zip(&self.sq).map(|(s, q)| (q / n - (s / n).powi(2)).max(0.0).sqrt()).sum::<f64>() / self.sum.len() as f64
+        self.sum
+            .iter()
+            .zip(&self.sq)
+            .map(|(s, q)| (q / n - (s / n).powi(2)).max(0.0).sqrt())
+            .sum::<f64>()
+            / self.sum.len() as f64
     }
 }
 
@@ -321,7 +345,15 @@ fn row_env(cfg: &GallopConfig, row: &Row, n: usize, vision: bool) -> gallop_acto
 }
 
 /// Runs one (policy, row, level): `n` robots, one episode each.
-fn run_unit(cfg: &GallopConfig, model: &RobotModel, row: &Row, level: usize, n: usize, onnx: &[u8], seed: u64) -> Result<Cell> {
+fn run_unit(
+    cfg: &GallopConfig,
+    model: &RobotModel,
+    row: &Row,
+    level: usize,
+    n: usize,
+    onnx: &[u8],
+    seed: u64,
+) -> Result<Cell> {
     let tc = &cfg.table;
     let policy = Policy::load(onnx, n)?;
     let env_cfg = row_env(cfg, row, n, policy.depth_len() > 0);
@@ -344,7 +376,8 @@ fn run_unit(cfg: &GallopConfig, model: &RobotModel, row: &Row, level: usize, n: 
         // The latent the policy acted on in this step, for the robots still on the course.
         if !rollout.z_c.is_empty() {
             let d = rollout.z_c.len() / n;
-            let m = z_c.get_or_insert_with(|| ZcMoments { n: 0, sum: vec![0.0; d], sq: vec![0.0; d] });
+            let m =
+                z_c.get_or_insert_with(|| ZcMoments { n: 0, sum: vec![0.0; d], sq: vec![0.0; d] });
             m.add(&rollout.z_c, (0..n).filter(|&r| outcome[r] == Outcome::Running));
         }
         let dones = gallop_proto::codec::decode_u8(chunk.dones.as_ref(), &[1, n])?;
@@ -357,7 +390,9 @@ fn run_unit(cfg: &GallopConfig, model: &RobotModel, row: &Row, level: usize, n: 
             let pos = [p.x, p.y, p.z];
             outcome[r] = judge(&tile, &tcfg, pos, dones[r] == 1, timeouts[r] == 1);
             match outcome[r] {
-                Outcome::Running | Outcome::LeftLane => best[r] = best[r].max(progress(&tile, &tcfg, pos)),
+                Outcome::Running | Outcome::LeftLane => {
+                    best[r] = best[r].max(progress(&tile, &tcfg, pos))
+                }
                 Outcome::Success => best[r] = 1.0,
                 _ => {}
             }
@@ -390,11 +425,20 @@ fn unit_seed(seed: u64, row: usize, level: usize) -> u64 {
 /// `run-b/snapshots/latest`.
 pub fn column_name(p: &Path, all: &[PathBuf]) -> String {
     let tail = |q: &Path, k: usize| -> String {
-        let parts: Vec<String> = q.with_extension("").components().map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+        let parts: Vec<String> = q
+            .with_extension("")
+            .components()
+            .map(|c| c.as_os_str().to_string_lossy().into_owned())
+            .collect();
         parts[parts.len().saturating_sub(k)..].join("/")
     };
     let depth = p.components().count();
-    (1..=depth).map(|k| tail(p, k)).find(|name| all.iter().filter(|q| tail(q, name.matches('/').count() + 1) == *name).count() <= 1).unwrap_or_else(|| p.display().to_string())
+    (1..=depth)
+        .map(|k| tail(p, k))
+        .find(|name| {
+            all.iter().filter(|q| tail(q, name.matches('/').count() + 1) == *name).count() <= 1
+        })
+        .unwrap_or_else(|| p.display().to_string())
 }
 
 /// The snapshots to compare: (column name, ONNX bytes, sha256).
@@ -411,11 +455,18 @@ pub fn load_policies(paths: &[PathBuf]) -> Result<Vec<(String, Vec<u8>, String)>
 }
 
 /// The units (row, policy, level) a run (or shard) does, in order.
-pub fn plan(tc: &TableConfig, policies: usize, robots: usize, shard: Option<(usize, usize)>) -> Vec<(usize, usize, usize)> {
+pub fn plan(
+    tc: &TableConfig,
+    policies: usize,
+    robots: usize,
+    shard: Option<(usize, usize)>,
+) -> Vec<(usize, usize, usize)> {
     let mut units = Vec::new();
     for (ri, row) in rows(tc).iter().enumerate() {
         for l in 0..tc.levels {
-            if robots_at(robots, tc.levels, l) == 0 || shard.is_some_and(|(k, n)| (row.index * tc.levels + l) % n != k) {
+            if robots_at(robots, tc.levels, l) == 0
+                || shard.is_some_and(|(k, n)| (row.index * tc.levels + l) % n != k)
+            {
                 continue;
             }
             units.extend((0..policies).map(|pi| (ri, pi, l)));
@@ -426,7 +477,14 @@ pub fn plan(tc: &TableConfig, policies: usize, robots: usize, shard: Option<(usi
 
 /// Runs the table (or shard `shard` of it) for `policies` on all cores; `progress` hears
 /// (units done, units).
-pub fn run(cfg: &GallopConfig, policies: &[(String, Vec<u8>, String)], robots: usize, seed: u64, shard: Option<(usize, usize)>, progress: impl Fn(usize, usize) + Sync) -> Result<TableRun> {
+pub fn run(
+    cfg: &GallopConfig,
+    policies: &[(String, Vec<u8>, String)],
+    robots: usize,
+    seed: u64,
+    shard: Option<(usize, usize)>,
+    progress: impl Fn(usize, usize) + Sync,
+) -> Result<TableRun> {
     let tc = &cfg.table;
     ensure!(robots > 0, "--robots must be positive");
     if let Some((k, n)) = shard {
@@ -435,17 +493,27 @@ pub fn run(cfg: &GallopConfig, policies: &[(String, Vec<u8>, String)], robots: u
     let rows = rows(tc);
     let units = plan(tc, policies.len(), robots, shard);
     let model = gallop_actor::stream::load_model(&cfg.sim)?;
-    let results: Mutex<Vec<Option<Result<Cell>>>> = Mutex::new((0..units.len()).map(|_| None).collect());
+    let results: Mutex<Vec<Option<Result<Cell>>>> =
+        Mutex::new((0..units.len()).map(|_| None).collect());
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(units.len().max(1));
+    let threads =
+        std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(units.len().max(1));
     std::thread::scope(|s| {
         for _ in 0..threads {
             s.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
                     let Some(&(ri, pi, l)) = units.get(i) else { break };
-                    let r = run_unit(cfg, &model, &rows[ri], l, robots_at(robots, tc.levels, l), &policies[pi].1, unit_seed(seed, rows[ri].index, l));
+                    let r = run_unit(
+                        cfg,
+                        &model,
+                        &rows[ri],
+                        l,
+                        robots_at(robots, tc.levels, l),
+                        &policies[pi].1,
+                        unit_seed(seed, rows[ri].index, l),
+                    );
                     results.lock().expect("results lock")[i] = Some(r);
                     progress(done.fetch_add(1, Ordering::Relaxed) + 1, units.len());
                 }
@@ -454,7 +522,12 @@ pub fn run(cfg: &GallopConfig, policies: &[(String, Vec<u8>, String)], robots: u
     });
     let mut cells = vec![vec![vec![None; tc.levels]; policies.len()]; rows.len()];
     for (&(ri, pi, l), r) in units.iter().zip(results.into_inner().expect("results lock")) {
-        let r = r.expect("every unit ran").with_context(|| format!("{} ({}) level {l}, policy {}", rows[ri].skill, rows[ri].direction, policies[pi].0))?;
+        let r = r.expect("every unit ran").with_context(|| {
+            format!(
+                "{} ({}) level {l}, policy {}",
+                rows[ri].skill, rows[ri].direction, policies[pi].0
+            )
+        })?;
         cells[ri][pi][l] = Some(r);
     }
     Ok(TableRun {
@@ -473,12 +546,21 @@ pub fn merge(shards: Vec<TableRun>) -> Result<TableRun> {
     let mut it = shards.into_iter();
     let Some(mut all) = it.next() else { bail!("--merge needs shard files") };
     for s in it {
-        ensure!(s.digests == all.digests && s.robots == all.robots && s.seed == all.seed && s.table == all.table, "shards of different runs (policies, robots, seed or [table] differ)");
+        ensure!(
+            s.digests == all.digests
+                && s.robots == all.robots
+                && s.seed == all.seed
+                && s.table == all.table,
+            "shards of different runs (policies, robots, seed or [table] differ)"
+        );
         for (ri, row) in s.cells.into_iter().enumerate() {
             for (pi, pol) in row.into_iter().enumerate() {
                 for (l, c) in pol.into_iter().enumerate() {
                     if let Some(c) = c {
-                        ensure!(all.cells[ri][pi][l].is_none(), "two shards ran row {ri} level {l}");
+                        ensure!(
+                            all.cells[ri][pi][l].is_none(),
+                            "two shards ran row {ri} level {l}"
+                        );
                         all.cells[ri][pi][l] = Some(c);
                     }
                 }
@@ -514,25 +596,39 @@ pub struct Summary {
 
 /// The summary of `cells` (one policy's levels of one row).
 pub fn summarise(cells: &[Option<Cell>]) -> Summary {
-    let present: Vec<(usize, &Cell)> = cells.iter().enumerate().filter_map(|(l, c)| c.as_ref().map(|c| (l, c))).collect();
+    let present: Vec<(usize, &Cell)> =
+        cells.iter().enumerate().filter_map(|(l, c)| c.as_ref().map(|c| (l, c))).collect();
     let rate = |s: u32, n: u32| if n == 0 { 0.0 } else { s as f64 / n as f64 };
-    let sum = |f: fn(&Cell) -> u32, from: usize| present.iter().filter(|(l, _)| *l >= from).map(|(_, c)| f(c)).sum::<u32>();
+    let sum = |f: fn(&Cell) -> u32, from: usize| {
+        present.iter().filter(|(l, _)| *l >= from).map(|(_, c)| f(c)).sum::<u32>()
+    };
     let half = cells.len() / 2;
     let robots = sum(|c| c.robots, 0);
     Summary {
         robots,
         success: rate(sum(|c| c.successes, 0), robots),
         harder_half: rate(sum(|c| c.successes, half), sum(|c| c.robots, half)),
-        progress: if robots == 0 { 0.0 } else { present.iter().map(|(_, c)| c.progress_sum).sum::<f64>() / robots as f64 },
+        progress: if robots == 0 {
+            0.0
+        } else {
+            present.iter().map(|(_, c)| c.progress_sum).sum::<f64>() / robots as f64
+        },
         fell: sum(|c| c.fell, 0),
         timed_out: sum(|c| c.timed_out, 0),
         left_lane: sum(|c| c.left_lane, 0),
-        by_level: present.iter().map(|(_, c)| (c.difficulty, c.robots, rate(c.successes, c.robots))).collect(),
-        collapse: present.iter().filter_map(|(_, c)| c.z_c.as_ref()).fold(None, |acc: Option<ZcMoments>, m| {
-            let mut a = acc.unwrap_or_default();
-            a.merge(m);
-            Some(a)
-        }).map(|m| m.collapse()),
+        by_level: present
+            .iter()
+            .map(|(_, c)| (c.difficulty, c.robots, rate(c.successes, c.robots)))
+            .collect(),
+        collapse: present
+            .iter()
+            .filter_map(|(_, c)| c.z_c.as_ref())
+            .fold(None, |acc: Option<ZcMoments>, m| {
+                let mut a = acc.unwrap_or_default();
+                a.merge(m);
+                Some(a)
+            })
+            .map(|m| m.collapse()),
     }
 }
 
@@ -566,11 +662,27 @@ pub struct ReferenceRow {
 /// Loads `--paper FILE`; every entry must name a row of the paper's table (run or not).
 pub fn load_reference(path: &Path, tc: &TableConfig) -> Result<Reference> {
     let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
-    let r: Reference = toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let r: Reference =
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let known = all_rows(tc);
     for (i, e) in r.row.iter().enumerate() {
-        ensure!(known.iter().any(|k| k.skill == e.skill && k.direction == e.direction), "{}: row[{i}]: no row {:?} / {:?} (rows: {})", path.display(), e.skill, e.direction, known.iter().map(|k| format!("{} / {}", k.skill, k.direction)).collect::<Vec<_>>().join(", "));
-        ensure!((0.0..=1.0).contains(&e.success), "{}: row[{i}].success must be in [0, 1]", path.display());
+        ensure!(
+            known.iter().any(|k| k.skill == e.skill && k.direction == e.direction),
+            "{}: row[{i}]: no row {:?} / {:?} (rows: {})",
+            path.display(),
+            e.skill,
+            e.direction,
+            known
+                .iter()
+                .map(|k| format!("{} / {}", k.skill, k.direction))
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        ensure!(
+            (0.0..=1.0).contains(&e.success),
+            "{}: row[{i}].success must be in [0, 1]",
+            path.display()
+        );
     }
     Ok(r)
 }
@@ -613,7 +725,11 @@ pub fn report(run: &TableRun, reference: Option<&Reference>) -> Report {
         .into_iter()
         .zip(&run.cells)
         .map(|(r, cells)| ReportRow {
-            reference: reference.and_then(|f| f.row.iter().find(|e| e.skill == r.skill && e.direction == r.direction)).map(|e| e.success),
+            reference: reference
+                .and_then(|f| {
+                    f.row.iter().find(|e| e.skill == r.skill && e.direction == r.direction)
+                })
+                .map(|e| e.success),
             skill: r.skill.into(),
             direction: r.direction.into(),
             terrain: r.terrain,
@@ -659,7 +775,9 @@ pub fn render(rep: &Report) -> String {
         ("mean progress", |x| format!("{:.2}", x.progress)),
     ];
     if rep.rows.iter().any(|r| r.results.iter().any(|x| x.collapse.is_some())) {
-        blocks.push(("collapse (std of z_c)", |x| x.collapse.map(|c| format!("{c:.3}")).unwrap_or_else(|| "-".into())));
+        blocks.push(("collapse (std of z_c)", |x| {
+            x.collapse.map(|c| format!("{c:.3}")).unwrap_or_else(|| "-".into())
+        }));
     }
     for (bi, (title, f)) in blocks.iter().enumerate() {
         head(&mut s, title);
@@ -669,7 +787,11 @@ pub fn render(rep: &Report) -> String {
                 s.push_str(&format!(" {:>w$}", f(x)));
             }
             if rep.reference.is_some() {
-                let v = if bi == 0 { r.reference.map(pct).unwrap_or_else(|| "-".into()) } else { "-".into() };
+                let v = if bi == 0 {
+                    r.reference.map(pct).unwrap_or_else(|| "-".into())
+                } else {
+                    "-".into()
+                };
                 s.push_str(&format!(" {v:>w$}"));
             }
             s.push('\n');
@@ -680,14 +802,32 @@ pub fn render(rep: &Report) -> String {
 
 /// The CSV form: one line per (row, policy).
 pub fn csv(rep: &Report) -> String {
-    let mut s = String::from("skill,direction,terrain,policy,robots,success_rate,harder_half_success_rate,mean_progress,fell,timed_out,left_lane,collapse\n");
+    let mut s = String::from(
+        "skill,direction,terrain,policy,robots,success_rate,harder_half_success_rate,mean_progress,fell,timed_out,left_lane,collapse\n",
+    );
     for r in &rep.rows {
         for (x, (name, _)) in r.results.iter().zip(&rep.policies) {
             let collapse = x.collapse.map(|c| format!("{c:.4}")).unwrap_or_default();
-            s.push_str(&format!("{},{},{},{},{},{:.4},{:.4},{:.4},{},{},{},{collapse}\n", r.skill, r.direction, r.terrain, name, x.robots, x.success, x.harder_half, x.progress, x.fell, x.timed_out, x.left_lane));
+            s.push_str(&format!(
+                "{},{},{},{},{},{:.4},{:.4},{:.4},{},{},{},{collapse}\n",
+                r.skill,
+                r.direction,
+                r.terrain,
+                name,
+                x.robots,
+                x.success,
+                x.harder_half,
+                x.progress,
+                x.fell,
+                x.timed_out,
+                x.left_lane
+            ));
         }
         if let (Some(name), Some(v)) = (&rep.reference, r.reference) {
-            s.push_str(&format!("{},{},{},{name},,{v:.4},,,,,,\n", r.skill, r.direction, r.terrain));
+            s.push_str(&format!(
+                "{},{},{},{name},,{v:.4},,,,,,\n",
+                r.skill, r.direction, r.terrain
+            ));
         }
     }
     s
@@ -699,7 +839,12 @@ mod tests {
     use gallop_actor::terrain::{Terrain, TerrainConfig};
 
     fn tile(kind: &str) -> (Tile, TerrainConfig) {
-        let tc = TerrainConfig { enabled: true, types: vec![kind.into()], num_levels: 3, ..Default::default() };
+        let tc = TerrainConfig {
+            enabled: true,
+            types: vec![kind.into()],
+            num_levels: 3,
+            ..Default::default()
+        };
         (Terrain::build(&tc).tile(1, 0).clone(), tc)
     }
 
@@ -709,18 +854,28 @@ mod tests {
         let y = t.origin[1] + tc.tile_width / 2.0;
         let past = [t.origin[0] + t.goal_x + 0.01, y, 0.3];
         assert_eq!(judge(&t, &tc, past, false, false), Outcome::Success);
-        assert_eq!(judge(&t, &tc, [t.origin[0] + tc.spawn_x, y, 0.3], false, false), Outcome::Running);
+        assert_eq!(
+            judge(&t, &tc, [t.origin[0] + tc.spawn_x, y, 0.3], false, false),
+            Outcome::Running
+        );
         // A termination is a failure wherever the (already reset) robot is.
         assert_eq!(judge(&t, &tc, past, true, false), Outcome::Fell);
         assert_eq!(judge(&t, &tc, past, true, true), Outcome::TimedOut);
-        assert_eq!(judge(&t, &tc, [past[0], t.origin[1] - 0.1, 0.3], false, false), Outcome::LeftLane);
+        assert_eq!(
+            judge(&t, &tc, [past[0], t.origin[1] - 0.1, 0.3], false, false),
+            Outcome::LeftLane
+        );
         assert_eq!(progress(&t, &tc, past), 1.0);
         assert_eq!(progress(&t, &tc, [t.origin[0], y, 0.3]), 0.0);
     }
 
     #[test]
     fn columns_are_named_by_the_shortest_distinct_tail() {
-        let all = [PathBuf::from("runs/a/snapshots/latest.onnx"), PathBuf::from("runs/b/snapshots/latest.onnx"), PathBuf::from("x/stairs.onnx")];
+        let all = [
+            PathBuf::from("runs/a/snapshots/latest.onnx"),
+            PathBuf::from("runs/b/snapshots/latest.onnx"),
+            PathBuf::from("x/stairs.onnx"),
+        ];
         assert_eq!(column_name(&all[0], &all), "a/snapshots/latest");
         assert_eq!(column_name(&all[2], &all), "stairs");
     }
@@ -742,14 +897,25 @@ mod tests {
         let y = t.origin[1] + env_cfg.terrain.tile_width / 2.0;
         use rapier3d::math::{Rotation, Vector};
         env.place(0, Vector::new(t.origin[0] + t.goal_x + 0.3, y, 0.35), Rotation::IDENTITY, &q);
-        env.place(1, Vector::new(t.origin[0] + env_cfg.terrain.spawn_x, y, 0.35), Rotation::from_rotation_x(std::f32::consts::PI), &q);
+        env.place(
+            1,
+            Vector::new(t.origin[0] + env_cfg.terrain.spawn_x, y, 0.35),
+            Rotation::from_rotation_x(std::f32::consts::PI),
+            &q,
+        );
         let out = env.step(&[0.0; 24]);
         let pos = |r: usize| {
             let p = env.world.state(r).pos;
             [p.x, p.y, p.z]
         };
-        assert_eq!(judge(&t, &env_cfg.terrain, pos(0), out.dones[0] == 1, out.timeouts[0] == 1), Outcome::Success);
-        assert_eq!(judge(&t, &env_cfg.terrain, pos(1), out.dones[1] == 1, out.timeouts[1] == 1), Outcome::Fell);
+        assert_eq!(
+            judge(&t, &env_cfg.terrain, pos(0), out.dones[0] == 1, out.timeouts[0] == 1),
+            Outcome::Success
+        );
+        assert_eq!(
+            judge(&t, &env_cfg.terrain, pos(1), out.dones[1] == 1, out.timeouts[1] == 1),
+            Outcome::Fell
+        );
     }
 
     #[test]
@@ -761,9 +927,19 @@ mod tests {
         // +e_c and -e_c for every channel c: each channel reads +1 and -1 once in 2d samples
         // (0 otherwise), so its std is 1/sqrt(d).
         let mut spread = ZcMoments { n: 0, sum: vec![0.0; d], sq: vec![0.0; d] };
-        let z: Vec<f32> = (0..2 * d).flat_map(|k| (0..d).map(move |c| if c == k / 2 { if k % 2 == 0 { 1.0 } else { -1.0 } } else { 0.0 })).collect();
+        let z: Vec<f32> = (0..2 * d)
+            .flat_map(|k| {
+                (0..d).map(
+                    move |c| if c == k / 2 { if k % 2 == 0 { 1.0 } else { -1.0 } } else { 0.0 },
+                )
+            })
+            .collect();
         spread.add(&z, 0..2 * d);
-        assert!((spread.collapse() - 1.0 / (d as f64).sqrt()).abs() < 1e-9, "{}", spread.collapse());
+        assert!(
+            (spread.collapse() - 1.0 / (d as f64).sqrt()).abs() < 1e-9,
+            "{}",
+            spread.collapse()
+        );
     }
 
     #[test]
@@ -771,12 +947,19 @@ mod tests {
         let mut tc = TableConfig { skills: vec!["crawl".into()], ..TableConfig::default() };
         assert!(tc.validate().is_ok());
         let picked: Vec<_> = rows(&tc).iter().map(|r| (r.skill, r.direction)).collect();
-        assert_eq!(picked, [("Crawl", "forward"), ("Crawl", "lateral"), ("Crawl", "backward")], "Blind Crawl is its own skill");
+        assert_eq!(
+            picked,
+            [("Crawl", "forward"), ("Crawl", "lateral"), ("Crawl", "backward")],
+            "Blind Crawl is its own skill"
+        );
         assert_eq!(plan(&tc, 2, 100, None).len(), 3 * 10 * 2);
         assert_eq!(rows(&TableConfig::default()).len(), 10);
         tc.skills = vec!["Crawling".into()];
         let e = tc.validate().unwrap_err();
-        assert!(e.contains("table.skills") && e.contains("\"Crawling\"") && e.contains("Blind Crawl"), "{e}");
+        assert!(
+            e.contains("table.skills") && e.contains("\"Crawling\"") && e.contains("Blind Crawl"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -794,7 +977,11 @@ mod tests {
         // (this value among them): merged shards then differed from the unsharded table in
         // the last digit. The workspace builds it with `float_roundtrip`.
         let x = 0.0009200217987060547_f64;
-        let cell = Cell { progress_sum: x, z_c: Some(ZcMoments { n: 3, sum: vec![x / 3.0], sq: vec![x * x] }), ..Default::default() };
+        let cell = Cell {
+            progress_sum: x,
+            z_c: Some(ZcMoments { n: 3, sum: vec![x / 3.0], sq: vec![x * x] }),
+            ..Default::default()
+        };
         let back: Cell = serde_json::from_str(&serde_json::to_string(&cell).unwrap()).unwrap();
         assert_eq!(back.progress_sum.to_bits(), x.to_bits());
         assert_eq!(back, cell);
@@ -802,7 +989,15 @@ mod tests {
 
     #[test]
     fn summaries_split_the_harder_half() {
-        let cell = |l: usize, s: u32| Some(Cell { difficulty: l as f32 / 3.0, robots: 10, successes: s, progress_sum: s as f64, ..Default::default() });
+        let cell = |l: usize, s: u32| {
+            Some(Cell {
+                difficulty: l as f32 / 3.0,
+                robots: 10,
+                successes: s,
+                progress_sum: s as f64,
+                ..Default::default()
+            })
+        };
         let sum = summarise(&[cell(0, 10), cell(1, 6), cell(2, 2), cell(3, 0)]);
         assert_eq!(sum.robots, 40);
         assert!((sum.success - 0.45).abs() < 1e-12 && (sum.harder_half - 0.1).abs() < 1e-12);

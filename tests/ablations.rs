@@ -42,9 +42,22 @@ fn every_ablation_preset_trains_through_the_single_node_loop() {
     let presets = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/ablations");
     for name in ["ours", "wo_cl", "wo_recon", "wo_ca", "baseline"] {
         let cfg = dir.path().join(format!("{name}.toml"));
-        std::fs::write(&cfg, format!("extends = {:?}\n{SMALL}", presets.join(format!("{name}.toml")).display().to_string())).unwrap();
+        std::fs::write(
+            &cfg,
+            format!(
+                "extends = {:?}\n{SMALL}",
+                presets.join(format!("{name}.toml")).display().to_string()
+            ),
+        )
+        .unwrap();
         let run = dir.path().join(name);
-        let out = gallop().args(["train", "--config"]).arg(&cfg).arg("--run-dir").arg(&run).output().unwrap();
+        let out = gallop()
+            .args(["train", "--config"])
+            .arg(&cfg)
+            .arg("--run-dir")
+            .arg(&run)
+            .output()
+            .unwrap();
         assert!(out.status.success(), "{name}: {}", String::from_utf8_lossy(&out.stderr));
         let m = metrics(&run);
         assert_eq!(m.len(), 1, "{name}");

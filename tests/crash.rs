@@ -23,7 +23,11 @@ fn temp_names(dir: &Path) -> Vec<String> {
     let mut names = Vec::new();
     for sub in ["checkpoints", "snapshots", "registry", "registry/blobs"] {
         if let Ok(d) = std::fs::read_dir(dir.join(sub)) {
-            names.extend(d.flatten().filter(|f| f.file_name().to_string_lossy().contains(".tmp-")).map(|f| f.path().display().to_string()));
+            names.extend(
+                d.flatten()
+                    .filter(|f| f.file_name().to_string_lossy().contains(".tmp-"))
+                    .map(|f| f.path().display().to_string()),
+            );
         }
     }
     names
@@ -39,38 +43,61 @@ fn check(run: &Path) -> u64 {
         if name.starts_with('.') {
             continue;
         }
-        let (agent, _) = checkpoint::load(&f.path(), device.clone()).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let (agent, _) =
+            checkpoint::load(&f.path(), device.clone()).unwrap_or_else(|e| panic!("{name}: {e}"));
         if let Some(k) = name.strip_prefix("ckpt_").and_then(|n| n.strip_suffix(".bin")) {
-            assert_eq!(agent.iteration(), k.parse::<u64>().unwrap(), "{name} holds another iteration");
+            assert_eq!(
+                agent.iteration(),
+                k.parse::<u64>().unwrap(),
+                "{name} holds another iteration"
+            );
             newest = newest.max(agent.iteration());
         }
     }
     for f in std::fs::read_dir(run.join("snapshots")).unwrap().flatten() {
         let name = f.file_name().to_string_lossy().into_owned();
         if !name.starts_with('.') {
-            gallop_deploy::policy::Policy::load(&std::fs::read(f.path()).unwrap(), 1).unwrap_or_else(|e| panic!("{name}: {e}"));
+            gallop_deploy::policy::Policy::load(&std::fs::read(f.path()).unwrap(), 1)
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
         }
     }
     // A restart resumes from latest.bin: no numbered checkpoint is newer.
     if run.join("checkpoints/latest.bin").exists() {
-        let (latest, _) = checkpoint::load(&run.join("checkpoints/latest.bin"), device.clone()).unwrap();
-        assert!(latest.iteration() >= newest, "latest.bin is iteration {}, ckpt_{newest:06}.bin newer", latest.iteration());
+        let (latest, _) =
+            checkpoint::load(&run.join("checkpoints/latest.bin"), device.clone()).unwrap();
+        assert!(
+            latest.iteration() >= newest,
+            "latest.bin is iteration {}, ckpt_{newest:06}.bin newer",
+            latest.iteration()
+        );
     }
     // The newest checkpoint is the learner of the snapshot it published at that iteration.
     if newest > 0 {
-        let (agent, _) = checkpoint::load(&run.join(format!("checkpoints/ckpt_{newest:06}.bin")), device).unwrap();
+        let (agent, _) =
+            checkpoint::load(&run.join(format!("checkpoints/ckpt_{newest:06}.bin")), device)
+                .unwrap();
         let snap = std::fs::read(run.join(format!("snapshots/policy_{newest:06}.onnx"))).unwrap();
         let published = gallop_deploy::policy::Policy::load(&snap, 1).unwrap();
-        let restored = gallop_deploy::policy::Policy::load(&agent.export(&published.manifest), 1).unwrap();
+        let restored =
+            gallop_deploy::policy::Policy::load(&agent.export(&published.manifest), 1).unwrap();
         let mut rng = SplitMix64::new(newest);
         for _ in 0..3 {
-            let obs: Vec<f32> = (0..published.obs_dim()).map(|_| rng.next_u64() as f32 / u64::MAX as f32 - 0.5).collect();
-            let (a, b) = (published.run_with_depth(&obs, &[], &vec![0.0; published.state_dim()]).unwrap(), restored.run_with_depth(&obs, &[], &vec![0.0; restored.state_dim()]).unwrap());
-            assert_eq!(a.actions, b.actions, "checkpoint {newest} differs from its published snapshot");
+            let obs: Vec<f32> = (0..published.obs_dim())
+                .map(|_| rng.next_u64() as f32 / u64::MAX as f32 - 0.5)
+                .collect();
+            let (a, b) = (
+                published.run_with_depth(&obs, &[], &vec![0.0; published.state_dim()]).unwrap(),
+                restored.run_with_depth(&obs, &[], &vec![0.0; restored.state_dim()]).unwrap(),
+            );
+            assert_eq!(
+                a.actions, b.actions,
+                "checkpoint {newest} differs from its published snapshot"
+            );
         }
     }
     // The registry reopens with every listed version intact and its tags pointing at them.
-    let reg = gallop_broker::registry::Registry::open(run.join("registry")).unwrap_or_else(|e| panic!("registry: {e}"));
+    let reg = gallop_broker::registry::Registry::open(run.join("registry"))
+        .unwrap_or_else(|e| panic!("registry: {e}"));
     for p in reg.list() {
         reg.get(p.version).unwrap_or_else(|e| panic!("registry v{}: {e}", p.version));
     }
@@ -81,12 +108,17 @@ fn check(run: &Path) -> u64 {
 
 #[test]
 fn kill_9_mid_checkpoint_and_publish_leaves_whole_files_and_resumes() {
-    let rounds: usize = std::env::var("GALLOP_CRASH_ROUNDS").ok().and_then(|s| s.parse().ok()).unwrap_or(30);
+    let rounds: usize =
+        std::env::var("GALLOP_CRASH_ROUNDS").ok().and_then(|s| s.parse().ok()).unwrap_or(30);
     let dir = tempfile::tempdir().unwrap();
     let run = dir.path().join("run");
     let layer = dir.path().join("crash.toml");
     // A checkpoint, a numbered snapshot and a publish every iteration; no end in sight.
-    std::fs::write(&layer, "[run]\niterations = 1000000\n[learner]\ncheckpoint_every = 1\n[promotion]\nevery = 0\n").unwrap();
+    std::fs::write(
+        &layer,
+        "[run]\niterations = 1000000\n[learner]\ncheckpoint_every = 1\n[promotion]\nevery = 0\n",
+    )
+    .unwrap();
     let mut rng = SplitMix64::new(20261218);
     let (mut cut_writes, mut last) = (0, 0u64);
     for round in 0..rounds {
@@ -97,11 +129,18 @@ fn kill_9_mid_checkpoint_and_publish_leaves_whole_files_and_resumes() {
         } else {
             cmd.arg("--resume").arg(&run);
         }
-        let mut child = cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+        let mut child = cmd
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
         // Let it get past its resume point, then kill it at a random moment.
         let (start, before) = (Instant::now(), metrics_lines(&run));
         while metrics_lines(&run) < before + 2 {
-            assert!(start.elapsed() < Duration::from_secs(120), "round {round}: no progress after a restart");
+            assert!(
+                start.elapsed() < Duration::from_secs(120),
+                "round {round}: no progress after a restart"
+            );
             assert!(child.try_wait().unwrap().is_none(), "round {round}: the run exited");
             std::thread::sleep(Duration::from_millis(20));
         }
@@ -110,18 +149,33 @@ fn kill_9_mid_checkpoint_and_publish_leaves_whole_files_and_resumes() {
         child.wait().unwrap();
         cut_writes += usize::from(!temp_names(&run).is_empty());
         let newest = check(&run);
-        assert!(newest >= last, "round {round}: the newest checkpoint went back from {last} to {newest}");
+        assert!(
+            newest >= last,
+            "round {round}: the newest checkpoint went back from {last} to {newest}"
+        );
         last = newest;
     }
     // A restart removes the temp files the kills left (new ones carry its own pid).
     let left = temp_names(&run);
-    let mut child = common::gallop().arg("train").arg("--resume").arg(&run).arg("--config").arg(common::tiny_config()).arg("--config").arg(&layer).stdout(std::process::Stdio::null()).stderr(std::process::Stdio::null()).spawn().unwrap();
+    let mut child = common::gallop()
+        .arg("train")
+        .arg("--resume")
+        .arg(&run)
+        .arg("--config")
+        .arg(common::tiny_config())
+        .arg("--config")
+        .arg(&layer)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
     let (start, before) = (Instant::now(), metrics_lines(&run));
     while metrics_lines(&run) < before + 1 {
         assert!(start.elapsed() < Duration::from_secs(120), "no progress after the last restart");
         std::thread::sleep(Duration::from_millis(20));
     }
-    let still: Vec<&String> = left.iter().filter(|p| std::path::Path::new(p.as_str()).exists()).collect();
+    let still: Vec<&String> =
+        left.iter().filter(|p| std::path::Path::new(p.as_str()).exists()).collect();
     child.kill().unwrap();
     child.wait().unwrap();
     assert!(still.is_empty(), "temp files survived a restart: {still:?}");
@@ -129,7 +183,17 @@ fn kill_9_mid_checkpoint_and_publish_leaves_whole_files_and_resumes() {
     // The iteration log over all the runs (a line the last kill cut short aside): every
     // iteration once, consecutive.
     let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
-    let iterations: Vec<u64> = text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).map(|m| m["iteration"].as_u64().unwrap()).collect();
-    assert!(iterations.windows(2).all(|w| w[1] == w[0] + 1), "iterations not consecutive: {iterations:?}");
-    eprintln!("{rounds} kill -9 rounds: {cut_writes} left a write cut short; newest checkpoint iteration {last}; {} iterations logged", iterations.len());
+    let iterations: Vec<u64> = text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|m| m["iteration"].as_u64().unwrap())
+        .collect();
+    assert!(
+        iterations.windows(2).all(|w| w[1] == w[0] + 1),
+        "iterations not consecutive: {iterations:?}"
+    );
+    eprintln!(
+        "{rounds} kill -9 rounds: {cut_writes} left a write cut short; newest checkpoint iteration {last}; {} iterations logged",
+        iterations.len()
+    );
 }

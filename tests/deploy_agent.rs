@@ -30,11 +30,15 @@ fn stand_height() -> f32 {
     let poses = w.forward_kinematics(Pose::from_translation(Vector::ZERO), &q);
     // Foot centres: each shank body's pose applied to its foot collider offset.
     let h = &w.robots[0];
-    let lowest = h.feet.iter().map(|&c| {
-        let col = &w.physics.colliders[c];
-        let body = h.bodies.iter().position(|&b| Some(b) == col.parent()).unwrap();
-        (poses[body] * *col.position_wrt_parent().unwrap()).translation.z
-    }).fold(f32::INFINITY, f32::min);
+    let lowest = h
+        .feet
+        .iter()
+        .map(|&c| {
+            let col = &w.physics.colliders[c];
+            let body = h.bodies.iter().position(|&b| Some(b) == col.parent()).unwrap();
+            (poses[body] * *col.position_wrt_parent().unwrap()).translation.z
+        })
+        .fold(f32::INFINITY, f32::min);
     -lowest + 0.022
 }
 
@@ -57,9 +61,17 @@ impl Rig {
     }
 
     /// [`Rig::start`], the robot recording into `record`.
-    fn start_recorded(depth: Option<(u16, [usize; 2])>, record: Option<std::path::PathBuf>) -> Self {
+    fn start_recorded(
+        depth: Option<(u16, [usize; 2])>,
+        record: Option<std::path::PathBuf>,
+    ) -> Self {
         let (robot_port, agent_port) = (free_port(), free_port());
-        let mut rcfg = SimRobotConfig { listen: format!("127.0.0.1:{robot_port}"), state_to: format!("127.0.0.1:{agent_port}"), record, ..Default::default() };
+        let mut rcfg = SimRobotConfig {
+            listen: format!("127.0.0.1:{robot_port}"),
+            state_to: format!("127.0.0.1:{agent_port}"),
+            record,
+            ..Default::default()
+        };
         if let Some((port, resolution)) = depth {
             rcfg.depth_to = Some(format!("127.0.0.1:{port}"));
             rcfg.depth = gallop_actor::sensors::DepthConfig { resolution, ..Default::default() };
@@ -68,7 +80,11 @@ impl Rig {
         let status = sim_robot::new_status();
         let (sr, st) = (stop.clone(), status.clone());
         let handle = std::thread::spawn(move || sim_robot::run(&rcfg, sr, st));
-        let agent = AgentConfig { robot: format!("127.0.0.1:{robot_port}"), state_listen: format!("127.0.0.1:{agent_port}"), ..Default::default() };
+        let agent = AgentConfig {
+            robot: format!("127.0.0.1:{robot_port}"),
+            state_listen: format!("127.0.0.1:{agent_port}"),
+            ..Default::default()
+        };
         Self { agent, stop, status, handle }
     }
 
@@ -83,12 +99,23 @@ impl Rig {
 }
 
 /// Runs the agent on a thread; returns its stop flag and handle.
-fn spawn_agent(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>, depth: Option<gallop_deploy::depth::DepthSource>) -> (Arc<AtomicBool>, std::thread::JoinHandle<std::io::Result<agent::RunReport>>) {
+fn spawn_agent(
+    cfg: AgentConfig,
+    policy: Policy,
+    updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>,
+    depth: Option<gallop_deploy::depth::DepthSource>,
+) -> (Arc<AtomicBool>, std::thread::JoinHandle<std::io::Result<agent::RunReport>>) {
     spawn_recorded_agent(cfg, policy, updates, depth, None)
 }
 
 /// [`spawn_agent`], recording into `record`.
-fn spawn_recorded_agent(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>, depth: Option<gallop_deploy::depth::DepthSource>, record: Option<gallop_record::Recorder>) -> (Arc<AtomicBool>, std::thread::JoinHandle<std::io::Result<agent::RunReport>>) {
+fn spawn_recorded_agent(
+    cfg: AgentConfig,
+    policy: Policy,
+    updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>,
+    depth: Option<gallop_deploy::depth::DepthSource>,
+    record: Option<gallop_record::Recorder>,
+) -> (Arc<AtomicBool>, std::thread::JoinHandle<std::io::Result<agent::RunReport>>) {
     let stop = Arc::new(AtomicBool::new(false));
     let s = stop.clone();
     (stop, std::thread::spawn(move || agent::run(cfg, policy, updates, depth, record, s)))
@@ -102,7 +129,8 @@ fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
     let rig = Rig::start_recorded(None, Some(robot_rec.clone()));
     let kin = gallop_actor::record::kinematics(&RobotModel::lite3());
     let rec = gallop_record::Recorder::create(&agent_rec, kin, None, Default::default()).unwrap();
-    let (stop_agent, agent) = spawn_recorded_agent(rig.agent.clone(), standing_policy(), None, None, Some(rec));
+    let (stop_agent, agent) =
+        spawn_recorded_agent(rig.agent.clone(), standing_policy(), None, None, Some(rec));
     // Stand-up: at the end of the settle (1.5 s spline + 0.5 s), with the stand-up gains.
     std::thread::sleep(Duration::from_millis(1900));
     let target = stand_height();
@@ -113,12 +141,25 @@ fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
     for _ in 0..100 {
         std::thread::sleep(Duration::from_millis(100));
         let s = rig.status();
-        assert!(s.base_height > target - 0.06 && s.roll_pitch.iter().all(|a| a.abs() < 0.2), "fell: {s:?}");
+        assert!(
+            s.base_height > target - 0.06 && s.roll_pitch.iter().all(|a| a.abs() < 0.2),
+            "fell: {s:?}"
+        );
     }
     stop_agent.store(true, Ordering::Relaxed);
     let report = agent.join().unwrap().unwrap();
     let transitions = report.transitions;
-    let phases: Vec<&str> = transitions.iter().map(|t| match t.to { Phase::StandUp { .. } => "standup", Phase::Policy => "policy", Phase::Release { .. } => "release", Phase::Done => "done", Phase::Damping(_) => "damping", Phase::Idle => "idle" }).collect();
+    let phases: Vec<&str> = transitions
+        .iter()
+        .map(|t| match t.to {
+            Phase::StandUp { .. } => "standup",
+            Phase::Policy => "policy",
+            Phase::Release { .. } => "release",
+            Phase::Done => "done",
+            Phase::Damping(_) => "damping",
+            Phase::Idle => "idle",
+        })
+        .collect();
     assert_eq!(phases, ["standup", "policy", "release", "done"], "{transitions:?}");
     // Control was given back: the robot is passive again.
     std::thread::sleep(Duration::from_millis(50));
@@ -130,11 +171,21 @@ fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
     assert_eq!(report.recorded.as_deref(), Some(agent_rec.as_path()));
     let logs = common::mcap_logs(&agent_rec);
     assert_eq!(logs.len(), 4, "{logs:?}");
-    assert!(logs[0].starts_with("StandUp") && logs[1] == "Policy" && logs[2].starts_with("Release") && logs[3] == "Done", "{logs:?}");
+    assert!(
+        logs[0].starts_with("StandUp")
+            && logs[1] == "Policy"
+            && logs[2].starts_with("Release")
+            && logs[3] == "Done",
+        "{logs:?}"
+    );
     let msgs = common::mcap_messages(&agent_rec);
     let count = |topic: &str| msgs.iter().filter(|m| m.0 == topic).count();
     let span = transitions.last().unwrap().t;
-    assert!(count("/joint_states") as f64 > 0.8 * 50.0 * span, "{} joint states over {span:.1} s", count("/joint_states"));
+    assert!(
+        count("/joint_states") as f64 > 0.8 * 50.0 * span,
+        "{} joint states over {span:.1} s",
+        count("/joint_states")
+    );
     assert!(count("/action") as f64 > 0.8 * 50.0 * 10.0, "actions over the 10 s policy phase");
     // The robot's recording: the true pose, standing at the stand height while the policy ran.
     let logs = common::mcap_logs(&robot_rec);
@@ -143,10 +194,19 @@ fn agent_stands_the_sim_robot_up_and_a_standing_policy_holds_it() {
     let heights: Vec<f64> = common::mcap_messages(&robot_rec)
         .into_iter()
         .filter(|m| m.0 == "/tf" && m.2 > 3.0 && m.2 < 11.0)
-        .map(|m| foxglove::schemas::FrameTransforms::decode(&m.3[..]).unwrap().transforms[0].translation.unwrap().z)
+        .map(|m| {
+            foxglove::schemas::FrameTransforms::decode(&m.3[..]).unwrap().transforms[0]
+                .translation
+                .unwrap()
+                .z
+        })
         .collect();
     assert!(heights.len() > 300, "{} poses recorded in the policy phase", heights.len());
-    assert!(heights.iter().all(|z| (z - target as f64).abs() < 0.06), "recorded base heights {:?} vs {target}", heights.iter().fold((f64::MAX, f64::MIN), |(a, b), &z| (a.min(z), b.max(z))));
+    assert!(
+        heights.iter().all(|z| (z - target as f64).abs() < 0.06),
+        "recorded base heights {:?} vs {target}",
+        heights.iter().fold((f64::MAX, f64::MIN), |(a, b), &z| (a.min(z), b.max(z)))
+    );
 }
 
 fn level_state() -> RobotState {
@@ -154,12 +214,17 @@ fn level_state() -> RobotState {
 }
 
 fn is_damping(msgs: &[Message]) -> bool {
-    msgs.iter().any(|m| matches!(m, Message::JointCommand(c) if c.iter().all(|j| j.kp == 0.0 && j.kd > 0.0)))
+    msgs.iter().any(
+        |m| matches!(m, Message::JointCommand(c) if c.iter().all(|j| j.kp == 0.0 && j.kd > 0.0)),
+    )
 }
 
 /// A controller already in the policy phase.
 fn running() -> Controller {
-    let mut c = Controller::new(AgentConfig { standup_s: 0.1, settle_s: 0.0, ..Default::default() }, standing_policy());
+    let mut c = Controller::new(
+        AgentConfig { standup_s: 0.1, settle_s: 0.0, ..Default::default() },
+        standing_policy(),
+    );
     let s = level_state();
     c.tick(0.0, Some((&s, 1.0)));
     c.tick(0.2, Some((&s, 1.0)));
@@ -202,7 +267,14 @@ fn safety_faults_latch_damping_in_the_same_tick() {
 }
 
 fn snapshot(onnx: Vec<u8>) -> gallop_proto::pb::PolicySnapshot {
-    gallop_proto::pb::PolicySnapshot { version: 0, sha256: gallop_proto::snapshot::sha256_hex(&onnx), onnx, manifest: None, iteration: 1, ..Default::default() }
+    gallop_proto::pb::PolicySnapshot {
+        version: 0,
+        sha256: gallop_proto::snapshot::sha256_hex(&onnx),
+        onnx,
+        manifest: None,
+        iteration: 1,
+        ..Default::default()
+    }
 }
 
 /// The standing policy's snapshot bytes.
@@ -217,7 +289,9 @@ fn snapshots_are_verified_and_checked_before_use() {
     load_snapshot(&good, &Default::default()).unwrap();
     let mut bad = good.clone();
     bad.sha256 = "00".repeat(32);
-    let Err(e) = load_snapshot(&bad, &Default::default()) else { panic!("a digest mismatch must be refused") };
+    let Err(e) = load_snapshot(&bad, &Default::default()) else {
+        panic!("a digest mismatch must be refused")
+    };
     assert!(e.contains("sha256"), "{e}");
     let mut m = test_manifest(vec![0]);
     m.joint_names.swap(0, 3);
@@ -230,7 +304,12 @@ fn snapshots_are_verified_and_checked_before_use() {
     let mut m = test_manifest(vec![0]);
     for (frames, ok) in [(1, true), (10, true), (0, false), (11, false)] {
         m.history_len = frames;
-        assert_eq!(check_manifest(&m).is_ok(), ok, "history_len {frames}: {:?}", check_manifest(&m));
+        assert_eq!(
+            check_manifest(&m).is_ok(),
+            ok,
+            "history_len {frames}: {:?}",
+            check_manifest(&m)
+        );
     }
 }
 
@@ -249,30 +328,62 @@ fn new_snapshots_swap_in_only_at_a_safe_moment() {
 
 #[test]
 fn agent_follows_the_broker_tag_and_keeps_running_when_the_broker_is_down() {
-    use gallop_proto::pb::trajectories_client::TrajectoriesClient;
-    use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
     use gallop_proto::pb::PromoteRequest;
+    use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
+    use gallop_proto::pb::trajectories_client::TrajectoriesClient;
     let rt = tokio::runtime::Runtime::new().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let listener = rt.block_on(tokio::net::TcpListener::bind("127.0.0.1:0")).unwrap();
     let url = format!("http://{}", listener.local_addr().unwrap());
     let (down_tx, down_rx) = tokio::sync::oneshot::channel::<()>();
     let reg = dir.path().to_path_buf();
-    let broker = rt.spawn(async move { gallop_broker::server::run(listener, gallop_broker::BrokerConfig::default(), &Default::default(), &reg, |_| {}, async { let _ = down_rx.await; }).await });
+    let broker = rt.spawn(async move {
+        gallop_broker::server::run(
+            listener,
+            gallop_broker::BrokerConfig::default(),
+            &Default::default(),
+            &reg,
+            |_| {},
+            async {
+                let _ = down_rx.await;
+            },
+        )
+        .await
+    });
     std::thread::sleep(Duration::from_millis(100));
     // Publish a standing snapshot and promote it: the watcher hands it over verified.
     let v = rt.block_on(async {
-        let mut t = TrajectoriesClient::connect(url.clone()).await.unwrap().max_encoding_message_size(64 << 20);
+        let mut t = TrajectoriesClient::connect(url.clone())
+            .await
+            .unwrap()
+            .max_encoding_message_size(64 << 20);
         let info = t.publish(snapshot(standing_onnx())).await.unwrap().into_inner();
         let mut f = PolicyFetchClient::connect(url.clone()).await.unwrap();
-        f.promote(PromoteRequest { version: info.version, metric: "test".into(), score: 1.0, ..Default::default() }).await.unwrap();
+        f.promote(PromoteRequest {
+            version: info.version,
+            metric: "test".into(),
+            score: 1.0,
+            ..Default::default()
+        })
+        .await
+        .unwrap();
         info.version
     });
     let (tx, rx) = std::sync::mpsc::channel();
     let stop = Arc::new(AtomicBool::new(false));
     let (u2, s2) = (url.clone(), stop.clone());
-    let watcher = std::thread::spawn(move || gallop_deploy::fetch::watch(u2, "promoted".into(), Default::default(), tx, s2, Duration::from_millis(200)));
-    let (got, policy) = rx.recv_timeout(Duration::from_secs(10)).expect("the promoted snapshot arrives");
+    let watcher = std::thread::spawn(move || {
+        gallop_deploy::fetch::watch(
+            u2,
+            "promoted".into(),
+            Default::default(),
+            tx,
+            s2,
+            Duration::from_millis(200),
+        )
+    });
+    let (got, policy) =
+        rx.recv_timeout(Duration::from_secs(10)).expect("the promoted snapshot arrives");
     assert_eq!(got, v);
     // The broker goes down; the agent runs the sim-robot on the policy it has.
     let _ = down_tx.send(());
@@ -321,14 +432,24 @@ fn a_vision_policy_runs_end_to_end_on_the_sim_robots_depth_stream() {
     let depth_port = free_port();
     let rig = Rig::start(Some((depth_port, [24, 32])));
     let depth = gallop_deploy::depth::DepthSource::udp(&format!("127.0.0.1:{depth_port}")).unwrap();
-    let (stop_agent, agent) = spawn_agent(rig.agent.clone(), standing_vision_policy(), None, Some(depth));
+    let (stop_agent, agent) =
+        spawn_agent(rig.agent.clone(), standing_vision_policy(), None, Some(depth));
     std::thread::sleep(Duration::from_millis(3500));
     let s = rig.status();
     stop_agent.store(true, Ordering::Relaxed);
     let report = agent.join().unwrap().unwrap();
     rig.shutdown();
-    assert!(!report.transitions.iter().any(|t| matches!(t.to, Phase::Damping(_))), "{:?}", report.transitions);
-    assert!(report.policy_steps > 50 && report.depth_frames > 25, "policy {} steps on {} depth frames", report.policy_steps, report.depth_frames);
+    assert!(
+        !report.transitions.iter().any(|t| matches!(t.to, Phase::Damping(_))),
+        "{:?}",
+        report.transitions
+    );
+    assert!(
+        report.policy_steps > 50 && report.depth_frames > 25,
+        "policy {} steps on {} depth frames",
+        report.policy_steps,
+        report.depth_frames
+    );
     assert!(s.base_height > 0.28, "the vision policy keeps it standing: {s:?}");
 }
 
@@ -361,7 +482,12 @@ fn replayed_and_reordered_states_never_keep_the_robot_driven() {
     };
     let (stop, handle) = spawn_agent(cfg, standing_policy(), None, None);
     let to = format!("127.0.0.1:{agent_port}");
-    let frame = |tick: u32| gallop_deploy::protocol::encode(&Message::State(Box::new(RobotState { tick, ..level_state() })));
+    let frame = |tick: u32| {
+        gallop_deploy::protocol::encode(&Message::State(Box::new(RobotState {
+            tick,
+            ..level_state()
+        })))
+    };
     let t0 = std::time::Instant::now();
     let mut tick = 1u32;
     while t0.elapsed() < Duration::from_millis(1500) {
@@ -378,9 +504,25 @@ fn replayed_and_reordered_states_never_keep_the_robot_driven() {
     stop.store(true, Ordering::Relaxed);
     let report = handle.join().unwrap().unwrap();
     let phases: Vec<&Phase> = report.transitions.iter().map(|t| &t.to).collect();
-    let policy = phases.iter().position(|p| matches!(p, Phase::Policy)).unwrap_or_else(|| panic!("never ran the policy: {phases:?}"));
-    let damped = phases[policy..].iter().find_map(|p| if let Phase::Damping(why) = p { Some(why.clone()) } else { None });
-    assert!(damped.as_ref().is_some_and(|w| w.contains("ms old")), "replays kept the robot driven: {phases:?}");
-    assert!(report.rejected_states.get("replayed").is_some_and(|&n| n > 100), "{:?}", report.rejected_states);
-    assert!(report.rejected_states.get("out_of_order").is_some_and(|&n| n > 100), "{:?}", report.rejected_states);
+    let policy = phases
+        .iter()
+        .position(|p| matches!(p, Phase::Policy))
+        .unwrap_or_else(|| panic!("never ran the policy: {phases:?}"));
+    let damped = phases[policy..]
+        .iter()
+        .find_map(|p| if let Phase::Damping(why) = p { Some(why.clone()) } else { None });
+    assert!(
+        damped.as_ref().is_some_and(|w| w.contains("ms old")),
+        "replays kept the robot driven: {phases:?}"
+    );
+    assert!(
+        report.rejected_states.get("replayed").is_some_and(|&n| n > 100),
+        "{:?}",
+        report.rejected_states
+    );
+    assert!(
+        report.rejected_states.get("out_of_order").is_some_and(|&n| n > 100),
+        "{:?}",
+        report.rejected_states
+    );
 }

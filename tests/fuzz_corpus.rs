@@ -5,7 +5,10 @@ use std::path::{Path, PathBuf};
 
 fn corpus(target: &str) -> Vec<PathBuf> {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus").join(target);
-    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir).unwrap_or_else(|e| panic!("{}: {e}", dir.display())).map(|e| e.unwrap().path()).collect();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+        .map(|e| e.unwrap().path())
+        .collect();
     files.sort();
     files
 }
@@ -48,10 +51,22 @@ fn write_seeds() {
     let dir = tempfile::tempdir().unwrap();
     let mut r = gallop_broker::registry::Registry::open(dir.path()).unwrap();
     for k in 0..3u8 {
-        r.publish(&gallop_proto::pb::PolicySnapshot { onnx: vec![k], iteration: k as u64, ..Default::default() }).unwrap();
+        r.publish(&gallop_proto::pb::PolicySnapshot {
+            onnx: vec![k],
+            iteration: k as u64,
+            ..Default::default()
+        })
+        .unwrap();
     }
     r.set_tag("stable", 2).unwrap();
-    r.promote(gallop_proto::pb::Promotion { version: 1, metric: "seed".into(), score: 0.5, by: "admin".into(), ..Default::default() }).unwrap();
+    r.promote(gallop_proto::pb::Promotion {
+        version: 1,
+        metric: "seed".into(),
+        score: 0.5,
+        by: "admin".into(),
+        ..Default::default()
+    })
+    .unwrap();
     put("registry", "three-versions", &std::fs::read(dir.path().join("index.json")).unwrap());
     put("registry", "empty", b"{\"versions\":[],\"tags\":{}}");
 }

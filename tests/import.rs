@@ -10,12 +10,35 @@ fn a_foreign_policy_imports_and_evaluates() {
     let foreign = dir.path().join("policy.onnx");
     // Zero weights: it stands in the default pose, as a policy of the official layout would
     // when it has learned nothing.
-    std::fs::write(&foreign, gallop_learner::export::foreign_linear_onnx(FRAME_DIM, &vec![0.0; FRAME_DIM * 12], &[0.0; 12])).unwrap();
+    std::fs::write(
+        &foreign,
+        gallop_learner::export::foreign_linear_onnx(
+            FRAME_DIM,
+            &vec![0.0; FRAME_DIM * 12],
+            &[0.0; 12],
+        ),
+    )
+    .unwrap();
     let snap = dir.path().join("snap.onnx");
-    let out = gallop().args(["import-policy"]).arg(&foreign).arg("--out").arg(&snap).arg("--config").arg(tiny_config()).output().unwrap();
+    let out = gallop()
+        .args(["import-policy"])
+        .arg(&foreign)
+        .arg("--out")
+        .arg(&snap)
+        .arg("--config")
+        .arg(tiny_config())
+        .output()
+        .unwrap();
     assert!(out.status.success(), "import failed: {}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("1 frame(s) of history"));
-    let out = gallop().args(["eval", "--policy"]).arg(&snap).arg("--config").arg(tiny_config()).args(["--envs", "2", "--seconds", "1"]).output().unwrap();
+    let out = gallop()
+        .args(["eval", "--policy"])
+        .arg(&snap)
+        .arg("--config")
+        .arg(tiny_config())
+        .args(["--envs", "2", "--seconds", "1"])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "eval failed: {}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(text.contains(" 100 robot-steps") && text.contains("velocity tracking: "), "{text}");

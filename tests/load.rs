@@ -32,16 +32,26 @@ impl Drop for Broker {
 /// Resident set size of `pid` in bytes.
 fn rss(pid: u32) -> u64 {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
-    status.lines().find_map(|l| l.strip_prefix("VmRSS:")).and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok()).unwrap_or(0) * 1024
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        .unwrap_or(0)
+        * 1024
 }
 
 async fn client(url: &str) -> TrajectoriesClient<tonic::transport::Channel> {
-    TrajectoriesClient::connect(url.to_string()).await.unwrap().max_encoding_message_size(64 << 20).max_decoding_message_size(64 << 20)
+    TrajectoriesClient::connect(url.to_string())
+        .await
+        .unwrap()
+        .max_encoding_message_size(64 << 20)
+        .max_decoding_message_size(64 << 20)
 }
 
 #[test]
 fn sixty_four_streams_stay_inside_the_memory_bound_and_the_lag_cap() {
-    let seconds: u64 = std::env::var("GALLOP_LOAD_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(20);
+    let seconds: u64 =
+        std::env::var("GALLOP_LOAD_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(20);
     let dir = tempfile::tempdir().unwrap();
     let cfg = dir.path().join("load.toml");
     std::fs::write(&cfg, format!("[broker]\nqueue_bytes = {QUEUE_BYTES}\nmax_policy_lag = {MAX_LAG}\nmax_message_bytes = 1048576\nkeep_versions = 4\n")).unwrap();
@@ -56,7 +66,11 @@ fn sixty_four_streams_stay_inside_the_memory_bound_and_the_lag_cap() {
     let stderr = child.stderr.take().unwrap();
     let broker = Broker(child);
     let mut lines = std::io::BufReader::new(stderr).lines();
-    let addr = lines.by_ref().map_while(Result::ok).find_map(|l| l.strip_prefix("gallop broker listening on ").map(str::to_string)).expect("the broker says where it listens");
+    let addr = lines
+        .by_ref()
+        .map_while(Result::ok)
+        .find_map(|l| l.strip_prefix("gallop broker listening on ").map(str::to_string))
+        .expect("the broker says where it listens");
     std::thread::spawn(move || lines.for_each(drop));
     let url = format!("http://{addr}");
     let pid = broker.0.id();

@@ -42,7 +42,16 @@ fn killing_an_actor_does_not_stop_training() {
             .spawn()
             .unwrap(),
     );
-    let actor = |seed: &str| Kill(gallop().args(["actor", "--broker", &url, "--seed", seed, "--config"]).arg(tiny_config()).stderr(Stdio::null()).spawn().unwrap());
+    let actor = |seed: &str| {
+        Kill(
+            gallop()
+                .args(["actor", "--broker", &url, "--seed", seed, "--config"])
+                .arg(tiny_config())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap(),
+        )
+    };
     let mut a1 = actor("1");
     let _a2 = actor("2");
     // Kill actor 1 once training is under way (it is streaming chunks then).
@@ -70,7 +79,14 @@ fn killing_an_actor_does_not_stop_training() {
 }
 
 fn spawn_broker(registry: &std::path::Path, listen: &str) -> (Kill, String) {
-    let mut broker = Kill(gallop().args(["broker", "--listen", listen, "--registry"]).arg(registry).stderr(Stdio::piped()).spawn().unwrap());
+    let mut broker = Kill(
+        gallop()
+            .args(["broker", "--listen", listen, "--registry"])
+            .arg(registry)
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
     let mut line = String::new();
     let mut err = BufReader::new(broker.0.stderr.take().unwrap());
     err.read_line(&mut line).unwrap();
@@ -101,12 +117,24 @@ impl Local {
     /// A learner for 100,000 iterations (never done in a test) with `extra` flags.
     fn learner(&self, extra: &[&str], stderr: Stdio) -> Kill {
         let mut c = gallop();
-        c.args(["learner", "--broker", &self.url, "--config"]).arg(tiny_config()).arg("--run-dir").arg(&self.run).args(["--iterations", "100000"]).args(extra);
+        c.args(["learner", "--broker", &self.url, "--config"])
+            .arg(tiny_config())
+            .arg("--run-dir")
+            .arg(&self.run)
+            .args(["--iterations", "100000"])
+            .args(extra);
         Kill(c.env("GALLOP_LOG", "info").stderr(stderr).spawn().unwrap())
     }
 
     fn actor(&self) -> Kill {
-        Kill(gallop().args(["actor", "--broker", &self.url, "--config"]).arg(tiny_config()).stderr(Stdio::null()).spawn().unwrap())
+        Kill(
+            gallop()
+                .args(["actor", "--broker", &self.url, "--config"])
+                .arg(tiny_config())
+                .stderr(Stdio::null())
+                .spawn()
+                .unwrap(),
+        )
     }
 }
 
@@ -140,7 +168,9 @@ fn wait_until(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
 fn broker_and_learner_restarts_keep_every_iteration_once() {
     let (local, broker) = Local::start();
     let (registry, run, addr, url) = (&local.registry, &local.run, &local.addr, &local.url);
-    let learner = |log: &std::path::Path| local.learner(&["--auto-resume"], std::fs::File::create(log).unwrap().into());
+    let learner = |log: &std::path::Path| {
+        local.learner(&["--auto-resume"], std::fs::File::create(log).unwrap().into())
+    };
     let mut l1 = learner(&local.dir.path().join("learner1.log"));
     let _actor = local.actor();
     wait_until("3 iterations", 240, || last_iteration(run) >= 3);
@@ -151,16 +181,23 @@ fn broker_and_learner_restarts_keep_every_iteration_once() {
     drop(broker);
     std::thread::sleep(Duration::from_millis(1500));
     let down = last_iteration(run);
-    assert!(!ok(&["health", url, "--timeout-s", "1"]).status.success(), "health passed with the broker down");
+    assert!(
+        !ok(&["health", url, "--timeout-s", "1"]).status.success(),
+        "health passed with the broker down"
+    );
     let (_broker, addr2) = spawn_broker(registry, addr);
     assert_eq!(&addr2, addr);
     wait_until("training after the broker restart", 120, || last_iteration(run) >= down + 3);
     assert!(l1.0.try_wait().unwrap().is_none(), "the learner exited during the broker outage");
     let policies = ok(&["policies", "--broker", url, "--verify"]);
     assert!(policies.status.success(), "{}", String::from_utf8_lossy(&policies.stderr));
-    let listed = String::from_utf8_lossy(&policies.stdout).lines().map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()).collect::<Vec<_>>();
+    let listed = String::from_utf8_lossy(&policies.stdout)
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .collect::<Vec<_>>();
     assert!(!listed.is_empty() && listed.iter().all(|p| p["verified"] == true));
-    let stats: serde_json::Value = serde_json::from_slice(&ok(&["stats", "--broker", url]).stdout).unwrap();
+    let stats: serde_json::Value =
+        serde_json::from_slice(&ok(&["stats", "--broker", url]).stdout).unwrap();
     assert!(stats["chunks_accepted"].as_u64().unwrap() > 0);
 
     // The learner is SIGKILLed (past its checkpoint at 20 iterations) and started again.
@@ -170,7 +207,9 @@ fn broker_and_learner_restarts_keep_every_iteration_once() {
     let killed_at = last_iteration(run);
     let log2 = local.dir.path().join("learner2.log");
     let _l2 = learner(&log2);
-    wait_until("the resumed learner to pass its old iteration", 240, || last_iteration(run) > killed_at);
+    wait_until("the resumed learner to pass its old iteration", 240, || {
+        last_iteration(run) > killed_at
+    });
     let log = std::fs::read_to_string(&log2).unwrap();
     assert!(log.contains("resuming the run in") && log.contains("at iteration 20"), "{log}");
     let its: Vec<u64> = metrics(run).iter().map(|m| m["iteration"].as_u64().unwrap()).collect();
@@ -187,14 +226,26 @@ fn sigterm_stops_learner_and_broker_gracefully() {
     let mut learner = local.learner(&[], Stdio::null());
     let _actor = local.actor();
     wait_until("3 iterations", 240, || last_iteration(run) >= 3);
-    let term = |c: &Child| assert!(std::process::Command::new("kill").args(["-TERM", &c.id().to_string()]).status().unwrap().success());
+    let term = |c: &Child| {
+        assert!(
+            std::process::Command::new("kill")
+                .args(["-TERM", &c.id().to_string()])
+                .status()
+                .unwrap()
+                .success()
+        )
+    };
     term(&learner.0);
     let status = wait_exit(&mut learner.0, "the learner to stop on SIGTERM", 60);
     assert!(status.success(), "learner exit: {status:?}");
     let ckpt = std::fs::read(run.join("checkpoints/latest.bin")).unwrap();
     let n = u64::from_le_bytes(ckpt[8..16].try_into().unwrap()) as usize;
     let header: serde_json::Value = serde_json::from_slice(&ckpt[16..16 + n]).unwrap();
-    assert_eq!(header["iteration"].as_u64().unwrap(), last_iteration(run), "checkpoint at the last logged iteration");
+    assert_eq!(
+        header["iteration"].as_u64().unwrap(),
+        last_iteration(run),
+        "checkpoint at the last logged iteration"
+    );
     term(&broker.0);
     let status = wait_exit(&mut broker.0, "the broker to stop on SIGTERM", 20);
     assert!(status.success(), "broker exit: {status:?}");
@@ -221,7 +272,11 @@ fn broker_sigkilled_mid_publish_keeps_its_registry_consistent() {
         rng ^= rng << 17;
         std::thread::sleep(Duration::from_millis(50 + rng % 500));
         drop(broker.take());
-        let leftovers: Vec<String> = std::fs::read_dir(registry).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+        let leftovers: Vec<String> = std::fs::read_dir(registry)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
         let (b, a) = spawn_broker(registry, addr);
         assert_eq!(&a, addr);
         // The new broker's own writes in flight (`.NAME.tmp-PID` with its pid) are not
@@ -229,13 +284,32 @@ fn broker_sigkilled_mid_publish_keeps_its_registry_consistent() {
         let live = format!(".tmp-{}", b.0.id());
         broker = Some(b);
         let out = gallop().args(["policies", "--broker", url, "--verify"]).output().unwrap();
-        assert!(out.status.success(), "kill {k}: {} (registry held {leftovers:?})", String::from_utf8_lossy(&out.stderr));
-        let listed: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout).lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-        assert!(listed.iter().any(|p| p["tags"].as_array().unwrap().iter().any(|t| t == "latest")), "kill {k}: no latest");
-        let tmp: Vec<String> = std::fs::read_dir(registry).unwrap().flatten().chain(std::fs::read_dir(registry.join("blobs")).unwrap().flatten()).map(|e| e.file_name().to_string_lossy().into_owned()).filter(|n| n.contains(".tmp-") && !n.ends_with(&live)).collect();
+        assert!(
+            out.status.success(),
+            "kill {k}: {} (registry held {leftovers:?})",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let listed: Vec<serde_json::Value> = String::from_utf8_lossy(&out.stdout)
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert!(
+            listed.iter().any(|p| p["tags"].as_array().unwrap().iter().any(|t| t == "latest")),
+            "kill {k}: no latest"
+        );
+        let tmp: Vec<String> = std::fs::read_dir(registry)
+            .unwrap()
+            .flatten()
+            .chain(std::fs::read_dir(registry.join("blobs")).unwrap().flatten())
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .filter(|n| n.contains(".tmp-") && !n.ends_with(&live))
+            .collect();
         assert!(tmp.is_empty(), "kill {k}: temp files left after reopening: {tmp:?}");
     }
     let before = last_iteration(run);
     wait_until("training after the last restart", 120, || last_iteration(run) > before + 2);
-    assert!(learner.0.try_wait().unwrap().is_none(), "the learner exited during the broker's restarts");
+    assert!(
+        learner.0.try_wait().unwrap().is_none(),
+        "the learner exited during the broker's restarts"
+    );
 }

@@ -6,7 +6,9 @@
 //! simulation are left in DIR (`episode.mcap`, `expected.json`) for
 //! `tests/readers/mcap_check.py`, which checks them with Python's `mcap` and
 //! `mcap-protobuf-support` (run by `tests/readers/run.sh`).
-use foxglove::schemas::{CameraCalibration, FrameTransforms, JointStates, Log, RawImage, SceneUpdate};
+use foxglove::schemas::{
+    CameraCalibration, FrameTransforms, JointStates, Log, RawImage, SceneUpdate,
+};
 use gallop_actor::env::{EnvConfig, VecEnv};
 use gallop_actor::record::{EnvRecorder, kinematics};
 use gallop_actor::robot::RobotModel;
@@ -23,7 +25,10 @@ use std::collections::{BTreeMap, BTreeSet};
 mod common;
 
 fn policy(n: usize) -> Policy {
-    let ppo = Ppo::new(LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() }, default_device());
+    let ppo = Ppo::new(
+        LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() },
+        default_device(),
+    );
     Policy::load(&export_onnx(&ppo.model, None, &test_manifest(vec![0])), n).unwrap()
 }
 
@@ -62,7 +67,9 @@ fn sample(ro: &Rollout, t: f64, e: &mut Expected) {
 #[test]
 fn episode_decodes_and_matches_the_simulation() {
     let dir = tempfile::tempdir().unwrap();
-    let out = std::env::var_os("GALLOP_RECORD_FIXTURE").map(std::path::PathBuf::from).unwrap_or_else(|| dir.path().to_path_buf());
+    let out = std::env::var_os("GALLOP_RECORD_FIXTURE")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| dir.path().to_path_buf());
     std::fs::create_dir_all(&out).unwrap();
     let path = out.join("episode.mcap");
     let mut ro = rollout();
@@ -82,19 +89,33 @@ fn episode_decodes_and_matches_the_simulation() {
     let steps = 170;
     for k in 1..=steps {
         let chunk = ro.collect(&p, 1, 1).unwrap();
-        e.episode_ends += gallop_proto::codec::decode_u8(chunk.dones.as_ref(), &[1, 2]).unwrap()[0] as usize;
+        e.episode_ends +=
+            gallop_proto::codec::decode_u8(chunk.dones.as_ref(), &[1, 2]).unwrap()[0] as usize;
         sample(&ro, k as f64 * dt, &mut e);
         let st = ro.env.world.state(0);
-        let links = kin.link_poses([st.pos.x, st.pos.y, st.pos.z], [st.rot.x, st.rot.y, st.rot.z, st.rot.w], &st.q);
+        let links = kin.link_poses(
+            [st.pos.x, st.pos.y, st.pos.z],
+            [st.rot.x, st.rot.y, st.rot.z, st.rot.w],
+            &st.q,
+        );
         let h = &ro.env.world.robots[0];
-        for (b, li) in std::iter::once(0).chain(model.actuated().iter().map(|j| j.child)).enumerate() {
+        for (b, li) in
+            std::iter::once(0).chain(model.actuated().iter().map(|j| j.child)).enumerate()
+        {
             let name = &model.links[li].name;
             let (_, p, _) = links.iter().find(|(n, _, _)| n == name).unwrap();
             let body = ro.env.world.physics.bodies[h.bodies[b]].translation();
-            link_err.push(((p[0] - body.x).powi(2) + (p[1] - body.y).powi(2) + (p[2] - body.z).powi(2)).sqrt());
+            link_err.push(
+                ((p[0] - body.x).powi(2) + (p[1] - body.y).powi(2) + (p[2] - body.z).powi(2))
+                    .sqrt(),
+            );
         }
     }
-    assert!(ro.recorded.is_empty(), "a continuous recording ends only when told: {:?}", ro.recorded);
+    assert!(
+        ro.recorded.is_empty(),
+        "a continuous recording ends only when told: {:?}",
+        ro.recorded
+    );
     ro.record.take().unwrap().finish().unwrap();
     assert!(path.exists() && !out.join(".episode.mcap.part").exists());
     assert!(e.episode_ends >= 2, "1.5 s episodes over 3.4 s: {} ends", e.episode_ends);
@@ -104,7 +125,10 @@ fn episode_decodes_and_matches_the_simulation() {
     link_err.sort_by(f32::total_cmp);
     let (median, worst) = (link_err[link_err.len() / 2], link_err[link_err.len() - 1]);
     eprintln!("URDF frames vs physics bodies: median {median:.4} m, worst {worst:.4} m");
-    assert!(median < 3e-3 && worst < 0.05, "URDF frames vs physics bodies: median {median} m, worst {worst} m apart");
+    assert!(
+        median < 3e-3 && worst < 0.05,
+        "URDF frames vs physics bodies: median {median} m, worst {worst} m apart"
+    );
 
     // Decode every message with its schema's type.
     let bytes = std::fs::read(&path).unwrap();
@@ -114,7 +138,12 @@ fn episode_decodes_and_matches_the_simulation() {
         let m = m.unwrap();
         let ch = &m.channel;
         let schema = ch.schema.as_ref().expect("every channel has a schema");
-        assert_eq!((schema.encoding.as_str(), ch.message_encoding.as_str()), ("protobuf", "protobuf"), "{}", ch.topic);
+        assert_eq!(
+            (schema.encoding.as_str(), ch.message_encoding.as_str()),
+            ("protobuf", "protobuf"),
+            "{}",
+            ch.topic
+        );
         *per_topic.entry(ch.topic.clone()).or_default() += 1;
         let t = m.log_time as f64 * 1e-9;
         let data = &m.data[..];
@@ -122,17 +151,29 @@ fn episode_decodes_and_matches_the_simulation() {
             "foxglove.FrameTransforms" => {
                 let tf = FrameTransforms::decode(data).unwrap();
                 let base = &tf.transforms[0];
-                assert_eq!((base.parent_frame_id.as_str(), base.child_frame_id.as_str()), ("world", "TORSO"));
+                assert_eq!(
+                    (base.parent_frame_id.as_str(), base.child_frame_id.as_str()),
+                    ("world", "TORSO")
+                );
                 let v = base.translation.unwrap();
                 bases.push((t, [v.x as f32, v.y as f32, v.z as f32]));
-                assert_eq!(tf.transforms.len(), model.joints.len() + 3, "root, every joint, the camera's two");
+                assert_eq!(
+                    tf.transforms.len(),
+                    model.joints.len() + 3,
+                    "root, every joint, the camera's two"
+                );
             }
             "foxglove.JointStates" => {
                 let js = JointStates::decode(data).unwrap();
                 assert_eq!(js.joints.len(), 12);
                 assert_eq!(js.joints[0].name, "FL_HipX_joint");
-                joints.push((t, js.joints.iter().map(|j| j.position.unwrap() as f32).collect::<Vec<_>>()));
-                assert!(js.joints.iter().all(|j| j.velocity.is_some() && j.effort.unwrap().is_finite()));
+                joints.push((
+                    t,
+                    js.joints.iter().map(|j| j.position.unwrap() as f32).collect::<Vec<_>>(),
+                ));
+                assert!(
+                    js.joints.iter().all(|j| j.velocity.is_some() && j.effort.unwrap().is_finite())
+                );
             }
             "foxglove.RawImage" => {
                 let img = RawImage::decode(data).unwrap();
@@ -145,7 +186,10 @@ fn episode_decodes_and_matches_the_simulation() {
                 let cubes: usize = s.entities.iter().map(|e| e.cubes.len()).sum();
                 assert!(cubes > 0, "{}: no boxes", ch.topic);
                 if ch.topic == "/robot" {
-                    assert!(s.entities.iter().all(|e| e.frame_locked), "link shapes follow their frames");
+                    assert!(
+                        s.entities.iter().all(|e| e.frame_locked),
+                        "link shapes follow their frames"
+                    );
                 }
             }
             "foxglove.CameraCalibration" => {
@@ -155,24 +199,50 @@ fn episode_decodes_and_matches_the_simulation() {
             }
             "foxglove.Log" => logs.push(Log::decode(data).unwrap().message),
             "gallop.record.Command" => drop(pb::Command::decode(data).unwrap()),
-            "gallop.record.Action" => assert_eq!(pb::Action::decode(data).unwrap().target.len(), 12),
+            "gallop.record.Action" => {
+                assert_eq!(pb::Action::decode(data).unwrap().target.len(), 12)
+            }
             "gallop.record.Reward" => {
                 let r = pb::Reward::decode(data).unwrap();
                 let sum: f32 = r.terms.iter().map(|t| t.value).sum();
                 assert_eq!(r.terms.len(), gallop_actor::reward::TERM_NAMES.len());
-                assert!((sum.max(0.0) - r.total).abs() < 1e-4 || (sum - r.total).abs() < 1e-4, "total {} vs terms {sum}", r.total);
+                assert!(
+                    (sum.max(0.0) - r.total).abs() < 1e-4 || (sum - r.total).abs() < 1e-4,
+                    "total {} vs terms {sum}",
+                    r.total
+                );
             }
             other => panic!("unexpected schema {other} on {}", ch.topic),
         }
     }
-    let mut want: BTreeSet<String> = ["/tf", "/robot", "/terrain", "/joint_states", "/command", "/action", "/reward", "/camera/front/depth", "/camera/front/calibration", "/log"].map(String::from).into();
+    let mut want: BTreeSet<String> = [
+        "/tf",
+        "/robot",
+        "/terrain",
+        "/joint_states",
+        "/command",
+        "/action",
+        "/reward",
+        "/camera/front/depth",
+        "/camera/front/calibration",
+        "/log",
+    ]
+    .map(String::from)
+    .into();
     want.extend(gallop_actor::sensors::CUBE_FACES.map(|f| format!("/cube_map/{f}")));
     assert_eq!(per_topic.keys().cloned().collect::<BTreeSet<_>>(), want, "{per_topic:?}");
     // 10 Hz camera under a 50 Hz policy: a depth image about every fifth step (fewer after
     // each reset, while the first frame is in flight: 0.1 s latency).
     let depth = per_topic["/camera/front/depth"];
-    assert!((steps / 8..=steps / 5 + e.episode_ends + 2).contains(&depth), "{depth} depth images over {steps} steps");
-    assert_eq!(logs.iter().filter(|m| m.starts_with("episode ended")).count(), e.episode_ends, "{logs:?}");
+    assert!(
+        (steps / 8..=steps / 5 + e.episode_ends + 2).contains(&depth),
+        "{depth} depth images over {steps} steps"
+    );
+    assert_eq!(
+        logs.iter().filter(|m| m.starts_with("episode ended")).count(),
+        e.episode_ends,
+        "{logs:?}"
+    );
 
     // The series: one sample per step (after a reset, the reset state), equal to the sim.
     assert_eq!(joints.len(), e.t.len());
@@ -209,6 +279,9 @@ fn eval_records_through_the_cli() {
         .unwrap();
     assert!(out.status.success(), "eval failed: {}", String::from_utf8_lossy(&out.stderr));
     let bytes = std::fs::read(&rec).unwrap();
-    let n = mcap::MessageStream::new(&bytes).unwrap().filter(|m| m.as_ref().unwrap().channel.topic == "/joint_states").count();
+    let n = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .filter(|m| m.as_ref().unwrap().channel.topic == "/joint_states")
+        .count();
     assert_eq!(n, 51, "1 s at 50 Hz plus the start");
 }

@@ -9,12 +9,15 @@ use common::{gallop, standing_onnx};
 use gallop_proto::client::Broker;
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
-use gallop_proto::pb::{get_policy_request, GetPolicyRequest, ListRequest, PolicySnapshot, PromoteRequest, PullRequest, SetTagRequest, StatsRequest, WatchRequest};
+use gallop_proto::pb::{
+    GetPolicyRequest, ListRequest, PolicySnapshot, PromoteRequest, PullRequest, SetTagRequest,
+    StatsRequest, WatchRequest, get_policy_request,
+};
 use gallop_proto::security::{Role, Secret, SecurityConfig, SigningConfig, TlsConfig, Tokens};
 use gallop_proto::signing::{SigningKey, Trust};
 use std::path::Path;
-use std::sync::atomic::AtomicBool;
 use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 use tonic::Code;
 
@@ -32,9 +35,16 @@ fn file(dir: &Path, name: &str) -> String {
 
 /// `[security]` over the files in `dir`: every role's token, TLS, the signing key pinned.
 fn security(dir: &Path, mutual: bool) -> SecurityConfig {
-    let token = |r: &str| Some(Secret { file: file(dir, &format!("tokens/{r}.token")), env: String::new() });
+    let token = |r: &str| {
+        Some(Secret { file: file(dir, &format!("tokens/{r}.token")), env: String::new() })
+    };
     SecurityConfig {
-        tokens: Tokens { actor: token("actor"), learner: token("learner"), deploy: token("deploy"), admin: token("admin") },
+        tokens: Tokens {
+            actor: token("actor"),
+            learner: token("learner"),
+            deploy: token("deploy"),
+            admin: token("admin"),
+        },
         tls: TlsConfig {
             ca: file(dir, "ca.pem"),
             cert: file(dir, "broker.pem"),
@@ -43,7 +53,10 @@ fn security(dir: &Path, mutual: bool) -> SecurityConfig {
             client_key: if mutual { file(dir, "client.key") } else { String::new() },
             require_client_cert: mutual,
         },
-        signing: SigningConfig { key: Some(Secret { file: file(dir, "signing.key"), env: String::new() }), trusted: vec![file(dir, "signing.pub")] },
+        signing: SigningConfig {
+            key: Some(Secret { file: file(dir, "signing.key"), env: String::new() }),
+            trusted: vec![file(dir, "signing.pub")],
+        },
         reflection: true,
     }
 }
@@ -86,15 +99,40 @@ async fn call_all(broker: &Broker) -> Vec<(&'static str, Code)> {
     let mut f = PolicyFetchClient::new(ch);
     let code = |r: Result<(), tonic::Status>| r.map(|_| Code::Ok).unwrap_or_else(|s| s.code());
     vec![
-        ("Ingest", code(t.ingest(futures::stream::empty::<gallop_proto::pb::TrajectoryChunk>()).await.map(drop))),
+        (
+            "Ingest",
+            code(
+                t.ingest(futures::stream::empty::<gallop_proto::pb::TrajectoryChunk>())
+                    .await
+                    .map(drop),
+            ),
+        ),
         ("Pull", code(t.pull(PullRequest { count: 0, min_policy_version: 0 }).await.map(drop))),
         ("Publish", code(t.publish(PolicySnapshot::default()).await.map(drop))),
         ("Stats", code(t.stats(StatsRequest {}).await.map(drop))),
-        ("Get", code(f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Version(999)) }).await.map(drop))),
-        ("Watch", code(f.watch(WatchRequest { tag: "none".into(), after_version: 0 }).await.map(drop))),
+        (
+            "Get",
+            code(
+                f.get(GetPolicyRequest {
+                    selector: Some(get_policy_request::Selector::Version(999)),
+                })
+                .await
+                .map(drop),
+            ),
+        ),
+        (
+            "Watch",
+            code(f.watch(WatchRequest { tag: "none".into(), after_version: 0 }).await.map(drop)),
+        ),
         ("List", code(f.list(ListRequest {}).await.map(drop))),
-        ("SetTag", code(f.set_tag(SetTagRequest { tag: "robot".into(), version: 999 }).await.map(drop))),
-        ("Promote", code(f.promote(PromoteRequest { version: 999, ..Default::default() }).await.map(drop))),
+        (
+            "SetTag",
+            code(f.set_tag(SetTagRequest { tag: "robot".into(), version: 999 }).await.map(drop)),
+        ),
+        (
+            "Promote",
+            code(f.promote(PromoteRequest { version: 999, ..Default::default() }).await.map(drop)),
+        ),
     ]
 }
 
@@ -118,7 +156,10 @@ fn every_call_needs_a_token_of_a_role_allowed_to_make_it() {
         for (role, methods) in allowed {
             for (method, code) in call_all(&sec.broker(&b.url, role).unwrap()).await {
                 if methods.contains(&method) {
-                    assert!(!matches!(code, Code::Unauthenticated | Code::PermissionDenied), "{role:?} {method}: {code:?}");
+                    assert!(
+                        !matches!(code, Code::Unauthenticated | Code::PermissionDenied),
+                        "{role:?} {method}: {code:?}"
+                    );
                 } else {
                     assert_eq!(code, Code::PermissionDenied, "{role:?} {method}");
                     refused += 1;
@@ -132,18 +173,29 @@ fn every_call_needs_a_token_of_a_role_allowed_to_make_it() {
         }
         let forged = dir.path().join("forged.token");
         std::fs::write(&forged, "0".repeat(64)).unwrap();
-        anonymous.tokens.admin = Some(Secret { file: forged.display().to_string(), env: String::new() });
+        anonymous.tokens.admin =
+            Some(Secret { file: forged.display().to_string(), env: String::new() });
         for (method, code) in call_all(&anonymous.broker(&b.url, Role::Admin).unwrap()).await {
             assert_eq!(code, Code::Unauthenticated, "unknown token: {method}");
             refused += 1;
         }
         // Health stays open, over TLS, with no token.
-        let out = gallop().args(["health", &b.url, "--config"]).arg(write_config(dir.path(), &sec)).output().unwrap();
+        let out = gallop()
+            .args(["health", &b.url, "--config"])
+            .arg(write_config(dir.path(), &sec))
+            .output()
+            .unwrap();
         assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
         // Every refusal is counted by reason.
-        let mut t = TrajectoriesClient::new(sec.broker(&b.url, Role::Learner).unwrap().channel().unwrap());
+        let mut t =
+            TrajectoriesClient::new(sec.broker(&b.url, Role::Learner).unwrap().channel().unwrap());
         let stats = t.stats(StatsRequest {}).await.unwrap().into_inner();
-        assert_eq!(stats.denied_by_reason.values().sum::<u64>(), refused, "{:?}", stats.denied_by_reason);
+        assert_eq!(
+            stats.denied_by_reason.values().sum::<u64>(),
+            refused,
+            "{:?}",
+            stats.denied_by_reason
+        );
         assert_eq!(stats.denied_by_reason["unauthenticated"], 18);
         assert_eq!(stats.denied_by_reason["permission_denied:deploy:Promote"], 1);
         assert_eq!(stats.denied_by_reason["permission_denied:actor:Publish"], 1);
@@ -173,17 +225,51 @@ fn tls_refuses_plaintext_other_cas_and_with_mutual_tls_clients_without_a_certifi
         let sec = security(dir.path(), true);
         let b = start(&sec).await;
         let stats = |broker: Broker| async move {
-            let ch = tokio::time::timeout(Duration::from_secs(10), broker.connect()).await.expect("no hang")?;
-            TrajectoriesClient::new(ch).stats(StatsRequest {}).await.map(drop).map_err(|s| s.to_string())
+            let ch = tokio::time::timeout(Duration::from_secs(10), broker.connect())
+                .await
+                .expect("no hang")?;
+            TrajectoriesClient::new(ch)
+                .stats(StatsRequest {})
+                .await
+                .map(drop)
+                .map_err(|s| s.to_string())
         };
-        stats(sec.broker(&b.url, Role::Learner).unwrap()).await.expect("mutual TLS with the client certificate works");
-        let no_cert = SecurityConfig { tls: TlsConfig { client_cert: String::new(), client_key: String::new(), ..sec.tls.clone() }, ..sec.clone() };
-        assert!(stats(no_cert.broker(&b.url, Role::Learner).unwrap()).await.is_err(), "no client certificate");
+        stats(sec.broker(&b.url, Role::Learner).unwrap())
+            .await
+            .expect("mutual TLS with the client certificate works");
+        let no_cert = SecurityConfig {
+            tls: TlsConfig {
+                client_cert: String::new(),
+                client_key: String::new(),
+                ..sec.tls.clone()
+            },
+            ..sec.clone()
+        };
+        assert!(
+            stats(no_cert.broker(&b.url, Role::Learner).unwrap()).await.is_err(),
+            "no client certificate"
+        );
         let foreign = security(other.path(), true);
-        let wrong_ca = SecurityConfig { tls: TlsConfig { ca: foreign.tls.ca.clone(), ..sec.tls.clone() }, ..sec.clone() };
-        assert!(stats(wrong_ca.broker(&b.url, Role::Learner).unwrap()).await.is_err(), "a broker certificate from another CA");
-        let foreign_client = SecurityConfig { tls: TlsConfig { client_cert: foreign.tls.client_cert.clone(), client_key: foreign.tls.client_key.clone(), ..sec.tls.clone() }, ..sec.clone() };
-        assert!(stats(foreign_client.broker(&b.url, Role::Learner).unwrap()).await.is_err(), "a client certificate from another CA");
+        let wrong_ca = SecurityConfig {
+            tls: TlsConfig { ca: foreign.tls.ca.clone(), ..sec.tls.clone() },
+            ..sec.clone()
+        };
+        assert!(
+            stats(wrong_ca.broker(&b.url, Role::Learner).unwrap()).await.is_err(),
+            "a broker certificate from another CA"
+        );
+        let foreign_client = SecurityConfig {
+            tls: TlsConfig {
+                client_cert: foreign.tls.client_cert.clone(),
+                client_key: foreign.tls.client_key.clone(),
+                ..sec.tls.clone()
+            },
+            ..sec.clone()
+        };
+        assert!(
+            stats(foreign_client.broker(&b.url, Role::Learner).unwrap()).await.is_err(),
+            "a client certificate from another CA"
+        );
         let plain = b.url.replace("https://", "http://");
         assert!(stats(Broker::open(plain)).await.is_err(), "plaintext to a TLS broker");
     });
@@ -194,7 +280,11 @@ fn the_intake_refuses_unsigned_foreign_and_tampered_snapshots_and_keeps_its_poli
     let dir = tempfile::tempdir().unwrap();
     credentials(dir.path());
     let sec = security(dir.path(), false);
-    let key = SigningKey::from_hex(&std::fs::read_to_string(dir.path().join("signing.key")).unwrap(), "signing.key").unwrap();
+    let key = SigningKey::from_hex(
+        &std::fs::read_to_string(dir.path().join("signing.key")).unwrap(),
+        "signing.key",
+    )
+    .unwrap();
     let foreign = SigningKey::from_hex(&SigningKey::generate().0, "foreign").unwrap();
     let trust = Trust::load(&sec.signing.trusted).unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
@@ -206,7 +296,8 @@ fn the_intake_refuses_unsigned_foreign_and_tampered_snapshots_and_keeps_its_poli
     let publish_tagged = |snap: PolicySnapshot| {
         let (learner, admin) = (learner.clone(), admin.clone());
         rt.block_on(async move {
-            let mut t = TrajectoriesClient::new(learner.channel().unwrap()).max_encoding_message_size(64 << 20);
+            let mut t = TrajectoriesClient::new(learner.channel().unwrap())
+                .max_encoding_message_size(64 << 20);
             let v = t.publish(snap).await.unwrap().into_inner().version;
             let mut f = PolicyFetchClient::new(admin.channel().unwrap());
             f.set_tag(SetTagRequest { tag: "robot".into(), version: v }).await.unwrap();
@@ -214,7 +305,12 @@ fn the_intake_refuses_unsigned_foreign_and_tampered_snapshots_and_keeps_its_poli
         })
     };
     let snap = |iteration: u64, signer: Option<&SigningKey>| {
-        let mut s = PolicySnapshot { sha256: gallop_proto::snapshot::sha256_hex(&onnx), onnx: onnx.clone(), iteration, ..Default::default() };
+        let mut s = PolicySnapshot {
+            sha256: gallop_proto::snapshot::sha256_hex(&onnx),
+            onnx: onnx.clone(),
+            iteration,
+            ..Default::default()
+        };
         if let Some(k) = signer {
             k.sign(&mut s);
         }
@@ -225,27 +321,44 @@ fn the_intake_refuses_unsigned_foreign_and_tampered_snapshots_and_keeps_its_poli
     let stop = Arc::new(AtomicBool::new(false));
     let deploy = sec.broker(&b.url, Role::Deploy).unwrap();
     let (s2, t2) = (stop.clone(), trust.clone());
-    let watcher = std::thread::spawn(move || gallop_deploy::fetch::watch(deploy, "robot".into(), t2, tx, s2, Duration::from_millis(200)));
+    let watcher = std::thread::spawn(move || {
+        gallop_deploy::fetch::watch(deploy, "robot".into(), t2, tx, s2, Duration::from_millis(200))
+    });
     let (got, _) = rx.recv_timeout(Duration::from_secs(20)).expect("the signed snapshot arrives");
     assert_eq!(got, v1);
     // Unsigned, signed by an untrusted key, and a signed one whose iteration was changed.
     let mut tampered = snap(3, Some(&key));
     tampered.iteration = 4;
-    for (what, s) in [("unsigned", snap(2, None)), ("foreign key", snap(5, Some(&foreign))), ("tampered", tampered)] {
+    for (what, s) in [
+        ("unsigned", snap(2, None)),
+        ("foreign key", snap(5, Some(&foreign))),
+        ("tampered", tampered),
+    ] {
         let v = publish_tagged(s.clone());
-        assert!(rx.recv_timeout(Duration::from_millis(1500)).is_err(), "{what} v{v} must not reach the agent");
+        assert!(
+            rx.recv_timeout(Duration::from_millis(1500)).is_err(),
+            "{what} v{v} must not reach the agent"
+        );
         let mut got = s;
         got.version = v;
         // The actors' intake is the same check.
         assert!(gallop_deploy::fetch::verify(&got, &trust, 1).is_err(), "{what}");
     }
     let v6 = publish_tagged(snap(6, Some(&key)));
-    let (got, _) = rx.recv_timeout(Duration::from_secs(20)).expect("the next signed snapshot arrives");
+    let (got, _) =
+        rx.recv_timeout(Duration::from_secs(20)).expect("the next signed snapshot arrives");
     assert_eq!(got, v6, "the agent kept v{v1} until a trusted one came");
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     watcher.join().unwrap();
     // The registry shows who signed what.
-    let list = rt.block_on(async { PolicyFetchClient::new(admin.channel().unwrap()).list(ListRequest {}).await.unwrap().into_inner().policies });
+    let list = rt.block_on(async {
+        PolicyFetchClient::new(admin.channel().unwrap())
+            .list(ListRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+            .policies
+    });
     let ids: Vec<&str> = list.iter().map(|p| p.key_id.as_str()).collect();
     assert_eq!(ids, [key.id(), "", foreign.id(), key.id(), key.id()]);
 }
@@ -263,37 +376,77 @@ fn promoted_moves_only_after_an_evaluation_that_beats_it() {
     credentials(dir.path());
     let sec = security(dir.path(), false);
     let sec_file = write_config(dir.path(), &sec);
-    let key = SigningKey::from_hex(&std::fs::read_to_string(dir.path().join("signing.key")).unwrap(), "signing.key").unwrap();
+    let key = SigningKey::from_hex(
+        &std::fs::read_to_string(dir.path().join("signing.key")).unwrap(),
+        "signing.key",
+    )
+    .unwrap();
     let rt = tokio::runtime::Runtime::new().unwrap();
     let b = rt.block_on(start(&sec));
     let learner = sec.broker(&b.url, Role::Learner).unwrap();
     let admin = sec.broker(&b.url, Role::Admin).unwrap();
     let onnx = standing_onnx();
     let publish = |iteration: u64, signed: bool| {
-        let mut s = PolicySnapshot { sha256: gallop_proto::snapshot::sha256_hex(&onnx), onnx: onnx.clone(), iteration, ..Default::default() };
+        let mut s = PolicySnapshot {
+            sha256: gallop_proto::snapshot::sha256_hex(&onnx),
+            onnx: onnx.clone(),
+            iteration,
+            ..Default::default()
+        };
         if signed {
             key.sign(&mut s);
         }
         let learner = learner.clone();
-        rt.block_on(async move { TrajectoriesClient::new(learner.channel().unwrap()).max_encoding_message_size(64 << 20).publish(s).await.unwrap().into_inner().version })
+        rt.block_on(async move {
+            TrajectoriesClient::new(learner.channel().unwrap())
+                .max_encoding_message_size(64 << 20)
+                .publish(s)
+                .await
+                .unwrap()
+                .into_inner()
+                .version
+        })
     };
     // `gallop promote` as an operator: the tiny task, the secure config, then `layer`.
     let promote = |args: &[&str], layer: &Path| {
-        let out = gallop().args(["promote", "--broker", &b.url]).args(args).arg("--config").arg(common::tiny_config()).arg("--config").arg(&sec_file).arg("--config").arg(layer).output().unwrap();
-        (out.status.success(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
+        let out = gallop()
+            .args(["promote", "--broker", &b.url])
+            .args(args)
+            .arg("--config")
+            .arg(common::tiny_config())
+            .arg("--config")
+            .arg(&sec_file)
+            .arg("--config")
+            .arg(layer)
+            .output()
+            .unwrap();
+        (
+            out.status.success(),
+            String::from_utf8_lossy(&out.stdout).into_owned(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
     };
     let promoted = || {
         let admin = admin.clone();
         rt.block_on(async move {
             let mut f = PolicyFetchClient::new(admin.channel().unwrap());
-            f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Tag("promoted".into())) }).await.map(|r| r.into_inner().version).map_err(|s| s.code())
+            f.get(GetPolicyRequest {
+                selector: Some(get_policy_request::Selector::Tag("promoted".into())),
+            })
+            .await
+            .map(|r| r.into_inner().version)
+            .map_err(|s| s.code())
         })
     };
     let out_of_reach = promotion(dir.path(), "strict", "min_score = 2.0"); // a fraction of the maximum is at most 1
     let open = promotion(dir.path(), "open", "min_score = -1.0\nmargin = 0.0");
     let v1 = publish(1, true);
     // No shortcut: SetTag cannot move `promoted`.
-    let set = rt.block_on(async { PolicyFetchClient::new(admin.channel().unwrap()).set_tag(SetTagRequest { tag: "promoted".into(), version: v1 }).await });
+    let set = rt.block_on(async {
+        PolicyFetchClient::new(admin.channel().unwrap())
+            .set_tag(SetTagRequest { tag: "promoted".into(), version: v1 })
+            .await
+    });
     assert_eq!(set.unwrap_err().code(), Code::FailedPrecondition);
     // Below the floor: refused, nothing promoted.
     let (ok, _, err) = promote(&["--version", &v1.to_string()], &out_of_reach);
@@ -317,15 +470,28 @@ fn promoted_moves_only_after_an_evaluation_that_beats_it() {
     // An operator's rollback skips the evaluation, says why, and is recorded as forced.
     let (ok, _, err) = promote(&["--version", &v2.to_string(), "--force"], &open);
     assert!(!ok && err.contains("--reason"), "{err}");
-    let (ok, _, err) = promote(&["--version", &v2.to_string(), "--force", "--reason", "rollback drill"], &open);
+    let (ok, _, err) =
+        promote(&["--version", &v2.to_string(), "--force", "--reason", "rollback drill"], &open);
     assert!(ok, "{err}");
     assert_eq!(promoted(), Ok(v2));
     // List shows who promoted what, with which score and why.
-    let list = rt.block_on(async { PolicyFetchClient::new(admin.channel().unwrap()).list(ListRequest {}).await.unwrap().into_inner() });
-    let moves: Vec<(u64, u64, &str, bool)> = list.promotions.iter().map(|p| (p.previous, p.version, p.by.as_str(), p.forced)).collect();
+    let list = rt.block_on(async {
+        PolicyFetchClient::new(admin.channel().unwrap())
+            .list(ListRequest {})
+            .await
+            .unwrap()
+            .into_inner()
+    });
+    let moves: Vec<(u64, u64, &str, bool)> =
+        list.promotions.iter().map(|p| (p.previous, p.version, p.by.as_str(), p.forced)).collect();
     assert_eq!(moves, [(0, v1, "admin", false), (v1, v2, "admin", true)]);
     let first = &list.promotions[0];
-    assert!(first.metric.contains("tracking_lin_vel") && first.score.is_finite() && first.reason.contains("first walk"), "{first:?}");
+    assert!(
+        first.metric.contains("tracking_lin_vel")
+            && first.score.is_finite()
+            && first.reason.contains("first walk"),
+        "{first:?}"
+    );
     let info = |v: u64| list.policies.iter().find(|p| p.version == v).unwrap().promotion.clone();
     assert_eq!(info(v2).unwrap().reason, "rollback drill");
     assert_eq!(info(v1).unwrap().version, v1);
@@ -341,14 +507,26 @@ fn the_learner_promotes_on_its_own_when_an_evaluation_passes() {
     let sec_file = write_config(dir.path(), &security(dir.path(), false));
     let gate = promotion(dir.path(), "gate", "every = 5\nmin_score = -1.0\nmargin = 0.0");
     let run = dir.path().join("run");
-    let out = gallop().args(["train", "--iterations", "30", "--config"]).arg(common::tiny_config()).arg("--config").arg(&sec_file).arg("--config").arg(&gate).arg("--run-dir").arg(&run).output().unwrap();
+    let out = gallop()
+        .args(["train", "--iterations", "30", "--config"])
+        .arg(common::tiny_config())
+        .arg("--config")
+        .arg(&sec_file)
+        .arg("--config")
+        .arg(&gate)
+        .arg("--run-dir")
+        .arg(&run)
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let log = std::fs::read_to_string(run.join("promotions.jsonl")).unwrap_or_default();
-    let outcomes: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let outcomes: Vec<serde_json::Value> =
+        log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert!(!outcomes.is_empty(), "no evaluation in 30 iterations");
     assert_eq!(outcomes[0]["promoted"], true, "the first evaluation has nothing to beat: {log}");
     assert!(outcomes[0]["iteration"].as_u64().unwrap() >= 5, "{log}");
-    let index: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("registry/index.json")).unwrap()).unwrap();
+    let index: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(run.join("registry/index.json")).unwrap()).unwrap();
     let moves = index["promotions"].as_array().unwrap();
     assert_eq!(moves.len(), outcomes.iter().filter(|o| o["promoted"] == true).count());
     assert!(moves.iter().all(|m| m["by"] == "learner"), "{moves:?}");
@@ -360,13 +538,23 @@ fn credentials_are_written_owner_only() {
     use std::os::unix::fs::PermissionsExt;
     let dir = tempfile::tempdir().unwrap();
     credentials(dir.path());
-    for f in ["broker.key", "client.key", "signing.key", "tokens/actor.token", "tokens/admin.token"] {
+    for f in ["broker.key", "client.key", "signing.key", "tokens/actor.token", "tokens/admin.token"]
+    {
         let mode = std::fs::metadata(dir.path().join(f)).unwrap().permissions().mode() & 0o777;
         assert_eq!(mode, 0o600, "{f}");
     }
-    let tokens: std::collections::BTreeSet<String> = Role::ALL.iter().map(|r| std::fs::read_to_string(dir.path().join(format!("tokens/{}.token", r.name()))).unwrap()).collect();
+    let tokens: std::collections::BTreeSet<String> = Role::ALL
+        .iter()
+        .map(|r| {
+            std::fs::read_to_string(dir.path().join(format!("tokens/{}.token", r.name()))).unwrap()
+        })
+        .collect();
     assert_eq!(tokens.len(), 4, "one distinct token per role");
     let public = std::fs::read_to_string(dir.path().join("signing.pub")).unwrap();
-    let key = SigningKey::from_hex(&std::fs::read_to_string(dir.path().join("signing.key")).unwrap(), "signing.key").unwrap();
+    let key = SigningKey::from_hex(
+        &std::fs::read_to_string(dir.path().join("signing.key")).unwrap(),
+        "signing.key",
+    )
+    .unwrap();
     assert_eq!(key.public_hex(), public.trim());
 }

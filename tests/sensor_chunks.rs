@@ -11,7 +11,10 @@ use gallop_learner::ppo::{Ppo, default_device};
 use gallop_learner::storage::Batch;
 
 fn policy(n: usize) -> Policy {
-    let ppo = Ppo::new(LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() }, default_device());
+    let ppo = Ppo::new(
+        LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() },
+        default_device(),
+    );
     let m = test_manifest(vec![0]);
     Policy::load(&export_onnx(&ppo.model, None, &m), n).unwrap()
 }
@@ -37,7 +40,11 @@ fn frames_are_pooled_validated_and_gathered() {
         gallop_broker::ingest::validate(c, 1 << 20, Some(0)).unwrap();
         // 10 Hz frames under a 50 Hz policy: about (t / 5 + 1) frames per robot, not t + 1.
         let f = c.depth_frames.as_ref().unwrap().shape[0] as usize;
-        assert!(f >= n * (t / 5) && f <= n * (t / 5 + 2), "{f} depth frames for {n} robots x {} steps", t + 1);
+        assert!(
+            f >= n * (t / 5) && f <= n * (t / 5 + 2),
+            "{f} depth frames for {n} robots x {} steps",
+            t + 1
+        );
     }
     let b = Batch::from_chunks(&chunks).unwrap();
     let s = b.sensors.as_ref().expect("sensor batch");
@@ -59,7 +66,8 @@ fn frames_are_pooled_validated_and_gathered() {
     for c in &chunks {
         let sums = &c.episodes.as_ref().unwrap().sums;
         let part = |k: &str| sums.get(&format!("time_us.{k}")).copied().unwrap_or(-1.0);
-        let (physics, sensing, inference, rollout) = (part("physics"), part("sensing"), part("inference"), part("rollout"));
+        let (physics, sensing, inference, rollout) =
+            (part("physics"), part("sensing"), part("inference"), part("rollout"));
         assert!(physics > 0.0 && sensing > 0.0 && inference > 0.0, "{sums:?}");
         assert!(physics + sensing + inference <= rollout, "{sums:?}");
         // The thread's CPU time is within its wall time (and the clock is there on Linux).
@@ -78,21 +86,34 @@ fn psnet_learner_updates_on_rollout_chunks() {
     let chunks: Vec<_> = (0..2).map(|_| ro.collect(&p, 1, 20).unwrap()).collect();
     let batch = Batch::from_chunks(&chunks).unwrap();
     let lcfg = LearnerConfig { num_learning_epochs: 2, num_mini_batches: 2, ..Default::default() };
-    let mut learner = PsNetPpo::new(lcfg, PsNetConfig::small(), LossWeights::default(), default_device());
+    let mut learner =
+        PsNetPpo::new(lcfg, PsNetConfig::small(), LossWeights::default(), default_device());
     for _ in 0..2 {
         let st = learner.update(&batch).unwrap();
-        assert!(st.ppo.total.is_finite() && st.ppo.kl.is_finite() && st.ppo.grad_norm > 0.0, "{st:?}");
+        assert!(
+            st.ppo.total.is_finite() && st.ppo.kl.is_finite() && st.ppo.grad_norm > 0.0,
+            "{st:?}"
+        );
         for k in ["kl", "obs", "vel", "front", "contrast"] {
             assert!(st.aux[k].is_finite(), "{k}: {st:?}");
         }
         // Every term but the KL (zero at a fresh init) reaches the shared trunk.
         for k in ["ppo", "obs", "vel", "front", "contrast"] {
-            assert!(st.trunk_grad_norm[k] > 0.0, "{k} puts no gradient on the trunk: {:?}", st.trunk_grad_norm);
+            assert!(
+                st.trunk_grad_norm[k] > 0.0,
+                "{k} puts no gradient on the trunk: {:?}",
+                st.trunk_grad_norm
+            );
         }
         assert!(st.collapse > 0.0 && st.collapse < 1.0, "{}", st.collapse);
     }
     // The ablations run through the same code: without the contrastive term it is absent.
-    let mut wo_cl = PsNetPpo::new(LearnerConfig { num_learning_epochs: 1, num_mini_batches: 2, ..Default::default() }, PsNetConfig { surround_attention: "self".into(), ..PsNetConfig::small() }, LossWeights { contrast: 0.0, ..Default::default() }, default_device());
+    let mut wo_cl = PsNetPpo::new(
+        LearnerConfig { num_learning_epochs: 1, num_mini_batches: 2, ..Default::default() },
+        PsNetConfig { surround_attention: "self".into(), ..PsNetConfig::small() },
+        LossWeights { contrast: 0.0, ..Default::default() },
+        default_device(),
+    );
     let st = wo_cl.update(&batch).unwrap();
     assert_eq!(st.aux["contrast"], 0.0);
     // Without sensors the PS-Net learner refuses the batch by name.
@@ -111,7 +132,16 @@ fn a_paused_rollout_waits_for_the_learner_and_counts_it() {
     let flag = busy.clone();
     let (ready_tx, ready) = std::sync::mpsc::channel();
     let worker = std::thread::spawn(move || {
-        let mut ro = Rollout::new(VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &EnvConfig { num_envs: 2, ..Default::default() }, 1), "turns".into(), 1);
+        let mut ro = Rollout::new(
+            VecEnv::new(
+                &RobotModel::lite3(),
+                &SimConfig::default(),
+                &EnvConfig { num_envs: 2, ..Default::default() },
+                1,
+            ),
+            "turns".into(),
+            1,
+        );
         ro.pause = Some(flag);
         let p = policy(2);
         ready_tx.send(()).unwrap();

@@ -4,8 +4,8 @@
 use gallop_actor::sim_robot::{self, Mode, SimRobotConfig};
 use gallop_deploy::protocol::{self, JointCmd, Message};
 use std::net::UdpSocket;
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 fn free_port() -> u16 {
@@ -17,7 +17,11 @@ fn sim_robot_obeys_commands_and_its_watchdog_damps() {
     let client = UdpSocket::bind("127.0.0.1:0").unwrap();
     client.set_read_timeout(Some(Duration::from_millis(200))).unwrap();
     let robot_port = free_port();
-    let cfg = SimRobotConfig { listen: format!("127.0.0.1:{robot_port}"), state_to: client.local_addr().unwrap().to_string(), ..Default::default() };
+    let cfg = SimRobotConfig {
+        listen: format!("127.0.0.1:{robot_port}"),
+        state_to: client.local_addr().unwrap().to_string(),
+        ..Default::default()
+    };
     let stop = Arc::new(AtomicBool::new(false));
     let status = sim_robot::new_status();
     let (s2, st2) = (stop.clone(), status.clone());
@@ -27,7 +31,9 @@ fn sim_robot_obeys_commands_and_its_watchdog_damps() {
     // State flows before control is taken.
     let mut buf = [0u8; 1024];
     let (len, _) = client.recv_from(&mut buf).expect("state packets arrive");
-    let Ok(Message::State(first)) = protocol::parse(&buf[..len]) else { panic!("not a state packet") };
+    let Ok(Message::State(first)) = protocol::parse(&buf[..len]) else {
+        panic!("not a state packet")
+    };
     let q_start = first.q;
     // Garbage is counted, not fatal.
     client.send_to(&[0xde, 0xad, 0xbe], &to).unwrap();
@@ -41,9 +47,18 @@ fn sim_robot_obeys_commands_and_its_watchdog_damps() {
     let mut received = 0;
     while t0.elapsed() < Duration::from_millis(2500) {
         let a = (t0.elapsed().as_secs_f32() / 1.5).min(1.0);
-        let cmd: [JointCmd; 12] = std::array::from_fn(|j| JointCmd { position: q_start[j] + a * (stand[j] - q_start[j]), velocity: 0.0, torque: 0.0, kp: 100.0, kd: 2.5 });
+        let cmd: [JointCmd; 12] = std::array::from_fn(|j| JointCmd {
+            position: q_start[j] + a * (stand[j] - q_start[j]),
+            velocity: 0.0,
+            torque: 0.0,
+            kp: 100.0,
+            kd: 2.5,
+        });
         send(&Message::JointCommand(Box::new(cmd)));
-        while let Ok((len, _)) = { client.set_nonblocking(true).unwrap(); client.recv_from(&mut buf) } {
+        while let Ok((len, _)) = {
+            client.set_nonblocking(true).unwrap();
+            client.recv_from(&mut buf)
+        } {
             if let Ok(Message::State(s)) = protocol::parse(&buf[..len]) {
                 last_q = s.q;
                 received += 1;
@@ -59,7 +74,12 @@ fn sim_robot_obeys_commands_and_its_watchdog_damps() {
     for j in 0..12 {
         assert!((last_q[j] - stand[j]).abs() < 0.15, "joint {j} at {} vs {}", last_q[j], stand[j]);
     }
-    assert!(s.base_height > 0.28, "stands: base {} m, roll/pitch {:?}", s.base_height, s.roll_pitch);
+    assert!(
+        s.base_height > 0.28,
+        "stands: base {} m, roll/pitch {:?}",
+        s.base_height,
+        s.roll_pitch
+    );
     // Commands stop: after the 1 s watchdog the joints are damped and the robot sinks.
     std::thread::sleep(Duration::from_millis(1600));
     let s = status.lock().unwrap().clone();

@@ -21,16 +21,37 @@ fn short_run_learns_then_resumes() {
     assert!(out.status.success(), "train failed: {}", String::from_utf8_lossy(&out.stderr));
     let m = metrics(&run);
     assert_eq!(m.len(), iters, "one metrics line per iteration");
-    for key in ["tracking_lin_vel", "tracking_ang_vel", "lin_vel_z", "collision", "action_rate", "smoothness"] {
+    for key in [
+        "tracking_lin_vel",
+        "tracking_ang_vel",
+        "lin_vel_z",
+        "collision",
+        "action_rate",
+        "smoothness",
+    ] {
         assert!(m[0]["reward"].get(key).is_some(), "reward term {key} logged");
     }
-    for key in ["surrogate", "value", "entropy", "kl", "learning_rate", "learning_rate_max", "grad_norm", "off_policy"] {
+    for key in [
+        "surrogate",
+        "value",
+        "entropy",
+        "kl",
+        "learning_rate",
+        "learning_rate_max",
+        "grad_norm",
+        "off_policy",
+    ] {
         assert!(m[0]["loss"].get(key).is_some(), "loss term {key} logged");
     }
     // Turns (`run.take_turns`, on by default): the actors paused for the learner's updates,
     // and every iteration says how long (µs per transition) next to the rest of the time.
     for key in ["paused", "blocked", "rollout", "rollout_cpu", "physics", "inference"] {
-        assert!(m.iter().all(|l| l["diag"].get(format!("time_us.{key}")).is_some_and(|v| v.as_f64().unwrap() >= 0.0)), "time_us.{key} logged");
+        assert!(
+            m.iter().all(|l| l["diag"]
+                .get(format!("time_us.{key}"))
+                .is_some_and(|v| v.as_f64().unwrap() >= 0.0)),
+            "time_us.{key} logged"
+        );
     }
     let paused: f64 = m.iter().map(|l| l["diag"]["time_us.paused"].as_f64().unwrap()).sum();
     assert!(paused > 0.0, "the actors never paused for the learner");
@@ -45,7 +66,10 @@ fn short_run_learns_then_resumes() {
     assert!(run.join("snapshots/latest.onnx").exists());
     assert!(run.join("checkpoints/latest.bin").exists());
     assert!(run.join("config.toml").exists());
-    let snaps = std::fs::read_dir(run.join("snapshots")).unwrap().filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "onnx")).count();
+    let snaps = std::fs::read_dir(run.join("snapshots"))
+        .unwrap()
+        .filter(|e| e.as_ref().unwrap().path().extension().is_some_and(|x| x == "onnx"))
+        .count();
     assert!(snaps >= 2);
 
     // Evaluation of the trained snapshot with its mean actions: a tracking fraction in (0, 1],
@@ -65,25 +89,42 @@ fn short_run_learns_then_resumes() {
     let (e1, e2) = (eval(), eval());
     assert_eq!(e1, e2, "eval is deterministic for a seed");
     assert!(e1.contains(" 300 robot-steps"), "3 robots x 100 policy steps: {e1}");
-    let frac: f64 = e1.split("velocity tracking: ").nth(1).and_then(|t| t.split(' ').next()).and_then(|x| x.parse().ok()).unwrap_or_else(|| panic!("no tracking line: {e1}"));
+    let frac: f64 = e1
+        .split("velocity tracking: ")
+        .nth(1)
+        .and_then(|t| t.split(' ').next())
+        .and_then(|x| x.parse().ok())
+        .unwrap_or_else(|| panic!("no tracking line: {e1}"));
     assert!(frac > 0.0 && frac <= 1.0, "{e1}");
 
     // Resume: the iteration count continues from the checkpoint.
-    let out = gallop().args(["train", "--resume"]).arg(&run).args(["--iterations", &(iters + 2).to_string()]).output().unwrap();
+    let out = gallop()
+        .args(["train", "--resume"])
+        .arg(&run)
+        .args(["--iterations", &(iters + 2).to_string()])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "resume failed: {}", String::from_utf8_lossy(&out.stderr));
     let m2 = metrics(&run);
     assert_eq!(m2.len(), iters + 2);
     assert_eq!(m2[iters]["iteration"], (iters + 1) as u64);
     assert_eq!(m2[iters + 1]["iteration"], (iters + 2) as u64);
-    assert!(m2[iters]["total_steps"].as_u64().unwrap() > m2[iters - 1]["total_steps"].as_u64().unwrap());
+    assert!(
+        m2[iters]["total_steps"].as_u64().unwrap() > m2[iters - 1]["total_steps"].as_u64().unwrap()
+    );
 
     // Episodes: actor 0 recorded a whole one of the first policy it ran (and, when it got
     // that far in time, one past version 100: actor.record_every = 100), and a recording
     // cut short by a stop left nothing behind.
-    let mut episodes: Vec<std::path::PathBuf> = std::fs::read_dir(run.join("episodes")).unwrap().map(|e| e.unwrap().path()).collect();
+    let mut episodes: Vec<std::path::PathBuf> =
+        std::fs::read_dir(run.join("episodes")).unwrap().map(|e| e.unwrap().path()).collect();
     episodes.sort();
-    assert!(episodes.iter().all(|p| p.extension().is_some_and(|x| x == "mcap")), "only finished episodes: {episodes:?}");
-    let names: Vec<String> = episodes.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
+    assert!(
+        episodes.iter().all(|p| p.extension().is_some_and(|x| x == "mcap")),
+        "only finished episodes: {episodes:?}"
+    );
+    let names: Vec<String> =
+        episodes.iter().map(|p| p.file_name().unwrap().to_string_lossy().into_owned()).collect();
     assert!(names.first().is_some_and(|n| n.starts_with("v00000")), "{names:?}");
     let first = &episodes[0];
     let logs = common::mcap_logs(first);
@@ -98,9 +139,14 @@ fn config_errors_name_file_and_key() {
     let dir = tempfile::tempdir().unwrap();
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, "[learner]\nlearning_rat = 0.1\n").unwrap();
-    let out = gallop().args(["train", "--config"]).arg(&bad).arg("--run-dir").arg(dir.path().join("r")).output().unwrap();
+    let out = gallop()
+        .args(["train", "--config"])
+        .arg(&bad)
+        .arg("--run-dir")
+        .arg(dir.path().join("r"))
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.toml") && err.contains("learning_rat"), "{err}");
 }
-

@@ -95,7 +95,12 @@ pub struct SkillConfig {
 
 impl Default for SkillConfig {
     fn default() -> Self {
-        Self { jump_speed: [0.6, 1.0], traverse_speed: [0.3, 0.8], traverse_directions: DIRECTIONS.iter().map(|s| s.to_string()).collect(), heading_gain: 0.5 }
+        Self {
+            jump_speed: [0.6, 1.0],
+            traverse_speed: [0.3, 0.8],
+            traverse_directions: DIRECTIONS.iter().map(|s| s.to_string()).collect(),
+            heading_gain: 0.5,
+        }
     }
 }
 
@@ -202,7 +207,10 @@ impl EnvConfig {
         self.sensors.validate().map_err(|e| format!("env.{e}"))?;
         for d in &self.skills.traverse_directions {
             if !DIRECTIONS.contains(&d.as_str()) {
-                return Err(format!("env.skills.traverse_directions: unknown direction {d:?} (known: {})", DIRECTIONS.join(", ")));
+                return Err(format!(
+                    "env.skills.traverse_directions: unknown direction {d:?} (known: {})",
+                    DIRECTIONS.join(", ")
+                ));
             }
         }
         if self.skills.traverse_directions.is_empty() {
@@ -401,7 +409,8 @@ impl VecEnv {
                 }),
             })
             .collect();
-        let refresh_steps = ((1.0 / cfg.sensors.depth.refresh_hz) / control_dt).round().max(1.0) as u32;
+        let refresh_steps =
+            ((1.0 / cfg.sensors.depth.refresh_hz) / control_dt).round().max(1.0) as u32;
         let rays = cfg.sensors.enabled.then(|| match &terrain {
             Some(t) => TerrainRays::from_terrain(t),
             None => TerrainRays::new([], 0.0),
@@ -495,8 +504,14 @@ impl VecEnv {
         if self.rng.random::<f32>() < c.standing_fraction {
             return [0.0; 3];
         }
-        let u = |rng: &mut StdRng, r: [f32; 2]| if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] };
-        let mut cmd = [u(&mut self.rng, c.lin_vel_x), u(&mut self.rng, c.lin_vel_y), u(&mut self.rng, c.ang_vel_z)];
+        let u = |rng: &mut StdRng, r: [f32; 2]| {
+            if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] }
+        };
+        let mut cmd = [
+            u(&mut self.rng, c.lin_vel_x),
+            u(&mut self.rng, c.lin_vel_y),
+            u(&mut self.rng, c.ang_vel_z),
+        ];
         if (cmd[0] * cmd[0] + cmd[1] * cmd[1]).sqrt() < c.min_lin_cmd {
             cmd[0] = 0.0;
             cmd[1] = 0.0;
@@ -509,7 +524,12 @@ impl VecEnv {
         let free_yaw = self.rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
         let Some(t) = &self.terrain else {
             let cmd = self.sample_command();
-            return (self.world.robots[r].origin + Vector::new(0.0, 0.0, self.cfg.init_height), free_yaw, cmd, None);
+            return (
+                self.world.robots[r].origin + Vector::new(0.0, 0.0, self.cfg.init_height),
+                free_yaw,
+                cmd,
+                None,
+            );
         };
         let tc = &self.cfg.terrain;
         let tile = t.tile(self.slots[r].level, self.slots[r].column);
@@ -517,7 +537,9 @@ impl VecEnv {
         let dy = self.rng.random_range(-1.0..=1.0) * (tc.tile_width / 2.0 - 0.5).max(0.0);
         let pos = Vector::new(x, y + dy, z + self.cfg.init_height);
         let sk = self.cfg.skills.clone();
-        let u = |rng: &mut StdRng, r: [f32; 2]| if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] };
+        let u = |rng: &mut StdRng, r: [f32; 2]| {
+            if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] }
+        };
         match tile.kind.as_str() {
             "flat" | "rough" => {
                 let cmd = self.sample_command();
@@ -528,7 +550,9 @@ impl VecEnv {
                 (pos, 0.0, [v, 0.0, 0.0], Some(0.0))
             }
             _ => {
-                let d = direction(&sk.traverse_directions[self.rng.random_range(0..sk.traverse_directions.len())]);
+                let d = direction(
+                    &sk.traverse_directions[self.rng.random_range(0..sk.traverse_directions.len())],
+                );
                 let v = u(&mut self.rng, sk.traverse_speed);
                 // Turn the robot so that its commanded body direction points along +x.
                 let yaw = -d[1].atan2(d[0]);
@@ -544,13 +568,20 @@ impl VecEnv {
         if !dr.enabled {
             return Dynamics { kp: sim.kp, kd: sim.kd, strength: 1.0, delay: 0 };
         }
-        let u = |rng: &mut StdRng, r: [f32; 2]| if r[1] > r[0] { rng.random_range(r[0]..=r[1]) } else { r[0] };
-        let (kp, kd) = (sim.kp * u(&mut self.rng, dr.kp_scale), sim.kd * u(&mut self.rng, dr.kd_scale));
+        let u = |rng: &mut StdRng, r: [f32; 2]| {
+            if r[1] > r[0] { rng.random_range(r[0]..=r[1]) } else { r[0] }
+        };
+        let (kp, kd) =
+            (sim.kp * u(&mut self.rng, dr.kp_scale), sim.kd * u(&mut self.rng, dr.kd_scale));
         let strength = u(&mut self.rng, dr.motor_strength);
         let delay = (u(&mut self.rng, dr.action_delay_ms) / 1000.0 / sim.dt).round() as u32;
         let payload = u(&mut self.rng, dr.payload_kg);
         let c = dr.com_shift;
-        let com = Vector::new(u(&mut self.rng, [-c, c]), u(&mut self.rng, [-c, c]), u(&mut self.rng, [-c, c]));
+        let com = Vector::new(
+            u(&mut self.rng, [-c, c]),
+            u(&mut self.rng, [-c, c]),
+            u(&mut self.rng, [-c, c]),
+        );
         let friction = u(&mut self.rng, dr.friction);
         self.world.set_payload(r, payload, com);
         self.world.set_friction(r, friction);
@@ -607,12 +638,15 @@ impl VecEnv {
         let mut q = self.default_q;
         for (j, qj) in q.iter_mut().enumerate() {
             let spec = &self.world.joints[j];
-            *qj = (*qj + self.rng.random_range(-1.0..=1.0) * c.reset_joint_noise).clamp(spec.lower, spec.upper);
+            *qj = (*qj + self.rng.random_range(-1.0..=1.0) * c.reset_joint_noise)
+                .clamp(spec.lower, spec.upper);
         }
         let (pos, yaw, command, heading) = self.placement(r);
         let roll = self.rng.random_range(-1.0..=1.0) * c.reset_tilt;
         let pitch = self.rng.random_range(-1.0..=1.0) * c.reset_tilt;
-        let rot = Rotation::from_rotation_z(yaw) * Rotation::from_rotation_y(pitch) * Rotation::from_rotation_x(roll);
+        let rot = Rotation::from_rotation_z(yaw)
+            * Rotation::from_rotation_y(pitch)
+            * Rotation::from_rotation_x(roll);
         let v = Vector::new(
             self.rng.random_range(-1.0..=1.0) * c.reset_lin_vel,
             self.rng.random_range(-1.0..=1.0) * c.reset_lin_vel,
@@ -682,13 +716,22 @@ impl VecEnv {
         let st = self.world.state(r);
         let inv = st.rot.inverse();
         let w = inv * st.angvel;
-        Proprio { ang_vel_b: [w.x, w.y, w.z], gravity_b: gravity_in_body([st.rot.x, st.rot.y, st.rot.z, st.rot.w]), q: st.q, dq: st.dq }
+        Proprio {
+            ang_vel_b: [w.x, w.y, w.z],
+            gravity_b: gravity_in_body([st.rot.x, st.rot.y, st.rot.z, st.rot.w]),
+            q: st.q,
+            dq: st.dq,
+        }
     }
 
     /// Writes the current observations of every robot (used at start and after steps).
     pub fn observe(&self) -> StepOut {
         let n = self.num_envs();
-        let mut out = StepOut { obs: Vec::with_capacity(n * POLICY_OBS_DIM), privileged: Vec::with_capacity(n * PRIVILEGED_OBS_DIM), ..Default::default() };
+        let mut out = StepOut {
+            obs: Vec::with_capacity(n * POLICY_OBS_DIM),
+            privileged: Vec::with_capacity(n * PRIVILEGED_OBS_DIM),
+            ..Default::default()
+        };
         for r in 0..n {
             self.write_obs(r, &mut out);
         }
@@ -717,11 +760,16 @@ impl VecEnv {
         for r in 0..n {
             let a: [f32; NUM_JOINTS] = std::array::from_fn(|j| {
                 let x = actions[r * NUM_JOINTS + j];
-                if x.is_finite() { x.clamp(-self.cfg.action_clip, self.cfg.action_clip) } else { 0.0 }
+                if x.is_finite() {
+                    x.clamp(-self.cfg.action_clip, self.cfg.action_clip)
+                } else {
+                    0.0
+                }
             });
             let s = &mut self.slots[r];
             s.actions = [a, s.actions[0], s.actions[1]];
-            let target: [f32; NUM_JOINTS] = std::array::from_fn(|j| self.default_q[j] + self.scales[j] * a[j]);
+            let target: [f32; NUM_JOINTS] =
+                std::array::from_fn(|j| self.default_q[j] + self.scales[j] * a[j]);
             targets.push(target);
         }
         let t_physics = Instant::now();
@@ -731,7 +779,13 @@ impl VecEnv {
                 // The action delay: the previous target holds for the first `delay` substeps.
                 if k == 0 || k == d.delay {
                     let t = if k < d.delay { self.slots[r].prev_target } else { targets[r] };
-                    self.world.set_targets(r, &t, &[d.kp; NUM_JOINTS], &[d.kd; NUM_JOINTS], d.strength);
+                    self.world.set_targets(
+                        r,
+                        &t,
+                        &[d.kp; NUM_JOINTS],
+                        &[d.kd; NUM_JOINTS],
+                        d.strength,
+                    );
                 }
             }
             self.world.step_physics();
@@ -757,11 +811,18 @@ impl VecEnv {
             let w = inv * st.angvel;
             let g = gravity_in_body([st.rot.x, st.rot.y, st.rot.z, st.rot.w]);
             let s = &self.slots[r];
-            let acc: [f32; NUM_JOINTS] = std::array::from_fn(|j| (st.dq[j] - s.dq_prev[j]) / self.control_dt);
+            let acc: [f32; NUM_JOINTS] =
+                std::array::from_fn(|j| (st.dq[j] - s.dq_prev[j]) / self.control_dt);
             let torques = self.world.pd_torques_at(r, &st.q, &st.dq);
             let h = &self.world.robots[r];
             // Non-foot bodies (not colliders: a shank has two) touching the terrain.
-            let mut touching: Vec<_> = h.limbs.iter().chain(&h.torso).filter(|&&c| self.world.touches_ground(c)).filter_map(|&c| self.world.physics.colliders[c].parent()).collect();
+            let mut touching: Vec<_> = h
+                .limbs
+                .iter()
+                .chain(&h.torso)
+                .filter(|&&c| self.world.touches_ground(c))
+                .filter_map(|&c| self.world.physics.colliders[c].parent())
+                .collect();
             touching.sort_unstable_by_key(|h| h.into_raw_parts());
             touching.dedup();
             let collisions = touching.len() as u32;
@@ -769,7 +830,11 @@ impl VecEnv {
             let contact: [bool; 4] = std::array::from_fn(|k| self.world.touches_ground(h.feet[k]));
             let s = &mut self.slots[r];
             let air = s.feet.step(contact, self.control_dt, weights.feet_air_time_threshold);
-            let gait = if weights.feet_gait != 0.0 { s.feet.trot(weights.feet_gait_std, weights.feet_gait_max_err) } else { 0.0 };
+            let gait = if weights.feet_gait != 0.0 {
+                s.feet.trot(weights.feet_gait_std, weights.feet_gait_max_err)
+            } else {
+                0.0
+            };
             let s = &self.slots[r];
             let height = st.pos.z - s.start.z + self.cfg.init_height;
             let inputs = RewardInputs {
@@ -796,7 +861,8 @@ impl VecEnv {
             }
             let err = ((s.command[0] - v.x).powi(2) + (s.command[1] - v.y).powi(2)).sqrt();
             *self.log.sums.entry("lin_vel_error".into()).or_default() += err as f64;
-            *self.log.sums.entry("ang_vel_error".into()).or_default() += (s.command[2] - w.z).abs() as f64;
+            *self.log.sums.entry("ang_vel_error".into()).or_default() +=
+                (s.command[2] - w.z).abs() as f64;
             self.slots[r].terms = terms;
             let s = &self.slots[r];
             *self.log.sums.entry("base_height".into()).or_default() += height as f64;
@@ -807,7 +873,9 @@ impl VecEnv {
             }
             self.log.steps += 1;
 
-            let bad_orientation = g[2] > 0.0 || g[0].abs() > self.cfg.max_tilt_gravity || g[1].abs() > self.cfg.max_tilt_gravity;
+            let bad_orientation = g[2] > 0.0
+                || g[0].abs() > self.cfg.max_tilt_gravity
+                || g[1].abs() > self.cfg.max_tilt_gravity;
             let slot = &mut self.slots[r];
             slot.step += 1;
             slot.cmd_timer += 1;
@@ -848,7 +916,8 @@ impl VecEnv {
                     let fwd = st.rot * Vector::X;
                     let err = wrap_angle(target - fwd.y.atan2(fwd.x));
                     let [lo, hi] = self.cfg.ang_vel_z;
-                    self.slots[r].command[2] = (self.cfg.skills.heading_gain * err).clamp(lo.min(hi), hi.max(lo));
+                    self.slots[r].command[2] =
+                        (self.cfg.skills.heading_gain * err).clamp(lo.min(hi), hi.max(lo));
                 }
                 self.sense(r, false);
                 let p = Proprio { ang_vel_b: [w.x, w.y, w.z], gravity_b: g, q: st.q, dq: st.dq };
@@ -873,7 +942,8 @@ impl VecEnv {
             self.slots[r].push_timer += 1;
             if self.slots[r].push_timer >= every {
                 self.slots[r].push_timer = 0;
-                let dv = Vector::new(self.rng.random_range(-v..=v), self.rng.random_range(-v..=v), 0.0);
+                let dv =
+                    Vector::new(self.rng.random_range(-v..=v), self.rng.random_range(-v..=v), 0.0);
                 self.world.push(r, dv);
             }
         }
@@ -886,7 +956,10 @@ impl VecEnv {
 
     /// Robot `r`'s last step: its reward terms (weighted, x dt) by name, and the cause if the
     /// step ended its episode (recordings).
-    pub fn last_step(&self, r: usize) -> (impl Iterator<Item = (&'static str, f32)> + '_, Option<&'static str>) {
+    pub fn last_step(
+        &self,
+        r: usize,
+    ) -> (impl Iterator<Item = (&'static str, f32)> + '_, Option<&'static str>) {
         let s = &self.slots[r];
         (TERM_NAMES.iter().copied().zip(s.terms.iter().copied()), s.ended)
     }
@@ -941,7 +1014,8 @@ mod tests {
         let mut e = env(2);
         let mut ended = 0;
         for k in 0..300 {
-            let a: Vec<f32> = (0..24).map(|j| if (k / 10 + j) % 2 == 0 { 8.0 } else { -8.0 }).collect();
+            let a: Vec<f32> =
+                (0..24).map(|j| if (k / 10 + j) % 2 == 0 { 8.0 } else { -8.0 }).collect();
             let s = e.step(&a);
             ended += s.dones.iter().map(|&d| d as usize).sum::<usize>();
         }
@@ -951,7 +1025,13 @@ mod tests {
 
     fn terrain_env(types: &[&str], n: usize, sensors: bool) -> VecEnv {
         let mut cfg = EnvConfig { num_envs: n, ..Default::default() };
-        cfg.terrain = TerrainConfig { enabled: true, types: types.iter().map(|s| s.to_string()).collect(), num_levels: 5, start_level_max: 2, ..Default::default() };
+        cfg.terrain = TerrainConfig {
+            enabled: true,
+            types: types.iter().map(|s| s.to_string()).collect(),
+            num_levels: 5,
+            start_level_max: 2,
+            ..Default::default()
+        };
         cfg.sensors.enabled = sensors;
         VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 11)
     }
@@ -966,8 +1046,14 @@ mod tests {
         let tile = e.terrain().unwrap().tile(2, 0).clone();
         // Robot 0 has walked across the obstacle and stands past the goal when time runs out.
         let q = e.default_q;
-        let top = tile.boxes.iter().filter(|b| b.x_range()[0] - tile.origin[0] > tile.goal_x - 0.01).map(|b| b.top()).fold(0.0, f32::max);
-        let past = Vector::new(tile.origin[0] + tile.goal_x + 0.3, tile.origin[1] + 2.0, top + 0.34);
+        let top = tile
+            .boxes
+            .iter()
+            .filter(|b| b.x_range()[0] - tile.origin[0] > tile.goal_x - 0.01)
+            .map(|b| b.top())
+            .fold(0.0, f32::max);
+        let past =
+            Vector::new(tile.origin[0] + tile.goal_x + 0.3, tile.origin[1] + 2.0, top + 0.34);
         let yaw = Rotation::from_rotation_z(e.slots[0].heading.unwrap());
         e.world.teleport(0, past, yaw, &q, Vector::ZERO, Vector::ZERO);
         e.slots[0].step = e.max_steps - 1;
@@ -1002,12 +1088,17 @@ mod tests {
                 let fwd = st.rot * Vector::X;
                 let yaw = fwd.y.atan2(fwd.x);
                 let (c, sn) = (yaw.cos(), yaw.sin());
-                let world = [s.command[0] * c - s.command[1] * sn, s.command[0] * sn + s.command[1] * c];
+                let world =
+                    [s.command[0] * c - s.command[1] * sn, s.command[0] * sn + s.command[1] * c];
                 match kind.as_str() {
                     "flat" => assert!(s.heading.is_none()),
                     _ => {
                         let speed = (world[0].powi(2) + world[1].powi(2)).sqrt();
-                        assert!(world[0] > 0.9 * speed && speed > 0.2, "{kind}: command {:?} at yaw {yaw} goes {world:?}", s.command);
+                        assert!(
+                            world[0] > 0.9 * speed && speed > 0.2,
+                            "{kind}: command {:?} at yaw {yaw} goes {world:?}",
+                            s.command
+                        );
                         if kind == "gap" {
                             assert!(s.command[0] > 0.0 && s.command[1] == 0.0, "jumps are forward");
                         }
@@ -1056,7 +1147,10 @@ mod tests {
         let most = (0.015 / SimConfig::default().dt).round() as u32;
         assert!(delays.iter().all(|&d| d <= most), "0-15 ms is 0-{most} physics steps: {delays:?}");
         let kps: Vec<f32> = e.slots.iter().map(|s| s.dynamics.kp).collect();
-        assert!(kps.iter().all(|&k| (27.0..=33.0).contains(&k)) && kps.windows(2).any(|p| p[0] != p[1]), "{kps:?}");
+        assert!(
+            kps.iter().all(|&k| (27.0..=33.0).contains(&k)) && kps.windows(2).any(|p| p[0] != p[1]),
+            "{kps:?}"
+        );
         for _ in 0..50 {
             let out = e.step(&[0.0; 48]);
             assert!(out.obs.iter().all(|x| x.is_finite()));
@@ -1071,8 +1165,16 @@ mod tests {
         let (mut diff, mut into_holes) = (0, 0);
         for _ in 0..20_000 {
             // Origins over the tiles (some inside pits and gaps), directions anywhere.
-            let o = Vector::new(rng.random_range(-1.0..42.0), rng.random_range(-1.0..21.0), rng.random_range(-1.0..1.5));
-            let d = Vector::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
+            let o = Vector::new(
+                rng.random_range(-1.0..42.0),
+                rng.random_range(-1.0..21.0),
+                rng.random_range(-1.0..1.5),
+            );
+            let d = Vector::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            );
             let ray = rapier3d::prelude::Ray::new(o, d);
             let (a, b) = (bvh.cast(&ray, 3.0), pipeline.cast(&ray, 3.0));
             diff += ((a - b).abs() > 1e-3) as usize;
@@ -1086,13 +1188,26 @@ mod tests {
         // of them starting inside boxes, in pits or exactly on a box face.
         let (mut worst, mut hits) = (0.0f32, 0);
         for b in 0..300 {
-            let o = Vector::new(rng.random_range(-1.0..42.0), rng.random_range(-1.0..21.0), rng.random_range(-1.0..1.5));
-            let mean = Vector::new(rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-1.0..0.5));
+            let o = Vector::new(
+                rng.random_range(-1.0..42.0),
+                rng.random_range(-1.0..21.0),
+                rng.random_range(-1.0..1.5),
+            );
+            let mean = Vector::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..0.5),
+            );
             let n = rng.random_range(1..150);
             let mut rays = sensors::Rays::default();
             for k in 0..n {
                 let jitter = if b % 3 == 0 { 1.0 } else { 0.2 };
-                let d = mean + Vector::new(rng.random_range(-jitter..jitter), rng.random_range(-jitter..jitter), rng.random_range(-jitter..jitter));
+                let d = mean
+                    + Vector::new(
+                        rng.random_range(-jitter..jitter),
+                        rng.random_range(-jitter..jitter),
+                        rng.random_range(-jitter..jitter),
+                    );
                 match b % 5 {
                     4 => rays.push(o + Vector::new(0.05 * k as f32, 0.0, 0.0), -Vector::Z),
                     3 => rays.push(Vector::new(o.x, o.y, 0.0), d),

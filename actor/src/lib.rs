@@ -16,8 +16,8 @@
 
 pub mod env;
 pub mod record;
-pub mod reward;
 pub mod render;
+pub mod reward;
 pub mod robot;
 pub mod rollout;
 pub mod sensors;

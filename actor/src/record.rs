@@ -51,7 +51,9 @@ pub fn kinematics(model: &RobotModel) -> Kinematics {
                 rot: q(g.rot),
                 shape: match g.shape {
                     Shape::Box(s) => kinematics::Shape::Box(v(s)),
-                    Shape::Cylinder { radius, length } => kinematics::Shape::Cylinder { radius, length },
+                    Shape::Cylinder { radius, length } => {
+                        kinematics::Shape::Cylinder { radius, length }
+                    }
                     Shape::Sphere(r) => kinematics::Shape::Sphere(r),
                 },
             })
@@ -70,7 +72,10 @@ pub fn camera(cfg: &DepthConfig) -> Camera {
 /// z = 0) as a slab around `around`.
 pub fn terrain_boxes(terrain: Option<&Terrain>, around: [f32; 3]) -> Vec<([f32; 3], [f32; 3])> {
     match terrain {
-        Some(t) => t.boxes().map(|b| (b.center, [2.0 * b.half[0], 2.0 * b.half[1], 2.0 * b.half[2]])).collect(),
+        Some(t) => t
+            .boxes()
+            .map(|b| (b.center, [2.0 * b.half[0], 2.0 * b.half[1], 2.0 * b.half[2]]))
+            .collect(),
         None => vec![([around[0], around[1], -0.05], [40.0, 40.0, 0.1])],
     }
 }
@@ -103,14 +108,26 @@ enum State {
 }
 
 /// The reward of the step that ended at `t` for robot `r`.
-fn write_reward(rec: &mut Recorder, t: f64, env: &VecEnv, r: usize, out: &StepOut) -> Result<(), RecordError> {
+fn write_reward(
+    rec: &mut Recorder,
+    t: f64,
+    env: &VecEnv,
+    r: usize,
+    out: &StepOut,
+) -> Result<(), RecordError> {
     let terms: Vec<(&str, f32)> = env.last_step(r).0.collect();
     rec.reward(t, out.rewards[r], &terms)
 }
 
 impl EnvRecorder {
     /// Records robot `robot` of `env` (whose robot is `kin`) from now on, into `path`.
-    pub fn continuous(path: &Path, kin: Kinematics, env: &VecEnv, robot: usize, metadata: BTreeMap<String, String>) -> Result<Self, RecordError> {
+    pub fn continuous(
+        path: &Path,
+        kin: Kinematics,
+        env: &VecEnv,
+        robot: usize,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<Self, RecordError> {
         let mut me = Self { robot, kin, state: State::Done, steps: 0, depth_id: 0, cube_id: 0 };
         me.start(env, path, metadata, false)?;
         Ok(me)
@@ -118,11 +135,29 @@ impl EnvRecorder {
 
     /// Records the next whole episode of robot `robot` into `path` (starting at its next
     /// reset, ending at the episode's end).
-    pub fn next_episode(path: &Path, kin: Kinematics, robot: usize, metadata: BTreeMap<String, String>) -> Self {
-        Self { robot, kin, state: State::Armed(path.to_path_buf(), metadata), steps: 0, depth_id: 0, cube_id: 0 }
+    pub fn next_episode(
+        path: &Path,
+        kin: Kinematics,
+        robot: usize,
+        metadata: BTreeMap<String, String>,
+    ) -> Self {
+        Self {
+            robot,
+            kin,
+            state: State::Armed(path.to_path_buf(), metadata),
+            steps: 0,
+            depth_id: 0,
+            cube_id: 0,
+        }
     }
 
-    fn start(&mut self, env: &VecEnv, path: &Path, metadata: BTreeMap<String, String>, one_episode: bool) -> Result<(), RecordError> {
+    fn start(
+        &mut self,
+        env: &VecEnv,
+        path: &Path,
+        metadata: BTreeMap<String, String>,
+        one_episode: bool,
+    ) -> Result<(), RecordError> {
         let sensors = &env.cfg.sensors;
         let cam = sensors.enabled.then(|| camera(&sensors.depth));
         let mut rec = Recorder::create(path, self.kin.clone(), cam, metadata)?;
@@ -164,7 +199,11 @@ impl EnvRecorder {
     }
 
     /// After each env step: records it; returns the path of an episode file it finished.
-    pub fn after_step(&mut self, env: &VecEnv, out: &StepOut) -> Result<Option<PathBuf>, RecordError> {
+    pub fn after_step(
+        &mut self,
+        env: &VecEnv,
+        out: &StepOut,
+    ) -> Result<Option<PathBuf>, RecordError> {
         let r = self.robot;
         let done = out.dones[r] == 1;
         match &mut self.state {

@@ -17,12 +17,30 @@ use std::path::{Path, PathBuf};
 
 /// Writes an 8-bit greyscale PNG of `img` (`[h, w]`), mapping `[0, far]` to bright..dark
 /// (0 itself, an invalid reading, to black), each pixel repeated `scale` times.
-pub fn write_depth_png(path: &Path, img: &[f32], h: usize, w: usize, far: f32, scale: usize) -> Result<(), String> {
-    let grey: Vec<u8> = img.iter().map(|&d| if d <= 0.0 { 0 } else { (255.0 * (1.0 - (d / far).clamp(0.0, 1.0) * 0.85)) as u8 }).collect();
+pub fn write_depth_png(
+    path: &Path,
+    img: &[f32],
+    h: usize,
+    w: usize,
+    far: f32,
+    scale: usize,
+) -> Result<(), String> {
+    let grey: Vec<u8> =
+        img.iter()
+            .map(|&d| {
+                if d <= 0.0 { 0 } else { (255.0 * (1.0 - (d / far).clamp(0.0, 1.0) * 0.85)) as u8 }
+            })
+            .collect();
     write_grey_png(path, &grey, h, w, scale)
 }
 
-fn write_grey_png(path: &Path, grey: &[u8], h: usize, w: usize, scale: usize) -> Result<(), String> {
+fn write_grey_png(
+    path: &Path,
+    grey: &[u8],
+    h: usize,
+    w: usize,
+    scale: usize,
+) -> Result<(), String> {
     let (sh, sw) = (h * scale, w * scale);
     let mut data = vec![0u8; sh * sw];
     for i in 0..sh {
@@ -41,9 +59,18 @@ fn write_grey_png(path: &Path, grey: &[u8], h: usize, w: usize, scale: usize) ->
 
 /// Renders the sensors of one robot on a `kind` tile at `difficulty` into `out_dir`; returns
 /// the files written.
-pub fn render_sensors(env_cfg: &EnvConfig, sim: &SimConfig, kind: &str, difficulty: f32, out_dir: &Path) -> Result<Vec<PathBuf>, String> {
+pub fn render_sensors(
+    env_cfg: &EnvConfig,
+    sim: &SimConfig,
+    kind: &str,
+    difficulty: f32,
+    out_dir: &Path,
+) -> Result<Vec<PathBuf>, String> {
     if !TERRAIN_TYPES.contains(&kind) {
-        return Err(format!("--terrain: unknown type {kind:?} (known: {})", TERRAIN_TYPES.join(", ")));
+        return Err(format!(
+            "--terrain: unknown type {kind:?} (known: {})",
+            TERRAIN_TYPES.join(", ")
+        ));
     }
     if !(0.0..=2.0).contains(&difficulty) {
         return Err(format!("--difficulty {difficulty}: expected a value in [0, 2]"));
@@ -61,7 +88,11 @@ pub fn render_sensors(env_cfg: &EnvConfig, sim: &SimConfig, kind: &str, difficul
     let tile = env.terrain().expect("terrain on").tile(1, 0).clone();
     let tc = &cfg.terrain;
     // On the approach, 0.6 m before the obstacle, facing it.
-    let pos = Vector::new(tile.origin[0] + tc.obstacle_start - 0.6, tile.origin[1] + tc.tile_width / 2.0, tile.spawn_z + cfg.init_height);
+    let pos = Vector::new(
+        tile.origin[0] + tc.obstacle_start - 0.6,
+        tile.origin[1] + tc.tile_width / 2.0,
+        tile.spawn_z + cfg.init_height,
+    );
     let q = cfg.default_q();
     env.place(0, pos, Rotation::IDENTITY, &q);
     let (_, depth) = env.depth_frame(0).expect("sensors on");
@@ -74,7 +105,14 @@ pub fn render_sensors(env_cfg: &EnvConfig, sim: &SimConfig, kind: &str, difficul
     let n = cfg.sensors.cube.resolution;
     for (f, name) in CUBE_FACES.iter().enumerate() {
         let p = out_dir.join(format!("cube_{name}.png"));
-        write_depth_png(&p, &cube[f * n * n..(f + 1) * n * n], n, n, cfg.sensors.cube.range, (192 / n).max(1))?;
+        write_depth_png(
+            &p,
+            &cube[f * n * n..(f + 1) * n * n],
+            n,
+            n,
+            cfg.sensors.cube.range,
+            (192 / n).max(1),
+        )?;
         files.push(p);
     }
     // Top view: heights over the tile at 2 cm, from rays cast down from 3 m.
@@ -95,7 +133,10 @@ pub fn render_sensors(env_cfg: &EnvConfig, sim: &SimConfig, kind: &str, difficul
         }
     }
     // The robot: a dark square at its base position.
-    let (ri, rj) = (((tile.origin[1] + tc.tile_width - pos.y) / res) as i64, ((pos.x - tile.origin[0]) / res) as i64);
+    let (ri, rj) = (
+        ((tile.origin[1] + tc.tile_width - pos.y) / res) as i64,
+        ((pos.x - tile.origin[0]) / res) as i64,
+    );
     for di in -6..=6 {
         for dj in -10..=10 {
             let (i, j) = (ri + di, rj + dj);
@@ -117,14 +158,17 @@ mod tests {
     #[test]
     fn writes_readable_pngs() {
         let dir = std::env::temp_dir().join(format!("gallop-render-{}", std::process::id()));
-        let files = render_sensors(&EnvConfig::default(), &SimConfig::default(), "overhang", 1.0, &dir).unwrap();
+        let files =
+            render_sensors(&EnvConfig::default(), &SimConfig::default(), "overhang", 1.0, &dir)
+                .unwrap();
         assert_eq!(files.len(), 7);
         for f in &files {
             let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(f).unwrap()));
             let reader = dec.read_info().unwrap();
             assert!(reader.info().width > 0 && reader.info().height > 0);
         }
-        let e = render_sensors(&EnvConfig::default(), &SimConfig::default(), "lava", 0.5, &dir).unwrap_err();
+        let e = render_sensors(&EnvConfig::default(), &SimConfig::default(), "lava", 0.5, &dir)
+            .unwrap_err();
         assert!(e.contains("--terrain") && e.contains("lava"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }

@@ -137,7 +137,8 @@ fn sq(x: f32) -> f32 {
 
 /// Linear velocity tracking in the horizontal plane.
 pub fn tracking_lin_vel(i: &RewardInputs) -> f32 {
-    (-(sq(i.command[0] - i.lin_vel_b[0]) + sq(i.command[1] - i.lin_vel_b[1])) / TRACKING_SIGMA).exp()
+    (-(sq(i.command[0] - i.lin_vel_b[0]) + sq(i.command[1] - i.lin_vel_b[1])) / TRACKING_SIGMA)
+        .exp()
 }
 /// Yaw rate tracking.
 pub fn tracking_ang_vel(i: &RewardInputs) -> f32 {
@@ -226,7 +227,12 @@ impl FeetClock {
         let sync = |[i, j]: [usize; 2]| e(a[i], a[j]) + e(s[i], s[j]);
         let anti = |i: usize, j: usize| e(a[i], s[j]) + e(s[i], a[j]);
         let [p, q] = TROT_PAIRS;
-        let err = sync(p) + sync(q) + anti(p[0], q[0]) + anti(p[0], q[1]) + anti(p[1], q[0]) + anti(p[1], q[1]);
+        let err = sync(p)
+            + sync(q)
+            + anti(p[0], q[0])
+            + anti(p[0], q[1])
+            + anti(p[1], q[0])
+            + anti(p[1], q[1]);
         (-err / std).exp()
     }
 }
@@ -296,7 +302,13 @@ mod tests {
     #[test]
     fn perfect_tracking_earns_the_maximum() {
         let z = [0.0; 12];
-        let i = RewardInputs { command: [1.0, 0.0, 0.5], lin_vel_b: [1.0, 0.0, 0.0], ang_vel_b: [0.0, 0.0, 0.5], base_height: 0.2, ..at_rest(&z) };
+        let i = RewardInputs {
+            command: [1.0, 0.0, 0.5],
+            lin_vel_b: [1.0, 0.0, 0.0],
+            ang_vel_b: [0.0, 0.0, 0.5],
+            base_height: 0.2,
+            ..at_rest(&z)
+        };
         let t = terms(&i, &RewardWeights::default(), 0.02);
         assert!((t[0] - 1.5 * 0.02).abs() < 1e-6);
         assert!((t[1] - 0.5 * 0.02).abs() < 1e-6);
@@ -304,7 +316,10 @@ mod tests {
         let slow = RewardInputs { lin_vel_b: [0.5, 0.0, 0.0], ..i };
         // Feet air time is gated on a moving command.
         assert_eq!(feet_air_time(&RewardInputs { feet_air_time: 0.3, ..i }), 0.3);
-        assert_eq!(feet_air_time(&RewardInputs { feet_air_time: 0.3, command: [0.05, 0.0, 0.5], ..i }), 0.0);
+        assert_eq!(
+            feet_air_time(&RewardInputs { feet_air_time: 0.3, command: [0.05, 0.0, 0.5], ..i }),
+            0.0
+        );
         assert!((tracking_lin_vel(&slow) - (-1.0f32).exp()).abs() < 1e-6);
         // A crouch 0.12 m under the target costs weight x 0.0144 x dt; at the target, nothing.
         let w = RewardWeights { base_height: -5.0, ..Default::default() };
@@ -335,7 +350,12 @@ mod tests {
             (0..11).for_each(|_| _ = c.step([false, true, true, true], 0.02, threshold));
             c.step([true; 4], 0.02, threshold)
         };
-        assert!((swing(0.5) - -0.28).abs() < 1e-5 && (swing(0.15) - 0.07).abs() < 1e-5, "{} {}", swing(0.5), swing(0.15));
+        assert!(
+            (swing(0.5) - -0.28).abs() < 1e-5 && (swing(0.15) - 0.07).abs() < 1e-5,
+            "{} {}",
+            swing(0.5),
+            swing(0.15)
+        );
     }
 
     /// Runs a gait of 0.2 s half-cycles for 2 s: `pattern(half)` gives the contacts.
@@ -351,13 +371,22 @@ mod tests {
 
     #[test]
     fn a_trot_scores_high_and_standing_pacing_or_bounding_low() {
-        let trot = gait_score(|h| if h % 2 == 0 { [false, true, true, false] } else { [true, false, false, true] });
-        let pace = gait_score(|h| if h % 2 == 0 { [false, true, false, true] } else { [true, false, true, false] });
-        let bound = gait_score(|h| if h % 2 == 0 { [false, false, true, true] } else { [true, true, false, false] });
+        let trot = gait_score(|h| {
+            if h % 2 == 0 { [false, true, true, false] } else { [true, false, false, true] }
+        });
+        let pace = gait_score(|h| {
+            if h % 2 == 0 { [false, true, false, true] } else { [true, false, true, false] }
+        });
+        let bound = gait_score(|h| {
+            if h % 2 == 0 { [false, false, true, true] } else { [true, true, false, false] }
+        });
         let stand = gait_score(|_| [true; 4]);
         // At 0.2 s half-cycles and the default tolerance: trot 0.91, pace and bound 0.39.
         assert!(trot > 0.85, "trot {trot}");
-        assert!(pace < 0.45 && bound < 0.45 && trot > 2.0 * pace.max(bound), "pace {pace} bound {bound}");
+        assert!(
+            pace < 0.45 && bound < 0.45 && trot > 2.0 * pace.max(bound),
+            "pace {pace} bound {bound}"
+        );
         // Standing: exp(-8 x 0.2^2 / 0.1).
         assert!((stand - (-3.2f32).exp()).abs() < 1e-5, "stand {stand}");
         assert!(trot > 10.0 * stand);

@@ -99,9 +99,11 @@ pub struct RobotModel {
 
 fn vec3(s: Option<&str>, what: &str) -> Result<Vec3, RobotError> {
     let Some(s) = s else { return Ok(Vec3::ZERO) };
-    let v: Vec<f32> = s.split_whitespace().map(|x| x.parse::<f32>()).collect::<Result<_, _>>().map_err(|e| {
-        RobotError::Invalid { what: format!("{what}: `{s}`: {e}") }
-    })?;
+    let v: Vec<f32> = s
+        .split_whitespace()
+        .map(|x| x.parse::<f32>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| RobotError::Invalid { what: format!("{what}: `{s}`: {e}") })?;
     if v.len() != 3 {
         return Err(RobotError::Invalid { what: format!("{what}: `{s}` needs 3 numbers") });
     }
@@ -143,21 +145,35 @@ impl RobotModel {
             let (mut mass, mut com, mut inertia) = (0.0, Vec3::ZERO, Vec3::ZERO);
             if let Some(i) = child(l, "inertial") {
                 com = origin(child(i, "origin"), &what)?.0;
-                mass = num(child(i, "mass").ok_or_else(|| RobotError::Invalid { what: format!("{what}: no mass") })?, "value", &what)?;
-                let t = child(i, "inertia").ok_or_else(|| RobotError::Invalid { what: format!("{what}: no inertia") })?;
-                inertia = Vec3::new(num(t, "ixx", &what)?, num(t, "iyy", &what)?, num(t, "izz", &what)?);
+                mass = num(
+                    child(i, "mass")
+                        .ok_or_else(|| RobotError::Invalid { what: format!("{what}: no mass") })?,
+                    "value",
+                    &what,
+                )?;
+                let t = child(i, "inertia")
+                    .ok_or_else(|| RobotError::Invalid { what: format!("{what}: no inertia") })?;
+                inertia =
+                    Vec3::new(num(t, "ixx", &what)?, num(t, "iyy", &what)?, num(t, "izz", &what)?);
             }
             let mut geoms = Vec::new();
             for c in l.children().filter(|c| c.has_tag_name("collision")) {
                 let (xyz, rot) = origin(child(c, "origin"), &what)?;
                 let g = child(c, "geometry").and_then(|g| g.children().find(|e| e.is_element()));
                 let shape = match g {
-                    Some(g) if g.has_tag_name("box") => Shape::Box(vec3(g.attribute("size"), &what)?),
-                    Some(g) if g.has_tag_name("cylinder") => {
-                        Shape::Cylinder { radius: num(g, "radius", &what)?, length: num(g, "length", &what)? }
+                    Some(g) if g.has_tag_name("box") => {
+                        Shape::Box(vec3(g.attribute("size"), &what)?)
                     }
+                    Some(g) if g.has_tag_name("cylinder") => Shape::Cylinder {
+                        radius: num(g, "radius", &what)?,
+                        length: num(g, "length", &what)?,
+                    },
                     Some(g) if g.has_tag_name("sphere") => Shape::Sphere(num(g, "radius", &what)?),
-                    _ => return Err(RobotError::Invalid { what: format!("{what}: unsupported collision geometry") }),
+                    _ => {
+                        return Err(RobotError::Invalid {
+                            what: format!("{what}: unsupported collision geometry"),
+                        });
+                    }
                 };
                 geoms.push(Geom { xyz, rot, shape });
             }
@@ -170,7 +186,9 @@ impl RobotModel {
             let what = format!("joint {name}");
             let link_of = |tag: &str| -> Result<usize, RobotError> {
                 let n = child(j, tag).and_then(|p| p.attribute("link")).unwrap_or_default();
-                index(n).ok_or_else(|| RobotError::Invalid { what: format!("{what}: unknown {tag} link `{n}`") })
+                index(n).ok_or_else(|| RobotError::Invalid {
+                    what: format!("{what}: unknown {tag} link `{n}`"),
+                })
             };
             let (o, orot) = origin(child(j, "origin"), &what)?;
             let ty = j.attribute("type").unwrap_or_default();
@@ -178,10 +196,28 @@ impl RobotModel {
                 (None, 0.0, 0.0, 0.0, 0.0)
             } else {
                 let a = vec3(child(j, "axis").and_then(|a| a.attribute("xyz")), &what)?;
-                let lim = child(j, "limit").ok_or_else(|| RobotError::Invalid { what: format!("{what}: no limit") })?;
-                (Some(a.normalize()), num(lim, "lower", &what)?, num(lim, "upper", &what)?, num(lim, "effort", &what)?, num(lim, "velocity", &what)?)
+                let lim = child(j, "limit")
+                    .ok_or_else(|| RobotError::Invalid { what: format!("{what}: no limit") })?;
+                (
+                    Some(a.normalize()),
+                    num(lim, "lower", &what)?,
+                    num(lim, "upper", &what)?,
+                    num(lim, "effort", &what)?,
+                    num(lim, "velocity", &what)?,
+                )
             };
-            joints.push(Joint { name, parent: link_of("parent")?, child: link_of("child")?, origin: o, origin_rot: orot, axis, lower, upper, effort, velocity });
+            joints.push(Joint {
+                name,
+                parent: link_of("parent")?,
+                child: link_of("child")?,
+                origin: o,
+                origin_rot: orot,
+                axis,
+                lower,
+                upper,
+                effort,
+                velocity,
+            });
         }
         Ok(Self { links, joints })
     }
@@ -219,7 +255,10 @@ mod tests {
 
     #[test]
     fn bad_urdf_names_the_element() {
-        let e = RobotModel::from_urdf("<robot><link name=\"A\"><inertial><mass value=\"x\"/></inertial></link></robot>").unwrap_err();
+        let e = RobotModel::from_urdf(
+            "<robot><link name=\"A\"><inertial><mass value=\"x\"/></inertial></link></robot>",
+        )
+        .unwrap_err();
         assert!(e.to_string().contains("link A"), "{e}");
     }
 }

@@ -5,12 +5,12 @@
 //! recurrent state at the chunk start goes into the chunk; a done robot's state is zeroed.
 use crate::env::{EnvLog, StepOut, VecEnv};
 use crate::record::EnvRecorder;
-use gallop_record::RecordError;
 use gallop_deploy::policy::{Policy, PolicyError};
 use gallop_proto::action::gaussian_log_prob;
 use gallop_proto::codec::{f32_tensor, i32_tensor, u8_tensor};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use gallop_proto::pb::{EpisodeStats, TrajectoryChunk};
+use gallop_record::RecordError;
 use rand::{SeedableRng, rngs::StdRng};
 use rand_distr::{Distribution, StandardNormal};
 use std::collections::HashMap;
@@ -105,7 +105,21 @@ impl Rollout {
     /// Starts a rollout over `env`; `actor_id` is new per process start.
     pub fn new(env: VecEnv, actor_id: String, seed: u64) -> Self {
         let last = env.observe();
-        Self { env, last, state: Vec::new(), rng: StdRng::seed_from_u64(seed), actor_id, seq: 0, deterministic: false, policy_s: 0.0, z_c: Vec::new(), record: None, recorded: Vec::new(), pause: None, paused_s: 0.0 }
+        Self {
+            env,
+            last,
+            state: Vec::new(),
+            rng: StdRng::seed_from_u64(seed),
+            actor_id,
+            seq: 0,
+            deterministic: false,
+            policy_s: 0.0,
+            z_c: Vec::new(),
+            record: None,
+            recorded: Vec::new(),
+            pause: None,
+            paused_s: 0.0,
+        }
     }
 
     /// The id chunks carry.
@@ -114,19 +128,26 @@ impl Rollout {
     }
 
     /// Collects `steps` policy steps with `policy` (version `version`) into one chunk.
-    pub fn collect(&mut self, policy: &Policy, version: u64, steps: usize) -> Result<TrajectoryChunk, PolicyError> {
+    pub fn collect(
+        &mut self,
+        policy: &Policy,
+        version: u64,
+        steps: usize,
+    ) -> Result<TrajectoryChunk, PolicyError> {
         let n = self.env.num_envs();
         let sd = policy.state_dim();
         if self.state.len() != n * sd {
             self.state = vec![0.0; n * sd];
         }
         let start_state = self.state.clone();
-        let (t_start, times_start, policy_start, paused_start) = (std::time::Instant::now(), self.env.times, self.policy_s, self.paused_s);
+        let (t_start, times_start, policy_start, paused_start) =
+            (std::time::Instant::now(), self.env.times, self.policy_s, self.paused_s);
         let cpu_start = thread_cpu_seconds();
         let mut obs = Vec::with_capacity(steps * n * POLICY_OBS_DIM);
         let mut privileged = Vec::with_capacity(steps * n * PRIVILEGED_OBS_DIM);
         let mut actions = Vec::with_capacity(steps * n * NUM_JOINTS);
-        let (mut logp, mut rewards, mut dones, mut timeouts) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut logp, mut rewards, mut dones, mut timeouts) =
+            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut pools = self.env.cfg.sensors.enabled.then(SensorPools::default);
         let mut depth = Vec::new();
         let mut short_obs = Vec::new();
@@ -140,7 +161,11 @@ impl Rollout {
             if policy.depth_len() > 0 {
                 depth.clear();
                 for r in 0..n {
-                    let (_, img) = self.env.depth_frame(r).ok_or_else(|| PolicyError::Onnx("this policy needs the depth camera: enable env.sensors".into()))?;
+                    let (_, img) = self.env.depth_frame(r).ok_or_else(|| {
+                        PolicyError::Onnx(
+                            "this policy needs the depth camera: enable env.sensors".into(),
+                        )
+                    })?;
                     depth.extend_from_slice(img);
                 }
             }
@@ -152,10 +177,15 @@ impl Rollout {
             for r in 0..n {
                 let m = &out.actions[r * NUM_JOINTS..(r + 1) * NUM_JOINTS];
                 for j in 0..NUM_JOINTS {
-                    let eps: f32 = if self.deterministic { 0.0 } else { StandardNormal.sample(&mut self.rng) };
+                    let eps: f32 =
+                        if self.deterministic { 0.0 } else { StandardNormal.sample(&mut self.rng) };
                     a[r * NUM_JOINTS + j] = m[j] + out.log_std[j].exp() * eps;
                 }
-                logp.push(gaussian_log_prob(&a[r * NUM_JOINTS..(r + 1) * NUM_JOINTS], m, &out.log_std));
+                logp.push(gaussian_log_prob(
+                    &a[r * NUM_JOINTS..(r + 1) * NUM_JOINTS],
+                    m,
+                    &out.log_std,
+                ));
             }
             obs.extend_from_slice(&self.last.obs);
             privileged.extend_from_slice(&self.last.privileged);
@@ -220,7 +250,10 @@ impl Rollout {
             timeouts: Some(u8_tensor(&timeouts, &[steps, n])),
             recurrent_state: Some(f32_tensor(&start_state, &[n, sd])),
             last_observations: Some(f32_tensor(&self.last.obs, &[n, POLICY_OBS_DIM])),
-            last_privileged_observations: Some(f32_tensor(&self.last.privileged, &[n, PRIVILEGED_OBS_DIM])),
+            last_privileged_observations: Some(f32_tensor(
+                &self.last.privileged,
+                &[n, PRIVILEGED_OBS_DIM],
+            )),
             episodes: Some(episode_stats(log)),
             ..Default::default()
         };
@@ -236,15 +269,26 @@ impl Rollout {
 /// history (`obs`, oldest frame first) when that is what it takes, else the newest
 /// `dim / FRAME_DIM` frames of it (a policy trained elsewhere with a shorter history, e.g.
 /// one frame), gathered into `buf`.
-fn newest_frames<'a>(obs: &'a [f32], n: usize, dim: usize, buf: &'a mut Vec<f32>) -> Result<&'a [f32], PolicyError> {
+fn newest_frames<'a>(
+    obs: &'a [f32],
+    n: usize,
+    dim: usize,
+    buf: &'a mut Vec<f32>,
+) -> Result<&'a [f32], PolicyError> {
     if dim == POLICY_OBS_DIM {
         return Ok(obs);
     }
     if dim == 0 || dim % FRAME_DIM != 0 || dim > POLICY_OBS_DIM {
-        return Err(PolicyError::Onnx(format!("the policy takes {dim} observation values per robot: not a whole number of {FRAME_DIM}-value frames, at most {POLICY_OBS_DIM}")));
+        return Err(PolicyError::Onnx(format!(
+            "the policy takes {dim} observation values per robot: not a whole number of {FRAME_DIM}-value frames, at most {POLICY_OBS_DIM}"
+        )));
     }
     buf.clear();
-    gallop_proto::obs_spec::extend_newest_frames(buf, &obs[..(n * POLICY_OBS_DIM).min(obs.len())], dim);
+    gallop_proto::obs_spec::extend_newest_frames(
+        buf,
+        &obs[..(n * POLICY_OBS_DIM).min(obs.len())],
+        dim,
+    );
     Ok(buf)
 }
 

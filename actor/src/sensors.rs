@@ -25,9 +25,9 @@
 //!   its 10 Hz refresh with latency.
 //! All outputs are finite by construction.
 use crate::terrain::Terrain;
-use rand::{Rng, rngs::StdRng};
-use rand::rngs::SmallRng;
 use rand::SeedableRng;
+use rand::rngs::SmallRng;
+use rand::{Rng, rngs::StdRng};
 use rand_distr::{Distribution, Geometric, StandardNormal};
 use rapier3d::math::{Pose, Rotation, Vector};
 use rapier3d::parry::bounding_volume::{Aabb, BoundingVolume};
@@ -58,7 +58,13 @@ pub struct SensorConfig {
 
 impl Default for SensorConfig {
     fn default() -> Self {
-        Self { enabled: false, backend: "terrain_bvh".into(), depth: DepthConfig::default(), cube: CubeConfig::default(), foot: FootConfig::default() }
+        Self {
+            enabled: false,
+            backend: "terrain_bvh".into(),
+            depth: DepthConfig::default(),
+            cube: CubeConfig::default(),
+            foot: FootConfig::default(),
+        }
     }
 }
 
@@ -198,11 +204,16 @@ impl SensorConfig {
     /// Checks sizes; errors name the key.
     pub fn validate(&self) -> Result<(), String> {
         if !["terrain_bvh", "query_pipeline"].contains(&self.backend.as_str()) {
-            return Err(format!("sensors.backend: unknown backend {:?} (known: terrain_bvh, query_pipeline)", self.backend));
+            return Err(format!(
+                "sensors.backend: unknown backend {:?} (known: terrain_bvh, query_pipeline)",
+                self.backend
+            ));
         }
         let d = &self.depth;
         if d.resolution.contains(&0) || self.cube.resolution == 0 {
-            return Err("sensors.depth.resolution and sensors.cube.resolution must be positive".into());
+            return Err(
+                "sensors.depth.resolution and sensors.cube.resolution must be positive".into()
+            );
         }
         if !(d.far > d.near && d.near >= 0.0) {
             return Err("sensors.depth: need 0 <= near < far".into());
@@ -233,7 +244,12 @@ pub struct Pinhole {
 impl Pinhole {
     /// From fields of view in degrees.
     pub fn from_fov(height: usize, width: usize, hfov_deg: f32, vfov_deg: f32) -> Self {
-        Self { height, width, tan_h: (hfov_deg.to_radians() / 2.0).tan(), tan_v: (vfov_deg.to_radians() / 2.0).tan() }
+        Self {
+            height,
+            width,
+            tan_h: (hfov_deg.to_radians() / 2.0).tan(),
+            tan_v: (vfov_deg.to_radians() / 2.0).tan(),
+        }
     }
 }
 
@@ -258,7 +274,12 @@ struct Boxes {
 
 impl Boxes {
     fn new(boxes: impl IntoIterator<Item = ([f32; 3], [f32; 3])>) -> Self {
-        let aabbs: Vec<Aabb> = boxes.into_iter().map(|(c, h)| Aabb::new(Vector::from(c) - Vector::from(h), Vector::from(c) + Vector::from(h))).collect();
+        let aabbs: Vec<Aabb> = boxes
+            .into_iter()
+            .map(|(c, h)| {
+                Aabb::new(Vector::from(c) - Vector::from(h), Vector::from(c) + Vector::from(h))
+            })
+            .collect();
         Self { bvh: Bvh::from_leaves(BvhBuildStrategy::Binned, &aabbs), aabbs }
     }
 
@@ -274,7 +295,9 @@ impl Boxes {
         if self.aabbs.is_empty() {
             return None;
         }
-        self.bvh.cast_ray(ray, best, |i, best| self.aabbs[i as usize].cast_local_ray(ray, best, true)).map(|(_, t)| t)
+        self.bvh
+            .cast_ray(ray, best, |i, best| self.aabbs[i as usize].cast_local_ray(ray, best, true))
+            .map(|(_, t)| t)
     }
 }
 
@@ -286,7 +309,8 @@ impl TerrainRays {
 
     /// The curriculum grid: obstacles, floor and the ground `pit_depth` below.
     pub fn from_terrain(t: &Terrain) -> Self {
-        let obstacles = Boxes::new(t.tiles.iter().flat_map(|x| &x.boxes).map(|b| (b.center, b.half)));
+        let obstacles =
+            Boxes::new(t.tiles.iter().flat_map(|x| &x.boxes).map(|b| (b.center, b.half)));
         let slabs = Boxes::new(t.tiles.iter().flat_map(|x| &x.floor).map(|b| (b.center, b.half)));
         Self { obstacles, floor: Some((t.clone(), slabs)), ground_z: -t.cfg.pit_depth }
     }
@@ -314,7 +338,11 @@ impl TerrainRays {
     fn cast_floor(&self, ray: &Ray, max: f32) -> (f32, bool, bool) {
         let (o, d) = (ray.origin, ray.dir);
         let (mut best, mut hit) = (max, false);
-        let ground = if d.z < 0.0 { Some(((self.ground_z - o.z) / d.z).max(0.0)) } else { (o.z <= self.ground_z).then_some(0.0) };
+        let ground = if d.z < 0.0 {
+            Some(((self.ground_z - o.z) / d.z).max(0.0))
+        } else {
+            (o.z <= self.ground_z).then_some(0.0)
+        };
         if let Some(t) = ground.filter(|&t| t <= best) {
             (best, hit) = (t, true);
         }
@@ -348,7 +376,8 @@ impl TerrainRays {
     pub fn cast_bundle(&self, rays: &Rays, max: f32, out: &mut [f32]) {
         let n = rays.len();
         assert_eq!(n, out.len(), "one output per ray");
-        let groups: Vec<Aabb> = (0..n).step_by(GROUP).map(|g| rays.segments_aabb(g..(g + GROUP).min(n), max)).collect();
+        let groups: Vec<Aabb> =
+            (0..n).step_by(GROUP).map(|g| rays.segments_aabb(g..(g + GROUP).min(n), max)).collect();
         let whole = groups.iter().fold(Aabb::new_invalid(), |a, b| a.merged(b));
         let mut coarse = self.obstacles.meeting(&whole);
         if let Some((_, slabs)) = &self.floor {
@@ -487,7 +516,9 @@ impl RayScene<'_> {
     pub fn cast_bundle(&self, rays: &Rays, max: f32, out: &mut [f32]) {
         match self {
             RayScene::Terrain(t) => t.cast_bundle(rays, max, out),
-            RayScene::Pipeline(_) => out.iter_mut().enumerate().for_each(|(i, o)| *o = self.cast(&rays.get(i), max)),
+            RayScene::Pipeline(_) => {
+                out.iter_mut().enumerate().for_each(|(i, o)| *o = self.cast(&rays.get(i), max))
+            }
         }
     }
 }
@@ -587,7 +618,11 @@ pub fn foot_depth(qp: &RayScene, feet: &[Vector; 4], yaw: f32, cfg: &FootConfig,
     for p in feet {
         for a in 0..g {
             for b in 0..g {
-                let off = h * Vector::new((a as f32 - half) * cfg.spacing, (b as f32 - half) * cfg.spacing, 0.0);
+                let off = h * Vector::new(
+                    (a as f32 - half) * cfg.spacing,
+                    (b as f32 - half) * cfg.spacing,
+                    0.0,
+                );
                 rays.push(*p + off, -Vector::Z);
             }
         }
@@ -627,7 +662,10 @@ pub fn apply_noise(img: &mut [f32], h: usize, w: usize, cfg: &DepthConfig, rng: 
         }
     }
     // Dropouts: the gaps between them are geometric, so only the dropped pixels cost a draw.
-    if let Some(gap) = (cfg.dropout_prob > 0.0).then(|| Geometric::new(cfg.dropout_prob.min(1.0) as f64).ok()).flatten() {
+    if let Some(gap) = (cfg.dropout_prob > 0.0)
+        .then(|| Geometric::new(cfg.dropout_prob.min(1.0) as f64).ok())
+        .flatten()
+    {
         let mut k = gap.sample(&mut px);
         while let Some(x) = usize::try_from(k).ok().and_then(|k| img.get_mut(k)) {
             *x = 0.0;
@@ -663,10 +701,20 @@ impl CameraRig {
     /// Draws this episode's camera: the blind and offset variants, and with `randomise` the
     /// domain-randomised pose and FOV.
     pub fn sample(cfg: &DepthConfig, randomise: bool, rng: &mut StdRng) -> Self {
-        let j = |rng: &mut StdRng, a: f32| if randomise && a > 0.0 { rng.random_range(-a..=a) } else { 0.0 };
+        let j = |rng: &mut StdRng, a: f32| {
+            if randomise && a > 0.0 { rng.random_range(-a..=a) } else { 0.0 }
+        };
         let blind = rng.random::<f32>() < cfg.blind_prob;
-        let z_offset = if rng.random::<f32>() < cfg.z_offset_prob { rng.random_range(0.0..=cfg.z_offset_max) } else { 0.0 };
-        let pos = Vector::new(cfg.pos[0] + j(rng, cfg.rand_pos), cfg.pos[1] + j(rng, cfg.rand_pos), cfg.pos[2] + j(rng, cfg.rand_pos) + z_offset);
+        let z_offset = if rng.random::<f32>() < cfg.z_offset_prob {
+            rng.random_range(0.0..=cfg.z_offset_max)
+        } else {
+            0.0
+        };
+        let pos = Vector::new(
+            cfg.pos[0] + j(rng, cfg.rand_pos),
+            cfg.pos[1] + j(rng, cfg.rand_pos),
+            cfg.pos[2] + j(rng, cfg.rand_pos) + z_offset,
+        );
         let pitch = (cfg.pitch_deg + j(rng, cfg.rand_pitch_deg)).to_radians();
         let [lo, hi] = cfg.rand_hfov_deg;
         let hfov = if randomise && hi > lo { rng.random_range(lo..=hi) } else { cfg.hfov_deg };
@@ -698,7 +746,15 @@ impl CameraRig {
 
     /// Takes a frame at time `now` from base pose `base` (rendered, then noised or blinded).
     /// `id` names the frame (unique per actor) so a chunk can pool repeated frames.
-    pub fn capture(&mut self, qp: &RayScene, base: Pose, now: f64, id: u64, cfg: &DepthConfig, rng: &mut StdRng) {
+    pub fn capture(
+        &mut self,
+        qp: &RayScene,
+        base: Pose,
+        now: f64,
+        id: u64,
+        cfg: &DepthConfig,
+        rng: &mut StdRng,
+    ) {
         let mut img = vec![0.0; self.pinhole.height * self.pinhole.width];
         render_depth(qp, base * self.mount, &self.pinhole, cfg.far, &mut img);
         if self.blind {
@@ -749,9 +805,16 @@ mod tests {
     fn scene_at(ground_z: f32, boxes: Boxes) -> PhysicsWorld {
         let mut w = PhysicsWorld::new();
         let g = w.insert_body(RigidBodyBuilder::fixed());
-        w.insert_collider(ColliderBuilder::new(SharedShape::halfspace(Vector::Z)).translation(Vector::new(0.0, 0.0, ground_z)), Some(g));
+        w.insert_collider(
+            ColliderBuilder::new(SharedShape::halfspace(Vector::Z))
+                .translation(Vector::new(0.0, 0.0, ground_z)),
+            Some(g),
+        );
         for (c, h) in boxes {
-            w.insert_collider(ColliderBuilder::cuboid(h[0], h[1], h[2]).translation(Vector::from(*c)), Some(g));
+            w.insert_collider(
+                ColliderBuilder::cuboid(h[0], h[1], h[2]).translation(Vector::from(*c)),
+                Some(g),
+            );
         }
         w.detect_collisions(&(), &());
         w
@@ -771,22 +834,47 @@ mod tests {
         let cam = Pinhole::from_fov(24, 32, 87.0, 58.0);
         let images = each_backend(0.0, wall, |qp| {
             let mut img = vec![0.0; 24 * 32];
-            render_depth(qp, Pose::from_translation(Vector::new(0.0, 0.0, 1.0)), &cam, 4.0, &mut img);
+            render_depth(
+                qp,
+                Pose::from_translation(Vector::new(0.0, 0.0, 1.0)),
+                &cam,
+                4.0,
+                &mut img,
+            );
             // The four centre pixels straddle the axis: all at the wall's depth (a plane
             // normal to the optical axis has one depth everywhere).
             for (i, j) in [(11, 15), (11, 16), (12, 15), (12, 16)] {
-                assert!((img[i * 32 + j] - 1.5).abs() < 1e-4, "pixel ({i},{j}) = {}", img[i * 32 + j]);
+                assert!(
+                    (img[i * 32 + j] - 1.5).abs() < 1e-4,
+                    "pixel ({i},{j}) = {}",
+                    img[i * 32 + j]
+                );
             }
-            assert!(img.iter().all(|&d| (d - 1.5).abs() < 1e-3), "a fronto-parallel wall fills the view at one depth");
+            assert!(
+                img.iter().all(|&d| (d - 1.5).abs() < 1e-3),
+                "a fronto-parallel wall fills the view at one depth"
+            );
             // Out of range is clipped to far.
             let mut far = vec![0.0; 24 * 32];
-            render_depth(qp, Pose::from_translation(Vector::new(-10.0, 0.0, 1.0)), &cam, 4.0, &mut far);
+            render_depth(
+                qp,
+                Pose::from_translation(Vector::new(-10.0, 0.0, 1.0)),
+                &cam,
+                4.0,
+                &mut far,
+            );
             assert!(far[12 * 32 + 16] == 4.0);
             // Pitched down 26 deg from 0.3 m up: lower rows see the ground nearer.
-            let pitched = Pose::from_parts(Vector::new(-5.0, 0.0, 0.3), Rotation::from_rotation_y(26f32.to_radians()));
+            let pitched = Pose::from_parts(
+                Vector::new(-5.0, 0.0, 0.3),
+                Rotation::from_rotation_y(26f32.to_radians()),
+            );
             let mut ground = vec![0.0; 24 * 32];
             render_depth(qp, pitched, &cam, 4.0, &mut ground);
-            assert!(ground[23 * 32 + 16] < ground[12 * 32 + 16], "lower rows are nearer on flat ground");
+            assert!(
+                ground[23 * 32 + 16] < ground[12 * 32 + 16],
+                "lower rows are nearer on flat ground"
+            );
             ground
         });
         let diff = images[0].iter().zip(&images[1]).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
@@ -810,25 +898,44 @@ mod tests {
         for (under, clear) in under.iter().zip(&clear) {
             let up = face(under, 1);
             let centre = up[(n / 2) * n + n / 2];
-            assert!((centre - 0.2).abs() < 1e-3, "the overhang underside is 0.2 m above the base: {centre}");
+            assert!(
+                (centre - 0.2).abs() < 1e-3,
+                "the overhang underside is 0.2 m above the base: {centre}"
+            );
             assert!(face(clear, 1).iter().all(|&d| d == cfg.range), "nothing above in the open");
             assert_eq!(face(under, 2), face(clear, 2), "the down face does not see the overhang");
-            assert!(face(under, 2).iter().all(|&d| (d - 0.3).abs() < 1e-3), "flat ground at 0.3 m below: {:?}", &face(under, 2)[..4]);
+            assert!(
+                face(under, 2).iter().all(|&d| (d - 0.3).abs() < 1e-3),
+                "flat ground at 0.3 m below: {:?}",
+                &face(under, 2)[..4]
+            );
         }
 
         // A gap: the floor is a slab with a hole between x = 0.2 and x = 1.0; the ground
         // half-space is 1.2 m down.
         let fc = FootConfig::default();
-        let feet = [Vector::new(0.0, 0.1, 0.022), Vector::new(0.0, -0.1, 0.022), Vector::new(0.6, 0.1, 0.022), Vector::new(-0.4, -0.1, 0.022)];
-        let slabs: Boxes = &[([-2.4, 0.0, -0.6], [2.6, 2.0, 0.6]), ([3.0, 0.0, -0.6], [2.0, 2.0, 0.6])];
+        let feet = [
+            Vector::new(0.0, 0.1, 0.022),
+            Vector::new(0.0, -0.1, 0.022),
+            Vector::new(0.6, 0.1, 0.022),
+            Vector::new(-0.4, -0.1, 0.022),
+        ];
+        let slabs: Boxes =
+            &[([-2.4, 0.0, -0.6], [2.6, 2.0, 0.6]), ([3.0, 0.0, -0.6], [2.0, 2.0, 0.6])];
         for fd in each_backend(-1.2, slabs, |qp| {
             let mut fd = vec![0.0; fc.len()];
             foot_depth(qp, &feet, 0.0, &fc, &mut fd);
             fd
         }) {
             let per = fc.grid * fc.grid;
-            assert!(fd[2 * per..3 * per].iter().all(|&d| d == fc.range), "foot over the gap sees nothing within range");
-            assert!(fd[3 * per..4 * per].iter().all(|&d| (d - 0.022).abs() < 1e-4), "foot on the floor");
+            assert!(
+                fd[2 * per..3 * per].iter().all(|&d| d == fc.range),
+                "foot over the gap sees nothing within range"
+            );
+            assert!(
+                fd[3 * per..4 * per].iter().all(|&d| (d - 0.022).abs() < 1e-4),
+                "foot on the floor"
+            );
             // A foot 0.2 m short of the edge: its whole grid (±0.08 m) is still on the floor.
             assert!(fd[..per].iter().all(|&d| (d - 0.022).abs() < 1e-4));
         }
@@ -838,7 +945,8 @@ mod tests {
     fn noise_and_blind_change_the_image_as_specified_and_stay_finite() {
         let cfg = DepthConfig::default();
         let (h, w) = (24, 32);
-        let clean: Vec<f32> = (0..h * w).map(|k| 0.05 + 1.95 * (k as f32 / (h * w) as f32)).collect();
+        let clean: Vec<f32> =
+            (0..h * w).map(|k| 0.05 + 1.95 * (k as f32 / (h * w) as f32)).collect();
         let mut rng = StdRng::seed_from_u64(3);
         let mut diffs = Vec::new();
         for _ in 0..200 {
@@ -849,26 +957,34 @@ mod tests {
         }
         // What the scene puts too near for stereo reads 0 (unless an occlusion block covers
         // it, so here without blocks); an occluder that near reads 0 too.
-        for cfg in [DepthConfig { block_prob: 0.0, ..cfg.clone() }, DepthConfig { block_prob: 1.0, far: cfg.near * 1.5, ..cfg.clone() }] {
+        for cfg in [
+            DepthConfig { block_prob: 0.0, ..cfg.clone() },
+            DepthConfig { block_prob: 1.0, far: cfg.near * 1.5, ..cfg.clone() },
+        ] {
             for _ in 0..50 {
                 let mut img = clean.clone();
                 apply_noise(&mut img, h, w, &cfg, &mut rng);
                 for (&a, &b) in img.iter().zip(&clean) {
-                    assert!(b >= cfg.near || a == 0.0 || (cfg.block_prob > 0.0 && a >= cfg.near), "too near for stereo is invalid: {b} read as {a}");
+                    assert!(
+                        b >= cfg.near || a == 0.0 || (cfg.block_prob > 0.0 && a >= cfg.near),
+                        "too near for stereo is invalid: {b} read as {a}"
+                    );
                 }
             }
         }
         // Depth-dependent noise: far pixels scatter more than near ones (blocks and dropouts
         // aside, which the median absolute error ignores).
         let mad = |lo: usize, hi: usize| {
-            let mut v: Vec<f32> = diffs.iter().filter(|(k, _)| (lo..hi).contains(k)).map(|(_, d)| d.abs()).collect();
+            let mut v: Vec<f32> =
+                diffs.iter().filter(|(k, _)| (lo..hi).contains(k)).map(|(_, d)| d.abs()).collect();
             v.sort_by(f32::total_cmp);
             v[v.len() / 2]
         };
         let (near, far) = (mad(100, 200), mad(h * w - 150, h * w - 50));
         assert!(far > 2.0 * near, "noise grows with depth: near {near}, far {far}");
         // Blocks and dropouts show up over many frames.
-        let zeros = diffs.iter().filter(|(k, d)| clean[*k] > cfg.near && (clean[*k] + d) == 0.0).count();
+        let zeros =
+            diffs.iter().filter(|(k, d)| clean[*k] > cfg.near && (clean[*k] + d) == 0.0).count();
         assert!(zeros > 0, "dropouts happen");
         let mut img = clean.clone();
         blind(&mut img, &cfg, &mut rng);
@@ -876,7 +992,14 @@ mod tests {
         let mean = img.iter().sum::<f32>() / img.len() as f32;
         assert!(mean < cfg.blind_max, "blind reads near objects everywhere");
         // Off: the clean image passes through.
-        let quiet = DepthConfig { near: 0.0, near_std: 0.0, far_std: 0.0, block_prob: 0.0, dropout_prob: 0.0, ..cfg };
+        let quiet = DepthConfig {
+            near: 0.0,
+            near_std: 0.0,
+            far_std: 0.0,
+            block_prob: 0.0,
+            dropout_prob: 0.0,
+            ..cfg
+        };
         let mut img = clean.clone();
         apply_noise(&mut img, h, w, &quiet, &mut rng);
         assert_eq!(img, clean);

@@ -9,8 +9,8 @@
 //! rapier's force-based motors ("motor" drive). No globals.
 use crate::robot::{RobotModel, Shape};
 use gallop_proto::obs_spec::NUM_JOINTS;
-use rapier3d::prelude::*;
 use rapier3d::math::{Pose, Rotation, Vector};
+use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 
 /// `[sim]`: physics settings.
@@ -85,7 +85,25 @@ pub struct SimConfig {
 
 impl Default for SimConfig {
     fn default() -> Self {
-        Self { dt: 0.0025, decimation: 8, kp: 30.0, kd: 1.0, solver_iterations: 1, friction: 1.0, spacing: 3.0, urdf: String::new(), cylinders_as_capsules: true, ccd: false, drive: "pd".into(), prediction_distance: 0.005, contact_recycling: false, pgs_iterations: 2, ground_contact_hz: 60.0, stabilization_iterations: 1, warmstart_joints: false }
+        Self {
+            dt: 0.0025,
+            decimation: 8,
+            kp: 30.0,
+            kd: 1.0,
+            solver_iterations: 1,
+            friction: 1.0,
+            spacing: 3.0,
+            urdf: String::new(),
+            cylinders_as_capsules: true,
+            ccd: false,
+            drive: "pd".into(),
+            prediction_distance: 0.005,
+            contact_recycling: false,
+            pgs_iterations: 2,
+            ground_contact_hz: 60.0,
+            stabilization_iterations: 1,
+            warmstart_joints: false,
+        }
     }
 }
 
@@ -182,10 +200,14 @@ const GROUP_GROUND: Group = Group::GROUP_2;
 fn collider_for(shape: &Shape, pose: Pose, capsules: bool) -> ColliderBuilder {
     match *shape {
         Shape::Box(s) => ColliderBuilder::cuboid(s.x / 2.0, s.y / 2.0, s.z / 2.0).position(pose),
-        Shape::Cylinder { radius, length } if capsules => ColliderBuilder::capsule_z((length / 2.0 - radius).max(0.0), radius).position(pose),
+        Shape::Cylinder { radius, length } if capsules => {
+            ColliderBuilder::capsule_z((length / 2.0 - radius).max(0.0), radius).position(pose)
+        }
         // rapier cylinders run along local y, URDF ones along z: turn y onto z.
         Shape::Cylinder { radius, length } => ColliderBuilder::cylinder(length / 2.0, radius)
-            .position(pose * Pose::from_rotation(Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2))),
+            .position(
+                pose * Pose::from_rotation(Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2)),
+            ),
         Shape::Sphere(r) => ColliderBuilder::ball(r).position(pose),
     }
 }
@@ -203,40 +225,78 @@ impl World {
         physics.integration_parameters.normalized_prediction_distance = cfg.prediction_distance;
         physics.integration_parameters.contact_recycling = cfg.contact_recycling;
         physics.integration_parameters.num_internal_pgs_iterations = cfg.pgs_iterations;
-        physics.integration_parameters.static_contact_softness.natural_frequency = cfg.ground_contact_hz;
-        physics.integration_parameters.num_internal_stabilization_iterations = cfg.stabilization_iterations;
+        physics.integration_parameters.static_contact_softness.natural_frequency =
+            cfg.ground_contact_hz;
+        physics.integration_parameters.num_internal_stabilization_iterations =
+            cfg.stabilization_iterations;
         physics.integration_parameters.warmstart_joints = cfg.warmstart_joints;
         let (ground_body, ground) = physics.insert(
             RigidBodyBuilder::fixed(),
             // A half-space: contacts against it are a single support point per shape.
             ColliderBuilder::new(SharedShape::halfspace(Vector::Z))
                 .friction(cfg.friction)
-                .collision_groups(InteractionGroups::new(GROUP_GROUND, GROUP_ROBOT, InteractionTestMode::And)),
+                .collision_groups(InteractionGroups::new(
+                    GROUP_GROUND,
+                    GROUP_ROBOT,
+                    InteractionTestMode::And,
+                )),
         );
         // Resolve the 13-body tree: torso, then per actuated joint its child link (with any
         // fixed-joint children merged in).
-        let actuated: Vec<usize> = (0..model.joints.len()).filter(|&j| model.joints[j].axis.is_some()).collect();
+        let actuated: Vec<usize> =
+            (0..model.joints.len()).filter(|&j| model.joints[j].axis.is_some()).collect();
         assert_eq!(actuated.len(), NUM_JOINTS, "the robot must have 12 actuated joints");
         let root = 0usize;
         let body_of_link = |link: usize| -> usize {
-            if link == root { 0 } else { 1 + actuated.iter().position(|&j| model.joints[j].child == link).expect("link is a joint child") }
+            if link == root {
+                0
+            } else {
+                1 + actuated
+                    .iter()
+                    .position(|&j| model.joints[j].child == link)
+                    .expect("link is a joint child")
+            }
         };
         let joints: Vec<JointSpec> = actuated
             .iter()
             .map(|&j| {
                 let jt = &model.joints[j];
-                JointSpec { parent: body_of_link(jt.parent), origin: jt.origin, axis: jt.axis.unwrap(), lower: jt.lower, upper: jt.upper, effort: jt.effort }
+                JointSpec {
+                    parent: body_of_link(jt.parent),
+                    origin: jt.origin,
+                    axis: jt.axis.unwrap(),
+                    lower: jt.lower,
+                    upper: jt.upper,
+                    effort: jt.effort,
+                }
             })
             .collect();
         let torso_mprops = Self::merged_mass(model, 0);
         let side = (num_robots as f32).sqrt().ceil() as usize;
         let mut robots = Vec::with_capacity(num_robots);
         for r in 0..num_robots {
-            let origin = Vector::new((r % side) as f32 * cfg.spacing, (r / side) as f32 * cfg.spacing, 0.0);
+            let origin =
+                Vector::new((r % side) as f32 * cfg.spacing, (r / side) as f32 * cfg.spacing, 0.0);
             robots.push(Self::add_robot(&mut physics, model, &actuated, &joints, origin, cfg));
         }
-        let drive = Drive { q_des: [0.0; NUM_JOINTS], dq_des: [0.0; NUM_JOINTS], tau_ff: [0.0; NUM_JOINTS], kp: [cfg.kp; NUM_JOINTS], kd: [cfg.kd; NUM_JOINTS], strength: 1.0 };
-        Self { physics, robots, ground, ground_body, joints, cfg: cfg.clone(), targets: vec![drive; num_robots], torso_mprops }
+        let drive = Drive {
+            q_des: [0.0; NUM_JOINTS],
+            dq_des: [0.0; NUM_JOINTS],
+            tau_ff: [0.0; NUM_JOINTS],
+            kp: [cfg.kp; NUM_JOINTS],
+            kd: [cfg.kd; NUM_JOINTS],
+            strength: 1.0,
+        };
+        Self {
+            physics,
+            robots,
+            ground,
+            ground_body,
+            joints,
+            cfg: cfg.clone(),
+            targets: vec![drive; num_robots],
+            torso_mprops,
+        }
     }
 
     /// Mass properties of link `li` with its fixed-joint children merged in.
@@ -245,20 +305,33 @@ impl World {
         let mut mprops = MassProperties::new(link.com, link.mass, link.inertia);
         for fj in model.joints.iter().filter(|j| j.axis.is_none() && j.parent == li) {
             let f = &model.links[fj.child];
-            mprops += MassProperties::new(f.com, f.mass, f.inertia).transform_by(&Pose::from_parts(fj.origin, fj.origin_rot));
+            mprops += MassProperties::new(f.com, f.mass, f.inertia)
+                .transform_by(&Pose::from_parts(fj.origin, fj.origin_rot));
         }
         mprops
     }
 
-    fn add_robot(physics: &mut PhysicsWorld, model: &RobotModel, actuated: &[usize], joints: &[JointSpec], origin: Vector, cfg: &SimConfig) -> RobotHandles {
+    fn add_robot(
+        physics: &mut PhysicsWorld,
+        model: &RobotModel,
+        actuated: &[usize],
+        joints: &[JointSpec],
+        origin: Vector,
+        cfg: &SimConfig,
+    ) -> RobotHandles {
         let groups = InteractionGroups::new(GROUP_ROBOT, GROUP_GROUND, InteractionTestMode::And);
         let mut bodies = Vec::with_capacity(NUM_BODIES);
         let (mut feet, mut torso, mut limbs) = (Vec::new(), Vec::new(), Vec::new());
-        let links: Vec<usize> = std::iter::once(0).chain(actuated.iter().map(|&j| model.joints[j].child)).collect();
+        let links: Vec<usize> =
+            std::iter::once(0).chain(actuated.iter().map(|&j| model.joints[j].child)).collect();
         for (b, &li) in links.iter().enumerate() {
             let link = &model.links[li];
             let mprops = Self::merged_mass(model, li);
-            let mut geoms: Vec<(Pose, &Shape, bool)> = link.geoms.iter().map(|g| (Pose::from_parts(g.xyz, g.rot), &g.shape, false)).collect();
+            let mut geoms: Vec<(Pose, &Shape, bool)> = link
+                .geoms
+                .iter()
+                .map(|g| (Pose::from_parts(g.xyz, g.rot), &g.shape, false))
+                .collect();
             for fj in model.joints.iter().filter(|j| j.axis.is_none() && j.parent == li) {
                 let f = &model.links[fj.child];
                 let at = Pose::from_parts(fj.origin, fj.origin_rot);
@@ -272,7 +345,10 @@ impl World {
                 .can_sleep(false);
             let h = physics.insert_body(rb);
             for (pose, shape, is_foot) in geoms {
-                let c = collider_for(shape, pose, cfg.cylinders_as_capsules).density(0.0).friction(cfg.friction).collision_groups(groups);
+                let c = collider_for(shape, pose, cfg.cylinders_as_capsules)
+                    .density(0.0)
+                    .friction(cfg.friction)
+                    .collision_groups(groups);
                 let ch = physics.insert_collider(c, Some(h));
                 if is_foot {
                     feet.push(ch);
@@ -292,7 +368,10 @@ impl World {
                 .limits([spec.lower, spec.upper])
                 .contacts_enabled(false);
             if cfg.drive == "motor" {
-                joint = joint.motor_model(MotorModel::ForceBased).motor_position(0.0, cfg.kp, cfg.kd).motor_max_force(spec.effort);
+                joint = joint
+                    .motor_model(MotorModel::ForceBased)
+                    .motor_position(0.0, cfg.kp, cfg.kd)
+                    .motor_max_force(spec.effort);
             }
             jh.push(physics.insert_impulse_joint(bodies[spec.parent], bodies[j + 1], joint));
         }
@@ -307,14 +386,31 @@ impl World {
     }
 
     /// Sets every joint's PD target (and gains) of robot `r`.
-    pub fn set_targets(&mut self, r: usize, q_des: &[f32; NUM_JOINTS], kp: &[f32; NUM_JOINTS], kd: &[f32; NUM_JOINTS], strength: f32) {
+    pub fn set_targets(
+        &mut self,
+        r: usize,
+        q_des: &[f32; NUM_JOINTS],
+        kp: &[f32; NUM_JOINTS],
+        kd: &[f32; NUM_JOINTS],
+        strength: f32,
+    ) {
         self.set_command(r, q_des, &[0.0; NUM_JOINTS], &[0.0; NUM_JOINTS], kp, kd, strength);
     }
 
     /// The Lite3 drive's full law for robot `r`: τ = kp (q* - q) + kd (q̇* - q̇) + τ_ff.
     #[allow(clippy::too_many_arguments)]
-    pub fn set_command(&mut self, r: usize, q_des: &[f32; NUM_JOINTS], dq_des: &[f32; NUM_JOINTS], tau_ff: &[f32; NUM_JOINTS], kp: &[f32; NUM_JOINTS], kd: &[f32; NUM_JOINTS], strength: f32) {
-        self.targets[r] = Drive { q_des: *q_des, dq_des: *dq_des, tau_ff: *tau_ff, kp: *kp, kd: *kd, strength };
+    pub fn set_command(
+        &mut self,
+        r: usize,
+        q_des: &[f32; NUM_JOINTS],
+        dq_des: &[f32; NUM_JOINTS],
+        tau_ff: &[f32; NUM_JOINTS],
+        kp: &[f32; NUM_JOINTS],
+        kd: &[f32; NUM_JOINTS],
+        strength: f32,
+    ) {
+        self.targets[r] =
+            Drive { q_des: *q_des, dq_des: *dq_des, tau_ff: *tau_ff, kp: *kp, kd: *kd, strength };
         if self.cfg.drive != "motor" {
             return;
         }
@@ -344,11 +440,17 @@ impl World {
     }
 
     /// The torques the PD drive gives robot `r` at joint angles `q` and velocities `dq`.
-    pub fn pd_torques_at(&self, r: usize, q: &[f32; NUM_JOINTS], dq: &[f32; NUM_JOINTS]) -> [f32; NUM_JOINTS] {
+    pub fn pd_torques_at(
+        &self,
+        r: usize,
+        q: &[f32; NUM_JOINTS],
+        dq: &[f32; NUM_JOINTS],
+    ) -> [f32; NUM_JOINTS] {
         let d = &self.targets[r];
         std::array::from_fn(|j| {
             let lim = self.joints[j].effort * d.strength;
-            (d.kp[j] * (d.q_des[j] - q[j]) + d.kd[j] * (d.dq_des[j] - dq[j]) + d.tau_ff[j]).clamp(-lim, lim)
+            (d.kp[j] * (d.q_des[j] - q[j]) + d.kd[j] * (d.dq_des[j] - dq[j]) + d.tau_ff[j])
+                .clamp(-lim, lim)
         })
     }
 
@@ -390,11 +492,26 @@ impl World {
         let h = &self.robots[r];
         let torso = &rb[h.bodies[0]];
         let (q, dq) = self.joint_state(r);
-        RobotState { pos: torso.translation(), rot: *torso.rotation(), linvel: torso.linvel(), angvel: torso.angvel(), q, dq }
+        RobotState {
+            pos: torso.translation(),
+            rot: *torso.rotation(),
+            linvel: torso.linvel(),
+            angvel: torso.angvel(),
+            q,
+            dq,
+        }
     }
 
     /// Places robot `r` with base pose (`pos`, `rot`), joint angles `q`, and base velocities.
-    pub fn teleport(&mut self, r: usize, pos: Vector, rot: Rotation, q: &[f32; NUM_JOINTS], linvel: Vector, angvel: Vector) {
+    pub fn teleport(
+        &mut self,
+        r: usize,
+        pos: Vector,
+        rot: Rotation,
+        q: &[f32; NUM_JOINTS],
+        linvel: Vector,
+        angvel: Vector,
+    ) {
         let poses = self.forward_kinematics(Pose::from_parts(pos, rot), q);
         let h = self.robots[r].bodies;
         for (b, pose) in poses.iter().enumerate() {
@@ -413,7 +530,8 @@ impl World {
         for j in 0..NUM_JOINTS {
             let spec = &self.joints[j];
             let parent = poses[spec.parent];
-            poses[j + 1] = parent * Pose::from_parts(spec.origin, Rotation::from_axis_angle(spec.axis, q[j]));
+            poses[j + 1] =
+                parent * Pose::from_parts(spec.origin, Rotation::from_axis_angle(spec.axis, q[j]));
         }
         poses
     }
@@ -423,7 +541,11 @@ impl World {
         let c = ColliderBuilder::cuboid(half[0], half[1], half[2])
             .translation(Vector::from(center))
             .friction(self.cfg.friction)
-            .collision_groups(InteractionGroups::new(GROUP_GROUND, GROUP_ROBOT, InteractionTestMode::And));
+            .collision_groups(InteractionGroups::new(
+                GROUP_GROUND,
+                GROUP_ROBOT,
+                InteractionTestMode::And,
+            ));
         self.physics.insert_collider(c, Some(self.ground_body))
     }
 
@@ -528,9 +650,17 @@ fn atan2_half_plane(y: f32, x: f32) -> f32 {
     }
     let t = (y / x).abs();
     // Reduce to |t| <= tan(pi/8): atan t = pi/2 - atan(1/t) = pi/4 + atan((t - 1)/(t + 1)).
-    let (base, t) = if t > 2.414_213_6 { (FRAC_PI_2, -1.0 / t) } else if t > 0.414_213_57 { (FRAC_PI_4, (t - 1.0) / (t + 1.0)) } else { (0.0, t) };
+    let (base, t) = if t > 2.414_213_6 {
+        (FRAC_PI_2, -1.0 / t)
+    } else if t > 0.414_213_57 {
+        (FRAC_PI_4, (t - 1.0) / (t + 1.0))
+    } else {
+        (0.0, t)
+    };
     let z = t * t;
-    let p = (((8.053_744_5e-2 * z - 1.387_768_6e-1) * z + 1.997_771_1e-1) * z - 3.333_295e-1) * z * t + t;
+    let p =
+        (((8.053_744_5e-2 * z - 1.387_768_6e-1) * z + 1.997_771_1e-1) * z - 3.333_295e-1) * z * t
+            + t;
     (base + p).copysign(y)
 }
 
@@ -539,7 +669,8 @@ mod tests {
     use super::*;
 
     /// The Lite3's default joint pose, every leg at (HipX 0, HipY -0.65, Knee 1.3).
-    const STAND: [f32; NUM_JOINTS] = [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
+    const STAND: [f32; NUM_JOINTS] =
+        [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
 
     #[test]
     fn atan2_half_plane_matches_libm() {
@@ -561,24 +692,59 @@ mod tests {
 
     #[test]
     fn the_solver_keys_reach_rapier() {
-        let cfg = SimConfig { solver_iterations: 3, pgs_iterations: 3, ground_contact_hz: 90.0, stabilization_iterations: 0, warmstart_joints: true, ..SimConfig::default() };
+        let cfg = SimConfig {
+            solver_iterations: 3,
+            pgs_iterations: 3,
+            ground_contact_hz: 90.0,
+            stabilization_iterations: 0,
+            warmstart_joints: true,
+            ..SimConfig::default()
+        };
         let p = &World::new(&RobotModel::lite3(), 1, &cfg).physics.integration_parameters;
-        assert_eq!((p.num_solver_iterations, p.num_internal_pgs_iterations, p.num_internal_stabilization_iterations), (3, 3, 0));
+        assert_eq!(
+            (
+                p.num_solver_iterations,
+                p.num_internal_pgs_iterations,
+                p.num_internal_stabilization_iterations
+            ),
+            (3, 3, 0)
+        );
         assert_eq!(p.static_contact_softness.natural_frequency, 90.0);
         assert!(p.warmstart_joints);
         // The defaults are rapier's own for what the presets do not set.
         let d = rapier3d::dynamics::IntegrationParameters::default();
-        let p = &World::new(&RobotModel::lite3(), 1, &SimConfig::default()).physics.integration_parameters;
-        assert_eq!(p.static_contact_softness.natural_frequency, d.static_contact_softness.natural_frequency);
-        assert_eq!((p.num_internal_stabilization_iterations, p.warmstart_joints), (d.num_internal_stabilization_iterations, d.warmstart_joints));
+        let p = &World::new(&RobotModel::lite3(), 1, &SimConfig::default())
+            .physics
+            .integration_parameters;
+        assert_eq!(
+            p.static_contact_softness.natural_frequency,
+            d.static_contact_softness.natural_frequency
+        );
+        assert_eq!(
+            (p.num_internal_stabilization_iterations, p.warmstart_joints),
+            (d.num_internal_stabilization_iterations, d.warmstart_joints)
+        );
     }
 
     #[test]
     fn a_push_adds_its_velocity_to_the_whole_robot() {
         let model = RobotModel::lite3();
         let mut w = World::new(&model, 1, &SimConfig::default());
-        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &STAND, Vector::new(0.2, 0.0, 0.0), Vector::ZERO);
-        let momentum = |w: &World| w.robots[0].bodies.iter().map(|&b| w.physics.bodies[b].linvel() * w.physics.bodies[b].mass()).fold(Vector::ZERO, |a, b| a + b);
+        w.teleport(
+            0,
+            Vector::new(0.0, 0.0, 1.0),
+            Rotation::IDENTITY,
+            &STAND,
+            Vector::new(0.2, 0.0, 0.0),
+            Vector::ZERO,
+        );
+        let momentum = |w: &World| {
+            w.robots[0]
+                .bodies
+                .iter()
+                .map(|&b| w.physics.bodies[b].linvel() * w.physics.bodies[b].mass())
+                .fold(Vector::ZERO, |a, b| a + b)
+        };
         let mass: f32 = w.robots[0].bodies.iter().map(|&b| w.physics.bodies[b].mass()).sum();
         let before = momentum(&w);
         w.push(0, Vector::new(0.0, 0.8, 0.0));
@@ -598,7 +764,14 @@ mod tests {
         let model = RobotModel::lite3();
         let cfg = SimConfig::default();
         let mut w = World::new(&model, 1, &cfg);
-        w.teleport(0, Vector::new(0.0, 0.0, 0.36), Rotation::IDENTITY, &STAND, Vector::ZERO, Vector::ZERO);
+        w.teleport(
+            0,
+            Vector::new(0.0, 0.0, 0.36),
+            Rotation::IDENTITY,
+            &STAND,
+            Vector::ZERO,
+            Vector::ZERO,
+        );
         let s = w.state(0);
         for j in 0..12 {
             assert!((s.q[j] - STAND[j]).abs() < 1e-4, "joint {j}: {} vs {}", s.q[j], STAND[j]);
@@ -614,7 +787,13 @@ mod tests {
         let g = gallop_deploy::obs::gravity_in_body([s.rot.x, s.rot.y, s.rot.z, s.rot.w]);
         assert!(g[2] < -0.95, "tilted: {g:?}");
         for j in 0..12 {
-            assert!((s.q[j] - STAND[j]).abs() < 0.3, "joint {j}: {:?} vs {:?} (z {})", s.q, STAND, s.pos.z);
+            assert!(
+                (s.q[j] - STAND[j]).abs() < 0.3,
+                "joint {j}: {:?} vs {:?} (z {})",
+                s.q,
+                STAND,
+                s.pos.z
+            );
         }
         for f in w.robots[0].feet {
             assert!(w.touches_ground(f));
@@ -628,7 +807,14 @@ mod tests {
     fn a_limb_far_above_the_ground_gets_its_contact_when_the_ground_comes_near() {
         let cfg = SimConfig::default();
         let mut w = World::new(&RobotModel::lite3(), 1, &cfg);
-        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &STAND, Vector::ZERO, Vector::ZERO);
+        w.teleport(
+            0,
+            Vector::new(0.0, 0.0, 1.0),
+            Rotation::IDENTITY,
+            &STAND,
+            Vector::ZERO,
+            Vector::ZERO,
+        );
         w.refresh_queries(); // moves the colliders onto the teleported bodies
         let torso = w.robots[0].torso[0];
         let bottom = w.physics.colliders[torso].compute_aabb().mins.z;
@@ -643,7 +829,11 @@ mod tests {
             // Twice the prediction distance below: still no contact.
             assert!(!touches_at(&mut w, bottom - 2.0 * cfg.prediction_distance));
             // Half of it below: a predicted contact.
-            assert!(touches_at(&mut w, bottom - 0.5 * cfg.prediction_distance), "ground {} m below the torso", 0.5 * cfg.prediction_distance);
+            assert!(
+                touches_at(&mut w, bottom - 0.5 * cfg.prediction_distance),
+                "ground {} m below the torso",
+                0.5 * cfg.prediction_distance
+            );
             assert!(touches_at(&mut w, bottom + 0.01), "torso 1 cm into the ground");
         }
         assert!(!touches_at(&mut w, 0.0), "contact lost when the ground goes back");
@@ -656,10 +846,24 @@ mod tests {
         let cfg = SimConfig::default();
         let mut w = World::new(&RobotModel::lite3(), 1, &cfg);
         let ground_pairs = |w: &World| w.physics.narrow_phase.contact_pairs_with(w.ground).count();
-        w.teleport(0, Vector::new(0.0, 0.0, 1.0), Rotation::IDENTITY, &STAND, Vector::ZERO, Vector::ZERO);
+        w.teleport(
+            0,
+            Vector::new(0.0, 0.0, 1.0),
+            Rotation::IDENTITY,
+            &STAND,
+            Vector::ZERO,
+            Vector::ZERO,
+        );
         w.refresh_queries();
         assert_eq!(ground_pairs(&w), 0, "a robot 1 m up is paired with the ground");
-        w.teleport(0, Vector::new(0.0, 0.0, 0.32), Rotation::IDENTITY, &STAND, Vector::ZERO, Vector::ZERO);
+        w.teleport(
+            0,
+            Vector::new(0.0, 0.0, 0.32),
+            Rotation::IDENTITY,
+            &STAND,
+            Vector::ZERO,
+            Vector::ZERO,
+        );
         w.set_targets(0, &STAND, &[cfg.kp; NUM_JOINTS], &[cfg.kd; NUM_JOINTS], 1.0);
         for _ in 0..200 {
             w.step_physics();
@@ -667,7 +871,10 @@ mod tests {
         let colliders = w.robots[0].torso.len() + w.robots[0].limbs.len() + w.robots[0].feet.len();
         let paired = ground_pairs(&w);
         assert!(w.robots[0].feet.iter().all(|&f| w.touches_ground(f)), "a foot in the air");
-        assert!(paired >= 4 && paired < colliders / 2, "{paired} of {colliders} colliders paired with the ground");
+        assert!(
+            paired >= 4 && paired < colliders / 2,
+            "{paired} of {colliders} colliders paired with the ground"
+        );
         // Moving the plane up to the torso pairs it again, as the broad phase is told.
         let torso = w.robots[0].torso[0];
         w.set_ground_z(w.physics.colliders[torso].compute_aabb().mins.z + 0.01);

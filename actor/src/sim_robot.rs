@@ -10,11 +10,11 @@
 //! (kp 0, kd `damping_kd`). Malformed datagrams are counted and ignored.
 use crate::robot::RobotModel;
 use crate::sim::{SimConfig, World};
-use crate::terrain::{Terrain, TerrainConfig, TERRAIN_TYPES};
+use crate::terrain::{TERRAIN_TYPES, Terrain, TerrainConfig};
+use gallop_deploy::peer::Peer;
 use gallop_deploy::protocol::{self, JointCmd, Message, RobotState};
 use gallop_proto::obs_spec::NUM_JOINTS;
 use rapier3d::math::{Rotation, Vector};
-use gallop_deploy::peer::Peer;
 use std::net::UdpSocket;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -110,7 +110,11 @@ pub fn rpy(r: &Rotation) -> [f32; 3] {
 }
 
 /// Runs the simulated robot until `stop` (or forever); `status` is updated every tick.
-pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status>>) -> std::io::Result<()> {
+pub fn run(
+    cfg: &SimRobotConfig,
+    stop: Arc<AtomicBool>,
+    status: Arc<Mutex<Status>>,
+) -> std::io::Result<()> {
     let sock = UdpSocket::bind(&cfg.listen)?;
     sock.set_nonblocking(true)?;
     let mut state_to = Peer::new(&cfg.state_to)?;
@@ -123,7 +127,10 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
     let mut terrain = None;
     if let Some((kind, d)) = &cfg.terrain {
         if !TERRAIN_TYPES.contains(&kind.as_str()) {
-            return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("terrain {kind:?}: unknown (known: {})", TERRAIN_TYPES.join(", "))));
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!("terrain {kind:?}: unknown (known: {})", TERRAIN_TYPES.join(", ")),
+            ));
         }
         let tc = TerrainConfig::default().one_tile(kind, *d);
         let t = Terrain::build(&tc);
@@ -138,7 +145,14 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
     world.refresh_queries();
     // Lying down at rest: legs folded, belly near the floor.
     let folded: [f32; NUM_JOINTS] = std::array::from_fn(|j| [0.0, -1.2, 2.6][j % 3]);
-    world.teleport(0, spawn + Vector::new(0.0, 0.0, 0.15), Rotation::IDENTITY, &folded, Vector::ZERO, Vector::ZERO);
+    world.teleport(
+        0,
+        spawn + Vector::new(0.0, 0.0, 0.15),
+        Rotation::IDENTITY,
+        &folded,
+        Vector::ZERO,
+        Vector::ZERO,
+    );
     let limits: Vec<f32> = world.joints.iter().map(|j| j.effort).collect();
     let mut mode = Mode::Passive;
     let mut cmd = [JointCmd::default(); NUM_JOINTS];
@@ -195,11 +209,31 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
         let zero = [0.0; NUM_JOINTS];
         match mode {
             Mode::Sdk => {
-                let f = |g: fn(&JointCmd) -> f32| -> [f32; NUM_JOINTS] { std::array::from_fn(|j| if g(&cmd[j]).is_finite() { g(&cmd[j]) } else { 0.0 }) };
-                world.set_command(0, &f(|c| c.position), &f(|c| c.velocity), &f(|c| c.torque), &f(|c| c.kp), &f(|c| c.kd), 1.0);
+                let f = |g: fn(&JointCmd) -> f32| -> [f32; NUM_JOINTS] {
+                    std::array::from_fn(|j| if g(&cmd[j]).is_finite() { g(&cmd[j]) } else { 0.0 })
+                };
+                world.set_command(
+                    0,
+                    &f(|c| c.position),
+                    &f(|c| c.velocity),
+                    &f(|c| c.torque),
+                    &f(|c| c.kp),
+                    &f(|c| c.kd),
+                    1.0,
+                );
             }
-            Mode::Reset => world.set_command(0, &zero, &zero, &zero, &[30.0; NUM_JOINTS], &[1.0; NUM_JOINTS], 1.0),
-            Mode::Passive | Mode::Watchdog => world.set_command(0, &zero, &zero, &zero, &zero, &[cfg.damping_kd; NUM_JOINTS], 1.0),
+            Mode::Reset => world.set_command(
+                0,
+                &zero,
+                &zero,
+                &zero,
+                &[30.0; NUM_JOINTS],
+                &[1.0; NUM_JOINTS],
+                1.0,
+            ),
+            Mode::Passive | Mode::Watchdog => {
+                world.set_command(0, &zero, &zero, &zero, &zero, &[cfg.damping_kd; NUM_JOINTS], 1.0)
+            }
         }
         let tau = world.pd_torques(0);
         world.step_physics();
@@ -209,12 +243,20 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
             let inv = st.rot.inverse();
             let w = inv * st.angvel;
             // Specific force in the body frame, as an accelerometer reads it.
-            let acc = inv * ((st.linvel - prev_v) / (cfg.physics_dt * steps_per_state as f32) + Vector::new(0.0, 0.0, 9.81));
+            let acc = inv
+                * ((st.linvel - prev_v) / (cfg.physics_dt * steps_per_state as f32)
+                    + Vector::new(0.0, 0.0, 9.81));
             prev_v = st.linvel;
             let r = rpy(&st.rot);
             let mut contact = [0.0f64; 12];
             for (k, &c) in world.robots[0].feet.iter().enumerate() {
-                let f: f32 = world.physics.narrow_phase.contact_pairs_with(c).map(|p| p.total_impulse().length()).sum::<f32>() / cfg.physics_dt;
+                let f: f32 = world
+                    .physics
+                    .narrow_phase
+                    .contact_pairs_with(c)
+                    .map(|p| p.total_impulse().length())
+                    .sum::<f32>()
+                    / cfg.physics_dt;
                 contact[3 * k + 2] = f as f64;
             }
             let state = RobotState {
@@ -234,17 +276,37 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
             }
             states += 1;
             let mut s = status.lock().expect("status lock");
-            *s = Status { mode, commands, malformed, states, base_height: st.pos.z - floor, roll_pitch: [r[0], r[1]] };
+            *s = Status {
+                mode,
+                commands,
+                malformed,
+                states,
+                base_height: st.pos.z - floor,
+                roll_pitch: [r[0], r[1]],
+            };
             if last_report.elapsed() >= REPORT_EVERY {
                 last_report = Instant::now();
-                tracing::info!("sim-robot: {:?}, base height {:.3} m, roll {:.1} pitch {:.1} deg, {commands} joint commands", mode, s.base_height, r[0].to_degrees(), r[1].to_degrees());
+                tracing::info!(
+                    "sim-robot: {:?}, base height {:.3} m, roll {:.1} pitch {:.1} deg, {commands} joint commands",
+                    mode,
+                    s.base_height,
+                    r[0].to_degrees(),
+                    r[1].to_degrees()
+                );
             }
         }
         if let Some(to) = depth_to.as_mut().and_then(Peer::addr) {
             let now = step as f64 * cfg.physics_dt as f64;
             if step % frame_every == 1 {
                 frame_id += 1;
-                camera.capture(&crate::sensors::RayScene::Terrain(&rays), world.base_pose(0), now, frame_id, &cfg.depth, &mut cam_rng);
+                camera.capture(
+                    &crate::sensors::RayScene::Terrain(&rays),
+                    world.base_pose(0),
+                    now,
+                    frame_id,
+                    &cfg.depth,
+                    &mut cam_rng,
+                );
             }
             let (id, img) = camera.deliver(now, cfg.depth.latency_s);
             if id != sent_id && id != 0 {
@@ -255,7 +317,16 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
         }
         if let Some(rec) = record.as_mut() {
             let t = step as f64 * cfg.physics_dt as f64;
-            let wrote = record_tick(rec, t, &world, mode, &mut recorded_mode, step.is_multiple_of(record_every).then_some(&cmd), (sent_id != recorded_frame).then(|| camera.delivered()), &cfg.depth);
+            let wrote = record_tick(
+                rec,
+                t,
+                &world,
+                mode,
+                &mut recorded_mode,
+                step.is_multiple_of(record_every).then_some(&cmd),
+                (sent_id != recorded_frame).then(|| camera.delivered()),
+                &cfg.depth,
+            );
             recorded_frame = sent_id;
             if let Err(e) = wrote {
                 tracing::warn!("sim-robot: recording stopped: {e}");
@@ -278,21 +349,46 @@ pub fn run(cfg: &SimRobotConfig, stop: Arc<AtomicBool>, status: Arc<Mutex<Status
     Ok(())
 }
 
-fn start_recording(path: &std::path::Path, cfg: &SimRobotConfig, model: &RobotModel, terrain: Option<&Terrain>, spawn: Vector) -> std::io::Result<gallop_record::Recorder> {
-    let meta = gallop_record::metadata([("source", "sim-robot".into()), ("terrain", format!("{:?}", cfg.terrain))]);
+fn start_recording(
+    path: &std::path::Path,
+    cfg: &SimRobotConfig,
+    model: &RobotModel,
+    terrain: Option<&Terrain>,
+    spawn: Vector,
+) -> std::io::Result<gallop_record::Recorder> {
+    let meta = gallop_record::metadata([
+        ("source", "sim-robot".into()),
+        ("terrain", format!("{:?}", cfg.terrain)),
+    ]);
     let camera = cfg.depth_to.is_some().then(|| crate::record::camera(&cfg.depth));
     let io = |e: gallop_record::RecordError| std::io::Error::other(e.to_string());
-    let mut rec = gallop_record::Recorder::create(path, crate::record::kinematics(model), camera, meta).map_err(io)?;
-    rec.terrain(0.0, crate::record::terrain_boxes(terrain, [spawn.x, spawn.y, spawn.z])).map_err(io)?;
+    let mut rec =
+        gallop_record::Recorder::create(path, crate::record::kinematics(model), camera, meta)
+            .map_err(io)?;
+    rec.terrain(0.0, crate::record::terrain_boxes(terrain, [spawn.x, spawn.y, spawn.z]))
+        .map_err(io)?;
     Ok(rec)
 }
 
 /// One physics step's share of the recording: mode changes always, the robot and its joint
 /// targets when `cmd` is given (50 Hz), a depth frame when one was sent.
 #[allow(clippy::too_many_arguments)]
-fn record_tick(rec: &mut gallop_record::Recorder, t: f64, world: &World, mode: Mode, recorded_mode: &mut Option<Mode>, cmd: Option<&[JointCmd; NUM_JOINTS]>, frame: Option<(u64, &[f32])>, depth: &crate::sensors::DepthConfig) -> Result<(), gallop_record::RecordError> {
+fn record_tick(
+    rec: &mut gallop_record::Recorder,
+    t: f64,
+    world: &World,
+    mode: Mode,
+    recorded_mode: &mut Option<Mode>,
+    cmd: Option<&[JointCmd; NUM_JOINTS]>,
+    frame: Option<(u64, &[f32])>,
+    depth: &crate::sensors::DepthConfig,
+) -> Result<(), gallop_record::RecordError> {
     if *recorded_mode != Some(mode) {
-        let level = if mode == Mode::Watchdog { gallop_record::Level::Warning } else { gallop_record::Level::Info };
+        let level = if mode == Mode::Watchdog {
+            gallop_record::Level::Warning
+        } else {
+            gallop_record::Level::Info
+        };
         rec.log(t, level, "sim-robot", &format!("mode {mode:?}"))?;
         *recorded_mode = Some(mode);
     }
@@ -312,7 +408,14 @@ fn record_tick(rec: &mut gallop_record::Recorder, t: f64, world: &World, mode: M
 
 /// A fresh status.
 pub fn new_status() -> Arc<Mutex<Status>> {
-    Arc::new(Mutex::new(Status { mode: Mode::Passive, commands: 0, malformed: 0, states: 0, base_height: 0.0, roll_pitch: [0.0; 2] }))
+    Arc::new(Mutex::new(Status {
+        mode: Mode::Passive,
+        commands: 0,
+        malformed: 0,
+        states: 0,
+        base_height: 0.0,
+        roll_pitch: [0.0; 2],
+    }))
 }
 
 #[cfg(test)]

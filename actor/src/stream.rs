@@ -49,7 +49,14 @@ pub struct ActorConfig {
 
 impl Default for ActorConfig {
     fn default() -> Self {
-        Self { chunk_steps: 24, num_actors: 2, reconnect_ms: 500, tag: "latest".into(), nice: 10, record_every: 100 }
+        Self {
+            chunk_steps: 24,
+            num_actors: 2,
+            reconnect_ms: 500,
+            tag: "latest".into(),
+            nice: 10,
+            record_every: 100,
+        }
     }
 }
 
@@ -117,17 +124,26 @@ pub fn load_model(sim: &SimConfig) -> Result<RobotModel, RobotError> {
     if sim.urdf.is_empty() {
         Ok(RobotModel::lite3())
     } else {
-        let text = std::fs::read_to_string(&sim.urdf).map_err(|e| RobotError::Invalid { what: format!("{}: {e}", sim.urdf) })?;
+        let text = std::fs::read_to_string(&sim.urdf)
+            .map_err(|e| RobotError::Invalid { what: format!("{}: {e}", sim.urdf) })?;
         RobotModel::from_urdf(&text)
     }
 }
 
-async fn watch_policies(broker: Broker, tag: String, reconnect: Duration, tx: watch::Sender<Option<Arc<PolicySnapshot>>>) {
+async fn watch_policies(
+    broker: Broker,
+    tag: String,
+    reconnect: Duration,
+    tx: watch::Sender<Option<Arc<PolicySnapshot>>>,
+) {
     loop {
         if let Ok(channel) = broker.channel() {
-            let mut client = PolicyFetchClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES);
+            let mut client =
+                PolicyFetchClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES);
             let after = tx.borrow().as_ref().map(|s| s.version).unwrap_or(0);
-            if let Ok(resp) = client.watch(WatchRequest { tag: tag.clone(), after_version: after }).await {
+            if let Ok(resp) =
+                client.watch(WatchRequest { tag: tag.clone(), after_version: after }).await
+            {
                 let mut stream = resp.into_inner();
                 while let Ok(Some(snap)) = stream.message().await {
                     if tx.send(Some(Arc::new(snap))).is_err() {
@@ -149,9 +165,13 @@ pub fn lower_priority(nice: i32) {
     #[cfg(target_os = "linux")]
     if nice != 0 {
         // SAFETY: plain syscalls on the calling thread; no memory is shared with them.
-        let rc = unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, nice) };
+        let rc =
+            unsafe { libc::setpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t, nice) };
         if rc != 0 {
-            tracing::debug!("actor: setpriority({nice}) failed: {}", std::io::Error::last_os_error());
+            tracing::debug!(
+                "actor: setpriority({nice}) failed: {}",
+                std::io::Error::last_os_error()
+            );
         }
     }
     #[cfg(not(target_os = "linux"))]
@@ -162,7 +182,12 @@ pub fn lower_priority(nice: i32) {
 /// stream pulls straight from the rollout's channel (no relay buffer): a chunk leaves the
 /// channel only when tonic can take it, so the rollout, which waits for a free slot before
 /// it collects, runs at most one chunk ahead of what the broker has accepted.
-async fn ingest(broker: Broker, reconnect: Duration, rx: mpsc::Receiver<TrajectoryChunk>, stats: Arc<ActorStats>) {
+async fn ingest(
+    broker: Broker,
+    reconnect: Duration,
+    rx: mpsc::Receiver<TrajectoryChunk>,
+    stats: Arc<ActorStats>,
+) {
     let rx = Arc::new(tokio::sync::Mutex::new(rx));
     let mut first = true;
     loop {
@@ -212,17 +237,31 @@ async fn ingest(broker: Broker, reconnect: Duration, rx: mpsc::Receiver<Trajecto
 
 /// Runs one actor against `broker` (a URL, or a [`Broker`] with token and TLS) until
 /// `shutdown` resolves.
-pub async fn run(broker: impl Into<Broker>, settings: ActorSettings, shutdown: impl Future<Output = ()>) -> Result<(), ActorError> {
+pub async fn run(
+    broker: impl Into<Broker>,
+    settings: ActorSettings,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), ActorError> {
     run_counted(broker, settings, Arc::default(), shutdown).await
 }
 
 /// [`run`], counting into `stats` (the metrics endpoint reads them).
-pub async fn run_counted(broker: impl Into<Broker>, settings: ActorSettings, stats: Arc<ActorStats>, shutdown: impl Future<Output = ()>) -> Result<(), ActorError> {
+pub async fn run_counted(
+    broker: impl Into<Broker>,
+    settings: ActorSettings,
+    stats: Arc<ActorStats>,
+    shutdown: impl Future<Output = ()>,
+) -> Result<(), ActorError> {
     let broker = broker.into();
     let model = load_model(&settings.sim)?;
     let reconnect = Duration::from_millis(settings.actor.reconnect_ms);
     let (policy_tx, mut policy_rx) = watch::channel::<Option<Arc<PolicySnapshot>>>(None);
-    let watcher = tokio::spawn(watch_policies(broker.clone(), settings.actor.tag.clone(), reconnect, policy_tx));
+    let watcher = tokio::spawn(watch_policies(
+        broker.clone(),
+        settings.actor.tag.clone(),
+        reconnect,
+        policy_tx,
+    ));
     // One slot: the rollout reserves it before collecting (see `ingest`).
     let (chunk_tx, chunk_rx) = mpsc::channel::<TrajectoryChunk>(1);
     let runtime = tokio::runtime::Handle::current();
@@ -230,7 +269,11 @@ pub async fn run_counted(broker: impl Into<Broker>, settings: ActorSettings, sta
     let stop = Arc::new(AtomicBool::new(false));
     let stop2 = stop.clone();
     let id = new_actor_id(settings.seed);
-    tracing::info!("{id}: started ({} envs, T = {})", settings.env.num_envs, settings.actor.chunk_steps);
+    tracing::info!(
+        "{id}: started ({} envs, T = {})",
+        settings.env.num_envs,
+        settings.actor.chunk_steps
+    );
     // The rollout's own thread (not tokio's blocking pool: its niceness must not outlive it).
     let (done_tx, worker) = tokio::sync::oneshot::channel::<Result<(), ActorError>>();
     let body = move || -> Result<(), ActorError> {
@@ -269,26 +312,44 @@ pub async fn run_counted(broker: impl Into<Broker>, settings: ActorSettings, sta
             if let Some(dir) = &settings.record_dir
                 && settings.actor.record_every > 0
                 && rollout.record.is_none()
-                && recorded_upto.is_none_or(|v| *version / settings.actor.record_every > v / settings.actor.record_every)
+                && recorded_upto.is_none_or(|v| {
+                    *version / settings.actor.record_every > v / settings.actor.record_every
+                })
             {
                 recorded_upto = Some(*version);
                 let path = dir.join(format!("v{version:06}-{}.mcap", rollout.actor_id()));
-                let meta = gallop_record::metadata([("source", "actor".into()), ("actor_id", rollout.actor_id().into()), ("policy_version", version.to_string()), ("seed", settings.seed.to_string())]);
-                rollout.record = Some(crate::record::EnvRecorder::next_episode(&path, kin.clone(), 0, meta));
+                let meta = gallop_record::metadata([
+                    ("source", "actor".into()),
+                    ("actor_id", rollout.actor_id().into()),
+                    ("policy_version", version.to_string()),
+                    ("seed", settings.seed.to_string()),
+                ]);
+                rollout.record =
+                    Some(crate::record::EnvRecorder::next_episode(&path, kin.clone(), 0, meta));
             }
-            let (policy_s, times, paused_s) = (rollout.policy_s, rollout.env.times, rollout.paused_s);
-            let mut chunk = rollout.collect(policy, *version, settings.actor.chunk_steps).map_err(|e| ActorError::Rollout(e.to_string()))?;
+            let (policy_s, times, paused_s) =
+                (rollout.policy_s, rollout.env.times, rollout.paused_s);
+            let mut chunk = rollout
+                .collect(policy, *version, settings.actor.chunk_steps)
+                .map_err(|e| ActorError::Rollout(e.to_string()))?;
             if stop2.load(Ordering::Relaxed) {
                 break;
             }
             if let Some(ep) = chunk.episodes.as_mut() {
                 ep.sums.insert("time_us.blocked".into(), blocked_s * 1e6);
             }
-            stats.env_steps.fetch_add(u64::from(chunk.num_steps) * u64::from(chunk.num_envs), Ordering::Relaxed);
+            stats.env_steps.fetch_add(
+                u64::from(chunk.num_steps) * u64::from(chunk.num_envs),
+                Ordering::Relaxed,
+            );
             let us = |s: f64| (s * 1e6) as u64;
             stats.inference_us.fetch_add(us(rollout.policy_s - policy_s), Ordering::Relaxed);
-            stats.physics_us.fetch_add(us(rollout.env.times.physics_s - times.physics_s), Ordering::Relaxed);
-            stats.sensing_us.fetch_add(us(rollout.env.times.sensing_s - times.sensing_s), Ordering::Relaxed);
+            stats
+                .physics_us
+                .fetch_add(us(rollout.env.times.physics_s - times.physics_s), Ordering::Relaxed);
+            stats
+                .sensing_us
+                .fetch_add(us(rollout.env.times.sensing_s - times.sensing_s), Ordering::Relaxed);
             stats.paused_us.fetch_add(us(rollout.paused_s - paused_s), Ordering::Relaxed);
             stats.blocked_us.fetch_add(us(std::mem::take(&mut blocked_s)), Ordering::Relaxed);
             stats.chunks_sent.fetch_add(1, Ordering::Relaxed);

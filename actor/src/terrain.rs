@@ -13,7 +13,8 @@ use rand::{Rng, SeedableRng, rngs::StdRng};
 use serde::{Deserialize, Serialize};
 
 /// The terrain types, in their default column order.
-pub const TERRAIN_TYPES: [&str; 8] = ["flat", "rough", "stairs_up", "stairs_down", "platform", "gap", "overhang", "mixed"];
+pub const TERRAIN_TYPES: [&str; 8] =
+    ["flat", "rough", "stairs_up", "stairs_down", "platform", "gap", "overhang", "mixed"];
 
 /// `[terrain]`: the tile grid. Each `[lo, hi]` pair is the value at difficulty 0 and 1.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -116,7 +117,10 @@ impl TerrainConfig {
         }
         for t in &self.types {
             if !TERRAIN_TYPES.contains(&t.as_str()) {
-                return Err(format!("terrain.types: unknown type {t:?} (known: {})", TERRAIN_TYPES.join(", ")));
+                return Err(format!(
+                    "terrain.types: unknown type {t:?} (known: {})",
+                    TERRAIN_TYPES.join(", ")
+                ));
             }
         }
         if self.num_levels == 0 {
@@ -127,7 +131,10 @@ impl TerrainConfig {
         }
         let deepest = self.num_steps as f32 * lerp(self.step_height, self.max_difficulty);
         if deepest >= self.pit_depth {
-            return Err(format!("terrain.pit_depth {} must exceed num_steps x step_height = {deepest}", self.pit_depth));
+            return Err(format!(
+                "terrain.pit_depth {} must exceed num_steps x step_height = {deepest}",
+                self.pit_depth
+            ));
         }
         Ok(())
     }
@@ -135,12 +142,23 @@ impl TerrainConfig {
     /// A grid of one `kind` column whose tile (level 1, column 0) is at `difficulty` (the
     /// other settings from `self`): one tile to render or to stand a robot on.
     pub fn one_tile(&self, kind: &str, difficulty: f32) -> Self {
-        Self { enabled: true, types: vec![kind.to_string()], num_levels: 2, max_difficulty: difficulty, start_level_max: 1, ..self.clone() }
+        Self {
+            enabled: true,
+            types: vec![kind.to_string()],
+            num_levels: 2,
+            max_difficulty: difficulty,
+            start_level_max: 1,
+            ..self.clone()
+        }
     }
 
     /// Difficulty of row `level`.
     pub fn difficulty(&self, level: usize) -> f32 {
-        if self.num_levels <= 1 { 0.0 } else { level as f32 / (self.num_levels - 1) as f32 * self.max_difficulty }
+        if self.num_levels <= 1 {
+            0.0
+        } else {
+            level as f32 / (self.num_levels - 1) as f32 * self.max_difficulty
+        }
     }
 }
 
@@ -161,7 +179,10 @@ pub struct TerrainBox {
 impl TerrainBox {
     /// A box spanning `[x0, x1] x [y0, y1] x [z0, z1]`.
     pub fn span(x: [f32; 2], y: [f32; 2], z: [f32; 2]) -> Self {
-        Self { center: [(x[0] + x[1]) / 2.0, (y[0] + y[1]) / 2.0, (z[0] + z[1]) / 2.0], half: [(x[1] - x[0]) / 2.0, (y[1] - y[0]) / 2.0, (z[1] - z[0]) / 2.0] }
+        Self {
+            center: [(x[0] + x[1]) / 2.0, (y[0] + y[1]) / 2.0, (z[0] + z[1]) / 2.0],
+            half: [(x[1] - x[0]) / 2.0, (y[1] - y[0]) / 2.0, (z[1] - z[0]) / 2.0],
+        }
     }
     /// Top face height.
     pub fn top(&self) -> f32 {
@@ -224,7 +245,9 @@ pub struct Tile {
 impl Tile {
     /// Whether the floor (z = 0) exists at world (`x`, `y`): inside one of the slabs.
     pub fn has_floor(&self, x: f32, y: f32) -> bool {
-        self.floor.iter().any(|b| (x - b.center[0]).abs() <= b.half[0] && (y - b.center[1]).abs() <= b.half[1])
+        self.floor
+            .iter()
+            .any(|b| (x - b.center[0]).abs() <= b.half[0] && (y - b.center[1]).abs() <= b.half[1])
     }
 }
 
@@ -292,7 +315,9 @@ impl Terrain {
 /// Builds one tile; its random parts depend only on (seed, level, column).
 pub fn build_tile(cfg: &TerrainConfig, level: usize, column: usize, kind: &str) -> Tile {
     let d = cfg.difficulty(level);
-    let mut rng = StdRng::seed_from_u64(cfg.seed ^ ((level as u64) << 32 | column as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
+    let mut rng = StdRng::seed_from_u64(
+        cfg.seed ^ ((level as u64) << 32 | column as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
+    );
     let origin = [level as f32 * cfg.tile_length, column as f32 * cfg.tile_width];
     let x0 = cfg.obstacle_start;
     let piece = match kind {
@@ -315,7 +340,10 @@ pub fn build_tile(cfg: &TerrainConfig, level: usize, column: usize, kind: &str) 
     let boxes: Vec<TerrainBox> = piece
         .boxes
         .iter()
-        .map(|b| TerrainBox { center: [b.center[0] + ox, b.center[1] + oy, b.center[2]], half: b.half })
+        .map(|b| TerrainBox {
+            center: [b.center[0] + ox, b.center[1] + oy, b.center[2]],
+            half: b.half,
+        })
         .collect();
     let mut holes = piece.holes.clone();
     holes.sort_by(|a, b| a[0].total_cmp(&b[0]));
@@ -327,7 +355,18 @@ pub fn build_tile(cfg: &TerrainConfig, level: usize, column: usize, kind: &str) 
         }
         x = x.max(h[1]);
     }
-    Tile { level, column, kind: kind.to_string(), difficulty: d, origin, spawn_z: 0.0, goal_x, feature: piece.feature, boxes, floor }
+    Tile {
+        level,
+        column,
+        kind: kind.to_string(),
+        difficulty: d,
+        origin,
+        spawn_z: 0.0,
+        goal_x,
+        feature: piece.feature,
+        boxes,
+        floor,
+    }
 }
 
 /// One obstacle starting at tile-local `x0` (boxes in tile-local coordinates: x from the tile
@@ -350,10 +389,19 @@ fn obstacle(cfg: &TerrainConfig, kind: &str, d: f32, x0: f32, rng: &mut StdRng) 
                     }
                     let xa = x0 + i as f32 * cfg.rough_cell;
                     let ya = j as f32 * cfg.rough_cell;
-                    boxes.push(TerrainBox::span([xa, xa + cfg.rough_cell], [ya, (ya + cfg.rough_cell).min(w)], [0.0, h]));
+                    boxes.push(TerrainBox::span(
+                        [xa, xa + cfg.rough_cell],
+                        [ya, (ya + cfg.rough_cell).min(w)],
+                        [0.0, h],
+                    ));
                 }
             }
-            Piece { boxes, holes: vec![], end: x0 + nx as f32 * cfg.rough_cell, feature: Feature::Rough(hmax) }
+            Piece {
+                boxes,
+                holes: vec![],
+                end: x0 + nx as f32 * cfg.rough_cell,
+                feature: Feature::Rough(hmax),
+            }
         }
         "stairs_up" | "stairs_down" => {
             let h = lerp(cfg.step_height, d);
@@ -378,16 +426,27 @@ fn obstacle(cfg: &TerrainConfig, kind: &str, d: f32, x0: f32, rng: &mut StdRng) 
         "platform" => {
             let h = lerp(cfg.platform_height, d);
             let boxes = vec![TerrainBox::span([x0, x0 + cfg.platform_length], full_y, [0.0, h])];
-            Piece { boxes, holes: vec![], end: x0 + cfg.platform_length, feature: Feature::Platform(h) }
+            Piece {
+                boxes,
+                holes: vec![],
+                end: x0 + cfg.platform_length,
+                feature: Feature::Platform(h),
+            }
         }
         "gap" => {
             let g = lerp(cfg.gap_width, d);
-            Piece { boxes: vec![], holes: vec![[x0, x0 + g]], end: x0 + g, feature: Feature::Gap(g) }
+            Piece {
+                boxes: vec![],
+                holes: vec![[x0, x0 + g]],
+                end: x0 + g,
+                feature: Feature::Gap(g),
+            }
         }
         "overhang" => {
             let c = lerp(cfg.overhang_clearance, d);
             let l = cfg.overhang_length;
-            let boxes = vec![TerrainBox::span([x0, x0 + l], full_y, [c, c + cfg.overhang_thickness])];
+            let boxes =
+                vec![TerrainBox::span([x0, x0 + l], full_y, [c, c + cfg.overhang_thickness])];
             Piece { boxes, holes: vec![], end: x0 + l, feature: Feature::Clearance(c) }
         }
         other => unreachable!("terrain type {other:?} passed validation"),
@@ -417,13 +476,28 @@ mod tests {
             ("stairs_down", Feature::Step(-0.05), Feature::Step(-0.25)),
             ("rough", Feature::Rough(0.02), Feature::Rough(0.15)),
         ];
-        let close = |a: Feature, b: Feature| format!("{a:?}") == format!("{b:?}") || match (a, b) {
-            (Feature::Gap(x), Feature::Gap(y)) | (Feature::Platform(x), Feature::Platform(y)) | (Feature::Clearance(x), Feature::Clearance(y)) | (Feature::Step(x), Feature::Step(y)) | (Feature::Rough(x), Feature::Rough(y)) => (x - y).abs() < 1e-5,
-            _ => false,
+        let close = |a: Feature, b: Feature| {
+            format!("{a:?}") == format!("{b:?}")
+                || match (a, b) {
+                    (Feature::Gap(x), Feature::Gap(y))
+                    | (Feature::Platform(x), Feature::Platform(y))
+                    | (Feature::Clearance(x), Feature::Clearance(y))
+                    | (Feature::Step(x), Feature::Step(y))
+                    | (Feature::Rough(x), Feature::Rough(y)) => (x - y).abs() < 1e-5,
+                    _ => false,
+                }
         };
         for (kind, f0, f1) in cases {
-            assert!(close(tile(&t, 0, kind).feature, f0), "{kind} level 0: {:?}", tile(&t, 0, kind).feature);
-            assert!(close(tile(&t, 1, kind).feature, f1), "{kind} level 1: {:?}", tile(&t, 1, kind).feature);
+            assert!(
+                close(tile(&t, 0, kind).feature, f0),
+                "{kind} level 0: {:?}",
+                tile(&t, 0, kind).feature
+            );
+            assert!(
+                close(tile(&t, 1, kind).feature, f1),
+                "{kind} level 1: {:?}",
+                tile(&t, 1, kind).feature
+            );
         }
         // The geometry itself, not just the label: the gap is a hole of 0.9 m in the floor.
         let gap = tile(&t, 1, "gap");
@@ -432,10 +506,16 @@ mod tests {
         assert_eq!(floor.len(), 2);
         assert!((floor[1][0] - floor[0][1] - 0.9).abs() < 1e-5, "{floor:?}");
         // The platform top is 0.7 m; the overhang's underside is 0.2 m above the floor.
-        assert!(tile(&t, 1, "platform").boxes.iter().any(|b| (b.top() - 0.7).abs() < 1e-5 && b.bottom() == 0.0));
+        assert!(
+            tile(&t, 1, "platform")
+                .boxes
+                .iter()
+                .any(|b| (b.top() - 0.7).abs() < 1e-5 && b.bottom() == 0.0)
+        );
         assert!(tile(&t, 1, "overhang").boxes.iter().any(|b| (b.bottom() - 0.2).abs() < 1e-5));
         // Stairs: risers of 0.25 m up to 4 x 0.25 at the landing.
-        let tops: Vec<f32> = tile(&t, 1, "stairs_up").boxes.iter().map(|b| b.top()).filter(|&z| z > 0.0).collect();
+        let tops: Vec<f32> =
+            tile(&t, 1, "stairs_up").boxes.iter().map(|b| b.top()).filter(|&z| z > 0.0).collect();
         assert!((tops.iter().cloned().fold(0.0, f32::max) - 1.0).abs() < 1e-5, "{tops:?}");
         // The paper's 0.15 m stairs sit inside the range.
         assert!((0.05..=0.25).contains(&lerp(cfg().step_height, 0.5)));
@@ -449,11 +529,19 @@ mod tests {
         let ab: Vec<_> = a.boxes().collect();
         assert_eq!(ab, b.boxes().collect::<Vec<_>>());
         let other = Terrain::build(&TerrainConfig { seed: 2, ..c.clone() });
-        assert_ne!(ab, other.boxes().collect::<Vec<_>>(), "the seed drives the rough blocks and mixed tiles");
+        assert_ne!(
+            ab,
+            other.boxes().collect::<Vec<_>>(),
+            "the seed drives the rough blocks and mixed tiles"
+        );
         for t in &a.tiles {
             for bx in t.boxes.iter().chain(&t.floor) {
                 let [x0, x1] = bx.x_range();
-                assert!(x0 >= t.origin[0] - 1e-4 && x1 <= t.origin[0] + c.tile_length + 1e-4, "{} box outside its tile", t.kind);
+                assert!(
+                    x0 >= t.origin[0] - 1e-4 && x1 <= t.origin[0] + c.tile_length + 1e-4,
+                    "{} box outside its tile",
+                    t.kind
+                );
                 assert!(bx.half.iter().all(|&h| h > 0.0));
             }
             assert!(t.goal_x > c.spawn_x && t.goal_x <= c.tile_length);

@@ -6,7 +6,8 @@ use gallop_actor::robot::RobotModel;
 use std::path::Path;
 
 fn reference() -> Option<RobotModel> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/reference/lite3/deep_robotics_model/Lite3.urdf");
+    let p = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/reference/lite3/deep_robotics_model/Lite3.urdf");
     let text = std::fs::read_to_string(&p).ok()?;
     // The reference has visual meshes; our parser reads inertials, joints and the collision
     // primitives, which is what is compared.
@@ -23,15 +24,38 @@ fn own_urdf_matches_the_reference() {
         assert!((ours.total_mass() - 11.9376).abs() < 1e-3);
         return;
     };
-    assert!((ours.total_mass() - theirs.total_mass()).abs() < 1e-4, "mass {} vs {}", ours.total_mass(), theirs.total_mass());
+    assert!(
+        (ours.total_mass() - theirs.total_mass()).abs() < 1e-4,
+        "mass {} vs {}",
+        ours.total_mass(),
+        theirs.total_mass()
+    );
     for j in &theirs.joints {
-        let o = ours.joints.iter().find(|k| k.name == j.name).unwrap_or_else(|| panic!("joint {} missing", j.name));
-        assert!((o.origin - j.origin).length() < 1e-6, "{}: origin {:?} vs {:?}", j.name, o.origin, j.origin);
+        let o = ours
+            .joints
+            .iter()
+            .find(|k| k.name == j.name)
+            .unwrap_or_else(|| panic!("joint {} missing", j.name));
+        assert!(
+            (o.origin - j.origin).length() < 1e-6,
+            "{}: origin {:?} vs {:?}",
+            j.name,
+            o.origin,
+            j.origin
+        );
         assert_eq!(o.axis.is_some(), j.axis.is_some(), "{}", j.name);
         if let (Some(a), Some(b)) = (o.axis, j.axis) {
             assert!((a - b).length() < 1e-6, "{}: axis", j.name);
-            assert!((o.lower - j.lower).abs() < 1e-6 && (o.upper - j.upper).abs() < 1e-6, "{}: limits", j.name);
-            assert!((o.effort - j.effort).abs() < 1e-6 && (o.velocity - j.velocity).abs() < 1e-6, "{}: effort/velocity", j.name);
+            assert!(
+                (o.lower - j.lower).abs() < 1e-6 && (o.upper - j.upper).abs() < 1e-6,
+                "{}: limits",
+                j.name
+            );
+            assert!(
+                (o.effort - j.effort).abs() < 1e-6 && (o.velocity - j.velocity).abs() < 1e-6,
+                "{}: effort/velocity",
+                j.name
+            );
         }
         assert_eq!(ours.links[o.parent].name, theirs.links[j.parent].name);
         assert_eq!(ours.links[o.child].name, theirs.links[j.child].name);

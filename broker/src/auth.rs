@@ -29,7 +29,9 @@ impl Denied {
     pub fn reason(&self) -> String {
         match self {
             Denied::Unauthenticated(_) => "unauthenticated".into(),
-            Denied::PermissionDenied { role, method } => format!("permission_denied:{role}:{}", method.rsplit('/').next().unwrap_or(method)),
+            Denied::PermissionDenied { role, method } => {
+                format!("permission_denied:{role}:{}", method.rsplit('/').next().unwrap_or(method))
+            }
         }
     }
 }
@@ -43,7 +45,12 @@ pub struct Gate {
 impl Gate {
     /// A gate over `(role, token)` pairs; empty means open.
     pub fn new(tokens: impl IntoIterator<Item = (Role, String)>) -> Self {
-        Self { tokens: tokens.into_iter().map(|(r, t)| (r, Sha256::digest(t.as_bytes()).into())).collect() }
+        Self {
+            tokens: tokens
+                .into_iter()
+                .map(|(r, t)| (r, Sha256::digest(t.as_bytes()).into()))
+                .collect(),
+        }
     }
 
     /// Whether calls need a token.
@@ -71,7 +78,8 @@ impl Gate {
             return Ok(None);
         }
         let Access::Roles(allowed) = access(path) else { return Ok(None) };
-        let header = authorization.ok_or(Denied::Unauthenticated("missing authorization: Bearer <token>"))?;
+        let header = authorization
+            .ok_or(Denied::Unauthenticated("missing authorization: Bearer <token>"))?;
         let role = self.role(header).ok_or(Denied::Unauthenticated("unknown bearer token"))?;
         if allowed.contains(&role) {
             Ok(Some(role))
@@ -87,13 +95,27 @@ mod tests {
 
     #[test]
     fn tokens_map_to_roles_and_roles_to_methods() {
-        let gate = Gate::new([(Role::Actor, "a-tok".into()), (Role::Admin, "adm".into()), (Role::Actor, "a-next".into())]);
+        let gate = Gate::new([
+            (Role::Actor, "a-tok".into()),
+            (Role::Admin, "adm".into()),
+            (Role::Actor, "a-next".into()),
+        ]);
         let ingest = "/gallop.v1.Trajectories/Ingest";
         assert_eq!(gate.check(ingest, Some(b"Bearer a-tok")), Ok(Some(Role::Actor)));
-        assert_eq!(gate.check(ingest, Some(b"Bearer a-next")), Ok(Some(Role::Actor)), "a rotated token works alongside");
+        assert_eq!(
+            gate.check(ingest, Some(b"Bearer a-next")),
+            Ok(Some(Role::Actor)),
+            "a rotated token works alongside"
+        );
         assert!(matches!(gate.check(ingest, None), Err(Denied::Unauthenticated(_))));
-        assert!(matches!(gate.check(ingest, Some(b"a-tok")), Err(Denied::Unauthenticated(_))), "the Bearer scheme is required");
-        assert!(matches!(gate.check(ingest, Some(b"Bearer a-to")), Err(Denied::Unauthenticated(_))));
+        assert!(
+            matches!(gate.check(ingest, Some(b"a-tok")), Err(Denied::Unauthenticated(_))),
+            "the Bearer scheme is required"
+        );
+        assert!(matches!(
+            gate.check(ingest, Some(b"Bearer a-to")),
+            Err(Denied::Unauthenticated(_))
+        ));
         let e = gate.check(ingest, Some(b"Bearer adm")).unwrap_err();
         assert_eq!(e.reason(), "permission_denied:admin:Ingest");
         assert_eq!(gate.check("/grpc.health.v1.Health/Check", None), Ok(None));

@@ -7,17 +7,18 @@
 //!
 //! [`EdgeLayer`] is the broker's one interceptor: every call passes [`crate::auth::Gate`]
 //! before it reaches a service, and each refusal is counted by reason.
+use crate::BrokerConfig;
 use crate::auth::{Denied, Gate};
 use crate::ingest::{self, ValidationError};
 use crate::queue::Queue;
 use crate::registry::{Registry, RegistryError};
-use crate::BrokerConfig;
 use gallop_proto::code::Code;
 use gallop_proto::pb::policy_fetch_server::PolicyFetch;
 use gallop_proto::pb::trajectories_server::Trajectories;
 use gallop_proto::pb::{
-    get_policy_request, BrokerStats, GetPolicyRequest, IngestReply, ListReply, ListRequest, PolicyInfo, PolicySnapshot,
-    PromoteRequest, Promotion, PullRequest, SetTagRequest, StatsRequest, TrajectoryChunk, WatchRequest,
+    BrokerStats, GetPolicyRequest, IngestReply, ListReply, ListRequest, PolicyInfo, PolicySnapshot,
+    PromoteRequest, Promotion, PullRequest, SetTagRequest, StatsRequest, TrajectoryChunk,
+    WatchRequest, get_policy_request,
 };
 use gallop_proto::security::Role;
 use std::collections::BTreeMap;
@@ -55,15 +56,23 @@ impl BrokerError {
             BrokerError::Invalid(e) => Code::InvalidArgument.status(e.to_string()),
             BrokerError::BadRequest(m) => Code::InvalidArgument.status(m.clone()),
             BrokerError::Registry(RegistryError::NotFound(m)) => Code::NotFound.status(m.clone()),
-            BrokerError::Registry(RegistryError::Invalid(m)) => Code::InvalidArgument.status(m.clone()),
-            BrokerError::Registry(e @ RegistryError::Refused(_)) => Code::FailedPrecondition.status(e.to_string()),
+            BrokerError::Registry(RegistryError::Invalid(m)) => {
+                Code::InvalidArgument.status(m.clone())
+            }
+            BrokerError::Registry(e @ RegistryError::Refused(_)) => {
+                Code::FailedPrecondition.status(e.to_string())
+            }
             BrokerError::Registry(e @ RegistryError::Io { .. }) => {
                 tracing::error!("broker: {e}");
                 Code::Internal.status("registry i/o failure")
             }
             BrokerError::ShuttingDown => Code::Unavailable.status("broker is shutting down"),
-            BrokerError::Denied(d @ Denied::Unauthenticated(_)) => Code::Unauthenticated.status(d.to_string()),
-            BrokerError::Denied(d @ Denied::PermissionDenied { .. }) => Code::PermissionDenied.status(d.to_string()),
+            BrokerError::Denied(d @ Denied::Unauthenticated(_)) => {
+                Code::Unauthenticated.status(d.to_string())
+            }
+            BrokerError::Denied(d @ Denied::PermissionDenied { .. }) => {
+                Code::PermissionDenied.status(d.to_string())
+            }
         }
     }
 }
@@ -108,7 +117,11 @@ impl Shared {
     /// Shared state whose calls pass `gate`.
     pub fn gated(cfg: BrokerConfig, registry: Registry, gate: Gate) -> Arc<Self> {
         let latest = registry.latest_version();
-        let state_dim = registry.get(latest).ok().and_then(|s| s.manifest).map(|m| m.recurrent_state_shape.iter().product::<u32>() as usize);
+        let state_dim = registry
+            .get(latest)
+            .ok()
+            .and_then(|s| s.manifest)
+            .map(|m| m.recurrent_state_shape.iter().product::<u32>() as usize);
         Arc::new(Self {
             queue: Queue::new(cfg.queue_bytes, cfg.max_policy_lag),
             registry: Mutex::new(registry),
@@ -143,7 +156,12 @@ impl Shared {
     pub async fn accept(&self, chunk: TrajectoryChunk) -> Result<(), BrokerError> {
         let state_dim = *self.state_dim.lock().unwrap();
         if let Err(e) = ingest::validate(&chunk, self.cfg.max_transitions, state_dim) {
-            *self.rejected.lock().unwrap().entry(format!("{}:{}", e.field, e.kind())).or_default() += 1;
+            *self
+                .rejected
+                .lock()
+                .unwrap()
+                .entry(format!("{}:{}", e.field, e.kind()))
+                .or_default() += 1;
             tracing::warn!("broker: rejected chunk {} of {}: {e}", chunk.chunk_seq, chunk.actor_id);
             return Err(e.into());
         }
@@ -164,7 +182,11 @@ impl Shared {
         }
         *self.rejected.lock().unwrap().entry("message:oversized".into()).or_default() += 1;
         tracing::warn!("broker: rejected an oversized chunk: {}", s.message());
-        Code::ResourceExhausted.status(format!("chunk too large (broker.max_message_bytes = {}): {}", self.cfg.max_message_bytes, s.message()))
+        Code::ResourceExhausted.status(format!(
+            "chunk too large (broker.max_message_bytes = {}): {}",
+            self.cfg.max_message_bytes,
+            s.message()
+        ))
     }
 
     /// Counts an open ingest stream until the guard drops.
@@ -222,7 +244,10 @@ type EdgeFuture<R, E> = Pin<Box<dyn std::future::Future<Output = Result<R, E>> +
 
 impl<S, B, RB> tonic::codegen::Service<tonic::codegen::http::Request<B>> for Edge<S>
 where
-    S: tonic::codegen::Service<tonic::codegen::http::Request<B>, Response = tonic::codegen::http::Response<RB>>,
+    S: tonic::codegen::Service<
+            tonic::codegen::http::Request<B>,
+            Response = tonic::codegen::http::Response<RB>,
+        >,
     S::Future: Send + 'static,
     RB: Default + Send + 'static,
 {
@@ -230,12 +255,16 @@ where
     type Error = S::Error;
     type Future = EdgeFuture<S::Response, S::Error>;
 
-    fn poll_ready(&mut self, cx: &mut std::task::Context<'_>) -> std::task::Poll<Result<(), S::Error>> {
+    fn poll_ready(
+        &mut self,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Result<(), S::Error>> {
         self.inner.poll_ready(cx)
     }
 
     fn call(&mut self, mut req: tonic::codegen::http::Request<B>) -> Self::Future {
-        let auth = req.headers().get(tonic::codegen::http::header::AUTHORIZATION).map(|v| v.as_bytes());
+        let auth =
+            req.headers().get(tonic::codegen::http::header::AUTHORIZATION).map(|v| v.as_bytes());
         match self.shared.admit(req.uri().path(), auth) {
             Ok(role) => {
                 // Services that record who did something (Promote) read it from here.
@@ -283,7 +312,10 @@ type Stream<T> = Pin<Box<dyn tokio_stream::Stream<Item = Result<T, Status>> + Se
 
 #[tonic::async_trait]
 impl Trajectories for TrajectoriesService {
-    async fn ingest(&self, req: Request<Streaming<TrajectoryChunk>>) -> Result<Response<IngestReply>, Status> {
+    async fn ingest(
+        &self,
+        req: Request<Streaming<TrajectoryChunk>>,
+    ) -> Result<Response<IngestReply>, Status> {
         let mut stream = req.into_inner();
         let mut closing = self.0.closing.subscribe();
         let _open = self.0.open_stream();
@@ -331,9 +363,16 @@ impl Trajectories for TrajectoriesService {
 
     async fn publish(&self, req: Request<PolicySnapshot>) -> Result<Response<PolicyInfo>, Status> {
         let snap = req.into_inner();
-        let info = self.0.registry.lock().unwrap().publish(&snap).map_err(|e| BrokerError::from(e).status())?;
+        let info = self
+            .0
+            .registry
+            .lock()
+            .unwrap()
+            .publish(&snap)
+            .map_err(|e| BrokerError::from(e).status())?;
         if let Some(m) = &snap.manifest {
-            *self.0.state_dim.lock().unwrap() = Some(m.recurrent_state_shape.iter().product::<u32>() as usize);
+            *self.0.state_dim.lock().unwrap() =
+                Some(m.recurrent_state_shape.iter().product::<u32>() as usize);
         }
         self.0.registry_changed.send_replace(info.version);
         self.0.published.fetch_add(1, Ordering::Relaxed);
@@ -348,21 +387,31 @@ impl Trajectories for TrajectoriesService {
 
 #[tonic::async_trait]
 impl PolicyFetch for PolicyFetchService {
-    async fn get(&self, req: Request<GetPolicyRequest>) -> Result<Response<PolicySnapshot>, Status> {
+    async fn get(
+        &self,
+        req: Request<GetPolicyRequest>,
+    ) -> Result<Response<PolicySnapshot>, Status> {
         let reg = self.0.registry.lock().unwrap();
         let version = match req.into_inner().selector {
             Some(get_policy_request::Selector::Version(v)) => v,
-            Some(get_policy_request::Selector::Tag(t)) => {
-                reg.resolve(&t).ok_or_else(|| BrokerError::Registry(RegistryError::NotFound(format!("tag {t}"))).status())?
+            Some(get_policy_request::Selector::Tag(t)) => reg.resolve(&t).ok_or_else(|| {
+                BrokerError::Registry(RegistryError::NotFound(format!("tag {t}"))).status()
+            })?,
+            None => {
+                return Err(
+                    BrokerError::BadRequest("selector: give a version or a tag".into()).status()
+                );
             }
-            None => return Err(BrokerError::BadRequest("selector: give a version or a tag".into()).status()),
         };
         reg.get(version).map(Response::new).map_err(|e| BrokerError::from(e).status())
     }
 
     type WatchStream = Stream<PolicySnapshot>;
 
-    async fn watch(&self, req: Request<WatchRequest>) -> Result<Response<Self::WatchStream>, Status> {
+    async fn watch(
+        &self,
+        req: Request<WatchRequest>,
+    ) -> Result<Response<Self::WatchStream>, Status> {
         let WatchRequest { tag, after_version } = req.into_inner();
         let shared = self.0.clone();
         let mut changed = shared.registry_changed.subscribe();
@@ -405,7 +454,13 @@ impl PolicyFetch for PolicyFetchService {
 
     async fn set_tag(&self, req: Request<SetTagRequest>) -> Result<Response<PolicyInfo>, Status> {
         let SetTagRequest { tag, version } = req.into_inner();
-        let info = self.0.registry.lock().unwrap().set_tag(&tag, version).map_err(|e| BrokerError::from(e).status())?;
+        let info = self
+            .0
+            .registry
+            .lock()
+            .unwrap()
+            .set_tag(&tag, version)
+            .map_err(|e| BrokerError::from(e).status())?;
         // Wake watchers: a tag now points elsewhere (the version counter itself is unchanged).
         self.0.registry_changed.send_modify(|_| ());
         Ok(Response::new(info))
@@ -413,10 +468,29 @@ impl PolicyFetch for PolicyFetchService {
 
     async fn promote(&self, req: Request<PromoteRequest>) -> Result<Response<PolicyInfo>, Status> {
         let by = Caller::of(&req).to_string();
-        let PromoteRequest { version, incumbent, metric, score, incumbent_score, reason, force } = req.into_inner();
-        let at_unix_ms = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64);
-        let record = Promotion { version, previous: incumbent, by, metric, score, previous_score: incumbent_score, reason, forced: force, at_unix_ms };
-        let info = self.0.registry.lock().unwrap().promote(record).map_err(|e| BrokerError::from(e).status())?;
+        let PromoteRequest { version, incumbent, metric, score, incumbent_score, reason, force } =
+            req.into_inner();
+        let at_unix_ms = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_millis() as u64);
+        let record = Promotion {
+            version,
+            previous: incumbent,
+            by,
+            metric,
+            score,
+            previous_score: incumbent_score,
+            reason,
+            forced: force,
+            at_unix_ms,
+        };
+        let info = self
+            .0
+            .registry
+            .lock()
+            .unwrap()
+            .promote(record)
+            .map_err(|e| BrokerError::from(e).status())?;
         tracing::info!("broker: promoted version {version} ({:?})", info.promotion);
         self.0.registry_changed.send_modify(|_| ());
         Ok(Response::new(info))

@@ -45,7 +45,11 @@ fn finite(field: &'static str, v: &[f32]) -> Result<(), ValidationError> {
 }
 
 /// Checks a chunk; `state_dim` is the recurrent state size of the current policy (if known).
-pub fn validate(c: &TrajectoryChunk, max_transitions: u64, state_dim: Option<usize>) -> Result<(), ValidationError> {
+pub fn validate(
+    c: &TrajectoryChunk,
+    max_transitions: u64,
+    state_dim: Option<usize>,
+) -> Result<(), ValidationError> {
     if c.actor_id.is_empty() {
         return Err(err("actor_id", "empty"));
     }
@@ -54,7 +58,10 @@ pub fn validate(c: &TrajectoryChunk, max_transitions: u64, state_dim: Option<usi
         return Err(err("num_steps", format!("T = {t}, N = {n}: both must be positive")));
     }
     if (t * n) as u64 > max_transitions {
-        return Err(err("num_steps", format!("T x N = {} exceeds the limit {max_transitions}", t * n)));
+        return Err(err(
+            "num_steps",
+            format!("T x N = {} exceeds the limit {max_transitions}", t * n),
+        ));
     }
     let f = |field: &'static str, tensor, shape: &[usize]| -> Result<(), ValidationError> {
         let v = codec::decode_f32(tensor, shape).map_err(|e: CodecError| err(field, e))?;
@@ -66,16 +73,23 @@ pub fn validate(c: &TrajectoryChunk, max_transitions: u64, state_dim: Option<usi
     f("log_probs", c.log_probs.as_ref(), &[t, n])?;
     f("rewards", c.rewards.as_ref(), &[t, n])?;
     f("last_observations", c.last_observations.as_ref(), &[n, POLICY_OBS_DIM])?;
-    f("last_privileged_observations", c.last_privileged_observations.as_ref(), &[n, PRIVILEGED_OBS_DIM])?;
+    f(
+        "last_privileged_observations",
+        c.last_privileged_observations.as_ref(),
+        &[n, PRIVILEGED_OBS_DIM],
+    )?;
     let shape = codec::shape_of(c.recurrent_state.as_ref());
     let sd = match state_dim {
         Some(s) => s,
         None if shape.len() == 2 => shape[1],
-        None => return Err(err("recurrent_state", format!("shape {shape:?}, expected [N, state_dim]"))),
+        None => {
+            return Err(err("recurrent_state", format!("shape {shape:?}, expected [N, state_dim]")));
+        }
     };
     f("recurrent_state", c.recurrent_state.as_ref(), &[n, sd])?;
     let dones = codec::decode_u8(c.dones.as_ref(), &[t, n]).map_err(|e| err("dones", e))?;
-    let timeouts = codec::decode_u8(c.timeouts.as_ref(), &[t, n]).map_err(|e| err("timeouts", e))?;
+    let timeouts =
+        codec::decode_u8(c.timeouts.as_ref(), &[t, n]).map_err(|e| err("timeouts", e))?;
     if let Some(i) = dones.iter().position(|&d| d > 1) {
         return Err(err("dones", format!("value {} at flat index {i} is not 0 or 1", dones[i])));
     }
@@ -88,7 +102,13 @@ pub fn validate(c: &TrajectoryChunk, max_transitions: u64, state_dim: Option<usi
 /// The exteroception fields: all absent, or all present with a pool of finite, non-negative
 /// depths and indices that point into it.
 fn validate_sensors(c: &TrajectoryChunk, t: usize, n: usize) -> Result<(), ValidationError> {
-    let fields = [("depth_frames", &c.depth_frames), ("depth_index", &c.depth_index), ("cube_frames", &c.cube_frames), ("cube_index", &c.cube_index), ("foot_depth", &c.foot_depth)];
+    let fields = [
+        ("depth_frames", &c.depth_frames),
+        ("depth_index", &c.depth_index),
+        ("cube_frames", &c.cube_frames),
+        ("cube_index", &c.cube_index),
+        ("foot_depth", &c.foot_depth),
+    ];
     let present = fields.iter().filter(|f| f.1.is_some()).count();
     if present == 0 {
         return Ok(());
@@ -103,7 +123,11 @@ fn validate_sensors(c: &TrajectoryChunk, t: usize, n: usize) -> Result<(), Valid
             Some(i) => Err(err(field, format!("negative depth {} at flat index {i}", v[i]))),
         }
     };
-    let pool = |field: &'static str, tensor, rank: usize, fixed: &[Option<usize>]| -> Result<usize, ValidationError> {
+    let pool = |field: &'static str,
+                tensor,
+                rank: usize,
+                fixed: &[Option<usize>]|
+     -> Result<usize, ValidationError> {
         let (v, shape) = codec::decode_f32_any(tensor, rank, fixed).map_err(|e| err(field, e))?;
         if shape[0] == 0 {
             return Err(err(field, "shape: empty frame pool"));
@@ -115,14 +139,18 @@ fn validate_sensors(c: &TrajectoryChunk, t: usize, n: usize) -> Result<(), Valid
         let idx = codec::decode_i32(tensor, &[t + 1, n]).map_err(|e| err(field, e))?;
         match idx.iter().position(|&k| k < 0 || k as usize >= size) {
             None => Ok(()),
-            Some(i) => Err(err(field, format!("index {} at flat index {i} outside the pool of {size}", idx[i]))),
+            Some(i) => Err(err(
+                field,
+                format!("index {} at flat index {i} outside the pool of {size}", idx[i]),
+            )),
         }
     };
     let f = pool("depth_frames", c.depth_frames.as_ref(), 3, &[])?;
     index("depth_index", c.depth_index.as_ref(), f)?;
     let g = pool("cube_frames", c.cube_frames.as_ref(), 4, &[None, Some(5)])?;
     index("cube_index", c.cube_index.as_ref(), g)?;
-    let (foot, _) = codec::decode_f32_any(c.foot_depth.as_ref(), 3, &[Some(t + 1), Some(n)]).map_err(|e| err("foot_depth", e))?;
+    let (foot, _) = codec::decode_f32_any(c.foot_depth.as_ref(), 3, &[Some(t + 1), Some(n)])
+        .map_err(|e| err("foot_depth", e))?;
     depths("foot_depth", &foot)
 }
 

@@ -23,7 +23,14 @@ pub struct Queue {
 impl Queue {
     /// A queue bounded at `max_bytes` with the lag cap `max_lag`.
     pub fn new(max_bytes: u64, max_lag: u64) -> Self {
-        Self { inner: Mutex::new(VecDeque::new()), bytes: AtomicU64::new(0), max_bytes, max_lag, stale: AtomicU64::new(0), changed: Notify::new() }
+        Self {
+            inner: Mutex::new(VecDeque::new()),
+            bytes: AtomicU64::new(0),
+            max_bytes,
+            max_lag,
+            stale: AtomicU64::new(0),
+            changed: Notify::new(),
+        }
     }
 
     /// Bytes queued.

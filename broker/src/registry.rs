@@ -14,11 +14,11 @@
 //! [`Registry::promote`], which checks that the evaluation it carries beats the version
 //! promoted now, measured in the same evaluation, and keeps a record of every move (who,
 //! what, the scores, why) in the index.
+use gallop_proto::durable::write_atomic;
 use gallop_proto::pb::{Manifest, PolicyInfo, PolicySnapshot, Promotion};
+use gallop_proto::snapshot::sha256_hex;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use gallop_proto::durable::write_atomic;
-use gallop_proto::snapshot::sha256_hex;
 use std::path::{Path, PathBuf};
 
 /// Registry failures.
@@ -79,8 +79,13 @@ fn check_index(index: &Index) -> Result<(), String> {
             return Err(format!("version {} after {last}: versions must increase", e.version));
         }
         last = e.version;
-        if e.sha256.len() != 64 || !e.sha256.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b)) {
-            return Err(format!("version {}: sha256 {:?} is not 64 lower-case hex digits", e.version, e.sha256));
+        if e.sha256.len() != 64
+            || !e.sha256.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+        {
+            return Err(format!(
+                "version {}: sha256 {:?} is not 64 lower-case hex digits",
+                e.version, e.sha256
+            ));
         }
     }
     for (tag, v) in &index.tags {
@@ -113,11 +118,13 @@ impl Registry {
         std::fs::create_dir_all(dir.join("blobs")).map_err(io(&dir))?;
         let ip = dir.join("index.json");
         let index = match std::fs::read(&ip) {
-            Ok(b) => serde_json::from_slice(&b).map_err(|e| RegistryError::Invalid(format!("{}: {e}", ip.display())))?,
+            Ok(b) => serde_json::from_slice(&b)
+                .map_err(|e| RegistryError::Invalid(format!("{}: {e}", ip.display())))?,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Index::default(),
             Err(e) => return Err(io(&ip)(e)),
         };
-        check_index(&index).map_err(|e| RegistryError::Invalid(format!("{}: {e}", ip.display())))?;
+        check_index(&index)
+            .map_err(|e| RegistryError::Invalid(format!("{}: {e}", ip.display())))?;
         let reg = Self { dir, index, keep: 0 };
         reg.sweep();
         Ok(reg)
@@ -137,9 +144,15 @@ impl Registry {
         }
         let cut = self.index.versions[self.index.versions.len() - self.keep].version;
         let tagged: std::collections::BTreeSet<u64> = self.index.tags.values().copied().collect();
-        let (kept, dropped): (Vec<Entry>, Vec<Entry>) = std::mem::take(&mut self.index.versions).into_iter().partition(|e| e.version >= cut || tagged.contains(&e.version));
+        let (kept, dropped): (Vec<Entry>, Vec<Entry>) = std::mem::take(&mut self.index.versions)
+            .into_iter()
+            .partition(|e| e.version >= cut || tagged.contains(&e.version));
         self.index.versions = kept;
-        let mut orphaned: Vec<String> = dropped.into_iter().map(|e| e.sha256).filter(|sha| !self.index.versions.iter().any(|e| &e.sha256 == sha)).collect();
+        let mut orphaned: Vec<String> = dropped
+            .into_iter()
+            .map(|e| e.sha256)
+            .filter(|sha| !self.index.versions.iter().any(|e| &e.sha256 == sha))
+            .collect();
         orphaned.sort();
         orphaned.dedup();
         orphaned
@@ -159,7 +172,8 @@ impl Registry {
     /// (`.index.json.tmp-*` beside the index, `.*.tmp-*` among the blobs).
     fn sweep(&self) {
         gallop_proto::durable::sweep_temps(&self.dir);
-        let live: std::collections::BTreeSet<String> = self.index.versions.iter().map(|e| format!("{}.onnx", e.sha256)).collect();
+        let live: std::collections::BTreeSet<String> =
+            self.index.versions.iter().map(|e| format!("{}.onnx", e.sha256)).collect();
         let Ok(dir) = std::fs::read_dir(self.dir.join("blobs")) else { return };
         for f in dir.flatten() {
             let name = f.file_name().to_string_lossy().into_owned();
@@ -193,10 +207,15 @@ impl Registry {
         }
         let sha = sha256_hex(&snap.onnx);
         if !snap.sha256.is_empty() && snap.sha256 != sha {
-            return Err(RegistryError::Invalid(format!("sha256 {} does not match the bytes ({sha})", snap.sha256)));
+            return Err(RegistryError::Invalid(format!(
+                "sha256 {} does not match the bytes ({sha})",
+                snap.sha256
+            )));
         }
         if snap.tags.iter().any(|t| t == PROMOTED) {
-            return Err(RegistryError::Refused(format!("a snapshot cannot be published as `{PROMOTED}`: it moves only after an evaluation (Promote)")));
+            return Err(RegistryError::Refused(format!(
+                "a snapshot cannot be published as `{PROMOTED}`: it moves only after an evaluation (Promote)"
+            )));
         }
         // A publisher retrying a call whose reply it lost sends the same bytes for the same
         // iteration again: that is the version it already has, not a new one.
@@ -210,9 +229,14 @@ impl Registry {
         }
         let path = self.blob_path(&sha);
         if !path.exists() {
-            write_atomic(&path, &snap.onnx).map_err(|source| RegistryError::Io { path: path.clone(), source })?;
+            write_atomic(&path, &snap.onnx)
+                .map_err(|source| RegistryError::Io { path: path.clone(), source })?;
         }
-        let version = self.latest_version().max(snap.version.saturating_sub(1)).checked_add(1).ok_or_else(|| RegistryError::Invalid("version numbers are exhausted".into()))?;
+        let version = self
+            .latest_version()
+            .max(snap.version.saturating_sub(1))
+            .checked_add(1)
+            .ok_or_else(|| RegistryError::Invalid("version numbers are exhausted".into()))?;
         self.index.versions.push(Entry {
             version,
             sha256: sha,
@@ -241,10 +265,14 @@ impl Registry {
             return Err(RegistryError::Invalid("empty tag".into()));
         }
         if tag == PROMOTED {
-            return Err(RegistryError::Refused(format!("`{PROMOTED}` moves only after an evaluation (Promote: `gallop promote --version {version}`)")));
+            return Err(RegistryError::Refused(format!(
+                "`{PROMOTED}` moves only after an evaluation (Promote: `gallop promote --version {version}`)"
+            )));
         }
         if tag == "latest" {
-            return Err(RegistryError::Invalid("`latest` names the newest published version; it cannot be set".into()));
+            return Err(RegistryError::Invalid(
+                "`latest` names the newest published version; it cannot be set".into(),
+            ));
         }
         if !self.index.versions.iter().any(|e| e.version == version) {
             return Err(RegistryError::NotFound(format!("version {version}")));
@@ -265,7 +293,10 @@ impl Registry {
         }
         let current = self.resolve(PROMOTED).unwrap_or(0);
         if record.previous != current {
-            return Err(RegistryError::Refused(format!("version {v} was evaluated against promoted version {}, but {PROMOTED} names {current} now: evaluate again", record.previous)));
+            return Err(RegistryError::Refused(format!(
+                "version {v} was evaluated against promoted version {}, but {PROMOTED} names {current} now: evaluate again",
+                record.previous
+            )));
         }
         if v == current {
             return Err(RegistryError::Refused(format!("version {v} is already {PROMOTED}")));
@@ -275,8 +306,13 @@ impl Registry {
                 return Err(RegistryError::Invalid("a forced promotion needs a reason".into()));
             }
         } else {
-            if record.metric.is_empty() || !record.score.is_finite() || !record.previous_score.is_finite() {
-                return Err(RegistryError::Invalid("a promotion needs a metric and finite scores".into()));
+            if record.metric.is_empty()
+                || !record.score.is_finite()
+                || !record.previous_score.is_finite()
+            {
+                return Err(RegistryError::Invalid(
+                    "a promotion needs a metric and finite scores".into(),
+                ));
             }
             if current != 0 && record.score <= record.previous_score {
                 return Err(RegistryError::Refused(format!(
@@ -329,13 +365,18 @@ impl Registry {
 
     /// The full snapshot of one version (bytes read from disk and re-verified).
     pub fn get(&self, version: u64) -> Result<PolicySnapshot, RegistryError> {
-        let e = self.entry(version).ok_or_else(|| RegistryError::NotFound(format!("version {version}")))?;
+        let e = self
+            .entry(version)
+            .ok_or_else(|| RegistryError::NotFound(format!("version {version}")))?;
         let path = self.blob_path(&e.sha256);
-        let onnx = std::fs::read(&path).map_err(|source| RegistryError::Io { path: path.clone(), source })?;
+        let onnx = std::fs::read(&path)
+            .map_err(|source| RegistryError::Io { path: path.clone(), source })?;
         if sha256_hex(&onnx) != e.sha256 {
             return Err(RegistryError::Invalid(format!("{} is corrupt", path.display())));
         }
-        let signature = hex::decode(&e.signature).map_err(|_| RegistryError::Invalid(format!("version {version}: the stored signature is not hex")))?;
+        let signature = hex::decode(&e.signature).map_err(|_| {
+            RegistryError::Invalid(format!("version {version}: the stored signature is not hex"))
+        })?;
         Ok(PolicySnapshot {
             version,
             sha256: e.sha256.clone(),
@@ -349,7 +390,6 @@ impl Registry {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -361,12 +401,27 @@ mod tests {
         let snap = PolicySnapshot { onnx: b"model-a".to_vec(), iteration: 3, ..Default::default() };
         let a = r.publish(&snap).unwrap();
         assert_eq!(a.version, 1);
-        let b = r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), ..Default::default() }).unwrap();
+        let b =
+            r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), ..Default::default() }).unwrap();
         assert_eq!(b.version, 2);
         // A retried publish (same bytes, same iteration) is the same version...
-        assert_eq!(r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), ..Default::default() }).unwrap().version, 2);
+        assert_eq!(
+            r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), ..Default::default() })
+                .unwrap()
+                .version,
+            2
+        );
         // ...the same bytes at another iteration are not (a resumed learner republishing).
-        assert_eq!(r.publish(&PolicySnapshot { onnx: b"model-b".to_vec(), iteration: 7, ..Default::default() }).unwrap().version, 3);
+        assert_eq!(
+            r.publish(&PolicySnapshot {
+                onnx: b"model-b".to_vec(),
+                iteration: 7,
+                ..Default::default()
+            })
+            .unwrap()
+            .version,
+            3
+        );
         r.set_tag("stable", 1).unwrap();
         assert!(matches!(r.set_tag("stable", 9), Err(RegistryError::NotFound(_))));
         let bad = PolicySnapshot { onnx: b"x".to_vec(), sha256: "00".into(), ..Default::default() };
@@ -380,7 +435,12 @@ mod tests {
         // Retention: the newest 2 and the tagged version 1 stay, with their blobs only.
         let mut r = r.keep_versions(2);
         for k in 0..4u8 {
-            r.publish(&PolicySnapshot { onnx: vec![b'c', k], iteration: 10 + k as u64, ..Default::default() }).unwrap();
+            r.publish(&PolicySnapshot {
+                onnx: vec![b'c', k],
+                iteration: 10 + k as u64,
+                ..Default::default()
+            })
+            .unwrap();
         }
         assert_eq!(r.list().iter().map(|p| p.version).collect::<Vec<_>>(), vec![1, 6, 7]);
         assert_eq!(r.get(1).unwrap().onnx, b"model-a");
@@ -397,12 +457,24 @@ mod tests {
         assert_eq!(r.resolve("latest"), Some(7));
         assert_eq!(r.resolve("stable"), Some(1));
         // No temp files remain.
-        let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().filter_map(|e| e.ok()).filter(|e| e.file_name().to_string_lossy().contains(".tmp")).collect();
+        let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .filter(|e| e.file_name().to_string_lossy().contains(".tmp"))
+            .collect();
         assert!(leftovers.is_empty());
     }
 
     fn scored(version: u64, previous: u64, score: f64, previous_score: f64) -> Promotion {
-        Promotion { version, previous, score, previous_score, metric: "tracking".into(), by: "learner".into(), ..Default::default() }
+        Promotion {
+            version,
+            previous,
+            score,
+            previous_score,
+            metric: "tracking".into(),
+            by: "learner".into(),
+            ..Default::default()
+        }
     }
 
     #[test]
@@ -410,27 +482,48 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let mut r = Registry::open(dir.path()).unwrap();
         for k in 0..3u8 {
-            r.publish(&PolicySnapshot { onnx: vec![b'p', k], iteration: k as u64, ..Default::default() }).unwrap();
+            r.publish(&PolicySnapshot {
+                onnx: vec![b'p', k],
+                iteration: k as u64,
+                ..Default::default()
+            })
+            .unwrap();
         }
         // Neither SetTag nor a publish can move it.
         assert!(matches!(r.set_tag(PROMOTED, 1), Err(RegistryError::Refused(_))));
         assert!(matches!(r.set_tag("latest", 1), Err(RegistryError::Invalid(_))));
-        let tagged = PolicySnapshot { onnx: b"q".to_vec(), tags: vec![PROMOTED.into()], ..Default::default() };
+        let tagged = PolicySnapshot {
+            onnx: b"q".to_vec(),
+            tags: vec![PROMOTED.into()],
+            ..Default::default()
+        };
         assert!(matches!(r.publish(&tagged), Err(RegistryError::Refused(_))));
         assert_eq!(r.resolve(PROMOTED), None);
         // The first promotion has nothing to beat; it still needs a metric and a score.
-        assert!(matches!(r.promote(Promotion { metric: String::new(), ..scored(1, 0, 0.3, 0.0) }), Err(RegistryError::Invalid(_))));
+        assert!(matches!(
+            r.promote(Promotion { metric: String::new(), ..scored(1, 0, 0.3, 0.0) }),
+            Err(RegistryError::Invalid(_))
+        ));
         assert!(matches!(r.promote(scored(1, 0, f64::NAN, 0.0)), Err(RegistryError::Invalid(_))));
         assert!(matches!(r.promote(scored(9, 0, 0.3, 0.0)), Err(RegistryError::NotFound(_))));
         assert_eq!(r.promote(scored(1, 0, 0.3, 0.0)).unwrap().promotion.unwrap().score, 0.3);
         // Not above the incumbent (ties included), or measured against a stale incumbent.
         assert!(matches!(r.promote(scored(2, 1, 0.3, 0.3)), Err(RegistryError::Refused(_))));
         assert!(matches!(r.promote(scored(2, 0, 0.9, 0.0)), Err(RegistryError::Refused(_))));
-        assert!(matches!(r.promote(scored(1, 1, 0.9, 0.3)), Err(RegistryError::Refused(_))), "already promoted");
+        assert!(
+            matches!(r.promote(scored(1, 1, 0.9, 0.3)), Err(RegistryError::Refused(_))),
+            "already promoted"
+        );
         assert_eq!(r.resolve(PROMOTED), Some(1));
         r.promote(scored(3, 1, 0.5, 0.31)).unwrap();
         // An operator's rollback is forced and says why.
-        let rollback = Promotion { version: 1, previous: 3, forced: true, by: "admin".into(), ..Default::default() };
+        let rollback = Promotion {
+            version: 1,
+            previous: 3,
+            forced: true,
+            by: "admin".into(),
+            ..Default::default()
+        };
         assert!(matches!(r.promote(rollback.clone()), Err(RegistryError::Invalid(_))));
         r.promote(Promotion { reason: "falls on the real robot".into(), ..rollback }).unwrap();
         // Kept across a reopen, in order, and the promoted version survives retention.
@@ -440,11 +533,22 @@ mod tests {
             r.publish(&PolicySnapshot { onnx: vec![b'z', k], ..Default::default() }).unwrap();
         }
         assert_eq!(r.resolve(PROMOTED), Some(1));
-        let moves: Vec<(u64, u64, &str, bool)> = r.promotions().iter().map(|p| (p.previous, p.version, p.by.as_str(), p.forced)).collect();
-        assert_eq!(moves, [(0, 1, "learner", false), (1, 3, "learner", false), (3, 1, "admin", true)]);
+        let moves: Vec<(u64, u64, &str, bool)> = r
+            .promotions()
+            .iter()
+            .map(|p| (p.previous, p.version, p.by.as_str(), p.forced))
+            .collect();
+        assert_eq!(
+            moves,
+            [(0, 1, "learner", false), (1, 3, "learner", false), (3, 1, "admin", true)]
+        );
         let listed = r.list();
         let one = listed.iter().find(|p| p.version == 1).unwrap();
-        assert_eq!(one.promotion.as_ref().unwrap().reason, "falls on the real robot", "List shows the latest move to it");
+        assert_eq!(
+            one.promotion.as_ref().unwrap().reason,
+            "falls on the real robot",
+            "List shows the latest move to it"
+        );
         assert!(listed.iter().filter(|p| p.version != 1).all(|p| p.promotion.is_none()));
     }
 }

@@ -1,13 +1,13 @@
 //! The broker server: both services plus grpc.health.v1 and reflection, behind the edge
 //! layer (tokens per role) and, when `[security.tls]` has a certificate, TLS.
+use crate::BrokerConfig;
 use crate::auth::Gate;
 use crate::grpc::{EdgeLayer, PolicyFetchService, Shared, TrajectoriesService, until_closed};
 use crate::registry::{Registry, RegistryError};
-use crate::BrokerConfig;
 use gallop_proto::MAX_MESSAGE_BYTES;
-use gallop_proto::security::{SecurityConfig, SecurityError};
 use gallop_proto::pb::policy_fetch_server::PolicyFetchServer;
 use gallop_proto::pb::trajectories_server::TrajectoriesServer;
+use gallop_proto::security::{SecurityConfig, SecurityError};
 use std::future::Future;
 use std::path::Path;
 use std::sync::Arc;
@@ -48,7 +48,9 @@ pub async fn run(
     let gate = Gate::new(security.tokens.load_all()?);
     let addr = listener.local_addr().map(|a| a.to_string()).unwrap_or_default();
     if !gate.enabled() && !listener.local_addr().is_ok_and(|a| a.ip().is_loopback()) {
-        tracing::warn!("broker: {addr} is not loopback and [security.tokens] is empty: anyone who reaches it may push chunks, publish and retag");
+        tracing::warn!(
+            "broker: {addr} is not loopback and [security.tokens] is empty: anyone who reaches it may push chunks, publish and retag"
+        );
     }
     let registry = Registry::open(registry_dir)?.keep_versions(cfg.keep_versions);
     let shared = Shared::gated(cfg, registry, gate);
@@ -64,9 +66,12 @@ pub async fn run(
             .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
     };
     let reflection = described().build_v1().map_err(|e| ServerError::Reflection(e.to_string()))?;
-    let reflection_v1alpha = described().build_v1alpha().map_err(|e| ServerError::Reflection(e.to_string()))?;
+    let reflection_v1alpha =
+        described().build_v1alpha().map_err(|e| ServerError::Reflection(e.to_string()))?;
     let traj = TrajectoriesServer::new(TrajectoriesService(shared.clone()))
-        .max_decoding_message_size(shared.cfg.max_message_bytes.min(MAX_MESSAGE_BYTES as u64) as usize)
+        .max_decoding_message_size(
+            shared.cfg.max_message_bytes.min(MAX_MESSAGE_BYTES as u64) as usize
+        )
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
     // Its requests are a version, a tag or nothing: 64 KiB is plenty.
     let fetch = PolicyFetchServer::new(PolicyFetchService(shared.clone()))

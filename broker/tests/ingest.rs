@@ -5,7 +5,10 @@ use gallop_proto::codec::{f32_tensor, i32_tensor, u8_tensor};
 use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
-use gallop_proto::pb::{get_policy_request, GetPolicyRequest, PolicySnapshot, PromoteRequest, PullRequest, SetTagRequest, StatsRequest, TrajectoryChunk, WatchRequest};
+use gallop_proto::pb::{
+    GetPolicyRequest, PolicySnapshot, PromoteRequest, PullRequest, SetTagRequest, StatsRequest,
+    TrajectoryChunk, WatchRequest, get_policy_request,
+};
 use std::time::Duration;
 
 fn chunk(t: usize, n: usize) -> TrajectoryChunk {
@@ -16,7 +19,10 @@ fn chunk(t: usize, n: usize) -> TrajectoryChunk {
         num_steps: t as u32,
         num_envs: n as u32,
         observations: Some(f32_tensor(&vec![0.1; t * n * POLICY_OBS_DIM], &[t, n, POLICY_OBS_DIM])),
-        privileged_observations: Some(f32_tensor(&vec![0.2; t * n * PRIVILEGED_OBS_DIM], &[t, n, PRIVILEGED_OBS_DIM])),
+        privileged_observations: Some(f32_tensor(
+            &vec![0.2; t * n * PRIVILEGED_OBS_DIM],
+            &[t, n, PRIVILEGED_OBS_DIM],
+        )),
         actions: Some(f32_tensor(&vec![0.0; t * n * NUM_JOINTS], &[t, n, NUM_JOINTS])),
         log_probs: Some(f32_tensor(&vec![-1.0; t * n], &[t, n])),
         rewards: Some(f32_tensor(&vec![0.5; t * n], &[t, n])),
@@ -24,7 +30,10 @@ fn chunk(t: usize, n: usize) -> TrajectoryChunk {
         timeouts: Some(u8_tensor(&vec![0; t * n], &[t, n])),
         recurrent_state: Some(f32_tensor(&[], &[n, 0])),
         last_observations: Some(f32_tensor(&vec![0.0; n * POLICY_OBS_DIM], &[n, POLICY_OBS_DIM])),
-        last_privileged_observations: Some(f32_tensor(&vec![0.0; n * PRIVILEGED_OBS_DIM], &[n, PRIVILEGED_OBS_DIM])),
+        last_privileged_observations: Some(f32_tensor(
+            &vec![0.0; n * PRIVILEGED_OBS_DIM],
+            &[n, PRIVILEGED_OBS_DIM],
+        )),
         episodes: None,
         ..Default::default()
     }
@@ -34,7 +43,10 @@ fn chunk(t: usize, n: usize) -> TrajectoryChunk {
 fn sensor_chunk(t: usize, n: usize) -> TrajectoryChunk {
     let mut c = chunk(t, n);
     c.depth_frames = Some(f32_tensor(&vec![1.0; 2 * 4 * 6], &[2, 4, 6]));
-    c.depth_index = Some(i32_tensor(&(0..(t + 1) * n).map(|k| (k % 2) as i32).collect::<Vec<_>>(), &[t + 1, n]));
+    c.depth_index = Some(i32_tensor(
+        &(0..(t + 1) * n).map(|k| (k % 2) as i32).collect::<Vec<_>>(),
+        &[t + 1, n],
+    ));
     c.cube_frames = Some(f32_tensor(&vec![2.0; 5 * 4], &[1, 5, 2, 2]));
     c.cube_index = Some(i32_tensor(&vec![0; (t + 1) * n], &[t + 1, n]));
     c.foot_depth = Some(f32_tensor(&vec![0.02; (t + 1) * n * 4], &[t + 1, n, 4]));
@@ -85,7 +97,10 @@ async fn start() -> (String, tokio::sync::oneshot::Sender<()>, tempfile::TempDir
 }
 
 async fn send(url: &str, c: TrajectoryChunk) -> Result<u64, tonic::Status> {
-    let mut client = TrajectoriesClient::connect(url.to_string()).await.unwrap().max_encoding_message_size(64 << 20);
+    let mut client = TrajectoriesClient::connect(url.to_string())
+        .await
+        .unwrap()
+        .max_encoding_message_size(64 << 20);
     client.ingest(tokio_stream::iter(vec![c])).await.map(|r| r.into_inner().accepted)
 }
 
@@ -98,7 +113,11 @@ async fn malformed_chunks_are_rejected_and_counted() {
     wrong_shape.observations = Some(f32_tensor(&vec![0.0; 4 * 2 * 10], &[4, 2, 10]));
     let e = send(&url, wrong_shape).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
-    assert!(e.message().contains("observations") && e.message().contains("shape"), "{}", e.message());
+    assert!(
+        e.message().contains("observations") && e.message().contains("shape"),
+        "{}",
+        e.message()
+    );
 
     let mut nan = chunk(4, 2);
     let mut r = vec![0.5f32; 8];
@@ -106,7 +125,11 @@ async fn malformed_chunks_are_rejected_and_counted() {
     nan.rewards = Some(f32_tensor(&r, &[4, 2]));
     let e = send(&url, nan).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::InvalidArgument);
-    assert!(e.message().contains("rewards") && e.message().contains("non-finite"), "{}", e.message());
+    assert!(
+        e.message().contains("rewards") && e.message().contains("non-finite"),
+        "{}",
+        e.message()
+    );
 
     let mut bad_done = chunk(4, 2);
     bad_done.dones = Some(u8_tensor(&[0, 0, 2, 0, 0, 0, 0, 0], &[4, 2]));
@@ -120,10 +143,21 @@ async fn malformed_chunks_are_rejected_and_counted() {
     assert_eq!(stats.rejected_by_reason.get("observations:shape"), Some(&1));
     assert_eq!(stats.rejected_by_reason.get("rewards:non_finite"), Some(&1));
     // The learner gets exactly the valid chunk and nothing else.
-    let mut s = client.pull(PullRequest { count: 2, min_policy_version: 0 }).await.unwrap().into_inner();
+    let mut s =
+        client.pull(PullRequest { count: 2, min_policy_version: 0 }).await.unwrap().into_inner();
     let first = s.message().await.unwrap().unwrap();
-    assert!(first.rewards.unwrap().data.chunks(4).all(|b| f32::from_le_bytes(b.try_into().unwrap()) == 0.5));
-    assert!(tokio::time::timeout(Duration::from_millis(300), s.message()).await.is_err(), "no second chunk exists");
+    assert!(
+        first
+            .rewards
+            .unwrap()
+            .data
+            .chunks(4)
+            .all(|b| f32::from_le_bytes(b.try_into().unwrap()) == 0.5)
+    );
+    assert!(
+        tokio::time::timeout(Duration::from_millis(300), s.message()).await.is_err(),
+        "no second chunk exists"
+    );
 }
 
 #[tokio::test]
@@ -131,26 +165,73 @@ async fn policy_fetch_versions_tags_watch() {
     let (url, _stop, _dir) = start().await;
     let mut t = TrajectoriesClient::connect(url.clone()).await.unwrap();
     let mut f = PolicyFetchClient::connect(url.clone()).await.unwrap();
-    let mut watch = f.watch(WatchRequest { tag: "latest".into(), after_version: 0 }).await.unwrap().into_inner();
-    let v1 = t.publish(PolicySnapshot { onnx: b"one".to_vec(), ..Default::default() }).await.unwrap().into_inner();
+    let mut watch = f
+        .watch(WatchRequest { tag: "latest".into(), after_version: 0 })
+        .await
+        .unwrap()
+        .into_inner();
+    let v1 = t
+        .publish(PolicySnapshot { onnx: b"one".to_vec(), ..Default::default() })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(watch.message().await.unwrap().unwrap().version, v1.version);
-    let v2 = t.publish(PolicySnapshot { onnx: b"two".to_vec(), ..Default::default() }).await.unwrap().into_inner();
+    let v2 = t
+        .publish(PolicySnapshot { onnx: b"two".to_vec(), ..Default::default() })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(watch.message().await.unwrap().unwrap().onnx, b"two");
     f.set_tag(SetTagRequest { tag: "stable".into(), version: v1.version }).await.unwrap();
-    let p = f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Tag("stable".into())) }).await.unwrap().into_inner();
+    let p = f
+        .get(GetPolicyRequest {
+            selector: Some(get_policy_request::Selector::Tag("stable".into())),
+        })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!((p.version, p.onnx.as_slice()), (v1.version, &b"one"[..]));
     // `promoted` moves only through Promote, which records who (an open broker: "open").
-    let e = f.set_tag(SetTagRequest { tag: "promoted".into(), version: v1.version }).await.unwrap_err();
+    let e =
+        f.set_tag(SetTagRequest { tag: "promoted".into(), version: v1.version }).await.unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition);
-    let info = f.promote(PromoteRequest { version: v1.version, metric: "test".into(), score: 0.5, ..Default::default() }).await.unwrap().into_inner();
+    let info = f
+        .promote(PromoteRequest {
+            version: v1.version,
+            metric: "test".into(),
+            score: 0.5,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(info.promotion.map(|p| p.by), Some("open".into()));
-    let e = f.promote(PromoteRequest { version: v2.version, incumbent: v1.version, metric: "test".into(), score: 0.4, incumbent_score: 0.5, ..Default::default() }).await.unwrap_err();
+    let e = f
+        .promote(PromoteRequest {
+            version: v2.version,
+            incumbent: v1.version,
+            metric: "test".into(),
+            score: 0.4,
+            incumbent_score: 0.5,
+            ..Default::default()
+        })
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
-    let e = f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Version(77)) }).await.unwrap_err();
+    let e = f
+        .get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Version(77)) })
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), tonic::Code::NotFound);
-    let e = f.get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Tag("nope".into())) }).await.unwrap_err();
+    let e = f
+        .get(GetPolicyRequest { selector: Some(get_policy_request::Selector::Tag("nope".into())) })
+        .await
+        .unwrap_err();
     assert_eq!(e.code(), tonic::Code::NotFound);
-    assert_eq!(f.list(gallop_proto::pb::ListRequest {}).await.unwrap().into_inner().policies.len(), 2);
+    assert_eq!(
+        f.list(gallop_proto::pb::ListRequest {}).await.unwrap().into_inner().policies.len(),
+        2
+    );
     assert_eq!(v2.version, 2);
 }
 
@@ -159,6 +240,10 @@ async fn health_is_served() {
     let (url, _stop, _dir) = start().await;
     let channel = tonic::transport::Channel::from_shared(url).unwrap().connect().await.unwrap();
     let mut h = tonic_health::pb::health_client::HealthClient::new(channel);
-    let r = h.check(tonic_health::pb::HealthCheckRequest { service: "gallop.v1.Trajectories".into() }).await.unwrap().into_inner();
+    let r = h
+        .check(tonic_health::pb::HealthCheckRequest { service: "gallop.v1.Trajectories".into() })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
 }

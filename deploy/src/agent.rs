@@ -15,8 +15,8 @@
 use crate::obs::{ObsBuilder, Proprio, gravity_in_body};
 use crate::policy::Policy;
 use crate::protocol::{self, JointCmd, Message, RobotState};
-use gallop_record::{Level, Recorder, RobotFrame};
 use gallop_proto::obs_spec::{DEFAULT_SCALES, NUM_JOINTS};
+use gallop_record::{Level, Recorder, RobotFrame};
 use std::net::UdpSocket;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -158,13 +158,23 @@ pub fn quat_from_rpy(r: f32, p: f32, y: f32) -> [f32; 4] {
     let (cr, sr) = ((r / 2.0).cos(), (r / 2.0).sin());
     let (cp, sp) = ((p / 2.0).cos(), (p / 2.0).sin());
     let (cy, sy) = ((y / 2.0).cos(), (y / 2.0).sin());
-    [sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy]
+    [
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+        cr * cp * cy + sr * sp * sy,
+    ]
 }
 
 /// The proprioception the observation builder needs, from a 0x0906 state.
 pub fn proprio(s: &RobotState) -> Proprio {
     let [r, p, y] = s.rpy_deg.map(f32::to_radians);
-    Proprio { ang_vel_b: s.omega, gravity_b: gravity_in_body(quat_from_rpy(r, p, y)), q: s.q, dq: s.dq }
+    Proprio {
+        ang_vel_b: s.omega,
+        gravity_b: gravity_in_body(quat_from_rpy(r, p, y)),
+        q: s.q,
+        dq: s.dq,
+    }
 }
 
 /// The safety rule: why this state (seen `age_ms` ago) must not be driven, if it must not.
@@ -187,7 +197,8 @@ pub fn safety_fault(s: &RobotState, age_ms: f32, cfg: &AgentConfig) -> Option<St
 
 /// The first field of `s` the controller reads that holds a NaN or infinity.
 fn non_finite(s: &RobotState) -> Option<&'static str> {
-    let fields: [(&'static str, &[f32]); 4] = [("rpy", &s.rpy_deg), ("omega", &s.omega), ("q", &s.q), ("dq", &s.dq)];
+    let fields: [(&'static str, &[f32]); 4] =
+        [("rpy", &s.rpy_deg), ("omega", &s.omega), ("q", &s.q), ("dq", &s.dq)];
     fields.into_iter().find(|(_, v)| v.iter().any(|x| !x.is_finite())).map(|(f, _)| f)
 }
 
@@ -316,11 +327,30 @@ impl Controller {
     }
 
     fn damping(&self) -> Message {
-        Message::JointCommand(Box::new([JointCmd { position: 0.0, velocity: 0.0, torque: 0.0, kp: 0.0, kd: self.cfg.damping_kd }; NUM_JOINTS]))
+        Message::JointCommand(Box::new(
+            [JointCmd {
+                position: 0.0,
+                velocity: 0.0,
+                torque: 0.0,
+                kp: 0.0,
+                kd: self.cfg.damping_kd,
+            }; NUM_JOINTS],
+        ))
     }
 
-    fn hold(&self, q: &[f32; NUM_JOINTS], kp: &[f32; NUM_JOINTS], kd: &[f32; NUM_JOINTS]) -> Message {
-        Message::JointCommand(Box::new(std::array::from_fn(|j| JointCmd { position: q[j].clamp(self.lower[j], self.upper[j]), velocity: 0.0, torque: 0.0, kp: kp[j], kd: kd[j] })))
+    fn hold(
+        &self,
+        q: &[f32; NUM_JOINTS],
+        kp: &[f32; NUM_JOINTS],
+        kd: &[f32; NUM_JOINTS],
+    ) -> Message {
+        Message::JointCommand(Box::new(std::array::from_fn(|j| JointCmd {
+            position: q[j].clamp(self.lower[j], self.upper[j]),
+            velocity: 0.0,
+            torque: 0.0,
+            kp: kp[j],
+            kd: kd[j],
+        })))
     }
 
     /// Asks for the release sequence (damping, then control back).
@@ -337,7 +367,9 @@ impl Controller {
             return;
         }
         let a: [f32; NUM_JOINTS] = std::array::from_fn(|j| a[j].clamp(-self.clip, self.clip));
-        self.targets = std::array::from_fn(|j| (self.default_q[j] + self.scale[j] * a[j]).clamp(self.lower[j], self.upper[j]));
+        self.targets = std::array::from_fn(|j| {
+            (self.default_q[j] + self.scale[j] * a[j]).clamp(self.lower[j], self.upper[j])
+        });
         self.last_action = a;
     }
 
@@ -362,10 +394,13 @@ impl Controller {
                 None => Some("no state".to_string()),
                 Some((s, age)) => safety_fault(s, age, &self.cfg),
             };
-            if fault.is_none() && matches!(self.phase, Phase::Policy) && self.policy.depth_len() > 0 {
+            if fault.is_none() && matches!(self.phase, Phase::Policy) && self.policy.depth_len() > 0
+            {
                 match &self.depth {
                     None => fault = Some("no depth frame".into()),
-                    Some((_, at)) if t - at > self.cfg.max_depth_age_s as f64 => fault = Some(format!("depth frame {:.2} s old", t - at)),
+                    Some((_, at)) if t - at > self.cfg.max_depth_age_s as f64 => {
+                        fault = Some(format!("depth frame {:.2} s old", t - at))
+                    }
                     _ => {}
                 }
             }
@@ -386,7 +421,8 @@ impl Controller {
             }
             Phase::StandUp { t0, from } => {
                 let x = smoothstep(((t - t0) / self.cfg.standup_s as f64) as f32);
-                let q: [f32; NUM_JOINTS] = std::array::from_fn(|j| from[j] + x * (self.default_q[j] - from[j]));
+                let q: [f32; NUM_JOINTS] =
+                    std::array::from_fn(|j| from[j] + x * (self.default_q[j] - from[j]));
                 if t - t0 >= (self.cfg.standup_s + self.cfg.settle_s) as f64 {
                     let s = latest.expect("checked above").0;
                     let f = self.obs.frame(&proprio(s), self.cfg.command, &[0.0; NUM_JOINTS]);
@@ -407,7 +443,11 @@ impl Controller {
                         Some((d, _)) if self.policy.depth_len() > 0 => d,
                         _ => &[],
                     };
-                    match self.policy.run_with_depth(self.obs.newest(self.policy.manifest.history_len as usize), depth, &self.state) {
+                    match self.policy.run_with_depth(
+                        self.obs.newest(self.policy.manifest.history_len as usize),
+                        depth,
+                        &self.state,
+                    ) {
                         Ok(out) => {
                             self.state = out.state;
                             self.apply_action(t, &out.actions);
@@ -446,7 +486,9 @@ pub fn parse_velocity_command(b: &[u8]) -> Option<[f32; 3]> {
     if b.len() != 12 {
         return None;
     }
-    let v: [f32; 3] = std::array::from_fn(|i| f32::from_le_bytes([b[4 * i], b[4 * i + 1], b[4 * i + 2], b[4 * i + 3]]));
+    let v: [f32; 3] = std::array::from_fn(|i| {
+        f32::from_le_bytes([b[4 * i], b[4 * i + 1], b[4 * i + 2], b[4 * i + 3]])
+    });
     v.iter().all(|x| x.is_finite() && x.abs() <= 3.0).then_some(v)
 }
 
@@ -480,7 +522,13 @@ struct AgentRecording {
 const RECORD_HZ: f32 = 50.0;
 
 impl AgentRecording {
-    fn tick(&mut self, k: u32, t: f64, c: &Controller, latest: Option<&RobotState>) -> Result<(), gallop_record::RecordError> {
+    fn tick(
+        &mut self,
+        k: u32,
+        t: f64,
+        c: &Controller,
+        latest: Option<&RobotState>,
+    ) -> Result<(), gallop_record::RecordError> {
         for tr in &c.transitions[self.transitions..] {
             let (level, text) = match &tr.to {
                 Phase::Damping(why) => (Level::Warning, format!("damping: {why}")),
@@ -504,7 +552,16 @@ impl AgentRecording {
         if let Some(s) = latest {
             // The robot reports its attitude, not where it is: the base sits at the origin.
             let [r, p, y] = s.rpy_deg.map(f32::to_radians);
-            self.rec.robot(t, &RobotFrame { pos: [0.0; 3], rot: quat_from_rpy(r, p, y), q: &s.q, dq: &s.dq, tau: &s.tau })?;
+            self.rec.robot(
+                t,
+                &RobotFrame {
+                    pos: [0.0; 3],
+                    rot: quat_from_rpy(r, p, y),
+                    q: &s.q,
+                    dq: &s.dq,
+                    tau: &s.tau,
+                },
+            )?;
         }
         self.rec.command(t, c.cfg.command)?;
         if matches!(c.phase, Phase::Policy) {
@@ -517,7 +574,14 @@ impl AgentRecording {
 /// Runs the agent against the robot until `stop`, then releases. New verified snapshots
 /// arriving on `updates` (from [`crate::fetch::watch`]) are swapped in at a safe moment.
 /// With `record`, the run is recorded (MCAP) and the file finished when it ends.
-pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>, mut depth: Option<crate::depth::DepthSource>, record: Option<Recorder>, stop: Arc<AtomicBool>) -> std::io::Result<RunReport> {
+pub fn run(
+    cfg: AgentConfig,
+    policy: Policy,
+    updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>,
+    mut depth: Option<crate::depth::DepthSource>,
+    record: Option<Recorder>,
+    stop: Arc<AtomicBool>,
+) -> std::io::Result<RunReport> {
     let sock = UdpSocket::bind(&cfg.state_listen)?;
     sock.set_nonblocking(true)?;
     let commands = match &cfg.command_listen {
@@ -531,7 +595,8 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
     let mut robot = crate::peer::Peer::new(&cfg.robot)?;
     let period = Duration::from_secs_f32(1.0 / cfg.command_hz);
     let every = (cfg.command_hz / RECORD_HZ).round().max(1.0) as u32;
-    let mut record = record.map(|rec| AgentRecording { rec, every, transitions: 0, depth_frames: 0 });
+    let mut record =
+        record.map(|rec| AgentRecording { rec, every, transitions: 0, depth_frames: 0 });
     let mut c = Controller::new(cfg, policy);
     let start = Instant::now();
     let mut latest: Option<(RobotState, Instant)> = None;
@@ -614,7 +679,14 @@ pub fn run(cfg: AgentConfig, policy: Policy, updates: Option<std::sync::mpsc::Re
             None
         }
     };
-    Ok(RunReport { transitions: c.transitions, swaps: c.swaps, policy_steps: c.policy_steps, depth_frames: c.depth_frames, recorded, rejected_states: intake.rejected })
+    Ok(RunReport {
+        transitions: c.transitions,
+        swaps: c.swaps,
+        policy_steps: c.policy_steps,
+        depth_frames: c.depth_frames,
+        recorded,
+        rejected_states: intake.rejected,
+    })
 }
 
 #[cfg(test)]
@@ -646,7 +718,10 @@ mod tests {
         let ok = RobotState::default();
         assert!(safety_fault(&ok, 1.0, &cfg).is_none());
         assert!(safety_fault(&ok, f32::NAN, &cfg).is_some(), "an unknown age is a fault");
-        for s in [RobotState { rpy_deg: [f32::NAN, 0.0, 0.0], ..ok }, RobotState { rpy_deg: [0.0, f32::NAN, 0.0], ..ok }] {
+        for s in [
+            RobotState { rpy_deg: [f32::NAN, 0.0, 0.0], ..ok },
+            RobotState { rpy_deg: [0.0, f32::NAN, 0.0], ..ok },
+        ] {
             assert!(safety_fault(&s, 1.0, &cfg).is_some(), "{:?}", s.rpy_deg);
         }
         let mut q = ok;

@@ -38,9 +38,14 @@ pub fn decode_frame(b: &[u8]) -> Result<(u32, usize, usize, Vec<f32>), String> {
     let h = u16::from_le_bytes(b[8..10].try_into().unwrap()) as usize;
     let w = u16::from_le_bytes(b[10..12].try_into().unwrap()) as usize;
     if b.len() != HEADER + 4 * h * w {
-        return Err(format!("depth frame {h}x{w}: {} bytes, expected {}", b.len(), HEADER + 4 * h * w));
+        return Err(format!(
+            "depth frame {h}x{w}: {} bytes, expected {}",
+            b.len(),
+            HEADER + 4 * h * w
+        ));
     }
-    let data: Vec<f32> = b[HEADER..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+    let data: Vec<f32> =
+        b[HEADER..].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
     if let Some(i) = data.iter().position(|x| !x.is_finite() || *x < 0.0) {
         return Err(format!("depth frame value {} at {i}", data[i]));
     }
@@ -76,9 +81,18 @@ impl DepthSource {
         let b = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
         let n = h * w * 4;
         if b.is_empty() || b.len() % n != 0 {
-            return Err(format!("{}: {} bytes is not a whole number of {h}x{w} f32 frames", path.display(), b.len()));
+            return Err(format!(
+                "{}: {} bytes is not a whole number of {h}x{w} f32 frames",
+                path.display(),
+                b.len()
+            ));
         }
-        let frames = b.chunks_exact(n).map(|f| f.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()).collect();
+        let frames = b
+            .chunks_exact(n)
+            .map(|f| {
+                f.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+            })
+            .collect();
         Ok(DepthSource::File { frames, rate_hz, start: Instant::now() })
     }
 

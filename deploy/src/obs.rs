@@ -34,7 +34,12 @@ impl ObsBuilder {
     }
 
     /// One frame o_t from the state, the command (v_x, v_y, yaw rate) and the previous action.
-    pub fn frame(&self, s: &Proprio, command: [f32; 3], last_action: &[f32; NUM_JOINTS]) -> [f32; FRAME_DIM] {
+    pub fn frame(
+        &self,
+        s: &Proprio,
+        command: [f32; 3],
+        last_action: &[f32; NUM_JOINTS],
+    ) -> [f32; FRAME_DIM] {
         let mut o = [0.0f32; FRAME_DIM];
         for i in 0..3 {
             o[i] = s.ang_vel_b[i] * self.scales.ang_vel;
@@ -116,7 +121,10 @@ mod tests {
         assert_eq!(b.policy_input()[(HISTORY_LEN - 2) * FRAME_DIM], 1.0);
         // A shorter-history policy's input: the newest frames, oldest first.
         assert_eq!(b.newest(1), b.latest());
-        assert_eq!((b.newest(2).len(), b.newest(2)[0], b.newest(2)[FRAME_DIM]), (2 * FRAME_DIM, 1.0, 9.0));
+        assert_eq!(
+            (b.newest(2).len(), b.newest(2)[0], b.newest(2)[FRAME_DIM]),
+            (2 * FRAME_DIM, 1.0, 9.0)
+        );
         assert_eq!(b.newest(HISTORY_LEN), b.policy_input());
     }
 

@@ -25,7 +25,12 @@ impl Peer {
         }
         match name.rsplit_once(':') {
             Some((host, port)) if !host.is_empty() && port.parse::<u16>().is_ok() => {}
-            _ => return Err(std::io::Error::new(std::io::ErrorKind::InvalidInput, format!("{name:?}: expected host:port"))),
+            _ => {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidInput,
+                    format!("{name:?}: expected host:port"),
+                ));
+            }
         }
         let mut p = Self { name: name.into(), addr: None, fixed: false, resolved_at: None };
         p.refresh(Instant::now());
@@ -35,7 +40,8 @@ impl Peer {
     fn refresh(&mut self, now: Instant) {
         self.resolved_at = Some(now);
         // An IPv4 address first (the UDP socket is bound on 0.0.0.0), else whatever resolves.
-        let addrs: Vec<SocketAddr> = self.name.to_socket_addrs().map(|it| it.collect()).unwrap_or_default();
+        let addrs: Vec<SocketAddr> =
+            self.name.to_socket_addrs().map(|it| it.collect()).unwrap_or_default();
         match addrs.iter().find(|a| a.is_ipv4()).or(addrs.first()).copied() {
             Some(a) => {
                 if self.addr != Some(a) {

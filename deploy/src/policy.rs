@@ -89,10 +89,17 @@ impl Policy {
     /// `fuzz/corpus/snapshot/crash-*`); such a panic is caught here and is an error like any
     /// other, so bad bytes never take down an actor or the deploy agent.
     pub fn load(onnx: &[u8], batch: usize) -> Result<Self, PolicyError> {
-        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| Self::load_unguarded(onnx, batch))).unwrap_or_else(|panic| {
-            let why = panic.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| panic.downcast_ref::<String>().cloned()).unwrap_or_default();
-            Err(PolicyError::Onnx(format!("the ONNX parser failed on these bytes (panicked: {why})")))
-        })
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| Self::load_unguarded(onnx, batch)))
+            .unwrap_or_else(|panic| {
+                let why = panic
+                    .downcast_ref::<&str>()
+                    .map(|s| s.to_string())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_default();
+                Err(PolicyError::Onnx(format!(
+                    "the ONNX parser failed on these bytes (panicked: {why})"
+                )))
+            })
     }
 
     fn load_unguarded(onnx: &[u8], batch: usize) -> Result<Self, PolicyError> {
@@ -104,16 +111,19 @@ impl Policy {
             .find(|p| p.key == MANIFEST_KEY)
             .map(|p| p.value.clone())
             .ok_or_else(|| PolicyError::Onnx(format!("metadata_props has no {MANIFEST_KEY}")))?;
-        let manifest: Manifest =
-            serde_json::from_str(&manifest_json).map_err(|e| PolicyError::Onnx(format!("manifest: {e}")))?;
-        let obs_dim = manifest.obs_layout.iter().map(|f| f.size as usize).sum::<usize>() * manifest.history_len as usize;
+        let manifest: Manifest = serde_json::from_str(&manifest_json)
+            .map_err(|e| PolicyError::Onnx(format!("manifest: {e}")))?;
+        let obs_dim = manifest.obs_layout.iter().map(|f| f.size as usize).sum::<usize>()
+            * manifest.history_len as usize;
         let state_dim = manifest.recurrent_state_shape.iter().product::<u32>() as usize;
         let depth: Vec<usize> = manifest.depth_shape.iter().map(|&d| d as usize).collect();
         let depth_len = if depth.is_empty() { 0 } else { depth.iter().product() };
         let mut facts = vec![f32::fact([batch, obs_dim])];
         if depth_len > 0 {
             if depth.len() != 2 {
-                return Err(PolicyError::Onnx(format!("manifest depth_shape {depth:?}: expected [H, W]")));
+                return Err(PolicyError::Onnx(format!(
+                    "manifest depth_shape {depth:?}: expected [H, W]"
+                )));
             }
             facts.push(f32::fact([batch, depth[0], depth[1]]));
         }
@@ -122,20 +132,29 @@ impl Policy {
         for (i, f) in facts.into_iter().enumerate() {
             model = model.with_input_fact(i, f.into()).map_err(err)?;
         }
-        let z_c_output = proto.graph.as_ref().and_then(|g| g.output.iter().position(|o| o.name == "z_c"));
+        let z_c_output =
+            proto.graph.as_ref().and_then(|g| g.output.iter().position(|o| o.name == "z_c"));
         let model = model.into_optimized().map_err(err)?;
         // The outputs the agent reads: actions [B, 12], the state [B, state_dim], and last
         // the log-std [12] (`cargo fuzz run snapshot` found a model with 5400 "actions").
         let outputs = model.output_outlets().map_err(err)?.len();
         if outputs < 3 {
-            return Err(PolicyError::Onnx(format!("{outputs} outputs: expected actions, state, ..., log_std")));
+            return Err(PolicyError::Onnx(format!(
+                "{outputs} outputs: expected actions, state, ..., log_std"
+            )));
         }
-        for (i, want) in [(0, vec![batch, NUM_ACTIONS]), (1, vec![batch, state_dim]), (outputs - 1, vec![NUM_ACTIONS])] {
+        for (i, want) in [
+            (0, vec![batch, NUM_ACTIONS]),
+            (1, vec![batch, state_dim]),
+            (outputs - 1, vec![NUM_ACTIONS]),
+        ] {
             let fact = model.output_fact(i).map_err(err)?;
             if let Some(shape) = fact.shape.as_concrete()
                 && shape != want.as_slice()
             {
-                return Err(PolicyError::Onnx(format!("output {i} has shape {shape:?}, expected {want:?}")));
+                return Err(PolicyError::Onnx(format!(
+                    "output {i} has shape {shape:?}, expected {want:?}"
+                )));
             }
         }
         let model = model.into_runnable().map_err(err)?;
@@ -179,7 +198,12 @@ impl Policy {
 
     /// Runs the policy; `depth` (`[B, H, W]`) is required by vision policies and ignored
     /// (pass `&[]`) by proprioceptive ones.
-    pub fn run_with_depth(&self, obs: &[f32], depth: &[f32], state: &[f32]) -> Result<PolicyOutput, PolicyError> {
+    pub fn run_with_depth(
+        &self,
+        obs: &[f32],
+        depth: &[f32],
+        state: &[f32],
+    ) -> Result<PolicyOutput, PolicyError> {
         let out = self.plan.run(self.inputs(obs, depth, state)?).map_err(onnx_err)?;
         let take = |i: usize| -> Result<Vec<f32>, PolicyError> {
             Ok(out[i].to_plain_array_view::<f32>().map_err(onnx_err)?.iter().copied().collect())
@@ -189,7 +213,11 @@ impl Policy {
             None => Vec::new(),
         };
         let (actions, state, log_std) = (take(0)?, take(1)?, take(out.len() - 1)?);
-        for (name, got, want) in [("actions", actions.len(), self.batch * NUM_ACTIONS), ("state", state.len(), self.batch * self.state_dim), ("log_std", log_std.len(), NUM_ACTIONS)] {
+        for (name, got, want) in [
+            ("actions", actions.len(), self.batch * NUM_ACTIONS),
+            ("state", state.len(), self.batch * self.state_dim),
+            ("log_std", log_std.len(), NUM_ACTIONS),
+        ] {
             if got != want {
                 return Err(PolicyError::Output { name, got, want });
             }
@@ -200,7 +228,13 @@ impl Policy {
     /// Where a call's time goes: runs the policy `iters` times on these inputs and returns,
     /// per node of tract's optimised graph, its op kind, its name and its mean seconds per
     /// call, slowest first.
-    pub fn profile(&self, obs: &[f32], depth: &[f32], state: &[f32], iters: usize) -> Result<Vec<(String, String, f64)>, PolicyError> {
+    pub fn profile(
+        &self,
+        obs: &[f32],
+        depth: &[f32],
+        state: &[f32],
+        iters: usize,
+    ) -> Result<Vec<(String, String, f64)>, PolicyError> {
         let mut st = TypedSimpleState::new(&self.plan).map_err(onnx_err)?;
         let mut by_node = std::collections::BTreeMap::<(String, String), f64>::new();
         for _ in 0..iters {
@@ -208,32 +242,60 @@ impl Policy {
             st.run_plan_with_eval(inputs, |ctx, op_state, node, input| {
                 let t0 = std::time::Instant::now();
                 let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, input);
-                *by_node.entry((node.op().name().to_string(), node.name.clone())).or_default() += t0.elapsed().as_secs_f64();
+                *by_node.entry((node.op().name().to_string(), node.name.clone())).or_default() +=
+                    t0.elapsed().as_secs_f64();
                 r
             })
             .map_err(onnx_err)?;
         }
-        let mut v: Vec<_> = by_node.into_iter().map(|((op, name), t)| (op, name, t / iters as f64)).collect();
+        let mut v: Vec<_> =
+            by_node.into_iter().map(|((op, name), t)| (op, name, t / iters as f64)).collect();
         v.sort_by(|a, b| b.2.total_cmp(&a.2));
         Ok(v)
     }
 
-    fn inputs(&self, obs: &[f32], depth: &[f32], state: &[f32]) -> Result<TVec<TValue>, PolicyError> {
+    fn inputs(
+        &self,
+        obs: &[f32],
+        depth: &[f32],
+        state: &[f32],
+    ) -> Result<TVec<TValue>, PolicyError> {
         if obs.len() != self.batch * self.obs_dim {
-            return Err(PolicyError::Input { name: "obs", got: obs.len(), want: self.batch * self.obs_dim });
+            return Err(PolicyError::Input {
+                name: "obs",
+                got: obs.len(),
+                want: self.batch * self.obs_dim,
+            });
         }
         if state.len() != self.batch * self.state_dim {
-            return Err(PolicyError::Input { name: "state", got: state.len(), want: self.batch * self.state_dim });
+            return Err(PolicyError::Input {
+                name: "state",
+                got: state.len(),
+                want: self.batch * self.state_dim,
+            });
         }
-        let o = tract_ndarray::Array2::from_shape_vec((self.batch, self.obs_dim), obs.to_vec()).expect("checked");
-        let s = tract_ndarray::Array2::from_shape_vec((self.batch, self.state_dim), state.to_vec()).expect("checked");
+        let o = tract_ndarray::Array2::from_shape_vec((self.batch, self.obs_dim), obs.to_vec())
+            .expect("checked");
+        let s = tract_ndarray::Array2::from_shape_vec((self.batch, self.state_dim), state.to_vec())
+            .expect("checked");
         let mut inputs: TVec<TValue> = tvec!(Tensor::from(o).into());
         if self.depth_len > 0 {
             if depth.len() != self.batch * self.depth_len {
-                return Err(PolicyError::Input { name: "depth", got: depth.len(), want: self.batch * self.depth_len });
+                return Err(PolicyError::Input {
+                    name: "depth",
+                    got: depth.len(),
+                    want: self.batch * self.depth_len,
+                });
             }
-            let (h, w) = (self.manifest.depth_shape[0] as usize, self.manifest.depth_shape[1] as usize);
-            inputs.push(Tensor::from(tract_ndarray::Array3::from_shape_vec((self.batch, h, w), depth.to_vec()).expect("checked")).into());
+            let (h, w) =
+                (self.manifest.depth_shape[0] as usize, self.manifest.depth_shape[1] as usize);
+            inputs.push(
+                Tensor::from(
+                    tract_ndarray::Array3::from_shape_vec((self.batch, h, w), depth.to_vec())
+                        .expect("checked"),
+                )
+                .into(),
+            );
         }
         inputs.push(Tensor::from(s).into());
         Ok(inputs)

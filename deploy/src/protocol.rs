@@ -158,17 +158,29 @@ pub fn parse(b: &[u8]) -> Result<Message, ProtocolError> {
         (CODE_RESET, false) => Ok(Message::Reset),
         (CODE_JOINT_COMMAND, true) => {
             if body.len() != JOINT_COMMAND_BYTES {
-                return Err(ProtocolError::Invalid(format!("joint command body is {} bytes, expected {JOINT_COMMAND_BYTES}", body.len())));
+                return Err(ProtocolError::Invalid(format!(
+                    "joint command body is {} bytes, expected {JOINT_COMMAND_BYTES}",
+                    body.len()
+                )));
             }
             let cmds = std::array::from_fn(|j| {
                 let o = 20 * j;
-                JointCmd { position: f32_at(body, o), velocity: f32_at(body, o + 4), torque: f32_at(body, o + 8), kp: f32_at(body, o + 12), kd: f32_at(body, o + 16) }
+                JointCmd {
+                    position: f32_at(body, o),
+                    velocity: f32_at(body, o + 4),
+                    torque: f32_at(body, o + 8),
+                    kp: f32_at(body, o + 12),
+                    kd: f32_at(body, o + 16),
+                }
             });
             Ok(Message::JointCommand(Box::new(cmds)))
         }
         (CODE_STATE, true) => {
             if body.len() != STATE_BYTES && body.len() != STATE_BYTES_NEW {
-                return Err(ProtocolError::Invalid(format!("state body is {} bytes, expected {STATE_BYTES} or {STATE_BYTES_NEW}", body.len())));
+                return Err(ProtocolError::Invalid(format!(
+                    "state body is {} bytes, expected {STATE_BYTES} or {STATE_BYTES_NEW}",
+                    body.len()
+                )));
             }
             let imu = |k: usize| f32_at(body, 8 + 4 * k);
             let joint = |j: usize, k: usize| f32_at(body, 44 + 16 * j + 4 * k);
@@ -247,8 +259,20 @@ mod tests {
 
     #[test]
     fn round_trips() {
-        let cmds: [JointCmd; 12] = std::array::from_fn(|j| JointCmd { position: j as f32, velocity: 0.5, torque: -1.0, kp: 30.0, kd: 1.0 });
-        for m in [Message::TakeControl, Message::GiveControl, Message::Reset, Message::JointCommand(Box::new(cmds)), Message::State(Box::new(sample_state()))] {
+        let cmds: [JointCmd; 12] = std::array::from_fn(|j| JointCmd {
+            position: j as f32,
+            velocity: 0.5,
+            torque: -1.0,
+            kp: 30.0,
+            kd: 1.0,
+        });
+        for m in [
+            Message::TakeControl,
+            Message::GiveControl,
+            Message::Reset,
+            Message::JointCommand(Box::new(cmds)),
+            Message::State(Box::new(sample_state())),
+        ] {
             let b = encode(&m);
             assert_eq!(parse(&b).unwrap(), m);
         }
@@ -285,7 +309,10 @@ mod tests {
 
     #[test]
     fn fuzzed_packets_never_panic() {
-        let valid = [encode(&Message::State(Box::new(sample_state()))), encode(&Message::JointCommand(Box::new([JointCmd::default(); 12])))];
+        let valid = [
+            encode(&Message::State(Box::new(sample_state()))),
+            encode(&Message::JointCommand(Box::new([JointCmd::default(); 12]))),
+        ];
         let mut s = 0x9E37_79B9u32;
         let mut next = move || {
             s ^= s << 13;
@@ -294,7 +321,11 @@ mod tests {
             s
         };
         for i in 0..200_000u32 {
-            let mut b = if i % 2 == 0 { valid[(i / 2 % 2) as usize].clone() } else { (0..(next() % 400) as usize).map(|_| next() as u8).collect() };
+            let mut b = if i % 2 == 0 {
+                valid[(i / 2 % 2) as usize].clone()
+            } else {
+                (0..(next() % 400) as usize).map(|_| next() as u8).collect()
+            };
             // Mutate a few bytes and sometimes truncate or extend.
             for _ in 0..(next() % 4) {
                 if !b.is_empty() {

@@ -4,7 +4,7 @@
 use crate::config::LearnerConfig;
 use crate::export::export_onnx;
 use crate::export_psnet::export_psnet_onnx;
-use crate::optim::{read_params, write_params, Adam, HostParams};
+use crate::optim::{Adam, HostParams, read_params, write_params};
 use crate::ppo::{LossStats, Ppo};
 use crate::ppo_psnet::{PsNetPpo, PsNetStats};
 use crate::rng::SplitMix64;
@@ -25,7 +25,12 @@ impl Agent {
     /// A fresh learner for `cfg`.
     pub fn new(cfg: LearnerConfig, device: Device) -> Self {
         match cfg.network.as_str() {
-            "psnet" => Agent::PsNet(PsNetPpo::new(cfg.clone(), cfg.psnet.clone(), cfg.losses.clone(), device)),
+            "psnet" => Agent::PsNet(PsNetPpo::new(
+                cfg.clone(),
+                cfg.psnet.clone(),
+                cfg.losses.clone(),
+                device,
+            )),
             _ => Agent::Mlp(Ppo::new(cfg, device)),
         }
     }
@@ -68,7 +73,9 @@ impl Agent {
     /// The deployable snapshot.
     pub fn export(&self, manifest: &Manifest) -> Vec<u8> {
         match self {
-            Agent::Mlp(p) => export_onnx(&p.model, p.cfg.normalize_observations.then_some(&p.obs_norm), manifest),
+            Agent::Mlp(p) => {
+                export_onnx(&p.model, p.cfg.normalize_observations.then_some(&p.obs_norm), manifest)
+            }
             Agent::PsNet(p) => export_psnet_onnx(&p.net, manifest),
         }
     }
@@ -82,10 +89,20 @@ impl Agent {
     }
 
     /// Restores the common part into a fresh learner; errors name what does not fit.
-    pub(crate) fn restore(&mut self, params: HostParams, adam: Adam, lr: f64, rng: SplitMix64, iteration: u64) -> Result<(), String> {
+    pub(crate) fn restore(
+        &mut self,
+        params: HostParams,
+        adam: Adam,
+        lr: f64,
+        rng: SplitMix64,
+        iteration: u64,
+    ) -> Result<(), String> {
         let fresh = self.parts().0.shapes;
         if fresh != params.shapes {
-            return Err(format!("network shapes {:?} differ from the config's {:?}", params.shapes, fresh));
+            return Err(format!(
+                "network shapes {:?} differ from the config's {:?}",
+                params.shapes, fresh
+            ));
         }
         match self {
             Agent::Mlp(p) => {

@@ -80,7 +80,9 @@ pub fn to_bytes(agent: &Agent, runner: serde_json::Value) -> Vec<u8> {
         runner,
     };
     let header = serde_json::to_vec(&h).expect("header serialises");
-    let mut out = Vec::with_capacity(16 + header.len() + 4 * p.values.iter().map(|v| v.len() * 3).sum::<usize>());
+    let mut out = Vec::with_capacity(
+        16 + header.len() + 4 * p.values.iter().map(|v| v.len() * 3).sum::<usize>(),
+    );
     out.extend_from_slice(MAGIC);
     out.extend_from_slice(&(header.len() as u64).to_le_bytes());
     out.extend_from_slice(&header);
@@ -94,13 +96,15 @@ pub fn to_bytes(agent: &Agent, runner: serde_json::Value) -> Vec<u8> {
 
 /// Writes a checkpoint atomically.
 pub fn save(path: &Path, agent: &Agent, runner: serde_json::Value) -> Result<(), CheckpointError> {
-    gallop_proto::durable::write_atomic(path, &to_bytes(agent, runner)).map_err(|source| CheckpointError::Io { path: path.display().to_string(), source })
+    gallop_proto::durable::write_atomic(path, &to_bytes(agent, runner))
+        .map_err(|source| CheckpointError::Io { path: path.display().to_string(), source })
 }
 
 /// Loads a checkpoint into a fresh learner on `device`; returns it with the runner counters.
 pub fn load(path: &Path, device: Device) -> Result<(Agent, serde_json::Value), CheckpointError> {
     let name = path.display().to_string();
-    let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: name.clone(), source })?;
+    let bytes =
+        std::fs::read(path).map_err(|source| CheckpointError::Io { path: name.clone(), source })?;
     from_bytes(&bytes, device).map_err(|what| CheckpointError::Format { path: name, what })
 }
 
@@ -110,19 +114,34 @@ pub fn from_bytes(bytes: &[u8], device: Device) -> Result<(Agent, serde_json::Va
         return Err("not a Gallop checkpoint (bad magic)".into());
     }
     let hl = u64::from_le_bytes(bytes[8..16].try_into().unwrap()) as usize;
-    let h: Header = serde_json::from_slice(bytes.get(16..16 + hl).ok_or("truncated header")?).map_err(|e| format!("header: {e}"))?;
+    let h: Header = serde_json::from_slice(bytes.get(16..16 + hl).ok_or("truncated header")?)
+        .map_err(|e| format!("header: {e}"))?;
     let mut off = 16 + hl;
     let mut take = |n: usize| -> Result<Vec<f32>, String> {
         let b = bytes.get(off..off + 4 * n).ok_or("truncated tensor data")?;
         off += 4 * n;
         Ok(b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
     };
-    let values = h.shapes.iter().map(|s| take(s.iter().product())).collect::<Result<Vec<_>, _>>()?;
+    let values =
+        h.shapes.iter().map(|s| take(s.iter().product())).collect::<Result<Vec<_>, _>>()?;
     let m = h.m_lens.iter().map(|&n| take(n)).collect::<Result<Vec<_>, _>>()?;
     let v = h.v_lens.iter().map(|&n| take(n)).collect::<Result<Vec<_>, _>>()?;
     let mut agent = Agent::new(h.config.clone(), device);
-    let adam = Adam { beta1: h.adam_betas[0], beta2: h.adam_betas[1], eps: h.adam_eps, step: h.adam_step, m, v };
-    agent.restore(HostParams { shapes: h.shapes, values }, adam, h.learning_rate, h.rng, h.iteration)?;
+    let adam = Adam {
+        beta1: h.adam_betas[0],
+        beta2: h.adam_betas[1],
+        eps: h.adam_eps,
+        step: h.adam_step,
+        m,
+        v,
+    };
+    agent.restore(
+        HostParams { shapes: h.shapes, values },
+        adam,
+        h.learning_rate,
+        h.rng,
+        h.iteration,
+    )?;
     if let Agent::Mlp(ppo) = &mut agent {
         ppo.obs_norm = h.obs_norm;
         ppo.priv_norm = h.priv_norm;

@@ -115,19 +115,34 @@ impl LearnerConfig {
         }
         let frames = gallop_proto::obs_spec::HISTORY_LEN;
         if self.history_frames == 0 || self.history_frames > frames {
-            return Err(format!("learner.history_frames: {} is not between 1 and the actors' {frames} frames", self.history_frames));
+            return Err(format!(
+                "learner.history_frames: {} is not between 1 and the actors' {frames} frames",
+                self.history_frames
+            ));
         }
         if self.network == "psnet" && self.history_frames != frames {
-            return Err(format!("learner.history_frames: PS-Net reads the whole history ({frames} frames), not {}", self.history_frames));
+            return Err(format!(
+                "learner.history_frames: PS-Net reads the whole history ({frames} frames), not {}",
+                self.history_frames
+            ));
         }
         crate::device::check(&self.device)?;
         if self.proximal_policy != "pre_update" && self.proximal_policy != "behaviour" {
-            return Err(format!("learner.proximal_policy: `{}` is neither \"pre_update\" nor \"behaviour\"", self.proximal_policy));
+            return Err(format!(
+                "learner.proximal_policy: `{}` is neither \"pre_update\" nor \"behaviour\"",
+                self.proximal_policy
+            ));
         }
         if self.schedule != "adaptive" && self.schedule != "fixed" {
-            return Err(format!("learner.schedule: `{}` is neither \"adaptive\" nor \"fixed\"", self.schedule));
+            return Err(format!(
+                "learner.schedule: `{}` is neither \"adaptive\" nor \"fixed\"",
+                self.schedule
+            ));
         }
-        if self.num_mini_batches == 0 || self.num_learning_epochs == 0 || self.chunks_per_update == 0 {
+        if self.num_mini_batches == 0
+            || self.num_learning_epochs == 0
+            || self.chunks_per_update == 0
+        {
             return Err("learner.num_mini_batches, num_learning_epochs and chunks_per_update must be positive".into());
         }
         if self.actor_hidden.is_empty() || self.critic_hidden.is_empty() {
@@ -222,17 +237,26 @@ impl PsNetConfig {
 
     /// Checks sizes; errors name the key.
     pub fn validate(&self) -> Result<(), String> {
-        if self.depth.iter().any(|d| d % 8 != 0 || *d == 0) || self.cube % 8 != 0 || self.cube == 0 {
-            return Err("learner.psnet.depth and learner.psnet.cube must be positive multiples of 8".into());
+        if self.depth.iter().any(|d| d % 8 != 0 || *d == 0) || self.cube % 8 != 0 || self.cube == 0
+        {
+            return Err(
+                "learner.psnet.depth and learner.psnet.cube must be positive multiples of 8".into(),
+            );
         }
         if self.layers == 0 {
             return Err("learner.psnet.layers must be at least 1".into());
         }
         if self.token % self.heads != 0 {
-            return Err(format!("learner.psnet.token {} must be divisible by learner.psnet.heads {}", self.token, self.heads));
+            return Err(format!(
+                "learner.psnet.token {} must be divisible by learner.psnet.heads {}",
+                self.token, self.heads
+            ));
         }
         if !["cross", "self"].contains(&self.surround_attention.as_str()) {
-            return Err(format!("learner.psnet.surround_attention: {:?} is not \"cross\" or \"self\"", self.surround_attention));
+            return Err(format!(
+                "learner.psnet.surround_attention: {:?} is not \"cross\" or \"self\"",
+                self.surround_attention
+            ));
         }
         Ok(())
     }

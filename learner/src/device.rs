@@ -23,7 +23,11 @@ pub const NAMES: &[&str] = &["cpu", "vulkan"];
 
 /// Checks a `learner.device` value without opening it: the error names the key and value.
 pub fn check(name: &str) -> Result<(), String> {
-    if NAMES.contains(&name) { Ok(()) } else { Err(format!("learner.device: {name:?} is not one of {NAMES:?}")) }
+    if NAMES.contains(&name) {
+        Ok(())
+    } else {
+        Err(format!("learner.device: {name:?} is not one of {NAMES:?}"))
+    }
 }
 
 /// The autodiff device `name` stands for; a GPU device in a build without it is an error
@@ -31,7 +35,9 @@ pub fn check(name: &str) -> Result<(), String> {
 pub fn open(name: &str) -> Result<Device, String> {
     check(name)?;
     if !DEVICES.contains(&name) {
-        return Err(format!("learner.device = {name:?}: this gallop was built without the GPU learner (build it with `cargo build --release --features gpu`)"));
+        return Err(format!(
+            "learner.device = {name:?}: this gallop was built without the GPU learner (build it with `cargo build --release --features gpu`)"
+        ));
     }
     match name {
         #[cfg(feature = "gpu")]
@@ -52,18 +58,32 @@ pub fn cpu() -> Device {
 #[cfg(feature = "gpu")]
 fn open_vulkan() -> Result<Device, String> {
     use burn::tensor::{DeviceKind, Tensor, TensorData};
-    let kind = if std::env::var_os("CUBECL_WGPU_DEFAULT_DEVICE").is_some() { DeviceKind::DefaultDevice } else { DeviceKind::DiscreteGpu(0) };
+    let kind = if std::env::var_os("CUBECL_WGPU_DEFAULT_DEVICE").is_some() {
+        DeviceKind::DefaultDevice
+    } else {
+        DeviceKind::DiscreteGpu(0)
+    };
     let device = Device::vulkan(kind).autodiff();
     let probe = {
         let d = device.clone();
-        std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 2.0], [2]), &d).sum().into_scalar::<f32>()))
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || {
+            Tensor::<1>::from_data(TensorData::new(vec![1.0f32, 2.0], [2]), &d)
+                .sum()
+                .into_scalar::<f32>()
+        }))
     };
     match probe {
         Ok(x) if x == 3.0 => Ok(device),
         Ok(x) => Err(format!("learner.device = \"vulkan\": the adapter computed 1 + 2 = {x}")),
         Err(e) => {
-            let why = e.downcast_ref::<String>().cloned().or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string())).unwrap_or_default();
-            Err(format!("learner.device = \"vulkan\": no usable Vulkan adapter ({why}); a GPU container needs the NVIDIA runtime with the graphics capability (cluster/README.md)"))
+            let why = e
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| e.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_default();
+            Err(format!(
+                "learner.device = \"vulkan\": no usable Vulkan adapter ({why}); a GPU container needs the NVIDIA runtime with the graphics capability (cluster/README.md)"
+            ))
         }
     }
 }

@@ -8,16 +8,16 @@
 //! (fresh names, Linear/MLP/LayerNorm/Reshape/Slice helpers) is the builder both this and
 //! `export_psnet` write with.
 use crate::model::{ActorCritic, Mlp, Normalizer};
-use burn::nn::{LayerNorm, Linear};
 use crate::optim::host;
 use burn::module::Module;
-use gallop_proto::snapshot::MANIFEST_KEY;
+use burn::nn::{LayerNorm, Linear};
 use gallop_proto::pb::Manifest;
+use gallop_proto::snapshot::MANIFEST_KEY;
 use prost::Message;
-use tract_onnx::pb::tensor_shape_proto::{dimension, Dimension};
+use tract_onnx::pb::tensor_shape_proto::{Dimension, dimension};
 use tract_onnx::pb::{
-    type_proto, AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto, TensorProto,
-    TensorShapeProto, TypeProto, ValueInfoProto,
+    AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, StringStringEntryProto,
+    TensorProto, TensorShapeProto, TypeProto, ValueInfoProto, type_proto,
 };
 
 /// ONNX tensor names of the deployable graph.
@@ -60,14 +60,22 @@ pub(crate) fn value_info(name: &str, dims: &[Option<usize>]) -> ValueInfoProto {
     ValueInfoProto {
         name: name.into(),
         r#type: Some(TypeProto {
-            value: Some(type_proto::Value::TensorType(type_proto::Tensor { elem_type: FLOAT, shape: Some(TensorShapeProto { dim }) })),
+            value: Some(type_proto::Value::TensorType(type_proto::Tensor {
+                elem_type: FLOAT,
+                shape: Some(TensorShapeProto { dim }),
+            })),
             ..Default::default()
         }),
         ..Default::default()
     }
 }
 
-pub(crate) fn node(op: &str, inputs: &[&str], output: &str, attrs: Vec<AttributeProto>) -> NodeProto {
+pub(crate) fn node(
+    op: &str,
+    inputs: &[&str],
+    output: &str,
+    attrs: Vec<AttributeProto>,
+) -> NodeProto {
     NodeProto {
         op_type: op.into(),
         name: format!("{op}_{output}"),
@@ -183,7 +191,11 @@ impl Graph {
     }
 
     pub(crate) fn slice(&mut self, x: &str, axis: i64, start: i64, end: i64) -> String {
-        let (s, e, a) = (self.int64s("start", &[start]), self.int64s("end", &[end]), self.int64s("axis", &[axis]));
+        let (s, e, a) = (
+            self.int64s("start", &[start]),
+            self.int64s("end", &[end]),
+            self.int64s("axis", &[axis]),
+        );
         self.op("Slice", &[x, &s, &e, &a], vec![])
     }
 
@@ -200,16 +212,24 @@ impl Graph {
             Some(b) => self.constant("beta", &[d], &host(b.val())),
             None => self.constant("beta", &[d], &vec![0.0; d]),
         };
-        let eps = AttributeProto { name: "epsilon".into(), r#type: 1, f: LN_EPS, ..Default::default() };
+        let eps =
+            AttributeProto { name: "epsilon".into(), r#type: 1, f: LN_EPS, ..Default::default() };
         self.op("LayerNormalization", &[x, &g, &b], vec![int("axis", -1), eps])
     }
 }
 
 /// Serialises the deployable policy: normaliser + actor MLP + log-std, with `manifest`
 /// (its `history_len` set to the frames the actor reads).
-pub fn export_onnx(model: &ActorCritic, obs_norm: Option<&Normalizer>, manifest: &Manifest) -> Vec<u8> {
+pub fn export_onnx(
+    model: &ActorCritic,
+    obs_norm: Option<&Normalizer>,
+    manifest: &Manifest,
+) -> Vec<u8> {
     let obs_dim = model.actor.layers[0].weight.val().dims()[0];
-    let manifest = &Manifest { history_len: (obs_dim / gallop_proto::obs_spec::FRAME_DIM) as u32, ..manifest.clone() };
+    let manifest = &Manifest {
+        history_len: (obs_dim / gallop_proto::obs_spec::FRAME_DIM) as u32,
+        ..manifest.clone()
+    };
     let mut g = Graph::new();
     let mut x = names::OBS.to_string();
     if let Some(n) = obs_norm {
@@ -227,7 +247,10 @@ pub fn export_onnx(model: &ActorCritic, obs_norm: Option<&Normalizer>, manifest:
     g.op_to("Identity", &[&ls], names::LOG_STD);
     g.op_to("Identity", &[names::STATE_IN], names::STATE_OUT);
     let state_dim = manifest.recurrent_state_shape.iter().product::<u32>() as usize;
-    let inputs = vec![value_info(names::OBS, &[None, Some(obs_dim)]), value_info(names::STATE_IN, &[None, Some(state_dim)])];
+    let inputs = vec![
+        value_info(names::OBS, &[None, Some(obs_dim)]),
+        value_info(names::STATE_IN, &[None, Some(state_dim)]),
+    ];
     let outputs = vec![
         value_info(names::ACTIONS, &[None, Some(na)]),
         value_info(names::STATE_OUT, &[None, Some(state_dim)]),
@@ -247,36 +270,75 @@ pub fn adopt_onnx(foreign: &[u8], mut manifest: Manifest, log_std: f32) -> Resul
     use gallop_proto::obs_spec::{FRAME_DIM, HISTORY_LEN, NUM_JOINTS};
     let mut model = ModelProto::decode(foreign).map_err(|e| format!("not an ONNX model: {e}"))?;
     let graph = model.graph.as_mut().ok_or("the model has no graph")?;
-    let weights: std::collections::HashSet<String> = graph.initializer.iter().map(|t| t.name.clone()).collect();
+    let weights: std::collections::HashSet<String> =
+        graph.initializer.iter().map(|t| t.name.clone()).collect();
     graph.input.retain(|v| !weights.contains(&v.name));
     let dims = |v: &ValueInfoProto| -> Vec<Option<i64>> {
         let shape = v.r#type.as_ref().and_then(|t| match &t.value {
             Some(type_proto::Value::TensorType(t)) => t.shape.as_ref(),
             _ => None,
         });
-        shape.map(|s| s.dim.iter().map(|d| match d.value {
-            Some(dimension::Value::DimValue(x)) => Some(x),
-            _ => None,
-        }).collect()).unwrap_or_default()
+        shape
+            .map(|s| {
+                s.dim
+                    .iter()
+                    .map(|d| match d.value {
+                        Some(dimension::Value::DimValue(x)) => Some(x),
+                        _ => None,
+                    })
+                    .collect()
+            })
+            .unwrap_or_default()
     };
     let [input] = graph.input.as_mut_slice() else {
-        return Err(format!("expected one input (the observation), found {}: {:?}", graph.input.len(), graph.input.iter().map(|v| &v.name).collect::<Vec<_>>()));
+        return Err(format!(
+            "expected one input (the observation), found {}: {:?}",
+            graph.input.len(),
+            graph.input.iter().map(|v| &v.name).collect::<Vec<_>>()
+        ));
     };
     let [output] = graph.output.as_mut_slice() else {
-        return Err(format!("expected one output (the actions), found {}: {:?}", graph.output.len(), graph.output.iter().map(|v| &v.name).collect::<Vec<_>>()));
+        return Err(format!(
+            "expected one output (the actions), found {}: {:?}",
+            graph.output.len(),
+            graph.output.iter().map(|v| &v.name).collect::<Vec<_>>()
+        ));
     };
     let obs_dim = match dims(input)[..] {
-        [_, Some(d)] if d > 0 && d as usize % FRAME_DIM == 0 && d as usize / FRAME_DIM <= HISTORY_LEN => d as usize,
-        ref d => return Err(format!("input {} has shape {d:?}: expected [batch, k x {FRAME_DIM}] with 1 <= k <= {HISTORY_LEN}", input.name)),
+        [_, Some(d)]
+            if d > 0 && d as usize % FRAME_DIM == 0 && d as usize / FRAME_DIM <= HISTORY_LEN =>
+        {
+            d as usize
+        }
+        ref d => {
+            return Err(format!(
+                "input {} has shape {d:?}: expected [batch, k x {FRAME_DIM}] with 1 <= k <= {HISTORY_LEN}",
+                input.name
+            ));
+        }
     };
     match dims(output)[..] {
         [_, Some(d)] if d as usize == NUM_JOINTS => {}
-        ref d => return Err(format!("output {} has shape {d:?}: expected [batch, {NUM_JOINTS}]", output.name)),
+        ref d => {
+            return Err(format!(
+                "output {} has shape {d:?}: expected [batch, {NUM_JOINTS}]",
+                output.name
+            ));
+        }
     }
     *input = value_info(&input.name, &[None, Some(obs_dim)]);
     *output = value_info(&output.name, &[None, Some(NUM_JOINTS)]);
-    let taken: std::collections::HashSet<&str> = graph.node.iter().flat_map(|n| n.output.iter().chain(&n.input)).map(String::as_str).chain(weights.iter().map(String::as_str)).collect();
-    if let Some(clash) = [names::STATE_IN, names::STATE_OUT, names::LOG_STD, "log_std_value"].into_iter().find(|n| taken.contains(n)) {
+    let taken: std::collections::HashSet<&str> = graph
+        .node
+        .iter()
+        .flat_map(|n| n.output.iter().chain(&n.input))
+        .map(String::as_str)
+        .chain(weights.iter().map(String::as_str))
+        .collect();
+    if let Some(clash) = [names::STATE_IN, names::STATE_OUT, names::LOG_STD, "log_std_value"]
+        .into_iter()
+        .find(|n| taken.contains(n))
+    {
         return Err(format!("the model already has a tensor named {clash}"));
     }
     manifest.input_name = input.name.clone();
@@ -294,7 +356,10 @@ pub fn adopt_onnx(foreign: &[u8], mut manifest: Manifest, log_std: f32) -> Resul
     manifest.history_len = (obs_dim / FRAME_DIM) as u32;
     manifest.recurrent_state_shape = vec![0];
     model.metadata_props.retain(|p| p.key != MANIFEST_KEY);
-    model.metadata_props.push(StringStringEntryProto { key: MANIFEST_KEY.into(), value: serde_json::to_string(&manifest).expect("manifest serialises") });
+    model.metadata_props.push(StringStringEntryProto {
+        key: MANIFEST_KEY.into(),
+        value: serde_json::to_string(&manifest).expect("manifest serialises"),
+    });
     Ok(model.encode_to_vec())
 }
 
@@ -302,7 +367,10 @@ pub fn adopt_onnx(foreign: &[u8], mut manifest: Manifest, log_std: f32) -> Resul
 /// exporter writes it: batch fixed at 1, one input `obs`, one output `actions`, a shape
 /// annotation inside, no state, no log-std and no manifest. For tests of [`adopt_onnx`].
 pub fn foreign_linear_onnx(obs_dim: usize, w: &[f32], b: &[f32]) -> Vec<u8> {
-    let nodes = vec![node("MatMul", &["obs", "W"], "xw", vec![]), node("Add", &["xw", "b"], "actions", vec![])];
+    let nodes = vec![
+        node("MatMul", &["obs", "W"], "xw", vec![]),
+        node("Add", &["xw", "b"], "actions", vec![]),
+    ];
     let graph = GraphProto {
         name: "torch_jit".into(),
         node: nodes,
@@ -323,15 +391,31 @@ pub fn foreign_linear_onnx(obs_dim: usize, w: &[f32], b: &[f32]) -> Vec<u8> {
 }
 
 /// An opset-17 model of the given graph, with `manifest` in `metadata_props`, as bytes.
-pub(crate) fn model_bytes(nodes: Vec<NodeProto>, inits: Vec<TensorProto>, inputs: Vec<ValueInfoProto>, outputs: Vec<ValueInfoProto>, manifest: &Manifest) -> Vec<u8> {
-    let graph = GraphProto { name: "gallop_policy".into(), node: nodes, initializer: inits, input: inputs, output: outputs, ..Default::default() };
+pub(crate) fn model_bytes(
+    nodes: Vec<NodeProto>,
+    inits: Vec<TensorProto>,
+    inputs: Vec<ValueInfoProto>,
+    outputs: Vec<ValueInfoProto>,
+    manifest: &Manifest,
+) -> Vec<u8> {
+    let graph = GraphProto {
+        name: "gallop_policy".into(),
+        node: nodes,
+        initializer: inits,
+        input: inputs,
+        output: outputs,
+        ..Default::default()
+    };
     let model_proto = ModelProto {
         ir_version: 8,
         opset_import: vec![OperatorSetIdProto { domain: String::new(), version: 17 }],
         producer_name: "gallop".into(),
         producer_version: env!("CARGO_PKG_VERSION").into(),
         graph: Some(graph),
-        metadata_props: vec![StringStringEntryProto { key: MANIFEST_KEY.into(), value: serde_json::to_string(manifest).expect("manifest serialises") }],
+        metadata_props: vec![StringStringEntryProto {
+            key: MANIFEST_KEY.into(),
+            value: serde_json::to_string(manifest).expect("manifest serialises"),
+        }],
         ..Default::default()
     };
     model_proto.encode_to_vec()
@@ -361,7 +445,7 @@ pub struct ManifestInputs<'a> {
 
 /// Builds the robot contract carried by every snapshot.
 pub fn manifest(m: &ManifestInputs, state_shape: Vec<u32>) -> Manifest {
-    use gallop_proto::obs_spec::{frame_layout, DEFAULT_SCALES, HISTORY_LEN};
+    use gallop_proto::obs_spec::{DEFAULT_SCALES, HISTORY_LEN, frame_layout};
     Manifest {
         robot: "lite3".into(),
         joint_names: m.joint_names.clone(),
@@ -394,7 +478,10 @@ pub fn test_manifest(state_shape: Vec<u32>) -> Manifest {
     let sc: Vec<f32> = (0..12).map(|j| [0.125, 0.25, 0.25][j % 3]).collect();
     let mut m = manifest(
         &ManifestInputs {
-            joint_names: gallop_proto::obs_spec::LITE3_JOINTS.iter().map(|s| s.to_string()).collect(),
+            joint_names: gallop_proto::obs_spec::LITE3_JOINTS
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
             default_joint_pos: &q0,
             action_scale: &sc,
             kp: &[30.0; 12],
@@ -413,7 +500,11 @@ pub fn test_manifest(state_shape: Vec<u32>) -> Manifest {
 }
 
 /// Host forward of the exported path (normaliser + actor), for tests against tract.
-pub fn reference_forward(model: &ActorCritic, obs_norm: Option<&Normalizer>, obs: &[f32]) -> Vec<f32> {
+pub fn reference_forward(
+    model: &ActorCritic,
+    obs_norm: Option<&Normalizer>,
+    obs: &[f32],
+) -> Vec<f32> {
     let mut x = obs.to_vec();
     if let Some(n) = obs_norm {
         n.apply(&mut x);
@@ -421,7 +512,9 @@ pub fn reference_forward(model: &ActorCritic, obs_norm: Option<&Normalizer>, obs
     let m = model.valid();
     let device = m.log_std.val().device();
     let rows = x.len() / m.actor.layers[0].weight.val().dims()[0];
-    let t = burn::tensor::Tensor::<2>::from_data(burn::tensor::TensorData::new(x, [rows, obs.len() / rows]), &device);
+    let t = burn::tensor::Tensor::<2>::from_data(
+        burn::tensor::TensorData::new(x, [rows, obs.len() / rows]),
+        &device,
+    );
     host(m.act(t))
 }
-

@@ -10,14 +10,13 @@
 //! the last layer's feed-forward output taken after the token mean (it is affine), and the
 //! GRU gates (Slice, Sigmoid, Tanh). The manifest sits in `metadata_props`. Measured with
 //! `gallop bench inference --profile`, which prints where tract's time goes.
-use crate::export::{self, names, Graph, int};
+use crate::export::{self, Graph, int, names};
 use crate::optim::host;
 use crate::psnet::{Attention, Cnn, EncoderLayer, PsNet};
 use burn::module::Module;
 use burn::nn::Linear;
 use gallop_proto::obs_spec::{FRAME_DIM, POLICY_OBS_DIM};
 use gallop_proto::pb::Manifest;
-
 
 /// Name of the depth input.
 pub const DEPTH: &str = "depth";
@@ -105,7 +104,13 @@ impl Graph {
     }
 
     /// One pre-norm layer up to the feed-forward's hidden activation: `(x + attention, elu(ff1))`.
-    fn encoder_layer_hidden(&mut self, x: &str, e: &EncoderLayer, l: i64, d: i64) -> (String, String) {
+    fn encoder_layer_hidden(
+        &mut self,
+        x: &str,
+        e: &EncoderLayer,
+        l: i64,
+        d: i64,
+    ) -> (String, String) {
         let n = self.layer_norm(x, &e.norm1);
         let a = self.attention(&n, &e.attn, l, d);
         let x = self.op("Add", &[x, &a], vec![]);

@@ -102,7 +102,8 @@ mod tests {
 
     #[test]
     fn activations_match_their_definitions() {
-        let xs: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.01).chain([-100.0, 100.0, 0.0, -0.0]).collect();
+        let xs: Vec<f32> =
+            (-2000..=2000).map(|i| i as f32 * 0.01).chain([-100.0, 100.0, 0.0, -0.0]).collect();
         let mut e = xs.clone();
         elu_inplace(&mut e);
         let mut s = xs.clone();

@@ -23,7 +23,9 @@ impl Mlp {
         let mut dims = vec![input];
         dims.extend_from_slice(hidden);
         dims.push(output);
-        Self { layers: dims.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect() }
+        Self {
+            layers: dims.windows(2).map(|w| LinearConfig::new(w[0], w[1]).init(device)).collect(),
+        }
     }
 
     /// `[B, input] -> [B, output]`.
@@ -60,8 +62,18 @@ pub struct ActorCritic {
 
 impl ActorCritic {
     /// A fresh network.
-    pub fn new(obs_dim: usize, privileged_dim: usize, actions: usize, cfg: &crate::config::LearnerConfig, device: &Device) -> Self {
-        let log_std = Tensor::<1>::from_data(TensorData::new(vec![cfg.init_std.ln(); actions], [actions]), device).require_grad();
+    pub fn new(
+        obs_dim: usize,
+        privileged_dim: usize,
+        actions: usize,
+        cfg: &crate::config::LearnerConfig,
+        device: &Device,
+    ) -> Self {
+        let log_std = Tensor::<1>::from_data(
+            TensorData::new(vec![cfg.init_std.ln(); actions], [actions]),
+            device,
+        )
+        .require_grad();
         Self {
             actor: Mlp::new(obs_dim, &cfg.actor_hidden, actions, device),
             critic: Mlp::new(privileged_dim, &cfg.critic_hidden, 1, device),

@@ -118,7 +118,11 @@ pub fn write_params<M: Module>(m: M, p: &HostParams) -> M {
     m.map(&mut Replace {
         idx: 0,
         f: |i: usize, v: &mut Vec<f32>| {
-            assert_eq!(v.len(), p.values[i].len(), "parameter {i}: checkpoint shape differs from the model");
+            assert_eq!(
+                v.len(),
+                p.values[i].len(),
+                "parameter {i}: checkpoint shape differs from the model"
+            );
             v.copy_from_slice(&p.values[i]);
         },
     })
@@ -139,7 +143,10 @@ struct AdamStep {
 /// One parameter's Adam update, element by element over equal-length slices (zipped, so the
 /// compiler vectorises it: no index bounds checks in the loop).
 fn adam_update(w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamStep) {
-    assert!(g.len() == w.len() && m.len() == w.len() && v.len() == w.len(), "Adam: gradient or moment length differs from the parameter's");
+    assert!(
+        g.len() == w.len() && m.len() == w.len() && v.len() == w.len(),
+        "Adam: gradient or moment length differs from the parameter's"
+    );
     let (inv_bc1, inv_bc2) = (1.0 / c.bc1, 1.0 / c.bc2);
     for (((w, &g), m), v) in w.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
         let g = g * c.scale;
@@ -152,7 +159,13 @@ fn adam_update(w: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: AdamSt
 impl Adam {
     /// Clips `grads` to `max_norm` globally and takes one Adam step at `lr`.
     /// Returns the pre-clip global norm.
-    pub fn step<M: Module>(&mut self, m: M, grads: GradientsParams, lr: f64, max_norm: f32) -> (M, f32) {
+    pub fn step<M: Module>(
+        &mut self,
+        m: M,
+        grads: GradientsParams,
+        lr: f64,
+        max_norm: f32,
+    ) -> (M, f32) {
         let g = read_grads(&m, &grads);
         let norm = global_norm(&g);
         let scale = if norm > max_norm { max_norm / (norm + 1e-6) } else { 1.0 };
@@ -174,7 +187,13 @@ impl Adam {
                     ms[i] = vec![0.0; w.len()];
                     vs[i] = vec![0.0; w.len()];
                 }
-                adam_update(w, gi, &mut ms[i], &mut vs[i], AdamStep { scale, b1, b2, bc1, bc2, lr, eps });
+                adam_update(
+                    w,
+                    gi,
+                    &mut ms[i],
+                    &mut vs[i],
+                    AdamStep { scale, b1, b2, bc1, bc2, lr, eps },
+                );
             },
         });
         (m, norm)
@@ -187,7 +206,15 @@ mod tests {
 
     #[test]
     fn adam_update_matches_the_closed_form() {
-        let c = |step: i32| AdamStep { scale: 0.5, b1: 0.9, b2: 0.999, bc1: 1.0 - 0.9f32.powi(step), bc2: 1.0 - 0.999f32.powi(step), lr: 0.01, eps: 1e-8 };
+        let c = |step: i32| AdamStep {
+            scale: 0.5,
+            b1: 0.9,
+            b2: 0.999,
+            bc1: 1.0 - 0.9f32.powi(step),
+            bc2: 1.0 - 0.999f32.powi(step),
+            lr: 0.01,
+            eps: 1e-8,
+        };
         let g = [2.0f32, -4.0, 0.0, 1e-3, -7.0];
         let (mut w, mut m, mut v) = ([1.0f32; 5], [0.0f32; 5], [0.0f32; 5]);
         // Step 1: m̂ = g', v̂ = g'^2, so each weight moves by lr against the gradient's sign.
@@ -203,7 +230,8 @@ mod tests {
             let gs = g[k] as f64 * 0.5;
             let m2 = 0.9 * (0.1 * gs) + 0.1 * gs;
             let v2 = 0.999 * (0.001 * gs * gs) + 0.001 * gs * gs;
-            let want = w1[k] as f64 - 0.01 * (m2 / (1.0 - 0.81)) / ((v2 / (1.0 - 0.999f64.powi(2))).sqrt() + 1e-8);
+            let want = w1[k] as f64
+                - 0.01 * (m2 / (1.0 - 0.81)) / ((v2 / (1.0 - 0.999f64.powi(2))).sqrt() + 1e-8);
             assert!((w[k] as f64 - want).abs() < 1e-5, "w[{k}] = {} want {want}", w[k]);
         }
     }

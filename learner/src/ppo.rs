@@ -7,13 +7,15 @@
 //! loss - entropy bonus (one line, every coefficient visible), global grad clip, Adam.
 use crate::config::LearnerConfig;
 use crate::model::{ActorCritic, Normalizer};
-use crate::optim::{host, Adam};
+use crate::optim::{Adam, host};
 use crate::rng::SplitMix64;
 use crate::storage::{self, Batch};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
-use gallop_proto::obs_spec::{extend_newest_frames, FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
+use gallop_proto::obs_spec::{
+    FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM, extend_newest_frames,
+};
 use serde::Serialize;
 use std::borrow::Cow;
 
@@ -34,7 +36,8 @@ pub struct PpoTerms {
 impl PpoTerms {
     /// surrogate + value_loss_coef · value − entropy_coef · entropy.
     pub fn loss(&self, cfg: &LearnerConfig) -> Tensor<1> {
-        self.surrogate.clone() + self.value.clone() * cfg.value_loss_coef - self.entropy.clone() * cfg.entropy_coef
+        self.surrogate.clone() + self.value.clone() * cfg.value_loss_coef
+            - self.entropy.clone() * cfg.entropy_coef
     }
 }
 
@@ -52,7 +55,17 @@ pub struct OldPolicy {
 /// batch's actions, old-policy log-probs and weights, advantages, pre-update values and
 /// returns.
 #[allow(clippy::too_many_arguments)]
-pub fn ppo_terms(mu: Tensor<2>, log_std: Tensor<1>, actions: Tensor<2>, old: OldPolicy, adv: Tensor<1>, value: Tensor<1>, old_v: Tensor<1>, ret: Tensor<1>, cfg: &LearnerConfig) -> PpoTerms {
+pub fn ppo_terms(
+    mu: Tensor<2>,
+    log_std: Tensor<1>,
+    actions: Tensor<2>,
+    old: OldPolicy,
+    adv: Tensor<1>,
+    value: Tensor<1>,
+    old_v: Tensor<1>,
+    ret: Tensor<1>,
+    cfg: &LearnerConfig,
+) -> PpoTerms {
     let b = mu.dims()[0];
     // log π(a|s) = Σ_j [-(a - μ)² / (2σ²) - log σ - ln(2π)/2]
     let ls = log_std.clone().unsqueeze::<2>().expand([b, NUM_JOINTS]);
@@ -60,10 +73,14 @@ pub fn ppo_terms(mu: Tensor<2>, log_std: Tensor<1>, actions: Tensor<2>, old: Old
     let logp = (z.clone() * z * (-0.5) - ls - HALF_LOG_2PI).sum_dim(1).reshape([b]);
     let ratio = (logp - old.logp).exp();
     // Clipped surrogate: w · max(-A r, -A clip(r, 1 ± ε)).
-    let surrogate = ((adv.clone().neg() * ratio.clone()).max_pair(adv.neg() * ratio.clone().clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param)) * old.weight).mean();
+    let surrogate = ((adv.clone().neg() * ratio.clone())
+        .max_pair(adv.neg() * ratio.clone().clamp(1.0 - cfg.clip_param, 1.0 + cfg.clip_param))
+        * old.weight)
+        .mean();
     // Value loss, clipped around the pre-update value.
     let value = if cfg.use_clipped_value_loss {
-        let clipped = old_v.clone() + (value.clone() - old_v).clamp(-cfg.clip_param, cfg.clip_param);
+        let clipped =
+            old_v.clone() + (value.clone() - old_v).clamp(-cfg.clip_param, cfg.clip_param);
         let a = (value - ret.clone()).powi_scalar(2);
         let c = (clipped - ret).powi_scalar(2);
         a.max_pair(c).mean()
@@ -92,7 +109,11 @@ pub fn adapt_lr(lr: f64, kl: f32, cfg: &LearnerConfig) -> f64 {
 /// The action density (`gallop_proto::action`) of each row of `actions` (`[B, 12]` flattened) under means `mu`
 /// (same layout) and per-joint `log_std`.
 pub fn gaussian_log_prob(actions: &[f32], mu: &[f32], log_std: &[f32]) -> Vec<f32> {
-    actions.chunks_exact(NUM_JOINTS).zip(mu.chunks_exact(NUM_JOINTS)).map(|(a, m)| gallop_proto::action::gaussian_log_prob(a, m, log_std)).collect()
+    actions
+        .chunks_exact(NUM_JOINTS)
+        .zip(mu.chunks_exact(NUM_JOINTS))
+        .map(|(a, m)| gallop_proto::action::gaussian_log_prob(a, m, log_std))
+        .collect()
 }
 
 /// The old policy of every batch row, per `cfg.proximal_policy`: the log-probs PPO's ratio
@@ -106,10 +127,17 @@ pub fn gaussian_log_prob(actions: &[f32], mu: &[f32], log_std: &[f32]) -> Vec<f3
 ///   versions, the behaviour log-probs put many rows outside the clip before the first step
 ///   (a clip fraction of ~0.5 on flat ground); against the pre-update policy the clip
 ///   measures this update's own move, as PPO intends, and the weight corrects for the lag.
-pub fn proximal(actions: &[f32], behaviour_logp: &[f32], old_mu: &[f32], old_log_std: &[f32], cfg: &LearnerConfig) -> (Vec<f32>, Vec<f32>, f32) {
+pub fn proximal(
+    actions: &[f32],
+    behaviour_logp: &[f32],
+    old_mu: &[f32],
+    old_log_std: &[f32],
+    cfg: &LearnerConfig,
+) -> (Vec<f32>, Vec<f32>, f32) {
     let prox = gaussian_log_prob(actions, old_mu, old_log_std);
     let ratio: Vec<f32> = prox.iter().zip(behaviour_logp).map(|(p, b)| (p - b).exp()).collect();
-    let off_policy = ratio.iter().map(|r| (r - 1.0).abs() as f64).sum::<f64>() / ratio.len().max(1) as f64;
+    let off_policy =
+        ratio.iter().map(|r| (r - 1.0).abs() as f64).sum::<f64>() / ratio.len().max(1) as f64;
     if cfg.proximal_policy == "behaviour" {
         return (behaviour_logp.to_vec(), vec![1.0; behaviour_logp.len()], off_policy as f32);
     }
@@ -242,7 +270,12 @@ impl Ppo {
             if !obs.is_empty() {
                 mu.extend(host(m.act(tensor2(obs[s * od..e * od].to_vec(), e - s, od, &device))));
             }
-            v.extend(host(m.value(tensor2(privileged[s * PRIVILEGED_OBS_DIM..e * PRIVILEGED_OBS_DIM].to_vec(), e - s, PRIVILEGED_OBS_DIM, &device))));
+            v.extend(host(m.value(tensor2(
+                privileged[s * PRIVILEGED_OBS_DIM..e * PRIVILEGED_OBS_DIM].to_vec(),
+                e - s,
+                PRIVILEGED_OBS_DIM,
+                &device,
+            ))));
         }
         (mu, v)
     }
@@ -266,13 +299,28 @@ impl Ppo {
         let (old_mu, values) = self.evaluate(&obs, &prv);
         let (_, last_values) = self.evaluate(&[], &last_prv);
         let old_log_std = host(self.model.log_std());
-        let (old_logp, weight, off_policy) = proximal(&batch.actions, &batch.log_probs, &old_mu, &old_log_std, &cfg);
+        let (old_logp, weight, off_policy) =
+            proximal(&batch.actions, &batch.log_probs, &old_mu, &old_log_std, &cfg);
         let mut rewards = batch.rewards.clone();
         storage::bootstrap_timeouts(&mut rewards, &values, &batch.timeouts, cfg.gamma);
-        let (mut adv, returns) = storage::compute_gae(&rewards, &values, &batch.dones, &last_values, batch.t, batch.n, cfg.gamma, cfg.lam);
+        let (mut adv, returns) = storage::compute_gae(
+            &rewards,
+            &values,
+            &batch.dones,
+            &last_values,
+            batch.t,
+            batch.n,
+            cfg.gamma,
+            cfg.lam,
+        );
         storage::normalize(&mut adv);
 
-        let mut st = LossStats { explained_variance: explained_variance(&values, &returns), mean_return: returns.iter().sum::<f32>() / n as f32, off_policy, ..Default::default() };
+        let mut st = LossStats {
+            explained_variance: explained_variance(&values, &returns),
+            mean_return: returns.iter().sum::<f32>() / n as f32,
+            off_policy,
+            ..Default::default()
+        };
         let mut count = 0usize;
         for _epoch in 0..cfg.num_learning_epochs {
             let perm = self.rng.permutation(n);
@@ -282,7 +330,10 @@ impl Ppo {
                 let obs_t = tensor2(gather(&obs, od, mb), b, od, d);
                 let prv_t = tensor2(gather(&prv, PRIVILEGED_OBS_DIM, mb), b, PRIVILEGED_OBS_DIM, d);
                 let act_t = tensor2(gather(&batch.actions, NUM_JOINTS, mb), b, NUM_JOINTS, d);
-                let old = OldPolicy { logp: tensor1(gather(&old_logp, 1, mb), d), weight: tensor1(gather(&weight, 1, mb), d) };
+                let old = OldPolicy {
+                    logp: tensor1(gather(&old_logp, 1, mb), d),
+                    weight: tensor1(gather(&weight, 1, mb), d),
+                };
                 let adv_t = tensor1(gather(&adv, 1, mb), d);
                 let ret_t = tensor1(gather(&returns, 1, mb), d);
                 let old_v = tensor1(gather(&values, 1, mb), d);
@@ -292,20 +343,29 @@ impl Ppo {
                 let log_std = self.model.log_std();
 
                 // Adaptive learning rate from the analytic KL(old || new).
-                let kl = gaussian_kl(&gather(&old_mu, NUM_JOINTS, mb), &old_log_std, &host(mu.clone().detach()), &host(log_std.clone().detach()));
+                let kl = gaussian_kl(
+                    &gather(&old_mu, NUM_JOINTS, mb),
+                    &old_log_std,
+                    &host(mu.clone().detach()),
+                    &host(log_std.clone().detach()),
+                );
                 self.lr = adapt_lr(self.lr, kl, &cfg);
                 st.learning_rate_max = st.learning_rate_max.max(self.lr);
 
                 let terms = ppo_terms(mu, log_std, act_t, old, adv_t, value, old_v, ret_t, &cfg);
                 let loss = terms.loss(&cfg);
-                let (surr, value_loss, entropy, ratio) = (terms.surrogate, terms.value, terms.entropy, terms.ratio);
+                let (surr, value_loss, entropy, ratio) =
+                    (terms.surrogate, terms.value, terms.entropy, terms.ratio);
 
                 let grads = GradientsParams::from_grads(loss.backward(), &self.model);
-                let (model, norm) = self.adam.step(self.model.clone(), grads, self.lr, cfg.max_grad_norm);
+                let (model, norm) =
+                    self.adam.step(self.model.clone(), grads, self.lr, cfg.max_grad_norm);
                 self.model = model;
 
                 let r = host(ratio.detach());
-                st.clip_fraction += r.iter().filter(|x| (*x - 1.0).abs() > cfg.clip_param).count() as f32 / b as f32;
+                st.clip_fraction += r.iter().filter(|x| (*x - 1.0).abs() > cfg.clip_param).count()
+                    as f32
+                    / b as f32;
                 st.surrogate += surr.into_scalar::<f32>();
                 st.value += value_loss.into_scalar::<f32>();
                 st.entropy += entropy.into_scalar::<f32>();
@@ -324,7 +384,8 @@ impl Ppo {
         st.clip_fraction /= c;
         st.grad_norm /= c;
         st.learning_rate = self.lr;
-        st.action_std = host(self.model.log_std()).iter().map(|l| l.exp()).sum::<f32>() / NUM_JOINTS as f32;
+        st.action_std =
+            host(self.model.log_std()).iter().map(|l| l.exp()).sum::<f32>() / NUM_JOINTS as f32;
         if cfg.normalize_observations {
             self.obs_norm.update(&raw_obs);
             self.priv_norm.update(&batch.privileged);
@@ -342,7 +403,8 @@ pub fn gaussian_kl(old_mu: &[f32], old_log_std: &[f32], mu: &[f32], log_std: &[f
         for j in 0..NUM_JOINTS {
             let (so, s) = (old_log_std[j].exp(), log_std[j].exp());
             let dm = old_mu[r * NUM_JOINTS + j] - mu[r * NUM_JOINTS + j];
-            kl += ((log_std[j] - old_log_std[j]) + (so * so + dm * dm) / (2.0 * s * s) - 0.5) as f64;
+            kl +=
+                ((log_std[j] - old_log_std[j]) + (so * so + dm * dm) / (2.0 * s * s) - 0.5) as f64;
         }
     }
     (kl / rows.max(1) as f64) as f32

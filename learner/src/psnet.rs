@@ -51,7 +51,10 @@ impl PatchConv {
         let [b, c, h, w] = x.dims();
         let k = self.k;
         let (ho, wo) = (h / k, w / k);
-        let patches = x.reshape([b, c, ho, k, wo, k]).permute([0, 2, 4, 1, 3, 5]).reshape([b * ho * wo, c * k * k]);
+        let patches = x
+            .reshape([b, c, ho, k, wo, k])
+            .permute([0, 2, 4, 1, 3, 5])
+            .reshape([b * ho * wo, c * k * k]);
         let y = fused::linear(&self.proj, patches);
         let co = y.dims()[1];
         y.reshape([b, ho, wo, co]).permute([0, 3, 1, 2])
@@ -70,7 +73,10 @@ pub struct Cnn {
 impl Cnn {
     /// A fresh CNN.
     pub fn new(cfg: &PsNetConfig, device: &Device) -> Self {
-        Self { c1: PatchConv::new(1, cfg.conv_channels, 4, device), c2: PatchConv::new(cfg.conv_channels, cfg.token, 2, device) }
+        Self {
+            c1: PatchConv::new(1, cfg.conv_channels, 4, device),
+            c2: PatchConv::new(cfg.conv_channels, cfg.token, 2, device),
+        }
     }
 
     /// `[B, H, W]` depth (metres) -> `[B, H/8 * W/8, token]`.
@@ -167,7 +173,11 @@ pub struct MaskedGru {
 impl MaskedGru {
     /// A fresh cell.
     pub fn new(input: usize, hidden: usize, device: &Device) -> Self {
-        Self { wx: LinearConfig::new(input, 3 * hidden).init(device), wh: LinearConfig::new(hidden, 3 * hidden).init(device), hidden }
+        Self {
+            wx: LinearConfig::new(input, 3 * hidden).init(device),
+            wh: LinearConfig::new(hidden, 3 * hidden).init(device),
+            hidden,
+        }
     }
 
     /// One step from the input's gate pre-activations `gx = W_x x + b_x` `[B, 3H]` and the
@@ -178,7 +188,9 @@ impl MaskedGru {
         let b = h.dims()[0];
         let part = |g: &Tensor<2>, i: usize| g.clone().slice([0..b, i * hd..(i + 1) * hd]);
         // Reset and update gates in one sigmoid over their 2H columns.
-        let rz = fused::sigmoid(gx.clone().slice([0..b, 0..2 * hd]) + gh.clone().slice([0..b, 0..2 * hd]));
+        let rz = fused::sigmoid(
+            gx.clone().slice([0..b, 0..2 * hd]) + gh.clone().slice([0..b, 0..2 * hd]),
+        );
         let r = rz.clone().slice([0..b, 0..hd]);
         let z = rz.slice([0..b, hd..2 * hd]);
         let n = fused::tanh(part(&gx, 2) + r * part(&gh, 2));
@@ -189,7 +201,13 @@ impl MaskedGru {
     /// A sequence `x [T * B, in]` (row `t * B + b`) from `h0 [B, H]`; `keep [T * B]` is 0
     /// where an episode starts at that step (the state is zeroed before the step), else 1.
     /// Returns every output `[T * B, H]` and the final state.
-    pub fn forward_seq(&self, x: Tensor<2>, h0: Tensor<2>, keep: Tensor<1>, t: usize) -> (Tensor<2>, Tensor<2>) {
+    pub fn forward_seq(
+        &self,
+        x: Tensor<2>,
+        h0: Tensor<2>,
+        keep: Tensor<1>,
+        t: usize,
+    ) -> (Tensor<2>, Tensor<2>) {
         let n = x.dims()[0];
         let b = n / t;
         // The input projection does not depend on the state: one matmul for every step
@@ -204,7 +222,13 @@ impl MaskedGru {
 
     /// The scan as a loop of [`Self::step`] over burn's ops (what `fused::gru_scan` computes
     /// in one op on flex; its tests compare the two).
-    pub fn scan_reference(&self, gx: Tensor<2>, h0: Tensor<2>, keep: Tensor<1>, t: usize) -> (Tensor<2>, Tensor<2>) {
+    pub fn scan_reference(
+        &self,
+        gx: Tensor<2>,
+        h0: Tensor<2>,
+        keep: Tensor<1>,
+        t: usize,
+    ) -> (Tensor<2>, Tensor<2>) {
         let [n, g] = gx.dims();
         let b = n / t;
         let mut h = h0;
@@ -352,7 +376,10 @@ impl Privileged {
     pub fn unpooled(s: Tensor<2>, cube: Tensor<4>, foot: Tensor<2>) -> Self {
         let n = cube.dims()[0];
         let device = cube.device();
-        let cube_index = Tensor::<1, Int>::from_data(TensorData::new((0..n as i64).collect::<Vec<_>>(), [n]), &device);
+        let cube_index = Tensor::<1, Int>::from_data(
+            TensorData::new((0..n as i64).collect::<Vec<_>>(), [n]),
+            &device,
+        );
         Self { s, cube_pool: cube, cube_index, foot }
     }
 
@@ -374,7 +401,11 @@ impl SurroundEncoder {
             ff1: LinearConfig::new(d, cfg.ff).init(device),
             ff2: LinearConfig::new(cfg.ff, d).init(device),
             norm2: fused::layer_norm_layer(d, device),
-            self_attn: if cfg.surround_attention == "self" { vec![EncoderLayer::new(cfg, device)] } else { vec![] },
+            self_attn: if cfg.surround_attention == "self" {
+                vec![EncoderLayer::new(cfg, device)]
+            } else {
+                vec![]
+            },
             head: LinearConfig::new(d, cfg.z_c).init(device),
         }
     }
@@ -393,8 +424,14 @@ impl SurroundEncoder {
         let d = query.dims()[2];
         let x = if self.self_attn.is_empty() {
             // Add & Norm whose skip path is the visual embedding only (not the query).
-            let x = fused::layer_norm(&self.norm1, mean_tokens(visual.clone()) + self.cross.forward(query, visual));
-            fused::layer_norm(&self.norm2, x.clone() + fused::linear(&self.ff2, elu(fused::linear(&self.ff1, x))))
+            let x = fused::layer_norm(
+                &self.norm1,
+                mean_tokens(visual.clone()) + self.cross.forward(query, visual),
+            );
+            fused::layer_norm(
+                &self.norm2,
+                x.clone() + fused::linear(&self.ff2, elu(fused::linear(&self.ff1, x))),
+            )
         } else {
             let mut x = Tensor::cat(vec![query, visual], 1);
             for l in &self.self_attn {
@@ -445,7 +482,11 @@ impl StandardEncoder {
     fn new(cfg: &PsNetConfig, device: &Device) -> Self {
         let d = cfg.token;
         let l = (cfg.depth[0] / 8) * (cfg.depth[1] / 8);
-        let pos = Tensor::<3>::from_data(TensorData::new(vec![0.0f32; (1 + l) * d], [1, 1 + l, d]), device).require_grad();
+        let pos = Tensor::<3>::from_data(
+            TensorData::new(vec![0.0f32; (1 + l) * d], [1, 1 + l, d]),
+            device,
+        )
+        .require_grad();
         Self {
             proprio: Mlp::new(POLICY_OBS_DIM, &[cfg.token * 2], d, device),
             depth: Cnn::new(cfg, device),
@@ -490,14 +531,23 @@ impl StandardEncoder {
 impl PsNet {
     /// A fresh network.
     pub fn new(cfg: &PsNetConfig, device: &Device) -> Self {
-        let log_std = Tensor::<1>::from_data(TensorData::new(vec![cfg.init_std.ln(); NUM_JOINTS], [NUM_JOINTS]), device).require_grad();
+        let log_std = Tensor::<1>::from_data(
+            TensorData::new(vec![cfg.init_std.ln(); NUM_JOINTS], [NUM_JOINTS]),
+            device,
+        )
+        .require_grad();
         Self {
             encoder: StandardEncoder::new(cfg, device),
             decode_obs: Mlp::new(cfg.z, &cfg.decoder_hidden, FRAME_DIM, device),
             decode_front: Mlp::new(cfg.z_f, &cfg.decoder_hidden, cfg.cube * cfg.cube, device),
             surround: SurroundEncoder::new(cfg, device),
             predictor: Mlp::new(cfg.z_c, &cfg.decoder_hidden, cfg.z_c, device),
-            policy: Mlp::new(FRAME_DIM + 3 + cfg.z + cfg.z_f + cfg.z_c, &cfg.actor_hidden, NUM_JOINTS, device),
+            policy: Mlp::new(
+                FRAME_DIM + 3 + cfg.z + cfg.z_f + cfg.z_c,
+                &cfg.actor_hidden,
+                NUM_JOINTS,
+                device,
+            ),
             critic: Critic::new(cfg, device),
             log_std: Param::from_tensor(log_std),
             sizes: sizes(cfg),
@@ -512,7 +562,14 @@ impl PsNet {
 
     /// The standard-input encoder over a sequence: `hist [T * B, 450]`, depth tokens
     /// `[T * B, L, D]`, `h0 [B, G]`, `keep [T * B]` (0 at episode starts) -> latent, final state.
-    pub fn encode(&self, hist: Tensor<2>, depth_tokens: Tensor<3>, h0: Tensor<2>, keep: Tensor<1>, t: usize) -> (Latent, Tensor<2>) {
+    pub fn encode(
+        &self,
+        hist: Tensor<2>,
+        depth_tokens: Tensor<3>,
+        h0: Tensor<2>,
+        keep: Tensor<1>,
+        t: usize,
+    ) -> (Latent, Tensor<2>) {
         let x = self.encoder.fuse(hist, depth_tokens);
         let (h, last) = self.encoder.gru.forward_seq(x, h0, keep, t);
         (self.encoder.heads(h, &self.sizes), last)
@@ -522,7 +579,10 @@ impl PsNet {
     /// (its mean z: PPO's log-probs use the mean, as the deployed policy does).
     pub fn act(&self, hist: Tensor<2>, lat: &Latent) -> Tensor<2> {
         let frame = hist.narrow(1, POLICY_OBS_DIM - FRAME_DIM, FRAME_DIM);
-        self.policy.forward(Tensor::cat(vec![frame, lat.v.clone(), lat.z_mu.clone(), lat.z_f.clone(), lat.z_c.clone()], 1))
+        self.policy.forward(Tensor::cat(
+            vec![frame, lat.v.clone(), lat.z_mu.clone(), lat.z_f.clone(), lat.z_c.clone()],
+            1,
+        ))
     }
 
     /// `[12]` log-std.
@@ -531,7 +591,13 @@ impl PsNet {
     }
 
     /// The auxiliary losses on a sequence batch (per-element means).
-    pub fn aux_losses(&self, lat: &Latent, t: &AuxTargets, prv: &Privileged, ablation: &LossWeights) -> AuxLosses {
+    pub fn aux_losses(
+        &self,
+        lat: &Latent,
+        t: &AuxTargets,
+        prv: &Privileged,
+        ablation: &LossWeights,
+    ) -> AuxLosses {
         // VAE: KL(N(mu, sigma^2) || N(0, I)) = -1/2 (1 + log sigma^2 - mu^2 - sigma^2), mean.
         let kl = kl_standard_normal(lat.z_mu.clone(), lat.z_logvar.clone());
         // o_{t+1} from z_hat (its mean), masked where the successor belongs to a new episode.
@@ -540,7 +606,8 @@ impl PsNet {
         let denom = (t.next_mask.clone().sum() * FRAME_DIM as f64).clamp_min(1.0);
         let obs = ((pred - t.next_frame.clone()).powi_scalar(2) * mask).sum() / denom;
         let vel = (lat.v.clone() - t.velocity.clone()).powi_scalar(2).mean();
-        let front = (self.decode_front.forward(lat.z_f.clone()) - t.front.clone()).powi_scalar(2).mean();
+        let front =
+            (self.decode_front.forward(lat.z_f.clone()) - t.front.clone()).powi_scalar(2).mean();
         // SimSiam, both directions, stop-gradient on each target.
         let contrast = if ablation.contrast > 0.0 {
             let z_c = self.surround.forward(prv);
@@ -585,7 +652,11 @@ pub struct AuxLosses {
 impl AuxLosses {
     /// L_rec + L_contrast with the weights.
     pub fn total(&self, w: &LossWeights) -> Tensor<1> {
-        self.kl.clone() * w.kl + self.obs.clone() * w.obs + self.vel.clone() * w.vel + self.front.clone() * w.front + self.contrast.clone() * w.contrast
+        self.kl.clone() * w.kl
+            + self.obs.clone() * w.obs
+            + self.vel.clone() * w.vel
+            + self.front.clone() * w.front
+            + self.contrast.clone() * w.contrast
     }
 }
 
@@ -640,12 +711,14 @@ mod tests {
         let spread: Vec<f32> = (0..4000 * 16)
             .map(|_| {
                 // Sum of uniforms: roughly Gaussian.
-                (0..6).map(|_| {
-                    s ^= s << 13;
-                    s ^= s >> 17;
-                    s ^= s << 5;
-                    s as f32 / u32::MAX as f32 - 0.5
-                }).sum::<f32>()
+                (0..6)
+                    .map(|_| {
+                        s ^= s << 13;
+                        s ^= s >> 17;
+                        s ^= s << 5;
+                        s as f32 / u32::MAX as f32 - 0.5
+                    })
+                    .sum::<f32>()
             })
             .collect();
         let m = collapse_metric(&spread, 16);

@@ -3,9 +3,9 @@
 //! Run folder (the caller picks it): `snapshots/policy_<iter>.onnx` (every checkpoint) and
 //! `snapshots/latest.onnx`, `checkpoints/ckpt_<iter>.bin` and `checkpoints/latest.bin`,
 //! `metrics.jsonl` (one JSON object per iteration: every reward term, loss and timing).
+use crate::agent::Agent;
 use crate::checkpoint;
 use crate::config::LearnerConfig;
-use crate::agent::Agent;
 use crate::ppo::LossStats;
 use crate::storage::{Batch, StorageError};
 use gallop_proto::MAX_MESSAGE_BYTES;
@@ -97,8 +97,17 @@ impl IterationLog {
     /// diagnostics), the learner's wait for the batch and its update, and the wall time.
     pub fn time_per_sample(&self) -> Vec<(String, f64)> {
         let per = |s: f64| s * 1e6 / self.batch_steps.max(1) as f64;
-        let actors = self.diag.iter().filter_map(|(k, v)| Some((k.strip_prefix("time_us.")?.to_string(), *v)));
-        actors.chain([("wait".into(), per(self.collect_s)), ("update".into(), per(self.learn_s)), ("wall".into(), per(self.collect_s + self.learn_s))]).collect()
+        let actors = self
+            .diag
+            .iter()
+            .filter_map(|(k, v)| Some((k.strip_prefix("time_us.")?.to_string(), *v)));
+        actors
+            .chain([
+                ("wait".into(), per(self.collect_s)),
+                ("update".into(), per(self.learn_s)),
+                ("wall".into(), per(self.collect_s + self.learn_s)),
+            ])
+            .collect()
     }
 }
 
@@ -157,7 +166,8 @@ impl Drop for Turn<'_> {
 pub fn prepare_run_dir(run_dir: &Path) -> Result<(), RunnerError> {
     for d in ["snapshots", "checkpoints"] {
         let p = run_dir.join(d);
-        std::fs::create_dir_all(&p).map_err(|source| RunnerError::Io { path: p.clone(), source })?;
+        std::fs::create_dir_all(&p)
+            .map_err(|source| RunnerError::Io { path: p.clone(), source })?;
         let swept = gallop_proto::durable::sweep_temps(&p);
         if swept > 0 {
             tracing::info!("learner: removed {swept} unfinished temp files in {}", p.display());
@@ -166,7 +176,12 @@ pub fn prepare_run_dir(run_dir: &Path) -> Result<(), RunnerError> {
     Ok(())
 }
 
-fn write_snapshot(run_dir: &Path, iteration: u64, onnx: &[u8], keep: bool) -> Result<(), RunnerError> {
+fn write_snapshot(
+    run_dir: &Path,
+    iteration: u64,
+    onnx: &[u8],
+    keep: bool,
+) -> Result<(), RunnerError> {
     let io = |path: PathBuf| move |source| RunnerError::Io { path, source };
     let latest = run_dir.join("snapshots/latest.onnx");
     gallop_proto::durable::write_atomic(&latest, onnx).map_err(io(latest.clone()))?;
@@ -185,7 +200,8 @@ fn save_checkpoint(run_dir: &Path, agent: &Agent, total_steps: u64) -> Result<()
     // resumed run never forks from a state it overwrites later).
     for name in ["latest.bin".to_string(), format!("ckpt_{:06}.bin", agent.iteration())] {
         let p = run_dir.join("checkpoints").join(name);
-        gallop_proto::durable::write_atomic(&p, &bytes).map_err(|source| RunnerError::Io { path: p, source })?;
+        gallop_proto::durable::write_atomic(&p, &bytes)
+            .map_err(|source| RunnerError::Io { path: p, source })?;
     }
     Ok(())
 }
@@ -193,7 +209,13 @@ fn save_checkpoint(run_dir: &Path, agent: &Agent, total_steps: u64) -> Result<()
 /// Runs the learner against `broker` (a URL, or a [`gallop_proto::client::Broker`] with
 /// token and TLS) until `iterations` or `stop`.
 /// Blocking: call it from a dedicated thread; it drives gRPC through `rt`.
-pub fn run(broker: impl Into<gallop_proto::client::Broker>, settings: RunnerSettings, rt: tokio::runtime::Handle, stop: Arc<AtomicBool>, mut progress: impl FnMut(&IterationLog)) -> Result<Agent, RunnerError> {
+pub fn run(
+    broker: impl Into<gallop_proto::client::Broker>,
+    settings: RunnerSettings,
+    rt: tokio::runtime::Handle,
+    stop: Arc<AtomicBool>,
+    mut progress: impl FnMut(&IterationLog),
+) -> Result<Agent, RunnerError> {
     settings.learner.validate().map_err(RunnerError::Config)?;
     prepare_run_dir(&settings.run_dir)?;
     let device = crate::device::open(&settings.learner.device).map_err(RunnerError::Config)?;
@@ -202,7 +224,12 @@ pub fn run(broker: impl Into<gallop_proto::client::Broker>, settings: RunnerSett
         Some(path) => {
             let (ppo, runner) = checkpoint::load(path, device)?;
             let steps = runner.get("total_steps").and_then(|v| v.as_u64()).unwrap_or(0);
-            tracing::info!("learner: resumed {} at iteration {} (lr {:.2e})", path.display(), ppo.iteration(), ppo.lr());
+            tracing::info!(
+                "learner: resumed {} at iteration {} (lr {:.2e})",
+                path.display(),
+                ppo.iteration(),
+                ppo.lr()
+            );
             (ppo, steps)
         }
         None => (Agent::new(settings.learner.clone(), device), 0),
@@ -212,10 +239,17 @@ pub fn run(broker: impl Into<gallop_proto::client::Broker>, settings: RunnerSett
         let _in_rt = rt.enter();
         broker.into().channel().map_err(|e| RunnerError::Broker(e.to_string()))?
     };
-    let client = TrajectoriesClient::new(channel).max_decoding_message_size(MAX_MESSAGE_BYTES).max_encoding_message_size(MAX_MESSAGE_BYTES);
+    let client = TrajectoriesClient::new(channel)
+        .max_decoding_message_size(MAX_MESSAGE_BYTES)
+        .max_encoding_message_size(MAX_MESSAGE_BYTES);
     let publish = |ppo: &Agent| -> Result<Option<(u64, Vec<u8>)>, RunnerError> {
         let onnx = ppo.export(&settings.manifest);
-        write_snapshot(&settings.run_dir, ppo.iteration(), &onnx, keep_snapshot(ppo, settings.iterations))?;
+        write_snapshot(
+            &settings.run_dir,
+            ppo.iteration(),
+            &onnx,
+            keep_snapshot(ppo, settings.iterations),
+        )?;
         let mut snap = PolicySnapshot {
             version: 0,
             sha256: gallop_proto::snapshot::sha256_hex(&onnx),
@@ -235,7 +269,9 @@ pub fn run(broker: impl Into<gallop_proto::client::Broker>, settings: RunnerSett
         }))?;
         Ok(info.map(|i| (i.into_inner().version, onnx)))
     };
-    let Some((mut version, _)) = publish(&ppo)? else { return finish(&settings.run_dir, ppo, total_steps) };
+    let Some((mut version, _)) = publish(&ppo)? else {
+        return finish(&settings.run_dir, ppo, total_steps);
+    };
     let metrics_path = settings.run_dir.join("metrics.jsonl");
     // Every iteration once in the run folder: a resumed run redoes those past its checkpoint,
     // a fresh one in a used folder starts the file again.
@@ -247,13 +283,20 @@ pub fn run(broker: impl Into<gallop_proto::client::Broker>, settings: RunnerSett
         .map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
     let tb_dir = settings.run_dir.join("tb");
     let tb_io = |source| RunnerError::Io { path: tb_dir.clone(), source };
-    let mut tb = crate::tensorboard::EventWriter::create(&tb_dir, settings.resume.as_ref().map(|_| ppo.iteration())).map_err(tb_io)?;
+    let mut tb = crate::tensorboard::EventWriter::create(
+        &tb_dir,
+        settings.resume.as_ref().map(|_| ppo.iteration()),
+    )
+    .map_err(tb_io)?;
     if !settings.config_toml.is_empty() {
-        tb.text("config", ppo.iteration(), &format!("```toml\n{}\n```", settings.config_toml)).map_err(tb_io)?;
+        tb.text("config", ppo.iteration(), &format!("```toml\n{}\n```", settings.config_toml))
+            .map_err(tb_io)?;
     }
     while ppo.iteration() < settings.iterations && !stop.load(Ordering::Relaxed) {
         let t0 = Instant::now();
-        let Some(chunks) = rt.block_on(pull(&client, ppo.cfg().chunks_per_update, &stop))? else { break };
+        let Some(chunks) = rt.block_on(pull(&client, ppo.cfg().chunks_per_update, &stop))? else {
+            break;
+        };
         let batch = Batch::from_chunks(&chunks)?;
         let t1 = Instant::now();
         let turn = settings.busy.as_deref().map(Turn::take);
@@ -287,10 +330,18 @@ pub fn run(broker: impl Into<gallop_proto::client::Broker>, settings: RunnerSett
             reward: st.reward_terms.iter().map(|(k, v)| (k.clone(), per_step(*v))).collect(),
             terminations: st.terminations.clone(),
             diag: st.sums.iter().map(|(k, v)| (k.clone(), per_step(*v))).collect(),
-            terrain_level: st.levels.iter().map(|(k, (sum, n))| (k.clone(), sum / (*n).max(1) as f64)).collect(),
+            terrain_level: st
+                .levels
+                .iter()
+                .map(|(k, (sum, n))| (k.clone(), sum / (*n).max(1) as f64))
+                .collect(),
             curriculum: st.curriculum.clone(),
             loss,
-            psnet: psnet.map(|p| PsNetLog { aux: p.aux, trunk_grad_norm: p.trunk_grad_norm, collapse: p.collapse }),
+            psnet: psnet.map(|p| PsNetLog {
+                aux: p.aux,
+                trunk_grad_norm: p.trunk_grad_norm,
+                collapse: p.collapse,
+            }),
             policy_lag: version.saturating_sub(st.versions.0),
             broker: BTreeMap::from([
                 ("chunks_accepted".into(), stats.chunks_accepted),
@@ -301,8 +352,11 @@ pub fn run(broker: impl Into<gallop_proto::client::Broker>, settings: RunnerSett
             ]),
         };
         let line = serde_json::to_string(&log).expect("log serialises");
-        writeln!(metrics, "{line}").and_then(|_| metrics.flush()).map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
-        tb.scalars(log.iteration, &serde_json::to_value(&log).expect("log serialises")).map_err(tb_io)?;
+        writeln!(metrics, "{line}")
+            .and_then(|_| metrics.flush())
+            .map_err(|source| RunnerError::Io { path: metrics_path.clone(), source })?;
+        tb.scalars(log.iteration, &serde_json::to_value(&log).expect("log serialises"))
+            .map_err(tb_io)?;
         if keep_snapshot(&ppo, settings.iterations) {
             save_checkpoint(&settings.run_dir, &ppo, total_steps)?;
         }
@@ -330,7 +384,11 @@ fn keep_snapshot(ppo: &Agent, iterations: u64) -> bool {
 /// set (then `None`). Retryable failures (the broker restarting, a cut network) are logged
 /// and retried with backoff on the same self-reconnecting channel, so the learner rides
 /// out a broker outage instead of crashing.
-async fn retrying<T, F, Fut>(what: &str, stop: &AtomicBool, mut call: F) -> Result<Option<T>, RunnerError>
+async fn retrying<T, F, Fut>(
+    what: &str,
+    stop: &AtomicBool,
+    mut call: F,
+) -> Result<Option<T>, RunnerError>
 where
     F: FnMut() -> Fut,
     Fut: std::future::Future<Output = Result<T, tonic::Status>>,
@@ -343,23 +401,35 @@ where
         match call().await {
             Ok(v) => {
                 if attempt > 0 {
-                    tracing::warn!("learner: broker {what} succeeded again after {attempt} retries");
+                    tracing::warn!(
+                        "learner: broker {what} succeeded again after {attempt} retries"
+                    );
                 }
                 return Ok(Some(v));
             }
             Err(e) if gallop_proto::code::retryable(e.code()) => {
-                tracing::warn!("learner: broker {what} failed ({}: {}); retrying", e.code(), e.message());
+                tracing::warn!(
+                    "learner: broker {what} failed ({}: {}); retrying",
+                    e.code(),
+                    e.message()
+                );
                 tokio::time::sleep(gallop_proto::client::backoff(attempt)).await;
                 attempt += 1;
             }
-            Err(e) => return Err(RunnerError::Broker(format!("{what}: {}: {}", e.code(), e.message()))),
+            Err(e) => {
+                return Err(RunnerError::Broker(format!("{what}: {}: {}", e.code(), e.message())));
+            }
         }
     }
 }
 
 /// Pulls `count` chunks, across broker outages: chunks received before a stream broke are
 /// kept and only the rest is asked for again. `None` when `stop` is set first.
-async fn pull(client: &TrajectoriesClient<gallop_proto::client::Channel>, count: usize, stop: &AtomicBool) -> Result<Option<Vec<TrajectoryChunk>>, RunnerError> {
+async fn pull(
+    client: &TrajectoriesClient<gallop_proto::client::Channel>,
+    count: usize,
+    stop: &AtomicBool,
+) -> Result<Option<Vec<TrajectoryChunk>>, RunnerError> {
     let mut out = Vec::with_capacity(count);
     let stopped = async {
         while !stop.load(Ordering::Relaxed) {
@@ -372,7 +442,8 @@ async fn pull(client: &TrajectoriesClient<gallop_proto::client::Channel>, count:
             let want = (count - out.len()) as u32;
             let mut c = client.clone();
             let got = async {
-                let mut s = c.pull(PullRequest { count: want, min_policy_version: 0 }).await?.into_inner();
+                let mut s =
+                    c.pull(PullRequest { count: want, min_policy_version: 0 }).await?.into_inner();
                 while let Some(chunk) = s.message().await? {
                     out.push(chunk);
                 }
@@ -382,11 +453,18 @@ async fn pull(client: &TrajectoriesClient<gallop_proto::client::Channel>, count:
             match got {
                 Ok(()) => attempt = 0,
                 Err(e) if gallop_proto::code::retryable(e.code()) => {
-                    tracing::warn!("learner: broker pull failed ({}: {}) with {} of {count} chunks; retrying", e.code(), e.message(), out.len());
+                    tracing::warn!(
+                        "learner: broker pull failed ({}: {}) with {} of {count} chunks; retrying",
+                        e.code(),
+                        e.message(),
+                        out.len()
+                    );
                     tokio::time::sleep(gallop_proto::client::backoff(attempt)).await;
                     attempt += 1;
                 }
-                Err(e) => return Err(RunnerError::Broker(format!("pull: {}: {}", e.code(), e.message()))),
+                Err(e) => {
+                    return Err(RunnerError::Broker(format!("pull: {}: {}", e.code(), e.message())));
+                }
             }
         }
         Ok(())
@@ -409,10 +487,17 @@ fn trim_metrics(path: &Path, iteration: u64) -> Result<(), RunnerError> {
     let kept: String = text
         .split_inclusive('\n')
         .filter(|l| l.ends_with('\n'))
-        .filter(|l| serde_json::from_str::<serde_json::Value>(l).ok().and_then(|v| v["iteration"].as_u64()).is_some_and(|i| i <= iteration))
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["iteration"].as_u64())
+                .is_some_and(|i| i <= iteration)
+        })
         .collect();
     if kept.len() != text.len() {
-        tracing::info!("learner: metrics.jsonl trimmed to iteration {iteration} (the resumed checkpoint)");
+        tracing::info!(
+            "learner: metrics.jsonl trimmed to iteration {iteration} (the resumed checkpoint)"
+        );
         gallop_proto::durable::write_atomic(path, kept.as_bytes()).map_err(io)?;
     }
     Ok(())

@@ -142,12 +142,28 @@ impl SensorBatch {
     }
 
     /// Appends chunk `c` (`cn` envs, placed at env offset `e0` of `n`) into the batch layout.
-    fn add_chunk(&mut self, c: &TrajectoryChunk, index: usize, t: usize, n: usize, e0: usize) -> Result<(), StorageError> {
-        let fe = |field: &'static str| move |e: gallop_proto::codec::CodecError| StorageError::Field { index, field, reason: e.to_string() };
+    fn add_chunk(
+        &mut self,
+        c: &TrajectoryChunk,
+        index: usize,
+        t: usize,
+        n: usize,
+        e0: usize,
+    ) -> Result<(), StorageError> {
+        let fe = |field: &'static str| {
+            move |e: gallop_proto::codec::CodecError| StorageError::Field {
+                index,
+                field,
+                reason: e.to_string(),
+            }
+        };
         let cn = c.num_envs as usize;
-        let (depth, ds) = decode_f32_any(c.depth_frames.as_ref(), 3, &[]).map_err(fe("depth_frames"))?;
-        let (cube, cs) = decode_f32_any(c.cube_frames.as_ref(), 4, &[None, Some(5)]).map_err(fe("cube_frames"))?;
-        let (foot, fs) = decode_f32_any(c.foot_depth.as_ref(), 3, &[Some(t + 1), Some(cn)]).map_err(fe("foot_depth"))?;
+        let (depth, ds) =
+            decode_f32_any(c.depth_frames.as_ref(), 3, &[]).map_err(fe("depth_frames"))?;
+        let (cube, cs) = decode_f32_any(c.cube_frames.as_ref(), 4, &[None, Some(5)])
+            .map_err(fe("cube_frames"))?;
+        let (foot, fs) = decode_f32_any(c.foot_depth.as_ref(), 3, &[Some(t + 1), Some(cn)])
+            .map_err(fe("foot_depth"))?;
         let di = decode_i32(c.depth_index.as_ref(), &[t + 1, cn]).map_err(fe("depth_index"))?;
         let ci = decode_i32(c.cube_index.as_ref(), &[t + 1, cn]).map_err(fe("cube_index"))?;
         if self.depth_index.is_empty() {
@@ -157,10 +173,20 @@ impl SensorBatch {
             self.depth_index = vec![0; (t + 1) * n];
             self.cube_index = vec![0; (t + 1) * n];
             self.foot = vec![0.0; (t + 1) * n * fs[2]];
-        } else if [ds[1], ds[2]] != self.depth_hw || cs[2] != self.cube_res || fs[2] != self.foot_dim {
-            return Err(StorageError::Field { index, field: "depth_frames", reason: "sensor sizes differ between chunks".into() });
+        } else if [ds[1], ds[2]] != self.depth_hw
+            || cs[2] != self.cube_res
+            || fs[2] != self.foot_dim
+        {
+            return Err(StorageError::Field {
+                index,
+                field: "depth_frames",
+                reason: "sensor sizes differ between chunks".into(),
+            });
         }
-        let (d0, c0) = (self.num_depth_frames() as u32, (self.cube_frames.len() / (5 * self.cube_res * self.cube_res)) as u32);
+        let (d0, c0) = (
+            self.num_depth_frames() as u32,
+            (self.cube_frames.len() / (5 * self.cube_res * self.cube_res)) as u32,
+        );
         self.depth_frames.extend_from_slice(&depth);
         self.cube_frames.extend_from_slice(&cube);
         let k = self.foot_dim;
@@ -205,7 +231,10 @@ impl Batch {
             last_privileged: Vec::with_capacity(n * PRIVILEGED_OBS_DIM),
             last_obs: Vec::with_capacity(n * POLICY_OBS_DIM),
             state0: Vec::new(),
-            state_dim: gallop_proto::codec::shape_of(first.recurrent_state.as_ref()).get(1).copied().unwrap_or(0),
+            state_dim: gallop_proto::codec::shape_of(first.recurrent_state.as_ref())
+                .get(1)
+                .copied()
+                .unwrap_or(0),
             stats: BatchStats { versions: (u64::MAX, 0), ..Default::default() },
             sensors: first.depth_frames.is_some().then(SensorBatch::default),
         };
@@ -216,23 +245,38 @@ impl Batch {
             if ct != t {
                 return Err(StorageError::Steps { index, got: ct, want: t });
             }
-            let fe = |field: &'static str| move |e: gallop_proto::codec::CodecError| StorageError::Field { index, field, reason: e.to_string() };
-            let obs = decode_f32(c.observations.as_ref(), &[t, cn, POLICY_OBS_DIM]).map_err(fe("observations"))?;
-            let prv = decode_f32(c.privileged_observations.as_ref(), &[t, cn, PRIVILEGED_OBS_DIM]).map_err(fe("privileged_observations"))?;
-            let act = decode_f32(c.actions.as_ref(), &[t, cn, NUM_JOINTS]).map_err(fe("actions"))?;
+            let fe = |field: &'static str| {
+                move |e: gallop_proto::codec::CodecError| StorageError::Field {
+                    index,
+                    field,
+                    reason: e.to_string(),
+                }
+            };
+            let obs = decode_f32(c.observations.as_ref(), &[t, cn, POLICY_OBS_DIM])
+                .map_err(fe("observations"))?;
+            let prv = decode_f32(c.privileged_observations.as_ref(), &[t, cn, PRIVILEGED_OBS_DIM])
+                .map_err(fe("privileged_observations"))?;
+            let act =
+                decode_f32(c.actions.as_ref(), &[t, cn, NUM_JOINTS]).map_err(fe("actions"))?;
             let lp = decode_f32(c.log_probs.as_ref(), &[t, cn]).map_err(fe("log_probs"))?;
             let rw = decode_f32(c.rewards.as_ref(), &[t, cn]).map_err(fe("rewards"))?;
             let dn = decode_u8(c.dones.as_ref(), &[t, cn]).map_err(fe("dones"))?;
             let to = decode_u8(c.timeouts.as_ref(), &[t, cn]).map_err(fe("timeouts"))?;
-            let lpv = decode_f32(c.last_privileged_observations.as_ref(), &[cn, PRIVILEGED_OBS_DIM]).map_err(fe("last_privileged_observations"))?;
+            let lpv =
+                decode_f32(c.last_privileged_observations.as_ref(), &[cn, PRIVILEGED_OBS_DIM])
+                    .map_err(fe("last_privileged_observations"))?;
             for s in 0..t {
                 for e in 0..cn {
                     let src = s * cn + e;
                     let dst = s * n + e0 + e;
-                    b.obs[dst * POLICY_OBS_DIM..(dst + 1) * POLICY_OBS_DIM].copy_from_slice(&obs[src * POLICY_OBS_DIM..(src + 1) * POLICY_OBS_DIM]);
+                    b.obs[dst * POLICY_OBS_DIM..(dst + 1) * POLICY_OBS_DIM]
+                        .copy_from_slice(&obs[src * POLICY_OBS_DIM..(src + 1) * POLICY_OBS_DIM]);
                     b.privileged[dst * PRIVILEGED_OBS_DIM..(dst + 1) * PRIVILEGED_OBS_DIM]
-                        .copy_from_slice(&prv[src * PRIVILEGED_OBS_DIM..(src + 1) * PRIVILEGED_OBS_DIM]);
-                    b.actions[dst * NUM_JOINTS..(dst + 1) * NUM_JOINTS].copy_from_slice(&act[src * NUM_JOINTS..(src + 1) * NUM_JOINTS]);
+                        .copy_from_slice(
+                            &prv[src * PRIVILEGED_OBS_DIM..(src + 1) * PRIVILEGED_OBS_DIM],
+                        );
+                    b.actions[dst * NUM_JOINTS..(dst + 1) * NUM_JOINTS]
+                        .copy_from_slice(&act[src * NUM_JOINTS..(src + 1) * NUM_JOINTS]);
                     b.log_probs[dst] = lp[src];
                     b.rewards[dst] = rw[src];
                     b.dones[dst] = dn[src] as f32;
@@ -240,12 +284,24 @@ impl Batch {
                 }
             }
             b.last_privileged.extend_from_slice(&lpv);
-            b.last_obs.extend(decode_f32(c.last_observations.as_ref(), &[cn, POLICY_OBS_DIM]).map_err(fe("last_observations"))?);
-            b.state0.extend(decode_f32(c.recurrent_state.as_ref(), &[cn, b.state_dim]).map_err(fe("recurrent_state"))?);
+            b.last_obs.extend(
+                decode_f32(c.last_observations.as_ref(), &[cn, POLICY_OBS_DIM])
+                    .map_err(fe("last_observations"))?,
+            );
+            b.state0.extend(
+                decode_f32(c.recurrent_state.as_ref(), &[cn, b.state_dim])
+                    .map_err(fe("recurrent_state"))?,
+            );
             match (&mut b.sensors, c.depth_frames.is_some()) {
                 (Some(sb), true) => sb.add_chunk(c, index, t, n, e0)?,
                 (None, false) => {}
-                _ => return Err(StorageError::Field { index, field: "depth_frames", reason: "some chunks carry sensors and some do not".into() }),
+                _ => {
+                    return Err(StorageError::Field {
+                        index,
+                        field: "depth_frames",
+                        reason: "some chunks carry sensors and some do not".into(),
+                    });
+                }
             }
             e0 += cn;
             if let Some(ep) = &c.episodes {
@@ -272,7 +328,10 @@ impl Batch {
                     *st.curriculum.entry(k.clone()).or_default() += v;
                 }
             }
-            b.stats.versions = (b.stats.versions.0.min(c.policy_version), b.stats.versions.1.max(c.policy_version));
+            b.stats.versions = (
+                b.stats.versions.0.min(c.policy_version),
+                b.stats.versions.1.max(c.policy_version),
+            );
         }
         Ok(b)
     }
@@ -295,7 +354,12 @@ pub fn next_frames(b: &Batch) -> (Vec<f32>, Vec<f32>) {
     let newest = |row: &[f32]| row[POLICY_OBS_DIM - FRAME_DIM..].to_vec();
     let mut frames = Vec::with_capacity(b.len() * FRAME_DIM);
     for i in 0..b.len() {
-        let next = if i + b.n < b.len() { &b.obs[(i + b.n) * POLICY_OBS_DIM..(i + b.n + 1) * POLICY_OBS_DIM] } else { &b.last_obs[(i + b.n - b.len()) * POLICY_OBS_DIM..(i + b.n - b.len() + 1) * POLICY_OBS_DIM] };
+        let next = if i + b.n < b.len() {
+            &b.obs[(i + b.n) * POLICY_OBS_DIM..(i + b.n + 1) * POLICY_OBS_DIM]
+        } else {
+            &b.last_obs
+                [(i + b.n - b.len()) * POLICY_OBS_DIM..(i + b.n - b.len() + 1) * POLICY_OBS_DIM]
+        };
         frames.extend(newest(next));
     }
     (frames, b.dones.iter().map(|d| 1.0 - d).collect())
@@ -315,7 +379,12 @@ pub fn gather_envs(src: &[f32], dim: usize, t: usize, n: usize, envs: &[usize]) 
 
 /// A minibatch's own frame pool: the unique frames its rows point at (`[F_m, size]`) and
 /// each row's index into it.
-pub fn local_pool(frames: &[f32], size: usize, index: &[u32], rows: impl Iterator<Item = usize>) -> (Vec<f32>, Vec<i64>) {
+pub fn local_pool(
+    frames: &[f32],
+    size: usize,
+    index: &[u32],
+    rows: impl Iterator<Item = usize>,
+) -> (Vec<f32>, Vec<i64>) {
     let mut map = std::collections::HashMap::new();
     let mut pool = Vec::new();
     let idx = rows
@@ -339,7 +408,16 @@ pub fn bootstrap_timeouts(rewards: &mut [f32], values: &[f32], timeouts: &[f32],
 }
 
 /// GAE over a `[T, n]` batch. Returns `(advantages, returns)`.
-pub fn compute_gae(rewards: &[f32], values: &[f32], dones: &[f32], last_values: &[f32], t: usize, n: usize, gamma: f32, lam: f32) -> (Vec<f32>, Vec<f32>) {
+pub fn compute_gae(
+    rewards: &[f32],
+    values: &[f32],
+    dones: &[f32],
+    last_values: &[f32],
+    t: usize,
+    n: usize,
+    gamma: f32,
+    lam: f32,
+) -> (Vec<f32>, Vec<f32>) {
     let mut adv = vec![0.0f32; t * n];
     let mut ret = vec![0.0f32; t * n];
     for e in 0..n {
@@ -405,7 +483,8 @@ mod tests {
         // T = 3, n = 2; env 1 done at step 0, env 0 done at step 1.
         let dones = [0.0, 1.0, 1.0, 0.0, 0.0, 0.0];
         assert_eq!(episode_keep(&dones, 3, 2), vec![1.0, 1.0, 1.0, 0.0, 0.0, 1.0]);
-        let (pool, idx) = local_pool(&[0.0, 0.0, 1.0, 1.0, 2.0, 2.0], 2, &[2, 2, 0, 2], [0, 1, 2, 3].into_iter());
+        let (pool, idx) =
+            local_pool(&[0.0, 0.0, 1.0, 1.0, 2.0, 2.0], 2, &[2, 2, 0, 2], [0, 1, 2, 3].into_iter());
         assert_eq!((pool, idx), (vec![2.0, 2.0, 0.0, 0.0], vec![0, 0, 1, 0]));
     }
 

@@ -130,7 +130,9 @@ pub fn tag(key: &str) -> Option<String> {
         ("loss", r) => format!("Loss/{r}"),
         ("reward", r) => format!("Episode/rew_{r}"),
         ("terminations", r) => format!("Episode/termination_{r}"),
-        ("mean_episode_return" | "mean_episode_length" | "episodes", _) => format!("Episode/{head}"),
+        ("mean_episode_return" | "mean_episode_length" | "episodes", _) => {
+            format!("Episode/{head}")
+        }
         ("mean_reward", _) => "Train/mean_reward".into(),
         ("diag", r) => format!("Train/{r}"),
         ("terrain_level", r) => format!("Curriculum/level_{r}"),
@@ -177,15 +179,32 @@ impl EventWriter {
     /// file logged past it.
     pub fn create(dir: &Path, resumed_at: Option<u64>) -> std::io::Result<Self> {
         std::fs::create_dir_all(dir)?;
-        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
-        let host = std::fs::read_to_string("/etc/hostname").map(|h| h.trim().to_string()).unwrap_or_else(|_| "gallop".into());
+        let now =
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+        let host = std::fs::read_to_string("/etc/hostname")
+            .map(|h| h.trim().to_string())
+            .unwrap_or_else(|_| "gallop".into());
         // Files of one run sort by creation: seconds, then microseconds.
-        let path = dir.join(format!("events.out.tfevents.{}.{host}.{}.{:06}", now.as_secs(), std::process::id(), now.subsec_micros()));
+        let path = dir.join(format!(
+            "events.out.tfevents.{}.{host}.{}.{:06}",
+            now.as_secs(),
+            std::process::id(),
+            now.subsec_micros()
+        ));
         let file = std::fs::OpenOptions::new().create_new(true).append(true).open(&path)?;
         let mut w = Self { path, file };
-        w.write(&Event { wall_time: now.as_secs_f64(), file_version: Some("brain.Event:2".into()), ..Default::default() })?;
+        w.write(&Event {
+            wall_time: now.as_secs_f64(),
+            file_version: Some("brain.Event:2".into()),
+            ..Default::default()
+        })?;
         if let Some(k) = resumed_at {
-            w.write(&Event { wall_time: now.as_secs_f64(), step: k as i64 + 1, session_log: Some(SessionLog { status: SESSION_START }), ..Default::default() })?;
+            w.write(&Event {
+                wall_time: now.as_secs_f64(),
+                step: k as i64 + 1,
+                session_log: Some(SessionLog { status: SESSION_START }),
+                ..Default::default()
+            })?;
         }
         Ok(w)
     }
@@ -201,27 +220,52 @@ impl EventWriter {
     }
 
     fn now() -> f64 {
-        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default().as_secs_f64()
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .unwrap_or_default()
+            .as_secs_f64()
     }
 
     /// The run's config as a text summary (shown in TensorBoard's Text tab).
     pub fn text(&mut self, tag: &str, step: u64, markdown: &str) -> std::io::Result<()> {
         let value = SummaryValue {
             tag: tag.into(),
-            tensor: Some(TensorProto { dtype: DT_STRING, tensor_shape: Some(TensorShape {}), string_val: vec![markdown.as_bytes().to_vec()] }),
-            metadata: Some(SummaryMetadata { plugin_data: Some(PluginData { plugin_name: "text".into() }) }),
+            tensor: Some(TensorProto {
+                dtype: DT_STRING,
+                tensor_shape: Some(TensorShape {}),
+                string_val: vec![markdown.as_bytes().to_vec()],
+            }),
+            metadata: Some(SummaryMetadata {
+                plugin_data: Some(PluginData { plugin_name: "text".into() }),
+            }),
             ..Default::default()
         };
-        self.write(&Event { wall_time: Self::now(), step: step as i64, summary: Some(Summary { value: vec![value] }), ..Default::default() })
+        self.write(&Event {
+            wall_time: Self::now(),
+            step: step as i64,
+            summary: Some(Summary { value: vec![value] }),
+            ..Default::default()
+        })
     }
 
     /// Every scalar of one `metrics.jsonl` line, under its [`tag`], at step = its iteration.
     pub fn scalars(&mut self, step: u64, line: &serde_json::Value) -> std::io::Result<()> {
         let value = flatten(line)
             .into_iter()
-            .filter_map(|(k, v)| Some(SummaryValue { tag: tag(&k)?, simple_value: Some(v as f32), ..Default::default() }))
+            .filter_map(|(k, v)| {
+                Some(SummaryValue {
+                    tag: tag(&k)?,
+                    simple_value: Some(v as f32),
+                    ..Default::default()
+                })
+            })
             .collect();
-        self.write(&Event { wall_time: Self::now(), step: step as i64, summary: Some(Summary { value }), ..Default::default() })
+        self.write(&Event {
+            wall_time: Self::now(),
+            step: step as i64,
+            summary: Some(Summary { value }),
+            ..Default::default()
+        })
     }
 }
 
@@ -233,7 +277,10 @@ mod tests {
     fn crc_and_framing_match_tfrecord() {
         // CRC-32C check value of "123456789" (RFC 3720), then TensorFlow's mask.
         assert_eq!(crc32c::crc32c(b"123456789"), 0xe306_9283);
-        assert_eq!(masked_crc(b"123456789"), 0xe306_9283u32.rotate_right(15).wrapping_add(0xa282_ead8));
+        assert_eq!(
+            masked_crc(b"123456789"),
+            0xe306_9283u32.rotate_right(15).wrapping_add(0xa282_ead8)
+        );
         let f = frame(b"abc");
         assert_eq!(f.len(), 8 + 4 + 3 + 4);
         assert_eq!(&f[..8], &3u64.to_le_bytes());
@@ -256,8 +303,12 @@ mod tests {
         ] {
             assert_eq!(tag(k).as_deref(), t, "{k}");
         }
-        let line = serde_json::json!({"iteration": 3, "loss": {"kl": 0.5}, "x": null, "reward": {"a": 1}});
-        assert_eq!(flatten(&line), vec![("iteration".into(), 3.0), ("loss.kl".into(), 0.5), ("reward.a".into(), 1.0)]);
+        let line =
+            serde_json::json!({"iteration": 3, "loss": {"kl": 0.5}, "x": null, "reward": {"a": 1}});
+        assert_eq!(
+            flatten(&line),
+            vec![("iteration".into(), 3.0), ("loss.kl".into(), 0.5), ("reward.a".into(), 1.0)]
+        );
     }
 
     #[test]
@@ -270,15 +321,27 @@ mod tests {
         let mut at = 0;
         while at < bytes.len() {
             let n = u64::from_le_bytes(bytes[at..at + 8].try_into().unwrap()) as usize;
-            assert_eq!(u32::from_le_bytes(bytes[at + 8..at + 12].try_into().unwrap()), masked_crc(&bytes[at..at + 8]));
+            assert_eq!(
+                u32::from_le_bytes(bytes[at + 8..at + 12].try_into().unwrap()),
+                masked_crc(&bytes[at..at + 8])
+            );
             let data = &bytes[at + 12..at + 12 + n];
-            assert_eq!(u32::from_le_bytes(bytes[at + 12 + n..at + 16 + n].try_into().unwrap()), masked_crc(data));
+            assert_eq!(
+                u32::from_le_bytes(bytes[at + 12 + n..at + 16 + n].try_into().unwrap()),
+                masked_crc(data)
+            );
             events.push(Event::decode(data).unwrap());
             at += 16 + n;
         }
         assert_eq!(events[0].file_version.as_deref(), Some("brain.Event:2"));
-        assert_eq!((events[1].step, events[1].session_log.as_ref().unwrap().status), (5, SESSION_START));
+        assert_eq!(
+            (events[1].step, events[1].session_log.as_ref().unwrap().status),
+            (5, SESSION_START)
+        );
         let v = &events[2].summary.as_ref().unwrap().value;
-        assert_eq!((events[2].step, v.len(), v[0].tag.as_str(), v[0].simple_value), (5, 1, "Loss/kl", Some(0.25)));
+        assert_eq!(
+            (events[2].step, v.len(), v[0].tag.as_str(), v[0].simple_value),
+            (5, 1, "Loss/kl", Some(0.25))
+        );
     }
 }

@@ -8,7 +8,7 @@ use gallop_learner::config::LearnerConfig;
 use gallop_learner::device;
 use gallop_learner::fused::reference_ops;
 use gallop_learner::optim::read_params;
-use gallop_learner::ppo::{default_device, Ppo};
+use gallop_learner::ppo::{Ppo, default_device};
 
 /// Total |a - b| over every weight, against the total distance `a` moved from `start`.
 fn drift(start: &[Vec<f32>], a: &[Vec<f32>], b: &[Vec<f32>]) -> (f32, f32) {
@@ -34,12 +34,23 @@ fn an_update_on_burns_own_ops_equals_the_fused_update() {
     let a = fused.update(&batch);
     let b = reference_ops(|| plain.update(&batch));
     let close = |x: f32, y: f32| (x - y).abs() <= 1e-3 * (1e-3 + x.abs());
-    for (name, x, y) in [("surrogate", a.surrogate, b.surrogate), ("value", a.value, b.value), ("entropy", a.entropy, b.entropy), ("kl", a.kl, b.kl), ("grad_norm", a.grad_norm, b.grad_norm)] {
+    for (name, x, y) in [
+        ("surrogate", a.surrogate, b.surrogate),
+        ("value", a.value, b.value),
+        ("entropy", a.entropy, b.entropy),
+        ("kl", a.kl, b.kl),
+        ("grad_norm", a.grad_norm, b.grad_norm),
+    ] {
         assert!(close(x, y), "{name}: fused {x} vs burn's ops {y}");
     }
     assert_eq!(a.learning_rate, b.learning_rate, "the adaptive rule took the same steps");
-    assert_ne!(read_params(&fused.model).values, read_params(&plain.model).values, "reference_ops ran the fused ops");
-    let (diff, moved) = drift(&start, &read_params(&fused.model).values, &read_params(&plain.model).values);
+    assert_ne!(
+        read_params(&fused.model).values,
+        read_params(&plain.model).values,
+        "reference_ops ran the fused ops"
+    );
+    let (diff, moved) =
+        drift(&start, &read_params(&fused.model).values, &read_params(&plain.model).values);
     assert!(moved > 0.0 && diff < 1e-2 * moved, "weights: {diff} apart after moving {moved}");
 }
 

@@ -2,7 +2,7 @@
 mod common;
 use gallop_deploy::policy::Policy;
 use gallop_learner::export::{export_onnx, reference_forward};
-use gallop_learner::ppo::{default_device, Ppo};
+use gallop_learner::ppo::{Ppo, default_device};
 use gallop_proto::obs_spec::POLICY_OBS_DIM;
 
 fn lite3_manifest() -> gallop_proto::pb::Manifest {
@@ -39,7 +39,10 @@ fn digest_mismatch_is_refused() {
     let onnx = export_onnx(&ppo.model, None, &lite3_manifest());
     let sha = gallop_deploy::policy::sha256_hex(&onnx);
     assert!(Policy::load_verified(&onnx, &sha, 1).is_ok());
-    assert!(matches!(Policy::load_verified(&onnx, "deadbeef", 1), Err(gallop_deploy::policy::PolicyError::Digest { .. })));
+    assert!(matches!(
+        Policy::load_verified(&onnx, "deadbeef", 1),
+        Err(gallop_deploy::policy::PolicyError::Digest { .. })
+    ));
 }
 
 /// A policy exported elsewhere (batch fixed at 1, one input, one output, no manifest) made a
@@ -51,28 +54,44 @@ fn a_foreign_policy_is_adopted_unchanged() {
     use gallop_proto::obs_spec::FRAME_DIM;
     let w: Vec<f32> = (0..FRAME_DIM * 12).map(|i| ((i * 37 % 101) as f32 - 50.0) / 100.0).collect();
     let b: Vec<f32> = (0..12).map(|j| j as f32 * 0.1).collect();
-    let snap = adopt_onnx(&foreign_linear_onnx(FRAME_DIM, &w, &b), lite3_manifest(), 0.1f32.ln()).unwrap();
+    let snap =
+        adopt_onnx(&foreign_linear_onnx(FRAME_DIM, &w, &b), lite3_manifest(), 0.1f32.ln()).unwrap();
     let rows = 3;
     let policy = Policy::load(&snap, rows).expect("tract loads the adopted policy at batch 3");
     assert_eq!((policy.obs_dim(), policy.state_dim()), (FRAME_DIM, 0));
     assert_eq!(policy.manifest.history_len, 1);
-    assert_eq!((policy.manifest.input_name.as_str(), policy.manifest.output_name.as_str()), ("obs", "actions"));
+    assert_eq!(
+        (policy.manifest.input_name.as_str(), policy.manifest.output_name.as_str()),
+        ("obs", "actions")
+    );
     let obs: Vec<f32> = (0..rows * FRAME_DIM).map(|i| (i as f32 * 0.37).sin()).collect();
     let out = policy.run(&obs, &[]).unwrap();
     for r in 0..rows {
         for j in 0..12 {
-            let want = b[j] + (0..FRAME_DIM).map(|k| obs[r * FRAME_DIM + k] * w[k * 12 + j]).sum::<f32>();
-            assert!((out.actions[r * 12 + j] - want).abs() < 1e-4, "row {r} joint {j}: {} vs {want}", out.actions[r * 12 + j]);
+            let want =
+                b[j] + (0..FRAME_DIM).map(|k| obs[r * FRAME_DIM + k] * w[k * 12 + j]).sum::<f32>();
+            assert!(
+                (out.actions[r * 12 + j] - want).abs() < 1e-4,
+                "row {r} joint {j}: {} vs {want}",
+                out.actions[r * 12 + j]
+            );
         }
     }
     assert!(out.log_std.iter().all(|&l| (l - 0.1f32.ln()).abs() < 1e-6));
 
     // What it cannot adopt, it says, naming the tensor and its shape.
-    let e = adopt_onnx(&foreign_linear_onnx(44, &vec![0.0; 44 * 12], &b), lite3_manifest(), 0.0).unwrap_err();
+    let e = adopt_onnx(&foreign_linear_onnx(44, &vec![0.0; 44 * 12], &b), lite3_manifest(), 0.0)
+        .unwrap_err();
     assert!(e.contains("input obs") && e.contains("44"), "{e}");
-    assert!(adopt_onnx(b"not onnx", lite3_manifest(), 0.0).unwrap_err().contains("not an ONNX model"));
+    assert!(
+        adopt_onnx(b"not onnx", lite3_manifest(), 0.0).unwrap_err().contains("not an ONNX model")
+    );
     // A Gallop snapshot already has a state input: two inputs.
-    let own = export_onnx(&Ppo::new(common::small_config(), default_device()).model, None, &lite3_manifest());
+    let own = export_onnx(
+        &Ppo::new(common::small_config(), default_device()).model,
+        None,
+        &lite3_manifest(),
+    );
     assert!(adopt_onnx(&own, lite3_manifest(), 0.0).unwrap_err().contains("expected one input"));
 }
 
@@ -93,7 +112,8 @@ fn a_short_history_actor_exports_the_frames_it_reads() {
     let rows = 4;
     let policy = Policy::load(&onnx, rows).expect("tract loads the export");
     assert_eq!((policy.obs_dim(), policy.manifest.history_len), (3 * FRAME_DIM, 3));
-    gallop_deploy::fetch::check_manifest(&policy.manifest).expect("the deploy agent takes a 3-frame policy");
+    gallop_deploy::fetch::check_manifest(&policy.manifest)
+        .expect("the deploy agent takes a 3-frame policy");
     let full = common::synthetic_batch(1, rows, 9).obs;
     let mut newest = Vec::new();
     gallop_proto::obs_spec::extend_newest_frames(&mut newest, &full, 3 * FRAME_DIM);

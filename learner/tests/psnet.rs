@@ -43,7 +43,10 @@ fn synth(cfg: &PsNetConfig, t: usize, b: usize) -> Synth {
     let s = cfg.cube;
     let prv = r.uniform_vec(n * PRIVILEGED_OBS_DIM);
     // The velocity target is a function of the inputs (here: of s_t), so it is learnable.
-    let vel: Vec<f32> = (0..n).flat_map(|i| (0..3).map(move |k| (i, k))).map(|(i, k)| prv[i * PRIVILEGED_OBS_DIM + 45 + k]).collect();
+    let vel: Vec<f32> = (0..n)
+        .flat_map(|i| (0..3).map(move |k| (i, k)))
+        .map(|(i, k)| prv[i * PRIVILEGED_OBS_DIM + 45 + k])
+        .collect();
     Synth {
         t,
         b,
@@ -60,16 +63,39 @@ fn synth(cfg: &PsNetConfig, t: usize, b: usize) -> Synth {
     }
 }
 
-fn tensors(cfg: &PsNetConfig, s: &Synth, d: &Device) -> (Tensor<2>, Tensor<3>, Tensor<1, Int>, Tensor<1>, Tensor<2>, Tensor<4>, Tensor<2>, AuxTargets) {
+fn tensors(
+    cfg: &PsNetConfig,
+    s: &Synth,
+    d: &Device,
+) -> (Tensor<2>, Tensor<3>, Tensor<1, Int>, Tensor<1>, Tensor<2>, Tensor<4>, Tensor<2>, AuxTargets)
+{
     let n = s.t * s.b;
     let [h, w] = cfg.depth;
     let sz = cfg.cube;
-    let frames = Tensor::<3>::from_data(TensorData::new(s.frames.clone(), [s.frames.len() / (h * w), h, w]), d);
+    let frames = Tensor::<3>::from_data(
+        TensorData::new(s.frames.clone(), [s.frames.len() / (h * w), h, w]),
+        d,
+    );
     let index = Tensor::<1, Int>::from_data(TensorData::new(s.index.clone(), [n]), d);
     let cube = Tensor::<4>::from_data(TensorData::new(s.cube.clone(), [n, 5, sz, sz]), d);
-    let front: Vec<f32> = (0..n).flat_map(|i| s.cube[i * 5 * sz * sz..i * 5 * sz * sz + sz * sz].to_vec()).collect();
-    let targets = AuxTargets { next_frame: t2(s.next.clone(), n, FRAME_DIM, d), next_mask: t1(s.next_mask.clone(), d), velocity: t2(s.vel.clone(), n, 3, d), front: t2(front, n, sz * sz, d) };
-    (t2(s.hist.clone(), n, POLICY_OBS_DIM, d), frames, index, t1(s.keep.clone(), d), t2(s.prv.clone(), n, PRIVILEGED_OBS_DIM, d), cube, t2(s.foot.clone(), n, cfg.foot, d), targets)
+    let front: Vec<f32> =
+        (0..n).flat_map(|i| s.cube[i * 5 * sz * sz..i * 5 * sz * sz + sz * sz].to_vec()).collect();
+    let targets = AuxTargets {
+        next_frame: t2(s.next.clone(), n, FRAME_DIM, d),
+        next_mask: t1(s.next_mask.clone(), d),
+        velocity: t2(s.vel.clone(), n, 3, d),
+        front: t2(front, n, sz * sz, d),
+    };
+    (
+        t2(s.hist.clone(), n, POLICY_OBS_DIM, d),
+        frames,
+        index,
+        t1(s.keep.clone(), d),
+        t2(s.prv.clone(), n, PRIVILEGED_OBS_DIM, d),
+        cube,
+        t2(s.foot.clone(), n, cfg.foot, d),
+        targets,
+    )
 }
 
 #[test]
@@ -87,11 +113,19 @@ fn vae_kl_matches_the_closed_form() {
     let d = Device::flex();
     let mut r = Rand::new(7);
     let (mu, lv) = (r.uniform_vec(40), r.uniform_vec(40));
-    let got = kl_standard_normal(t2(mu.clone(), 4, 10, &d), t2(lv.clone(), 4, 10, &d)).into_scalar::<f32>();
+    let got = kl_standard_normal(t2(mu.clone(), 4, 10, &d), t2(lv.clone(), 4, 10, &d))
+        .into_scalar::<f32>();
     // KL(N(m, s^2) || N(0, 1)) = log(1/s) + (s^2 + m^2) / 2 - 1/2 per element.
-    let want = mu.iter().zip(&lv).map(|(m, l)| -0.5 * l + ((l.exp() + m * m) / 2.0) - 0.5).sum::<f32>() / 40.0;
+    let want =
+        mu.iter().zip(&lv).map(|(m, l)| -0.5 * l + ((l.exp() + m * m) / 2.0) - 0.5).sum::<f32>()
+            / 40.0;
     assert!((got - want).abs() < 1e-5, "{got} vs {want}");
-    assert!(kl_standard_normal(t2(vec![0.0; 8], 2, 4, &d), t2(vec![0.0; 8], 2, 4, &d)).into_scalar::<f32>().abs() < 1e-7);
+    assert!(
+        kl_standard_normal(t2(vec![0.0; 8], 2, 4, &d), t2(vec![0.0; 8], 2, 4, &d))
+            .into_scalar::<f32>()
+            .abs()
+            < 1e-7
+    );
 }
 
 #[test]
@@ -104,11 +138,13 @@ fn masked_gru_after_a_reset_equals_a_fresh_state() {
     let h0 = r.uniform_vec(b * 7);
     // Env 0 starts a new episode at step 3.
     let keep: Vec<f32> = (0..t * b).map(|i| if i == 3 * b { 0.0 } else { 1.0 }).collect();
-    let (out, _) = gru.forward_seq(t2(x.clone(), t * b, 5, &d), t2(h0.clone(), b, 7, &d), t1(keep, &d), t);
+    let (out, _) =
+        gru.forward_seq(t2(x.clone(), t * b, 5, &d), t2(h0.clone(), b, 7, &d), t1(keep, &d), t);
     let out = host(out);
     // The same env from a zero state over steps 3..6 only.
     let tail: Vec<f32> = (3..t).flat_map(|s| x[(s * b) * 5..(s * b + 1) * 5].to_vec()).collect();
-    let (fresh, _) = gru.forward_seq(t2(tail, 3, 5, &d), t2(vec![0.0; 7], 1, 7, &d), t1(vec![1.0; 3], &d), 3);
+    let (fresh, _) =
+        gru.forward_seq(t2(tail, 3, 5, &d), t2(vec![0.0; 7], 1, 7, &d), t1(vec![1.0; 3], &d), 3);
     let fresh = host(fresh);
     for s in 3..t {
         for k in 0..7 {
@@ -118,7 +154,8 @@ fn masked_gru_after_a_reset_equals_a_fresh_state() {
         }
     }
     // And env 1, not reset, carries its state: it differs from a fresh run.
-    let (no_reset, _) = gru.forward_seq(t2(x, t * b, 5, &d), t2(h0, b, 7, &d), t1(vec![1.0; t * b], &d), t);
+    let (no_reset, _) =
+        gru.forward_seq(t2(x, t * b, 5, &d), t2(h0, b, 7, &d), t1(vec![1.0; t * b], &d), t);
     assert_ne!(host(no_reset)[(3 * b) * 7], out[(3 * b) * 7], "the reset changed env 0");
 }
 
@@ -134,7 +171,10 @@ fn cross_attention_skip_carries_only_the_visual_embedding() {
     let q2 = Tensor::<3>::from_data(TensorData::new(r.uniform_vec(n * dm), [n, 1, dm]), &d);
     let a = host(net.surround.attend(q1.clone(), visual.clone()));
     let b = host(net.surround.attend(q2.clone(), visual.clone()));
-    assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-4), "the query matters through the attention");
+    assert!(
+        a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-4),
+        "the query matters through the attention"
+    );
     // Silence the attention (zero its output projection): what is left is the skip path,
     // and it must not depend on the query at all.
     let o = &mut net.surround.cross.o;
@@ -142,17 +182,24 @@ fn cross_attention_skip_carries_only_the_visual_embedding() {
     o.bias = o.bias.take().map(|b| Param::from_tensor(b.val().zeros_like()));
     let a = host(net.surround.attend(q1, visual.clone()));
     let b = host(net.surround.attend(q2, visual.clone()));
-    assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-6), "the residual path carries the visual embedding only");
+    assert!(
+        a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-6),
+        "the residual path carries the visual embedding only"
+    );
     // ... and that path is Norm(mean visual token) followed by the feed-forward Add & Norm.
     let s = &net.surround;
     let x = s.norm1.forward(visual.mean_dim(1));
-    let want = host(s.norm2.forward(x.clone() + s.ff2.forward(burn::tensor::activation::elu(s.ff1.forward(x), 1.0))));
+    let want =
+        host(s.norm2.forward(
+            x.clone() + s.ff2.forward(burn::tensor::activation::elu(s.ff1.forward(x), 1.0)),
+        ));
     assert!(a.iter().zip(&want).all(|(x, y)| (x - y).abs() < 1e-5));
 }
 
 /// Which parameter tensors of `net` got a non-zero gradient, per sub-module.
 fn grads_reach(net: &PsNet, grads: &GradientsParams) -> (bool, bool) {
-    let nonzero = |g: Vec<Option<Vec<f32>>>| g.iter().flatten().any(|v| v.iter().any(|x| *x != 0.0));
+    let nonzero =
+        |g: Vec<Option<Vec<f32>>>| g.iter().flatten().any(|v| v.iter().any(|x| *x != 0.0));
     (nonzero(read_grads(&net.encoder, grads)), nonzero(read_grads(&net.surround, grads)))
 }
 
@@ -193,7 +240,8 @@ fn every_auxiliary_loss_decreases_on_a_fixed_batch() {
         let tokens = net.encode_depth_pool(frames, index);
         let (lat, _) = net.encode(hist, tokens, h0, keep, s.t);
         let aux = net.aux_losses(&lat, &targets, &Privileged::unpooled(prv, cube, foot), &w);
-        let terms = [&aux.kl, &aux.obs, &aux.vel, &aux.front, &aux.contrast].map(|x| x.clone().into_scalar::<f32>());
+        let terms = [&aux.kl, &aux.obs, &aux.vel, &aux.front, &aux.contrast]
+            .map(|x| x.clone().into_scalar::<f32>());
         assert!(terms.iter().all(|x| x.is_finite()), "step {step}: {terms:?}");
         if step == 0 {
             first = Some(terms);
@@ -209,7 +257,13 @@ fn every_auxiliary_loss_decreases_on_a_fixed_batch() {
         if names[k] == "kl" {
             assert!(last[k] < first[k].max(0.05) + 0.05, "kl {} -> {}", first[k], last[k]);
         } else {
-            assert!(last[k] < first[k] * 0.9, "{} did not decrease: {} -> {}", names[k], first[k], last[k]);
+            assert!(
+                last[k] < first[k] * 0.9,
+                "{} did not decrease: {} -> {}",
+                names[k],
+                first[k],
+                last[k]
+            );
         }
     }
     eprintln!("aux losses {first:?} -> {last:?}");
@@ -225,7 +279,9 @@ fn step_grads(net: &PsNet, cfg: &PsNetConfig, s: &Synth) -> (f32, Vec<Option<Vec
     let p = Privileged::unpooled(prv, cube, foot);
     let w = LossWeights::default();
     let aux = net.aux_losses(&lat, &targets, &p, &w);
-    let loss = net.act(hist, &lat).powi_scalar(2).mean() + net.critic.forward(&p).powi_scalar(2).mean() + aux.total(&w);
+    let loss = net.act(hist, &lat).powi_scalar(2).mean()
+        + net.critic.forward(&p).powi_scalar(2).mean()
+        + aux.total(&w);
     let value = loss.clone().into_scalar::<f32>();
     let grads = GradientsParams::from_grads(loss.backward(), net);
     (value, read_grads(net, &grads))

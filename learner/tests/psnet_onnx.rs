@@ -23,7 +23,10 @@ fn tract_matches_burn_over_a_sequence_with_a_reset() {
     let pos = net.encoder.pos.val();
     let dims = pos.dims();
     let n = dims.iter().product();
-    net.encoder.pos = Param::from_tensor(Tensor::from_data(TensorData::new(rand(3, n).iter().map(|x| 0.3 * x).collect::<Vec<_>>(), dims), &d));
+    net.encoder.pos = Param::from_tensor(Tensor::from_data(
+        TensorData::new(rand(3, n).iter().map(|x| 0.3 * x).collect::<Vec<_>>(), dims),
+        &d,
+    ));
     let net = net.valid();
     let (t, b) = (24, 2);
     let [h, w] = cfg.depth;
@@ -38,7 +41,13 @@ fn tract_matches_burn_over_a_sequence_with_a_reset() {
     let ht = Tensor::<2>::from_data(TensorData::new(hist.clone(), [t * b, POLICY_OBS_DIM]), &dev);
     let dt = Tensor::<3>::from_data(TensorData::new(depth.clone(), [t * b, h, w]), &dev);
     let tokens = net.encoder.depth.forward(dt);
-    let (lat, _) = net.encode(ht.clone(), tokens, Tensor::from_data(TensorData::new(h0.clone(), [b, g]), &dev), Tensor::from_data(TensorData::new(keep.clone(), [t * b]), &dev), t);
+    let (lat, _) = net.encode(
+        ht.clone(),
+        tokens,
+        Tensor::from_data(TensorData::new(h0.clone(), [b, g]), &dev),
+        Tensor::from_data(TensorData::new(keep.clone(), [t * b]), &dev),
+        t,
+    );
     let want_actions = host(net.act(ht, &lat));
     let want_v = host(lat.v.clone());
     let want_zc = host(lat.z_c.clone());
@@ -63,11 +72,27 @@ fn tract_matches_burn_over_a_sequence_with_a_reset() {
                 state[e * g..(e + 1) * g].fill(0.0);
             }
         }
-        let o = tract_ndarray::Array2::from_shape_vec((b, POLICY_OBS_DIM), hist[s * b * POLICY_OBS_DIM..(s + 1) * b * POLICY_OBS_DIM].to_vec()).unwrap();
-        let dd = tract_ndarray::Array3::from_shape_vec((b, h, w), depth[s * b * h * w..(s + 1) * b * h * w].to_vec()).unwrap();
+        let o = tract_ndarray::Array2::from_shape_vec(
+            (b, POLICY_OBS_DIM),
+            hist[s * b * POLICY_OBS_DIM..(s + 1) * b * POLICY_OBS_DIM].to_vec(),
+        )
+        .unwrap();
+        let dd = tract_ndarray::Array3::from_shape_vec(
+            (b, h, w),
+            depth[s * b * h * w..(s + 1) * b * h * w].to_vec(),
+        )
+        .unwrap();
         let st = tract_ndarray::Array2::from_shape_vec((b, g), state.clone()).unwrap();
-        let out = plan.run(tvec!(tract_onnx::prelude::Tensor::from(o).into(), tract_onnx::prelude::Tensor::from(dd).into(), tract_onnx::prelude::Tensor::from(st).into())).unwrap();
-        let get = |i: usize| out[i].to_plain_array_view::<f32>().unwrap().iter().copied().collect::<Vec<f32>>();
+        let out = plan
+            .run(tvec!(
+                tract_onnx::prelude::Tensor::from(o).into(),
+                tract_onnx::prelude::Tensor::from(dd).into(),
+                tract_onnx::prelude::Tensor::from(st).into()
+            ))
+            .unwrap();
+        let get = |i: usize| {
+            out[i].to_plain_array_view::<f32>().unwrap().iter().copied().collect::<Vec<f32>>()
+        };
         let (a, ns, v, zc) = (get(0), get(1), get(2), get(3));
         assert_eq!(zc.len(), b * zc_dim, "the z_c output (the Table I collapse metric)");
         for k in 0..b * zc_dim {

@@ -3,7 +3,7 @@ mod common;
 use gallop_learner::agent::Agent;
 use gallop_learner::checkpoint;
 use gallop_learner::optim::read_params;
-use gallop_learner::ppo::{default_device, Ppo};
+use gallop_learner::ppo::{Ppo, default_device};
 
 #[test]
 fn resume_gives_the_same_next_update() {
@@ -27,13 +27,25 @@ fn resume_gives_the_same_next_update() {
     // burn's CPU kernels may reorder float reductions between runs, so "the same" means
     // equal up to float rounding (a wrong restore shows up as differences of order 1e-2).
     let close = |x: f32, y: f32| (x - y).abs() <= 1e-5 * (1.0 + x.abs());
-    for (name, x, y) in [("surrogate", sa.surrogate, sb.surrogate), ("value", sa.value, sb.value), ("entropy", sa.entropy, sb.entropy), ("kl", sa.kl, sb.kl), ("grad_norm", sa.grad_norm, sb.grad_norm)] {
+    for (name, x, y) in [
+        ("surrogate", sa.surrogate, sb.surrogate),
+        ("value", sa.value, sb.value),
+        ("entropy", sa.entropy, sb.entropy),
+        ("kl", sa.kl, sb.kl),
+        ("grad_norm", sa.grad_norm, sb.grad_norm),
+    ] {
         assert!(close(x, y), "{name}: {x} vs {y}");
     }
     assert_eq!(a.lr, b.lr, "same learning-rate schedule");
     assert_eq!(a.adam.step, b.adam.step);
     let (pa, pb) = (read_params(&a.model), read_params(&b.model));
-    let max = pa.values.iter().flatten().zip(pb.values.iter().flatten()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    let max = pa
+        .values
+        .iter()
+        .flatten()
+        .zip(pb.values.iter().flatten())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
     assert!(max < 1e-5, "weights differ by {max} after the next update");
 }
 
@@ -41,8 +53,16 @@ fn resume_gives_the_same_next_update() {
 fn corrupt_checkpoints_are_named_errors() {
     let a = Agent::Mlp(Ppo::new(common::small_config(), default_device()));
     let bytes = checkpoint::to_bytes(&a, serde_json::Value::Null);
-    assert!(checkpoint::from_bytes(&bytes[..bytes.len() - 10], default_device()).unwrap_err().contains("truncated"));
-    assert!(checkpoint::from_bytes(b"not a checkpoint at all", default_device()).unwrap_err().contains("magic"));
+    assert!(
+        checkpoint::from_bytes(&bytes[..bytes.len() - 10], default_device())
+            .unwrap_err()
+            .contains("truncated")
+    );
+    assert!(
+        checkpoint::from_bytes(b"not a checkpoint at all", default_device())
+            .unwrap_err()
+            .contains("magic")
+    );
 }
 
 #[test]

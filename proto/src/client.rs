@@ -83,7 +83,9 @@ impl Broker {
 
     /// Sends `token` as `authorization: Bearer <token>` on every call.
     pub fn with_token(mut self, token: &str) -> Result<Self, String> {
-        let v = format!("Bearer {token}").parse().map_err(|_| "the token must be printable ASCII".to_string())?;
+        let v = format!("Bearer {token}")
+            .parse()
+            .map_err(|_| "the token must be printable ASCII".to_string())?;
         self.bearer = Bearer(Some(v));
         Ok(self)
     }
@@ -98,9 +100,17 @@ impl Broker {
     pub fn endpoint(&self) -> Result<Endpoint, BadUrl> {
         let ep = endpoint(&self.url)?;
         match (&self.tls, ep.uri().scheme_str()) {
-            (Some(tls), Some("https")) => ep.tls_config(tls.clone()).map_err(|e| BadUrl { url: self.url.clone(), reason: format!("tls: {e}") }),
-            (None, Some("https")) => Err(BadUrl { url: self.url.clone(), reason: "https:// needs [security.tls] ca".into() }),
-            (Some(_), _) => Err(BadUrl { url: self.url.clone(), reason: "TLS is configured for this link: use https://".into() }),
+            (Some(tls), Some("https")) => ep
+                .tls_config(tls.clone())
+                .map_err(|e| BadUrl { url: self.url.clone(), reason: format!("tls: {e}") }),
+            (None, Some("https")) => Err(BadUrl {
+                url: self.url.clone(),
+                reason: "https:// needs [security.tls] ca".into(),
+            }),
+            (Some(_), _) => Err(BadUrl {
+                url: self.url.clone(),
+                reason: "TLS is configured for this link: use https://".into(),
+            }),
             (None, _) => Ok(ep),
         }
     }
@@ -117,7 +127,12 @@ impl Broker {
 
     /// A channel connected now (fails if the broker is not there).
     pub async fn connect(&self) -> Result<Channel, String> {
-        let ch = self.endpoint().map_err(|e| e.to_string())?.connect().await.map_err(|e| format!("connect {}: {e}", self.url))?;
+        let ch = self
+            .endpoint()
+            .map_err(|e| e.to_string())?
+            .connect()
+            .await
+            .map_err(|e| format!("connect {}: {e}", self.url))?;
         Ok(self.wrap(ch))
     }
 }

@@ -61,10 +61,18 @@ pub fn i32_tensor(data: &[i32], shape: &[usize]) -> Tensor {
 /// Encodes `data` (row-major, `shape`) as a u8 wire tensor.
 pub fn u8_tensor(data: &[u8], shape: &[usize]) -> Tensor {
     debug_assert_eq!(data.len(), shape.iter().product::<usize>());
-    Tensor { dtype: DType::DtypeU8 as i32, shape: shape.iter().map(|&d| d as u64).collect(), data: data.to_vec().into() }
+    Tensor {
+        dtype: DType::DtypeU8 as i32,
+        shape: shape.iter().map(|&d| d as u64).collect(),
+        data: data.to_vec().into(),
+    }
 }
 
-fn check<'a>(t: Option<&'a Tensor>, dtype: DType, shape: &[usize]) -> Result<&'a Tensor, CodecError> {
+fn check<'a>(
+    t: Option<&'a Tensor>,
+    dtype: DType,
+    shape: &[usize],
+) -> Result<&'a Tensor, CodecError> {
     let t = t.ok_or(CodecError::Missing)?;
     let got = DType::try_from(t.dtype).unwrap_or(DType::DtypeUnspecified);
     if got != dtype {
@@ -80,7 +88,11 @@ fn check<'a>(t: Option<&'a Tensor>, dtype: DType, shape: &[usize]) -> Result<&'a
     };
     let want_bytes = shape.iter().product::<usize>() * elem;
     if t.data.len() != want_bytes {
-        return Err(CodecError::Size { got: t.data.len(), want: want_bytes, shape: t.shape.clone() });
+        return Err(CodecError::Size {
+            got: t.data.len(),
+            want: want_bytes,
+            shape: t.shape.clone(),
+        });
     }
     Ok(t)
 }
@@ -100,9 +112,14 @@ pub fn decode_i32(t: Option<&Tensor>, shape: &[usize]) -> Result<Vec<i32>, Codec
 
 /// Decodes an f32 tensor of rank `rank` whose leading dimensions are `lead` (`None` leaves a
 /// dimension free), returning the data and the full shape.
-pub fn decode_f32_any(t: Option<&Tensor>, rank: usize, lead: &[Option<usize>]) -> Result<(Vec<f32>, Vec<usize>), CodecError> {
+pub fn decode_f32_any(
+    t: Option<&Tensor>,
+    rank: usize,
+    lead: &[Option<usize>],
+) -> Result<(Vec<f32>, Vec<usize>), CodecError> {
     let shape = shape_of(t);
-    let fits = shape.len() == rank && lead.iter().zip(&shape).all(|(want, got)| want.is_none_or(|w| w == *got));
+    let fits = shape.len() == rank
+        && lead.iter().zip(&shape).all(|(want, got)| want.is_none_or(|w| w == *got));
     if t.is_some() && !fits {
         let want = (0..rank).map(|i| lead.get(i).copied().flatten().unwrap_or(0) as u64).collect();
         return Err(CodecError::Shape { got: shape.iter().map(|&d| d as u64).collect(), want });

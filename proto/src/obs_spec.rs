@@ -41,12 +41,23 @@ pub struct ObsScales {
 }
 
 /// The defaults: angular velocity x 0.25, joint velocity x 0.05, the rest x 1.
-pub const DEFAULT_SCALES: ObsScales = ObsScales { ang_vel: 0.25, command: 1.0, joint_pos: 1.0, joint_vel: 0.05 };
+pub const DEFAULT_SCALES: ObsScales =
+    ObsScales { ang_vel: 0.25, command: 1.0, joint_pos: 1.0, joint_vel: 0.05 };
 
 /// The Lite3's joints in the official order (legs FL, FR, HL, HR; HipX, HipY, Knee).
 pub const LITE3_JOINTS: [&str; NUM_JOINTS] = [
-    "FL_HipX_joint", "FL_HipY_joint", "FL_Knee_joint", "FR_HipX_joint", "FR_HipY_joint", "FR_Knee_joint",
-    "HL_HipX_joint", "HL_HipY_joint", "HL_Knee_joint", "HR_HipX_joint", "HR_HipY_joint", "HR_Knee_joint",
+    "FL_HipX_joint",
+    "FL_HipY_joint",
+    "FL_Knee_joint",
+    "FR_HipX_joint",
+    "FR_HipY_joint",
+    "FR_Knee_joint",
+    "HL_HipX_joint",
+    "HL_HipY_joint",
+    "HL_Knee_joint",
+    "HR_HipX_joint",
+    "HR_HipY_joint",
+    "HR_Knee_joint",
 ];
 
 /// The fields of o_t, in order, with their scales.

@@ -36,12 +36,14 @@ fn config_err(key: &str, reason: impl Into<String>) -> SecurityError {
 
 /// Reads a file named by `[security]`.
 pub fn read_file(path: &str) -> Result<Vec<u8>, SecurityError> {
-    std::fs::read(path).map_err(|e| SecurityError::File { path: path.into(), reason: e.to_string() })
+    std::fs::read(path)
+        .map_err(|e| SecurityError::File { path: path.into(), reason: e.to_string() })
 }
 
 /// [`read_file`] for text files (tokens, key files).
 pub fn read_text(path: &str) -> Result<String, SecurityError> {
-    String::from_utf8(read_file(path)?).map_err(|_| SecurityError::File { path: path.into(), reason: "not UTF-8 text".into() })
+    String::from_utf8(read_file(path)?)
+        .map_err(|_| SecurityError::File { path: path.into(), reason: "not UTF-8 text".into() })
 }
 
 /// The roles a token can have.
@@ -93,7 +95,9 @@ pub fn access(path: &str) -> Access {
         "/gallop.v1.Trajectories/Ingest" => &[Actor],
         "/gallop.v1.Trajectories/Pull" | "/gallop.v1.Trajectories/Publish" => &[Learner],
         "/gallop.v1.Trajectories/Stats" => &[Learner, Admin],
-        "/gallop.v1.PolicyFetch/Get" | "/gallop.v1.PolicyFetch/Watch" => &[Actor, Learner, Deploy, Admin],
+        "/gallop.v1.PolicyFetch/Get" | "/gallop.v1.PolicyFetch/Watch" => {
+            &[Actor, Learner, Deploy, Admin]
+        }
         "/gallop.v1.PolicyFetch/List" => &[Deploy, Admin],
         "/gallop.v1.PolicyFetch/SetTag" => &[Admin],
         // The learner's automatic gate and an operator's `gallop promote`.
@@ -118,10 +122,15 @@ impl Secret {
     pub fn lines(&self, key: &str) -> Result<Vec<String>, SecurityError> {
         let text = match (self.file.is_empty(), self.env.is_empty()) {
             (false, true) => read_text(&self.file)?,
-            (true, false) => std::env::var(&self.env).map_err(|_| config_err(key, format!("environment variable {} is not set", self.env)))?,
-            _ => return Err(config_err(key, "give exactly one of file = \"...\" or env = \"...\"")),
+            (true, false) => std::env::var(&self.env).map_err(|_| {
+                config_err(key, format!("environment variable {} is not set", self.env))
+            })?,
+            _ => {
+                return Err(config_err(key, "give exactly one of file = \"...\" or env = \"...\""));
+            }
         };
-        let lines: Vec<String> = text.lines().map(str::trim).filter(|l| !l.is_empty()).map(String::from).collect();
+        let lines: Vec<String> =
+            text.lines().map(str::trim).filter(|l| !l.is_empty()).map(String::from).collect();
         if lines.is_empty() {
             return Err(config_err(key, "the secret is empty"));
         }
@@ -221,7 +230,12 @@ pub struct SecurityConfig {
 
 impl Default for SecurityConfig {
     fn default() -> Self {
-        Self { tokens: Tokens::default(), tls: TlsConfig::default(), signing: SigningConfig::default(), reflection: true }
+        Self {
+            tokens: Tokens::default(),
+            tls: TlsConfig::default(),
+            signing: SigningConfig::default(),
+            reflection: true,
+        }
     }
 }
 
@@ -245,13 +259,28 @@ impl SecurityConfig {
     pub fn client_tls(&self) -> Result<tonic::transport::ClientTlsConfig, SecurityError> {
         let t = &self.tls;
         if t.ca.is_empty() {
-            return Err(config_err("tls.ca", "an https:// broker URL needs the CA certificate that signed the broker's"));
+            return Err(config_err(
+                "tls.ca",
+                "an https:// broker URL needs the CA certificate that signed the broker's",
+            ));
         }
-        let mut cfg = tonic::transport::ClientTlsConfig::new().ca_certificate(tonic::transport::Certificate::from_pem(read_pem(&t.ca, "CERTIFICATE")?));
+        let mut cfg = tonic::transport::ClientTlsConfig::new().ca_certificate(
+            tonic::transport::Certificate::from_pem(read_pem(&t.ca, "CERTIFICATE")?),
+        );
         match (t.client_cert.is_empty(), t.client_key.is_empty()) {
             (true, true) => {}
-            (false, false) => cfg = cfg.identity(tonic::transport::Identity::from_pem(read_pem(&t.client_cert, "CERTIFICATE")?, read_pem(&t.client_key, "PRIVATE KEY")?)),
-            _ => return Err(config_err("tls.client_cert", "give both client_cert and client_key, or neither")),
+            (false, false) => {
+                cfg = cfg.identity(tonic::transport::Identity::from_pem(
+                    read_pem(&t.client_cert, "CERTIFICATE")?,
+                    read_pem(&t.client_key, "PRIVATE KEY")?,
+                ))
+            }
+            _ => {
+                return Err(config_err(
+                    "tls.client_cert",
+                    "give both client_cert and client_key, or neither",
+                ));
+            }
         }
         Ok(cfg)
     }
@@ -261,19 +290,33 @@ impl SecurityConfig {
         let t = &self.tls;
         if t.cert.is_empty() {
             if !t.key.is_empty() || t.require_client_cert {
-                return Err(config_err("tls.cert", "the broker's certificate is missing (key / require_client_cert need it)"));
+                return Err(config_err(
+                    "tls.cert",
+                    "the broker's certificate is missing (key / require_client_cert need it)",
+                ));
             }
             return Ok(None);
         }
         if t.key.is_empty() {
             return Err(config_err("tls.key", "the broker's certificate needs its private key"));
         }
-        let mut cfg = tonic::transport::ServerTlsConfig::new().identity(tonic::transport::Identity::from_pem(read_pem(&t.cert, "CERTIFICATE")?, read_pem(&t.key, "PRIVATE KEY")?));
+        let mut cfg = tonic::transport::ServerTlsConfig::new().identity(
+            tonic::transport::Identity::from_pem(
+                read_pem(&t.cert, "CERTIFICATE")?,
+                read_pem(&t.key, "PRIVATE KEY")?,
+            ),
+        );
         if t.require_client_cert {
             if t.ca.is_empty() {
-                return Err(config_err("tls.ca", "require_client_cert needs the CA that signs client certificates"));
+                return Err(config_err(
+                    "tls.ca",
+                    "require_client_cert needs the CA that signs client certificates",
+                ));
             }
-            cfg = cfg.client_ca_root(tonic::transport::Certificate::from_pem(read_pem(&t.ca, "CERTIFICATE")?));
+            cfg = cfg.client_ca_root(tonic::transport::Certificate::from_pem(read_pem(
+                &t.ca,
+                "CERTIFICATE",
+            )?));
         }
         Ok(Some(cfg))
     }
@@ -286,7 +329,10 @@ fn read_pem(path: &str, kind: &str) -> Result<Vec<u8>, SecurityError> {
     let text = String::from_utf8_lossy(&bytes);
     let found = text.lines().any(|l| l.starts_with("-----BEGIN ") && l.contains(kind));
     if !found {
-        return Err(SecurityError::File { path: path.into(), reason: format!("no PEM {kind} block") });
+        return Err(SecurityError::File {
+            path: path.into(),
+            reason: format!("no PEM {kind} block"),
+        });
     }
     Ok(bytes)
 }
@@ -299,7 +345,10 @@ mod tests {
     fn every_method_has_its_roles() {
         use Role::*;
         assert_eq!(access("/grpc.health.v1.Health/Check"), Access::Open);
-        assert_eq!(access("/grpc.reflection.v1.ServerReflection/ServerReflectionInfo"), Access::Open);
+        assert_eq!(
+            access("/grpc.reflection.v1.ServerReflection/ServerReflectionInfo"),
+            Access::Open
+        );
         assert_eq!(access("/gallop.v1.Trajectories/Ingest"), Access::Roles(&[Actor]));
         assert_eq!(access("/gallop.v1.Trajectories/Publish"), Access::Roles(&[Learner]));
         assert_eq!(access("/gallop.v1.PolicyFetch/SetTag"), Access::Roles(&[Admin]));
@@ -321,9 +370,17 @@ mod tests {
         let s = Secret { file: f.display().to_string(), env: String::new() };
         assert_eq!(s.lines("tokens.actor").unwrap(), ["abc", "next"]);
         let both = Secret { file: "x".into(), env: "Y".into() };
-        assert!(both.lines("tokens.actor").unwrap_err().to_string().contains("security.tokens.actor"));
+        assert!(
+            both.lines("tokens.actor").unwrap_err().to_string().contains("security.tokens.actor")
+        );
         let unset = Secret { file: String::new(), env: "GALLOP_TEST_UNSET_TOKEN_VAR".into() };
-        assert!(unset.lines("tokens.deploy").unwrap_err().to_string().contains("GALLOP_TEST_UNSET_TOKEN_VAR"));
+        assert!(
+            unset
+                .lines("tokens.deploy")
+                .unwrap_err()
+                .to_string()
+                .contains("GALLOP_TEST_UNSET_TOKEN_VAR")
+        );
         let missing = Secret { file: dir.join("none").display().to_string(), env: String::new() };
         assert!(missing.lines("tokens.admin").unwrap_err().to_string().contains("none"));
         std::fs::write(&f, "\n").unwrap();
@@ -335,10 +392,16 @@ mod tests {
     fn tls_settings_are_checked() {
         let mut c = SecurityConfig::default();
         assert!(c.server_tls().unwrap().is_none());
-        assert!(c.broker("https://broker:50051", Role::Actor).unwrap_err().to_string().contains("security.tls.ca"));
+        assert!(
+            c.broker("https://broker:50051", Role::Actor)
+                .unwrap_err()
+                .to_string()
+                .contains("security.tls.ca")
+        );
         c.tls.key = "k.pem".into();
         assert!(c.server_tls().unwrap_err().to_string().contains("security.tls.cert"));
-        c.tls = TlsConfig { cert: "/nonexistent/c.pem".into(), key: "k".into(), ..Default::default() };
+        c.tls =
+            TlsConfig { cert: "/nonexistent/c.pem".into(), key: "k".into(), ..Default::default() };
         assert!(c.server_tls().unwrap_err().to_string().contains("/nonexistent/c.pem"));
     }
 }

@@ -35,13 +35,15 @@ pub fn key_id(public: &[u8]) -> String {
 /// 32 bytes from the operating system's CSPRNG.
 pub fn random_32() -> [u8; 32] {
     let mut b = [0u8; 32];
-    ring::rand::SecureRandom::fill(&ring::rand::SystemRandom::new(), &mut b).expect("the OS random source works");
+    ring::rand::SecureRandom::fill(&ring::rand::SystemRandom::new(), &mut b)
+        .expect("the OS random source works");
     b
 }
 
 fn hex_32(text: &str, path: &str) -> Result<[u8; 32], SecurityError> {
     let bad = |reason: &str| SecurityError::File { path: path.into(), reason: reason.into() };
-    let bytes = hex::decode(text.trim()).map_err(|_| bad("expected one line of hex (gallop keygen)"))?;
+    let bytes =
+        hex::decode(text.trim()).map_err(|_| bad("expected one line of hex (gallop keygen)"))?;
     bytes.try_into().map_err(|_| bad("expected 32 bytes (64 hex digits)"))
 }
 
@@ -68,7 +70,8 @@ impl SigningKey {
     /// Parses a `.key` file's text; `origin` names it in errors.
     pub fn from_hex(text: &str, origin: &str) -> Result<Self, SecurityError> {
         let seed = hex_32(text, origin)?;
-        Self::from_seed(&seed).map_err(|e| SecurityError::File { path: origin.into(), reason: e.to_string() })
+        Self::from_seed(&seed)
+            .map_err(|e| SecurityError::File { path: origin.into(), reason: e.to_string() })
     }
 
     /// The public key as hex (a `.pub` file's text).
@@ -106,7 +109,9 @@ pub enum SignatureError {
         trusted: Vec<String>,
     },
     /// It names a key that is not trusted.
-    #[error("snapshot v{version} is signed by key {key_id:?}, which is not trusted (trusted: {trusted:?})")]
+    #[error(
+        "snapshot v{version} is signed by key {key_id:?}, which is not trusted (trusted: {trusted:?})"
+    )]
     UnknownKey {
         /// The snapshot.
         version: u64,
@@ -116,7 +121,9 @@ pub enum SignatureError {
         trusted: Vec<String>,
     },
     /// The signature does not match the bytes (tampered, or signed by another key).
-    #[error("snapshot v{version}: the signature by key {key_id} does not verify (tampered bytes, manifest or iteration)")]
+    #[error(
+        "snapshot v{version}: the signature by key {key_id} does not verify (tampered bytes, manifest or iteration)"
+    )]
     Invalid {
         /// The snapshot.
         version: u64,
@@ -146,7 +153,10 @@ impl Trust {
 
     /// Trusts exactly these public keys (hex), e.g. a signer's own.
     pub fn from_public_hex(keys: &[&str]) -> Result<Self, SecurityError> {
-        let keys = keys.iter().map(|k| hex_32(k, "public key").map(|p| (key_id(&p), p.to_vec()))).collect::<Result<_, _>>()?;
+        let keys = keys
+            .iter()
+            .map(|k| hex_32(k, "public key").map(|p| (key_id(&p), p.to_vec())))
+            .collect::<Result<_, _>>()?;
         Ok(Self { keys })
     }
 
@@ -169,11 +179,15 @@ impl Trust {
             return Err(SignatureError::Unsigned { version: snap.version, trusted: self.ids() });
         }
         let Some((_, public)) = self.keys.iter().find(|(id, _)| *id == snap.key_id) else {
-            return Err(SignatureError::UnknownKey { version: snap.version, key_id: snap.key_id.clone(), trusted: self.ids() });
+            return Err(SignatureError::UnknownKey {
+                version: snap.version,
+                key_id: snap.key_id.clone(),
+                trusted: self.ids(),
+            });
         };
-        UnparsedPublicKey::new(&ED25519, public)
-            .verify(&message(snap), &snap.signature)
-            .map_err(|_| SignatureError::Invalid { version: snap.version, key_id: snap.key_id.clone() })
+        UnparsedPublicKey::new(&ED25519, public).verify(&message(snap), &snap.signature).map_err(
+            |_| SignatureError::Invalid { version: snap.version, key_id: snap.key_id.clone() },
+        )
     }
 }
 
@@ -183,7 +197,17 @@ mod tests {
     use crate::pb::Manifest;
 
     fn snap() -> PolicySnapshot {
-        PolicySnapshot { version: 7, onnx: b"weights".to_vec(), iteration: 40, manifest: Some(Manifest { robot: "lite3".into(), history_len: 10, ..Default::default() }), ..Default::default() }
+        PolicySnapshot {
+            version: 7,
+            onnx: b"weights".to_vec(),
+            iteration: 40,
+            manifest: Some(Manifest {
+                robot: "lite3".into(),
+                history_len: 10,
+                ..Default::default()
+            }),
+            ..Default::default()
+        }
     }
 
     #[test]
@@ -203,7 +227,10 @@ mod tests {
         let tampered = [
             PolicySnapshot { onnx: b"weightz".to_vec(), ..s.clone() },
             PolicySnapshot { iteration: 41, ..s.clone() },
-            PolicySnapshot { manifest: Some(Manifest { robot: "other".into(), ..s.manifest.clone().unwrap() }), ..s.clone() },
+            PolicySnapshot {
+                manifest: Some(Manifest { robot: "other".into(), ..s.manifest.clone().unwrap() }),
+                ..s.clone()
+            },
         ];
         for t in tampered {
             assert!(matches!(trust.verify(&t), Err(SignatureError::Invalid { .. })), "{t:?}");
@@ -227,7 +254,14 @@ mod tests {
     #[test]
     fn key_files_are_checked() {
         assert!(SigningKey::from_hex("zz", "a.key").unwrap_err().to_string().contains("a.key"));
-        assert!(SigningKey::from_hex("abcd", "a.key").unwrap_err().to_string().contains("32 bytes"));
-        assert!(Trust::load(&["/nonexistent/k.pub".into()]).unwrap_err().to_string().contains("/nonexistent/k.pub"));
+        assert!(
+            SigningKey::from_hex("abcd", "a.key").unwrap_err().to_string().contains("32 bytes")
+        );
+        assert!(
+            Trust::load(&["/nonexistent/k.pub".into()])
+                .unwrap_err()
+                .to_string()
+                .contains("/nonexistent/k.pub")
+        );
     }
 }

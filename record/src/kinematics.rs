@@ -64,16 +64,22 @@ pub struct Kinematics {
 impl Kinematics {
     /// The actuated joints' names in the official order (the joint vectors' order).
     pub fn actuated_names(&self) -> Vec<String> {
-        let mut named: Vec<(usize, &str)> = self.joints.iter().filter_map(|j| j.axis.map(|(_, k)| (k, j.name.as_str()))).collect();
+        let mut named: Vec<(usize, &str)> =
+            self.joints.iter().filter_map(|j| j.axis.map(|(_, k)| (k, j.name.as_str()))).collect();
         named.sort_unstable();
         named.into_iter().map(|(_, n)| n.to_string()).collect()
     }
 
     /// `(parent, child, translation, rotation)` of every joint at angles `q`.
-    pub fn joint_transforms<'a>(&'a self, q: &'a [f32]) -> impl Iterator<Item = (&'a str, &'a str, [f32; 3], [f32; 4])> + 'a {
+    pub fn joint_transforms<'a>(
+        &'a self,
+        q: &'a [f32],
+    ) -> impl Iterator<Item = (&'a str, &'a str, [f32; 3], [f32; 4])> + 'a {
         self.joints.iter().map(move |j| {
             let rot = match j.axis {
-                Some((axis, k)) => mul(j.origin_rot, axis_angle(axis, q.get(k).copied().unwrap_or(0.0))),
+                Some((axis, k)) => {
+                    mul(j.origin_rot, axis_angle(axis, q.get(k).copied().unwrap_or(0.0)))
+                }
                 None => j.origin_rot,
             };
             (j.parent.as_str(), j.child.as_str(), j.origin, rot)
@@ -82,12 +88,23 @@ impl Kinematics {
 
     /// World pose of every link for root pose (`pos`, `rot`) and angles `q` (tests, and
     /// checks that the frame tree agrees with a simulator's bodies).
-    pub fn link_poses(&self, pos: [f32; 3], rot: [f32; 4], q: &[f32]) -> Vec<(String, [f32; 3], [f32; 4])> {
+    pub fn link_poses(
+        &self,
+        pos: [f32; 3],
+        rot: [f32; 4],
+        q: &[f32],
+    ) -> Vec<(String, [f32; 3], [f32; 4])> {
         let mut out = vec![(self.root.clone(), pos, rot)];
         for (parent, child, t, r) in self.joint_transforms(q) {
-            let Some((_, pp, pr)) = out.iter().find(|(n, _, _)| n == parent).cloned() else { continue };
+            let Some((_, pp, pr)) = out.iter().find(|(n, _, _)| n == parent).cloned() else {
+                continue;
+            };
             let tw = rotate(pr, t);
-            out.push((child.to_string(), [pp[0] + tw[0], pp[1] + tw[1], pp[2] + tw[2]], mul(pr, r)));
+            out.push((
+                child.to_string(),
+                [pp[0] + tw[0], pp[1] + tw[1], pp[2] + tw[2]],
+                mul(pr, r),
+            ));
         }
         out
     }
@@ -139,14 +156,29 @@ mod tests {
         let kin = Kinematics {
             root: "base".into(),
             joints: vec![
-                Joint { name: "hip".into(), parent: "base".into(), child: "thigh".into(), origin: [0.2, 0.0, 0.0], origin_rot: [0.0, 0.0, 0.0, 1.0], axis: Some(([0.0, 1.0, 0.0], 0)) },
-                Joint { name: "knee".into(), parent: "thigh".into(), child: "shank".into(), origin: [0.0, 0.0, -0.3], origin_rot: [0.0, 0.0, 0.0, 1.0], axis: Some(([0.0, 1.0, 0.0], 1)) },
+                Joint {
+                    name: "hip".into(),
+                    parent: "base".into(),
+                    child: "thigh".into(),
+                    origin: [0.2, 0.0, 0.0],
+                    origin_rot: [0.0, 0.0, 0.0, 1.0],
+                    axis: Some(([0.0, 1.0, 0.0], 0)),
+                },
+                Joint {
+                    name: "knee".into(),
+                    parent: "thigh".into(),
+                    child: "shank".into(),
+                    origin: [0.0, 0.0, -0.3],
+                    origin_rot: [0.0, 0.0, 0.0, 1.0],
+                    axis: Some(([0.0, 1.0, 0.0], 1)),
+                },
             ],
             visuals: vec![],
         };
         assert_eq!(kin.actuated_names(), ["hip", "knee"]);
         // Hip pitched +90 deg about y: the thigh's -z points along -x.
-        let poses = kin.link_poses([0.0; 3], [0.0, 0.0, 0.0, 1.0], &[std::f32::consts::FRAC_PI_2, 0.0]);
+        let poses =
+            kin.link_poses([0.0; 3], [0.0, 0.0, 0.0, 1.0], &[std::f32::consts::FRAC_PI_2, 0.0]);
         assert!(close(poses[2].1, [0.2 - 0.3, 0.0, 0.0]), "{poses:?}");
     }
 }

@@ -29,8 +29,9 @@ pub mod kinematics;
 
 use foxglove::Encode;
 use foxglove::schemas::{
-    CameraCalibration, Color, CubePrimitive, CylinderPrimitive, FrameTransform, FrameTransforms, JointState, JointStates, Log, Pose, Quaternion, RawImage,
-    SceneEntity, SceneUpdate, SpherePrimitive, Timestamp, Vector3,
+    CameraCalibration, Color, CubePrimitive, CylinderPrimitive, FrameTransform, FrameTransforms,
+    JointState, JointStates, Log, Pose, Quaternion, RawImage, SceneEntity, SceneUpdate,
+    SpherePrimitive, Timestamp, Vector3,
 };
 use kinematics::{Kinematics, Shape};
 use std::collections::{BTreeMap, HashMap};
@@ -46,7 +47,8 @@ pub mod pb {
     include!(concat!(env!("OUT_DIR"), "/gallop.record.rs"));
 
     /// The descriptor set of `proto/record.proto` (each channel's MCAP schema).
-    pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/record_descriptor.bin"));
+    pub const FILE_DESCRIPTOR_SET: &[u8] =
+        include_bytes!(concat!(env!("OUT_DIR"), "/record_descriptor.bin"));
 }
 
 /// Why a recording failed, naming the file.
@@ -90,10 +92,24 @@ pub struct Camera {
 impl Camera {
     /// A pinhole of `h` x `w` pixels and the given fields of view (deg), at `pos` in the
     /// base frame, pitched down by `pitch_deg` (a snapshot manifest's camera).
-    pub fn from_fov(h: u32, w: u32, hfov_deg: f32, vfov_deg: f32, pos: [f32; 3], pitch_deg: f32) -> Self {
+    pub fn from_fov(
+        h: u32,
+        w: u32,
+        hfov_deg: f32,
+        vfov_deg: f32,
+        pos: [f32; 3],
+        pitch_deg: f32,
+    ) -> Self {
         let (s, c) = (pitch_deg.to_radians() / 2.0).sin_cos();
         let tan = |deg: f32| (deg.to_radians() / 2.0).tan();
-        Self { pos, rot: [0.0, s, 0.0, c], width: w, height: h, tan_h: tan(hfov_deg), tan_v: tan(vfov_deg) }
+        Self {
+            pos,
+            rot: [0.0, s, 0.0, c],
+            width: w,
+            height: h,
+            tan_h: tan(hfov_deg),
+            tan_v: tan(vfov_deg),
+        }
     }
 }
 
@@ -191,7 +207,12 @@ const OPTICAL_ROT: [f32; 4] = [-0.5, 0.5, -0.5, 0.5];
 impl Recorder {
     /// Starts `path`; `metadata` (source, policy, seed, config, ...) goes into an MCAP
     /// metadata record named `gallop`.
-    pub fn create(path: &Path, kin: Kinematics, camera: Option<Camera>, metadata: BTreeMap<String, String>) -> Result<Self, RecordError> {
+    pub fn create(
+        path: &Path,
+        kin: Kinematics,
+        camera: Option<Camera>,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<Self, RecordError> {
         let io = |source| RecordError::Io { path: path.to_path_buf(), source };
         let dir = match path.parent() {
             Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
@@ -202,12 +223,25 @@ impl Recorder {
         let part = dir.join(format!(".{name}.part"));
         let file = File::create(&part).map_err(io)?;
         // No compression threads: an actor records beside its own simulation.
-        let opts = mcap::WriteOptions::new().profile("").library(concat!("gallop ", env!("CARGO_PKG_VERSION"))).compression_threads(0);
+        let opts = mcap::WriteOptions::new()
+            .profile("")
+            .library(concat!("gallop ", env!("CARGO_PKG_VERSION")))
+            .compression_threads(0);
         let mcap_err = |source| RecordError::Mcap { path: path.to_path_buf(), source };
         let mut w = opts.create(BufWriter::new(file)).map_err(mcap_err)?;
-        w.write_metadata(&mcap::records::Metadata { name: "gallop".into(), metadata }).map_err(mcap_err)?;
+        w.write_metadata(&mcap::records::Metadata { name: "gallop".into(), metadata })
+            .map_err(mcap_err)?;
         let joint_names = kin.actuated_names();
-        let mut r = Self { w, path: path.to_path_buf(), part, kin, joint_names, camera, channels: HashMap::new(), seq: 0 };
+        let mut r = Self {
+            w,
+            path: path.to_path_buf(),
+            part,
+            kin,
+            joint_names,
+            camera,
+            channels: HashMap::new(),
+            seq: 0,
+        };
         r.robot_model()?;
         Ok(r)
     }
@@ -217,19 +251,37 @@ impl Recorder {
     }
 
     /// Writes `data` (schema `name` from `descriptor`) on `topic` at time `t`.
-    fn write_raw(&mut self, topic: &str, name: &str, descriptor: &[u8], t: f64, data: &[u8]) -> Result<(), RecordError> {
+    fn write_raw(
+        &mut self,
+        topic: &str,
+        name: &str,
+        descriptor: &[u8],
+        t: f64,
+        data: &[u8],
+    ) -> Result<(), RecordError> {
         let id = match self.channels.get(topic) {
             Some(&id) => id,
             None => {
-                let schema = self.w.add_schema(name, "protobuf", descriptor).map_err(|e| self.mcap_err(e))?;
-                let id = self.w.add_channel(schema, topic, "protobuf", &BTreeMap::new()).map_err(|e| self.mcap_err(e))?;
+                let schema = self
+                    .w
+                    .add_schema(name, "protobuf", descriptor)
+                    .map_err(|e| self.mcap_err(e))?;
+                let id = self
+                    .w
+                    .add_channel(schema, topic, "protobuf", &BTreeMap::new())
+                    .map_err(|e| self.mcap_err(e))?;
                 self.channels.insert(topic.to_string(), id);
                 id
             }
         };
         let ns = (t.max(0.0) * 1e9).round() as u64;
         self.seq = self.seq.wrapping_add(1);
-        let header = mcap::records::MessageHeader { channel_id: id, sequence: self.seq, log_time: ns, publish_time: ns };
+        let header = mcap::records::MessageHeader {
+            channel_id: id,
+            sequence: self.seq,
+            log_time: ns,
+            publish_time: ns,
+        };
         self.w.write_to_known_channel(&header, data).map_err(|e| self.mcap_err(e))
     }
 
@@ -242,7 +294,13 @@ impl Recorder {
     }
 
     /// A `gallop.record` message.
-    fn write_own<M: prost::Message>(&mut self, topic: &str, name: &str, t: f64, msg: &M) -> Result<(), RecordError> {
+    fn write_own<M: prost::Message>(
+        &mut self,
+        topic: &str,
+        name: &str,
+        t: f64,
+        msg: &M,
+    ) -> Result<(), RecordError> {
         self.write_raw(topic, name, pb::FILE_DESCRIPTOR_SET, t, &msg.encode_to_vec())
     }
 
@@ -260,7 +318,9 @@ impl Recorder {
             });
             let p = Some(pose(v.pos, v.rot));
             match v.shape {
-                Shape::Box(s) => e.cubes.push(CubePrimitive { pose: p, size: Some(v3(s)), color: Some(grey) }),
+                Shape::Box(s) => {
+                    e.cubes.push(CubePrimitive { pose: p, size: Some(v3(s)), color: Some(grey) })
+                }
                 Shape::Cylinder { radius, length } => e.cylinders.push(CylinderPrimitive {
                     pose: p,
                     size: Some(v3([2.0 * radius, 2.0 * radius, length])),
@@ -268,13 +328,18 @@ impl Recorder {
                     top_scale: 1.0,
                     color: Some(grey),
                 }),
-                Shape::Sphere(r) => e.spheres.push(SpherePrimitive { pose: p, size: Some(v3([2.0 * r; 3])), color: Some(Color { r: 0.2, g: 0.2, b: 0.2, a: 1.0 }) }),
+                Shape::Sphere(r) => e.spheres.push(SpherePrimitive {
+                    pose: p,
+                    size: Some(v3([2.0 * r; 3])),
+                    color: Some(Color { r: 0.2, g: 0.2, b: 0.2, a: 1.0 }),
+                }),
             }
         }
         let update = SceneUpdate { deletions: vec![], entities: entities.into_values().collect() };
         self.write(topic::ROBOT, 0.0, &update)?;
         if let Some(c) = self.camera.clone() {
-            let (fx, fy) = (c.width as f64 / 2.0 / c.tan_h as f64, c.height as f64 / 2.0 / c.tan_v as f64);
+            let (fx, fy) =
+                (c.width as f64 / 2.0 / c.tan_h as f64, c.height as f64 / 2.0 / c.tan_v as f64);
             let (cx, cy) = (c.width as f64 / 2.0, c.height as f64 / 2.0);
             let cal = CameraCalibration {
                 timestamp: Some(stamp(0.0)),
@@ -293,10 +358,27 @@ impl Recorder {
     }
 
     /// The terrain as boxes (`(centre, full size)`, world frame), written once.
-    pub fn terrain(&mut self, t: f64, boxes: impl IntoIterator<Item = ([f32; 3], [f32; 3])>) -> Result<(), RecordError> {
+    pub fn terrain(
+        &mut self,
+        t: f64,
+        boxes: impl IntoIterator<Item = ([f32; 3], [f32; 3])>,
+    ) -> Result<(), RecordError> {
         let color = Color { r: 0.45, g: 0.5, b: 0.45, a: 1.0 };
-        let cubes = boxes.into_iter().map(|(c, s)| CubePrimitive { pose: Some(pose(c, [0.0, 0.0, 0.0, 1.0])), size: Some(v3(s)), color: Some(color) }).collect();
-        let e = SceneEntity { timestamp: Some(stamp(t)), frame_id: WORLD_FRAME.into(), id: "terrain".into(), cubes, ..Default::default() };
+        let cubes = boxes
+            .into_iter()
+            .map(|(c, s)| CubePrimitive {
+                pose: Some(pose(c, [0.0, 0.0, 0.0, 1.0])),
+                size: Some(v3(s)),
+                color: Some(color),
+            })
+            .collect();
+        let e = SceneEntity {
+            timestamp: Some(stamp(t)),
+            frame_id: WORLD_FRAME.into(),
+            id: "terrain".into(),
+            cubes,
+            ..Default::default()
+        };
         self.write(topic::TERRAIN, t, &SceneUpdate { deletions: vec![], entities: vec![e] })
     }
 
@@ -334,18 +416,29 @@ impl Recorder {
 
     /// The velocity command (v_x, v_y, yaw rate).
     pub fn command(&mut self, t: f64, c: [f32; 3]) -> Result<(), RecordError> {
-        self.write_own(topic::COMMAND, "gallop.record.Command", t, &pb::Command { t, lin_vel_x: c[0], lin_vel_y: c[1], ang_vel_z: c[2] })
+        self.write_own(
+            topic::COMMAND,
+            "gallop.record.Command",
+            t,
+            &pb::Command { t, lin_vel_x: c[0], lin_vel_y: c[1], ang_vel_z: c[2] },
+        )
     }
 
     /// The policy's output and the joint targets made from it.
     pub fn action(&mut self, t: f64, raw: &[f32], target: &[f32]) -> Result<(), RecordError> {
-        let msg = pb::Action { t, joints: self.joint_names.clone(), raw: raw.to_vec(), target: target.to_vec() };
+        let msg = pb::Action {
+            t,
+            joints: self.joint_names.clone(),
+            raw: raw.to_vec(),
+            target: target.to_vec(),
+        };
         self.write_own(topic::ACTION, "gallop.record.Action", t, &msg)
     }
 
     /// One step's reward terms (weighted, x dt) and their sum.
     pub fn reward(&mut self, t: f64, total: f32, terms: &[(&str, f32)]) -> Result<(), RecordError> {
-        let terms = terms.iter().map(|&(name, value)| pb::Term { name: name.into(), value }).collect();
+        let terms =
+            terms.iter().map(|&(name, value)| pb::Term { name: name.into(), value }).collect();
         self.write_own(topic::REWARD, "gallop.record.Reward", t, &pb::Reward { t, total, terms })
     }
 
@@ -355,7 +448,13 @@ impl Recorder {
     }
 
     /// The cube map: `faces.len()` faces of `[s, s]`, named by `names`.
-    pub fn cube_map(&mut self, t: f64, faces: &[f32], s: usize, names: &[&str]) -> Result<(), RecordError> {
+    pub fn cube_map(
+        &mut self,
+        t: f64,
+        faces: &[f32],
+        s: usize,
+        names: &[&str],
+    ) -> Result<(), RecordError> {
         for (k, name) in names.iter().enumerate() {
             let Some(face) = faces.get(k * s * s..(k + 1) * s * s) else { break };
             let topic = format!("{}/{name}", topic::CUBE_MAP);
@@ -365,7 +464,15 @@ impl Recorder {
         Ok(())
     }
 
-    fn image(&mut self, topic: &str, frame: &str, t: f64, img: &[f32], h: usize, w: usize) -> Result<(), RecordError> {
+    fn image(
+        &mut self,
+        topic: &str,
+        frame: &str,
+        t: f64,
+        img: &[f32],
+        h: usize,
+        w: usize,
+    ) -> Result<(), RecordError> {
         let msg = RawImage {
             timestamp: Some(stamp(t)),
             frame_id: frame.into(),
@@ -379,8 +486,21 @@ impl Recorder {
     }
 
     /// A log line (safety-state changes, episode ends) from `name` (the component).
-    pub fn log(&mut self, t: f64, level: Level, name: &str, message: &str) -> Result<(), RecordError> {
-        let msg = Log { timestamp: Some(stamp(t)), level: level as i32, message: message.into(), name: name.into(), file: String::new(), line: 0 };
+    pub fn log(
+        &mut self,
+        t: f64,
+        level: Level,
+        name: &str,
+        message: &str,
+    ) -> Result<(), RecordError> {
+        let msg = Log {
+            timestamp: Some(stamp(t)),
+            level: level as i32,
+            message: message.into(),
+            name: name.into(),
+            file: String::new(),
+            line: 0,
+        };
         self.write(topic::LOG, t, &msg)
     }
 

@@ -38,7 +38,11 @@ pub fn mcap_messages(path: &Path) -> Vec<(String, String, f64, Vec<u8>)> {
 /// The `/log` lines of an MCAP file.
 pub fn mcap_logs(path: &Path) -> Vec<String> {
     use prost::Message;
-    mcap_messages(path).into_iter().filter(|m| m.0 == "/log").map(|m| foxglove::schemas::Log::decode(&m.3[..]).unwrap().message).collect()
+    mcap_messages(path)
+        .into_iter()
+        .filter(|m| m.0 == "/log")
+        .map(|m| foxglove::schemas::Log::decode(&m.3[..]).unwrap().message)
+        .collect()
 }
 
 /// A standing policy: its last layer is zero, so every action is 0 (the default pose).
@@ -47,7 +51,10 @@ pub fn standing_onnx() -> Vec<u8> {
     use gallop_learner::config::LearnerConfig;
     use gallop_learner::export::{export_onnx, test_manifest};
     use gallop_learner::ppo::{Ppo, default_device};
-    let mut ppo = Ppo::new(LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() }, default_device());
+    let mut ppo = Ppo::new(
+        LearnerConfig { actor_hidden: vec![16], critic_hidden: vec![16], ..Default::default() },
+        default_device(),
+    );
     let last = ppo.model.actor.layers.last_mut().unwrap();
     last.weight = Param::from_tensor(last.weight.val().zeros_like());
     last.bias = last.bias.take().map(|b| Param::from_tensor(b.val().zeros_like()));

@@ -3,12 +3,12 @@
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{unary, Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind, unary};
 use burn::backend::flex::FlexTensor;
 use burn::backend::{Autodiff, Flex};
-use burn::tensor::{activation, Tensor};
+use burn::tensor::{Tensor, activation};
 
-use super::{dense, f32s, flex, kind_of, tensor, tracked, On};
+use super::{On, dense, f32s, flex, kind_of, tensor, tracked};
 use crate::kernels;
 
 /// Which activation.
@@ -40,7 +40,10 @@ impl Act {
         use rayon::prelude::*;
         assert_eq!(y.len(), g.len(), "{self:?} backward: output and gradient lengths differ");
         if g.len() > 2 * PAR_CHUNK {
-            return g.par_chunks_mut(PAR_CHUNK).zip(y.par_chunks(PAR_CHUNK)).for_each(|(g, y)| self.backward(y, g));
+            return g
+                .par_chunks_mut(PAR_CHUNK)
+                .zip(y.par_chunks(PAR_CHUNK))
+                .for_each(|(g, y)| self.backward(y, g));
         }
         match self {
             Act::Elu => kernels::elu_backward_inplace(y, g),
@@ -96,17 +99,21 @@ impl Backward<Flex, 1> for ActBackward {
 
 fn apply<const D: usize>(act: Act, x: Tensor<D>) -> Tensor<D> {
     match kind_of(&x) {
-        On::Flex => {
-            Tensor::from_primitive::<Flex>(map_flex(flex(x), |s| act.forward(s)))
-        }
+        On::Flex => Tensor::from_primitive::<Flex>(map_flex(flex(x), |s| act.forward(s))),
         On::AutodiffFlex => {
             let t = tracked(x);
-            let out = match ActBackward(act).prepare::<NoCheckpointing>([t.node()]).compute_bound().stateful() {
+            let out = match ActBackward(act)
+                .prepare::<NoCheckpointing>([t.node()])
+                .compute_bound()
+                .stateful()
+            {
                 OpsKind::Tracked(prep) => {
                     let y = map_flex(t.into_primitive(), |s| act.forward(s));
                     prep.finish(y.clone(), y)
                 }
-                OpsKind::UnTracked(prep) => prep.finish(map_flex(t.into_primitive(), |s| act.forward(s))),
+                OpsKind::UnTracked(prep) => {
+                    prep.finish(map_flex(t.into_primitive(), |s| act.forward(s)))
+                }
             };
             Tensor::from_primitive::<Autodiff<Flex>>(out)
         }
@@ -140,27 +147,46 @@ mod tests {
         let device = Device::flex().autodiff();
         let vals: Vec<f32> = (0..600).map(|i| (i as f32 - 300.0) * 0.037).collect();
         for act in [Act::Elu, Act::Sigmoid, Act::Tanh] {
-            let x = Tensor::<2>::from_data(TensorData::new(vals.clone(), [20, 30]), &device).require_grad();
+            let x = Tensor::<2>::from_data(TensorData::new(vals.clone(), [20, 30]), &device)
+                .require_grad();
             // A non-contiguous input too (the transpose), and a shared one (x is used twice).
             let y = apply(act, x.clone().swap_dims(0, 1)) * x.clone().swap_dims(0, 1);
             let g = y.clone().sum().backward();
             let gx = x.grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap();
 
-            let xr = Tensor::<2>::from_data(TensorData::new(vals.clone(), [20, 30]), &device).require_grad();
+            let xr = Tensor::<2>::from_data(TensorData::new(vals.clone(), [20, 30]), &device)
+                .require_grad();
             let yr = act.reference(xr.clone().swap_dims(0, 1)) * xr.clone().swap_dims(0, 1);
             let gr = yr.clone().sum().backward();
             let gxr = xr.grad(&gr).unwrap().into_data().try_to_vec::<f32>().unwrap();
 
-            let (a, b) = (y.into_data().try_to_vec::<f32>().unwrap(), yr.into_data().try_to_vec::<f32>().unwrap());
+            let (a, b) = (
+                y.into_data().try_to_vec::<f32>().unwrap(),
+                yr.into_data().try_to_vec::<f32>().unwrap(),
+            );
             for i in 0..a.len() {
-                assert!((a[i] - b[i]).abs() <= 2e-6 * b[i].abs().max(1.0), "{act:?} value {i}: {} vs {}", a[i], b[i]);
-                assert!((gx[i] - gxr[i]).abs() <= 2e-5 * gxr[i].abs().max(1.0), "{act:?} grad {i}: {} vs {}", gx[i], gxr[i]);
+                assert!(
+                    (a[i] - b[i]).abs() <= 2e-6 * b[i].abs().max(1.0),
+                    "{act:?} value {i}: {} vs {}",
+                    a[i],
+                    b[i]
+                );
+                assert!(
+                    (gx[i] - gxr[i]).abs() <= 2e-5 * gxr[i].abs().max(1.0),
+                    "{act:?} grad {i}: {} vs {}",
+                    gx[i],
+                    gxr[i]
+                );
             }
             // Without autodiff.
-            let plain = Tensor::<2>::from_data(TensorData::new(vals.clone(), [20, 30]), &Device::flex());
+            let plain =
+                Tensor::<2>::from_data(TensorData::new(vals.clone(), [20, 30]), &Device::flex());
             let p = apply(act, plain.clone()).into_data().try_to_vec::<f32>().unwrap();
             let pr = act.reference(plain).into_data().try_to_vec::<f32>().unwrap();
-            assert!(p.iter().zip(&pr).all(|(a, b)| (a - b).abs() <= 2e-6 * b.abs().max(1.0)), "{act:?} without autodiff");
+            assert!(
+                p.iter().zip(&pr).all(|(a, b)| (a - b).abs() <= 2e-6 * b.abs().max(1.0)),
+                "{act:?} without autodiff"
+            );
         }
     }
 }

@@ -6,9 +6,9 @@ use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::{Autodiff, Flex};
-use burn::tensor::{activation, Tensor};
+use burn::tensor::{Tensor, activation};
 
-use super::{dense, f32s, flex, gemm_block, kind_of, on, register, tensor, tracked, On};
+use super::{On, dense, f32s, flex, gemm_block, kind_of, on, register, tensor, tracked};
 use crate::kernels;
 
 /// Sizes of one attention call: `q [b, lq, heads * dh]`, `k, v [b, lk, heads * dh]`.
@@ -35,55 +35,143 @@ fn attention_forward(q: &[f32], k: &[f32], v: &[f32], s: AttnDims) -> (Vec<f32>,
     let scale = 1.0 / (dh as f32).sqrt();
     let mut ctx = vec![0.0; s.b * lq * d];
     let mut p = vec![0.0; s.b * s.heads * lq * lk];
-    ctx.par_chunks_mut(lq * d).zip(p.par_chunks_mut(s.heads * lq * lk)).enumerate().for_each(|(bi, (ctx, p))| {
-        let (qb, kb, vb) = (&q[bi * lq * d..(bi + 1) * lq * d], &k[bi * lk * d..(bi + 1) * lk * d], &v[bi * lk * d..(bi + 1) * lk * d]);
-        for h in 0..s.heads {
-            let ph = &mut p[h * lq * lk..(h + 1) * lq * lk];
-            // S = scale q_h k_h^T
-            gemm_block(ph, lk, false, scale, lq, lk, dh, (&qb[h * dh..], d, 1), (&kb[h * dh..], 1, d), gemm::Parallelism::None);
-            for row in ph.chunks_exact_mut(lk) {
-                let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
-                let mut sum = 0.0;
-                for x in row.iter_mut() {
-                    *x = kernels::exp(*x - max);
-                    sum += *x;
+    ctx.par_chunks_mut(lq * d).zip(p.par_chunks_mut(s.heads * lq * lk)).enumerate().for_each(
+        |(bi, (ctx, p))| {
+            let (qb, kb, vb) = (
+                &q[bi * lq * d..(bi + 1) * lq * d],
+                &k[bi * lk * d..(bi + 1) * lk * d],
+                &v[bi * lk * d..(bi + 1) * lk * d],
+            );
+            for h in 0..s.heads {
+                let ph = &mut p[h * lq * lk..(h + 1) * lq * lk];
+                // S = scale q_h k_h^T
+                gemm_block(
+                    ph,
+                    lk,
+                    false,
+                    scale,
+                    lq,
+                    lk,
+                    dh,
+                    (&qb[h * dh..], d, 1),
+                    (&kb[h * dh..], 1, d),
+                    gemm::Parallelism::None,
+                );
+                for row in ph.chunks_exact_mut(lk) {
+                    let max = row.iter().fold(f32::NEG_INFINITY, |m, &x| m.max(x));
+                    let mut sum = 0.0;
+                    for x in row.iter_mut() {
+                        *x = kernels::exp(*x - max);
+                        sum += *x;
+                    }
+                    let inv = 1.0 / sum;
+                    row.iter_mut().for_each(|x| *x *= inv);
                 }
-                let inv = 1.0 / sum;
-                row.iter_mut().for_each(|x| *x *= inv);
+                // O_h = P v_h, into the head's columns of the context.
+                gemm_block(
+                    &mut ctx[h * dh..],
+                    d,
+                    false,
+                    1.0,
+                    lq,
+                    dh,
+                    lk,
+                    (ph, lk, 1),
+                    (&vb[h * dh..], d, 1),
+                    gemm::Parallelism::None,
+                );
             }
-            // O_h = P v_h, into the head's columns of the context.
-            gemm_block(&mut ctx[h * dh..], d, false, 1.0, lq, dh, lk, (ph, lk, 1), (&vb[h * dh..], d, 1), gemm::Parallelism::None);
-        }
-    });
+        },
+    );
     (ctx, p)
 }
 
 /// The gradients of q, k and v from the context's gradient `g [b, lq, d]`.
-fn attention_backward(q: &[f32], k: &[f32], v: &[f32], p: &[f32], g: &[f32], s: AttnDims) -> [Vec<f32>; 3] {
+fn attention_backward(
+    q: &[f32],
+    k: &[f32],
+    v: &[f32],
+    p: &[f32],
+    g: &[f32],
+    s: AttnDims,
+) -> [Vec<f32>; 3] {
     use rayon::prelude::*;
     let (d, dh, lq, lk) = (s.d(), s.dh, s.lq, s.lk);
     let scale = 1.0 / (dh as f32).sqrt();
     let mut dq = vec![0.0; s.b * lq * d];
     let mut dk = vec![0.0; s.b * lk * d];
     let mut dv = vec![0.0; s.b * lk * d];
-    dq.par_chunks_mut(lq * d).zip(dk.par_chunks_mut(lk * d)).zip(dv.par_chunks_mut(lk * d)).enumerate().for_each(|(bi, ((dq, dk), dv))| {
-        let (qb, kb, vb, gb) = (&q[bi * lq * d..(bi + 1) * lq * d], &k[bi * lk * d..(bi + 1) * lk * d], &v[bi * lk * d..(bi + 1) * lk * d], &g[bi * lq * d..(bi + 1) * lq * d]);
-        let mut ds = vec![0.0; lq * lk];
-        for h in 0..s.heads {
-            let ph = &p[(bi * s.heads + h) * lq * lk..(bi * s.heads + h + 1) * lq * lk];
-            // dV_h = P^T dO_h
-            gemm_block(&mut dv[h * dh..], d, false, 1.0, lk, dh, lq, (ph, 1, lk), (&gb[h * dh..], d, 1), gemm::Parallelism::None);
-            // dP = dO_h v_h^T, then dS = P (dP - rowsum(dP P)) (the softmax backward).
-            gemm_block(&mut ds, lk, false, 1.0, lq, lk, dh, (&gb[h * dh..], d, 1), (&vb[h * dh..], 1, d), gemm::Parallelism::None);
-            for (dsr, pr) in ds.chunks_exact_mut(lk).zip(ph.chunks_exact(lk)) {
-                let dot: f32 = dsr.iter().zip(pr).map(|(a, b)| a * b).sum();
-                dsr.iter_mut().zip(pr).for_each(|(x, &pv)| *x = pv * (*x - dot));
+    dq.par_chunks_mut(lq * d)
+        .zip(dk.par_chunks_mut(lk * d))
+        .zip(dv.par_chunks_mut(lk * d))
+        .enumerate()
+        .for_each(|(bi, ((dq, dk), dv))| {
+            let (qb, kb, vb, gb) = (
+                &q[bi * lq * d..(bi + 1) * lq * d],
+                &k[bi * lk * d..(bi + 1) * lk * d],
+                &v[bi * lk * d..(bi + 1) * lk * d],
+                &g[bi * lq * d..(bi + 1) * lq * d],
+            );
+            let mut ds = vec![0.0; lq * lk];
+            for h in 0..s.heads {
+                let ph = &p[(bi * s.heads + h) * lq * lk..(bi * s.heads + h + 1) * lq * lk];
+                // dV_h = P^T dO_h
+                gemm_block(
+                    &mut dv[h * dh..],
+                    d,
+                    false,
+                    1.0,
+                    lk,
+                    dh,
+                    lq,
+                    (ph, 1, lk),
+                    (&gb[h * dh..], d, 1),
+                    gemm::Parallelism::None,
+                );
+                // dP = dO_h v_h^T, then dS = P (dP - rowsum(dP P)) (the softmax backward).
+                gemm_block(
+                    &mut ds,
+                    lk,
+                    false,
+                    1.0,
+                    lq,
+                    lk,
+                    dh,
+                    (&gb[h * dh..], d, 1),
+                    (&vb[h * dh..], 1, d),
+                    gemm::Parallelism::None,
+                );
+                for (dsr, pr) in ds.chunks_exact_mut(lk).zip(ph.chunks_exact(lk)) {
+                    let dot: f32 = dsr.iter().zip(pr).map(|(a, b)| a * b).sum();
+                    dsr.iter_mut().zip(pr).for_each(|(x, &pv)| *x = pv * (*x - dot));
+                }
+                // dQ_h = scale dS k_h; dK_h = scale dS^T q_h
+                gemm_block(
+                    &mut dq[h * dh..],
+                    d,
+                    false,
+                    scale,
+                    lq,
+                    dh,
+                    lk,
+                    (&ds, lk, 1),
+                    (&kb[h * dh..], d, 1),
+                    gemm::Parallelism::None,
+                );
+                gemm_block(
+                    &mut dk[h * dh..],
+                    d,
+                    false,
+                    scale,
+                    lk,
+                    dh,
+                    lq,
+                    (&ds, 1, lk),
+                    (&qb[h * dh..], d, 1),
+                    gemm::Parallelism::None,
+                );
             }
-            // dQ_h = scale dS k_h; dK_h = scale dS^T q_h
-            gemm_block(&mut dq[h * dh..], d, false, scale, lq, dh, lk, (&ds, lk, 1), (&kb[h * dh..], d, 1), gemm::Parallelism::None);
-            gemm_block(&mut dk[h * dh..], d, false, scale, lk, dh, lq, (&ds, 1, lk), (&qb[h * dh..], d, 1), gemm::Parallelism::None);
-        }
-    });
+        });
     [dq, dk, dv]
 }
 
@@ -106,9 +194,14 @@ impl Backward<Flex, 3> for AttnBackward {
         let g = dense(grads.consume::<Flex>(&ops.node));
         let st = ops.state;
         let s = st.dims;
-        let out = attention_backward(f32s(&st.q), f32s(&st.k), f32s(&st.v), f32s(&st.p), f32s(&g), s);
+        let out =
+            attention_backward(f32s(&st.q), f32s(&st.k), f32s(&st.v), f32s(&st.p), f32s(&g), s);
         let [dq, dk, dv] = out;
-        let out = [tensor(dq, &[s.b, s.lq, s.d()]), tensor(dk, &[s.b, s.lk, s.d()]), tensor(dv, &[s.b, s.lk, s.d()])];
+        let out = [
+            tensor(dq, &[s.b, s.lq, s.d()]),
+            tensor(dk, &[s.b, s.lk, s.d()]),
+            tensor(dv, &[s.b, s.lk, s.d()]),
+        ];
         register(ops.parents.map(|p| p.map(|n| n.id)), out.map(Some), grads);
     }
 }
@@ -132,10 +225,18 @@ pub fn attention(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -> Tens
         }
         On::AutodiffFlex => {
             let [q, k, v] = [q, k, v].map(tracked);
-            let (qd, kd, vd) = (dense(q.primitive().clone()), dense(k.primitive().clone()), dense(v.primitive().clone()));
+            let (qd, kd, vd) = (
+                dense(q.primitive().clone()),
+                dense(k.primitive().clone()),
+                dense(v.primitive().clone()),
+            );
             let (ctx, p) = attention_forward(f32s(&qd), f32s(&kd), f32s(&vd), s);
             let y = tensor(ctx, &[b, lq, d]);
-            let out = match AttnBackward.prepare::<NoCheckpointing>([q.node(), k.node(), v.node()]).compute_bound().stateful() {
+            let out = match AttnBackward
+                .prepare::<NoCheckpointing>([q.node(), k.node(), v.node()])
+                .compute_bound()
+                .stateful()
+            {
                 OpsKind::Tracked(prep) => {
                     let p = tensor(p, &[b * heads, lq, lk]);
                     prep.finish(AttnState { q: qd, k: kd, v: vd, p, dims: s }, y)
@@ -154,7 +255,10 @@ fn attention_reference(q: Tensor<3>, k: Tensor<3>, v: Tensor<3>, heads: usize) -
     let lk = k.dims()[1];
     let dh = d / heads;
     let split = |x: Tensor<3>, l: usize| x.reshape([b, l, heads, dh]).swap_dims(1, 2);
-    let att = activation::softmax(split(q, lq).matmul(split(k, lk).swap_dims(2, 3)) / (dh as f64).sqrt(), 3);
+    let att = activation::softmax(
+        split(q, lq).matmul(split(k, lk).swap_dims(2, 3)) / (dh as f64).sqrt(),
+        3,
+    );
     att.matmul(split(v, lk)).swap_dims(1, 2).reshape([b, lq, d])
 }
 
@@ -172,17 +276,35 @@ mod tests {
         for (lq, lk) in [(7, 7), (1, 9)] {
             let (b, d, heads) = (3, 16, 4);
             let mk = |n: usize, seed: usize| {
-                let v: Vec<f32> = (0..n).map(|i| (((i + seed) * 7919 % 211) as f32 - 105.0) * 0.03).collect();
+                let v: Vec<f32> =
+                    (0..n).map(|i| (((i + seed) * 7919 % 211) as f32 - 105.0) * 0.03).collect();
                 v
             };
             let run = |fused: bool| {
-                let q = Tensor::<3>::from_data(TensorData::new(mk(b * lq * d, 1), [b, lq, d]), &device).require_grad();
-                let k = Tensor::<3>::from_data(TensorData::new(mk(b * lk * d, 2), [b, lk, d]), &device).require_grad();
-                let v = Tensor::<3>::from_data(TensorData::new(mk(b * lk * d, 3), [b, lk, d]), &device).require_grad();
-                let y = if fused { attention(q.clone(), k.clone(), v.clone(), heads) } else { attention_reference(q.clone(), k.clone(), v.clone(), heads) };
-                let wts = Tensor::<3>::from_data(TensorData::new((0..b * lq * d).map(|i| (i % 11) as f32 - 5.0).collect::<Vec<f32>>(), [b, lq, d]), &device);
+                let q =
+                    Tensor::<3>::from_data(TensorData::new(mk(b * lq * d, 1), [b, lq, d]), &device)
+                        .require_grad();
+                let k =
+                    Tensor::<3>::from_data(TensorData::new(mk(b * lk * d, 2), [b, lk, d]), &device)
+                        .require_grad();
+                let v =
+                    Tensor::<3>::from_data(TensorData::new(mk(b * lk * d, 3), [b, lk, d]), &device)
+                        .require_grad();
+                let y = if fused {
+                    attention(q.clone(), k.clone(), v.clone(), heads)
+                } else {
+                    attention_reference(q.clone(), k.clone(), v.clone(), heads)
+                };
+                let wts = Tensor::<3>::from_data(
+                    TensorData::new(
+                        (0..b * lq * d).map(|i| (i % 11) as f32 - 5.0).collect::<Vec<f32>>(),
+                        [b, lq, d],
+                    ),
+                    &device,
+                );
                 let g = (y.clone() * wts).sum().backward();
-                let grads = [&q, &k, &v].map(|t| t.grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap());
+                let grads = [&q, &k, &v]
+                    .map(|t| t.grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap());
                 (y.into_data().try_to_vec::<f32>().unwrap(), grads)
             };
             let (a, r) = (run(true), run(false));

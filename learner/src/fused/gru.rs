@@ -9,7 +9,7 @@ use burn::backend::{Autodiff, Flex};
 use burn::nn::Linear;
 use burn::tensor::Tensor;
 
-use super::{dense, f32s, flex, gemm_into, kind_of, on, register, tensor, tracked, On};
+use super::{On, dense, f32s, flex, gemm_into, kind_of, on, register, tensor, tracked};
 use crate::kernels;
 
 /// What the GRU's backward needs, per step `[T * B, H]` each: the masked previous state, the
@@ -31,11 +31,31 @@ struct GruState {
 /// The masked GRU over a sequence (PyTorch's gate layout r, z, n): for each step,
 /// `hp = keep * h`, `[ar, az, an'] = gx + hp W + b`, `r, z = sigmoid`, `n = tanh(gx_n + r an')`,
 /// `h = n + z (hp - n)`. Returns every state `[T * B, H]` and what the backward needs.
-fn gru_forward(gx: &[f32], h0: &[f32], wt: &FlexTensor, bias: &[f32], keep: &[f32], t: usize, b: usize, h: usize) -> (Vec<f32>, GruState) {
+fn gru_forward(
+    gx: &[f32],
+    h0: &[f32],
+    wt: &FlexTensor,
+    bias: &[f32],
+    keep: &[f32],
+    t: usize,
+    b: usize,
+    h: usize,
+) -> (Vec<f32>, GruState) {
     let w = f32s(wt);
     let g = 3 * h;
     let mut out = vec![0.0; t * b * h];
-    let mut st = GruState { hp: vec![0.0; t * b * h], r: vec![0.0; t * b * h], z: vec![0.0; t * b * h], n: vec![0.0; t * b * h], ghn: vec![0.0; t * b * h], w: wt.clone(), keep: keep.to_vec(), t, b, h };
+    let mut st = GruState {
+        hp: vec![0.0; t * b * h],
+        r: vec![0.0; t * b * h],
+        z: vec![0.0; t * b * h],
+        n: vec![0.0; t * b * h],
+        ghn: vec![0.0; t * b * h],
+        w: wt.clone(),
+        keep: keep.to_vec(),
+        t,
+        b,
+        h,
+    };
     let mut gh = vec![0.0; b * g];
     for s in 0..t {
         let rows = s * b * h..(s + 1) * b * h;
@@ -92,7 +112,8 @@ impl GruState {
                 let o = (s * b + i) * h;
                 for j in 0..h {
                     let dh = dout[o + j] + carry[i * h + j];
-                    let (r, z, n, hp) = (self.r[o + j], self.z[o + j], self.n[o + j], self.hp[o + j]);
+                    let (r, z, n, hp) =
+                        (self.r[o + j], self.z[o + j], self.n[o + j], self.hp[o + j]);
                     let dan = dh * (1.0 - z) * (1.0 - n * n);
                     let daz = dh * (hp - n) * z * (1.0 - z);
                     let dar = dan * self.ghn[o + j] * r * (1.0 - r);
@@ -114,7 +135,19 @@ impl GruState {
             }
             // dhp += dGh W^T; dW += hp^T dGh; db += colsum(dGh)
             gemm_into(&mut dhp, true, b, h, g, &dgh, g, 1, w, 1, g);
-            gemm_into(&mut dw, true, h, g, b, &self.hp[s * b * h..(s + 1) * b * h], 1, h, &dgh, g, 1);
+            gemm_into(
+                &mut dw,
+                true,
+                h,
+                g,
+                b,
+                &self.hp[s * b * h..(s + 1) * b * h],
+                1,
+                h,
+                &dgh,
+                g,
+                1,
+            );
             for row in dgh.chunks_exact(g) {
                 db.iter_mut().zip(row).for_each(|(d, &x)| *d += x);
             }
@@ -142,7 +175,12 @@ impl Backward<Flex, 4> for GruBackward {
         let (t, b, h) = (st.t, st.b, st.h);
         let out = st.grads(f32s(&dout));
         let [dgx, dh0, dw, db] = out;
-        let out = [tensor(dgx, &[t * b, 3 * h]), tensor(dh0, &[b, h]), tensor(dw, &[h, 3 * h]), tensor(db, &[3 * h])];
+        let out = [
+            tensor(dgx, &[t * b, 3 * h]),
+            tensor(dh0, &[b, h]),
+            tensor(dw, &[h, 3 * h]),
+            tensor(db, &[3 * h]),
+        ];
         register(ops.parents.map(|p| p.map(|n| n.id)), out.map(Some), grads);
     }
 }
@@ -152,7 +190,13 @@ impl Backward<Flex, 4> for GruBackward {
 /// and bias) and `keep [T * B]` (0 where an episode starts: the state is zeroed before that
 /// step). Returns every state `[T * B, H]`, or `None` off flex (the caller then runs its
 /// step loop, which is the reference for this op).
-pub fn gru_scan(gx: Tensor<2>, h0: Tensor<2>, wh: &Linear, keep: &Tensor<1>, t: usize) -> Option<Tensor<2>> {
+pub fn gru_scan(
+    gx: Tensor<2>,
+    h0: Tensor<2>,
+    wh: &Linear,
+    keep: &Tensor<1>,
+    t: usize,
+) -> Option<Tensor<2>> {
     let [n, g] = gx.dims();
     let h = g / 3;
     let b = n / t;
@@ -177,9 +221,22 @@ pub fn gru_scan(gx: Tensor<2>, h0: Tensor<2>, wh: &Linear, keep: &Tensor<1>, t: 
             let [gx, h0, w] = [gx, h0, w].map(tracked);
             let bias = tracked(bias);
             let wd = dense(w.primitive().clone());
-            let (out, st) = gru_forward(f32s(&dense(gx.primitive().clone())), f32s(&dense(h0.primitive().clone())), &wd, f32s(&dense(bias.primitive().clone())), &keep, t, b, h);
+            let (out, st) = gru_forward(
+                f32s(&dense(gx.primitive().clone())),
+                f32s(&dense(h0.primitive().clone())),
+                &wd,
+                f32s(&dense(bias.primitive().clone())),
+                &keep,
+                t,
+                b,
+                h,
+            );
             let y = tensor(out, &[n, h]);
-            let out = match GruBackward.prepare::<NoCheckpointing>([gx.node(), h0.node(), w.node(), bias.node()]).compute_bound().stateful() {
+            let out = match GruBackward
+                .prepare::<NoCheckpointing>([gx.node(), h0.node(), w.node(), bias.node()])
+                .compute_bound()
+                .stateful()
+            {
                 OpsKind::Tracked(prep) => prep.finish(std::sync::Arc::new(st), y),
                 OpsKind::UnTracked(prep) => prep.finish(y),
             };
@@ -203,19 +260,45 @@ mod tests {
         let device = Device::flex().autodiff();
         let (t, b, hd) = (5, 3, 6);
         let gru = MaskedGru::new(4, hd, &device);
-        let gxv: Vec<f32> = (0..t * b * 3 * hd).map(|i| ((i * 7919 % 97) as f32 - 48.0) * 0.04).collect();
+        let gxv: Vec<f32> =
+            (0..t * b * 3 * hd).map(|i| ((i * 7919 % 97) as f32 - 48.0) * 0.04).collect();
         let h0v: Vec<f32> = (0..b * hd).map(|i| ((i * 31 % 17) as f32 - 8.0) * 0.1).collect();
         // Env 1 starts an episode at step 2.
         let keep: Vec<f32> = (0..t * b).map(|i| if i == 2 * b + 1 { 0.0 } else { 1.0 }).collect();
         let run = |fused: bool| {
-            let gx = Tensor::<2>::from_data(TensorData::new(gxv.clone(), [t * b, 3 * hd]), &device).require_grad();
-            let h0 = Tensor::<2>::from_data(TensorData::new(h0v.clone(), [b, hd]), &device).require_grad();
+            let gx = Tensor::<2>::from_data(TensorData::new(gxv.clone(), [t * b, 3 * hd]), &device)
+                .require_grad();
+            let h0 = Tensor::<2>::from_data(TensorData::new(h0v.clone(), [b, hd]), &device)
+                .require_grad();
             let k = Tensor::<1>::from_data(TensorData::new(keep.clone(), [t * b]), &device);
-            let out = if fused { gru_scan(gx.clone(), h0.clone(), &gru.wh, &k, t).expect("on flex") } else { gru.scan_reference(gx.clone(), h0.clone(), k, t).0 };
-            let wts = Tensor::<2>::from_data(TensorData::new((0..t * b * hd).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<f32>>(), [t * b, hd]), &device);
+            let out = if fused {
+                gru_scan(gx.clone(), h0.clone(), &gru.wh, &k, t).expect("on flex")
+            } else {
+                gru.scan_reference(gx.clone(), h0.clone(), k, t).0
+            };
+            let wts = Tensor::<2>::from_data(
+                TensorData::new(
+                    (0..t * b * hd).map(|i| (i % 7) as f32 - 3.0).collect::<Vec<f32>>(),
+                    [t * b, hd],
+                ),
+                &device,
+            );
             let g = (out.clone() * wts).sum().backward();
             let v = |x: Tensor<2>| x.into_data().try_to_vec::<f32>().unwrap();
-            let grads = [v(gx.grad(&g).unwrap()), v(h0.grad(&g).unwrap()), v(gru.wh.weight.grad(&g).unwrap()), gru.wh.bias.as_ref().unwrap().grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap()];
+            let grads = [
+                v(gx.grad(&g).unwrap()),
+                v(h0.grad(&g).unwrap()),
+                v(gru.wh.weight.grad(&g).unwrap()),
+                gru.wh
+                    .bias
+                    .as_ref()
+                    .unwrap()
+                    .grad(&g)
+                    .unwrap()
+                    .into_data()
+                    .try_to_vec::<f32>()
+                    .unwrap(),
+            ];
             (v(out), grads)
         };
         let (a, r) = (run(true), run(false));

@@ -9,7 +9,7 @@ use burn::backend::{Autodiff, Flex};
 use burn::nn::Linear;
 use burn::tensor::Tensor;
 
-use super::{dense, f32s, flex, gemm_into, on_layer, register, tensor, tracked, On};
+use super::{On, dense, f32s, flex, gemm_into, on_layer, register, tensor, tracked};
 
 /// `x [m, k] W [k, n] + b [n]` on dense flex tensors.
 fn linear_forward(x: &FlexTensor, w: &FlexTensor, b: Option<&FlexTensor>) -> FlexTensor {
@@ -105,19 +105,32 @@ fn linear_2d(x: Tensor<2>, w: Tensor<2>, b: Option<Tensor<1>>) -> Tensor<2> {
         On::AutodiffFlex => {
             let x = tracked(x);
             let w = tracked(w);
-            let state = LinearState { x: dense(x.primitive().clone()), w: dense(w.primitive().clone()) };
+            let state =
+                LinearState { x: dense(x.primitive().clone()), w: dense(w.primitive().clone()) };
             let out = match b {
                 Some(b) => {
                     let b = tracked(b);
                     let y = linear_forward(&state.x, &state.w, Some(&dense(b.primitive().clone())));
-                    match <LinearBackward as Backward<Flex, 3>>::prepare::<NoCheckpointing>(LinearBackward, [x.node(), w.node(), b.node()]).compute_bound().stateful() {
+                    match <LinearBackward as Backward<Flex, 3>>::prepare::<NoCheckpointing>(
+                        LinearBackward,
+                        [x.node(), w.node(), b.node()],
+                    )
+                    .compute_bound()
+                    .stateful()
+                    {
                         OpsKind::Tracked(prep) => prep.finish(state, y),
                         OpsKind::UnTracked(prep) => prep.finish(y),
                     }
                 }
                 None => {
                     let y = linear_forward(&state.x, &state.w, None);
-                    match <LinearBackward as Backward<Flex, 2>>::prepare::<NoCheckpointing>(LinearBackward, [x.node(), w.node()]).compute_bound().stateful() {
+                    match <LinearBackward as Backward<Flex, 2>>::prepare::<NoCheckpointing>(
+                        LinearBackward,
+                        [x.node(), w.node()],
+                    )
+                    .compute_bound()
+                    .stateful()
+                    {
                         OpsKind::Tracked(prep) => prep.finish(state, y),
                         OpsKind::UnTracked(prep) => prep.finish(y),
                     }
@@ -153,8 +166,8 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
 mod tests {
     use super::*;
     use crate::fused::test_util::close;
-    use burn::tensor::{Device, TensorData};
     use burn::nn::LinearConfig;
+    use burn::tensor::{Device, TensorData};
     /// The fused dense layer against `Linear::forward`: outputs and the gradients of input,
     /// weight and bias, for a rank-3 input read through a transpose (strided), with and without
     /// a bias, and without autodiff.
@@ -163,17 +176,28 @@ mod tests {
         let device = Device::flex().autodiff();
         for bias in [true, false] {
             let layer = LinearConfig::new(24, 40).with_bias(bias).init(&device);
-            let vals: Vec<f32> = (0..3 * 24 * 7).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.02).collect();
+            let vals: Vec<f32> =
+                (0..3 * 24 * 7).map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.02).collect();
             let run = |fused: bool| {
-                let x = Tensor::<3>::from_data(TensorData::new(vals.clone(), [3, 24, 7]), &device).require_grad();
+                let x = Tensor::<3>::from_data(TensorData::new(vals.clone(), [3, 24, 7]), &device)
+                    .require_grad();
                 let xt = x.clone().swap_dims(1, 2); // [3, 7, 24], strided
                 let y = if fused { linear(&layer, xt) } else { layer.forward(xt) };
                 // A loss that weights each output differently.
-                let wts = Tensor::<3>::from_data(TensorData::new((0..3 * 7 * 40).map(|i| (i % 13) as f32 - 6.0).collect::<Vec<f32>>(), [3, 7, 40]), &device);
+                let wts = Tensor::<3>::from_data(
+                    TensorData::new(
+                        (0..3 * 7 * 40).map(|i| (i % 13) as f32 - 6.0).collect::<Vec<f32>>(),
+                        [3, 7, 40],
+                    ),
+                    &device,
+                );
                 let g = (y.clone() * wts).sum().backward();
                 let gx = x.grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap();
                 let gw = layer.weight.grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap();
-                let gb = layer.bias.as_ref().map(|b| b.grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap());
+                let gb = layer
+                    .bias
+                    .as_ref()
+                    .map(|b| b.grad(&g).unwrap().into_data().try_to_vec::<f32>().unwrap());
                 (y.into_data().try_to_vec::<f32>().unwrap(), gx, gw, gb)
             };
             let (a, b) = (run(true), run(false));
@@ -185,8 +209,16 @@ mod tests {
                 close(x, y, 1e-4, "db");
             }
             let plain = LinearConfig::new(24, 40).with_bias(bias).init(&Device::flex());
-            let x = Tensor::<2>::from_data(TensorData::new(vals[..24 * 7 * 2].to_vec(), [14, 24]), &Device::flex());
-            close(&linear(&plain, x.clone()).into_data().try_to_vec::<f32>().unwrap(), &plain.forward(x).into_data().try_to_vec::<f32>().unwrap(), 1e-5, "y without autodiff");
+            let x = Tensor::<2>::from_data(
+                TensorData::new(vals[..24 * 7 * 2].to_vec(), [14, 24]),
+                &Device::flex(),
+            );
+            close(
+                &linear(&plain, x.clone()).into_data().try_to_vec::<f32>().unwrap(),
+                &plain.forward(x).into_data().try_to_vec::<f32>().unwrap(),
+                1e-5,
+                "y without autodiff",
+            );
         }
     }
 }

@@ -14,10 +14,10 @@
 //! Every op keeps burn's parameters (`Linear`, `LayerNorm` modules: records and checkpoints do
 //! not change), takes burn's own ops for a tensor on any other backend, and has a test that
 //! holds its values and gradients to burn's.
-use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::NodeId;
-use burn::backend::flex::{FlexTensor, Layout};
 use burn::backend::DispatchTensorKind;
+use burn::backend::autodiff::NodeId;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::flex::{FlexTensor, Layout};
 use burn::tensor::{Bytes, DType, Shape, Tensor};
 
 mod act;
@@ -30,7 +30,7 @@ pub use act::{elu, sigmoid, tanh};
 pub use attention::attention;
 pub use gru::gru_scan;
 pub use linear::linear;
-pub use norm::{layer_norm, layer_norm_layer, LAYER_NORM_EPS};
+pub use norm::{LAYER_NORM_EPS, layer_norm, layer_norm_layer};
 
 /// A row-major f32 view of `t` (a copy only when `t` is strided).
 pub(super) fn dense(t: FlexTensor) -> FlexTensor {
@@ -45,17 +45,41 @@ pub(super) fn f32s(t: &FlexTensor) -> &[f32] {
 /// `dst [m, n] (+)= a [m, k] b [k, n]` with element strides `(row, col)` for `a` and `b`;
 /// `dst` is row-major. `accumulate` adds to what `dst` holds.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn gemm_into(dst: &mut [f32], accumulate: bool, m: usize, n: usize, k: usize, a: &[f32], a_rs: usize, a_cs: usize, b: &[f32], b_rs: usize, b_cs: usize) {
+pub(super) fn gemm_into(
+    dst: &mut [f32],
+    accumulate: bool,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: &[f32],
+    a_rs: usize,
+    a_cs: usize,
+    b: &[f32],
+    b_rs: usize,
+    b_cs: usize,
+) {
     assert_eq!(dst.len(), m * n, "gemm: output size");
     // Threads pay off from about a million multiply-adds (flex's own threshold is 192^3).
-    let par = if m * n * k >= 1 << 20 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
+    let par =
+        if m * n * k >= 1 << 20 { gemm::Parallelism::Rayon(0) } else { gemm::Parallelism::None };
     gemm_block(dst, n, accumulate, 1.0, m, n, k, (a, a_rs, a_cs), (b, b_rs, b_cs), par);
 }
 
 /// `dst [m, n] (+)= scale a [m, k] b [k, n]` where `dst` has row stride `d_rs` (a block of a
 /// wider matrix) and `a`, `b` are `(data, row stride, col stride)`.
 #[allow(clippy::too_many_arguments)]
-pub(super) fn gemm_block(dst: &mut [f32], d_rs: usize, accumulate: bool, scale: f32, m: usize, n: usize, k: usize, a: (&[f32], usize, usize), b: (&[f32], usize, usize), par: gemm::Parallelism) {
+pub(super) fn gemm_block(
+    dst: &mut [f32],
+    d_rs: usize,
+    accumulate: bool,
+    scale: f32,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: (&[f32], usize, usize),
+    b: (&[f32], usize, usize),
+    par: gemm::Parallelism,
+) {
     if m == 0 || n == 0 {
         return;
     }
@@ -65,13 +89,24 @@ pub(super) fn gemm_block(dst: &mut [f32], d_rs: usize, accumulate: bool, scale: 
     // SAFETY: the asserts above keep every index gemm forms inside the three slices.
     unsafe {
         gemm::gemm(
-            m, n, k,
-            dst.as_mut_ptr(), 1, d_rs as isize,
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            d_rs as isize,
             accumulate,
-            a.0.as_ptr(), a.2 as isize, a.1 as isize,
-            b.0.as_ptr(), b.2 as isize, b.1 as isize,
-            if accumulate { 1.0 } else { 0.0 }, scale,
-            false, false, false,
+            a.0.as_ptr(),
+            a.2 as isize,
+            a.1 as isize,
+            b.0.as_ptr(),
+            b.2 as isize,
+            b.1 as isize,
+            if accumulate { 1.0 } else { 0.0 },
+            scale,
+            false,
+            false,
+            false,
             par,
         );
     }
@@ -84,21 +119,32 @@ pub(super) fn flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
 
 /// `t`'s autodiff handle (for a tensor [`kind_of`] found on autodiff flex).
 pub(super) fn tracked<const D: usize>(t: Tensor<D>) -> Tracked {
-    t.try_into_primitive::<burn::backend::Autodiff<burn::backend::Flex>>().expect("an autodiff flex tensor")
+    t.try_into_primitive::<burn::backend::Autodiff<burn::backend::Flex>>()
+        .expect("an autodiff flex tensor")
 }
 
 /// An autodiff tensor on flex.
-pub(super) type Tracked = <burn::tensor::Float as burn::tensor::BackendPrimitive<burn::backend::Autodiff<burn::backend::Flex>>>::Primitive;
+pub(super) type Tracked = <burn::tensor::Float as burn::tensor::BackendPrimitive<
+    burn::backend::Autodiff<burn::backend::Flex>,
+>>::Primitive;
 
 /// A dense f32 tensor of shape `dims` over `v`.
 pub(super) fn tensor(v: Vec<f32>, dims: &[usize]) -> FlexTensor {
     debug_assert_eq!(v.len(), dims.iter().product::<usize>());
-    FlexTensor::new(Bytes::from_elems(v), Layout::contiguous(Shape::from(dims.to_vec())), DType::F32)
+    FlexTensor::new(
+        Bytes::from_elems(v),
+        Layout::contiguous(Shape::from(dims.to_vec())),
+        DType::F32,
+    )
 }
 
 /// Registers each parent's gradient (a parent that is not tracked, or a gradient not
 /// computed, is `None`).
-pub(super) fn register(parents: impl IntoIterator<Item = Option<NodeId>>, out: impl IntoIterator<Item = Option<FlexTensor>>, grads: &mut Gradients) {
+pub(super) fn register(
+    parents: impl IntoIterator<Item = Option<NodeId>>,
+    out: impl IntoIterator<Item = Option<FlexTensor>>,
+    grads: &mut Gradients,
+) {
     for (parent, grad) in parents.into_iter().zip(out) {
         if let (Some(id), Some(grad)) = (parent, grad) {
             grads.register::<burn::backend::Flex>(id, grad);
@@ -138,13 +184,19 @@ pub(super) fn kind_of<const D: usize>(t: &Tensor<D>) -> On {
     }
     match &t.clone().into_dispatch().kind {
         DispatchTensorKind::Flex(_) => On::Flex,
-        DispatchTensorKind::Autodiff(inner) if matches!(**inner, DispatchTensorKind::Flex(_)) => On::AutodiffFlex,
+        DispatchTensorKind::Autodiff(inner) if matches!(**inner, DispatchTensorKind::Flex(_)) => {
+            On::AutodiffFlex
+        }
         _ => On::Other,
     }
 }
 
 /// Where an input and a layer's weight and optional bias live together.
-pub(super) fn on_layer<const D: usize, const W: usize>(x: &Tensor<D>, w: &Tensor<W>, b: Option<&Tensor<1>>) -> On {
+pub(super) fn on_layer<const D: usize, const W: usize>(
+    x: &Tensor<D>,
+    w: &Tensor<W>,
+    b: Option<&Tensor<1>>,
+) -> On {
     let mut kinds = vec![kind_of(x), kind_of(w)];
     kinds.extend(b.map(kind_of));
     on(&kinds)

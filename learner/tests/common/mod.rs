@@ -5,7 +5,14 @@ use gallop_learner::storage::Batch;
 use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 
 pub fn small_config() -> LearnerConfig {
-    LearnerConfig { actor_hidden: vec![32, 32], critic_hidden: vec![32, 32], num_learning_epochs: 2, num_mini_batches: 2, seed: 5, ..Default::default() }
+    LearnerConfig {
+        actor_hidden: vec![32, 32],
+        critic_hidden: vec![32, 32],
+        num_learning_epochs: 2,
+        num_mini_batches: 2,
+        seed: 5,
+        ..Default::default()
+    }
 }
 
 /// A deterministic batch of T x n transitions with pseudo-random contents.
@@ -37,7 +44,9 @@ pub fn synthetic_batch(t: usize, n: usize, salt: u32) -> Batch {
     };
     // Behaviour log-probs of a unit Gaussian at zero mean (close to a fresh policy).
     for i in 0..len {
-        b.log_probs[i] = (0..NUM_JOINTS).map(|j| -0.5 * b.actions[i * NUM_JOINTS + j].powi(2) - 0.918_938_5).sum();
+        b.log_probs[i] = (0..NUM_JOINTS)
+            .map(|j| -0.5 * b.actions[i * NUM_JOINTS + j].powi(2) - 0.918_938_5)
+            .sum();
     }
     b
 }
