@@ -5,6 +5,9 @@
 //! keys: every process reads it); `[table]` to the binary's Table I harness and
 //! `[promotion]` to its promotion gate. Unknown keys are errors (a typo never passes
 //! silently), and every error names the file and the key.
+//!
+//! A leaf of the binary: it imports none of its other modules, and owns every section type
+//! the binary itself reads, so the commands depend on it and never the other way.
 use anyhow::{Context, Result, bail};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
@@ -40,9 +43,9 @@ pub struct GallopConfig {
     /// Run settings.
     pub run: RunConfig,
     /// Physics.
-    pub sim: gallop_actor::sim::SimConfig,
+    pub sim: gallop_sim::sim::SimConfig,
     /// Task.
-    pub env: gallop_actor::env::EnvConfig,
+    pub env: gallop_sim::env::EnvConfig,
     /// Actors.
     pub actor: gallop_actor::stream::ActorConfig,
     /// Learner.
@@ -50,9 +53,9 @@ pub struct GallopConfig {
     /// Broker.
     pub broker: gallop_broker::BrokerConfig,
     /// The Table I harness (`gallop eval --table`).
-    pub table: crate::table::TableConfig,
+    pub table: TableConfig,
     /// How a snapshot earns `promoted` (`gallop promote`, the learner's automatic gate).
-    pub promotion: crate::promote::PromotionConfig,
+    pub promotion: PromotionConfig,
     /// Tokens per role, TLS files, snapshot signing and trust (gallop-proto's section:
     /// every process dials or serves through it).
     pub security: gallop_proto::security::SecurityConfig,
@@ -61,10 +64,9 @@ pub struct GallopConfig {
 impl GallopConfig {
     /// Parses `text`; `origin` names the file in errors.
     pub fn parse(text: &str, origin: &str) -> Result<Self> {
-        let cfg: GallopConfig =
+        let table: toml::Table =
             toml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-        cfg.validate().with_context(|| origin.to_string())?;
-        Ok(cfg)
+        from_table(table, origin)
     }
 
     /// Loads `path`, or the embedded default. A file may start from another one with a
@@ -74,12 +76,7 @@ impl GallopConfig {
         match path {
             None => Self::parse(DEFAULT_CONFIG, "embedded configs/train/flat.toml"),
             Some(p) => {
-                let value = load_merged(p, 0)?;
-                let origin = p.display().to_string();
-                let cfg: GallopConfig =
-                    value.try_into().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-                cfg.validate().with_context(|| origin.clone())?;
-                Ok(cfg)
+                from_table(load_merged(p, 0)?, &p.display().to_string())
             }
         }
     }
@@ -97,9 +94,7 @@ impl GallopConfig {
             merge(&mut value, load_merged(p, 0)?);
         }
         let origin = paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(" + ");
-        let cfg: GallopConfig = value.try_into().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-        cfg.validate().with_context(|| origin.clone())?;
-        Ok(cfg)
+        from_table(value, &origin)
     }
 
     /// Value checks serde cannot express; errors name the key.
@@ -130,7 +125,7 @@ impl GallopConfig {
                 "sim.solver_iterations, sim.pgs_iterations and sim.ground_contact_hz must be positive"
             );
         }
-        if self.learner.network == "psnet" {
+        if self.learner.network == gallop_learner::config::Network::Psnet {
             let (s, p) = (&self.env.sensors, &self.learner.psnet);
             if !s.enabled {
                 bail!("learner.network = \"psnet\" needs env.sensors.enabled = true");
@@ -160,6 +155,19 @@ impl GallopConfig {
 }
 
 /// The dotted key of the first NaN or infinity in `v`.
+/// The config in `table` (from `origin`), validated. A value of the wrong type or an unknown
+/// mode names its key by its whole path (`learner.schedule: unknown variant ...`).
+fn from_table(table: toml::Table, origin: &str) -> Result<GallopConfig> {
+    let cfg: GallopConfig =
+        serde_path_to_error::deserialize(toml::Value::Table(table)).map_err(|e| {
+            let path = e.path().to_string();
+            let at = if path == "." { String::new() } else { format!("{path}: ") };
+            anyhow::anyhow!("{origin}: {at}{}", e.into_inner())
+        })?;
+    cfg.validate().with_context(|| origin.to_string())?;
+    Ok(cfg)
+}
+
 fn non_finite_key(v: &toml::Value, at: &str) -> Option<String> {
     let join = |k: &str| if at.is_empty() { k.to_string() } else { format!("{at}.{k}") };
     match v {
@@ -200,6 +208,181 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
             (_, v) => {
                 base.insert(k, v);
             }
+        }
+    }
+}
+
+/// `--config`, as every command takes it: layered files, each later one merged over the
+/// ones before it, key by key; the embedded `configs/train/flat.toml` when none is given.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ConfigArgs {
+    /// Config file (TOML). Given more than once, each later file merges over the ones before
+    /// it, key by key (e.g. a preset, then a `[security]` file). Default: the embedded
+    /// configs/train/flat.toml.
+    #[arg(long = "config")]
+    pub paths: Vec<PathBuf>,
+}
+
+impl ConfigArgs {
+    /// The merged, validated config.
+    pub fn load(&self) -> Result<GallopConfig> {
+        GallopConfig::load_layers(&self.paths)
+    }
+}
+
+/// The skills of MOVE's Table I, by the paper's names and in its order (`table.skills`
+/// picks rows by these; `eval::table` holds the rows themselves).
+pub const TABLE_SKILLS: [&str; 6] =
+    ["High Jump", "Long Jump", "Stairs Traversal", "Crawl", "Blind Crawl", "Camera-offset Traversal"];
+
+/// `[table]`: the harness's ranges (the paper's maxima by default) and protocol.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct TableConfig {
+    /// Difficulty levels per row, evenly from 0 to 1. Default 10.
+    pub levels: usize,
+    /// Episode time limit (s). Default 20.
+    pub time_limit_s: f32,
+    /// Forward command of the jump rows (m/s). Default 0.8.
+    pub jump_speed: f32,
+    /// Command speed of the stairs and crawl rows (m/s). Default 0.5.
+    pub traverse_speed: f32,
+    /// High Jump: platform height from easiest to hardest (m). Default [0.1, 0.7].
+    pub platform_height: [f32; 2],
+    /// Long Jump: gap width (m). Default [0.1, 0.9].
+    pub gap_width: [f32; 2],
+    /// Stairs Traversal: riser height (m). Default [0.05, 0.15].
+    pub step_height: [f32; 2],
+    /// Crawl: overhang clearance above the floor (m). Default [0.45, 0.2].
+    pub overhang_clearance: [f32; 2],
+    /// Camera-offset Traversal: the camera is raised by U[0, this] (m). Default 0.2.
+    pub camera_offset_max: f32,
+    /// Camera-offset Traversal: its terrain. Default "stairs_up".
+    pub camera_offset_terrain: String,
+    /// The skills (rows, by the paper's names, e.g. "Crawl") to run; empty runs every row.
+    /// `eval --table --skill NAME` sets it. Default empty.
+    pub skills: Vec<String>,
+}
+
+impl Default for TableConfig {
+    fn default() -> Self {
+        Self {
+            levels: 10,
+            time_limit_s: 20.0,
+            jump_speed: 0.8,
+            traverse_speed: 0.5,
+            platform_height: [0.1, 0.7],
+            gap_width: [0.1, 0.9],
+            step_height: [0.05, 0.15],
+            overhang_clearance: [0.45, 0.2],
+            camera_offset_max: 0.2,
+            camera_offset_terrain: "stairs_up".into(),
+            skills: Vec::new(),
+        }
+    }
+}
+
+impl TableConfig {
+    /// Value checks; errors name the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.levels == 0 {
+            return Err("table.levels must be positive".into());
+        }
+        if !(self.time_limit_s > 0.0) {
+            return Err("table.time_limit_s must be positive".into());
+        }
+        if !gallop_sim::terrain::TERRAIN_TYPES.contains(&self.camera_offset_terrain.as_str()) {
+            return Err(format!(
+                "table.camera_offset_terrain: unknown terrain {:?}",
+                self.camera_offset_terrain
+            ));
+        }
+        for s in &self.skills {
+            if !TABLE_SKILLS.iter().any(|k| k.eq_ignore_ascii_case(s)) {
+                return Err(format!(
+                    "table.skills: unknown skill {s:?} (known: {})",
+                    TABLE_SKILLS.join(", ")
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `promotion.method`: what a promotion's score measures.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PromotionMethod {
+    /// The eval tracker (`gallop eval`): linear-velocity tracking as a fraction of its
+    /// maximum, mean actions, on the config's task.
+    Tracking,
+    /// The mean success rate over MOVE's Table I rows (`[table]`, `gallop eval --table`).
+    Table,
+}
+
+/// `[promotion]`: how a snapshot earns `promoted`.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct PromotionConfig {
+    /// The learner evaluates its newest snapshot at most once every this many iterations
+    /// (0: no automatic promotion; `gallop promote` still works).
+    pub every: u64,
+    /// `tracking`: the eval tracker (`gallop eval`): linear-velocity tracking as a fraction
+    /// of its maximum, mean actions, on the config's task. `table`: the mean success rate
+    /// over MOVE's Table I rows (`[table]`, `gallop eval --table`).
+    pub method: PromotionMethod,
+    /// Robots (per row, for `table`).
+    pub envs: usize,
+    /// Simulated seconds (`tracking`; the table's rows have their own episode length).
+    pub seconds: f32,
+    /// Seed of the evaluation: the candidate and the incumbent see the same resets and
+    /// commands.
+    pub seed: u64,
+    /// The candidate must score at least this.
+    pub min_score: f64,
+    /// ...and more than the incumbent's score plus this.
+    pub margin: f64,
+}
+
+impl Default for PromotionConfig {
+    fn default() -> Self {
+        Self {
+            every: 100,
+            method: PromotionMethod::Tracking,
+            envs: 16,
+            seconds: 20.0,
+            seed: 777,
+            min_score: 0.5,
+            margin: 0.01,
+        }
+    }
+}
+
+impl PromotionConfig {
+    /// Why these settings cannot work, naming the key.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.envs == 0 {
+            return Err("promotion.envs must be at least 1".into());
+        }
+        if !(self.seconds > 0.0) {
+            return Err(format!("promotion.seconds = {}: must be positive", self.seconds));
+        }
+        if !self.min_score.is_finite() || !(self.margin >= 0.0) {
+            return Err("promotion.min_score must be finite and promotion.margin >= 0".into());
+        }
+        Ok(())
+    }
+
+    /// What the scores measure, kept with the promotion record.
+    pub fn metric(&self) -> String {
+        match self.method {
+            PromotionMethod::Table => {
+                format!("table I mean success, {} robots per row, seed {}", self.envs, self.seed)
+            }
+            PromotionMethod::Tracking => format!(
+                "tracking_lin_vel of max, {} robots x {} s, mean actions, seed {}",
+                self.envs, self.seconds, self.seed
+            ),
         }
     }
 }

@@ -1,8 +1,9 @@
 //! Fuzz harnesses: one function per hostile input Gallop takes, each panicking only when a
 //! property that must hold is broken. The cargo-fuzz targets in `fuzz/` call them with
-//! libFuzzer's inputs; `tests/fuzz_corpus.rs` replays each target's checked-in corpus
+//! libFuzzer's inputs; this module's tests replay each target's checked-in corpus
 //! (`fuzz/corpus/<target>/`, crashes found kept there as regression inputs) through the same
-//! functions, so a plain `cargo test` covers them.
+//! functions, so a plain `cargo test` covers them. Built for the tests and under the `fuzz`
+//! feature (which `fuzz/` turns on): the shipped binary has no harnesses.
 //!
 //! - [`chunk`]: a trajectory chunk (protobuf bytes, or one built from `arbitrary` choices near
 //!   the valid shapes) through the broker's validation: whatever it accepts, the learner's
@@ -120,36 +121,6 @@ fn arbitrary_chunk(u: &mut Unstructured) -> arbitrary::Result<TrajectoryChunk> {
         c.foot_depth = tensor(u, &[t + 1, n, k], f)?;
     }
     Ok(c)
-}
-
-/// A valid chunk of `t` steps x `n` robots, all zeros, episodes ending at the last step
-/// (seeds, load tests).
-pub fn zero_chunk(t: usize, n: usize) -> TrajectoryChunk {
-    use gallop_proto::codec::{f32_tensor, u8_tensor};
-    let z = |len: usize| vec![0.0f32; len];
-    let last: Vec<u8> = (0..t * n).map(|k| u8::from(k / n == t - 1)).collect();
-    TrajectoryChunk {
-        actor_id: "zero".into(),
-        num_steps: t as u32,
-        num_envs: n as u32,
-        observations: Some(f32_tensor(&z(t * n * POLICY_OBS_DIM), &[t, n, POLICY_OBS_DIM])),
-        privileged_observations: Some(f32_tensor(
-            &z(t * n * PRIVILEGED_OBS_DIM),
-            &[t, n, PRIVILEGED_OBS_DIM],
-        )),
-        actions: Some(f32_tensor(&z(t * n * NUM_JOINTS), &[t, n, NUM_JOINTS])),
-        log_probs: Some(f32_tensor(&z(t * n), &[t, n])),
-        rewards: Some(f32_tensor(&z(t * n), &[t, n])),
-        dones: Some(u8_tensor(&last, &[t, n])),
-        timeouts: Some(u8_tensor(&last, &[t, n])),
-        recurrent_state: Some(f32_tensor(&[], &[n, 0])),
-        last_observations: Some(f32_tensor(&z(n * POLICY_OBS_DIM), &[n, POLICY_OBS_DIM])),
-        last_privileged_observations: Some(f32_tensor(
-            &z(n * PRIVILEGED_OBS_DIM),
-            &[n, PRIVILEGED_OBS_DIM],
-        )),
-        ..Default::default()
-    }
 }
 
 /// Chunk decode and broker validation (see the module docs).
@@ -505,5 +476,80 @@ mod tests {
                 f(input);
             }
         }
+    }
+}
+
+/// Every target's checked-in corpus (`fuzz/corpus/<target>/`: seeds, what libFuzzer kept, and
+/// every crash it found, as a regression input) through its harness.
+#[cfg(test)]
+mod tests {
+    use std::path::{Path, PathBuf};
+
+    fn corpus(target: &str) -> Vec<PathBuf> {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus").join(target);
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+            .unwrap_or_else(|e| panic!("{}: {e}", dir.display()))
+            .map(|e| e.unwrap().path())
+            .collect();
+        files.sort();
+        files
+    }
+
+    #[test]
+    fn every_corpus_input_passes_its_harness() {
+        for (target, harness) in super::TARGETS {
+            let files = corpus(target);
+            assert!(files.len() >= 2, "{target}: a corpus of {} files", files.len());
+            for f in &files {
+                let data = std::fs::read(f).unwrap();
+                let caught = std::panic::catch_unwind(|| harness(&data));
+                assert!(caught.is_ok(), "{target}: {} breaks its harness", f.display());
+            }
+            eprintln!("{target}: {} inputs", files.len());
+        }
+    }
+
+    /// Writes the seed inputs (run once by hand: `cargo test --release -p gallop --lib
+    /// fuzz::tests::write_seeds -- --ignored`); libFuzzer grows the corpus from them.
+    #[test]
+    #[ignore]
+    fn write_seeds() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/corpus");
+        let put = |target: &str, name: &str, bytes: &[u8]| {
+            std::fs::create_dir_all(root.join(target)).unwrap();
+            std::fs::write(root.join(target).join(name), bytes).unwrap();
+        };
+        let c = gallop_broker::ingest::zero_chunk(2, 1);
+        put("chunk", "valid-protobuf", &[&[0u8][..], &prost::Message::encode_to_vec(&c)].concat());
+        put("chunk", "structured", &(0..64u8).map(|i| i.wrapping_mul(37) | 1).collect::<Vec<_>>());
+        put("snapshot", "signed-standing", &[&[0u8][..], super::standing_onnx()].concat());
+        put("snapshot", "unsigned-standing", &[&[1u8][..], super::standing_onnx()].concat());
+        put("udp", "ramp", &(0..255u8).collect::<Vec<_>>());
+        put("udp", "steady", &[3u8, 2].repeat(120));
+        for f in ["configs/test/tiny.toml", "configs/train/flat.toml", "configs/cluster/secure.toml"] {
+            let text = std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join(f)).unwrap();
+            put("config", &f.replace('/', "_"), &text);
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let mut r = gallop_broker::registry::Registry::open(dir.path()).unwrap();
+        for k in 0..3u8 {
+            r.publish(&gallop_proto::pb::PolicySnapshot {
+                onnx: vec![k],
+                iteration: k as u64,
+                ..Default::default()
+            })
+            .unwrap();
+        }
+        r.set_tag("stable", 2).unwrap();
+        r.promote(gallop_proto::pb::Promotion {
+            version: 1,
+            metric: "seed".into(),
+            score: 0.5,
+            by: "admin".into(),
+            ..Default::default()
+        })
+        .unwrap();
+        put("registry", "three-versions", &std::fs::read(dir.path().join("index.json")).unwrap());
+        put("registry", "empty", b"{\"versions\":[],\"tags\":{}}");
     }
 }

@@ -1,18 +1,17 @@
 //! The `gallop` binary's pieces, as a library: the CLI (`src/main.rs`) wires them, and the
-//! fuzz targets (`fuzz/`) and tests call them directly. See ARCHITECTURE.md's code map.
+//! tests (and, with the `fuzz` feature, the fuzz targets in `fuzz/`) call them directly.
+//! See ARCHITECTURE.md's code map.
+//!
+//! `config` and `progress` are leaves; `wiring` builds what several commands need from a
+//! config; `train`, `eval`, `ops` and `bench` are the commands by job.
 pub mod bench;
-pub mod bench_fidelity;
-pub mod bench_inference;
-pub mod bench_learner;
-pub mod certs;
-pub mod chart;
+pub mod cluster;
 pub mod config;
-pub mod curves;
 pub mod eval;
+#[cfg(any(test, feature = "fuzz"))]
 pub mod fuzz;
-pub mod metrics;
 pub mod ops;
 pub mod progress;
-pub mod promote;
-pub mod single_node;
-pub mod table;
+pub mod robot;
+pub mod train;
+pub mod wiring;

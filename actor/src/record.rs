@@ -5,11 +5,11 @@
 //! reward terms, command, action, the sensors' current frames); nothing is threaded through
 //! the simulation. It records either from now on (`gallop eval --record`) or one whole
 //! episode starting at the robot's next reset (the actors' `actor.record_every`).
-use crate::env::{StepOut, TERMINATIONS, VecEnv};
-use crate::robot::{RobotModel, Shape};
-use crate::sensors::{CUBE_FACES, DepthConfig};
-use crate::sim::World;
-use crate::terrain::Terrain;
+use gallop_sim::env::{StepOut, TERMINATIONS, VecEnv};
+use gallop_sim::robot::{RobotModel, Shape};
+use gallop_sim::sensors::{CUBE_FACES, DepthConfig};
+use gallop_sim::sim::World;
+use gallop_sim::terrain::Terrain;
 use gallop_record::kinematics::{self, Joint, Kinematics, Visual};
 use gallop_record::{Camera, Level, RecordError, Recorder, RobotFrame};
 use std::collections::BTreeMap;

@@ -3,7 +3,7 @@
 //! Actions are sampled from the snapshot's Gaussian (means from the ONNX graph, its
 //! log-std output) and their log-probabilities recorded as the behaviour log-probs. The
 //! recurrent state at the chunk start goes into the chunk; a done robot's state is zeroed.
-use crate::env::{EnvLog, StepOut, VecEnv};
+use gallop_sim::env::{EnvLog, StepOut, VecEnv};
 use crate::record::EnvRecorder;
 use gallop_deploy::policy::{Policy, PolicyError};
 use gallop_proto::action::gaussian_log_prob;

@@ -8,9 +8,9 @@
 //! τ_ff clamped to the torque limits. Until control is taken, after it is given back, and when
 //! no joint command arrived for `watchdog_s` (1 s on the robot), the joints are damped
 //! (kp 0, kd `damping_kd`). Malformed datagrams are counted and ignored.
-use crate::robot::RobotModel;
-use crate::sim::{SimConfig, World};
-use crate::terrain::{TERRAIN_TYPES, Terrain, TerrainConfig};
+use gallop_sim::robot::RobotModel;
+use gallop_sim::sim::{SimConfig, World};
+use gallop_sim::terrain::{TERRAIN_TYPES, Terrain, TerrainConfig};
 use gallop_deploy::peer::Peer;
 use gallop_deploy::protocol::{self, JointCmd, Message, RobotState};
 use gallop_proto::obs_spec::NUM_JOINTS;
@@ -43,7 +43,7 @@ pub struct SimRobotConfig {
     /// rendered as the actors render them (refresh, latency, noise); None: no camera.
     pub depth_to: Option<String>,
     /// The camera.
-    pub depth: crate::sensors::DepthConfig,
+    pub depth: gallop_sim::sensors::DepthConfig,
     /// Record the robot (true pose, joints, joint targets, depth frames, mode changes) as
     /// MCAP at 50 Hz into this file; None: no recording.
     pub record: Option<std::path::PathBuf>,
@@ -61,7 +61,7 @@ impl Default for SimRobotConfig {
             terrain: None,
             sim: SimConfig::default(),
             depth_to: None,
-            depth: crate::sensors::DepthConfig::default(),
+            depth: gallop_sim::sensors::DepthConfig::default(),
             record: None,
         }
     }
@@ -123,7 +123,7 @@ pub fn run(
     let mut world = World::new(&model, 1, &sim);
     let mut floor = 0.0;
     let mut spawn = Vector::new(0.0, 0.0, 0.0);
-    let mut rays = crate::sensors::TerrainRays::new([], 0.0);
+    let mut rays = gallop_sim::sensors::TerrainRays::new([], 0.0);
     let mut terrain = None;
     if let Some((kind, d)) = &cfg.terrain {
         if !TERRAIN_TYPES.contains(&kind.as_str()) {
@@ -135,7 +135,7 @@ pub fn run(
         let tc = TerrainConfig::default().one_tile(kind, *d);
         let t = Terrain::build(&tc);
         world.add_terrain(&t);
-        rays = crate::sensors::TerrainRays::from_terrain(&t);
+        rays = gallop_sim::sensors::TerrainRays::from_terrain(&t);
         let tile = t.tile(1, 0);
         let [x, y, z] = tile.spawn(&tc);
         spawn = Vector::new(x, y, z);
@@ -166,7 +166,7 @@ pub fn run(
     let mut buf = [0u8; 2048];
     let mut prev_v = Vector::ZERO;
     let mut depth_to = cfg.depth_to.as_deref().map(Peer::new).transpose()?;
-    let mut camera = crate::sensors::CameraRig::nominal(&cfg.depth);
+    let mut camera = gallop_sim::sensors::CameraRig::nominal(&cfg.depth);
     let mut cam_rng = <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(7);
     let frame_every = ((1.0 / cfg.depth.refresh_hz) / cfg.physics_dt).round().max(1.0) as u64;
     let (mut frame_id, mut sent_id) = (0u64, 0u64);
@@ -300,7 +300,7 @@ pub fn run(
             if step % frame_every == 1 {
                 frame_id += 1;
                 camera.capture(
-                    &crate::sensors::RayScene::Terrain(&rays),
+                    &gallop_sim::sensors::RayScene::Terrain(&rays),
                     world.base_pose(0),
                     now,
                     frame_id,
@@ -381,7 +381,7 @@ fn record_tick(
     recorded_mode: &mut Option<Mode>,
     cmd: Option<&[JointCmd; NUM_JOINTS]>,
     frame: Option<(u64, &[f32])>,
-    depth: &crate::sensors::DepthConfig,
+    depth: &gallop_sim::sensors::DepthConfig,
 ) -> Result<(), gallop_record::RecordError> {
     if *recorded_mode != Some(mode) {
         let level = if mode == Mode::Watchdog {

@@ -5,10 +5,10 @@
 //! the gRPC ingest stream pulls from, and the rollout reserves that slot before it collects,
 //! so it never simulates far ahead of what the broker takes in. On shutdown the chunk in
 //! progress is dropped, never sent half-full.
-use crate::env::{EnvConfig, VecEnv};
-use crate::robot::{RobotError, RobotModel};
+use gallop_sim::env::{EnvConfig, VecEnv};
+use gallop_sim::robot::{RobotError, RobotModel};
 use crate::rollout::Rollout;
-use crate::sim::SimConfig;
+use gallop_sim::sim::SimConfig;
 use gallop_deploy::policy::Policy;
 use gallop_proto::MAX_MESSAGE_BYTES;
 use gallop_proto::client::Broker;
@@ -119,16 +119,6 @@ pub fn new_actor_id(seed: u64) -> String {
     format!("actor-{:x}-{:x}-{}", t.as_nanos() as u64, std::process::id(), seed)
 }
 
-/// Loads the robot model named by the config (or the embedded Lite3).
-pub fn load_model(sim: &SimConfig) -> Result<RobotModel, RobotError> {
-    if sim.urdf.is_empty() {
-        Ok(RobotModel::lite3())
-    } else {
-        let text = std::fs::read_to_string(&sim.urdf)
-            .map_err(|e| RobotError::Invalid { what: format!("{}: {e}", sim.urdf) })?;
-        RobotModel::from_urdf(&text)
-    }
-}
 
 async fn watch_policies(
     broker: Broker,
@@ -253,7 +243,7 @@ pub async fn run_counted(
     shutdown: impl Future<Output = ()>,
 ) -> Result<(), ActorError> {
     let broker = broker.into();
-    let model = load_model(&settings.sim)?;
+    let model = gallop_sim::robot::load_model(&settings.sim.urdf)?;
     let reconnect = Duration::from_millis(settings.actor.reconnect_ms);
     let (policy_tx, mut policy_rx) = watch::channel::<Option<Arc<PolicySnapshot>>>(None);
     let watcher = tokio::spawn(watch_policies(

@@ -177,3 +177,33 @@ pub fn chunk_bytes(c: &TrajectoryChunk) -> u64 {
     .map(|t| t.as_ref().map(|t| t.data.len() as u64).unwrap_or(0))
     .sum()
 }
+
+/// A valid chunk of `t` steps x `n` robots, all zeros, episodes ending at the last step
+/// (fuzz seeds, load tests).
+pub fn zero_chunk(t: usize, n: usize) -> gallop_proto::pb::TrajectoryChunk {
+    use gallop_proto::codec::{f32_tensor, u8_tensor};
+    let z = |len: usize| vec![0.0f32; len];
+    let last: Vec<u8> = (0..t * n).map(|k| u8::from(k / n == t - 1)).collect();
+    gallop_proto::pb::TrajectoryChunk {
+        actor_id: "zero".into(),
+        num_steps: t as u32,
+        num_envs: n as u32,
+        observations: Some(f32_tensor(&z(t * n * gallop_proto::obs_spec::POLICY_OBS_DIM), &[t, n, gallop_proto::obs_spec::POLICY_OBS_DIM])),
+        privileged_observations: Some(f32_tensor(
+            &z(t * n * gallop_proto::obs_spec::PRIVILEGED_OBS_DIM),
+            &[t, n, gallop_proto::obs_spec::PRIVILEGED_OBS_DIM],
+        )),
+        actions: Some(f32_tensor(&z(t * n * gallop_proto::obs_spec::NUM_JOINTS), &[t, n, gallop_proto::obs_spec::NUM_JOINTS])),
+        log_probs: Some(f32_tensor(&z(t * n), &[t, n])),
+        rewards: Some(f32_tensor(&z(t * n), &[t, n])),
+        dones: Some(u8_tensor(&last, &[t, n])),
+        timeouts: Some(u8_tensor(&last, &[t, n])),
+        recurrent_state: Some(f32_tensor(&[], &[n, 0])),
+        last_observations: Some(f32_tensor(&z(n * gallop_proto::obs_spec::POLICY_OBS_DIM), &[n, gallop_proto::obs_spec::POLICY_OBS_DIM])),
+        last_privileged_observations: Some(f32_tensor(
+            &z(n * gallop_proto::obs_spec::PRIVILEGED_OBS_DIM),
+            &[n, gallop_proto::obs_spec::PRIVILEGED_OBS_DIM],
+        )),
+        ..Default::default()
+    }
+}

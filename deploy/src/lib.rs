@@ -1,7 +1,5 @@
 //! The robot side of Gallop.
 //!
-//! - [`obs`]: the only observation builder; the actor's simulation uses it too, so the
-//!   robot sees exactly what training saw.
 //! - [`policy`]: runs a policy snapshot (ONNX) with tract, recurrent state in and out.
 //! - [`protocol`]: the Lite3 MotionSDK UDP frames (check, parse, encode).
 //! - [`agent`]: the control loop: stand-up, policy, release; safety latches to damping.
@@ -13,7 +11,6 @@
 pub mod agent;
 pub mod depth;
 pub mod fetch;
-pub mod obs;
 pub mod peer;
 pub mod policy;
 pub mod protocol;

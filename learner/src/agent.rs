@@ -1,7 +1,7 @@
 //! The learner the config picks (`learner.network`): the MLP actor-critic ("mlp", plain PPO:
 //! the `baseline` ablation) or PS-Net ("psnet", MOVE). One enum, so the runner and the
 //! checkpoint treat both alike; each side keeps its own update.
-use crate::config::LearnerConfig;
+use crate::config::{LearnerConfig, Network};
 use crate::export::export_onnx;
 use crate::export_psnet::export_psnet_onnx;
 use crate::optim::{Adam, HostParams, read_params, write_params};
@@ -24,14 +24,14 @@ pub enum Agent {
 impl Agent {
     /// A fresh learner for `cfg`.
     pub fn new(cfg: LearnerConfig, device: Device) -> Self {
-        match cfg.network.as_str() {
-            "psnet" => Agent::PsNet(PsNetPpo::new(
+        match cfg.network {
+            Network::Psnet => Agent::PsNet(PsNetPpo::new(
                 cfg.clone(),
                 cfg.psnet.clone(),
                 cfg.losses.clone(),
                 device,
             )),
-            _ => Agent::Mlp(Ppo::new(cfg, device)),
+            Network::Mlp => Agent::Mlp(Ppo::new(cfg, device)),
         }
     }
 

@@ -1,6 +1,48 @@
 //! `[learner]`: PPO and network hyperparameters (rsl_rl / legged_gym defaults).
 use serde::{Deserialize, Serialize};
 
+/// `learner.schedule`: how the learning rate moves between updates.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Schedule {
+    /// rsl_rl's KL-driven rate: /1.5 above twice `desired_kl`, x1.5 below half of it.
+    Adaptive,
+    /// `learning_rate` throughout.
+    Fixed,
+}
+
+/// `learner.proximal_policy`: what PPO's ratio and clip are taken against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProximalPolicy {
+    /// Decoupled PPO: the policy before this update, each row weighted by
+    /// π_prox / π_behaviour.
+    PreUpdate,
+    /// The actors' log-probs (rsl_rl's choice; the same when actors run the newest policy).
+    Behaviour,
+}
+
+/// `learner.network`: which actor-critic the learner trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Network {
+    /// The MLP actor-critic on proprioception (plain PPO; the `baseline` ablation).
+    Mlp,
+    /// MOVE's PS-Net (needs the actors' sensors).
+    Psnet,
+}
+
+/// `learner.psnet.surround_attention`: how the surroundings encoder attends.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SurroundAttention {
+    /// Cross-attention from the standard input to the surroundings (MOVE).
+    Cross,
+    /// Self-attention over the surroundings (the `wo_ca` ablation).
+    #[serde(rename = "self")]
+    SelfAttention,
+}
+
 /// Learner settings. Every field has the default shown in its doc.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
@@ -14,7 +56,7 @@ pub struct LearnerConfig {
     /// Initial learning rate (Adam). Default 1e-3.
     pub learning_rate: f64,
     /// "adaptive" (KL-driven) or "fixed". Default "adaptive".
-    pub schedule: String,
+    pub schedule: Schedule,
     /// Target KL for the adaptive schedule. Default 0.01.
     pub desired_kl: f64,
     /// Learning-rate bounds of the adaptive schedule. Default [1e-5, 1e-2].
@@ -29,7 +71,7 @@ pub struct LearnerConfig {
     /// policy before this update, each row weighted by π_prox / π_behaviour) or "behaviour"
     /// (the actors' log-probs, rsl_rl's choice; the same when actors run the newest policy).
     /// Default "pre_update".
-    pub proximal_policy: String,
+    pub proximal_policy: ProximalPolicy,
     /// Cap on the π_prox / π_behaviour weight of "pre_update". Default 2.0.
     pub behaviour_weight_max: f32,
     /// Value loss coefficient. Default 1.0.
@@ -54,7 +96,7 @@ pub struct LearnerConfig {
     pub seed: u64,
     /// The network: "mlp" (the MLP actor-critic on proprioception; plain PPO, the
     /// `baseline` ablation) or "psnet" (MOVE; needs the actors' sensors). Default "mlp".
-    pub network: String,
+    pub network: Network,
     /// Where the update runs: "cpu" (burn flex with the fused ops) or, in a build with
     /// `--features gpu`, "vulkan" (burn wgpu on the best Vulkan adapter). A resumed run
     /// takes the device its own config names. Default "cpu".
@@ -77,13 +119,13 @@ impl Default for LearnerConfig {
             critic_hidden: vec![512, 256, 128],
             init_std: 1.0,
             learning_rate: 1e-3,
-            schedule: "adaptive".into(),
+            schedule: Schedule::Adaptive,
             desired_kl: 0.01,
             lr_bounds: [1e-5, 1e-2],
             gamma: 0.99,
             lam: 0.95,
             clip_param: 0.2,
-            proximal_policy: "pre_update".into(),
+            proximal_policy: ProximalPolicy::PreUpdate,
             behaviour_weight_max: 2.0,
             value_loss_coef: 1.0,
             use_clipped_value_loss: true,
@@ -95,7 +137,7 @@ impl Default for LearnerConfig {
             chunks_per_update: 8,
             checkpoint_every: 50,
             seed: 1,
-            network: "mlp".into(),
+            network: Network::Mlp,
             device: "cpu".into(),
             history_frames: gallop_proto::obs_spec::HISTORY_LEN,
             psnet: PsNetConfig::default(),
@@ -107,10 +149,7 @@ impl Default for LearnerConfig {
 impl LearnerConfig {
     /// Checks values a typo could make nonsensical; the error names the key.
     pub fn validate(&self) -> Result<(), String> {
-        if self.network != "mlp" && self.network != "psnet" {
-            return Err(format!("learner.network: {:?} is not \"mlp\" or \"psnet\"", self.network));
-        }
-        if self.network == "psnet" {
+        if self.network == Network::Psnet {
             self.psnet.validate()?;
         }
         let frames = gallop_proto::obs_spec::HISTORY_LEN;
@@ -120,25 +159,13 @@ impl LearnerConfig {
                 self.history_frames
             ));
         }
-        if self.network == "psnet" && self.history_frames != frames {
+        if self.network == Network::Psnet && self.history_frames != frames {
             return Err(format!(
                 "learner.history_frames: PS-Net reads the whole history ({frames} frames), not {}",
                 self.history_frames
             ));
         }
         crate::device::check(&self.device)?;
-        if self.proximal_policy != "pre_update" && self.proximal_policy != "behaviour" {
-            return Err(format!(
-                "learner.proximal_policy: `{}` is neither \"pre_update\" nor \"behaviour\"",
-                self.proximal_policy
-            ));
-        }
-        if self.schedule != "adaptive" && self.schedule != "fixed" {
-            return Err(format!(
-                "learner.schedule: `{}` is neither \"adaptive\" nor \"fixed\"",
-                self.schedule
-            ));
-        }
         if self.num_mini_batches == 0
             || self.num_learning_epochs == 0
             || self.chunks_per_update == 0
@@ -188,7 +215,7 @@ pub struct PsNetConfig {
     pub decoder_hidden: Vec<usize>,
     /// Surroundings encoder: "cross" attention (MOVE) or "self" attention (the `wo_ca`
     /// ablation). Default "cross".
-    pub surround_attention: String,
+    pub surround_attention: SurroundAttention,
     /// Initial action standard deviation. Default 1.0.
     pub init_std: f32,
 }
@@ -211,7 +238,7 @@ impl Default for PsNetConfig {
             actor_hidden: vec![512, 256, 128],
             critic_hidden: vec![512, 256, 128],
             decoder_hidden: vec![128],
-            surround_attention: "cross".into(),
+            surround_attention: SurroundAttention::Cross,
             init_std: 1.0,
         }
     }
@@ -250,12 +277,6 @@ impl PsNetConfig {
             return Err(format!(
                 "learner.psnet.token {} must be divisible by learner.psnet.heads {}",
                 self.token, self.heads
-            ));
-        }
-        if !["cross", "self"].contains(&self.surround_attention.as_str()) {
-            return Err(format!(
-                "learner.psnet.surround_attention: {:?} is not \"cross\" or \"self\"",
-                self.surround_attention
             ));
         }
         Ok(())

@@ -11,7 +11,7 @@
 //! the ONNX export reads the weights back to the host, so a snapshot does not depend on the
 //! device that trained it. CUDA is not offered: cubecl-cuda 0.11 (under burn 0.22's `cuda`)
 //! always builds its LLVM PTX compiler, whose LLVM 23 comes from a download at build time
-//! (README, "GPU learner").
+//! (docs/gpu-learner.md).
 use burn::tensor::Device;
 
 /// The device names this build accepts, in the order the docs list them.

@@ -5,7 +5,7 @@
 //! and minibatch: recompute log-probs and values, adapt the
 //! learning rate from the KL to the pre-update policy, clipped surrogate + clipped value
 //! loss - entropy bonus (one line, every coefficient visible), global grad clip, Adam.
-use crate::config::LearnerConfig;
+use crate::config::{LearnerConfig, ProximalPolicy, Schedule};
 use crate::model::{ActorCritic, Normalizer};
 use crate::optim::{Adam, host};
 use crate::rng::SplitMix64;
@@ -94,7 +94,7 @@ pub fn ppo_terms(
 
 /// rsl_rl's adaptive learning rate: /1.5 above twice the desired KL, x1.5 below half of it.
 pub fn adapt_lr(lr: f64, kl: f32, cfg: &LearnerConfig) -> f64 {
-    if cfg.schedule != "adaptive" {
+    if cfg.schedule != Schedule::Adaptive {
         return lr;
     }
     if kl > 2.0 * cfg.desired_kl as f32 {
@@ -138,7 +138,7 @@ pub fn proximal(
     let ratio: Vec<f32> = prox.iter().zip(behaviour_logp).map(|(p, b)| (p - b).exp()).collect();
     let off_policy =
         ratio.iter().map(|r| (r - 1.0).abs() as f64).sum::<f64>() / ratio.len().max(1) as f64;
-    if cfg.proximal_policy == "behaviour" {
+    if cfg.proximal_policy == ProximalPolicy::Behaviour {
         return (behaviour_logp.to_vec(), vec![1.0; behaviour_logp.len()], off_policy as f32);
     }
     (prox, ratio.iter().map(|r| r.min(cfg.behaviour_weight_max)).collect(), off_policy as f32)
@@ -454,7 +454,7 @@ mod tests {
         assert!((w[0] - 1.0).abs() < 1e-4);
         assert_eq!(w[1], cfg.behaviour_weight_max, "e^1 is capped at {}", cfg.behaviour_weight_max);
         assert!((off - (1.0f32.exp() - 1.0) / 2.0).abs() < 1e-3, "{off}");
-        cfg.proximal_policy = "behaviour".into();
+        cfg.proximal_policy = ProximalPolicy::Behaviour;
         let (logp, w, _) = proximal(&actions, &behaviour, &old_mu, &[0.0; 12], &cfg);
         assert_eq!((logp, w), (behaviour, vec![1.0, 1.0]));
     }

@@ -30,6 +30,7 @@ use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_O
 
 // The `[learner.psnet]` and `[learner.losses]` sections live with the rest of the config.
 pub use crate::config::{LossWeights, PsNetConfig};
+use crate::config::SurroundAttention;
 
 /// A convolution whose kernel equals its stride: `[B, C, H, W] -> [B, C_out, H/k, W/k]`.
 #[derive(Module, Debug)]
@@ -401,7 +402,7 @@ impl SurroundEncoder {
             ff1: LinearConfig::new(d, cfg.ff).init(device),
             ff2: LinearConfig::new(cfg.ff, d).init(device),
             norm2: fused::layer_norm_layer(d, device),
-            self_attn: if cfg.surround_attention == "self" {
+            self_attn: if cfg.surround_attention == SurroundAttention::SelfAttention {
                 vec![EncoderLayer::new(cfg, device)]
             } else {
                 vec![]

@@ -3,6 +3,8 @@
 //! - [`pb`]: protobuf messages and gRPC services generated from `proto/gallop.proto`.
 //! - [`codec`]: tensors as bytes + dtype + shape, to and from `Vec<f32>` / `Vec<u8>`.
 //! - [`obs_spec`]: the robot-independent observation layout (o_t fields, history length).
+//! - [`obs`]: the only observation builder (robot state -> o_t -> the policy input): the
+//!   simulation and the deploy agent both call it, so the robot sees what training saw.
 //! - [`code`]: error codes mapped once onto `tonic::Code`.
 //! - [`client`]: the broker channel every client uses (keep-alive, lazy reconnect, backoff).
 //! - [`action`]: the Gaussian action density actors and learner share.
@@ -26,6 +28,7 @@ pub mod client;
 pub mod code;
 pub mod codec;
 pub mod durable;
+pub mod obs;
 pub mod obs_spec;
 pub mod security;
 pub mod signing;

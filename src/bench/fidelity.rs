@@ -15,15 +15,16 @@
 //!    variant) and in MuJoCo (its PD at the config's rate and at 1 kHz, and with its
 //!    stiffest contacts), with velocity tracking and falls by cause.
 use anyhow::{Context, Result};
-use gallop_actor::env::TERMINATIONS;
-use gallop_actor::robot::RobotModel;
-use gallop_actor::sim::{SimConfig, World};
+use gallop_sim::env::TERMINATIONS;
+use gallop_sim::robot::RobotModel;
+use gallop_sim::sim::{Drive, SimConfig, World};
 use gallop_proto::obs_spec::NUM_JOINTS;
 use rapier3d::math::{Rotation, Vector};
 use serde_json::{Value, json};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use crate::bench::{median, mujoco_side, run_peer, rust_side, urdf_file};
+use super::peer::{self, median, run_peer, urdf_file};
+use super::sim::{mujoco_side, rust_side};
 use crate::config::GallopConfig;
 
 /// A scripted trajectory: initial base position and velocity, one joint target per
@@ -257,7 +258,7 @@ pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
         (
             "gallop, motor drive (implicit)".into(),
             SimConfig {
-                drive: if base.drive == "motor" { "pd".into() } else { "motor".into() },
+                drive: if base.drive == Drive::Motor { Drive::Pd } else { Drive::Motor },
                 ..base.clone()
             },
         ),
@@ -268,20 +269,41 @@ pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
     ]
 }
 
+/// `gallop bench fidelity` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct FidelityArgs {
+    /// The config whose [sim] and [env] (PD gains, rates, default pose, commands) both
+    /// sides use.
+    #[command(flatten)]
+    pub config: crate::config::ConfigArgs,
+    /// A snapshot to run on flat ground in Gallop and in MuJoCo.
+    #[arg(long)]
+    pub policy: Option<PathBuf>,
+    /// Robots for the policy runs.
+    #[arg(long, default_value_t = 16)]
+    pub envs: usize,
+    /// Simulated seconds of the policy runs.
+    #[arg(long, default_value_t = 20.0)]
+    pub seconds: f32,
+    /// Speed measurements per side (the median is printed).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    /// Skip the speed section.
+    #[arg(long)]
+    pub no_speed: bool,
+    /// Also print this scenario over time (stand, drop, push, slide, trot).
+    #[arg(long)]
+    pub trace: Option<String>,
+}
+
 /// Runs the bench.
-pub fn fidelity(
-    config: Option<&Path>,
-    policy: Option<&Path>,
-    envs: usize,
-    seconds: f32,
-    repeats: usize,
-    speed: bool,
-    trace: Option<&str>,
-) -> Result<()> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let cfg = GallopConfig::load(config)?;
+pub fn fidelity(args: &FidelityArgs) -> Result<()> {
+    let FidelityArgs { envs, seconds, repeats, no_speed, .. } = *args;
+    let (policy, speed, trace) = (args.policy.as_deref(), !no_speed, args.trace.as_deref());
+    let root = &peer::root();
+    let cfg: GallopConfig = args.config.load()?;
     let sim = cfg.sim.clone();
-    let model = gallop_actor::stream::load_model(&sim)?;
+    let model = gallop_sim::robot::load_model(&sim.urdf)?;
     let q0 = cfg.env.default_q();
     let control_dt = sim.dt * sim.decimation as f32;
     let scs = scenarios(q0, cfg.env.init_height, control_dt);
@@ -439,7 +461,8 @@ fn transfer(
     for (name, s) in vs {
         let mut c = flat.clone();
         c.sim = s.clone();
-        let r = crate::eval::evaluate(&c, &onnx, envs, seconds, false, 1, None, |_, _| {})?;
+        let spec = crate::eval::EvalSpec::mean_actions(envs, seconds, 1);
+        let r = crate::eval::evaluate(&c, &onnx, &spec, |_, _| {})?;
         let eps = r.terminations.values().sum::<u32>();
         let falls = falls_cell(r.terminations.iter().map(|(k, v)| (k.as_str(), u64::from(*v))));
         println!(

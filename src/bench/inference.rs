@@ -17,7 +17,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Instant;
 
-use crate::bench::median;
+use super::peer::{self, median};
 
 /// `onnx` loaded for batch 1, with fixed pseudo-random inputs: obs, depth (1-2 m), zero state.
 fn policy_and_inputs(onnx: &[u8]) -> Result<(Policy, Vec<f32>, Vec<f32>, Vec<f32>)> {
@@ -47,24 +47,7 @@ fn tract_latency(onnx: &[u8], iters: usize) -> Result<f64> {
 }
 
 fn ort_latency(root: &Path, onnx: &[u8], iters: usize) -> Result<(f64, String)> {
-    let venv = root.join("target/bench-venv");
-    let py = venv.join("bin/python");
-    if !py.exists() {
-        let ok = Command::new("python3").args(["-m", "venv"]).arg(&venv).status()?.success();
-        if !ok {
-            bail!("could not create {}", venv.display());
-        }
-    }
-    if !Command::new(&py).args(["-c", "import onnxruntime"]).status()?.success() {
-        eprintln!("bench: installing PyPI onnxruntime into {} (first run only)...", venv.display());
-        if !Command::new(venv.join("bin/pip"))
-            .args(["install", "-q", "onnxruntime", "numpy"])
-            .status()?
-            .success()
-        {
-            bail!("could not install onnxruntime");
-        }
-    }
+    let py = peer::python(root, &["onnxruntime", "numpy"])?;
     let file = std::env::temp_dir().join(format!("gallop-bench-{}.onnx", std::process::id()));
     std::fs::write(&file, onnx)?;
     let out = Command::new(py)
@@ -130,9 +113,25 @@ fn loop_latency(onnx: &[u8], ticks: usize) -> Result<f64> {
     Ok(median(lat))
 }
 
+/// `gallop bench inference` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct InferenceArgs {
+    /// Calls per measurement.
+    #[arg(long, default_value_t = 500)]
+    pub iters: usize,
+    /// Skip the onnxruntime peer.
+    #[arg(long)]
+    pub no_peer: bool,
+    /// Also print where tract's time goes per op kind.
+    #[arg(long)]
+    pub profile: bool,
+}
+
 /// Runs the inference benchmark.
-pub fn inference(iters: usize, peer: bool, profile: bool) -> Result<()> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+pub fn inference(args: &InferenceArgs) -> Result<()> {
+    let InferenceArgs { iters, no_peer, profile } = *args;
+    let peer = !no_peer;
+    let root = &peer::root();
     let mlp = {
         let ppo = Ppo::new(LearnerConfig::default(), default_device());
         export_onnx(&ppo.model, Some(&ppo.obs_norm), &test_manifest(vec![0]))

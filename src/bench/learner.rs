@@ -30,7 +30,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Instant;
 
-use crate::bench::median;
+use super::peer::{self, median};
 
 /// Deterministic pseudo-random values in [-1, 1).
 fn rand(seed: u64, n: usize) -> Vec<f32> {
@@ -224,35 +224,11 @@ fn torch_step(root: &Path, args: serde_json::Value) -> Result<(f64, String)> {
     torch_run(root, args).map(|(v, ver)| (v["step_s"].as_f64().unwrap_or(f64::NAN), ver))
 }
 
-/// The checkout the bench reads `bench/` and `configs/` from: where it was built, or
-/// `GALLOP_ROOT` (a binary carried to another machine, e.g. a GPU one).
-fn repo_root() -> PathBuf {
-    std::env::var_os("GALLOP_ROOT")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")))
-}
-
-/// Runs the peer and returns its whole JSON answer and the torch version. The peer's Python
-/// is the bench venv's, or `GALLOP_BENCH_PYTHON` (one with torch already, e.g. CUDA's).
+/// Runs the peer and returns its whole JSON answer and the torch version, with the peers'
+/// Python (`peer::python`: the bench venv, or `GALLOP_BENCH_PYTHON`, e.g. one with CUDA's
+/// torch).
 fn torch_run(root: &Path, args: serde_json::Value) -> Result<(serde_json::Value, String)> {
-    if let Some(py) = std::env::var_os("GALLOP_BENCH_PYTHON") {
-        return torch_exec(root, Path::new(&py), args);
-    }
-    let py = root.join("target/bench-venv/bin/python");
-    if !py.exists() {
-        bail!("no bench venv (run `gallop bench sim` once, or create target/bench-venv)");
-    }
-    let ok = Command::new(&py).args(["-c", "import torch"]).status()?.success();
-    if !ok {
-        eprintln!("bench: installing PyPI torch into target/bench-venv (first run only, ~5 GB)...");
-        if !Command::new(root.join("target/bench-venv/bin/pip"))
-            .args(["install", "-q", "torch"])
-            .status()?
-            .success()
-        {
-            bail!("could not install torch into the bench venv");
-        }
-    }
+    let py = peer::python(root, &["torch"])?;
     torch_exec(root, &py, args)
 }
 
@@ -275,6 +251,41 @@ fn torch_exec(
     Ok((v, ver))
 }
 
+/// The network `gallop bench learner` times.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Network {
+    /// PS-Net on the full MOVE preset.
+    Psnet,
+    /// The flat preset's MLP actor-critic, per PPO update.
+    Mlp,
+}
+
+/// `gallop bench learner` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct LearnerArgs {
+    /// What to time: psnet (the full MOVE preset) or mlp (flat.toml's actor-critic, per
+    /// PPO update).
+    #[arg(long, value_enum, default_value = "psnet")]
+    pub network: Network,
+    /// Env sequences per step.
+    #[arg(long, default_value_t = 64)]
+    pub envs: usize,
+    /// Steps per sequence.
+    #[arg(long, default_value_t = 24)]
+    pub steps: usize,
+    /// PS-Net: alternating rounds of 3 steps a side (the medians and the median of the
+    /// rounds' ratios are printed). MLP: measurements per side.
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    /// The learner device, as `learner.device`: "cpu", or "vulkan" in a `--features gpu`
+    /// build (the PyTorch peer then runs on CUDA).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Skip the PyTorch peer.
+    #[arg(long)]
+    pub no_peer: bool,
+}
+
 /// Gallop's side, as the bench prints it, and the device the PyTorch peer runs on.
 struct Side {
     device: Device,
@@ -284,14 +295,9 @@ struct Side {
 
 /// Runs the learner benchmark (`network` "psnet" or "mlp") on `device` (as `learner.device`)
 /// and prints both sides and their ratio.
-pub fn learner(
-    network: &str,
-    device: &str,
-    envs: usize,
-    steps: usize,
-    repeats: usize,
-    peer: bool,
-) -> Result<()> {
+pub fn learner(args: &LearnerArgs) -> Result<()> {
+    let LearnerArgs { network, envs, steps, repeats, no_peer, .. } = *args;
+    let (device, peer) = (args.device.as_str(), !no_peer);
     let side = Side {
         device: gallop_learner::device::open(device)
             .map_err(|e| anyhow::anyhow!("bench learner --device: {e}"))?,
@@ -303,15 +309,14 @@ pub fn learner(
         peer_device: if device == "cpu" { "cpu" } else { "cuda" },
     };
     match network {
-        "psnet" => psnet(&side, envs, steps, repeats, peer),
-        "mlp" => mlp(&side, repeats, peer),
-        other => bail!("bench learner --network: `{other}` is neither \"psnet\" nor \"mlp\""),
+        Network::Psnet => psnet(&side, envs, steps, repeats, peer),
+        Network::Mlp => mlp(&side, repeats, peer),
     }
 }
 
 /// The MLP actor-critic of `configs/train/flat.toml`, per PPO update of that preset.
 fn mlp(side: &Side, repeats: usize, peer: bool) -> Result<()> {
-    let root = &repo_root();
+    let root = &peer::root();
     let flat = crate::config::GallopConfig::load(Some(&root.join("configs/train/flat.toml")))?;
     let cfg = flat.learner;
     let batch = cfg.chunks_per_update * flat.actor.chunk_steps * flat.env.num_envs;
@@ -356,7 +361,7 @@ fn mlp(side: &Side, repeats: usize, peer: bool) -> Result<()> {
 
 /// PS-Net's full preset.
 fn psnet(side: &Side, envs: usize, steps: usize, repeats: usize, peer: bool) -> Result<()> {
-    let root = &repo_root();
+    let root = &peer::root();
     let cfg = PsNetConfig::default();
     let n = envs * steps;
     let params = {

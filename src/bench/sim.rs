@@ -10,11 +10,12 @@
 //! sensors on (front depth camera at 10 Hz, cube map at 10 Hz, foot depth every step), and
 //! ray-cast throughput on that scene next to MuJoCo's `mj_multiRay` casting the same ray
 //! bundles against the same boxes, with the hit distances compared.
+use super::peer::{self, median};
 use anyhow::{Context, Result, bail};
-use gallop_actor::env::{EnvConfig, VecEnv};
-use gallop_actor::robot::{LITE3_URDF, RobotModel};
-use gallop_actor::sensors::{self, CameraRig, RayScene, Rays};
-use gallop_actor::sim::SimConfig;
+use gallop_sim::env::{EnvConfig, VecEnv};
+use gallop_sim::robot::RobotModel;
+use gallop_sim::sensors::{self, CameraRig, RayScene, Rays};
+use gallop_sim::sim::SimConfig;
 use rapier3d::math::Vector;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -155,7 +156,7 @@ fn mujoco_rays(
         .map(|(o, d)| serde_json::json!({"origin": [o.x, o.y, o.z], "dirs": d.iter().flat_map(|v| [v.x, v.y, v.z]).collect::<Vec<f32>>()}))
         .collect();
     let args = serde_json::json!({"mode": "rays", "ground_z": -t.cfg.pit_depth, "boxes": boxes, "bundles": bundles, "cutoff": cutoff, "repeats": repeats});
-    let v = run_peer(root, "mujoco_peer.py", &args)?;
+    let v = peer::run_peer(root, "mujoco_peer.py", &args)?;
     let dist = v["dist"]
         .as_array()
         .map(|a| a.iter().map(|x| x.as_f64().unwrap_or(-1.0) as f32).collect())
@@ -168,70 +169,6 @@ fn mujoco_rays(
     ))
 }
 
-/// The peers' venv (`target/bench-venv`), created on first use, with `packages` from PyPI
-/// installed where an import of one fails.
-fn venv_python(root: &Path, packages: &[&str]) -> Result<PathBuf> {
-    let venv = root.join("target/bench-venv");
-    let py = venv.join("bin/python");
-    if !py.exists() {
-        eprintln!("bench: creating {} for the peers (first run only)...", venv.display());
-        if !Command::new("python3").args(["-m", "venv"]).arg(&venv).status()?.success() {
-            bail!("could not create {}", venv.display());
-        }
-    }
-    let missing: Vec<&str> = packages
-        .iter()
-        .copied()
-        .filter(|p| {
-            !Command::new(&py)
-                .args(["-c", &format!("import {p}")])
-                .output()
-                .is_ok_and(|o| o.status.success())
-        })
-        .collect();
-    if !missing.is_empty() {
-        eprintln!("bench: installing {} into {} from PyPI...", missing.join(", "), venv.display());
-        if !Command::new(venv.join("bin/pip"))
-            .args(["install", "-q"])
-            .args(&missing)
-            .status()?
-            .success()
-        {
-            bail!("could not install {} into {}", missing.join(", "), venv.display());
-        }
-    }
-    Ok(py)
-}
-
-/// Runs `bench/<script>` from the venv with `args` (as a JSON file) and parses the JSON
-/// line it prints. The packages the scripts need: mujoco, and onnxruntime for the
-/// fidelity peer's policies.
-pub(crate) fn run_peer(
-    root: &Path,
-    script: &str,
-    args: &serde_json::Value,
-) -> Result<serde_json::Value> {
-    let py = venv_python(root, &["mujoco", "onnxruntime"])?;
-    let file = tempfile::Builder::new().prefix("gallop-peer-").suffix(".json").tempfile()?;
-    std::fs::write(file.path(), args.to_string())?;
-    let out = Command::new(py)
-        .arg(root.join("bench").join(script))
-        .arg(format!("@{}", file.path().display()))
-        .output()
-        .with_context(|| format!("run bench/{script}"))?;
-    if !out.status.success() {
-        bail!("bench/{script} failed: {}", String::from_utf8_lossy(&out.stderr));
-    }
-    serde_json::from_slice(&out.stdout).with_context(|| format!("bench/{script}: its output"))
-}
-
-/// Gallop's URDF in a temporary file, for the peers.
-pub(crate) fn urdf_file() -> Result<tempfile::NamedTempFile> {
-    let f = tempfile::Builder::new().prefix("gallop-lite3-").suffix(".urdf").tempfile()?;
-    std::fs::write(f.path(), LITE3_URDF)?;
-    Ok(f)
-}
-
 /// MuJoCo's env-steps/s on the same robots, dt and decimation as `sim`; its version.
 pub(crate) fn mujoco_side(
     root: &Path,
@@ -240,37 +177,62 @@ pub(crate) fn mujoco_side(
     steps: usize,
     stairs: bool,
 ) -> Result<(f64, String)> {
-    let urdf = urdf_file()?;
+    let urdf = peer::urdf_file()?;
     let boxes: Option<Vec<[f32; 6]>> = stairs.then(|| stairs_boxes(0.0, 0.0));
     let args = serde_json::json!({
         "urdf": urdf.path(), "robots": robots, "steps": steps, "kp": sim.kp, "kd": sim.kd,
         "dt": sim.dt, "decimation": sim.decimation, "stairs": boxes, "capsules": sim.cylinders_as_capsules,
     });
-    let v = run_peer(root, "mujoco_peer.py", &args)?;
+    let v = peer::run_peer(root, "mujoco_peer.py", &args)?;
     Ok((
         v["env_steps_per_s"].as_f64().unwrap_or(0.0),
         v["mujoco"].as_str().unwrap_or("?").to_string(),
     ))
 }
 
-/// The median of `v` (the upper one for an even count); every bench reports these.
-pub(crate) fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
+/// `gallop bench sim` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SimArgs {
+    /// Robots per world.
+    #[arg(long, default_value_t = 16)]
+    pub robots: usize,
+    /// Policy steps per measurement.
+    #[arg(long, default_value_t = 500)]
+    pub steps: usize,
+    /// Measurements per side (the median is printed).
+    #[arg(long, default_value_t = 3)]
+    pub repeats: usize,
+    /// Skip the MuJoCo peer.
+    #[arg(long)]
+    pub no_peer: bool,
+    /// Only the flat and box-stairs physics rows (skip the sensing section).
+    #[arg(long)]
+    pub physics_only: bool,
+    /// The depth camera's resolution in the sensing section, HxW (the MOVE preset's by
+    /// default; the test preset's is 24x32).
+    #[arg(long, default_value = "48x64", value_parser = parse_resolution)]
+    pub depth: [usize; 2],
+    #[command(flatten)]
+    pub config: crate::config::ConfigArgs,
 }
 
-/// Runs the sim benchmark and prints both sides and their ratio; with `sensing_at` (the
-/// depth camera's resolution) the sensing section too.
-pub fn sim(
-    config: Option<&Path>,
-    robots: usize,
-    steps: usize,
-    repeats: usize,
-    peer: bool,
-    sensing_at: Option<[usize; 2]>,
-) -> Result<()> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let sim = crate::config::GallopConfig::load(config)?.sim;
+/// `HxW`, e.g. `48x64`.
+fn parse_resolution(s: &str) -> Result<[usize; 2], String> {
+    let err = || format!("{s:?}: expected HxW, e.g. 48x64");
+    let (h, w) = s.split_once('x').ok_or_else(err)?;
+    match (h.parse::<usize>(), w.parse::<usize>()) {
+        (Ok(h), Ok(w)) if h > 0 && w > 0 => Ok([h, w]),
+        _ => Err(err()),
+    }
+}
+
+/// Runs the sim benchmark and prints both sides and their ratio, then (unless
+/// `--physics-only`) the sensing section at the `--depth` resolution.
+pub fn sim(args: &SimArgs) -> Result<()> {
+    let SimArgs { robots, steps, repeats, no_peer, physics_only, depth, .. } = *args;
+    let (peer, sensing_at) = (!no_peer, (!physics_only).then_some(depth));
+    let root = &peer::root();
+    let sim = args.config.load()?.sim;
     println!(
         "gallop bench sim: {robots} robots x {steps} policy steps (dt {}, decimation {}, {} solver iterations x {} PGS, kp {}, kd {}), one core, median of {repeats}",
         sim.dt, sim.decimation, sim.solver_iterations, sim.pgs_iterations, sim.kp, sim.kd

@@ -2,7 +2,7 @@
 //! the `png` crate: `gallop eval --table --plot` (the success rates as horizontal bars, one
 //! group per row, one bar per policy and the reference column) and `gallop plot-run` (a
 //! run's curves from metrics.jsonl).
-use crate::table::Report;
+use super::report::Report;
 use std::path::Path;
 
 /// 5x7 glyphs, one 5-bit row each (most significant bit left). Lowercase prints as upper.

@@ -1,6 +1,6 @@
 //! `gallop plot-run RUN`: a run's curriculum levels and tracked success over its iterations,
 //! from `metrics.jsonl` (and `config.toml` for the tracking term's maximum), as a PNG.
-use crate::chart::{Series, line_chart};
+use super::chart::{Series, line_chart};
 use crate::config::GallopConfig;
 use anyhow::{Context, Result, ensure};
 use std::collections::BTreeMap;
@@ -31,7 +31,7 @@ pub fn plot_run(run: &Path, out: &Path) -> Result<usize> {
             .as_object()
             .map(|o| o.iter().filter_map(|(k, v)| v.as_f64().map(|x| (k.clone(), x))).collect())
             .unwrap_or_default();
-        tracking.push((it, crate::single_node::tracking_fraction(&cfg, &reward)));
+        tracking.push((it, crate::wiring::tracking_fraction(&cfg, &reward)));
         if let Some(o) = m["terrain_level"].as_object() {
             for (k, v) in o {
                 levels.entry(k.clone()).or_default().push((it, v.as_f64().unwrap_or(0.0)));
@@ -83,8 +83,8 @@ mod tests {
     fn a_run_folder_becomes_a_png_with_its_curves() {
         let dir = tempfile::tempdir().unwrap();
         let cfg = GallopConfig {
-            env: gallop_actor::env::EnvConfig {
-                terrain: gallop_actor::terrain::TerrainConfig {
+            env: gallop_sim::env::EnvConfig {
+                terrain: gallop_sim::terrain::TerrainConfig {
                     enabled: true,
                     ..Default::default()
                 },

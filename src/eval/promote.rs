@@ -9,7 +9,9 @@
 //! [`decide`] against the thresholds in `[promotion]`, and only then call the broker's
 //! Promote, which checks again that the score beats the incumbent's and that `promoted`
 //! did not move meanwhile, and records who promoted what and why.
-use crate::config::GallopConfig;
+use super::table::Column;
+use super::tracker::{EvalSpec, evaluate as track};
+use crate::config::{GallopConfig, PromotionConfig, PromotionMethod};
 use anyhow::{Context, Result, bail};
 use gallop_proto::client::Broker;
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
@@ -22,116 +24,74 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Duration;
 
-/// `[promotion]`: how a snapshot earns `promoted`.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct PromotionConfig {
-    /// The learner evaluates its newest snapshot at most once every this many iterations
-    /// (0: no automatic promotion; `gallop promote` still works).
-    pub every: u64,
-    /// `tracking`: the eval tracker (`gallop eval`): linear-velocity tracking as a fraction
-    /// of its maximum, mean actions, on the config's task. `table`: the mean success rate
-    /// over MOVE's Table I rows (`[table]`, `gallop eval --table`).
-    pub method: String,
-    /// Robots (per row, for `table`).
-    pub envs: usize,
-    /// Simulated seconds (`tracking`; the table's rows have their own episode length).
-    pub seconds: f32,
-    /// Seed of the evaluation: the candidate and the incumbent see the same resets and
-    /// commands.
-    pub seed: u64,
-    /// The candidate must score at least this.
-    pub min_score: f64,
-    /// ...and more than the incumbent's score plus this.
-    pub margin: f64,
-}
-
-impl Default for PromotionConfig {
-    fn default() -> Self {
-        Self {
-            every: 100,
-            method: "tracking".into(),
-            envs: 16,
-            seconds: 20.0,
-            seed: 777,
-            min_score: 0.5,
-            margin: 0.01,
-        }
-    }
-}
-
-impl PromotionConfig {
-    /// Why these settings cannot work, naming the key.
-    pub fn validate(&self) -> Result<(), String> {
-        if !["tracking", "table"].contains(&self.method.as_str()) {
-            return Err(format!(
-                "promotion.method = {:?}: use \"tracking\" or \"table\"",
-                self.method
-            ));
-        }
-        if self.envs == 0 {
-            return Err("promotion.envs must be at least 1".into());
-        }
-        if !(self.seconds > 0.0) {
-            return Err(format!("promotion.seconds = {}: must be positive", self.seconds));
-        }
-        if !self.min_score.is_finite() || !(self.margin >= 0.0) {
-            return Err("promotion.min_score must be finite and promotion.margin >= 0".into());
-        }
-        Ok(())
-    }
-
-    /// What the scores measure, kept with the promotion record.
-    pub fn metric(&self) -> String {
-        match self.method.as_str() {
-            "table" => {
-                format!("table I mean success, {} robots per row, seed {}", self.envs, self.seed)
-            }
-            _ => format!(
-                "tracking_lin_vel of max, {} robots x {} s, mean actions, seed {}",
-                self.envs, self.seconds, self.seed
-            ),
-        }
-    }
-}
-
 /// Scores of `policies` (ONNX bytes) on `cfg`'s task, one per policy, by `[promotion]`'s
 /// method. Deterministic for a given seed, so a score can be cached by digest.
 pub fn evaluate(cfg: &GallopConfig, policies: &[&[u8]]) -> Result<Vec<f64>> {
     let pc = &cfg.promotion;
-    match pc.method.as_str() {
-        "table" => {
-            let named: Vec<(String, Vec<u8>, String)> = policies
+    match pc.method {
+        PromotionMethod::Table => {
+            let named: Vec<Column> = policies
                 .iter()
                 .enumerate()
-                .map(|(k, b)| (format!("p{k}"), b.to_vec(), gallop_proto::snapshot::sha256_hex(b)))
+                .map(|(k, b)| Column::new(format!("p{k}"), b.to_vec()))
                 .collect();
-            let run = crate::table::run(cfg, &named, pc.envs, pc.seed, None, |_, _| {})?;
+            let run = super::table::run(cfg, &named, pc.envs, pc.seed, None, |_, _| {})?;
             Ok((0..policies.len())
                 .map(|p| {
                     let rows = &run.cells;
-                    rows.iter().map(|r| crate::table::summarise(&r[p]).success).sum::<f64>()
+                    rows.iter().map(|r| super::report::summarise(&r[p]).success).sum::<f64>()
                         / rows.len().max(1) as f64
                 })
                 .collect())
         }
-        _ => policies
+        PromotionMethod::Tracking => policies
             .iter()
             .map(|b| {
-                Ok(crate::eval::evaluate(
-                    cfg,
-                    b,
-                    pc.envs,
-                    pc.seconds,
-                    false,
-                    pc.seed,
-                    None,
-                    |_, _| {},
-                )?
-                .tracking_lin_vel)
+                let spec = EvalSpec::mean_actions(pc.envs, pc.seconds, pc.seed);
+                Ok(track(cfg, b, &spec, |_, _| {})?.tracking_lin_vel)
             })
             .collect(),
     }
+}
+
+/// `gallop promote` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct PromoteArgs {
+    /// The broker, and the config with the task, `[promotion]` and `[security]`.
+    #[command(flatten)]
+    pub admin: crate::ops::clients::AdminArgs,
+    /// The candidate version.
+    #[arg(long)]
+    pub version: u64,
+    /// Kept with the promotion record (required with --force).
+    #[arg(long, default_value = "")]
+    pub reason: String,
+    /// Promote without an evaluation (an operator's rollback); recorded as forced.
+    #[arg(long)]
+    pub force: bool,
+}
+
+/// `gallop promote`: the gate on `--version` (or, with `--force`, a recorded rollback);
+/// prints the outcome as JSON and fails when the version was not promoted.
+pub async fn command(args: &PromoteArgs) -> Result<()> {
+    let cfg = args.admin.config.load()?;
+    let dial = cfg.security.broker(&args.admin.broker, gallop_proto::security::Role::Admin)?;
+    let (version, reason) = (args.version, &args.reason);
+    if args.force {
+        anyhow::ensure!(
+            !reason.trim().is_empty(),
+            "--force needs --reason (it is kept with the record)"
+        );
+        let info = force(&dial, version, reason).await?;
+        println!("{}", serde_json::to_string(&info)?);
+        return Ok(());
+    }
+    let trust = crate::wiring::trust(&cfg)?;
+    let selector = get_policy_request::Selector::Version(version);
+    let o = gate(&dial, &cfg, &trust, selector, reason, &mut Default::default()).await?;
+    println!("{}", serde_json::to_string(&o)?);
+    anyhow::ensure!(o.promoted, "version {version} not promoted: {}", o.reason);
+    Ok(())
 }
 
 /// The gate's rule: Ok if `candidate` reaches `min_score` and beats `incumbent` by more
@@ -177,7 +137,7 @@ async fn fetch_client(
     broker: &Broker,
     timeout: Duration,
 ) -> Result<PolicyFetchClient<gallop_proto::client::Channel>> {
-    Ok(PolicyFetchClient::new(crate::ops::connect(broker, timeout).await?)
+    Ok(PolicyFetchClient::new(crate::ops::clients::connect(broker, timeout).await?)
         .max_decoding_message_size(gallop_proto::MAX_MESSAGE_BYTES))
 }
 
@@ -414,8 +374,9 @@ mod tests {
     #[test]
     fn settings_are_checked_by_key() {
         assert!(PromotionConfig::default().validate().is_ok());
-        let bad = PromotionConfig { method: "vibes".into(), ..Default::default() };
-        assert!(bad.validate().unwrap_err().contains("promotion.method"));
+        let e = GallopConfig::parse("[promotion]\nmethod = \"vibes\"\n", "p.toml").unwrap_err();
+        let e = format!("{e:#}");
+        assert!(e.contains("promotion.method") && e.contains("tracking") && e.contains("table"), "{e}");
         assert!(
             PromotionConfig { envs: 0, ..Default::default() }
                 .validate()

@@ -15,94 +15,18 @@
 //! derived from (`--seed`, row, level): the result does not depend on how many threads run
 //! them, and `--shard K/N` runs the units with (row x levels + level) % N == K, writing a
 //! shard file that `--merge` combines with the others.
-use crate::config::GallopConfig;
+use crate::config::{GallopConfig, TableConfig};
 use anyhow::{Context, Result, bail, ensure};
-use gallop_actor::env::VecEnv;
-use gallop_actor::robot::RobotModel;
+use gallop_sim::env::VecEnv;
+use gallop_sim::robot::RobotModel;
 use gallop_actor::rollout::Rollout;
-use gallop_actor::terrain::{TerrainConfig, Tile};
+use gallop_sim::terrain::{TerrainConfig, Tile};
 use gallop_deploy::policy::Policy;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-/// `[table]`: the harness's ranges (the paper's maxima by default) and protocol.
-#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
-#[serde(deny_unknown_fields, default)]
-pub struct TableConfig {
-    /// Difficulty levels per row, evenly from 0 to 1. Default 10.
-    pub levels: usize,
-    /// Episode time limit (s). Default 20.
-    pub time_limit_s: f32,
-    /// Forward command of the jump rows (m/s). Default 0.8.
-    pub jump_speed: f32,
-    /// Command speed of the stairs and crawl rows (m/s). Default 0.5.
-    pub traverse_speed: f32,
-    /// High Jump: platform height from easiest to hardest (m). Default [0.1, 0.7].
-    pub platform_height: [f32; 2],
-    /// Long Jump: gap width (m). Default [0.1, 0.9].
-    pub gap_width: [f32; 2],
-    /// Stairs Traversal: riser height (m). Default [0.05, 0.15].
-    pub step_height: [f32; 2],
-    /// Crawl: overhang clearance above the floor (m). Default [0.45, 0.2].
-    pub overhang_clearance: [f32; 2],
-    /// Camera-offset Traversal: the camera is raised by U[0, this] (m). Default 0.2.
-    pub camera_offset_max: f32,
-    /// Camera-offset Traversal: its terrain. Default "stairs_up".
-    pub camera_offset_terrain: String,
-    /// The skills (rows, by the paper's names, e.g. "Crawl") to run; empty runs every row.
-    /// `eval --table --skill NAME` sets it. Default empty.
-    pub skills: Vec<String>,
-}
-
-impl Default for TableConfig {
-    fn default() -> Self {
-        Self {
-            levels: 10,
-            time_limit_s: 20.0,
-            jump_speed: 0.8,
-            traverse_speed: 0.5,
-            platform_height: [0.1, 0.7],
-            gap_width: [0.1, 0.9],
-            step_height: [0.05, 0.15],
-            overhang_clearance: [0.45, 0.2],
-            camera_offset_max: 0.2,
-            camera_offset_terrain: "stairs_up".into(),
-            skills: Vec::new(),
-        }
-    }
-}
-
-impl TableConfig {
-    /// Value checks; errors name the key.
-    pub fn validate(&self) -> Result<(), String> {
-        if self.levels == 0 {
-            return Err("table.levels must be positive".into());
-        }
-        if !(self.time_limit_s > 0.0) {
-            return Err("table.time_limit_s must be positive".into());
-        }
-        if !gallop_actor::terrain::TERRAIN_TYPES.contains(&self.camera_offset_terrain.as_str()) {
-            return Err(format!(
-                "table.camera_offset_terrain: unknown terrain {:?}",
-                self.camera_offset_terrain
-            ));
-        }
-        let known = all_rows(self);
-        for s in &self.skills {
-            if !known.iter().any(|r| r.skill.eq_ignore_ascii_case(s)) {
-                let mut names: Vec<_> = known.iter().map(|r| r.skill).collect();
-                names.dedup();
-                return Err(format!(
-                    "table.skills: unknown skill {s:?} (known: {})",
-                    names.join(", ")
-                ));
-            }
-        }
-        Ok(())
-    }
-}
 
 /// What a row changes about the camera.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -141,7 +65,7 @@ pub fn rows(tc: &TableConfig) -> Vec<Row> {
 }
 
 /// Every row of the paper's table, in its order.
-fn all_rows(tc: &TableConfig) -> Vec<Row> {
+pub fn all_rows(tc: &TableConfig) -> Vec<Row> {
     let row = |skill, direction, terrain: &str, dirs, variant| Row {
         skill,
         direction,
@@ -317,7 +241,7 @@ fn robots_at(n: usize, levels: usize, l: usize) -> usize {
 
 /// The env settings of one (row, level): one column of the row's terrain with the row's
 /// range, its command, its camera variant, the time limit, no pushes.
-fn row_env(cfg: &GallopConfig, row: &Row, n: usize, vision: bool) -> gallop_actor::env::EnvConfig {
+fn row_env(cfg: &GallopConfig, row: &Row, n: usize, vision: bool) -> gallop_sim::env::EnvConfig {
     let tc = &cfg.table;
     let mut e = cfg.env.clone();
     e.num_envs = n;
@@ -441,26 +365,54 @@ pub fn column_name(p: &Path, all: &[PathBuf]) -> String {
         .unwrap_or_else(|| p.display().to_string())
 }
 
-/// The snapshots to compare: (column name, ONNX bytes, sha256).
-pub fn load_policies(paths: &[PathBuf]) -> Result<Vec<(String, Vec<u8>, String)>> {
+/// One policy of the table: its column.
+#[derive(Debug, Clone)]
+pub struct Column {
+    /// The column's name (`column_name`, or the caller's).
+    pub name: String,
+    /// The snapshot (ONNX bytes).
+    pub onnx: Vec<u8>,
+    /// Its sha256, kept with the run so a merge can check its shards ran the same policies.
+    pub sha256: String,
+}
+
+impl Column {
+    /// A column of `onnx` named `name`.
+    pub fn new(name: String, onnx: Vec<u8>) -> Self {
+        let sha256 = gallop_proto::snapshot::sha256_hex(&onnx);
+        Self { name, onnx, sha256 }
+    }
+}
+
+/// One unit of work: a policy on one level of one row.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Unit {
+    /// Index into the rows run (`rows(tc)`).
+    pub row: usize,
+    /// Index into the policies.
+    pub policy: usize,
+    /// Difficulty level.
+    pub level: usize,
+}
+
+/// The snapshots to compare, each loaded once to check it is one.
+pub fn load_policies(paths: &[PathBuf]) -> Result<Vec<Column>> {
     let mut out = Vec::new();
     for p in paths {
         let bytes = std::fs::read(p).with_context(|| format!("read {}", p.display()))?;
         Policy::load(&bytes, 1).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
-        let name = column_name(p, paths);
-        let digest = gallop_proto::snapshot::sha256_hex(&bytes);
-        out.push((name, bytes, digest));
+        out.push(Column::new(column_name(p, paths), bytes));
     }
     Ok(out)
 }
 
-/// The units (row, policy, level) a run (or shard) does, in order.
+/// The units a run (or shard) does, in order.
 pub fn plan(
     tc: &TableConfig,
     policies: usize,
     robots: usize,
     shard: Option<(usize, usize)>,
-) -> Vec<(usize, usize, usize)> {
+) -> Vec<Unit> {
     let mut units = Vec::new();
     for (ri, row) in rows(tc).iter().enumerate() {
         for l in 0..tc.levels {
@@ -469,7 +421,7 @@ pub fn plan(
             {
                 continue;
             }
-            units.extend((0..policies).map(|pi| (ri, pi, l)));
+            units.extend((0..policies).map(|policy| Unit { row: ri, policy, level: l }));
         }
     }
     units
@@ -479,7 +431,7 @@ pub fn plan(
 /// (units done, units).
 pub fn run(
     cfg: &GallopConfig,
-    policies: &[(String, Vec<u8>, String)],
+    policies: &[Column],
     robots: usize,
     seed: u64,
     shard: Option<(usize, usize)>,
@@ -492,7 +444,7 @@ pub fn run(
     }
     let rows = rows(tc);
     let units = plan(tc, policies.len(), robots, shard);
-    let model = gallop_actor::stream::load_model(&cfg.sim)?;
+    let model = gallop_sim::robot::load_model(&cfg.sim.urdf)?;
     let results: Mutex<Vec<Option<Result<Cell>>>> =
         Mutex::new((0..units.len()).map(|_| None).collect());
     let next = AtomicUsize::new(0);
@@ -504,14 +456,14 @@ pub fn run(
             s.spawn(|| {
                 loop {
                     let i = next.fetch_add(1, Ordering::Relaxed);
-                    let Some(&(ri, pi, l)) = units.get(i) else { break };
+                    let Some(&Unit { row: ri, policy: pi, level: l }) = units.get(i) else { break };
                     let r = run_unit(
                         cfg,
                         &model,
                         &rows[ri],
                         l,
                         robots_at(robots, tc.levels, l),
-                        &policies[pi].1,
+                        &policies[pi].onnx,
                         unit_seed(seed, rows[ri].index, l),
                     );
                     results.lock().expect("results lock")[i] = Some(r);
@@ -521,18 +473,18 @@ pub fn run(
         }
     });
     let mut cells = vec![vec![vec![None; tc.levels]; policies.len()]; rows.len()];
-    for (&(ri, pi, l), r) in units.iter().zip(results.into_inner().expect("results lock")) {
+    for (&Unit { row: ri, policy: pi, level: l }, r) in units.iter().zip(results.into_inner().expect("results lock")) {
         let r = r.expect("every unit ran").with_context(|| {
             format!(
                 "{} ({}) level {l}, policy {}",
-                rows[ri].skill, rows[ri].direction, policies[pi].0
+                rows[ri].skill, rows[ri].direction, policies[pi].name
             )
         })?;
         cells[ri][pi][l] = Some(r);
     }
     Ok(TableRun {
-        policies: policies.iter().map(|p| p.0.clone()).collect(),
-        digests: policies.iter().map(|p| p.2.clone()).collect(),
+        policies: policies.iter().map(|p| p.name.clone()).collect(),
+        digests: policies.iter().map(|p| p.sha256.clone()).collect(),
         robots,
         seed,
         table: tc.clone(),
@@ -571,272 +523,10 @@ pub fn merge(shards: Vec<TableRun>) -> Result<TableRun> {
     Ok(all)
 }
 
-/// One row's numbers for one policy.
-#[derive(Debug, Clone, Serialize)]
-pub struct Summary {
-    /// Robots counted (all levels present).
-    pub robots: u32,
-    /// Success rate over all levels.
-    pub success: f64,
-    /// Success rate over the harder half of the levels.
-    pub harder_half: f64,
-    /// Mean best progress (0..1).
-    pub progress: f64,
-    /// Terminations, time-outs, lanes left.
-    pub fell: u32,
-    /// Time-outs.
-    pub timed_out: u32,
-    /// Lanes left.
-    pub left_lane: u32,
-    /// Per level: (difficulty, robots, success rate).
-    pub by_level: Vec<(f32, u32, f64)>,
-    /// MOVE's collapse metric of z_hat_c, for policies that output it.
-    pub collapse: Option<f64>,
-}
-
-/// The summary of `cells` (one policy's levels of one row).
-pub fn summarise(cells: &[Option<Cell>]) -> Summary {
-    let present: Vec<(usize, &Cell)> =
-        cells.iter().enumerate().filter_map(|(l, c)| c.as_ref().map(|c| (l, c))).collect();
-    let rate = |s: u32, n: u32| if n == 0 { 0.0 } else { s as f64 / n as f64 };
-    let sum = |f: fn(&Cell) -> u32, from: usize| {
-        present.iter().filter(|(l, _)| *l >= from).map(|(_, c)| f(c)).sum::<u32>()
-    };
-    let half = cells.len() / 2;
-    let robots = sum(|c| c.robots, 0);
-    Summary {
-        robots,
-        success: rate(sum(|c| c.successes, 0), robots),
-        harder_half: rate(sum(|c| c.successes, half), sum(|c| c.robots, half)),
-        progress: if robots == 0 {
-            0.0
-        } else {
-            present.iter().map(|(_, c)| c.progress_sum).sum::<f64>() / robots as f64
-        },
-        fell: sum(|c| c.fell, 0),
-        timed_out: sum(|c| c.timed_out, 0),
-        left_lane: sum(|c| c.left_lane, 0),
-        by_level: present
-            .iter()
-            .map(|(_, c)| (c.difficulty, c.robots, rate(c.successes, c.robots)))
-            .collect(),
-        collapse: present
-            .iter()
-            .filter_map(|(_, c)| c.z_c.as_ref())
-            .fold(None, |acc: Option<ZcMoments>, m| {
-                let mut a = acc.unwrap_or_default();
-                a.merge(m);
-                Some(a)
-            })
-            .map(|m| m.collapse()),
-    }
-}
-
-/// Reference numbers for a column of their own (`--paper FILE`).
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Reference {
-    /// Column title. Default "paper".
-    #[serde(default = "paper_name")]
-    pub name: String,
-    /// Success rates by row.
-    pub row: Vec<ReferenceRow>,
-}
-
-fn paper_name() -> String {
-    "paper".into()
-}
-
-/// One reference number.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct ReferenceRow {
-    /// Skill as [`rows`] names it.
-    pub skill: String,
-    /// Direction as [`rows`] names it.
-    pub direction: String,
-    /// Success rate, 0..1.
-    pub success: f64,
-}
-
-/// Loads `--paper FILE`; every entry must name a row of the paper's table (run or not).
-pub fn load_reference(path: &Path, tc: &TableConfig) -> Result<Reference> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("read {}", path.display()))?;
-    let r: Reference =
-        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    let known = all_rows(tc);
-    for (i, e) in r.row.iter().enumerate() {
-        ensure!(
-            known.iter().any(|k| k.skill == e.skill && k.direction == e.direction),
-            "{}: row[{i}]: no row {:?} / {:?} (rows: {})",
-            path.display(),
-            e.skill,
-            e.direction,
-            known
-                .iter()
-                .map(|k| format!("{} / {}", k.skill, k.direction))
-                .collect::<Vec<_>>()
-                .join(", ")
-        );
-        ensure!(
-            (0.0..=1.0).contains(&e.success),
-            "{}: row[{i}].success must be in [0, 1]",
-            path.display()
-        );
-    }
-    Ok(r)
-}
-
-/// The report: the terminal table, and its JSON and CSV forms.
-#[derive(Debug, Serialize)]
-pub struct Report {
-    /// Robots per row.
-    pub robots: usize,
-    /// Seed.
-    pub seed: u64,
-    /// Harness settings.
-    pub table: TableConfig,
-    /// Columns: (name, sha256).
-    pub policies: Vec<(String, String)>,
-    /// Reference column name, if any.
-    pub reference: Option<String>,
-    /// Rows.
-    pub rows: Vec<ReportRow>,
-}
-
-/// One row of the report.
-#[derive(Debug, Serialize)]
-pub struct ReportRow {
-    /// Skill.
-    pub skill: String,
-    /// Command direction.
-    pub direction: String,
-    /// Terrain type.
-    pub terrain: String,
-    /// Per policy.
-    pub results: Vec<Summary>,
-    /// The reference number.
-    pub reference: Option<f64>,
-}
-
-/// Builds the report of a whole (merged) run.
-pub fn report(run: &TableRun, reference: Option<&Reference>) -> Report {
-    let rows = rows(&run.table)
-        .into_iter()
-        .zip(&run.cells)
-        .map(|(r, cells)| ReportRow {
-            reference: reference
-                .and_then(|f| {
-                    f.row.iter().find(|e| e.skill == r.skill && e.direction == r.direction)
-                })
-                .map(|e| e.success),
-            skill: r.skill.into(),
-            direction: r.direction.into(),
-            terrain: r.terrain,
-            results: cells.iter().map(|c| summarise(c)).collect(),
-        })
-        .collect();
-    Report {
-        robots: run.robots,
-        seed: run.seed,
-        table: run.table.clone(),
-        policies: run.policies.iter().cloned().zip(run.digests.iter().cloned()).collect(),
-        reference: reference.map(|r| r.name.clone()),
-        rows,
-    }
-}
-
-fn pct(x: f64) -> String {
-    format!("{:.1}%", 100.0 * x)
-}
-
-/// The table as the terminal shows it: success rates in the paper's layout, then the harder
-/// half and the mean progress per row.
-pub fn render(rep: &Report) -> String {
-    let mut cols: Vec<String> = rep.policies.iter().map(|p| p.0.clone()).collect();
-    if let Some(r) = &rep.reference {
-        cols.push(r.clone());
-    }
-    let w = cols.iter().map(|c| c.len()).max().unwrap_or(0).max(8);
-    let mut s = format!(
-        "Table I: success rate ({} robots per row over {} levels, difficulty 0 to 1; {} s limit; seed {})\n",
-        rep.robots, rep.table.levels, rep.table.time_limit_s, rep.seed
-    );
-    let head = |s: &mut String, title: &str| {
-        s.push_str(&format!("\n{title:<26}{:<17}", "command"));
-        for c in &cols {
-            s.push_str(&format!(" {c:>w$}"));
-        }
-        s.push('\n');
-    };
-    let mut blocks: Vec<(&str, fn(&Summary) -> String)> = vec![
-        ("success", |x| pct(x.success)),
-        ("harder half (success)", |x| pct(x.harder_half)),
-        ("mean progress", |x| format!("{:.2}", x.progress)),
-    ];
-    if rep.rows.iter().any(|r| r.results.iter().any(|x| x.collapse.is_some())) {
-        blocks.push(("collapse (std of z_c)", |x| {
-            x.collapse.map(|c| format!("{c:.3}")).unwrap_or_else(|| "-".into())
-        }));
-    }
-    for (bi, (title, f)) in blocks.iter().enumerate() {
-        head(&mut s, title);
-        for r in &rep.rows {
-            s.push_str(&format!("{:<26}{:<17}", r.skill, r.direction));
-            for x in &r.results {
-                s.push_str(&format!(" {:>w$}", f(x)));
-            }
-            if rep.reference.is_some() {
-                let v = if bi == 0 {
-                    r.reference.map(pct).unwrap_or_else(|| "-".into())
-                } else {
-                    "-".into()
-                };
-                s.push_str(&format!(" {v:>w$}"));
-            }
-            s.push('\n');
-        }
-    }
-    s
-}
-
-/// The CSV form: one line per (row, policy).
-pub fn csv(rep: &Report) -> String {
-    let mut s = String::from(
-        "skill,direction,terrain,policy,robots,success_rate,harder_half_success_rate,mean_progress,fell,timed_out,left_lane,collapse\n",
-    );
-    for r in &rep.rows {
-        for (x, (name, _)) in r.results.iter().zip(&rep.policies) {
-            let collapse = x.collapse.map(|c| format!("{c:.4}")).unwrap_or_default();
-            s.push_str(&format!(
-                "{},{},{},{},{},{:.4},{:.4},{:.4},{},{},{},{collapse}\n",
-                r.skill,
-                r.direction,
-                r.terrain,
-                name,
-                x.robots,
-                x.success,
-                x.harder_half,
-                x.progress,
-                x.fell,
-                x.timed_out,
-                x.left_lane
-            ));
-        }
-        if let (Some(name), Some(v)) = (&rep.reference, r.reference) {
-            s.push_str(&format!(
-                "{},{},{},{name},,{v:.4},,,,,,\n",
-                r.skill, r.direction, r.terrain
-            ));
-        }
-    }
-    s
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-    use gallop_actor::terrain::{Terrain, TerrainConfig};
+    use gallop_sim::terrain::{Terrain, TerrainConfig};
 
     fn tile(kind: &str) -> (Tile, TerrainConfig) {
         let tc = TerrainConfig {
@@ -887,7 +577,7 @@ mod tests {
         let cfg = GallopConfig::default();
         let row = &rows(&cfg.table)[2];
         let env_cfg = row_env(&cfg, row, 2, false);
-        let mut env = VecEnv::new(&gallop_actor::robot::RobotModel::lite3(), &cfg.sim, &env_cfg, 1);
+        let mut env = VecEnv::new(&gallop_sim::robot::RobotModel::lite3(), &cfg.sim, &env_cfg, 1);
         for r in 0..2 {
             env.set_level(r, 3);
             env.restart(r);
@@ -987,19 +677,4 @@ mod tests {
         assert_eq!(back, cell);
     }
 
-    #[test]
-    fn summaries_split_the_harder_half() {
-        let cell = |l: usize, s: u32| {
-            Some(Cell {
-                difficulty: l as f32 / 3.0,
-                robots: 10,
-                successes: s,
-                progress_sum: s as f64,
-                ..Default::default()
-            })
-        };
-        let sum = summarise(&[cell(0, 10), cell(1, 6), cell(2, 2), cell(3, 0)]);
-        assert_eq!(sum.robots, 40);
-        assert!((sum.success - 0.45).abs() < 1e-12 && (sum.harder_half - 0.1).abs() < 1e-12);
-    }
 }

@@ -7,12 +7,12 @@
 //! the same ONNX runtime as an actor, and prints every reward term per step and the tracking
 //! terms as fractions of their maximum.
 use anyhow::{Context, Result};
-use gallop_actor::env::VecEnv;
+use gallop_sim::env::VecEnv;
 use gallop_actor::record::{EnvRecorder, kinematics};
 use gallop_actor::rollout::Rollout;
 use gallop_deploy::policy::Policy;
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use crate::config::GallopConfig;
 
@@ -34,21 +34,40 @@ pub struct EvalResult {
     pub tracking_ang_vel: f64,
 }
 
-/// Runs `policy` (ONNX bytes) on `cfg`'s task with `envs` robots for `seconds` of sim time;
-/// with `record`, robot 0's run goes into that MCAP file.
+/// How a snapshot is evaluated: on how many robots, for how long, how it acts.
+#[derive(Debug, Clone)]
+pub struct EvalSpec {
+    /// Robots.
+    pub envs: usize,
+    /// Simulated seconds.
+    pub seconds: f32,
+    /// Sample actions from the policy's Gaussian (as the actors do) instead of its means.
+    pub stochastic: bool,
+    /// Seed of resets and commands.
+    pub seed: u64,
+    /// Record robot 0's run into this MCAP file.
+    pub record: Option<PathBuf>,
+}
+
+impl EvalSpec {
+    /// Mean actions, no recording: the evaluation every score (promotion, fidelity) uses.
+    pub fn mean_actions(envs: usize, seconds: f32, seed: u64) -> Self {
+        Self { envs, seconds, stochastic: false, seed, record: None }
+    }
+}
+
+/// Runs `policy` (ONNX bytes) on `cfg`'s task as `spec` says; `progress` hears the
+/// simulated seconds done and the tracking so far.
 pub fn evaluate(
     cfg: &GallopConfig,
     onnx: &[u8],
-    envs: usize,
-    seconds: f32,
-    stochastic: bool,
-    seed: u64,
-    record: Option<&Path>,
+    spec: &EvalSpec,
     mut progress: impl FnMut(f32, f64),
 ) -> Result<EvalResult> {
+    let EvalSpec { envs, seconds, stochastic, seed, ref record } = *spec;
     let mut env_cfg = cfg.env.clone();
     env_cfg.num_envs = envs;
-    let model = gallop_actor::stream::load_model(&cfg.sim)?;
+    let model = gallop_sim::robot::load_model(&cfg.sim.urdf)?;
     let env = VecEnv::new(&model, &cfg.sim, &env_cfg, seed);
     let policy = Policy::load(onnx, envs)?;
     let mut rollout = Rollout::new(env, "eval".into(), seed);
@@ -106,20 +125,12 @@ pub fn evaluate(
 }
 
 /// `gallop eval`: loads the config and snapshot, evaluates, prints.
-pub fn run(
-    config: Option<&Path>,
-    policy: &Path,
-    envs: usize,
-    seconds: f32,
-    stochastic: bool,
-    seed: u64,
-    record: Option<&Path>,
-) -> Result<()> {
-    let cfg = GallopConfig::load(config)?;
+pub fn run(cfg: &GallopConfig, policy: &Path, spec: &EvalSpec) -> Result<()> {
+    let EvalSpec { envs, seconds, stochastic, ref record, .. } = *spec;
     let onnx = std::fs::read(policy).with_context(|| format!("read {}", policy.display()))?;
     let mut bar =
         crate::progress::Progress::new("gallop eval", "simulated s", seconds.ceil() as u64, 0);
-    let r = evaluate(&cfg, &onnx, envs, seconds, stochastic, seed, record, |t, track| {
+    let r = evaluate(cfg, &onnx, spec, |t, track| {
         bar.update(t as u64, format!("| tracking {track:.2} of max"))
     })?;
     bar.finish();
@@ -148,118 +159,22 @@ pub fn run(
     Ok(())
 }
 
-/// `gallop eval --table` options (besides the policies, config and seed).
-#[derive(Debug, Default)]
-pub struct TableOptions {
-    /// Robots per row.
-    pub robots: usize,
-    /// Reference column file.
-    pub paper: Option<std::path::PathBuf>,
-    /// JSON output.
-    pub json: Option<std::path::PathBuf>,
-    /// CSV output.
-    pub csv: Option<std::path::PathBuf>,
-    /// PNG bar chart.
-    pub plot: Option<std::path::PathBuf>,
-    /// `K/N`.
-    pub shard: Option<String>,
-    /// Only these skills' rows (overrides `table.skills` when not empty).
-    pub skills: Vec<String>,
-    /// The shard file.
-    pub out: Option<std::path::PathBuf>,
-    /// Shard files to merge.
-    pub merge: Vec<std::path::PathBuf>,
-}
-
-fn parse_shard(s: &str) -> Result<(usize, usize)> {
-    let bad = || anyhow::anyhow!("--shard {s:?}: expected K/N, e.g. 0/4");
-    let (k, n) = s.split_once('/').ok_or_else(bad)?;
-    Ok((k.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?))
-}
-
-/// `gallop eval --table`: runs (or merges) the table, prints it, writes the files asked for.
-pub fn table(
-    config: Option<&Path>,
-    policies: &[std::path::PathBuf],
-    seed: u64,
-    opt: &TableOptions,
-) -> Result<()> {
-    use crate::table;
-    let mut cfg = GallopConfig::load(config)?;
-    if !opt.skills.is_empty() {
-        cfg.table.skills = opt.skills.clone();
-        cfg.table.validate().map_err(|e| anyhow::anyhow!("--skill: {e}"))?;
-    }
-    let started = std::time::Instant::now();
-    let run = if !opt.merge.is_empty() {
-        anyhow::ensure!(
-            policies.is_empty() && opt.shard.is_none(),
-            "--merge combines shard files: give no --policy or --shard with it"
-        );
-        let shards = opt
-            .merge
-            .iter()
-            .map(|p| -> Result<table::TableRun> {
-                let text =
-                    std::fs::read_to_string(p).with_context(|| format!("read {}", p.display()))?;
-                serde_json::from_str(&text)
-                    .with_context(|| format!("{}: not a table shard file", p.display()))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        table::merge(shards)?
-    } else {
-        anyhow::ensure!(!policies.is_empty(), "--table needs at least one --policy");
-        let shard = opt.shard.as_deref().map(parse_shard).transpose()?;
-        anyhow::ensure!(
-            shard.is_none() || opt.out.is_some(),
-            "--shard writes a shard file: give --out FILE"
-        );
-        let loaded = table::load_policies(policies)?;
-        let units = table::plan(&cfg.table, loaded.len(), opt.robots, shard).len();
-        let bar = std::sync::Mutex::new(crate::progress::Progress::new(
-            "gallop eval --table",
-            "units",
-            units as u64,
-            0,
-        ));
-        let run = table::run(&cfg, &loaded, opt.robots, seed, shard, |done, total| {
-            bar.lock()
-                .expect("bar")
-                .update(done as u64, format!("| {done}/{total} (policy, row, level) units"));
-        })?;
-        bar.into_inner().expect("bar").finish();
-        if let Some(out) = &opt.out {
-            gallop_proto::durable::write_atomic(out, serde_json::to_string(&run)?.as_bytes())
-                .with_context(|| format!("write {}", out.display()))?;
-            if shard.is_some() {
-                eprintln!(
-                    "gallop eval --table: shard {} written to {} in {:.0} s",
-                    opt.shard.as_deref().unwrap_or_default(),
-                    out.display(),
-                    started.elapsed().as_secs_f64()
-                );
-                return Ok(());
-            }
-        }
-        run
-    };
-    let reference =
-        opt.paper.as_deref().map(|p| table::load_reference(p, &run.table)).transpose()?;
-    let rep = table::report(&run, reference.as_ref());
-    print!("{}", table::render(&rep));
-    println!("({:.0} s)", started.elapsed().as_secs_f64());
-    if let Some(p) = &opt.json {
-        gallop_proto::durable::write_atomic(p, serde_json::to_string_pretty(&rep)?.as_bytes())
-            .with_context(|| format!("write {}", p.display()))?;
-    }
-    if let Some(p) = &opt.csv {
-        gallop_proto::durable::write_atomic(p, table::csv(&rep).as_bytes())
-            .with_context(|| format!("write {}", p.display()))?;
-    }
-    if let Some(p) = &opt.plot {
-        crate::chart::bar_chart(p, &rep).with_context(|| format!("write {}", p.display()))?;
-    }
-    Ok(())
+/// `gallop import-policy` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ImportArgs {
+    /// The ONNX to import.
+    pub onnx: PathBuf,
+    /// The snapshot to write.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Config with the robot contract the policy was trained with (default pose, action
+    /// scales, PD gains, rates).
+    #[command(flatten)]
+    pub config: crate::config::ConfigArgs,
+    /// The action std the snapshot declares (the ONNX has none; only sampled
+    /// evaluation uses it).
+    #[arg(long, default_value_t = 0.1)]
+    pub std: f32,
 }
 
 /// `gallop import-policy`: a policy exported elsewhere (one observation input of its last k
@@ -268,15 +183,16 @@ pub fn table(
 /// robot contract of `config` (default pose, action scales, PD gains, rates: those it was
 /// trained with) in its manifest and `std` as its declared action std. `gallop eval` and
 /// `gallop bench fidelity --policy` then run it; the rollout feeds it its newest k frames.
-pub fn import(config: Option<&Path>, onnx: &Path, out: &Path, std: f32) -> Result<()> {
-    let cfg = GallopConfig::load(config)?;
+pub fn import(args: &ImportArgs) -> Result<()> {
+    let ImportArgs { ref onnx, ref out, std, .. } = *args;
+    let cfg = args.config.load()?;
     anyhow::ensure!(
-        cfg.learner.network != "psnet",
+        cfg.learner.network != gallop_learner::config::Network::Psnet,
         "import-policy takes a proprioceptive policy: the config's learner.network is psnet"
     );
     anyhow::ensure!(std > 0.0 && std.is_finite(), "--std {std}: must be positive");
     let foreign = std::fs::read(onnx).with_context(|| format!("read {}", onnx.display()))?;
-    let manifest = crate::single_node::robot_manifest(&cfg)?;
+    let manifest = crate::wiring::robot_manifest(&cfg)?;
     let bytes = gallop_learner::export::adopt_onnx(&foreign, manifest, std.ln())
         .map_err(|e| anyhow::anyhow!("{}: {e}", onnx.display()))?;
     let policy = Policy::load(&bytes, 1)

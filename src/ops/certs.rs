@@ -104,3 +104,116 @@ pub fn keygen(out: &Path, name: &str) -> Result<Vec<PathBuf>> {
     let public = write_file(&out.join(format!("{name}.pub")), &format!("{public}\n"), false)?;
     Ok(vec![key, public])
 }
+
+/// The files `configs/cluster/secure.toml` reads, relative to the cluster's secrets folder.
+pub fn cluster_files() -> Vec<PathBuf> {
+    let mut files: Vec<PathBuf> =
+        ["ca.pem", "broker.pem", "broker.key", "signing.key", "signing.pub"].map(PathBuf::from).into();
+    files.extend(Role::ALL.iter().map(|r| Path::new("tokens").join(format!("{}.token", r.name()))));
+    files
+}
+
+/// What `gallop cluster-secrets` found or did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ClusterSecrets {
+    /// Every file was there already (a given folder, or a restart).
+    Present,
+    /// This cluster's own folder was empty (or cut short on a first start): fresh ones were
+    /// made.
+    Made,
+}
+
+/// A cluster's credentials in `dir` before its services start (compose's `secrets` service).
+/// `given`: the host folder the operator named (`GALLOP_SECRETS`), empty when `dir` is the
+/// cluster's own volume. A given folder is only checked: a missing file is an error that
+/// says how to make them. The cluster's own folder gets fresh random ones (a CA and the
+/// broker's certificate for `broker`, one token per role, the signing key pair) unless it
+/// holds the whole set: never fixed or checked-in credentials.
+pub fn cluster_secrets(dir: &Path, given: &str) -> Result<ClusterSecrets> {
+    let missing: Vec<String> = cluster_files()
+        .into_iter()
+        .filter(|f| !dir.join(f).is_file())
+        .map(|f| f.display().to_string())
+        .collect();
+    if missing.is_empty() {
+        return Ok(ClusterSecrets::Present);
+    }
+    if !given.is_empty() {
+        anyhow::bail!(
+            "GALLOP_SECRETS={given}: missing {}; make test credentials with `gallop certs --out \
+             {given} && gallop keygen --out {given} && chmod -R a+rX {given}` (the containers \
+             run as uid 10001), or leave GALLOP_SECRETS unset and the cluster makes its own on \
+             its first start",
+            missing.join(", ")
+        );
+    }
+    // Nothing has used an incomplete set (no service starts before this one succeeds), so a
+    // first start that was cut short is simply made again, whole.
+    write(dir, &["broker".to_string()])?;
+    keygen(dir, "signing")?;
+    Ok(ClusterSecrets::Made)
+}
+
+/// `gallop cluster-secrets --dir DIR --given HOST_DIR`: checks or makes them, and says where
+/// the admin token is.
+pub fn cluster_secrets_command(dir: &Path, given: &str) -> Result<()> {
+    let state = cluster_secrets(dir, given)?;
+    let whose = if given.is_empty() {
+        "this cluster's own (the `secrets` volume, read only by its containers)".to_string()
+    } else {
+        format!("{given} (GALLOP_SECRETS)")
+    };
+    match state {
+        ClusterSecrets::Made => eprintln!("gallop cluster-secrets: made fresh credentials, {whose}"),
+        ClusterSecrets::Present => eprintln!("gallop cluster-secrets: using the credentials in {whose}"),
+    }
+    if given.is_empty() {
+        eprintln!(
+            "gallop cluster-secrets: for host-side commands (gallop policies, promote, deploy), copy \
+             the admin token and the CA out: docker cp \"$(docker-compose ps -q broker)\":{}/tokens/admin.token . \
+             && docker cp \"$(docker-compose ps -q broker)\":{}/ca.pem .",
+            dir.display(),
+            dir.display()
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_cluster_makes_its_own_secrets_once_and_a_given_folder_is_only_checked() {
+        let dir = tempfile::tempdir().unwrap();
+        let own = dir.path().join("own");
+        assert_eq!(cluster_secrets(&own, "").unwrap(), ClusterSecrets::Made);
+        for f in cluster_files() {
+            assert!(own.join(&f).is_file(), "{} not made", f.display());
+        }
+        // A restart keeps them.
+        let ca = std::fs::read(own.join("ca.pem")).unwrap();
+        assert_eq!(cluster_secrets(&own, "").unwrap(), ClusterSecrets::Present);
+        assert_eq!(std::fs::read(own.join("ca.pem")).unwrap(), ca);
+        // Two clusters never share credentials.
+        let other = dir.path().join("other");
+        cluster_secrets(&other, "").unwrap();
+        assert_ne!(std::fs::read(other.join("ca.pem")).unwrap(), ca);
+        // A first start cut short is made again, whole.
+        std::fs::remove_file(own.join("tokens/admin.token")).unwrap();
+        assert_eq!(cluster_secrets(&own, "").unwrap(), ClusterSecrets::Made);
+        assert!(own.join("tokens/admin.token").is_file());
+        // A given folder missing a file: an error naming it and the commands to run; nothing
+        // is written there.
+        std::fs::remove_file(own.join("signing.key")).unwrap();
+        let e = cluster_secrets(&own, "/srv/secrets").unwrap_err().to_string();
+        assert!(e.contains("signing.key") && e.contains("gallop keygen"), "{e}");
+        assert!(!own.join("signing.key").exists());
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = std::fs::metadata(other.join("broker.key")).unwrap().permissions().mode();
+            assert_eq!(mode & 0o077, 0, "a secret readable by others: {mode:o}");
+        }
+    }
+}

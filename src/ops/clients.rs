@@ -10,9 +10,11 @@
 //!
 //! Each dials as the `admin` role of the config's `[security]` (its token, its TLS files);
 //! `health` needs no token.
+use crate::config::ConfigArgs;
 use anyhow::{Context, Result, bail};
 use gallop_proto::MAX_MESSAGE_BYTES;
 use gallop_proto::client::{Broker, Channel};
+use gallop_proto::security::Role;
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
 use gallop_proto::pb::{
@@ -28,6 +30,48 @@ pub(crate) async fn connect(broker: &Broker, timeout: Duration) -> Result<Channe
     let ep = broker.endpoint()?.connect_timeout(timeout).timeout(timeout);
     let ch = ep.connect().await.with_context(|| format!("{}: cannot connect", broker.url))?;
     Ok(broker.wrap(ch))
+}
+
+/// How an operator command dials: `--broker URL` with the config's admin token and TLS.
+#[derive(Debug, Clone, clap::Args)]
+pub struct AdminArgs {
+    /// Broker URL.
+    #[arg(long)]
+    pub broker: String,
+    #[command(flatten)]
+    pub config: ConfigArgs,
+}
+
+impl AdminArgs {
+    /// The broker, dialled as `admin`.
+    pub fn dial(&self) -> Result<Broker> {
+        Ok(self.config.load()?.security.broker(&self.broker, Role::Admin)?)
+    }
+}
+
+/// `gallop health` flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct HealthArgs {
+    /// Server URL, e.g. http://127.0.0.1:50051.
+    pub url: String,
+    /// Service to check ("" is the whole server), e.g. gallop.v1.Trajectories.
+    #[arg(long, default_value = "")]
+    pub service: String,
+    /// Seconds before giving up.
+    #[arg(long, default_value_t = 3.0)]
+    pub timeout_s: f64,
+    #[command(flatten)]
+    pub config: ConfigArgs,
+}
+
+impl HealthArgs {
+    /// Checks the server; health is open, so it dials with the TLS settings and no token.
+    pub async fn run(&self) -> Result<()> {
+        let mut security = self.config.load()?.security;
+        security.tokens = Default::default();
+        let timeout = Duration::from_secs_f64(self.timeout_s);
+        health(&security.broker(&self.url, Role::Admin)?, &self.service, timeout).await
+    }
 }
 
 /// grpc.health.v1 `Check` of `service` ("" = the whole server): Ok only on SERVING.

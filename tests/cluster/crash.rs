@@ -8,7 +8,7 @@
 //! uninterrupted one from the same state is `learner/tests/resume.rs`.)
 //!
 //! `GALLOP_CRASH_ROUNDS` sets the number of kills (default 30).
-mod common;
+use crate::common;
 
 use gallop_learner::rng::SplitMix64;
 use std::path::Path;

@@ -6,7 +6,7 @@
 //!
 //! `GALLOP_LOAD_SECONDS` sets how long the load runs (default 20; the closing notes quote
 //! longer runs).
-mod common;
+use crate::common;
 
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
 use gallop_proto::pb::{PolicySnapshot, PullRequest, StatsRequest, TrajectoryChunk};
@@ -83,7 +83,7 @@ fn sixty_four_streams_stay_inside_the_memory_bound_and_the_lag_cap() {
         learner.publish(PolicySnapshot { onnx: b"v1".to_vec(), iteration: 1, ..Default::default() }).await.unwrap();
         let version = Arc::new(AtomicU64::new(1));
         let done = Arc::new(AtomicBool::new(false));
-        let template = gallop::fuzz::zero_chunk(4, 16);
+        let template = gallop_broker::ingest::zero_chunk(4, 16);
         let chunk_bytes = prost::Message::encoded_len(&template) as f64;
 
         // 64 actors, each on its own connection, sending as fast as the broker takes them,
@@ -109,10 +109,10 @@ fn sixty_four_streams_stay_inside_the_memory_bound_and_the_lag_cap() {
 
         // Hostile actors: one chunk over max_message_bytes, one with a NaN reward.
         let mut hostile = client(&url).await;
-        let mut big = gallop::fuzz::zero_chunk(64, 16);
+        let mut big = gallop_broker::ingest::zero_chunk(64, 16);
         big.actor_id = "hostile".into();
         let oversized = hostile.ingest(futures::stream::iter(vec![big])).await.unwrap_err();
-        let mut bad = gallop::fuzz::zero_chunk(4, 16);
+        let mut bad = gallop_broker::ingest::zero_chunk(4, 16);
         bad.actor_id = "hostile".into();
         bad.rewards = Some(gallop_proto::codec::f32_tensor(&[f32::NAN; 64], &[4, 16]));
         let malformed = hostile.ingest(futures::stream::iter(vec![bad])).await.unwrap_err();

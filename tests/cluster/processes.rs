@@ -1,7 +1,6 @@
 //! Broker, learner and two actors as separate OS processes: training goes on when one actor
 //! is killed mid-stream.
-mod common;
-use common::{gallop, metrics, tiny_config};
+use crate::common::{gallop, metrics, tiny_config};
 use std::io::{BufRead, BufReader};
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};

@@ -3,9 +3,9 @@
 //! clients that do not trust the broker's CA (and, with mutual TLS, clients without a
 //! certificate), and the deploy agent's intake refuses unsigned, wrongly signed and
 //! tampered snapshots while keeping the one it has.
-mod common;
+use crate::common;
 
-use common::{gallop, standing_onnx};
+use crate::common::{gallop, standing_onnx};
 use gallop_proto::client::Broker;
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;

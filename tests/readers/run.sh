@@ -24,7 +24,7 @@ trap 'kill "${pids[@]}" 2>/dev/null; wait 2>/dev/null; rm -rf "$work"' EXIT
 # --- MCAP (Foxglove) ---
 # The cargo tests built this test already (same profile): this only runs it again, keeping
 # its files.
-GALLOP_RECORD_FIXTURE="$work/mcap" cargo test --release --quiet --manifest-path "$root/Cargo.toml" --test record -- --exact episode_decodes_and_matches_the_simulation >/dev/null
+GALLOP_RECORD_FIXTURE="$work/mcap" cargo test --release --quiet --manifest-path "$root/Cargo.toml" --test runs -- --exact record::episode_decodes_and_matches_the_simulation >/dev/null
 "$venv/bin/python" "$root/tests/readers/mcap_check.py" "$work/mcap"
 
 free_port() { python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])'; }

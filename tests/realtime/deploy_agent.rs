@@ -2,8 +2,8 @@
 //! stand height, a standing policy holds it, and the safety rules latch damping in the tick
 //! that sees the fault.
 use burn::module::Param;
-use gallop_actor::robot::RobotModel;
-use gallop_actor::sim::{SimConfig, World};
+use gallop_sim::robot::RobotModel;
+use gallop_sim::sim::{SimConfig, World};
 use gallop_actor::sim_robot::{self, SimRobotConfig};
 use gallop_deploy::agent::{self, AgentConfig, Controller, Phase};
 use gallop_deploy::policy::Policy;
@@ -16,7 +16,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-mod common;
+use crate::common;
 
 /// A standing policy: its last layer is zero, so every action is 0 (the default pose).
 fn standing_policy() -> Policy {
@@ -74,7 +74,7 @@ impl Rig {
         };
         if let Some((port, resolution)) = depth {
             rcfg.depth_to = Some(format!("127.0.0.1:{port}"));
-            rcfg.depth = gallop_actor::sensors::DepthConfig { resolution, ..Default::default() };
+            rcfg.depth = gallop_sim::sensors::DepthConfig { resolution, ..Default::default() };
         }
         let stop = Arc::new(AtomicBool::new(false));
         let status = sim_robot::new_status();

@@ -1,7 +1,6 @@
 //! Every ablation preset trains through the single-node loop (at test sizes: each preset is
 //! extended by a small override, so what runs is the preset's own network and loss choice).
-mod common;
-use common::{gallop, metrics};
+use crate::common::{gallop, metrics};
 use std::path::Path;
 
 const SMALL: &str = r#"

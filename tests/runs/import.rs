@@ -1,7 +1,6 @@
 //! `gallop import-policy`: a policy exported by another trainer (one frame of observation,
 //! batch 1, no manifest) becomes a snapshot that `gallop eval` runs on the robots.
-mod common;
-use common::{gallop, tiny_config};
+use crate::common::{gallop, tiny_config};
 
 #[test]
 fn a_foreign_policy_imports_and_evaluates() {

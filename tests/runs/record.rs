@@ -9,11 +9,11 @@
 use foxglove::schemas::{
     CameraCalibration, FrameTransforms, JointStates, Log, RawImage, SceneUpdate,
 };
-use gallop_actor::env::{EnvConfig, VecEnv};
+use gallop_sim::env::{EnvConfig, VecEnv};
 use gallop_actor::record::{EnvRecorder, kinematics};
-use gallop_actor::robot::RobotModel;
+use gallop_sim::robot::RobotModel;
 use gallop_actor::rollout::Rollout;
-use gallop_actor::sim::SimConfig;
+use gallop_sim::sim::SimConfig;
 use gallop_deploy::policy::Policy;
 use gallop_learner::config::LearnerConfig;
 use gallop_learner::export::{export_onnx, test_manifest};
@@ -22,7 +22,7 @@ use gallop_record::pb;
 use prost::Message;
 use std::collections::{BTreeMap, BTreeSet};
 
-mod common;
+use crate::common;
 
 fn policy(n: usize) -> Policy {
     let ppo = Ppo::new(
@@ -205,7 +205,7 @@ fn episode_decodes_and_matches_the_simulation() {
             "gallop.record.Reward" => {
                 let r = pb::Reward::decode(data).unwrap();
                 let sum: f32 = r.terms.iter().map(|t| t.value).sum();
-                assert_eq!(r.terms.len(), gallop_actor::reward::TERM_NAMES.len());
+                assert_eq!(r.terms.len(), gallop_sim::reward::TERM_NAMES.len());
                 assert!(
                     (sum.max(0.0) - r.total).abs() < 1e-4 || (sum - r.total).abs() < 1e-4,
                     "total {} vs terms {sum}",
@@ -229,7 +229,7 @@ fn episode_decodes_and_matches_the_simulation() {
     ]
     .map(String::from)
     .into();
-    want.extend(gallop_actor::sensors::CUBE_FACES.map(|f| format!("/cube_map/{f}")));
+    want.extend(gallop_sim::sensors::CUBE_FACES.map(|f| format!("/cube_map/{f}")));
     assert_eq!(per_topic.keys().cloned().collect::<BTreeSet<_>>(), want, "{per_topic:?}");
     // 10 Hz camera under a 50 Hz policy: a depth image about every fifth step (fewer after
     // each reset, while the first frame is in flight: 0.1 s latency).
@@ -255,7 +255,7 @@ fn episode_decodes_and_matches_the_simulation() {
         assert_eq!(p, pe, "base at {t} s");
     }
     e.topics = want.into_iter().collect();
-    e.reward_terms = gallop_actor::reward::TERM_NAMES.len();
+    e.reward_terms = gallop_sim::reward::TERM_NAMES.len();
     std::fs::write(out.join("expected.json"), serde_json::to_vec(&e).unwrap()).unwrap();
 }
 

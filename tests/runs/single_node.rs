@@ -1,7 +1,7 @@
 //! `gallop train` end to end: a short single-node run learns, writes its run folder, and
 //! `--resume` continues the iteration count.
-mod common;
-use common::{gallop, metrics, tiny_config};
+use crate::common;
+use crate::common::{gallop, metrics, tiny_config};
 
 #[test]
 fn short_run_learns_then_resumes() {

@@ -3,8 +3,8 @@
 //! shards merge into the unsharded table, one skill's rows alone score as in the whole
 //! table, and the JSON, CSV, PNG and reference column are
 //! written.
-mod common;
-use common::gallop;
+use crate::common;
+use crate::common::gallop;
 use gallop_learner::config::LearnerConfig;
 use gallop_learner::export::{export_onnx, test_manifest};
 use gallop_learner::ppo::{Ppo, default_device};

@@ -1,7 +1,6 @@
 //! The curriculum terrain, domain randomisation and every sensor through the single-node loop
 //! (its own test binary, so it does not share the CPU with the learning test).
-mod common;
-use common::{gallop, metrics};
+use crate::common::{gallop, metrics};
 
 #[test]
 fn terrain_curriculum_runs_through_the_loop() {

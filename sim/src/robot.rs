@@ -238,6 +238,17 @@ impl RobotModel {
     }
 }
 
+/// The robot `sim.urdf` names: that URDF file, or the embedded Lite3 when it is empty.
+pub fn load_model(urdf: &str) -> Result<RobotModel, RobotError> {
+    if urdf.is_empty() {
+        Ok(RobotModel::lite3())
+    } else {
+        let text = std::fs::read_to_string(urdf)
+            .map_err(|e| RobotError::Invalid { what: format!("{urdf}: {e}") })?;
+        RobotModel::from_urdf(&text)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,9 +1,9 @@
 //! The observation builder: robot state -> o_t -> the 10-frame policy input.
 //!
 //! Training (the actor) and deployment (the agent) call exactly this code. A frame is
-//! `[ω_b·s_ω, g_b, cmd·s_c, (q - q0)·s_q, q̇·s_q̇, a_{t-1}]` (see `gallop_proto::obs_spec`);
+//! `[ω_b·s_ω, g_b, cmd·s_c, (q - q0)·s_q, q̇·s_q̇, a_{t-1}]` (see [`crate::obs_spec`]);
 //! the policy input is the last `HISTORY_LEN` frames, oldest first.
-use gallop_proto::obs_spec::{FRAME_DIM, HISTORY_LEN, NUM_JOINTS, ObsScales, POLICY_OBS_DIM};
+use crate::obs_spec::{FRAME_DIM, HISTORY_LEN, NUM_JOINTS, ObsScales, POLICY_OBS_DIM};
 
 /// What the observation needs from the robot (simulated or real), in SI units.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
@@ -95,7 +95,7 @@ pub fn gravity_in_body(q: [f32; 4]) -> [f32; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use gallop_proto::obs_spec::DEFAULT_SCALES;
+    use crate::obs_spec::DEFAULT_SCALES;
 
     #[test]
     fn frame_layout_and_history_order() {

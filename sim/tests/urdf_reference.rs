@@ -2,7 +2,7 @@
 //! (deep_robotics_model) kept in `../shared/reference`: total mass, every joint's origin,
 //! axis and limits. Where the reference is not on this machine the check says so and
 //! falls back to the numbers of FACTS.md written out here.
-use gallop_actor::robot::RobotModel;
+use gallop_sim::robot::RobotModel;
 use std::path::Path;
 
 fn reference() -> Option<RobotModel> {

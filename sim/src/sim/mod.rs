@@ -13,16 +13,42 @@ use rapier3d::math::{Pose, Rotation, Vector};
 use rapier3d::prelude::*;
 use serde::{Deserialize, Serialize};
 
+/// `sim.drive`: how joint targets become torques.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Drive {
+    /// τ = kp (q* - q) - kd q̇ every physics step, clamped to the effort limit, applied to
+    /// both bodies of the joint (the real robot's drive law).
+    Pd,
+    /// rapier's force-based joint motors (implicit).
+    Motor,
+}
+
+impl Drive {
+    /// The config's spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Drive::Pd => "pd",
+            Drive::Motor => "motor",
+        }
+    }
+}
+
+impl std::fmt::Display for Drive {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
 /// `[sim]`: physics settings.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields, default)]
 pub struct SimConfig {
     /// Physics step in seconds, and so the PD's rate. Default 0.0025 (400 Hz). The Lite3's
     /// drive closes its loop at 20 kHz; at 200 Hz (0.005, legged_gym's and the Lite3
-    /// trainer's rate) kd·dt/I of the knee is about 2, the explicit PD's stability limit:
-    /// the joint torques of `gallop bench fidelity`'s scripted trajectories strayed 1.2-17x
-    /// further from MuJoCo's at 1 kHz than at 400 Hz (with 4 iterations at 200 Hz), and the
-    /// flat preset needed more samples to walk (README, sim fidelity).
+    /// trainer's rate) kd·dt/I of the knee is about 2, the explicit PD's stability limit, so
+    /// the torques stray from a stiff reference and the flat preset needs more samples to
+    /// walk (docs/sim-fidelity.md; the numbers are in docs/results/log.md).
     pub dt: f32,
     /// Physics steps per policy step. Default 8 (50 Hz policy at the default dt).
     pub decimation: u32,
@@ -31,9 +57,8 @@ pub struct SimConfig {
     /// Joint damping kd (N m s / rad). Default 1.
     pub kd: f32,
     /// Solver iterations per physics step (rapier's TGS substeps). Default 1, with 2 PGS
-    /// sweeps each (`pgs_iterations`). At the default 400 Hz that is enough: the official
-    /// Lite3 policy fell in none of 100 episodes (none at 2 x 1 either). At 200 Hz it is not:
-    /// there it fell in 24 of 115 at 2 iterations and 2 of 101 at 4 (README, sim fidelity).
+    /// sweeps each (`pgs_iterations`). At the default 400 Hz that is enough for the official
+    /// Lite3 policy to walk without falls; at 200 Hz it is not (docs/sim-fidelity.md).
     pub solver_iterations: usize,
     /// Ground friction coefficient. Default 1.0.
     pub friction: f32,
@@ -43,33 +68,30 @@ pub struct SimConfig {
     pub urdf: String,
     /// Collide URDF cylinders as capsules of the same radius and overall length (legged_gym's
     /// `replace_cylinder_with_capsule`): a capsule's contact with the ground is a segment test
-    /// instead of a polygonal cylinder face; with 2 solver iterations 1.23x the env-steps/s
-    /// on flat ground (`gallop bench sim`). Default true.
+    /// instead of a polygonal cylinder face, and faster (`gallop bench sim`). Default true.
     pub cylinders_as_capsules: bool,
     /// Continuous collision detection for fast bodies. Default false: MuJoCo and legged_gym's
     /// PhysX run without it, a foot at 5 m/s moves 2.5 cm per 5 ms step (about its own
-    /// diameter), and turning it off is 1.2x the env-steps/s on flat ground (`gallop bench sim`).
+    /// diameter), and it costs speed (`gallop bench sim`).
     pub ccd: bool,
     /// Joint drive: "pd" computes τ = kp (q* - q) - kd q̇ every physics step, clamped to the
     /// effort limit, and applies it to both bodies (the drive law of the real robot);
     /// "motor" uses rapier's force-based joint motors. Default "pd" (the motors' static
     /// stiffness at kp 30 let the hind legs fold under the robot's weight).
-    pub drive: String,
+    pub drive: Drive,
     /// Contact prediction distance (m): rapier creates contact points for shapes closer than
     /// this, before they touch. Default 0.005: 5 ms (two default steps) of a foot landing at 1 m/s.
-    /// legged_gym's PhysX contact offset is 0.01 and MuJoCo's default margin 0. Against
-    /// 0.005, 0.01 gave 0.97x the env-steps/s and rapier's defaults (0.02, recycling on)
-    /// 0.92x (`gallop bench sim`).
+    /// legged_gym's PhysX contact offset is 0.01 and MuJoCo's default margin 0; larger
+    /// distances (and rapier's default 0.02) are slower (`gallop bench sim`).
     pub prediction_distance: f32,
     /// rapier's contact recycling: keep a pair's contacts while its relative pose has
     /// barely moved. Default false: on walking robots the check costs more than it saves
-    /// (1.03x the env-steps/s without it, `gallop bench sim`).
+    /// (`gallop bench sim`).
     pub contact_recycling: bool,
     /// rapier's PGS sweeps inside each solver iteration (`num_internal_pgs_iterations`).
-    /// Default 2 (with 1 iteration; the default until 2026-12-22 was 2 iterations x 1). At
-    /// 400 Hz, 1 iteration x 2 sweeps runs ~1.2-1.3x the env-steps/s of 2 x 1 with the same
-    /// fidelity (`gallop bench fidelity`), and over five seeds the flat preset walked after as
-    /// many samples (median 1.70 M against 1.71 M, README, sim fidelity).
+    /// Default 2 (with 1 iteration). At 400 Hz, 1 iteration x 2 sweeps is faster than
+    /// 2 x 1 with the same fidelity (`gallop bench fidelity`), and the flat preset walks after
+    /// as many samples (docs/sim-fidelity.md, docs/results/log.md).
     pub pgs_iterations: usize,
     /// Natural frequency (Hz) of the contacts against fixed bodies (the ground and terrain):
     /// how fast the solver pushes a penetrating foot out. rapier's default 60.
@@ -96,7 +118,7 @@ impl Default for SimConfig {
             urdf: String::new(),
             cylinders_as_capsules: true,
             ccd: false,
-            drive: "pd".into(),
+            drive: Drive::Pd,
             prediction_distance: 0.005,
             contact_recycling: false,
             pgs_iterations: 2,
@@ -159,14 +181,14 @@ pub struct World {
     /// Settings.
     pub cfg: SimConfig,
     /// Per robot: PD targets, kp, kd and torque scale (for the "pd" drive).
-    targets: Vec<Drive>,
+    targets: Vec<PdTargets>,
     /// The torso's nominal mass properties (payload randomisation starts from these).
     torso_mprops: MassProperties,
 }
 
 /// One robot's joint command: τ = kp (q* - q) + kd (q̇* - q̇) + τ_ff, clamped.
 #[derive(Debug, Clone, Copy)]
-struct Drive {
+struct PdTargets {
     q_des: [f32; NUM_JOINTS],
     dq_des: [f32; NUM_JOINTS],
     tau_ff: [f32; NUM_JOINTS],
@@ -279,7 +301,7 @@ impl World {
                 Vector::new((r % side) as f32 * cfg.spacing, (r / side) as f32 * cfg.spacing, 0.0);
             robots.push(Self::add_robot(&mut physics, model, &actuated, &joints, origin, cfg));
         }
-        let drive = Drive {
+        let drive = PdTargets {
             q_des: [0.0; NUM_JOINTS],
             dq_des: [0.0; NUM_JOINTS],
             tau_ff: [0.0; NUM_JOINTS],
@@ -367,7 +389,7 @@ impl World {
                 .local_anchor2(Vector::ZERO)
                 .limits([spec.lower, spec.upper])
                 .contacts_enabled(false);
-            if cfg.drive == "motor" {
+            if cfg.drive == Drive::Motor {
                 joint = joint
                     .motor_model(MotorModel::ForceBased)
                     .motor_position(0.0, cfg.kp, cfg.kd)
@@ -410,8 +432,8 @@ impl World {
         strength: f32,
     ) {
         self.targets[r] =
-            Drive { q_des: *q_des, dq_des: *dq_des, tau_ff: *tau_ff, kp: *kp, kd: *kd, strength };
-        if self.cfg.drive != "motor" {
+            PdTargets { q_des: *q_des, dq_des: *dq_des, tau_ff: *tau_ff, kp: *kp, kd: *kd, strength };
+        if self.cfg.drive != Drive::Motor {
             return;
         }
         for j in 0..NUM_JOINTS {
@@ -425,7 +447,7 @@ impl World {
 
     /// One physics step (with the "pd" drive: joint torques from the current state first).
     pub fn step_physics(&mut self) {
-        if self.cfg.drive != "motor" {
+        if self.cfg.drive != Drive::Motor {
             for r in 0..self.robots.len() {
                 self.apply_pd(r);
             }
@@ -665,220 +687,4 @@ fn atan2_half_plane(y: f32, x: f32) -> f32 {
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// The Lite3's default joint pose, every leg at (HipX 0, HipY -0.65, Knee 1.3).
-    const STAND: [f32; NUM_JOINTS] =
-        [0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3, 0.0, -0.65, 1.3];
-
-    #[test]
-    fn atan2_half_plane_matches_libm() {
-        let mut worst = 0.0f32;
-        for i in 0..=2000 {
-            // The unit half circle (what a joint's half-angle quaternion gives), then far-off radii.
-            let a = -std::f32::consts::FRAC_PI_2 + std::f32::consts::PI * i as f32 / 2000.0;
-            for r in [1.0f32, 1e-6, 3.0e4] {
-                let (y, x) = (r * a.sin(), (r * a.cos()).max(0.0));
-                worst = worst.max((atan2_half_plane(y, x) - y.atan2(x)).abs());
-            }
-        }
-        assert!(worst < 2e-7, "max error {worst}");
-        assert_eq!(atan2_half_plane(0.0, 0.0), 0.0);
-        assert_eq!(atan2_half_plane(-1.0, 0.0), -std::f32::consts::FRAC_PI_2);
-        assert_eq!(atan2_half_plane(2.0, 0.0), std::f32::consts::FRAC_PI_2);
-        assert!(atan2_half_plane(f32::NAN, 1.0).is_nan());
-    }
-
-    #[test]
-    fn the_solver_keys_reach_rapier() {
-        let cfg = SimConfig {
-            solver_iterations: 3,
-            pgs_iterations: 3,
-            ground_contact_hz: 90.0,
-            stabilization_iterations: 0,
-            warmstart_joints: true,
-            ..SimConfig::default()
-        };
-        let p = &World::new(&RobotModel::lite3(), 1, &cfg).physics.integration_parameters;
-        assert_eq!(
-            (
-                p.num_solver_iterations,
-                p.num_internal_pgs_iterations,
-                p.num_internal_stabilization_iterations
-            ),
-            (3, 3, 0)
-        );
-        assert_eq!(p.static_contact_softness.natural_frequency, 90.0);
-        assert!(p.warmstart_joints);
-        // The defaults are rapier's own for what the presets do not set.
-        let d = rapier3d::dynamics::IntegrationParameters::default();
-        let p = &World::new(&RobotModel::lite3(), 1, &SimConfig::default())
-            .physics
-            .integration_parameters;
-        assert_eq!(
-            p.static_contact_softness.natural_frequency,
-            d.static_contact_softness.natural_frequency
-        );
-        assert_eq!(
-            (p.num_internal_stabilization_iterations, p.warmstart_joints),
-            (d.num_internal_stabilization_iterations, d.warmstart_joints)
-        );
-    }
-
-    #[test]
-    fn a_push_adds_its_velocity_to_the_whole_robot() {
-        let model = RobotModel::lite3();
-        let mut w = World::new(&model, 1, &SimConfig::default());
-        w.teleport(
-            0,
-            Vector::new(0.0, 0.0, 1.0),
-            Rotation::IDENTITY,
-            &STAND,
-            Vector::new(0.2, 0.0, 0.0),
-            Vector::ZERO,
-        );
-        let momentum = |w: &World| {
-            w.robots[0]
-                .bodies
-                .iter()
-                .map(|&b| w.physics.bodies[b].linvel() * w.physics.bodies[b].mass())
-                .fold(Vector::ZERO, |a, b| a + b)
-        };
-        let mass: f32 = w.robots[0].bodies.iter().map(|&b| w.physics.bodies[b].mass()).sum();
-        let before = momentum(&w);
-        w.push(0, Vector::new(0.0, 0.8, 0.0));
-        let gained = momentum(&w) - before;
-        // The robot's momentum grows by its whole mass times the push (a torso-only push gave
-        // 5.6 of the 11.9 kg), and its base moves at the pushed velocity.
-        assert!((gained.y - 0.8 * mass).abs() < 1e-3, "gained {gained:?}, mass {mass}");
-        assert!(gained.x.abs() < 1e-4 && gained.z.abs() < 1e-4);
-        let v = w.state(0).linvel;
-        assert!((v.x - 0.2).abs() < 1e-5 && (v.y - 0.8).abs() < 1e-5, "{v:?}");
-        // Joint rates unchanged: the push moves the robot, not its legs against each other.
-        assert!(w.state(0).dq.iter().all(|d| d.abs() < 1e-4));
-    }
-
-    #[test]
-    fn standing_robot_holds_pose_and_reads_joints() {
-        let model = RobotModel::lite3();
-        let cfg = SimConfig::default();
-        let mut w = World::new(&model, 1, &cfg);
-        w.teleport(
-            0,
-            Vector::new(0.0, 0.0, 0.36),
-            Rotation::IDENTITY,
-            &STAND,
-            Vector::ZERO,
-            Vector::ZERO,
-        );
-        let s = w.state(0);
-        for j in 0..12 {
-            assert!((s.q[j] - STAND[j]).abs() < 1e-4, "joint {j}: {} vs {}", s.q[j], STAND[j]);
-        }
-        w.set_targets(0, &STAND, &[30.0; 12], &[1.0; 12], 1.0);
-        for _ in 0..400 {
-            w.step_physics();
-        }
-        let s = w.state(0);
-        // Stands: base above 0.28 m (nominal 0.35 m; kp 30 lets the knees give ~0.1-0.25 rad
-        // under the weight), level, joints near the targets.
-        assert!(s.pos.z > 0.28 && s.pos.z < 0.40, "base z {}", s.pos.z);
-        let g = gallop_deploy::obs::gravity_in_body([s.rot.x, s.rot.y, s.rot.z, s.rot.w]);
-        assert!(g[2] < -0.95, "tilted: {g:?}");
-        for j in 0..12 {
-            assert!(
-                (s.q[j] - STAND[j]).abs() < 0.3,
-                "joint {j}: {:?} vs {:?} (z {})",
-                s.q,
-                STAND,
-                s.pos.z
-            );
-        }
-        for f in w.robots[0].feet {
-            assert!(w.touches_ground(f));
-        }
-    }
-
-    /// The vendored rapier skips a pair of the ground half-space and a collider far above it
-    /// (vendor/README.md, patch 3): a torso that was far from the ground must still get its
-    /// contact the moment the ground comes within the prediction distance, and lose it again.
-    #[test]
-    fn a_limb_far_above_the_ground_gets_its_contact_when_the_ground_comes_near() {
-        let cfg = SimConfig::default();
-        let mut w = World::new(&RobotModel::lite3(), 1, &cfg);
-        w.teleport(
-            0,
-            Vector::new(0.0, 0.0, 1.0),
-            Rotation::IDENTITY,
-            &STAND,
-            Vector::ZERO,
-            Vector::ZERO,
-        );
-        w.refresh_queries(); // moves the colliders onto the teleported bodies
-        let torso = w.robots[0].torso[0];
-        let bottom = w.physics.colliders[torso].compute_aabb().mins.z;
-        assert!(bottom > 0.8, "the torso's bottom at {bottom} m");
-        let touches_at = |w: &mut World, z: f32| {
-            w.set_ground_z(z);
-            w.refresh_queries();
-            w.touches_ground(torso)
-        };
-        for _ in 0..2 {
-            assert!(!touches_at(&mut w, 0.0), "1 m above the ground");
-            // Twice the prediction distance below: still no contact.
-            assert!(!touches_at(&mut w, bottom - 2.0 * cfg.prediction_distance));
-            // Half of it below: a predicted contact.
-            assert!(
-                touches_at(&mut w, bottom - 0.5 * cfg.prediction_distance),
-                "ground {} m below the torso",
-                0.5 * cfg.prediction_distance
-            );
-            assert!(touches_at(&mut w, bottom + 0.01), "torso 1 cm into the ground");
-        }
-        assert!(!touches_at(&mut w, 0.0), "contact lost when the ground goes back");
-    }
-
-    #[test]
-    fn the_broad_phase_pairs_the_ground_only_with_colliders_near_it() {
-        // rapier patch 4 (vendor/README.md): the ground half-space's broad-phase box ends at
-        // its plane, so a standing robot's torso, hips and thighs get no pair with it.
-        let cfg = SimConfig::default();
-        let mut w = World::new(&RobotModel::lite3(), 1, &cfg);
-        let ground_pairs = |w: &World| w.physics.narrow_phase.contact_pairs_with(w.ground).count();
-        w.teleport(
-            0,
-            Vector::new(0.0, 0.0, 1.0),
-            Rotation::IDENTITY,
-            &STAND,
-            Vector::ZERO,
-            Vector::ZERO,
-        );
-        w.refresh_queries();
-        assert_eq!(ground_pairs(&w), 0, "a robot 1 m up is paired with the ground");
-        w.teleport(
-            0,
-            Vector::new(0.0, 0.0, 0.32),
-            Rotation::IDENTITY,
-            &STAND,
-            Vector::ZERO,
-            Vector::ZERO,
-        );
-        w.set_targets(0, &STAND, &[cfg.kp; NUM_JOINTS], &[cfg.kd; NUM_JOINTS], 1.0);
-        for _ in 0..200 {
-            w.step_physics();
-        }
-        let colliders = w.robots[0].torso.len() + w.robots[0].limbs.len() + w.robots[0].feet.len();
-        let paired = ground_pairs(&w);
-        assert!(w.robots[0].feet.iter().all(|&f| w.touches_ground(f)), "a foot in the air");
-        assert!(
-            paired >= 4 && paired < colliders / 2,
-            "{paired} of {colliders} colliders paired with the ground"
-        );
-        // Moving the plane up to the torso pairs it again, as the broad phase is told.
-        let torso = w.robots[0].torso[0];
-        w.set_ground_z(w.physics.colliders[torso].compute_aabb().mins.z + 0.01);
-        w.refresh_queries();
-        assert!(w.touches_ground(torso), "the torso missed the raised ground");
-    }
-}
+mod tests;

@@ -1,0 +1,242 @@
+use super::*;
+
+fn env(n: usize) -> VecEnv {
+    let cfg = EnvConfig { num_envs: n, ..Default::default() };
+    VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 7)
+}
+
+#[test]
+fn shapes_and_zero_action_stands() {
+    let mut e = env(3);
+    let o = e.observe();
+    assert_eq!(o.obs.len(), 3 * POLICY_OBS_DIM);
+    assert_eq!(o.privileged.len(), 3 * PRIVILEGED_OBS_DIM);
+    let mut falls = 0;
+    for _ in 0..100 {
+        let s = e.step(&[0.0; 36]);
+        assert!(s.obs.iter().chain(&s.privileged).all(|x| x.is_finite()));
+        falls += s.dones.iter().zip(&s.timeouts).filter(|(d, t)| **d == 1 && **t == 0).count();
+    }
+    assert_eq!(falls, 0, "holding the default pose must not fall");
+    let log = e.take_log();
+    assert_eq!(log.steps, 300);
+    assert!(log.reward_terms.contains_key("tracking_lin_vel"));
+    eprintln!("zero-action log {:?}", log.reward_terms);
+}
+
+#[test]
+fn wild_actions_terminate_and_reset() {
+    let mut e = env(2);
+    let mut ended = 0;
+    for k in 0..300 {
+        let a: Vec<f32> =
+            (0..24).map(|j| if (k / 10 + j) % 2 == 0 { 8.0 } else { -8.0 }).collect();
+        let s = e.step(&a);
+        ended += s.dones.iter().map(|&d| d as usize).sum::<usize>();
+    }
+    assert!(ended > 0, "flailing should end an episode");
+    assert!(e.take_log().episodes as usize == ended);
+}
+
+fn terrain_env(types: &[&str], n: usize, sensors: bool) -> VecEnv {
+    let mut cfg = EnvConfig { num_envs: n, ..Default::default() };
+    cfg.terrain = TerrainConfig {
+        enabled: true,
+        types: types.iter().map(|s| s.to_string()).collect(),
+        num_levels: 5,
+        start_level_max: 2,
+        ..Default::default()
+    };
+    cfg.sensors.enabled = sensors;
+    VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 11)
+}
+
+#[test]
+fn robot_that_crosses_is_promoted_one_that_falls_is_demoted() {
+    let mut e = terrain_env(&["stairs_up"], 2, false);
+    for r in 0..2 {
+        e.set_level(r, 2);
+        e.reset(r);
+    }
+    let tile = e.terrain().unwrap().tile(2, 0).clone();
+    // Robot 0 has walked across the obstacle and stands past the goal when time runs out.
+    let q = e.default_q;
+    let top = tile
+        .boxes
+        .iter()
+        .filter(|b| b.x_range()[0] - tile.origin[0] > tile.goal_x - 0.01)
+        .map(|b| b.top())
+        .fold(0.0, f32::max);
+    let past =
+        Vector::new(tile.origin[0] + tile.goal_x + 0.3, tile.origin[1] + 2.0, top + 0.34);
+    let yaw = Rotation::from_rotation_z(e.slots[0].heading.unwrap());
+    e.world.teleport(0, past, yaw, &q, Vector::ZERO, Vector::ZERO);
+    e.slots[0].step = e.max_steps - 1;
+    // Robot 1 falls over at the start.
+    let start = e.slots[1].start;
+    e.world.teleport(1, start, Rotation::from_rotation_x(3.0), &q, Vector::ZERO, Vector::ZERO);
+    let out = e.step(&[0.0; 24]);
+    assert_eq!((out.dones[0], out.timeouts[0]), (1, 1));
+    assert_eq!((out.dones[1], out.timeouts[1]), (1, 0));
+    assert_eq!(e.tile_of(0), (0, 3), "crossed: promoted");
+    assert_eq!(e.tile_of(1), (0, 1), "fell: demoted");
+    let log = e.take_log();
+    assert_eq!(log.curriculum.get("promoted"), Some(&1));
+    assert_eq!(log.curriculum.get("stairs_up.demoted"), Some(&1));
+    assert!(log.level_steps["stairs_up"] == 2);
+    // Past the top level: a random level.
+    e.set_level(0, 4);
+    e.update_curriculum(0, false);
+    assert!(e.tile_of(0).1 < 5);
+}
+
+#[test]
+fn skill_commands_point_across_the_obstacle() {
+    let mut e = terrain_env(&["stairs_up", "overhang", "gap", "flat"], 16, false);
+    let mut lateral = 0;
+    for _ in 0..3 {
+        for r in 0..16 {
+            e.reset(r);
+            let s = &e.slots[r];
+            let kind = &e.cfg.terrain.types[s.column];
+            let st = e.world.state(r);
+            let fwd = st.rot * Vector::X;
+            let yaw = fwd.y.atan2(fwd.x);
+            let (c, sn) = (yaw.cos(), yaw.sin());
+            let world =
+                [s.command[0] * c - s.command[1] * sn, s.command[0] * sn + s.command[1] * c];
+            match kind.as_str() {
+                "flat" => assert!(s.heading.is_none()),
+                _ => {
+                    let speed = (world[0].powi(2) + world[1].powi(2)).sqrt();
+                    assert!(
+                        world[0] > 0.9 * speed && speed > 0.2,
+                        "{kind}: command {:?} at yaw {yaw} goes {world:?}",
+                        s.command
+                    );
+                    if kind == "gap" {
+                        assert!(s.command[0] > 0.0 && s.command[1] == 0.0, "jumps are forward");
+                    }
+                    lateral += (s.command[1] != 0.0) as usize;
+                }
+            }
+        }
+    }
+    assert!(lateral > 0, "stairs and crawl get lateral commands too");
+}
+
+#[test]
+fn sensors_ride_along_at_ten_hertz() {
+    let mut e = terrain_env(&["platform"], 2, true);
+    let (h, w) = (24, 32);
+    let mut ids = Vec::new();
+    for _ in 0..12 {
+        let out = e.step(&[0.0; 24]);
+        assert_eq!(out.foot.len(), 2 * 36);
+        assert!(out.foot.iter().all(|x| x.is_finite()));
+        for r in 0..2 {
+            let (id, depth) = e.depth_frame(r).unwrap();
+            assert_eq!(id, out.depth_ids[r]);
+            assert_eq!(depth.len(), h * w);
+            let (cid, cube) = e.cube_frame(r).unwrap();
+            assert_eq!(cid, out.cube_ids[r]);
+            assert_eq!(cube.len(), 5 * 24 * 24);
+            assert!(depth.iter().chain(cube).all(|x| x.is_finite()));
+        }
+        ids.push(out.depth_ids[0]);
+    }
+    let changes = ids.windows(2).filter(|p| p[0] != p[1]).count();
+    assert!((1..=3).contains(&changes), "a new frame every 5 policy steps: {ids:?}");
+    // Standing on the floor: the feet see the ground just below.
+    let out = e.observe();
+    assert!(out.foot[..36].iter().filter(|&&d| d < 0.1).count() > 18, "{:?}", &out.foot[..36]);
+}
+
+#[test]
+fn domain_randomisation_stays_stable() {
+    let mut cfg = EnvConfig { num_envs: 4, ..Default::default() };
+    cfg.domain_rand.enabled = true;
+    cfg.domain_rand.push_interval_s = 0.2;
+    let mut e = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 5);
+    let delays: Vec<u32> = e.slots.iter().map(|s| s.dynamics.delay).collect();
+    let most = (0.015 / SimConfig::default().dt).round() as u32;
+    assert!(delays.iter().all(|&d| d <= most), "0-15 ms is 0-{most} physics steps: {delays:?}");
+    let kps: Vec<f32> = e.slots.iter().map(|s| s.dynamics.kp).collect();
+    assert!(
+        kps.iter().all(|&k| (27.0..=33.0).contains(&k)) && kps.windows(2).any(|p| p[0] != p[1]),
+        "{kps:?}"
+    );
+    for _ in 0..50 {
+        let out = e.step(&[0.0; 48]);
+        assert!(out.obs.iter().all(|x| x.is_finite()));
+    }
+}
+
+#[test]
+fn ray_backends_agree_on_the_grid() {
+    let e = terrain_env(&["stairs_down", "gap", "overhang", "rough", "platform"], 2, true);
+    let (bvh, pipeline) = (e.ray_scene(), RayScene::pipeline(&e.world.physics));
+    let mut rng = StdRng::seed_from_u64(9);
+    let (mut diff, mut into_holes) = (0, 0);
+    for _ in 0..20_000 {
+        // Origins over the tiles (some inside pits and gaps), directions anywhere.
+        let o = Vector::new(
+            rng.random_range(-1.0..42.0),
+            rng.random_range(-1.0..21.0),
+            rng.random_range(-1.0..1.5),
+        );
+        let d = Vector::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+        );
+        let ray = rapier3d::prelude::Ray::new(o, d);
+        let (a, b) = (bvh.cast(&ray, 3.0), pipeline.cast(&ray, 3.0));
+        diff += ((a - b).abs() > 1e-3) as usize;
+        into_holes += (a < 3.0 && o.z + d.z * a < -0.01) as usize;
+    }
+    assert!(into_holes > 100, "the sample reaches below the floor: {into_holes}");
+    assert_eq!(diff, 0, "the terrain BVH and rapier's query pipeline disagree");
+
+    // Bundles (what the sensors cast) give the times of the rays one by one: coherent
+    // fans like a camera's, scattered rays, and straight-down rays like the feet's, some
+    // of them starting inside boxes, in pits or exactly on a box face.
+    let (mut worst, mut hits) = (0.0f32, 0);
+    for b in 0..300 {
+        let o = Vector::new(
+            rng.random_range(-1.0..42.0),
+            rng.random_range(-1.0..21.0),
+            rng.random_range(-1.0..1.5),
+        );
+        let mean = Vector::new(
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..1.0),
+            rng.random_range(-1.0..0.5),
+        );
+        let n = rng.random_range(1..150);
+        let mut rays = sensors::Rays::default();
+        for k in 0..n {
+            let jitter = if b % 3 == 0 { 1.0 } else { 0.2 };
+            let d = mean
+                + Vector::new(
+                    rng.random_range(-jitter..jitter),
+                    rng.random_range(-jitter..jitter),
+                    rng.random_range(-jitter..jitter),
+                );
+            match b % 5 {
+                4 => rays.push(o + Vector::new(0.05 * k as f32, 0.0, 0.0), -Vector::Z),
+                3 => rays.push(Vector::new(o.x, o.y, 0.0), d),
+                _ => rays.push(o, d),
+            }
+        }
+        let mut got = vec![0.0; n];
+        bvh.cast_bundle(&rays, 3.0, &mut got);
+        for (i, &t) in got.iter().enumerate() {
+            let want = bvh.cast(&rays.get(i), 3.0);
+            worst = worst.max((t - want).abs());
+            hits += (want < 3.0) as usize;
+        }
+    }
+    assert!(hits > 5_000, "the bundles hit things: {hits}");
+    assert!(worst < 1e-4, "a bundle's times differ from the single rays' by {worst}");
+}
