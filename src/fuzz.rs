@@ -464,6 +464,7 @@ pub fn registry(data: &[u8]) {
     }
 }
 
+/// The harnesses on trivial inputs, and every target's checked-in corpus.
 #[cfg(test)]
 mod tests {
     #[test]
@@ -477,12 +478,9 @@ mod tests {
             }
         }
     }
-}
 
-/// Every target's checked-in corpus (`fuzz/corpus/<target>/`: seeds, what libFuzzer kept, and
-/// every crash it found, as a regression input) through its harness.
-#[cfg(test)]
-mod tests {
+    // Every target's checked-in corpus (`fuzz/corpus/<target>/`: seeds, what libFuzzer kept,
+    // and every crash it found, as a regression input) through its harness.
     use std::path::{Path, PathBuf};
 
     fn corpus(target: &str) -> Vec<PathBuf> {

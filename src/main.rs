@@ -207,17 +207,6 @@ fn stop_flag(rt: &tokio::runtime::Runtime) -> Arc<std::sync::atomic::AtomicBool>
     stop
 }
 
-/// A flag set by [`shutdown_signal`], for the commands whose loops run on plain threads.
-fn stop_flag(rt: &tokio::runtime::Runtime) -> Arc<std::sync::atomic::AtomicBool> {
-    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let s2 = stop.clone();
-    rt.spawn(async move {
-        shutdown_signal().await;
-        s2.store(true, std::sync::atomic::Ordering::Relaxed);
-    });
-    stop
-}
-
 /// mimalloc's option index for `purge_delay` (mimalloc.h v2: `mi_option_purge_delay`).
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 

@@ -6,7 +6,7 @@
 //! so it never simulates far ahead of what the broker takes in. On shutdown the chunk in
 //! progress is dropped, never sent half-full.
 use gallop_sim::env::{EnvConfig, VecEnv};
-use gallop_sim::robot::{RobotError, RobotModel};
+use gallop_sim::robot::RobotError;
 use crate::rollout::Rollout;
 use gallop_sim::sim::SimConfig;
 use gallop_deploy::policy::Policy;

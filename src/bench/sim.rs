@@ -11,14 +11,13 @@
 //! ray-cast throughput on that scene next to MuJoCo's `mj_multiRay` casting the same ray
 //! bundles against the same boxes, with the hit distances compared.
 use super::peer::{self, median};
-use anyhow::{Context, Result, bail};
+use anyhow::Result;
 use gallop_sim::env::{EnvConfig, VecEnv};
 use gallop_sim::robot::RobotModel;
 use gallop_sim::sensors::{self, CameraRig, RayScene, Rays};
 use gallop_sim::sim::SimConfig;
 use rapier3d::math::Vector;
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 use std::time::Instant;
 
 /// The box-stairs tile: 8 steps of 0.10 m rise and 0.30 m run, in front of each robot.

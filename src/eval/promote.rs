@@ -19,7 +19,7 @@ use gallop_proto::pb::{
     GetPolicyRequest, PolicyInfo, PolicySnapshot, PromoteRequest, get_policy_request,
 };
 use gallop_proto::signing::Trust;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::time::Duration;

@@ -189,7 +189,8 @@ impl ZcMoments {
         }
     }
 
-    fn merge(&mut self, o: &ZcMoments) {
+    /// Adds `o`'s moments to these (a level's, into its row's).
+    pub fn merge(&mut self, o: &ZcMoments) {
         if self.sum.is_empty() {
             *self = o.clone();
             return;

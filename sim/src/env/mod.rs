@@ -14,17 +14,15 @@
 //! judged by whether it crossed the obstacle). `[env.domain_rand]` draws PIE's dynamics
 //! randomisation per episode; `[env.sensors]` renders the front depth camera (10 Hz, with
 //! latency and noise), the cube map and the foot depth into [`StepOut`].
-use crate::reward::{self, RewardInputs, RewardWeights, TERM_NAMES};
+use crate::reward::{self, RewardInputs, TERM_NAMES};
 use crate::robot::RobotModel;
 use crate::sensors::{self, CameraRig, RayScene, SensorConfig, TerrainRays};
 use crate::sim::{RobotState, SimConfig, World};
-use crate::terrain::{Feature, Terrain, TerrainConfig};
+use crate::terrain::{Feature, Terrain};
 use gallop_proto::obs::{ObsBuilder, Proprio, gravity_in_body};
 use gallop_proto::obs_spec::{DEFAULT_SCALES, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use rand::{Rng, SeedableRng, rngs::StdRng};
 use rapier3d::math::{Rotation, Vector};
-use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
 use std::time::Instant;
 
 mod config;

@@ -1,4 +1,5 @@
 use super::*;
+use crate::terrain::TerrainConfig;
 
 fn env(n: usize) -> VecEnv {
     let cfg = EnvConfig { num_envs: n, ..Default::default() };
