@@ -15,11 +15,15 @@
 #
 # Secure by default: every gRPC link is TLS with bearer tokens per role, and snapshots are
 # signed by the learner and verified by actors and the deploy agent
-# (configs/cluster/secure.toml, merged over the preset). The credentials are files in
-# ${GALLOP_SECRETS:-./cluster/secrets}, mounted at /secrets; make test ones with
+# (configs/cluster/secure.toml, merged over the preset). The credentials are files mounted
+# at /secrets. On a cluster's first start the `secrets` service makes fresh random ones in
+# the `secrets` volume, which only its containers read (never fixed or checked-in ones);
+# its log says how to copy the admin token and CA out for host-side commands. To use your
+# own, name their folder: GALLOP_SECRETS=/path/to/dir docker-compose up (a missing file is
+# an error that says what to run), e.g. test ones made with
 #
-#   gallop certs --out cluster/secrets && gallop keygen --out cluster/secrets
-#   chmod -R a+rX cluster/secrets      # the containers run as uid 10001
+#   gallop certs --out DIR && gallop keygen --out DIR
+#   chmod -R a+rX DIR      # the containers run as uid 10001
 #
 # (a real deployment gives each service only the files its role reads).
 
@@ -30,13 +34,27 @@ x-gallop: &gallop
   networks: [gallop]
 
 services:
+  # The credentials every service reads, before any starts: a given folder
+  # (GALLOP_SECRETS) is checked, the cluster's own volume filled on its first start.
+  secrets:
+    <<: *gallop
+    command: ["cluster-secrets", "--dir", "/secrets", "--given", "${GALLOP_SECRETS:-}"]
+    volumes:
+  secrets: {}
+      - ${GALLOP_SECRETS:-secrets}:/secrets
+    restart: "no"
+
   broker:
     <<: *gallop
     command: ["broker", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--config", "/configs/cluster/secure.toml", "--listen", "0.0.0.0:50051", "--registry", "/data/registry", "--metrics-listen", "0.0.0.0:9100"]
     volumes:
+  secrets: {}
       - ./configs:/configs:ro
-      - ${GALLOP_SECRETS:-./cluster/secrets}:/secrets:ro
+      - ${GALLOP_SECRETS:-secrets}:/secrets:ro
       - registry:/data/registry
+    depends_on:
+      secrets:
+        condition: service_completed_successfully
     ports:
       - "127.0.0.1:${GALLOP_BROKER_PORT:-50051}:50051"
     healthcheck:
@@ -53,10 +71,13 @@ services:
     # --auto-resume: a restarted learner continues from the checkpoint on its volume.
     command: ["learner", "--broker", "https://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--config", "/configs/cluster/secure.toml", "--run-dir", "/data/run", "--auto-resume", "--metrics-listen", "0.0.0.0:9100"]
     volumes:
+  secrets: {}
       - ./configs:/configs:ro
-      - ${GALLOP_SECRETS:-./cluster/secrets}:/secrets:ro
+      - ${GALLOP_SECRETS:-secrets}:/secrets:ro
       - run:/data/run
     depends_on:
+      secrets:
+        condition: service_completed_successfully
       broker:
         condition: service_healthy
     # A crash (non-zero exit) restarts it; a finished run (exit 0) stays finished.
@@ -71,10 +92,13 @@ services:
     # metrics.jsonl and tb/.
     command: ["actor", "--broker", "https://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--config", "/configs/cluster/secure.toml", "--metrics-listen", "0.0.0.0:9100", "--record-dir", "/data/run/episodes"]
     volumes:
+  secrets: {}
       - ./configs:/configs:ro
-      - ${GALLOP_SECRETS:-./cluster/secrets}:/secrets:ro
+      - ${GALLOP_SECRETS:-secrets}:/secrets:ro
       - run:/data/run
     depends_on:
+      secrets:
+        condition: service_completed_successfully
       broker:
         condition: service_healthy
     scale: 2
@@ -102,9 +126,12 @@ services:
     # well inside its own 1 s watchdog.
     command: ["deploy", "--broker", "https://broker:50051", "--config", "/configs/cluster/secure.toml", "--tag", "${GALLOP_DEPLOY_TAG:-promoted}", "--robot", "sim-robot:43893", "--state-listen", "0.0.0.0:43897", "--max-state-age-ms", "250"]
     volumes:
+  secrets: {}
       - ./configs:/configs:ro
-      - ${GALLOP_SECRETS:-./cluster/secrets}:/secrets:ro
+      - ${GALLOP_SECRETS:-secrets}:/secrets:ro
     depends_on:
+      secrets:
+        condition: service_completed_successfully
       broker:
         condition: service_healthy
       sim-robot:
@@ -118,5 +145,6 @@ networks:
   gallop: {}
 
 volumes:
+  secrets: {}
   registry: {}
   run: {}

@@ -13,12 +13,13 @@ COPY . .
 # .cargo/config.toml builds for x86-64-v3 (AVX2 + FMA); set RUSTFLAGS for other CPUs.
 RUN cargo build --release --locked --bin gallop \
  && strip target/release/gallop \
- && mkdir -p /out/data/registry /out/data/run /out/tmp
+ && mkdir -p /out/data/registry /out/data/run /out/tmp /out/secrets
 
 FROM gcr.io/distroless/cc-debian12
 COPY --from=build /src/target/release/gallop /usr/local/bin/gallop
 COPY --from=build /src/configs /configs
 COPY --from=build --chown=10001:10001 /out/data /data
+COPY --from=build --chown=10001:10001 /out/secrets /secrets
 COPY --from=build --chown=10001:10001 /out/tmp /tmp
 USER 10001:10001
 WORKDIR /data

@@ -34,7 +34,7 @@ fi
 
 ctx="$(mktemp -d)"
 trap 'rm -rf "$ctx"' EXIT
-mkdir -p "$ctx/rootfs/usr/local/bin" "$ctx/data/registry" "$ctx/data/run" "$ctx/tmp"
+mkdir -p "$ctx/rootfs/usr/local/bin" "$ctx/data/registry" "$ctx/data/run" "$ctx/tmp" "$ctx/secrets"
 cp "$bin" "$ctx/rootfs/usr/local/bin/gallop"
 strip "$ctx/rootfs/usr/local/bin/gallop" 2>/dev/null || true
 # Every shared library the binary loads, at the path the dynamic loader looks for it.
@@ -67,9 +67,11 @@ printf 'root:x:0:\ngallop:x:%s:\n' "$uid" > "$ctx/rootfs/etc/group"
 cat > "$ctx/Dockerfile" <<DOCKERFILE
 FROM scratch
 # Binary, libraries and configs belong to root (read-only to the process); only the data
-# folders (named volumes start as copies of them) and /tmp belong to the user.
+# folders (named volumes start as copies of them), /secrets (compose's `secrets` volume, which
+# the cluster fills on its first start) and /tmp belong to the user.
 COPY rootfs/ /
 COPY --chown=$uid:$uid data/ /data/
+COPY --chown=$uid:$uid secrets/ /secrets/
 COPY --chown=$uid:$uid tmp/ /tmp/
 USER $uid:$uid
 WORKDIR /data

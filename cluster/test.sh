@@ -82,12 +82,13 @@ port=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0));
 secrets=$(mktemp -d "/tmp/$proj.secrets.XXXX")
 "$bin" certs --out "$secrets" >/dev/null && "$bin" keygen --out "$secrets" >/dev/null || fail "gallop certs / keygen"
 chmod -R a+rX "$secrets"
-cat > "$secrets/host.toml" <<TOML
-[security.tokens]
-admin = { file = "$secrets/tokens/admin.token" }
-[security.tls]
-ca = "$secrets/ca.pem"
-TOML
+# host_config DIR: DIR/host.toml, the host's config for a cluster whose admin token and CA
+# are DIR/tokens/admin.token and DIR/ca.pem.
+host_config() {
+  printf '[security.tokens]\nadmin = { file = "%s/tokens/admin.token" }\n[security.tls]\nca = "%s/ca.pem"\n' \
+    "$1" "$1" > "$1/host.toml"
+}
+host_config "$secrets"
 sec=(--config "$secrets/host.toml")
 export GALLOP_CONFIG=cluster/test.toml GALLOP_BROKER_PORT=$port GALLOP_LOG=info GALLOP_IMAGE=gallop:local GALLOP_DEPLOY_TAG=robot-test GALLOP_SECRETS=$secrets
 url="https://127.0.0.1:$port"
@@ -114,6 +115,7 @@ cleanup() {
     dc logs --no-color --tail 25 2>&1 | sed 's/^/    /' || true
   fi
   dc down -v --remove-orphans -t 5 >/dev/null 2>&1 || true
+  env -u GALLOP_SECRETS "${compose_bin[@]}" -p "${proj}fresh" -f "$root/compose.yaml" down -v --remove-orphans -t 5 >/dev/null 2>&1 || true
   rm -rf "$secrets"
   say "cleaned up (project $proj); exit $rc"
 }
@@ -333,5 +335,33 @@ assert b[:8] == b"GALLOPCK", "not a checkpoint"
 print(json.loads(b[16:16 + n])["iteration"])')
 [ "$ckpt" = "$(last_iteration)" ] || fail "the learner's last checkpoint is iteration $ckpt, its last logged iteration $(last_iteration)"
 say "7. docker-compose stop: every container exited 0 within ${stop_s}s (${codes# }); the learner's checkpoint is its last iteration ($ckpt)"
+
+# --- 8. a fresh clone: no credentials given ----------------------------------------------
+# `docker-compose up` with no GALLOP_SECRETS: the `secrets` service makes this cluster's own
+# random credentials in its volume, the broker starts secure on them, the log says where the
+# admin token is, and a restart keeps them.
+fresh="${proj}fresh"
+dcf() { env -u GALLOP_SECRETS "${compose_bin[@]}" -p "$fresh" -f "$root/compose.yaml" "$@"; }
+fresh_dir=$(mktemp -d "/tmp/$fresh.host.XXXX")
+dcf up -d broker >/dev/null 2>&1 || { dcf up -d broker; fail "fresh clone: docker-compose up broker"; }
+fresh_secrets=$(dcf ps -q secrets)
+logs_have "$fresh_secrets" "made fresh credentials" || fail "fresh clone: the secrets service did not make credentials: $(docker logs "$fresh_secrets" 2>&1 | tail -3)"
+logs_have "$fresh_secrets" "tokens/admin.token" || fail "fresh clone: its log does not say where the admin token is"
+mkdir -p "$fresh_dir/tokens"
+wait_for 60 "the fresh broker's CA" docker cp "$(dcf ps -q broker)":/secrets/ca.pem "$fresh_dir/ca.pem" >/dev/null
+docker cp "$(dcf ps -q broker)":/secrets/tokens/admin.token "$fresh_dir/tokens/admin.token"
+host_config "$fresh_dir"
+s=$(wait_for 60 "the fresh broker to be healthy" "$bin" health "$url" --config "$fresh_dir/host.toml")
+"$bin" stats --broker "$url" --config "$fresh_dir/host.toml" >/dev/null || fail "fresh clone: the admin token does not open the broker"
+cmp -s "$fresh_dir/ca.pem" "$secrets/ca.pem" && fail "fresh clone: it used the test's own credentials"
+! "$bin" stats --broker "$url" "${sec[@]}" >/dev/null 2>&1 || fail "fresh clone: another cluster's admin token opens it"
+logs_have "$(dcf ps -q broker)" "listening on" || fail "fresh clone: the broker never said it listens"
+dcf run --rm -T secrets > "$fresh_dir/again.log" 2>&1 || fail "fresh clone: the secrets service failed on a second start: $(tail -3 "$fresh_dir/again.log")"
+grep -q "using the credentials" "$fresh_dir/again.log" || fail "fresh clone: a second start did not keep its credentials: $(tail -3 "$fresh_dir/again.log")"
+dcf restart broker >/dev/null 2>&1 || fail "fresh clone: restart"
+wait_for 60 "the restarted fresh broker, on the same CA" "$bin" health "$url" --config "$fresh_dir/host.toml" >/dev/null
+dcf down -v -t 5 >/dev/null 2>&1
+rm -rf "$fresh_dir"
+say "8. fresh clone: docker-compose up with no credentials made its own (healthy after ${s}s, secure, admin token found from the log), kept them on restart"
 
 say "PASS in $(( $(date +%s) - t_start ))s"
