@@ -44,8 +44,14 @@ pub async fn broker(args: &BrokerArgs, shutdown: impl Future<Output = ()>) -> Re
         eprintln!("gallop broker listening on {local}");
         drop(ready_tx.send(shared))
     };
-    let server =
-        gallop_broker::server::run(listener, cfg.broker, &cfg.security, &registry, on_ready, shutdown);
+    let server = gallop_broker::server::run(
+        listener,
+        cfg.broker,
+        &cfg.security,
+        &registry,
+        on_ready,
+        shutdown,
+    );
     // The broker's counters exist once it runs: the endpoint starts when it is ready.
     let with_metrics = async {
         if let Ok(shared) = ready.await {
@@ -103,9 +109,10 @@ pub async fn actor(args: &ActorArgs, shutdown: impl Future<Output = ()>) -> Resu
 /// SplitMix64 so nearby clock values land far apart): replicas started from one compose or
 /// Kubernetes spec must not simulate the same episodes.
 fn fresh_seed() -> u64 {
-    let t =
-        std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
-    gallop_learner::rng::SplitMix64::new((t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32))
-        .next_u64()
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    gallop_learner::rng::SplitMix64::new(
+        (t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32),
+    )
+    .next_u64()
         % 1_000_000
 }

@@ -75,9 +75,7 @@ impl GallopConfig {
     pub fn load(path: Option<&Path>) -> Result<Self> {
         match path {
             None => Self::parse(DEFAULT_CONFIG, "embedded configs/train/flat.toml"),
-            Some(p) => {
-                from_table(load_merged(p, 0)?, &p.display().to_string())
-            }
+            Some(p) => from_table(load_merged(p, 0)?, &p.display().to_string()),
         }
     }
 
@@ -232,8 +230,14 @@ impl ConfigArgs {
 
 /// The skills of MOVE's Table I, by the paper's names and in its order (`table.skills`
 /// picks rows by these; `eval::table` holds the rows themselves).
-pub const TABLE_SKILLS: [&str; 6] =
-    ["High Jump", "Long Jump", "Stairs Traversal", "Crawl", "Blind Crawl", "Camera-offset Traversal"];
+pub const TABLE_SKILLS: [&str; 6] = [
+    "High Jump",
+    "Long Jump",
+    "Stairs Traversal",
+    "Crawl",
+    "Blind Crawl",
+    "Camera-offset Traversal",
+];
 
 /// `[table]`: the harness's ranges (the paper's maxima by default) and protocol.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]

@@ -25,8 +25,11 @@ use gallop_proto::obs_spec::{NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use gallop_proto::pb::{PolicySnapshot, Tensor, TrajectoryChunk};
 use std::sync::OnceLock;
 
+/// A harness: panics only when a property its input must not break is broken.
+pub type Harness = fn(&[u8]);
+
 /// The targets, by name (`fuzz/fuzz_targets/<name>.rs`, `fuzz/corpus/<name>/`).
-pub const TARGETS: [(&str, fn(&[u8])); 5] = [
+pub const TARGETS: [(&str, Harness); 5] = [
     ("chunk", chunk),
     ("snapshot", snapshot),
     ("udp", udp),
@@ -524,7 +527,9 @@ mod tests {
         put("snapshot", "unsigned-standing", &[&[1u8][..], super::standing_onnx()].concat());
         put("udp", "ramp", &(0..255u8).collect::<Vec<_>>());
         put("udp", "steady", &[3u8, 2].repeat(120));
-        for f in ["configs/test/tiny.toml", "configs/train/flat.toml", "configs/cluster/secure.toml"] {
+        for f in
+            ["configs/test/tiny.toml", "configs/train/flat.toml", "configs/cluster/secure.toml"]
+        {
             let text = std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join(f)).unwrap();
             put("config", &f.replace('/', "_"), &text);
         }

@@ -228,10 +228,11 @@ fn check_cpu() -> Result<()> {
 }
 
 /// Prints each path on its own line (what `certs`, `keygen` and `plot-run` wrote).
-fn print_paths(paths: &[PathBuf]) {
+fn print_paths(paths: &[PathBuf]) -> Result<()> {
     for p in paths {
         println!("{}", p.display());
     }
+    Ok(())
 }
 
 /// `gallop devices`: each device of this build, and whether it opens here.
@@ -253,38 +254,47 @@ fn main() -> Result<()> {
     // those pages (the kernel zeroing them) was a large share of a PS-Net training step.
     // The others (broker, actors, deploy) return it at once: a broker under many streams
     // holds less for the same queue (`tests/load.rs`), at the same ingest rate.
-    let purge_delay =
-        if matches!(cli.cmd, Cmd::Train(_) | Cmd::Learner { .. } | Cmd::Bench { .. }) {
-            -1
-        } else {
-            0
-        };
+    let purge_delay = if matches!(cli.cmd, Cmd::Train(_) | Cmd::Learner { .. } | Cmd::Bench { .. })
+    {
+        -1
+    } else {
+        0
+    };
     // SAFETY: sets a process-wide allocator option before any thread is started.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, purge_delay) };
     init_tracing();
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     match cli.cmd {
-        Cmd::Train(run) => rt.block_on(train::single_node::train(run.resolve()?, shutdown_signal())),
+        Cmd::Train(run) => {
+            rt.block_on(train::single_node::train(run.resolve()?, shutdown_signal()))
+        }
         Cmd::Broker(args) => rt.block_on(cluster::broker(&args, shutdown_signal())),
         Cmd::Learner { broker, run } => {
             rt.block_on(train::learner::learner(&broker, run.resolve()?, shutdown_signal()))
         }
         Cmd::Actor(args) => rt.block_on(cluster::actor(&args, shutdown_signal())),
-        Cmd::Devices { no_open } => Ok(devices(no_open)),
+        Cmd::Devices { no_open } => {
+            devices(no_open);
+            Ok(())
+        }
         Cmd::Health(args) => rt.block_on(args.run()),
-        Cmd::Policies { admin, verify } => rt.block_on(ops::clients::policies(&admin.dial()?, verify)),
+        Cmd::Policies { admin, verify } => {
+            rt.block_on(ops::clients::policies(&admin.dial()?, verify))
+        }
         Cmd::Stats(admin) => rt.block_on(ops::clients::stats(&admin.dial()?)),
-        Cmd::Tag { admin, tag, version } => rt.block_on(ops::clients::tag(&admin.dial()?, &tag, version)),
+        Cmd::Tag { admin, tag, version } => {
+            rt.block_on(ops::clients::tag(&admin.dial()?, &tag, version))
+        }
         Cmd::Promote(args) => rt.block_on(gallop::eval::promote::command(&args)),
-        Cmd::Certs { out, san } => Ok(print_paths(&ops::certs::write(&out, &san)?)),
+        Cmd::Certs { out, san } => print_paths(&ops::certs::write(&out, &san)?),
         Cmd::ClusterSecrets { dir, given } => ops::certs::cluster_secrets_command(&dir, &given),
-        Cmd::Keygen { out, name } => Ok(print_paths(&ops::certs::keygen(&out, &name)?)),
+        Cmd::Keygen { out, name } => print_paths(&ops::certs::keygen(&out, &name)?),
         Cmd::Eval(args) => gallop::eval::command::run(&args),
         Cmd::ImportPolicy(args) => gallop::eval::tracker::import(&args),
         Cmd::PlotRun { out, run } => {
             let out = out.unwrap_or_else(|| run.join("curves.png"));
             gallop::eval::curves::plot_run(&run, &out)?;
-            Ok(print_paths(&[out]))
+            print_paths(&[out])
         }
         Cmd::Bench { what: BenchCmd::Sim(args) } => sim::sim(&args),
         Cmd::Bench { what: BenchCmd::Fidelity(args) } => fidelity::fidelity(&args),

@@ -56,12 +56,15 @@ pub struct DeployArgs {
     pub config: ConfigArgs,
 }
 
+/// The snapshot the agent starts with, and (following a tag) where the later ones arrive.
+struct Start {
+    policy: Policy,
+    updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>,
+}
+
 /// The snapshot to start with, from `--policy FILE` (checked against `--sha256`) or the
 /// first verified one of `--broker`'s tag, with the channel of the later ones.
-fn first_policy(
-    args: &DeployArgs,
-    stop: &Arc<AtomicBool>,
-) -> Result<(Policy, Option<std::sync::mpsc::Receiver<(u64, Policy)>>)> {
+fn first_policy(args: &DeployArgs, stop: &Arc<AtomicBool>) -> Result<Start> {
     match (&args.policy, &args.broker) {
         (Some(file), None) => {
             let bytes =
@@ -73,7 +76,7 @@ fn first_policy(
             .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
             gallop_deploy::fetch::check_manifest(&p.manifest)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
-            Ok((p, None))
+            Ok(Start { policy: p, updates: None })
         }
         (None, Some(url)) => {
             let cfg = args.config.load()?;
@@ -91,7 +94,7 @@ fn first_policy(
             eprintln!("deploy: waiting for the first verified snapshot...");
             let (v, p) = rx.recv().context("policy watch ended before any snapshot")?;
             eprintln!("deploy: running snapshot v{v}");
-            Ok((p, Some(rx)))
+            Ok(Start { policy: p, updates: Some(rx) })
         }
         _ => anyhow::bail!("give exactly one of --policy FILE or --broker URL"),
     }
@@ -125,9 +128,8 @@ fn recorder(args: &DeployArgs, p: &Policy) -> Result<Option<gallop_record::Recor
         gallop_record::metadata([("source", "deploy".into()), ("robot", args.robot.clone())]);
     // Vision policies: the camera the manifest names ([hfov, vfov, x, y, z, pitch, ...]).
     let (d, c) = (&p.manifest.depth_shape, &p.manifest.camera);
-    let camera = (d.len() == 2 && c.len() >= 6).then(|| {
-        gallop_record::Camera::from_fov(d[0], d[1], c[0], c[1], [c[2], c[3], c[4]], c[5])
-    });
+    let camera = (d.len() == 2 && c.len() >= 6)
+        .then(|| gallop_record::Camera::from_fov(d[0], d[1], c[0], c[1], [c[2], c[3], c[4]], c[5]));
     Ok(Some(gallop_record::Recorder::create(path, kin, camera, meta)?))
 }
 
@@ -138,7 +140,7 @@ pub fn deploy(args: &DeployArgs, stop: Arc<AtomicBool>) -> Result<()> {
         .as_slice()
         .try_into()
         .map_err(|_| anyhow::anyhow!("--command takes v_x,v_y,yaw_rate"))?;
-    let (p, updates) = first_policy(args, &stop)?;
+    let Start { policy: p, updates } = first_policy(args, &stop)?;
     let max_state_age_ms = args.max_state_age_ms;
     anyhow::ensure!(
         max_state_age_ms.is_finite() && max_state_age_ms > 0.0,

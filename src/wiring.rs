@@ -3,11 +3,11 @@
 //! every report quotes.
 use crate::config::GallopConfig;
 use anyhow::Result;
-use gallop_sim::robot::RobotModel;
 use gallop_actor::stream::ActorSettings;
 use gallop_learner::export::{ManifestInputs, manifest};
 use gallop_proto::pb::Manifest;
 use gallop_proto::signing::{SigningKey, Trust};
+use gallop_sim::robot::RobotModel;
 use std::sync::Arc;
 
 /// The snapshot manifest for this config's robot (and, for PS-Net, its camera).
@@ -87,4 +87,3 @@ pub fn tracking_fraction(
         cfg.env.rewards.tracking_lin_vel as f64 * (cfg.sim.dt * cfg.sim.decimation as f32) as f64;
     reward.get("tracking_lin_vel").copied().unwrap_or(0.0) / max.max(1e-12)
 }
-

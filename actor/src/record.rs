@@ -5,13 +5,13 @@
 //! reward terms, command, action, the sensors' current frames); nothing is threaded through
 //! the simulation. It records either from now on (`gallop eval --record`) or one whole
 //! episode starting at the robot's next reset (the actors' `actor.record_every`).
+use gallop_record::kinematics::{self, Joint, Kinematics, Visual};
+use gallop_record::{Camera, Level, RecordError, Recorder, RobotFrame};
 use gallop_sim::env::{StepOut, TERMINATIONS, VecEnv};
 use gallop_sim::robot::{RobotModel, Shape};
 use gallop_sim::sensors::{CUBE_FACES, DepthConfig};
 use gallop_sim::sim::World;
 use gallop_sim::terrain::Terrain;
-use gallop_record::kinematics::{self, Joint, Kinematics, Visual};
-use gallop_record::{Camera, Level, RecordError, Recorder, RobotFrame};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -98,6 +98,7 @@ pub struct EnvRecorder {
     cube_id: u64,
 }
 
+#[allow(clippy::large_enum_variant)] // One per recorder, never in a collection.
 enum State {
     /// Waiting for the robot's next reset to start `path`.
     Armed(PathBuf, BTreeMap<String, String>),

@@ -3,7 +3,6 @@
 //! Actions are sampled from the snapshot's Gaussian (means from the ONNX graph, its
 //! log-std output) and their log-probabilities recorded as the behaviour log-probs. The
 //! recurrent state at the chunk start goes into the chunk; a done robot's state is zeroed.
-use gallop_sim::env::{EnvLog, StepOut, VecEnv};
 use crate::record::EnvRecorder;
 use gallop_deploy::policy::{Policy, PolicyError};
 use gallop_proto::action::gaussian_log_prob;
@@ -11,6 +10,7 @@ use gallop_proto::codec::{f32_tensor, i32_tensor, u8_tensor};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use gallop_proto::pb::{EpisodeStats, TrajectoryChunk};
 use gallop_record::RecordError;
+use gallop_sim::env::{EnvLog, StepOut, VecEnv};
 use rand::{SeedableRng, rngs::StdRng};
 use rand_distr::{Distribution, StandardNormal};
 use std::collections::HashMap;
@@ -278,7 +278,7 @@ fn newest_frames<'a>(
     if dim == POLICY_OBS_DIM {
         return Ok(obs);
     }
-    if dim == 0 || dim % FRAME_DIM != 0 || dim > POLICY_OBS_DIM {
+    if dim == 0 || !dim.is_multiple_of(FRAME_DIM) || dim > POLICY_OBS_DIM {
         return Err(PolicyError::Onnx(format!(
             "the policy takes {dim} observation values per robot: not a whole number of {FRAME_DIM}-value frames, at most {POLICY_OBS_DIM}"
         )));

@@ -8,12 +8,12 @@
 //! τ_ff clamped to the torque limits. Until control is taken, after it is given back, and when
 //! no joint command arrived for `watchdog_s` (1 s on the robot), the joints are damped
 //! (kp 0, kd `damping_kd`). Malformed datagrams are counted and ignored.
-use gallop_sim::robot::RobotModel;
-use gallop_sim::sim::{SimConfig, World};
-use gallop_sim::terrain::{TERRAIN_TYPES, Terrain, TerrainConfig};
 use gallop_deploy::peer::Peer;
 use gallop_deploy::protocol::{self, JointCmd, Message, RobotState};
 use gallop_proto::obs_spec::NUM_JOINTS;
+use gallop_sim::robot::RobotModel;
+use gallop_sim::sim::{SimConfig, World};
+use gallop_sim::terrain::{TERRAIN_TYPES, Terrain, TerrainConfig};
 use rapier3d::math::{Rotation, Vector};
 use std::net::UdpSocket;
 use std::sync::atomic::{AtomicBool, Ordering};

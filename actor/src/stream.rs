@@ -5,16 +5,16 @@
 //! the gRPC ingest stream pulls from, and the rollout reserves that slot before it collects,
 //! so it never simulates far ahead of what the broker takes in. On shutdown the chunk in
 //! progress is dropped, never sent half-full.
-use gallop_sim::env::{EnvConfig, VecEnv};
-use gallop_sim::robot::RobotError;
 use crate::rollout::Rollout;
-use gallop_sim::sim::SimConfig;
 use gallop_deploy::policy::Policy;
 use gallop_proto::MAX_MESSAGE_BYTES;
 use gallop_proto::client::Broker;
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
 use gallop_proto::pb::{PolicySnapshot, TrajectoryChunk, WatchRequest};
+use gallop_sim::env::{EnvConfig, VecEnv};
+use gallop_sim::robot::RobotError;
+use gallop_sim::sim::SimConfig;
 use serde::{Deserialize, Serialize};
 use std::future::Future;
 use std::sync::Arc;
@@ -118,7 +118,6 @@ pub fn new_actor_id(seed: u64) -> String {
     let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
     format!("actor-{:x}-{:x}-{}", t.as_nanos() as u64, std::process::id(), seed)
 }
-
 
 async fn watch_policies(
     broker: Broker,

@@ -83,7 +83,10 @@ pub fn validate(
         Some(s) => s,
         None if shape.len() == 2 => shape[1],
         None => {
-            return Err(err("recurrent_state", format!("shape {shape:?}, expected [N, state_dim]")));
+            return Err(err(
+                "recurrent_state",
+                format!("shape {shape:?}, expected [N, state_dim]"),
+            ));
         }
     };
     f("recurrent_state", c.recurrent_state.as_ref(), &[n, sd])?;
@@ -188,18 +191,27 @@ pub fn zero_chunk(t: usize, n: usize) -> gallop_proto::pb::TrajectoryChunk {
         actor_id: "zero".into(),
         num_steps: t as u32,
         num_envs: n as u32,
-        observations: Some(f32_tensor(&z(t * n * gallop_proto::obs_spec::POLICY_OBS_DIM), &[t, n, gallop_proto::obs_spec::POLICY_OBS_DIM])),
+        observations: Some(f32_tensor(
+            &z(t * n * gallop_proto::obs_spec::POLICY_OBS_DIM),
+            &[t, n, gallop_proto::obs_spec::POLICY_OBS_DIM],
+        )),
         privileged_observations: Some(f32_tensor(
             &z(t * n * gallop_proto::obs_spec::PRIVILEGED_OBS_DIM),
             &[t, n, gallop_proto::obs_spec::PRIVILEGED_OBS_DIM],
         )),
-        actions: Some(f32_tensor(&z(t * n * gallop_proto::obs_spec::NUM_JOINTS), &[t, n, gallop_proto::obs_spec::NUM_JOINTS])),
+        actions: Some(f32_tensor(
+            &z(t * n * gallop_proto::obs_spec::NUM_JOINTS),
+            &[t, n, gallop_proto::obs_spec::NUM_JOINTS],
+        )),
         log_probs: Some(f32_tensor(&z(t * n), &[t, n])),
         rewards: Some(f32_tensor(&z(t * n), &[t, n])),
         dones: Some(u8_tensor(&last, &[t, n])),
         timeouts: Some(u8_tensor(&last, &[t, n])),
         recurrent_state: Some(f32_tensor(&[], &[n, 0])),
-        last_observations: Some(f32_tensor(&z(n * gallop_proto::obs_spec::POLICY_OBS_DIM), &[n, gallop_proto::obs_spec::POLICY_OBS_DIM])),
+        last_observations: Some(f32_tensor(
+            &z(n * gallop_proto::obs_spec::POLICY_OBS_DIM),
+            &[n, gallop_proto::obs_spec::POLICY_OBS_DIM],
+        )),
         last_privileged_observations: Some(f32_tensor(
             &z(n * gallop_proto::obs_spec::PRIVILEGED_OBS_DIM),
             &[n, gallop_proto::obs_spec::PRIVILEGED_OBS_DIM],

@@ -42,12 +42,12 @@ fn chunk(t: usize, n: usize) -> TrajectoryChunk {
 /// `chunk` with a sensor pool: 2 depth frames (4x6), 1 cube map (5x2x2), foot depth K = 4.
 fn sensor_chunk(t: usize, n: usize) -> TrajectoryChunk {
     let mut c = chunk(t, n);
-    c.depth_frames = Some(f32_tensor(&vec![1.0; 2 * 4 * 6], &[2, 4, 6]));
+    c.depth_frames = Some(f32_tensor(&[1.0; 2 * 4 * 6], &[2, 4, 6]));
     c.depth_index = Some(i32_tensor(
         &(0..(t + 1) * n).map(|k| (k % 2) as i32).collect::<Vec<_>>(),
         &[t + 1, n],
     ));
-    c.cube_frames = Some(f32_tensor(&vec![2.0; 5 * 4], &[1, 5, 2, 2]));
+    c.cube_frames = Some(f32_tensor(&[2.0; 5 * 4], &[1, 5, 2, 2]));
     c.cube_index = Some(i32_tensor(&vec![0; (t + 1) * n], &[t + 1, n]));
     c.foot_depth = Some(f32_tensor(&vec![0.02; (t + 1) * n * 4], &[t + 1, n, 4]));
     c
@@ -72,10 +72,10 @@ fn sensor_pools_are_validated() {
     c.cube_frames = None;
     assert_eq!(field(&c), "cube_frames", "all sensor fields or none");
     let mut c = ok.clone();
-    c.foot_depth = Some(f32_tensor(&vec![-0.5; 3 * 2 * 4], &[3, 2, 4]));
+    c.foot_depth = Some(f32_tensor(&[-0.5; 3 * 2 * 4], &[3, 2, 4]));
     assert_eq!(field(&c), "foot_depth", "T + 1 rows, and no negative depth");
     let mut c = ok.clone();
-    c.cube_frames = Some(f32_tensor(&vec![2.0; 4 * 4], &[1, 4, 2, 2]));
+    c.cube_frames = Some(f32_tensor(&[2.0; 4 * 4], &[1, 4, 2, 2]));
     assert_eq!(field(&c), "cube_frames", "five faces");
 }
 

@@ -12,9 +12,9 @@
 //! beyond `max_pitch_deg`, state older than `max_state_age_ms`, or a non-finite action
 //! switch to damping (kp 0, kd `damping_kd`) in the tick that sees it. Targets are clamped to
 //! the manifest's joint limits. Observations come from [`gallop_proto::obs`], the simulation's builder.
-use gallop_proto::obs::{ObsBuilder, Proprio, gravity_in_body};
 use crate::policy::Policy;
 use crate::protocol::{self, JointCmd, Message, RobotState};
+use gallop_proto::obs::{ObsBuilder, Proprio, gravity_in_body};
 use gallop_proto::obs_spec::{DEFAULT_SCALES, NUM_JOINTS};
 use gallop_record::{Level, Recorder, RobotFrame};
 use std::net::UdpSocket;

@@ -14,6 +14,7 @@ use gallop_proto::pb::Manifest;
 
 /// The learner state.
 #[derive(Debug)]
+#[allow(clippy::large_enum_variant)] // One per learner, never in a collection.
 pub enum Agent {
     /// MLP actor-critic, PPO.
     Mlp(Ppo),

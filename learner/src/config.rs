@@ -264,7 +264,9 @@ impl PsNetConfig {
 
     /// Checks sizes; errors name the key.
     pub fn validate(&self) -> Result<(), String> {
-        if self.depth.iter().any(|d| d % 8 != 0 || *d == 0) || self.cube % 8 != 0 || self.cube == 0
+        if self.depth.iter().any(|d| d % 8 != 0 || *d == 0)
+            || !self.cube.is_multiple_of(8)
+            || self.cube == 0
         {
             return Err(
                 "learner.psnet.depth and learner.psnet.cube must be positive multiples of 8".into(),
@@ -273,7 +275,7 @@ impl PsNetConfig {
         if self.layers == 0 {
             return Err("learner.psnet.layers must be at least 1".into());
         }
-        if self.token % self.heads != 0 {
+        if !self.token.is_multiple_of(self.heads) {
             return Err(format!(
                 "learner.psnet.token {} must be divisible by learner.psnet.heads {}",
                 self.token, self.heads

@@ -306,7 +306,9 @@ pub fn adopt_onnx(foreign: &[u8], mut manifest: Manifest, log_std: f32) -> Resul
     };
     let obs_dim = match dims(input)[..] {
         [_, Some(d)]
-            if d > 0 && d as usize % FRAME_DIM == 0 && d as usize / FRAME_DIM <= HISTORY_LEN =>
+            if d > 0
+                && (d as usize).is_multiple_of(FRAME_DIM)
+                && d as usize / FRAME_DIM <= HISTORY_LEN =>
         {
             d as usize
         }

@@ -17,7 +17,9 @@ const LN2_LO: f32 = -2.121_944_4e-4;
 /// gives NaN out.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
-    // max/min return the non-NaN operand, so xc is finite (NaN is restored at the end).
+    // max/min return the non-NaN operand, so xc is finite (NaN is restored at the end);
+    // `clamp` would carry the NaN into the bit tricks below.
+    #[allow(clippy::manual_clamp)]
     let xc = x.max(-87.0).min(88.0);
     // n = round(xc / ln 2) by the 1.5 * 2^23 trick: the sum's low mantissa bits hold n, so
     // no float-to-int conversion (which would not vectorise with Rust's saturating `as`).
@@ -31,7 +33,10 @@ pub fn exp(x: f32) -> f32 {
     p = p.mul_add(r, 8.333_452e-3);
     p = p.mul_add(r, 4.166_579_6e-2);
     p = p.mul_add(r, 1.666_666_5e-1);
-    p = p.mul_add(r, 5.000_000_1e-1);
+    // Cephes' coefficient as published (in f32 it is 0.5).
+    #[allow(clippy::excessive_precision)]
+    let c5 = 5.000_000_1e-1;
+    p = p.mul_add(r, c5);
     let y = p.mul_add(r * r, r) + 1.0;
     // 2^n from the exponent bits (n + 127 is in [1, 254] after the clamp).
     let scale = f32::from_bits(((ni + 127) as u32) << 23);

@@ -304,14 +304,13 @@ impl Ppo {
         let mut rewards = batch.rewards.clone();
         storage::bootstrap_timeouts(&mut rewards, &values, &batch.timeouts, cfg.gamma);
         let (mut adv, returns) = storage::compute_gae(
+            storage::Gae { gamma: cfg.gamma, lam: cfg.lam },
             &rewards,
             &values,
             &batch.dones,
             &last_values,
             batch.t,
             batch.n,
-            cfg.gamma,
-            cfg.lam,
         );
         storage::normalize(&mut adv);
 

@@ -283,14 +283,13 @@ impl PsNetPpo {
         let mut rewards = batch.rewards.clone();
         storage::bootstrap_timeouts(&mut rewards, &values, &batch.timeouts, cfg.gamma);
         let (mut adv, returns) = storage::compute_gae(
+            storage::Gae { gamma: cfg.gamma, lam: cfg.lam },
             &rewards,
             &values,
             &batch.dones,
             &last_values,
             t,
             n,
-            cfg.gamma,
-            cfg.lam,
         );
         storage::normalize(&mut adv);
 
@@ -304,7 +303,7 @@ impl PsNetPpo {
             let perm = self.rng.permutation(n);
             for envs in storage::minibatches(&perm, cfg.num_mini_batches.min(n)) {
                 let d = self.device.clone();
-                let q = self.sequences(batch, s, &envs, &keep, &next, &d);
+                let q = self.sequences(batch, s, envs, &keep, &next, &d);
                 let rows: Vec<usize> =
                     (0..t).flat_map(|st| envs.iter().map(move |&e| st * n + e)).collect();
                 let b = rows.len();

@@ -29,8 +29,8 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 
 // The `[learner.psnet]` and `[learner.losses]` sections live with the rest of the config.
-pub use crate::config::{LossWeights, PsNetConfig};
 use crate::config::SurroundAttention;
+pub use crate::config::{LossWeights, PsNetConfig};
 
 /// A convolution whose kernel equals its stride: `[B, C, H, W] -> [B, C_out, H/k, W/k]`.
 #[derive(Module, Debug)]
@@ -236,6 +236,8 @@ impl MaskedGru {
         let mut outs = Vec::with_capacity(t);
         for s in 0..t {
             let gs = gx.clone().slice([s * b..(s + 1) * b, 0..g]);
+            // burn's slice takes one range per dimension: this tensor has one.
+            #[allow(clippy::single_range_in_vec_init)]
             let ks = keep.clone().slice([s * b..(s + 1) * b]).reshape([b, 1]);
             h = self.step(gs, h * ks);
             outs.push(h.clone());

@@ -377,7 +377,7 @@ fn finish(run_dir: &Path, ppo: Agent, total_steps: u64) -> Result<Agent, RunnerE
 
 /// Whether this iteration keeps a numbered snapshot and checkpoint.
 fn keep_snapshot(ppo: &Agent, iterations: u64) -> bool {
-    ppo.iteration() % ppo.cfg().checkpoint_every == 0 || ppo.iteration() >= iterations
+    ppo.iteration().is_multiple_of(ppo.cfg().checkpoint_every) || ppo.iteration() >= iterations
 }
 
 /// Calls the broker until the call succeeds, a non-retryable error comes back, or `stop` is
@@ -463,7 +463,11 @@ async fn pull(
                     attempt += 1;
                 }
                 Err(e) => {
-                    return Err(RunnerError::Broker(format!("pull: {}: {}", e.code(), e.message())));
+                    return Err(RunnerError::Broker(format!(
+                        "pull: {}: {}",
+                        e.code(),
+                        e.message()
+                    )));
                 }
             }
         }

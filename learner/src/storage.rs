@@ -407,17 +407,26 @@ pub fn bootstrap_timeouts(rewards: &mut [f32], values: &[f32], timeouts: &[f32],
     }
 }
 
-/// GAE over a `[T, n]` batch. Returns `(advantages, returns)`.
+/// GAE's discount and its λ.
+#[derive(Debug, Clone, Copy)]
+pub struct Gae {
+    /// Discount γ.
+    pub gamma: f32,
+    /// GAE λ.
+    pub lam: f32,
+}
+
+/// GAE over a `[T, n]` batch with `gae`'s γ and λ. Returns `(advantages, returns)`.
 pub fn compute_gae(
+    gae_params: Gae,
     rewards: &[f32],
     values: &[f32],
     dones: &[f32],
     last_values: &[f32],
     t: usize,
     n: usize,
-    gamma: f32,
-    lam: f32,
 ) -> (Vec<f32>, Vec<f32>) {
+    let Gae { gamma, lam } = gae_params;
     let mut adv = vec![0.0f32; t * n];
     let mut ret = vec![0.0f32; t * n];
     for e in 0..n {
@@ -463,7 +472,7 @@ mod tests {
         let r = [1.0, 2.0, 3.0];
         let v = [0.5, 1.0, 2.0];
         let d = [0.0, 1.0, 0.0];
-        let (a, ret) = compute_gae(&r, &v, &d, &[4.0], 3, 1, 0.5, 0.5);
+        let (a, ret) = compute_gae(Gae { gamma: 0.5, lam: 0.5 }, &r, &v, &d, &[4.0], 3, 1);
         // t=2: δ = 3 + 0.5*4 - 2 = 3; A = 3.
         // t=1: done, δ = 2 - 1 = 1; A = 1.
         // t=0: δ = 1 + 0.5*1 - 0.5 = 1; A = 1 + 0.25*1 = 1.25.

@@ -15,10 +15,10 @@
 //!    variant) and in MuJoCo (its PD at the config's rate and at 1 kHz, and with its
 //!    stiffest contacts), with velocity tracking and falls by cause.
 use anyhow::{Context, Result};
+use gallop_proto::obs_spec::NUM_JOINTS;
 use gallop_sim::env::TERMINATIONS;
 use gallop_sim::robot::RobotModel;
 use gallop_sim::sim::{Drive, SimConfig, World};
-use gallop_proto::obs_spec::NUM_JOINTS;
 use rapier3d::math::{Rotation, Vector};
 use serde_json::{Value, json};
 use std::path::{Path, PathBuf};

@@ -19,19 +19,22 @@ use std::time::Instant;
 
 use super::peer::{self, median};
 
+/// A policy's inputs: observation, depth and recurrent state.
+type Inputs = (Vec<f32>, Vec<f32>, Vec<f32>);
+
 /// `onnx` loaded for batch 1, with fixed pseudo-random inputs: obs, depth (1-2 m), zero state.
-fn policy_and_inputs(onnx: &[u8]) -> Result<(Policy, Vec<f32>, Vec<f32>, Vec<f32>)> {
+fn policy_and_inputs(onnx: &[u8]) -> Result<(Policy, Inputs)> {
     let p = Policy::load(onnx, 1).map_err(|e| anyhow::anyhow!("{e}"))?;
     let mut r = SplitMix64::new(3);
     let obs = r.uniform_vec(p.obs_dim());
     let depth = r.uniform_vec(p.depth_len()).iter().map(|x| 1.0 + x).collect::<Vec<_>>();
     let state = vec![0.0; p.state_dim()];
-    Ok((p, obs, depth, state))
+    Ok((p, (obs, depth, state)))
 }
 
 /// Median seconds per tract call at batch 1.
 fn tract_latency(onnx: &[u8], iters: usize) -> Result<f64> {
-    let (p, obs, depth, state) = policy_and_inputs(onnx)?;
+    let (p, (obs, depth, state)) = policy_and_inputs(onnx)?;
     for _ in 0..20 {
         p.run_with_depth(&obs, &depth, &state).map_err(|e| anyhow::anyhow!("{e}"))?;
     }
@@ -69,7 +72,7 @@ fn ort_latency(root: &Path, onnx: &[u8], iters: usize) -> Result<(f64, String)> 
 /// Where tract's time goes: mean milliseconds per call by op kind, then the slowest nodes
 /// (timed one op at a time, so the sum runs a little above the plain call's latency).
 fn print_profile(onnx: &[u8], iters: usize) -> Result<()> {
-    let (p, obs, depth, state) = policy_and_inputs(onnx)?;
+    let (p, (obs, depth, state)) = policy_and_inputs(onnx)?;
     let nodes = p.profile(&obs, &depth, &state, iters).map_err(|e| anyhow::anyhow!("{e}"))?;
     let total: f64 = nodes.iter().map(|n| n.2).sum();
     let mut kinds = std::collections::BTreeMap::<&str, f64>::new();

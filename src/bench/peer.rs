@@ -67,11 +67,7 @@ pub fn python(root: &Path, packages: &[&str]) -> Result<PathBuf> {
 /// Runs `bench/<script>` from the venv with `args` (as a JSON file) and parses the JSON
 /// line it prints. The packages the scripts need: mujoco, and onnxruntime for the
 /// fidelity peer's policies.
-pub fn run_peer(
-    root: &Path,
-    script: &str,
-    args: &serde_json::Value,
-) -> Result<serde_json::Value> {
+pub fn run_peer(root: &Path, script: &str, args: &serde_json::Value) -> Result<serde_json::Value> {
     let py = python(root, &["mujoco", "onnxruntime"])?;
     let file = tempfile::Builder::new().prefix("gallop-peer-").suffix(".json").tempfile()?;
     std::fs::write(file.path(), args.to_string())?;
@@ -98,4 +94,3 @@ pub fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
 }
-

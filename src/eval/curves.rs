@@ -84,10 +84,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let cfg = GallopConfig {
             env: gallop_sim::env::EnvConfig {
-                terrain: gallop_sim::terrain::TerrainConfig {
-                    enabled: true,
-                    ..Default::default()
-                },
+                terrain: gallop_sim::terrain::TerrainConfig { enabled: true, ..Default::default() },
                 ..Default::default()
             },
             ..Default::default()

@@ -376,7 +376,10 @@ mod tests {
         assert!(PromotionConfig::default().validate().is_ok());
         let e = GallopConfig::parse("[promotion]\nmethod = \"vibes\"\n", "p.toml").unwrap_err();
         let e = format!("{e:#}");
-        assert!(e.contains("promotion.method") && e.contains("tracking") && e.contains("table"), "{e}");
+        assert!(
+            e.contains("promotion.method") && e.contains("tracking") && e.contains("table"),
+            "{e}"
+        );
         assert!(
             PromotionConfig { envs: 0, ..Default::default() }
                 .validate()

@@ -205,7 +205,9 @@ pub fn render(rep: &Report) -> String {
         }
         s.push('\n');
     };
-    let mut blocks: Vec<(&str, fn(&Summary) -> String)> = vec![
+    // Each block of the terminal table: its title and how a cell prints.
+    type Block<'a> = (&'a str, fn(&Summary) -> String);
+    let mut blocks: Vec<Block> = vec![
         ("success", |x| pct(x.success)),
         ("harder half (success)", |x| pct(x.harder_half)),
         ("mean progress", |x| format!("{:.2}", x.progress)),

@@ -17,16 +17,15 @@
 //! shard file that `--merge` combines with the others.
 use crate::config::{GallopConfig, TableConfig};
 use anyhow::{Context, Result, bail, ensure};
+use gallop_actor::rollout::Rollout;
+use gallop_deploy::policy::Policy;
 use gallop_sim::env::VecEnv;
 use gallop_sim::robot::RobotModel;
-use gallop_actor::rollout::Rollout;
 use gallop_sim::terrain::{TerrainConfig, Tile};
-use gallop_deploy::policy::Policy;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
-
 
 /// What a row changes about the camera.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -474,7 +473,9 @@ pub fn run(
         }
     });
     let mut cells = vec![vec![vec![None; tc.levels]; policies.len()]; rows.len()];
-    for (&Unit { row: ri, policy: pi, level: l }, r) in units.iter().zip(results.into_inner().expect("results lock")) {
+    for (&Unit { row: ri, policy: pi, level: l }, r) in
+        units.iter().zip(results.into_inner().expect("results lock"))
+    {
         let r = r.expect("every unit ran").with_context(|| {
             format!(
                 "{} ({}) level {l}, policy {}",
@@ -677,5 +678,4 @@ mod tests {
         assert_eq!(back.progress_sum.to_bits(), x.to_bits());
         assert_eq!(back, cell);
     }
-
 }

@@ -133,4 +133,3 @@ pub fn run(config: &ConfigArgs, policies: &[PathBuf], seed: u64, opt: &TableArgs
     }
     Ok(())
 }
-

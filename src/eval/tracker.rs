@@ -7,10 +7,10 @@
 //! the same ONNX runtime as an actor, and prints every reward term per step and the tracking
 //! terms as fractions of their maximum.
 use anyhow::{Context, Result};
-use gallop_sim::env::VecEnv;
 use gallop_actor::record::{EnvRecorder, kinematics};
 use gallop_actor::rollout::Rollout;
 use gallop_deploy::policy::Policy;
+use gallop_sim::env::VecEnv;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

@@ -108,7 +108,9 @@ pub fn keygen(out: &Path, name: &str) -> Result<Vec<PathBuf>> {
 /// The files `configs/cluster/secure.toml` reads, relative to the cluster's secrets folder.
 pub fn cluster_files() -> Vec<PathBuf> {
     let mut files: Vec<PathBuf> =
-        ["ca.pem", "broker.pem", "broker.key", "signing.key", "signing.pub"].map(PathBuf::from).into();
+        ["ca.pem", "broker.pem", "broker.key", "signing.key", "signing.pub"]
+            .map(PathBuf::from)
+            .into();
     files.extend(Role::ALL.iter().map(|r| Path::new("tokens").join(format!("{}.token", r.name()))));
     files
 }
@@ -164,8 +166,12 @@ pub fn cluster_secrets_command(dir: &Path, given: &str) -> Result<()> {
         format!("{given} (GALLOP_SECRETS)")
     };
     match state {
-        ClusterSecrets::Made => eprintln!("gallop cluster-secrets: made fresh credentials, {whose}"),
-        ClusterSecrets::Present => eprintln!("gallop cluster-secrets: using the credentials in {whose}"),
+        ClusterSecrets::Made => {
+            eprintln!("gallop cluster-secrets: made fresh credentials, {whose}")
+        }
+        ClusterSecrets::Present => {
+            eprintln!("gallop cluster-secrets: using the credentials in {whose}")
+        }
     }
     if given.is_empty() {
         eprintln!(

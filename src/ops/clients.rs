@@ -14,12 +14,12 @@ use crate::config::ConfigArgs;
 use anyhow::{Context, Result, bail};
 use gallop_proto::MAX_MESSAGE_BYTES;
 use gallop_proto::client::{Broker, Channel};
-use gallop_proto::security::Role;
 use gallop_proto::pb::policy_fetch_client::PolicyFetchClient;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
 use gallop_proto::pb::{
     GetPolicyRequest, ListRequest, SetTagRequest, StatsRequest, get_policy_request,
 };
+use gallop_proto::security::Role;
 use std::time::Duration;
 use tonic_health::pb::HealthCheckRequest;
 use tonic_health::pb::health_check_response::ServingStatus;

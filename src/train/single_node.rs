@@ -76,7 +76,8 @@ pub async fn train(run: Run, shutdown: impl Future<Output = ()>) -> Result<()> {
     };
     let stop = Arc::new(AtomicBool::new(false));
     let dial = cfg.security.broker(&url, Role::Learner)?;
-    let task = LearnerTask { broker: dial, run: run.clone(), stop: stop.clone(), metrics, busy: turns };
+    let task =
+        LearnerTask { broker: dial, run: run.clone(), stop: stop.clone(), metrics, busy: turns };
     let learner = spawn_learner(task)?;
     tokio::pin!(learner);
     tokio::pin!(shutdown);
@@ -99,4 +100,3 @@ pub async fn train(run: Run, shutdown: impl Future<Output = ()>) -> Result<()> {
     let _ = tokio::time::timeout(std::time::Duration::from_secs(5), broker).await;
     result?
 }
-

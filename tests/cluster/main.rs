@@ -5,7 +5,7 @@
 #[path = "../common/mod.rs"]
 mod common;
 
-mod processes;
 mod crash;
-mod security;
 mod load;
+mod processes;
+mod security;

@@ -2,14 +2,14 @@
 //! stand height, a standing policy holds it, and the safety rules latch damping in the tick
 //! that sees the fault.
 use burn::module::Param;
-use gallop_sim::robot::RobotModel;
-use gallop_sim::sim::{SimConfig, World};
 use gallop_actor::sim_robot::{self, SimRobotConfig};
 use gallop_deploy::agent::{self, AgentConfig, Controller, Phase};
 use gallop_deploy::policy::Policy;
 use gallop_deploy::protocol::{Message, RobotState};
 use gallop_learner::export::test_manifest;
 use gallop_learner::ppo::default_device;
+use gallop_sim::robot::RobotModel;
+use gallop_sim::sim::{SimConfig, World};
 use rapier3d::math::{Pose, Vector};
 use std::net::UdpSocket;
 use std::sync::Arc;

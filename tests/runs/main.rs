@@ -5,10 +5,10 @@
 #[path = "../common/mod.rs"]
 mod common;
 
-mod single_node;
-mod terrain_loop;
-mod sensor_chunks;
-mod table;
 mod ablations;
-mod record;
 mod import;
+mod record;
+mod sensor_chunks;
+mod single_node;
+mod table;
+mod terrain_loop;

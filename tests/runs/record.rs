@@ -9,16 +9,16 @@
 use foxglove::schemas::{
     CameraCalibration, FrameTransforms, JointStates, Log, RawImage, SceneUpdate,
 };
-use gallop_sim::env::{EnvConfig, VecEnv};
 use gallop_actor::record::{EnvRecorder, kinematics};
-use gallop_sim::robot::RobotModel;
 use gallop_actor::rollout::Rollout;
-use gallop_sim::sim::SimConfig;
 use gallop_deploy::policy::Policy;
 use gallop_learner::config::LearnerConfig;
 use gallop_learner::export::{export_onnx, test_manifest};
 use gallop_learner::ppo::{Ppo, default_device};
 use gallop_record::pb;
+use gallop_sim::env::{EnvConfig, VecEnv};
+use gallop_sim::robot::RobotModel;
+use gallop_sim::sim::SimConfig;
 use prost::Message;
 use std::collections::{BTreeMap, BTreeSet};
 

@@ -1,14 +1,14 @@
 //! Sensor frames from the actor's rollout through broker validation into a learner batch:
 //! each unique frame travels once, every transition points at the frame its policy saw.
-use gallop_sim::env::{EnvConfig, VecEnv};
-use gallop_sim::robot::RobotModel;
 use gallop_actor::rollout::Rollout;
-use gallop_sim::sim::SimConfig;
 use gallop_deploy::policy::Policy;
 use gallop_learner::config::{LearnerConfig, SurroundAttention};
 use gallop_learner::export::{export_onnx, test_manifest};
 use gallop_learner::ppo::{Ppo, default_device};
 use gallop_learner::storage::Batch;
+use gallop_sim::env::{EnvConfig, VecEnv};
+use gallop_sim::robot::RobotModel;
+use gallop_sim::sim::SimConfig;
 
 fn policy(n: usize) -> Policy {
     let ppo = Ppo::new(
@@ -110,7 +110,10 @@ fn psnet_learner_updates_on_rollout_chunks() {
     // The ablations run through the same code: without the contrastive term it is absent.
     let mut wo_cl = PsNetPpo::new(
         LearnerConfig { num_learning_epochs: 1, num_mini_batches: 2, ..Default::default() },
-        PsNetConfig { surround_attention: SurroundAttention::SelfAttention, ..PsNetConfig::small() },
+        PsNetConfig {
+            surround_attention: SurroundAttention::SelfAttention,
+            ..PsNetConfig::small()
+        },
         LossWeights { contrast: 0.0, ..Default::default() },
         default_device(),
     );

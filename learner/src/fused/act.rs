@@ -70,11 +70,11 @@ impl Act {
 fn map_flex(t: FlexTensor, f: impl FnOnce(&mut [f32])) -> FlexTensor {
     let mut t = dense(t);
     let n = t.layout().num_elements();
-    if t.layout().start_offset() == 0 {
-        if let Some(s) = t.try_storage_mut::<f32>() {
-            f(&mut s[..n]);
-            return t;
-        }
+    if t.layout().start_offset() == 0
+        && let Some(s) = t.try_storage_mut::<f32>()
+    {
+        f(&mut s[..n]);
+        return t;
     }
     let mut v = f32s(&t).to_vec();
     f(&mut v);

@@ -31,6 +31,7 @@ struct GruState {
 /// The masked GRU over a sequence (PyTorch's gate layout r, z, n): for each step,
 /// `hp = keep * h`, `[ar, az, an'] = gx + hp W + b`, `r, z = sigmoid`, `n = tanh(gx_n + r an')`,
 /// `h = n + z (hp - n)`. Returns every state `[T * B, H]` and what the backward needs.
+#[allow(clippy::too_many_arguments)] // The op's operands and sizes, as its backward keeps them.
 fn gru_forward(
     gx: &[f32],
     h0: &[f32],

@@ -26,8 +26,8 @@ use rapier3d::math::{Rotation, Vector};
 use std::time::Instant;
 
 mod config;
-pub use config::{DIRECTIONS, DomainRandConfig, EnvConfig, SkillConfig};
 use config::direction;
+pub use config::{DIRECTIONS, DomainRandConfig, EnvConfig, SkillConfig};
 mod output;
 pub use output::{EnvLog, StepOut, TERMINATIONS};
 
@@ -475,7 +475,7 @@ impl VecEnv {
         let base = self.world.base_pose(r);
         let feet = self.world.feet_positions(r);
         let step = self.slots[r].step;
-        let refresh = reset || (step + r as u32) % self.refresh_steps == 0;
+        let refresh = reset || (step + r as u32).is_multiple_of(self.refresh_steps);
         let now = step as f64 * self.control_dt as f64;
         let cfg = &self.cfg.sensors;
         let qp = scene(&self.rays, cfg, &self.world);

@@ -30,8 +30,7 @@ fn wild_actions_terminate_and_reset() {
     let mut e = env(2);
     let mut ended = 0;
     for k in 0..300 {
-        let a: Vec<f32> =
-            (0..24).map(|j| if (k / 10 + j) % 2 == 0 { 8.0 } else { -8.0 }).collect();
+        let a: Vec<f32> = (0..24).map(|j| if (k / 10 + j) % 2 == 0 { 8.0 } else { -8.0 }).collect();
         let s = e.step(&a);
         ended += s.dones.iter().map(|&d| d as usize).sum::<usize>();
     }
@@ -68,8 +67,7 @@ fn robot_that_crosses_is_promoted_one_that_falls_is_demoted() {
         .filter(|b| b.x_range()[0] - tile.origin[0] > tile.goal_x - 0.01)
         .map(|b| b.top())
         .fold(0.0, f32::max);
-    let past =
-        Vector::new(tile.origin[0] + tile.goal_x + 0.3, tile.origin[1] + 2.0, top + 0.34);
+    let past = Vector::new(tile.origin[0] + tile.goal_x + 0.3, tile.origin[1] + 2.0, top + 0.34);
     let yaw = Rotation::from_rotation_z(e.slots[0].heading.unwrap());
     e.world.teleport(0, past, yaw, &q, Vector::ZERO, Vector::ZERO);
     e.slots[0].step = e.max_steps - 1;

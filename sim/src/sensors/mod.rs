@@ -23,6 +23,7 @@
 //! - [`apply_noise`] / [`blind`]: the stereo noise model and the obstructed-camera mode.
 //! - [`CameraRig`]: one robot's camera (randomised pose, FOV, blind and offset variants) and
 //!   its 10 Hz refresh with latency.
+//!
 //! All outputs are finite by construction.
 use crate::terrain::Terrain;
 use rand::SeedableRng;

@@ -36,21 +36,11 @@ fn wall_at_known_distance_gives_known_depth_at_centre() {
     let cam = Pinhole::from_fov(24, 32, 87.0, 58.0);
     let images = each_backend(0.0, wall, |qp| {
         let mut img = vec![0.0; 24 * 32];
-        render_depth(
-            qp,
-            Pose::from_translation(Vector::new(0.0, 0.0, 1.0)),
-            &cam,
-            4.0,
-            &mut img,
-        );
+        render_depth(qp, Pose::from_translation(Vector::new(0.0, 0.0, 1.0)), &cam, 4.0, &mut img);
         // The four centre pixels straddle the axis: all at the wall's depth (a plane
         // normal to the optical axis has one depth everywhere).
         for (i, j) in [(11, 15), (11, 16), (12, 15), (12, 16)] {
-            assert!(
-                (img[i * 32 + j] - 1.5).abs() < 1e-4,
-                "pixel ({i},{j}) = {}",
-                img[i * 32 + j]
-            );
+            assert!((img[i * 32 + j] - 1.5).abs() < 1e-4, "pixel ({i},{j}) = {}", img[i * 32 + j]);
         }
         assert!(
             img.iter().all(|&d| (d - 1.5).abs() < 1e-3),
@@ -58,13 +48,7 @@ fn wall_at_known_distance_gives_known_depth_at_centre() {
         );
         // Out of range is clipped to far.
         let mut far = vec![0.0; 24 * 32];
-        render_depth(
-            qp,
-            Pose::from_translation(Vector::new(-10.0, 0.0, 1.0)),
-            &cam,
-            4.0,
-            &mut far,
-        );
+        render_depth(qp, Pose::from_translation(Vector::new(-10.0, 0.0, 1.0)), &cam, 4.0, &mut far);
         assert!(far[12 * 32 + 16] == 4.0);
         // Pitched down 26 deg from 0.3 m up: lower rows see the ground nearer.
         let pitched = Pose::from_parts(
@@ -122,8 +106,7 @@ fn overhang_in_up_face_not_down_face_and_gap_in_foot_depth() {
         Vector::new(0.6, 0.1, 0.022),
         Vector::new(-0.4, -0.1, 0.022),
     ];
-    let slabs: Boxes =
-        &[([-2.4, 0.0, -0.6], [2.6, 2.0, 0.6]), ([3.0, 0.0, -0.6], [2.0, 2.0, 0.6])];
+    let slabs: Boxes = &[([-2.4, 0.0, -0.6], [2.6, 2.0, 0.6]), ([3.0, 0.0, -0.6], [2.0, 2.0, 0.6])];
     for fd in each_backend(-1.2, slabs, |qp| {
         let mut fd = vec![0.0; fc.len()];
         foot_depth(qp, &feet, 0.0, &fc, &mut fd);
@@ -147,8 +130,7 @@ fn overhang_in_up_face_not_down_face_and_gap_in_foot_depth() {
 fn noise_and_blind_change_the_image_as_specified_and_stay_finite() {
     let cfg = DepthConfig::default();
     let (h, w) = (24, 32);
-    let clean: Vec<f32> =
-        (0..h * w).map(|k| 0.05 + 1.95 * (k as f32 / (h * w) as f32)).collect();
+    let clean: Vec<f32> = (0..h * w).map(|k| 0.05 + 1.95 * (k as f32 / (h * w) as f32)).collect();
     let mut rng = StdRng::seed_from_u64(3);
     let mut diffs = Vec::new();
     for _ in 0..200 {

@@ -431,8 +431,14 @@ impl World {
         kd: &[f32; NUM_JOINTS],
         strength: f32,
     ) {
-        self.targets[r] =
-            PdTargets { q_des: *q_des, dq_des: *dq_des, tau_ff: *tau_ff, kp: *kp, kd: *kd, strength };
+        self.targets[r] = PdTargets {
+            q_des: *q_des,
+            dq_des: *dq_des,
+            tau_ff: *tau_ff,
+            kp: *kp,
+            kd: *kd,
+            strength,
+        };
         if self.cfg.drive != Drive::Motor {
             return;
         }

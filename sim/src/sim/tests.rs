@@ -45,9 +45,8 @@ fn the_solver_keys_reach_rapier() {
     assert!(p.warmstart_joints);
     // The defaults are rapier's own for what the presets do not set.
     let d = rapier3d::dynamics::IntegrationParameters::default();
-    let p = &World::new(&RobotModel::lite3(), 1, &SimConfig::default())
-        .physics
-        .integration_parameters;
+    let p =
+        &World::new(&RobotModel::lite3(), 1, &SimConfig::default()).physics.integration_parameters;
     assert_eq!(
         p.static_contact_softness.natural_frequency,
         d.static_contact_softness.natural_frequency
