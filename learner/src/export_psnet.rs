@@ -90,7 +90,7 @@ impl Graph {
     /// Softmax over the last axis (length `l`) of a rank-4 tensor. tract's f32 Softmax runs
     /// three vector kernels per row, 64 lanes wide, through a scratch copy unless the row is
     /// a whole number of 64-lane blocks; so the rows are padded with -inf (weight exactly 0)
-    /// to the next multiple of 64 and sliced back: 4x faster at 49 tokens.
+    /// to the next multiple of 64 and sliced back, which is faster (`bench inference --profile`).
     fn softmax_rows(&mut self, s: &str, l: i64) -> String {
         let pad = (64 - l % 64) % 64;
         if pad == 0 {
@@ -127,8 +127,8 @@ impl Graph {
 
     /// The last layer, read out as the GRU reads it: `[B, 2D]` = [token 0's output, the mean
     /// of the other tokens' outputs]. ff2 is affine, so the mean of its outputs is ff2 of the
-    /// mean of its inputs: ff2 runs on two rows instead of `l` (the same function, 10% fewer
-    /// FLOPs in all).
+    /// mean of its inputs: ff2 runs on two rows instead of `l` (the same function, fewer
+    /// FLOPs).
     fn encoder_readout(&mut self, x: &str, e: &EncoderLayer, l: i64, d: i64) -> String {
         let (x, f) = self.encoder_layer_hidden(x, e, l, d);
         let ff = e.ff1.weight.val().dims()[1] as i64;

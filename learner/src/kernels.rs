@@ -3,8 +3,8 @@
 //! derivatives written in terms of the saved output, so a backward pass never recomputes an
 //! exponential.
 //!
-//! burn flex maps `f32::exp` (a libm call, one element at a time) over a buffer; that was
-//! 13% of a PS-Net training step. [`exp`] here is the Cephes single-precision polynomial
+//! burn flex maps `f32::exp` (a libm call, one element at a time) over a buffer, a large
+//! share of a PS-Net training step in the profile. [`exp`] here is the Cephes single-precision polynomial
 //! (range reduction by ln 2, degree-6 polynomial), within 2 ulp of libm on the range it is
 //! used (see the tests), and branch-free so a loop over it vectorises.
 

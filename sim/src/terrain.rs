@@ -5,7 +5,7 @@
 //! begins at `obstacle_start`, and has crossed it at `goal_x`. Tile edges are floor at z = 0,
 //! so a robot that walks on enters the next tile without a step. The floor is one slab per
 //! stretch between holes (gaps, stair pits), and the global half-space lies `pit_depth` below
-//! it, so a robot that misses a gap falls in. No heightfield: boxes are ~10x cheaper for
+//! it, so a robot that misses a gap falls in. No heightfield: boxes are much cheaper for
 //! rays. Everything is a plain function of (config, seed): the same seed gives the same
 //! terrain, and each parameter ramps linearly from its difficulty-0 to its difficulty-1
 //! value.

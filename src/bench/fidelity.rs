@@ -220,8 +220,8 @@ fn difference(a: &[Sample], r: &[Sample]) -> Difference {
 pub fn variants(base: &SimConfig) -> Vec<(String, SimConfig)> {
     let control = base.dt * base.decimation as f32;
     let at = |dt: f32| SimConfig { dt, decimation: (control / dt).round() as u32, ..base.clone() };
-    // The other rate in question: at the default's, the 200 Hz and 4 iterations the presets
-    // had until 2026-12-22 (legged_gym's and the Lite3 trainer's rate); elsewhere the default's.
+    // The other rate in question: at the default's, 200 Hz with 4 iterations (legged_gym's
+    // and the Lite3 trainer's rate, the presets' before 400 Hz); elsewhere the default's.
     let default_dt = SimConfig::default().dt;
     let other_rate = if base.dt == default_dt {
         (

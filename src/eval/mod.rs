@@ -5,6 +5,7 @@
 pub mod chart;
 pub mod command;
 pub mod curves;
+pub mod evaluator;
 pub mod promote;
 pub mod report;
 pub mod table;

@@ -15,11 +15,10 @@
 //! derived from (`--seed`, row, level): the result does not depend on how many threads run
 //! them, and `--shard K/N` runs the units with (row x levels + level) % N == K, writing a
 //! shard file that `--merge` combines with the others.
+use super::evaluator::{Evaluator, Scene};
 use crate::config::{GallopConfig, TableConfig};
 use anyhow::{Context, Result, bail, ensure};
-use gallop_actor::rollout::Rollout;
 use gallop_deploy::policy::Policy;
-use gallop_sim::env::VecEnv;
 use gallop_sim::robot::RobotModel;
 use gallop_sim::terrain::{TerrainConfig, Tile};
 use serde::{Deserialize, Serialize};
@@ -282,27 +281,27 @@ fn run_unit(
     let policy = Policy::load(onnx, n)?;
     let env_cfg = row_env(cfg, row, n, policy.depth_len() > 0);
     env_cfg.validate().map_err(anyhow::Error::msg)?;
-    let mut env = VecEnv::new(model, &cfg.sim, &env_cfg, seed);
-    for r in 0..n {
-        env.set_level(r, level);
-        env.restart(r);
-    }
-    let tile = env.terrain().expect("terrain on").tile(level, 0).clone();
+    let scene = Scene { model, sim: &cfg.sim, env: &env_cfg, seed };
+    let mut ev = Evaluator::new(scene, policy, false, |env| {
+        for r in 0..n {
+            env.set_level(r, level);
+            env.restart(r);
+        }
+    });
+    let tile = ev.env().terrain().expect("terrain on").tile(level, 0).clone();
     let tcfg = env_cfg.terrain.clone();
-    let mut rollout = Rollout::new(env, "table".into(), seed);
-    rollout.deterministic = true;
     let mut outcome = vec![Outcome::Running; n];
     let mut best = vec![0.0f32; n];
     let mut z_c: Option<ZcMoments> = None;
-    let steps = (tc.time_limit_s / rollout.env.control_dt()).ceil() as usize + 1;
+    let steps = (tc.time_limit_s / ev.env().control_dt()).ceil() as usize + 1;
     for _ in 0..steps {
-        let chunk = rollout.collect(&policy, 0, 1)?;
+        let chunk = ev.step(1)?;
         // The latent the policy acted on in this step, for the robots still on the course.
-        if !rollout.z_c.is_empty() {
-            let d = rollout.z_c.len() / n;
+        if !ev.rollout.z_c.is_empty() {
+            let d = ev.rollout.z_c.len() / n;
             let m =
                 z_c.get_or_insert_with(|| ZcMoments { n: 0, sum: vec![0.0; d], sq: vec![0.0; d] });
-            m.add(&rollout.z_c, (0..n).filter(|&r| outcome[r] == Outcome::Running));
+            m.add(&ev.rollout.z_c, (0..n).filter(|&r| outcome[r] == Outcome::Running));
         }
         let dones = gallop_proto::codec::decode_u8(chunk.dones.as_ref(), &[1, n])?;
         let timeouts = gallop_proto::codec::decode_u8(chunk.timeouts.as_ref(), &[1, n])?;
@@ -310,7 +309,7 @@ fn run_unit(
             if outcome[r] != Outcome::Running {
                 continue;
             }
-            let p = rollout.env.world.state(r).pos;
+            let p = ev.env().world.state(r).pos;
             let pos = [p.x, p.y, p.z];
             outcome[r] = judge(&tile, &tcfg, pos, dones[r] == 1, timeouts[r] == 1);
             match outcome[r] {
@@ -579,7 +578,12 @@ mod tests {
         let cfg = GallopConfig::default();
         let row = &rows(&cfg.table)[2];
         let env_cfg = row_env(&cfg, row, 2, false);
-        let mut env = VecEnv::new(&gallop_sim::robot::RobotModel::lite3(), &cfg.sim, &env_cfg, 1);
+        let mut env = gallop_sim::env::VecEnv::new(
+            &gallop_sim::robot::RobotModel::lite3(),
+            &cfg.sim,
+            &env_cfg,
+            1,
+        );
         for r in 0..2 {
             env.set_level(r, 3);
             env.restart(r);

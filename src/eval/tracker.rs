@@ -8,12 +8,11 @@
 //! terms as fractions of their maximum.
 use anyhow::{Context, Result};
 use gallop_actor::record::{EnvRecorder, kinematics};
-use gallop_actor::rollout::Rollout;
 use gallop_deploy::policy::Policy;
-use gallop_sim::env::VecEnv;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use super::evaluator::{Evaluator, Scene};
 use crate::config::GallopConfig;
 
 /// What an evaluation measured: per reward term and diagnostic, the mean per robot-step;
@@ -68,10 +67,8 @@ pub fn evaluate(
     let mut env_cfg = cfg.env.clone();
     env_cfg.num_envs = envs;
     let model = gallop_sim::robot::load_model(&cfg.sim.urdf)?;
-    let env = VecEnv::new(&model, &cfg.sim, &env_cfg, seed);
-    let policy = Policy::load(onnx, envs)?;
-    let mut rollout = Rollout::new(env, "eval".into(), seed);
-    rollout.deterministic = !stochastic;
+    let scene = Scene { model: &model, sim: &cfg.sim, env: &env_cfg, seed };
+    let mut ev = Evaluator::new(scene, Policy::load(onnx, envs)?, stochastic, |_| {});
     if let Some(path) = record {
         let meta = gallop_record::metadata([
             ("source", "eval".into()),
@@ -79,10 +76,10 @@ pub fn evaluate(
             ("stochastic", stochastic.to_string()),
             ("config", cfg.to_toml()),
         ]);
-        rollout.record =
-            Some(EnvRecorder::continuous(path, kinematics(&model), &rollout.env, 0, meta)?);
+        ev.rollout.record =
+            Some(EnvRecorder::continuous(path, kinematics(&model), ev.env(), 0, meta)?);
     }
-    let policy_dt = rollout.env.control_dt();
+    let policy_dt = ev.env().control_dt();
     let total = (seconds / policy_dt).ceil() as usize;
     let mut out = EvalResult::default();
     let mut done = 0;
@@ -91,7 +88,7 @@ pub fn evaluate(
     let frac = |per_step: f64, weight: f32| per_step / (weight as f64 * policy_dt as f64);
     while done < total {
         let steps = 50.min(total - done);
-        let chunk = rollout.collect(&policy, 0, steps)?;
+        let chunk = ev.step(steps)?;
         let ep = chunk.episodes.unwrap_or_default();
         for (k, v) in ep.reward_terms {
             *out.reward.entry(k).or_default() += v;
@@ -109,10 +106,10 @@ pub fn evaluate(
         let sum = out.reward.get("tracking_lin_vel").copied().unwrap_or(0.0);
         progress(done as f32 * policy_dt, frac(sum / out.steps.max(1) as f64, w.tracking_lin_vel));
     }
-    if let Some(mut rec) = rollout.record.take() {
+    if let Some(mut rec) = ev.rollout.record.take() {
         rec.finish()?;
     }
-    if let Some(e) = rollout.recorded.drain(..).find_map(Result::err) {
+    if let Some(e) = ev.rollout.recorded.drain(..).find_map(Result::err) {
         return Err(e.into());
     }
     let n = out.steps.max(1) as f64;

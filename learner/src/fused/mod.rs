@@ -8,8 +8,8 @@
 //! zeroed `Vec<u8>` that `Bytes::from_bytes_vec` copies once more to raise its alignment.
 //! Here each op is one forward pass (gemm called directly, the vectorised
 //! [`crate::kernels`], work split across rayon's threads) and one hand-written backward from
-//! what the forward saved. On the PS-Net step that took `gallop bench learner` from 0.31x to
-//! about 0.9x PyTorch.
+//! what the forward saved, which brought the PS-Net step near PyTorch's (`gallop bench
+//! learner`; the numbers are in docs/results/log.md).
 //!
 //! Every op keeps burn's parameters (`Linear`, `LayerNorm` modules: records and checkpoints do
 //! not change), takes burn's own ops for a tensor on any other backend, and has a test that

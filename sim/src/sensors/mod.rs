@@ -8,13 +8,12 @@
 //!   The sensors cast whole images and foot grids through it as bundles
 //!   ([`TerrainRays::cast_bundle`], rays as [`Rays`]): the boxes near each 8 x 8 block of
 //!   rays are gathered once, the floor slabs' top faces standing in for the floor plane, and
-//!   eight rays at a time test them in SIMD lanes (8x the rate of casting the same rays one
-//!   by one: `gallop bench sim`).
+//!   eight rays at a time test them in SIMD lanes, several times the rate of casting the
+//!   same rays one by one (`gallop bench sim` prints both).
 //! - `query_pipeline`: rapier's query pipeline over the physics world with dynamic bodies
 //!   excluded. The same hits (a test casts 20,000 random rays through both); it traverses
 //!   the broad-phase tree, which also holds every robot collider and is built by incremental
-//!   insertion, and measured 8x slower here (3.1 vs 25 M rays/s on the default grid with 16
-//!   robots; `gallop bench sim` prints both).
+//!   insertion, and is several times slower here (`gallop bench sim` prints both).
 //! - [`render_depth`]: the front depth camera (pinhole; a pixel holds the depth along the
 //!   optical axis in metres, clipped to `far`; 0 means "no reading").
 //! - [`render_cube`]: the privileged cube map, five 90-degree egocentric faces (front, up,

@@ -669,7 +669,8 @@ pub fn revolute_angle(parent: &Rotation, child: &Rotation, axis: Vector) -> f32 
 }
 
 /// atan2(y, x) for x >= 0 (Cephes' `atanf` after the division): within 2e-7 rad of libm's, and
-/// inlined, where libm's `atan2f` call was 4% of a physics step (every joint, every step).
+/// inlined, where libm's `atan2f` call showed in the physics step's profile (every joint,
+/// every step).
 fn atan2_half_plane(y: f32, x: f32) -> f32 {
     use std::f32::consts::{FRAC_PI_2, FRAC_PI_4};
     debug_assert!(x >= 0.0 || x.is_nan());
