@@ -40,7 +40,6 @@ services:
     <<: *gallop
     command: ["cluster-secrets", "--dir", "/secrets", "--given", "${GALLOP_SECRETS:-}"]
     volumes:
-  secrets: {}
       - ${GALLOP_SECRETS:-secrets}:/secrets
     restart: "no"
 
@@ -48,7 +47,6 @@ services:
     <<: *gallop
     command: ["broker", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--config", "/configs/cluster/secure.toml", "--listen", "0.0.0.0:50051", "--registry", "/data/registry", "--metrics-listen", "0.0.0.0:9100"]
     volumes:
-  secrets: {}
       - ./configs:/configs:ro
       - ${GALLOP_SECRETS:-secrets}:/secrets:ro
       - registry:/data/registry
@@ -71,7 +69,6 @@ services:
     # --auto-resume: a restarted learner continues from the checkpoint on its volume.
     command: ["learner", "--broker", "https://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--config", "/configs/cluster/secure.toml", "--run-dir", "/data/run", "--auto-resume", "--metrics-listen", "0.0.0.0:9100"]
     volumes:
-  secrets: {}
       - ./configs:/configs:ro
       - ${GALLOP_SECRETS:-secrets}:/secrets:ro
       - run:/data/run
@@ -92,7 +89,6 @@ services:
     # metrics.jsonl and tb/.
     command: ["actor", "--broker", "https://broker:50051", "--config", "/configs/${GALLOP_CONFIG:-train/flat.toml}", "--config", "/configs/cluster/secure.toml", "--metrics-listen", "0.0.0.0:9100", "--record-dir", "/data/run/episodes"]
     volumes:
-  secrets: {}
       - ./configs:/configs:ro
       - ${GALLOP_SECRETS:-secrets}:/secrets:ro
       - run:/data/run
@@ -126,7 +122,6 @@ services:
     # well inside its own 1 s watchdog.
     command: ["deploy", "--broker", "https://broker:50051", "--config", "/configs/cluster/secure.toml", "--tag", "${GALLOP_DEPLOY_TAG:-promoted}", "--robot", "sim-robot:43893", "--state-listen", "0.0.0.0:43897", "--max-state-age-ms", "250"]
     volumes:
-  secrets: {}
       - ./configs:/configs:ro
       - ${GALLOP_SECRETS:-secrets}:/secrets:ro
     depends_on:

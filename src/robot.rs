@@ -1,11 +1,12 @@
-//! The commands around one robot: `gallop deploy` (the deploy agent driving a Lite3, or the
-//! sim-robot, with a snapshot from a file or a broker tag), `gallop sim-robot` (one simulated
+//! The commands around one robot: `gallop deploy` (its flags onto `gallop_deploy::launch`,
+//! the deploy agent driving a Lite3, or the sim-robot, with a snapshot from a file or a
+//! broker tag), `gallop sim-robot` (one simulated
 //! Lite3 behind the MotionSDK UDP protocol) and `gallop render-sensors` (PNGs of one robot's
 //! sensors on a terrain tile).
 use crate::config::ConfigArgs;
-use anyhow::{Context, Result};
-use gallop_deploy::depth::DepthSource;
-use gallop_deploy::policy::Policy;
+use anyhow::Result;
+use gallop_deploy::agent::AgentConfig;
+use gallop_deploy::launch::{Depth, Launch, Source};
 use gallop_proto::security::Role;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -56,107 +57,43 @@ pub struct DeployArgs {
     pub config: ConfigArgs,
 }
 
-/// The snapshot the agent starts with, and (following a tag) where the later ones arrive.
-struct Start {
-    policy: Policy,
-    updates: Option<std::sync::mpsc::Receiver<(u64, Policy)>>,
-}
-
-/// The snapshot to start with, from `--policy FILE` (checked against `--sha256`) or the
-/// first verified one of `--broker`'s tag, with the channel of the later ones.
-fn first_policy(args: &DeployArgs, stop: &Arc<AtomicBool>) -> Result<Start> {
-    match (&args.policy, &args.broker) {
-        (Some(file), None) => {
-            let bytes =
-                std::fs::read(file).with_context(|| format!("{}: cannot read", file.display()))?;
-            let p = match &args.sha256 {
-                Some(d) => Policy::load_verified(&bytes, d, 1),
-                None => Policy::load(&bytes, 1),
-            }
-            .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
-            gallop_deploy::fetch::check_manifest(&p.manifest)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", file.display()))?;
-            Ok(Start { policy: p, updates: None })
-        }
-        (None, Some(url)) => {
-            let cfg = args.config.load()?;
-            let broker = cfg.security.broker(url, Role::Deploy)?;
-            let trust = crate::wiring::trust(&cfg)?;
-            if trust.enabled() {
-                eprintln!("deploy: accepting snapshots signed by {:?} only", trust.ids());
-            }
-            let (tx, rx) = std::sync::mpsc::channel();
-            let (tag, stop) = (args.tag.clone(), stop.clone());
-            std::thread::spawn(move || {
-                let retry = std::time::Duration::from_secs(2);
-                gallop_deploy::fetch::watch(broker, tag, trust, tx, stop, retry)
-            });
-            eprintln!("deploy: waiting for the first verified snapshot...");
-            let (v, p) = rx.recv().context("policy watch ended before any snapshot")?;
-            eprintln!("deploy: running snapshot v{v}");
-            Ok(Start { policy: p, updates: Some(rx) })
-        }
-        _ => anyhow::bail!("give exactly one of --policy FILE or --broker URL"),
-    }
-}
-
-/// The depth source a vision policy needs (`--depth-listen` or `--depth-file`).
-fn depth_source(args: &DeployArgs, p: &Policy) -> Result<Option<DepthSource>> {
-    let depth = match (&args.depth_listen, &args.depth_file) {
-        (Some(a), None) => Some(DepthSource::udp(a)?),
-        (None, Some(f)) => {
-            let s = &p.manifest.depth_shape;
-            anyhow::ensure!(s.len() == 2, "--depth-file: the snapshot takes no depth input");
-            let (h, w) = (s[0] as usize, s[1] as usize);
-            Some(DepthSource::file(f, h, w, 10.0).map_err(anyhow::Error::msg)?)
-        }
-        (None, None) => None,
-        _ => anyhow::bail!("give at most one of --depth-listen and --depth-file"),
-    };
-    anyhow::ensure!(
-        p.depth_len() == 0 || depth.is_some(),
-        "this snapshot is a vision policy: give --depth-listen or --depth-file"
-    );
-    Ok(depth)
-}
-
-/// `deploy --record FILE`: the recorder, with the camera the manifest names.
-fn recorder(args: &DeployArgs, p: &Policy) -> Result<Option<gallop_record::Recorder>> {
-    let Some(path) = &args.record else { return Ok(None) };
-    let kin = gallop_actor::record::kinematics(&gallop_sim::robot::RobotModel::lite3());
-    let meta =
-        gallop_record::metadata([("source", "deploy".into()), ("robot", args.robot.clone())]);
-    // Vision policies: the camera the manifest names ([hfov, vfov, x, y, z, pitch, ...]).
-    let (d, c) = (&p.manifest.depth_shape, &p.manifest.camera);
-    let camera = (d.len() == 2 && c.len() >= 6)
-        .then(|| gallop_record::Camera::from_fov(d[0], d[1], c[0], c[1], [c[2], c[3], c[4]], c[5]));
-    Ok(Some(gallop_record::Recorder::create(path, kin, camera, meta)?))
-}
-
-/// Runs the deploy agent until `stop`.
+/// Runs the deploy agent until `stop`: the flags made a [`Launch`].
 pub fn deploy(args: &DeployArgs, stop: Arc<AtomicBool>) -> Result<()> {
     let command: [f32; 3] = args
         .command
         .as_slice()
         .try_into()
         .map_err(|_| anyhow::anyhow!("--command takes v_x,v_y,yaw_rate"))?;
-    let Start { policy: p, updates } = first_policy(args, &stop)?;
-    let max_state_age_ms = args.max_state_age_ms;
-    anyhow::ensure!(
-        max_state_age_ms.is_finite() && max_state_age_ms > 0.0,
-        "--max-state-age-ms must be positive"
-    );
-    let cfg = gallop_deploy::agent::AgentConfig {
-        robot: args.robot.clone(),
-        state_listen: args.state_listen.clone(),
-        command,
-        command_listen: args.command_listen.clone(),
-        max_state_age_ms,
-        ..Default::default()
+    let source = match (&args.policy, &args.broker) {
+        (Some(path), None) => Source::File { path: path.clone(), sha256: args.sha256.clone() },
+        (None, Some(url)) => {
+            let cfg = args.config.load()?;
+            let broker = cfg.security.broker(url, Role::Deploy)?;
+            Source::Broker { broker, tag: args.tag.clone(), trust: crate::wiring::trust(&cfg)? }
+        }
+        _ => anyhow::bail!("give exactly one of --policy FILE or --broker URL"),
     };
-    let depth = depth_source(args, &p)?;
-    let record = recorder(args, &p)?;
-    let report = gallop_deploy::agent::run(cfg, p, updates, depth, record, stop)?;
+    let depth = match (&args.depth_listen, &args.depth_file) {
+        (Some(a), None) => Depth::Udp(a.clone()),
+        (None, Some(f)) => Depth::File(f.clone()),
+        (None, None) => Depth::None,
+        _ => anyhow::bail!("give at most one of --depth-listen and --depth-file"),
+    };
+    let kinematics = || gallop_actor::record::kinematics(&gallop_sim::robot::RobotModel::lite3());
+    let launch = Launch {
+        source,
+        agent: AgentConfig {
+            robot: args.robot.clone(),
+            state_listen: args.state_listen.clone(),
+            command,
+            command_listen: args.command_listen.clone(),
+            max_state_age_ms: args.max_state_age_ms,
+            ..Default::default()
+        },
+        depth,
+        record: args.record.clone().map(|p| (p, kinematics())),
+    };
+    let report = gallop_deploy::launch::run(launch, stop)?;
     if let Some(path) = &report.recorded {
         eprintln!("deploy: recorded {}", path.display());
     }

@@ -6,11 +6,14 @@
 //! - [`depth`]: depth sources for vision policies (sim-robot stream, recording).
 //! - [`fetch`]: follow a tag on the broker, verify digests and manifests, load snapshots.
 //! - [`peer`]: a UDP peer by address or host name (re-resolved, for containers).
+//! - [`launch`]: the agent's wiring (snapshot source, depth source, recorder) around
+//!   [`agent::run`], which `gallop deploy` fills from its flags.
 #![warn(missing_docs)]
 
 pub mod agent;
 pub mod depth;
 pub mod fetch;
+pub mod launch;
 pub mod peer;
 pub mod policy;
 pub mod protocol;

@@ -5,7 +5,7 @@
 #   after a simulated crash);
 # - a real Prometheus (Debian's package, installed here if missing) scraping `gallop train
 #   --metrics-listen` every second, asked for each family through its HTTP API;
-# - Python's `mcap` + `mcap-protobuf-support` on an MCAP episode that `tests/record.rs`
+# - Python's `mcap` + `mcap-protobuf-support` on an MCAP episode that `tests/runs/record.rs`
 #   writes next to the joint series it read from the simulation.
 # Installs the Python readers into target/readers-venv.
 #
