@@ -422,9 +422,9 @@ mod tests {
             dir.join("cluster/gpu.toml"),
         ];
         let cfg = GallopConfig::load_layers(&layers).unwrap();
-        assert_eq!(cfg.learner.device, "vulkan");
+        assert_eq!(cfg.learner.device, gallop_learner::config::LearnerDevice::Vulkan);
         if !cfg!(feature = "gpu") {
-            let e = gallop_learner::device::open(&cfg.learner.device).unwrap_err();
+            let e = gallop_learner::device::open(cfg.learner.device).unwrap_err();
             assert!(e.contains("learner.device") && e.contains("--features gpu"), "{e}");
         }
     }
@@ -440,6 +440,20 @@ mod tests {
         assert!(e.contains("y.toml") && e.contains("num_envs"), "{e}");
         let e = GallopConfig::parse("[learner]\nschedule = \"cosine\"\n", "z.toml").unwrap_err();
         assert!(format!("{e:#}").contains("learner.schedule"), "{e:#}");
+        // Every mode key: an unknown value names the key's path and the values it takes.
+        for (section, key, bad, allowed) in [
+            ("learner", "network", "cnn", "psnet"),
+            ("learner", "device", "tpu", "vulkan"),
+            ("learner.psnet", "surround_attention", "none", "cross"),
+            ("sim", "drive", "servo", "motor"),
+            ("env.sensors", "backend", "gpu", "terrain_bvh"),
+            ("promotion", "method", "vibes", "tracking"),
+        ] {
+            let text = format!("[{section}]\n{key} = \"{bad}\"\n");
+            let e = format!("{:#}", GallopConfig::parse(&text, "m.toml").unwrap_err());
+            let path = format!("{section}.{key}");
+            assert!(e.contains(&path) && e.contains(bad) && e.contains(allowed), "{path}: {e}");
+        }
         for bad in
             ["history_frames = 0", "history_frames = 11", "network = \"psnet\"\nhistory_frames = 1"]
         {

@@ -237,7 +237,7 @@ fn print_paths(paths: &[PathBuf]) -> Result<()> {
 
 /// `gallop devices`: each device of this build, and whether it opens here.
 fn devices(no_open: bool) {
-    for name in gallop_learner::device::DEVICES {
+    for &name in gallop_learner::device::DEVICES {
         match (no_open, gallop_learner::device::open(name)) {
             (true, _) => println!("{name}"),
             (false, Ok(_)) => println!("{name}\tok"),

@@ -32,6 +32,48 @@ pub enum Network {
     Psnet,
 }
 
+/// `learner.device`: where the update runs. Every build reads both names (a GPU config
+/// still loads for `eval`, the actors, a resume elsewhere); only a `--features gpu` build
+/// opens `vulkan` (`crate::device::open`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LearnerDevice {
+    /// burn flex with the fused ops.
+    Cpu,
+    /// burn wgpu on the best Vulkan adapter.
+    Vulkan,
+}
+
+impl LearnerDevice {
+    /// Every device, in the order the docs list them.
+    pub const ALL: [LearnerDevice; 2] = [LearnerDevice::Cpu, LearnerDevice::Vulkan];
+
+    /// The config's spelling.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            LearnerDevice::Cpu => "cpu",
+            LearnerDevice::Vulkan => "vulkan",
+        }
+    }
+}
+
+impl std::fmt::Display for LearnerDevice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for LearnerDevice {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL
+            .into_iter()
+            .find(|d| d.as_str() == s)
+            .ok_or_else(|| format!("{s:?} is not a learner device (cpu or vulkan)"))
+    }
+}
+
 /// `learner.psnet.surround_attention`: how the surroundings encoder attends.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -100,7 +142,7 @@ pub struct LearnerConfig {
     /// Where the update runs: "cpu" (burn flex with the fused ops) or, in a build with
     /// `--features gpu`, "vulkan" (burn wgpu on the best Vulkan adapter). A resumed run
     /// takes the device its own config names. Default "cpu".
-    pub device: String,
+    pub device: LearnerDevice,
     /// Frames of the observation history the MLP actor reads, the newest ones (1 to the
     /// actors' 10). Fewer inputs learn faster on flat ground; the snapshot's manifest says
     /// how many (its `history_len`), and actors and the deploy agent feed it that many.
@@ -138,7 +180,7 @@ impl Default for LearnerConfig {
             checkpoint_every: 50,
             seed: 1,
             network: Network::Mlp,
-            device: "cpu".into(),
+            device: LearnerDevice::Cpu,
             history_frames: gallop_proto::obs_spec::HISTORY_LEN,
             psnet: PsNetConfig::default(),
             losses: LossWeights::default(),
@@ -165,7 +207,6 @@ impl LearnerConfig {
                 self.history_frames
             ));
         }
-        crate::device::check(&self.device)?;
         if self.num_mini_batches == 0
             || self.num_learning_epochs == 0
             || self.chunks_per_update == 0

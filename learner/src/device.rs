@@ -1,8 +1,8 @@
 //! Where the learner runs: `learner.device` names a burn device, opened once per run.
 //!
-//! - `"cpu"` (default): burn's flex backend with autodiff, and the fused ops of
+//! - `cpu` (default): burn's flex backend with autodiff, and the fused ops of
 //!   [`crate::fused`] (one-pass gemm, activations, attention, GRU scan) on its tensors.
-//! - `"vulkan"` (a build with `--features gpu`): burn's wgpu backend pinned to Vulkan
+//! - `vulkan` (a build with `--features gpu`): burn's wgpu backend pinned to Vulkan
 //!   (SPIR-V kernels). The networks and losses are the same code: every fused op takes
 //!   burn's own ops for a tensor that is not on flex ([`crate::fused::kind_of`]), the path
 //!   `fused::reference_ops` runs on the CPU in the tests.
@@ -12,36 +12,28 @@
 //! device that trained it. CUDA is not offered: cubecl-cuda 0.11 (under burn 0.22's `cuda`)
 //! always builds its LLVM PTX compiler, whose LLVM 23 comes from a download at build time
 //! (docs/gpu-learner.md).
+use crate::config::LearnerDevice;
 use burn::tensor::Device;
 
-/// The device names this build accepts, in the order the docs list them.
-pub const DEVICES: &[&str] = if cfg!(feature = "gpu") { &["cpu", "vulkan"] } else { &["cpu"] };
+/// The devices this build can open, in the order the docs list them.
+pub const DEVICES: &[LearnerDevice] = if cfg!(feature = "gpu") {
+    &[LearnerDevice::Cpu, LearnerDevice::Vulkan]
+} else {
+    &[LearnerDevice::Cpu]
+};
 
-/// Every name `learner.device` takes, whatever this build holds: a config written for the
-/// GPU learner still loads in a CPU-only build (for `eval`, the actors, a resume elsewhere).
-pub const NAMES: &[&str] = &["cpu", "vulkan"];
-
-/// Checks a `learner.device` value without opening it: the error names the key and value.
-pub fn check(name: &str) -> Result<(), String> {
-    if NAMES.contains(&name) {
-        Ok(())
-    } else {
-        Err(format!("learner.device: {name:?} is not one of {NAMES:?}"))
-    }
-}
-
-/// The autodiff device `name` stands for; a GPU device in a build without it is an error
+/// The autodiff device `device` stands for; a GPU device in a build without it is an error
 /// naming the feature to build with.
-pub fn open(name: &str) -> Result<Device, String> {
-    check(name)?;
-    if !DEVICES.contains(&name) {
+pub fn open(device: LearnerDevice) -> Result<Device, String> {
+    if !DEVICES.contains(&device) {
         return Err(format!(
-            "learner.device = {name:?}: this gallop was built without the GPU learner (build it with `cargo build --release --features gpu`)"
+            "learner.device = {:?}: this gallop was built without the GPU learner (build it with `cargo build --release --features gpu`)",
+            device.as_str()
         ));
     }
-    match name {
+    match device {
         #[cfg(feature = "gpu")]
-        "vulkan" => open_vulkan(),
+        LearnerDevice::Vulkan => open_vulkan(),
         _ => Ok(cpu()),
     }
 }
@@ -93,15 +85,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn names_are_checked_with_the_key_in_the_error() {
-        assert!(check("cpu").is_ok());
-        assert!(open("cpu").is_ok());
-        let e = check("tpu").unwrap_err();
-        assert!(e.contains("learner.device") && e.contains("tpu"), "{e}");
-        assert!(check("vulkan").is_ok(), "every build reads a GPU config");
+    fn every_build_reads_both_names_and_opens_what_it_has() {
+        assert!(open(LearnerDevice::Cpu).is_ok());
+        assert_eq!("vulkan".parse::<LearnerDevice>(), Ok(LearnerDevice::Vulkan));
+        let e = "tpu".parse::<LearnerDevice>().unwrap_err();
+        assert!(e.contains("tpu") && e.contains("cpu or vulkan"), "{e}");
         if !cfg!(feature = "gpu") {
-            let e = open("vulkan").unwrap_err();
-            assert!(e.contains("--features gpu"), "{e}");
+            let e = open(LearnerDevice::Vulkan).unwrap_err();
+            assert!(e.contains("learner.device") && e.contains("--features gpu"), "{e}");
         }
     }
 }

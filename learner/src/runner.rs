@@ -218,7 +218,7 @@ pub fn run(
 ) -> Result<Agent, RunnerError> {
     settings.learner.validate().map_err(RunnerError::Config)?;
     prepare_run_dir(&settings.run_dir)?;
-    let device = crate::device::open(&settings.learner.device).map_err(RunnerError::Config)?;
+    let device = crate::device::open(settings.learner.device).map_err(RunnerError::Config)?;
     tracing::info!("learner: device {}", settings.learner.device);
     let (mut ppo, mut total_steps) = match &settings.resume {
         Some(path) => {

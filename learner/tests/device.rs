@@ -4,7 +4,7 @@
 mod common;
 use gallop_learner::agent::Agent;
 use gallop_learner::checkpoint;
-use gallop_learner::config::LearnerConfig;
+use gallop_learner::config::{LearnerConfig, LearnerDevice};
 use gallop_learner::device;
 use gallop_learner::fused::reference_ops;
 use gallop_learner::optim::read_params;
@@ -24,7 +24,10 @@ fn an_update_on_burns_own_ops_equals_the_fused_update() {
     let mut warm = Ppo::new(common::small_config(), default_device());
     warm.update(&common::synthetic_batch(8, 4, 1));
     let bytes = checkpoint::to_bytes(&Agent::Mlp(warm), serde_json::Value::Null);
-    let load = || match checkpoint::from_bytes(&bytes, device::open("cpu").unwrap()).unwrap().0 {
+    let load = || match checkpoint::from_bytes(&bytes, device::open(LearnerDevice::Cpu).unwrap())
+        .unwrap()
+        .0
+    {
         Agent::Mlp(p) => p,
         Agent::PsNet(_) => unreachable!(),
     };
@@ -56,15 +59,16 @@ fn an_update_on_burns_own_ops_equals_the_fused_update() {
 
 #[test]
 fn the_device_key_is_checked_and_a_missing_device_named() {
-    let bad = LearnerConfig { device: "tpu".into(), ..common::small_config() };
-    let e = bad.validate().unwrap_err();
-    assert!(e.contains("learner.device") && e.contains("tpu"), "{e}");
+    // An unknown name is a config error naming the allowed ones (serde's, with the key's
+    // path added by the binary's loader).
+    let e = serde_json::from_str::<LearnerDevice>("\"tpu\"").unwrap_err().to_string();
+    assert!(e.contains("tpu") && e.contains("cpu") && e.contains("vulkan"), "{e}");
     // A GPU config is valid everywhere (eval, actors and resumes read it); opening the
     // device is what needs the gpu build.
-    let gpu = LearnerConfig { device: "vulkan".into(), ..common::small_config() };
+    let gpu = LearnerConfig { device: LearnerDevice::Vulkan, ..common::small_config() };
     gpu.validate().unwrap();
     if !cfg!(feature = "gpu") {
-        let e = device::open("vulkan").unwrap_err();
+        let e = device::open(LearnerDevice::Vulkan).unwrap_err();
         assert!(e.contains("--features gpu"), "{e}");
     }
 }

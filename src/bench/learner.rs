@@ -21,7 +21,7 @@
 use anyhow::{Context, Result, bail};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Int, Tensor, TensorData};
-use gallop_learner::config::LearnerConfig;
+use gallop_learner::config::{LearnerConfig, LearnerDevice};
 use gallop_learner::model::ActorCritic;
 use gallop_learner::optim::Adam;
 use gallop_learner::psnet::{AuxTargets, LossWeights, Privileged, PsNet, PsNetConfig};
@@ -280,7 +280,7 @@ pub struct LearnerArgs {
     /// The learner device, as `learner.device`: "cpu", or "vulkan" in a `--features gpu`
     /// build (the PyTorch peer then runs on CUDA).
     #[arg(long, default_value = "cpu")]
-    pub device: String,
+    pub device: LearnerDevice,
     /// Skip the PyTorch peer.
     #[arg(long)]
     pub no_peer: bool,
@@ -297,16 +297,16 @@ struct Side {
 /// and prints both sides and their ratio.
 pub fn learner(args: &LearnerArgs) -> Result<()> {
     let LearnerArgs { network, envs, steps, repeats, no_peer, .. } = *args;
-    let (device, peer) = (args.device.as_str(), !no_peer);
+    let (device, peer) = (args.device, !no_peer);
     let side = Side {
         device: gallop_learner::device::open(device)
             .map_err(|e| anyhow::anyhow!("bench learner --device: {e}"))?,
-        label: if device == "cpu" {
+        label: if device == LearnerDevice::Cpu {
             "gallop (burn flex)".into()
         } else {
             format!("gallop (burn {device})")
         },
-        peer_device: if device == "cpu" { "cpu" } else { "cuda" },
+        peer_device: if device == LearnerDevice::Cpu { "cpu" } else { "cuda" },
     };
     match network {
         Network::Psnet => psnet(&side, envs, steps, repeats, peer),
