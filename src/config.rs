@@ -261,8 +261,8 @@ pub struct TableConfig {
     pub overhang_clearance: [f32; 2],
     /// Camera-offset Traversal: the camera is raised by U[0, this] (m). Default 0.2.
     pub camera_offset_max: f32,
-    /// Camera-offset Traversal: its terrain. Default "stairs_up".
-    pub camera_offset_terrain: String,
+    /// Camera-offset Traversal: its terrain. Default `stairs_up`.
+    pub camera_offset_terrain: gallop_sim::terrain::TerrainKind,
     /// The skills (rows, by the paper's names, e.g. "Crawl") to run; empty runs every row.
     /// `eval --table --skill NAME` sets it. Default empty.
     pub skills: Vec<String>,
@@ -280,7 +280,7 @@ impl Default for TableConfig {
             step_height: [0.05, 0.15],
             overhang_clearance: [0.45, 0.2],
             camera_offset_max: 0.2,
-            camera_offset_terrain: "stairs_up".into(),
+            camera_offset_terrain: gallop_sim::terrain::TerrainKind::StairsUp,
             skills: Vec::new(),
         }
     }
@@ -294,12 +294,6 @@ impl TableConfig {
         }
         if !(self.time_limit_s > 0.0) {
             return Err("table.time_limit_s must be positive".into());
-        }
-        if !gallop_sim::terrain::TERRAIN_TYPES.contains(&self.camera_offset_terrain.as_str()) {
-            return Err(format!(
-                "table.camera_offset_terrain: unknown terrain {:?}",
-                self.camera_offset_terrain
-            ));
         }
         for s in &self.skills {
             if !TABLE_SKILLS.iter().any(|k| k.eq_ignore_ascii_case(s)) {
@@ -448,12 +442,19 @@ mod tests {
             ("sim", "drive", "servo", "motor"),
             ("env.sensors", "backend", "gpu", "terrain_bvh"),
             ("promotion", "method", "vibes", "tracking"),
+            ("table", "camera_offset_terrain", "lava", "stairs_up"),
         ] {
             let text = format!("[{section}]\n{key} = \"{bad}\"\n");
             let e = format!("{:#}", GallopConfig::parse(&text, "m.toml").unwrap_err());
             let path = format!("{section}.{key}");
             assert!(e.contains(&path) && e.contains(bad) && e.contains(allowed), "{path}: {e}");
         }
+        let e = GallopConfig::parse("[env.terrain]\ntypes = [\"gap\", \"lava\"]\n", "t.toml");
+        let e = format!("{:#}", e.unwrap_err());
+        assert!(
+            e.contains("env.terrain.types") && e.contains("lava") && e.contains("overhang"),
+            "{e}"
+        );
         for bad in
             ["history_frames = 0", "history_frames = 11", "network = \"psnet\"\nhistory_frames = 1"]
         {

@@ -8,6 +8,7 @@ use anyhow::Result;
 use gallop_deploy::agent::AgentConfig;
 use gallop_deploy::launch::{Depth, Launch, Source};
 use gallop_proto::security::Role;
+use gallop_sim::terrain::TerrainKind;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
@@ -117,7 +118,7 @@ pub struct SimRobotArgs {
     pub rate: f32,
     /// Put the robot on a terrain tile of this type (default: flat ground).
     #[arg(long)]
-    pub terrain: Option<String>,
+    pub terrain: Option<TerrainKind>,
     /// Difficulty of that tile.
     #[arg(long, default_value_t = 0.5)]
     pub difficulty: f32,
@@ -144,7 +145,7 @@ pub fn sim_robot(args: &SimRobotArgs, stop: Arc<AtomicBool>) -> Result<()> {
         listen: args.listen.clone(),
         state_to: args.state_to.clone(),
         rate_hz: args.rate,
-        terrain: args.terrain.clone().map(|t| (t, args.difficulty)),
+        terrain: args.terrain.map(|t| (t, args.difficulty)),
         depth_to: args.depth_to.clone(),
         depth,
         record: args.record.clone(),
@@ -163,7 +164,7 @@ pub fn sim_robot(args: &SimRobotArgs, stop: Arc<AtomicBool>) -> Result<()> {
 pub struct RenderArgs {
     /// Terrain type: flat, rough, stairs_up, stairs_down, platform, gap, overhang, mixed.
     #[arg(long)]
-    pub terrain: String,
+    pub terrain: TerrainKind,
     /// Difficulty (0 easiest, 1 the hardest preset level).
     #[arg(long, default_value_t = 0.5)]
     pub difficulty: f32,
@@ -181,7 +182,7 @@ pub fn render_sensors(args: &RenderArgs) -> Result<()> {
     let files = gallop_sim::render::render_sensors(
         &cfg.env,
         &cfg.sim,
-        &args.terrain,
+        args.terrain,
         args.difficulty,
         &args.out,
     )

@@ -13,7 +13,7 @@ use gallop_deploy::protocol::{self, JointCmd, Message, RobotState};
 use gallop_proto::obs_spec::NUM_JOINTS;
 use gallop_sim::robot::RobotModel;
 use gallop_sim::sim::{SimConfig, World};
-use gallop_sim::terrain::{TERRAIN_TYPES, Terrain, TerrainConfig};
+use gallop_sim::terrain::{Terrain, TerrainConfig, TerrainKind};
 use rapier3d::math::{Rotation, Vector};
 use std::net::UdpSocket;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -36,7 +36,7 @@ pub struct SimRobotConfig {
     /// Damping gain when passive. Default 1.0 (the SDK README's damping example).
     pub damping_kd: f32,
     /// Terrain tile under the robot (a `terrain` type) and its difficulty; None: flat.
-    pub terrain: Option<(String, f32)>,
+    pub terrain: Option<(TerrainKind, f32)>,
     /// Physics settings (kp/kd there are unused: the commands carry the gains).
     pub sim: SimConfig,
     /// Also stream the front depth camera's frames here (`gallop_deploy::depth` datagrams),
@@ -126,13 +126,7 @@ pub fn run(
     let mut rays = gallop_sim::sensors::TerrainRays::new([], 0.0);
     let mut terrain = None;
     if let Some((kind, d)) = &cfg.terrain {
-        if !TERRAIN_TYPES.contains(&kind.as_str()) {
-            return Err(std::io::Error::new(
-                std::io::ErrorKind::InvalidInput,
-                format!("terrain {kind:?}: unknown (known: {})", TERRAIN_TYPES.join(", ")),
-            ));
-        }
-        let tc = TerrainConfig::default().one_tile(kind, *d);
+        let tc = TerrainConfig::default().one_tile(*kind, *d);
         let t = Terrain::build(&tc);
         world.add_terrain(&t);
         rays = gallop_sim::sensors::TerrainRays::from_terrain(&t);

@@ -10,7 +10,7 @@ use crate::env::{EnvConfig, VecEnv};
 use crate::robot::RobotModel;
 use crate::sensors::CUBE_FACES;
 use crate::sim::SimConfig;
-use crate::terrain::TERRAIN_TYPES;
+use crate::terrain::TerrainKind;
 use rapier3d::math::{Rotation, Vector};
 use rapier3d::prelude::Ray;
 use std::path::{Path, PathBuf};
@@ -62,16 +62,10 @@ fn write_grey_png(
 pub fn render_sensors(
     env_cfg: &EnvConfig,
     sim: &SimConfig,
-    kind: &str,
+    kind: TerrainKind,
     difficulty: f32,
     out_dir: &Path,
 ) -> Result<Vec<PathBuf>, String> {
-    if !TERRAIN_TYPES.contains(&kind) {
-        return Err(format!(
-            "--terrain: unknown type {kind:?} (known: {})",
-            TERRAIN_TYPES.join(", ")
-        ));
-    }
     if !(0.0..=2.0).contains(&difficulty) {
         return Err(format!("--difficulty {difficulty}: expected a value in [0, 2]"));
     }
@@ -158,18 +152,29 @@ mod tests {
     #[test]
     fn writes_readable_pngs() {
         let dir = std::env::temp_dir().join(format!("gallop-render-{}", std::process::id()));
-        let files =
-            render_sensors(&EnvConfig::default(), &SimConfig::default(), "overhang", 1.0, &dir)
-                .unwrap();
+        let files = render_sensors(
+            &EnvConfig::default(),
+            &SimConfig::default(),
+            TerrainKind::Overhang,
+            1.0,
+            &dir,
+        )
+        .unwrap();
         assert_eq!(files.len(), 7);
         for f in &files {
             let dec = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(f).unwrap()));
             let reader = dec.read_info().unwrap();
             assert!(reader.info().width > 0 && reader.info().height > 0);
         }
-        let e = render_sensors(&EnvConfig::default(), &SimConfig::default(), "lava", 0.5, &dir)
-            .unwrap_err();
-        assert!(e.contains("--terrain") && e.contains("lava"), "{e}");
+        let e = render_sensors(
+            &EnvConfig::default(),
+            &SimConfig::default(),
+            TerrainKind::Gap,
+            3.0,
+            &dir,
+        )
+        .unwrap_err();
+        assert!(e.contains("--difficulty 3"), "{e}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -12,9 +12,77 @@
 use rand::{Rng, SeedableRng, rngs::StdRng};
 use serde::{Deserialize, Serialize};
 
+/// A terrain type: what a tile's obstacle is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TerrainKind {
+    /// Plain floor.
+    Flat,
+    /// Discrete rough blocks.
+    Rough,
+    /// Stairs up, then down.
+    StairsUp,
+    /// Stairs down, then up.
+    StairsDown,
+    /// A platform to jump onto.
+    Platform,
+    /// A gap to leap.
+    Gap,
+    /// An overhang to crawl under.
+    Overhang,
+    /// Two of stairs up, platform, gap and overhang in a row.
+    Mixed,
+}
+
 /// The terrain types, in their default column order.
-pub const TERRAIN_TYPES: [&str; 8] =
-    ["flat", "rough", "stairs_up", "stairs_down", "platform", "gap", "overhang", "mixed"];
+pub const TERRAIN_TYPES: [TerrainKind; 8] = [
+    TerrainKind::Flat,
+    TerrainKind::Rough,
+    TerrainKind::StairsUp,
+    TerrainKind::StairsDown,
+    TerrainKind::Platform,
+    TerrainKind::Gap,
+    TerrainKind::Overhang,
+    TerrainKind::Mixed,
+];
+
+impl TerrainKind {
+    /// The config's spelling (also the key of the curriculum's logs).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TerrainKind::Flat => "flat",
+            TerrainKind::Rough => "rough",
+            TerrainKind::StairsUp => "stairs_up",
+            TerrainKind::StairsDown => "stairs_down",
+            TerrainKind::Platform => "platform",
+            TerrainKind::Gap => "gap",
+            TerrainKind::Overhang => "overhang",
+            TerrainKind::Mixed => "mixed",
+        }
+    }
+
+    /// Every spelling, for error messages.
+    pub fn names() -> String {
+        TERRAIN_TYPES.map(TerrainKind::as_str).join(", ")
+    }
+}
+
+impl std::fmt::Display for TerrainKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for TerrainKind {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        TERRAIN_TYPES
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .ok_or_else(|| format!("unknown terrain {s:?} (known: {})", TerrainKind::names()))
+    }
+}
 
 /// `[terrain]`: the tile grid. Each `[lo, hi]` pair is the value at difficulty 0 and 1.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -22,9 +90,9 @@ pub const TERRAIN_TYPES: [&str; 8] =
 pub struct TerrainConfig {
     /// Build the grid; false keeps the plain ground plane. Default false.
     pub enabled: bool,
-    /// Columns, one type each (names from [`TERRAIN_TYPES`]); robots are spread over them
-    /// evenly. Default: all eight.
-    pub types: Vec<String>,
+    /// Columns, one type each; robots are spread over them evenly. Default: all eight
+    /// ([`TERRAIN_TYPES`]).
+    pub types: Vec<TerrainKind>,
     /// Rows (difficulty levels). Default 10.
     pub num_levels: usize,
     /// Difficulty of the last row; above 1 the parameters extrapolate (headroom past the
@@ -81,7 +149,7 @@ impl Default for TerrainConfig {
     fn default() -> Self {
         Self {
             enabled: false,
-            types: TERRAIN_TYPES.iter().map(|s| s.to_string()).collect(),
+            types: TERRAIN_TYPES.to_vec(),
             num_levels: 10,
             max_difficulty: 1.0,
             tile_length: 8.0,
@@ -115,14 +183,6 @@ impl TerrainConfig {
         if self.types.is_empty() {
             return Err("terrain.types must name at least one type".into());
         }
-        for t in &self.types {
-            if !TERRAIN_TYPES.contains(&t.as_str()) {
-                return Err(format!(
-                    "terrain.types: unknown type {t:?} (known: {})",
-                    TERRAIN_TYPES.join(", ")
-                ));
-            }
-        }
         if self.num_levels == 0 {
             return Err("terrain.num_levels must be positive".into());
         }
@@ -141,10 +201,10 @@ impl TerrainConfig {
 
     /// A grid of one `kind` column whose tile (level 1, column 0) is at `difficulty` (the
     /// other settings from `self`): one tile to render or to stand a robot on.
-    pub fn one_tile(&self, kind: &str, difficulty: f32) -> Self {
+    pub fn one_tile(&self, kind: TerrainKind, difficulty: f32) -> Self {
         Self {
             enabled: true,
-            types: vec![kind.to_string()],
+            types: vec![kind],
             num_levels: 2,
             max_difficulty: difficulty,
             start_level_max: 1,
@@ -224,8 +284,8 @@ pub struct Tile {
     pub level: usize,
     /// Column.
     pub column: usize,
-    /// Terrain type name.
-    pub kind: String,
+    /// Terrain type.
+    pub kind: TerrainKind,
     /// Difficulty of the row.
     pub difficulty: f32,
     /// World position of the tile's start corner (x min, y min).
@@ -281,7 +341,7 @@ impl Terrain {
         let mut tiles = Vec::with_capacity(cfg.num_levels * cfg.types.len());
         for level in 0..cfg.num_levels {
             for (column, kind) in cfg.types.iter().enumerate() {
-                tiles.push(build_tile(cfg, level, column, kind));
+                tiles.push(build_tile(cfg, level, column, *kind));
             }
         }
         Self { cfg: cfg.clone(), tiles }
@@ -313,7 +373,7 @@ impl Terrain {
 }
 
 /// Builds one tile; its random parts depend only on (seed, level, column).
-pub fn build_tile(cfg: &TerrainConfig, level: usize, column: usize, kind: &str) -> Tile {
+pub fn build_tile(cfg: &TerrainConfig, level: usize, column: usize, kind: TerrainKind) -> Tile {
     let d = cfg.difficulty(level);
     let mut rng = StdRng::seed_from_u64(
         cfg.seed ^ ((level as u64) << 32 | column as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
@@ -321,8 +381,9 @@ pub fn build_tile(cfg: &TerrainConfig, level: usize, column: usize, kind: &str) 
     let origin = [level as f32 * cfg.tile_length, column as f32 * cfg.tile_width];
     let x0 = cfg.obstacle_start;
     let piece = match kind {
-        "mixed" => {
-            const PARTS: [&str; 4] = ["stairs_up", "platform", "gap", "overhang"];
+        TerrainKind::Mixed => {
+            use TerrainKind::*;
+            const PARTS: [TerrainKind; 4] = [StairsUp, Platform, Gap, Overhang];
             let a = rng.random_range(0..PARTS.len());
             let b = (a + rng.random_range(1..PARTS.len())) % PARTS.len();
             let mut first = obstacle(cfg, PARTS[a], d, x0, &mut rng);
@@ -358,7 +419,7 @@ pub fn build_tile(cfg: &TerrainConfig, level: usize, column: usize, kind: &str) 
     Tile {
         level,
         column,
-        kind: kind.to_string(),
+        kind,
         difficulty: d,
         origin,
         spawn_z: 0.0,
@@ -371,12 +432,14 @@ pub fn build_tile(cfg: &TerrainConfig, level: usize, column: usize, kind: &str) 
 
 /// One obstacle starting at tile-local `x0` (boxes in tile-local coordinates: x from the tile
 /// start, y from its side edge).
-fn obstacle(cfg: &TerrainConfig, kind: &str, d: f32, x0: f32, rng: &mut StdRng) -> Piece {
+fn obstacle(cfg: &TerrainConfig, kind: TerrainKind, d: f32, x0: f32, rng: &mut StdRng) -> Piece {
     let w = cfg.tile_width;
     let full_y = [0.0, w];
     match kind {
-        "flat" => Piece { boxes: vec![], holes: vec![], end: x0, feature: Feature::None },
-        "rough" => {
+        TerrainKind::Flat => {
+            Piece { boxes: vec![], holes: vec![], end: x0, feature: Feature::None }
+        }
+        TerrainKind::Rough => {
             let hmax = lerp(cfg.rough_height, d);
             let nx = (cfg.rough_length / cfg.rough_cell).round() as usize;
             let ny = (w / cfg.rough_cell).round() as usize;
@@ -403,11 +466,11 @@ fn obstacle(cfg: &TerrainConfig, kind: &str, d: f32, x0: f32, rng: &mut StdRng) 
                 feature: Feature::Rough(hmax),
             }
         }
-        "stairs_up" | "stairs_down" => {
+        TerrainKind::StairsUp | TerrainKind::StairsDown => {
             let h = lerp(cfg.step_height, d);
             let n = cfg.num_steps;
             let t = cfg.step_tread;
-            let up = kind == "stairs_up";
+            let up = kind == TerrainKind::StairsUp;
             let sign = if up { 1.0 } else { -1.0 };
             // Tread heights: a flight of n steps, the landing at n risers, the flight back.
             let mut levels: Vec<(f32, f32)> = (1..n).map(|k| (t, sign * h * k as f32)).collect();
@@ -423,7 +486,7 @@ fn obstacle(cfg: &TerrainConfig, kind: &str, d: f32, x0: f32, rng: &mut StdRng) 
             let holes = if up { vec![] } else { vec![[x0, x]] };
             Piece { boxes, holes, end: x, feature: Feature::Step(sign * h) }
         }
-        "platform" => {
+        TerrainKind::Platform => {
             let h = lerp(cfg.platform_height, d);
             let boxes = vec![TerrainBox::span([x0, x0 + cfg.platform_length], full_y, [0.0, h])];
             Piece {
@@ -433,7 +496,7 @@ fn obstacle(cfg: &TerrainConfig, kind: &str, d: f32, x0: f32, rng: &mut StdRng) 
                 feature: Feature::Platform(h),
             }
         }
-        "gap" => {
+        TerrainKind::Gap => {
             let g = lerp(cfg.gap_width, d);
             Piece {
                 boxes: vec![],
@@ -442,14 +505,14 @@ fn obstacle(cfg: &TerrainConfig, kind: &str, d: f32, x0: f32, rng: &mut StdRng) 
                 feature: Feature::Gap(g),
             }
         }
-        "overhang" => {
+        TerrainKind::Overhang => {
             let c = lerp(cfg.overhang_clearance, d);
             let l = cfg.overhang_length;
             let boxes =
                 vec![TerrainBox::span([x0, x0 + l], full_y, [c, c + cfg.overhang_thickness])];
             Piece { boxes, holes: vec![], end: x0 + l, feature: Feature::Clearance(c) }
         }
-        other => unreachable!("terrain type {other:?} passed validation"),
+        TerrainKind::Mixed => unreachable!("a mixed tile is built of two other obstacles"),
     }
 }
 
@@ -462,7 +525,7 @@ mod tests {
     }
 
     fn tile<'a>(t: &'a Terrain, level: usize, kind: &str) -> &'a Tile {
-        t.tiles.iter().find(|x| x.level == level && x.kind == kind).unwrap()
+        t.tiles.iter().find(|x| x.level == level && x.kind.as_str() == kind).unwrap()
     }
 
     #[test]
@@ -549,9 +612,12 @@ mod tests {
     }
 
     #[test]
-    fn bad_config_names_the_key() {
-        let e = TerrainConfig { types: vec!["lava".into()], ..cfg() }.validate().unwrap_err();
-        assert!(e.contains("terrain.types") && e.contains("lava"), "{e}");
+    fn a_terrain_name_parses_or_names_the_known_ones() {
+        let e = "lava".parse::<TerrainKind>().unwrap_err();
+        assert!(e.contains("lava") && e.contains("stairs_up"), "{e}");
+        for k in TERRAIN_TYPES {
+            assert_eq!(k.as_str().parse(), Ok(k));
+        }
         let e = TerrainConfig { pit_depth: 0.5, ..cfg() }.validate().unwrap_err();
         assert!(e.contains("pit_depth"), "{e}");
     }

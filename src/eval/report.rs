@@ -168,7 +168,7 @@ pub fn report(run: &TableRun, reference: Option<&Reference>) -> Report {
                 .map(|e| e.success),
             skill: r.skill.into(),
             direction: r.direction.into(),
-            terrain: r.terrain,
+            terrain: r.terrain.to_string(),
             results: cells.iter().map(|c| summarise(c)).collect(),
         })
         .collect();

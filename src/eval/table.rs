@@ -20,7 +20,7 @@ use crate::config::{GallopConfig, TableConfig};
 use anyhow::{Context, Result, bail, ensure};
 use gallop_deploy::policy::Policy;
 use gallop_sim::robot::RobotModel;
-use gallop_sim::terrain::{TerrainConfig, Tile};
+use gallop_sim::terrain::{TerrainConfig, TerrainKind, Tile};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -45,7 +45,7 @@ pub struct Row {
     /// Command direction(s): forward, lateral (left or right), backward, omnidirectional.
     pub direction: &'static str,
     /// Terrain type of its tiles.
-    pub terrain: String,
+    pub terrain: TerrainKind,
     /// Its place in the paper's table: a unit's seed comes from it, so a row scores the
     /// same whether or not `skills` leaves the others out.
     pub index: usize,
@@ -64,10 +64,11 @@ pub fn rows(tc: &TableConfig) -> Vec<Row> {
 
 /// Every row of the paper's table, in its order.
 pub fn all_rows(tc: &TableConfig) -> Vec<Row> {
-    let row = |skill, direction, terrain: &str, dirs, variant| Row {
+    use TerrainKind::{Gap, Overhang, Platform, StairsUp};
+    let row = |skill, direction, terrain: TerrainKind, dirs, variant| Row {
         skill,
         direction,
-        terrain: terrain.to_string(),
+        terrain,
         index: 0,
         dirs,
         variant,
@@ -77,16 +78,16 @@ pub fn all_rows(tc: &TableConfig) -> Vec<Row> {
     const BWD: &[&str] = &["backward"];
     const OMNI: &[&str] = &["forward", "backward", "left", "right"];
     let mut rows = vec![
-        row("High Jump", "forward", "platform", FWD, Variant::Nominal),
-        row("Long Jump", "forward", "gap", FWD, Variant::Nominal),
-        row("Stairs Traversal", "forward", "stairs_up", FWD, Variant::Nominal),
-        row("Stairs Traversal", "lateral", "stairs_up", LAT, Variant::Nominal),
-        row("Stairs Traversal", "backward", "stairs_up", BWD, Variant::Nominal),
-        row("Crawl", "forward", "overhang", FWD, Variant::Nominal),
-        row("Crawl", "lateral", "overhang", LAT, Variant::Nominal),
-        row("Crawl", "backward", "overhang", BWD, Variant::Nominal),
-        row("Blind Crawl", "omnidirectional", "overhang", OMNI, Variant::Blind),
-        row("Camera-offset Traversal", "forward", &tc.camera_offset_terrain, FWD, Variant::Offset),
+        row("High Jump", "forward", Platform, FWD, Variant::Nominal),
+        row("Long Jump", "forward", Gap, FWD, Variant::Nominal),
+        row("Stairs Traversal", "forward", StairsUp, FWD, Variant::Nominal),
+        row("Stairs Traversal", "lateral", StairsUp, LAT, Variant::Nominal),
+        row("Stairs Traversal", "backward", StairsUp, BWD, Variant::Nominal),
+        row("Crawl", "forward", Overhang, FWD, Variant::Nominal),
+        row("Crawl", "lateral", Overhang, LAT, Variant::Nominal),
+        row("Crawl", "backward", Overhang, BWD, Variant::Nominal),
+        row("Blind Crawl", "omnidirectional", Overhang, OMNI, Variant::Blind),
+        row("Camera-offset Traversal", "forward", tc.camera_offset_terrain, FWD, Variant::Offset),
     ];
     for (i, r) in rows.iter_mut().enumerate() {
         r.index = i;
@@ -247,7 +248,7 @@ fn row_env(cfg: &GallopConfig, row: &Row, n: usize, vision: bool) -> gallop_sim:
     e.episode_length_s = tc.time_limit_s;
     let t = &mut e.terrain;
     t.enabled = true;
-    t.types = vec![row.terrain.clone()];
+    t.types = vec![row.terrain];
     t.num_levels = tc.levels;
     t.max_difficulty = 1.0;
     t.start_level_max = 0;
@@ -532,7 +533,7 @@ mod tests {
     fn tile(kind: &str) -> (Tile, TerrainConfig) {
         let tc = TerrainConfig {
             enabled: true,
-            types: vec![kind.into()],
+            types: vec![kind.parse().unwrap()],
             num_levels: 3,
             ..Default::default()
         };

@@ -19,6 +19,7 @@ use gallop_record::pb;
 use gallop_sim::env::{EnvConfig, VecEnv};
 use gallop_sim::robot::RobotModel;
 use gallop_sim::sim::SimConfig;
+use gallop_sim::terrain::TerrainKind;
 use prost::Message;
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -36,7 +37,7 @@ fn policy(n: usize) -> Policy {
 fn rollout() -> Rollout {
     let mut cfg = EnvConfig { num_envs: 2, episode_length_s: 1.5, ..Default::default() };
     cfg.terrain.enabled = true;
-    cfg.terrain.types = vec!["stairs_up".into(), "platform".into()];
+    cfg.terrain.types = vec![TerrainKind::StairsUp, TerrainKind::Platform];
     cfg.terrain.num_levels = 2;
     cfg.sensors.enabled = true;
     let env = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 5);

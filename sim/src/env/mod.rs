@@ -18,7 +18,7 @@ use crate::reward::{self, RewardInputs, TERM_NAMES};
 use crate::robot::RobotModel;
 use crate::sensors::{self, CameraRig, RayScene, SensorConfig, TerrainRays};
 use crate::sim::{RobotState, SimConfig, World};
-use crate::terrain::{Feature, Terrain};
+use crate::terrain::{Feature, Terrain, TerrainKind};
 use gallop_proto::obs::{ObsBuilder, Proprio, gravity_in_body};
 use gallop_proto::obs_spec::{DEFAULT_SCALES, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
 use rand::{Rng, SeedableRng, rngs::StdRng};
@@ -323,12 +323,12 @@ impl VecEnv {
         let u = |rng: &mut StdRng, r: [f32; 2]| {
             if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] }
         };
-        match tile.kind.as_str() {
-            "flat" | "rough" => {
+        match tile.kind {
+            TerrainKind::Flat | TerrainKind::Rough => {
                 let cmd = self.sample_command();
                 (pos, free_yaw, cmd, None)
             }
-            "platform" | "gap" | "mixed" => {
+            TerrainKind::Platform | TerrainKind::Gap | TerrainKind::Mixed => {
                 let v = u(&mut self.rng, sk.jump_speed);
                 (pos, 0.0, [v, 0.0, 0.0], Some(0.0))
             }
@@ -397,7 +397,7 @@ impl VecEnv {
                 (promote, !promote && (fell || local_x < halfway))
             }
         };
-        let kind = tile.kind.clone();
+        let kind = tile.kind;
         let levels = tc.num_levels;
         let level = s.level;
         let next = if promote {
@@ -681,9 +681,9 @@ impl VecEnv {
         let s = &self.slots[r];
         *self.log.sums.entry("base_height".into()).or_default() += height as f64;
         if let Some(t) = &self.terrain {
-            let kind = &t.cfg.types[s.column];
-            *self.log.level_sums.entry(kind.clone()).or_default() += s.level as f64;
-            *self.log.level_steps.entry(kind.clone()).or_default() += 1;
+            let kind = t.cfg.types[s.column].as_str();
+            *self.log.level_sums.entry(kind.to_string()).or_default() += s.level as f64;
+            *self.log.level_steps.entry(kind.to_string()).or_default() += 1;
         }
         self.log.steps += 1;
         (total, base_contact)

@@ -42,7 +42,7 @@ fn terrain_env(types: &[&str], n: usize, sensors: bool) -> VecEnv {
     let mut cfg = EnvConfig { num_envs: n, ..Default::default() };
     cfg.terrain = TerrainConfig {
         enabled: true,
-        types: types.iter().map(|s| s.to_string()).collect(),
+        types: types.iter().map(|s| s.parse().unwrap()).collect(),
         num_levels: 5,
         start_level_max: 2,
         ..Default::default()
@@ -113,7 +113,7 @@ fn skill_commands_point_across_the_obstacle() {
                         "{kind}: command {:?} at yaw {yaw} goes {world:?}",
                         s.command
                     );
-                    if kind == "gap" {
+                    if kind.as_str() == "gap" {
                         assert!(s.command[0] > 0.0 && s.command[1] == 0.0, "jumps are forward");
                     }
                     lateral += (s.command[1] != 0.0) as usize;
