@@ -13,8 +13,8 @@
 //!   vectorised [`kernels`].
 //! - [`optim`]: Adam with a global grad-norm clip over host-side state (checkpointable).
 //! - [`export`]: our own ONNX writer for the deployable path.
-//! - [`psnet`]: MOVE's PS-Net and its auxiliary losses; [`export_psnet`] its deployable
-//!   path (standard-input encoder + policy) as ONNX.
+//! - [`psnet`]: MOVE's PS-Net; [`aux_loss`] its auxiliary losses; [`export_psnet`] its
+//!   deployable path (standard-input encoder + policy) as ONNX.
 //! - [`agent`]: the learner `learner.network` picks (MLP or PS-Net), one enum.
 //! - [`checkpoint`]: everything needed to resume exactly.
 //! - [`runner`]: pull batches from the broker, update, publish, checkpoint, log.
@@ -22,6 +22,7 @@
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod aux_loss;
 pub mod checkpoint;
 pub mod config;
 pub mod device;
