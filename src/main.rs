@@ -253,7 +253,7 @@ fn main() -> Result<()> {
     // OS after 10 ms: burn frees and reallocates large tensors every step, and re-faulting
     // those pages (the kernel zeroing them) was a large share of a PS-Net training step.
     // The others (broker, actors, deploy) return it at once: a broker under many streams
-    // holds less for the same queue (`tests/load.rs`), at the same ingest rate.
+    // holds less for the same queue (`tests/cluster/load.rs`), at the same ingest rate.
     let purge_delay = if matches!(cli.cmd, Cmd::Train(_) | Cmd::Learner { .. } | Cmd::Bench { .. })
     {
         -1

@@ -3,7 +3,7 @@
 
 Checks that every channel decodes, that the topics are the ones the recorder promises, and
 that the joint series and base pose equal what the simulation reported at the same times
-(`expected.json`, written by the Rust test `tests/record.rs` beside `episode.mcap`).
+(`expected.json`, written by the Rust test `tests/runs/record.rs` beside `episode.mcap`).
 
     python mcap_check.py FIXTURE_DIR
 """
