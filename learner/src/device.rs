@@ -65,7 +65,7 @@ fn open_vulkan() -> Result<Device, String> {
         }))
     };
     match probe {
-        Ok(x) if x == 3.0 => Ok(device),
+        Ok(3.0) => Ok(device),
         Ok(x) => Err(format!("learner.device = \"vulkan\": the adapter computed 1 + 2 = {x}")),
         Err(e) => {
             let why = e
