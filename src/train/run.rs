@@ -1,17 +1,15 @@
 //! What a training command runs: its flags (`gallop train`, `gallop learner`) resolved into
 //! a config, a run folder and the checkpoint it resumes from.
-use crate::config::GallopConfig;
+use crate::config::{ConfigArgs, GallopConfig};
 use anyhow::Result;
 use std::path::PathBuf;
 
 /// The flags of a training run (single node or learner process).
 #[derive(Debug, Clone, Default, clap::Args)]
 pub struct RunArgs {
-    /// Config file (TOML); the embedded configs/train/flat.toml when absent. Given more
-    /// than once, each later file merges over the ones before it, key by key (e.g. a
-    /// preset, then a `[security]` file).
-    #[arg(long)]
-    pub config: Vec<PathBuf>,
+    /// The run's config (`--resume` without it reuses the run folder's).
+    #[command(flatten)]
+    pub config: ConfigArgs,
     /// Run folder (snapshots/, checkpoints/, metrics.jsonl). Default runs/<timestamp>.
     #[arg(long)]
     pub run_dir: Option<PathBuf>,
@@ -55,10 +53,10 @@ impl RunArgs {
             self.resume = Some(dir.clone());
         }
         let mut cfg = match &self.resume {
-            Some(dir) if self.config.is_empty() && dir.join("config.toml").exists() => {
+            Some(dir) if self.config.paths.is_empty() && dir.join("config.toml").exists() => {
                 GallopConfig::load(Some(&dir.join("config.toml")))?
             }
-            _ => GallopConfig::load_layers(&self.config)?,
+            _ => self.config.load()?,
         };
         if let Some(n) = self.iterations {
             cfg.run.iterations = n;
