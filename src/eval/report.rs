@@ -290,4 +290,30 @@ mod tests {
         assert_eq!(sum.robots, 40);
         assert!((sum.success - 0.45).abs() < 1e-12 && (sum.harder_half - 0.1).abs() < 1e-12);
     }
+
+    #[test]
+    fn the_shipped_paper_columns_parse_and_cover_every_row() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/reference");
+        let tc = TableConfig::default();
+        let columns = ["ours", "wo_cl", "wo_recon", "wo_ca", "baseline"];
+        for c in columns {
+            let path = dir.join(format!("move_table1_{c}.toml"));
+            let r = load_reference(&path, &tc).unwrap();
+            assert!(r.name.ends_with("(paper)"), "{c}: {}", r.name);
+            for row in all_rows(&tc) {
+                let e =
+                    r.row.iter().filter(|e| e.skill == row.skill && e.direction == row.direction);
+                let found: Vec<f64> = e.map(|e| e.success).collect();
+                assert!(
+                    found.len() == 1 && (0.0..=1.0).contains(&found[0]),
+                    "{c}: {} {}: {found:?}",
+                    row.skill,
+                    row.direction
+                );
+            }
+        }
+        // The paper's headline: MOVE's High Jump, 99.7%.
+        let ours = load_reference(&dir.join("move_table1_ours.toml"), &tc).unwrap();
+        assert_eq!(ours.row[0].success, 0.997);
+    }
 }
