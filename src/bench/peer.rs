@@ -23,6 +23,11 @@ fn imports(py: &Path, module: &str) -> bool {
         .is_ok_and(|o| o.status.success())
 }
 
+/// The `packages` that `py` cannot import.
+fn missing<'a>(py: &Path, packages: &[&'a str]) -> Vec<&'a str> {
+    packages.iter().copied().filter(|p| !imports(py, p)).collect()
+}
+
 /// The peers' Python with `packages` (PyPI names that are also their module names)
 /// importable: `GALLOP_BENCH_PYTHON` when set (one with the packages already, e.g. a CUDA
 /// torch), else the bench venv (`target/bench-venv`), created on first use, with the
@@ -30,7 +35,7 @@ fn imports(py: &Path, module: &str) -> bool {
 pub fn python(root: &Path, packages: &[&str]) -> Result<PathBuf> {
     if let Some(py) = std::env::var_os("GALLOP_BENCH_PYTHON") {
         let py = PathBuf::from(py);
-        let missing: Vec<&str> = packages.iter().copied().filter(|p| !imports(&py, p)).collect();
+        let missing = missing(&py, packages);
         if !missing.is_empty() {
             bail!("GALLOP_BENCH_PYTHON={}: cannot import {}", py.display(), missing.join(", "));
         }
@@ -44,7 +49,7 @@ pub fn python(root: &Path, packages: &[&str]) -> Result<PathBuf> {
             bail!("could not create {}", venv.display());
         }
     }
-    let missing: Vec<&str> = packages.iter().copied().filter(|p| !imports(&py, p)).collect();
+    let missing = missing(&py, packages);
     if !missing.is_empty() {
         let big = if missing.contains(&"torch") { " (torch is ~5 GB)" } else { "" };
         eprintln!(

@@ -52,3 +52,20 @@ pub struct EnvLog {
     /// Curriculum moves: `promoted`, `demoted`, and per type `<type>.promoted`, ...
     pub curriculum: BTreeMap<String, u32>,
 }
+
+/// Adds `v` to `map[key]`, allocating the key only the first time it is seen: the env's
+/// per-step sums are keyed by a few fixed names, so after the first step none allocates.
+pub(super) fn add<V: std::ops::AddAssign + Default>(
+    map: &mut BTreeMap<String, V>,
+    key: &str,
+    v: V,
+) {
+    match map.get_mut(key) {
+        Some(x) => *x += v,
+        None => {
+            let mut x = V::default();
+            x += v;
+            map.insert(key.to_string(), x);
+        }
+    }
+}

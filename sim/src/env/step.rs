@@ -3,6 +3,7 @@
 //! delay), push robots, then robot by robot its reward, its episode's bookkeeping, its
 //! termination, and its reset or its next command, sensors and observation. Each robot is
 //! taken to the end of its step before the next, so the random draws keep their order.
+use super::output::add;
 use super::{StepOut, TERMINATIONS, VecEnv, wrap_angle};
 use crate::reward::{self, RewardInputs, TERM_NAMES};
 use crate::sim::RobotState;
@@ -173,19 +174,18 @@ impl VecEnv {
             total = total.max(0.0);
         }
         for (name, t) in TERM_NAMES.iter().zip(terms) {
-            *self.log.reward_terms.entry((*name).to_string()).or_default() += t as f64;
+            add(&mut self.log.reward_terms, name, t as f64);
         }
         let err = ((s.command[0] - v.x).powi(2) + (s.command[1] - v.y).powi(2)).sqrt();
-        *self.log.sums.entry("lin_vel_error".into()).or_default() += err as f64;
-        *self.log.sums.entry("ang_vel_error".into()).or_default() +=
-            (s.command[2] - w.z).abs() as f64;
+        add(&mut self.log.sums, "lin_vel_error", err as f64);
+        add(&mut self.log.sums, "ang_vel_error", (s.command[2] - w.z).abs() as f64);
         self.slots[r].terms = terms;
         let s = &self.slots[r];
-        *self.log.sums.entry("base_height".into()).or_default() += height as f64;
+        add(&mut self.log.sums, "base_height", height as f64);
         if let Some(t) = &self.terrain {
             let kind = t.cfg.types[s.column].as_str();
-            *self.log.level_sums.entry(kind.to_string()).or_default() += s.level as f64;
-            *self.log.level_steps.entry(kind.to_string()).or_default() += 1;
+            add(&mut self.log.level_sums, kind, s.level as f64);
+            add(&mut self.log.level_steps, kind, 1);
         }
         self.log.steps += 1;
         (total, base_contact)
@@ -232,7 +232,7 @@ impl VecEnv {
         slot.ended = Some(cause);
         out.dones[r] = 1;
         out.timeouts[r] = (cause == TERMINATIONS[2]) as u8;
-        *self.log.terminations.entry(cause.to_string()).or_default() += 1;
+        add(&mut self.log.terminations, cause, 1);
         self.log.episodes += 1;
         self.log.return_sum += slot.ret;
         self.log.length_sum += slot.step as f64;
