@@ -123,6 +123,13 @@ impl GallopConfig {
                 "sim.solver_iterations, sim.pgs_iterations and sim.ground_contact_hz must be positive"
             );
         }
+        if self.learner.scan_dim != self.env.scan.len() {
+            bail!(
+                "learner.scan_dim = {} must equal the values env.scan makes ({}: 2 x points + 4 x foot_grid^2, or 0 with env.scan off)",
+                self.learner.scan_dim,
+                self.env.scan.len()
+            );
+        }
         if self.learner.network == gallop_learner::config::Network::Psnet {
             let (s, p) = (&self.env.sensors, &self.learner.psnet);
             if !s.enabled {

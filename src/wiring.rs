@@ -32,6 +32,7 @@ pub fn robot_manifest(cfg: &GallopConfig) -> Result<Manifest> {
     );
     m.joint_lower = joints.iter().map(|j| j.lower).collect();
     m.joint_upper = joints.iter().map(|j| j.upper).collect();
+    m.scan_dim = cfg.learner.scan_dim as u32;
     if psnet {
         let d = &cfg.env.sensors.depth;
         m.depth_input_name = gallop_learner::export_psnet::DEPTH.into();

@@ -4,7 +4,7 @@
 //! log-std output) and their log-probabilities recorded as the behaviour log-probs. The
 //! recurrent state at the chunk start goes into the chunk; a done robot's state is zeroed.
 use crate::record::EnvRecorder;
-use gallop_deploy::policy::{Policy, PolicyError};
+use gallop_deploy::policy::{Inputs, Policy, PolicyError};
 use gallop_proto::action::gaussian_log_prob;
 use gallop_proto::codec::{f32_tensor, i32_tensor, u8_tensor};
 use gallop_proto::obs_spec::{FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM};
@@ -127,6 +127,18 @@ impl Rollout {
         &self.actor_id
     }
 
+    /// Puts the robots on the levels a snapshot's curriculum names
+    /// ([`VecEnv::start_levels`]) and reads their new observations.
+    pub fn start_levels(
+        &mut self,
+        curriculum: &std::collections::HashMap<String, gallop_proto::pb::LevelCounts>,
+    ) {
+        let counts = curriculum.iter().map(|(k, v)| (k.clone(), v.steps.clone())).collect();
+        self.env.start_levels(&counts);
+        self.state.fill(0.0);
+        self.last = self.env.observe();
+    }
+
     /// Collects `steps` policy steps with `policy` (version `version`) into one chunk.
     pub fn collect(
         &mut self,
@@ -149,6 +161,14 @@ impl Rollout {
         let (mut logp, mut rewards, mut dones, mut timeouts) =
             (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let mut pools = self.env.cfg.sensors.enabled.then(SensorPools::default);
+        let scan_dim = self.env.cfg.scan.len();
+        let mut scans = Vec::with_capacity((steps + 1) * n * scan_dim);
+        if policy.scan_len() > 0 && policy.scan_len() != scan_dim {
+            return Err(PolicyError::Onnx(format!(
+                "this policy reads a {}-value terrain scan, the env makes {scan_dim} (env.scan)",
+                policy.scan_len()
+            )));
+        }
         let mut depth = Vec::new();
         let mut short_obs = Vec::new();
         for _ in 0..steps {
@@ -158,6 +178,7 @@ impl Rollout {
             if let Some(p) = pools.as_mut() {
                 p.record(&self.env, &self.last);
             }
+            scans.extend_from_slice(&self.last.scan);
             if policy.depth_len() > 0 {
                 depth.clear();
                 for r in 0..n {
@@ -171,7 +192,12 @@ impl Rollout {
             }
             let t_policy = std::time::Instant::now();
             let input = newest_frames(&self.last.obs, n, policy.obs_dim(), &mut short_obs)?;
-            let out = policy.run_with_depth(input, &depth, &self.state)?;
+            let out = policy.run_inputs(&Inputs {
+                obs: input,
+                depth: &depth,
+                scan: &self.last.scan,
+                state: &self.state,
+            })?;
             self.policy_s += t_policy.elapsed().as_secs_f64();
             let mut a = vec![0.0f32; n * NUM_JOINTS];
             for r in 0..n {
@@ -219,6 +245,7 @@ impl Rollout {
         if let Some(p) = pools.as_mut() {
             p.record(&self.env, &self.last);
         }
+        scans.extend_from_slice(&self.last.scan);
         let mut log = self.env.take_log();
         // Where this chunk's time went, summed like the other diagnostics (the learner logs
         // them per robot-step: microseconds per sample).
@@ -259,6 +286,9 @@ impl Rollout {
         };
         if let Some(p) = pools {
             p.into_chunk(&mut chunk, &self.env, steps);
+        }
+        if scan_dim > 0 {
+            chunk.terrain_scan = Some(f32_tensor(&scans, &[steps + 1, n, scan_dim]));
         }
         self.seq += 1;
         Ok(chunk)
@@ -329,6 +359,11 @@ fn episode_stats(log: EnvLog) -> EpisodeStats {
         steps: log.steps,
         level_sums: log.level_sums.into_iter().collect(),
         level_steps: log.level_steps.into_iter().collect(),
+        level_counts: log
+            .level_counts
+            .into_iter()
+            .map(|(k, steps)| (k, gallop_proto::pb::LevelCounts { steps }))
+            .collect(),
         curriculum: log.curriculum.into_iter().collect(),
     }
 }

@@ -289,7 +289,14 @@ pub async fn run_counted(
             blocked_s += waiting.elapsed().as_secs_f64();
             if loaded.as_ref().map(|(v, _)| *v) != Some(snap.version) {
                 match gallop_deploy::fetch::verify(&snap, &settings.trust, rollout.env.num_envs()) {
-                    Ok(p) => loaded = Some((snap.version, p)),
+                    Ok(p) => {
+                        // The first snapshot of this process: go on where the run's robots
+                        // were, not at the easy levels.
+                        if loaded.is_none() && !snap.curriculum.is_empty() {
+                            rollout.start_levels(&snap.curriculum);
+                        }
+                        loaded = Some((snap.version, p));
+                    }
                     Err(e) => {
                         tracing::warn!("actor: snapshot {} refused: {e}", snap.version);
                         std::thread::sleep(Duration::from_millis(200));

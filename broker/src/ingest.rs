@@ -99,6 +99,11 @@ pub fn validate(
     if let Some(i) = timeouts.iter().zip(&dones).position(|(&o, &d)| o > d) {
         return Err(err("timeouts", format!("time-out without done at flat index {i}")));
     }
+    if c.terrain_scan.is_some() {
+        let (scan, _) = codec::decode_f32_any(c.terrain_scan.as_ref(), 3, &[Some(t + 1), Some(n)])
+            .map_err(|e| err("terrain_scan", e))?;
+        finite("terrain_scan", &scan)?;
+    }
     validate_sensors(c, t, n)
 }
 
@@ -175,6 +180,7 @@ pub fn chunk_bytes(c: &TrajectoryChunk) -> u64 {
         &c.cube_frames,
         &c.cube_index,
         &c.foot_depth,
+        &c.terrain_scan,
     ]
     .iter()
     .map(|t| t.as_ref().map(|t| t.data.len() as u64).unwrap_or(0))

@@ -57,6 +57,10 @@ struct Entry {
     signature: String,
     #[serde(default, skip_serializing_if = "String::is_empty")]
     key_id: String,
+    /// The curriculum the snapshot hands to starting actors (per terrain type, robot-steps
+    /// per level); empty for runs without terrain and in older indexes.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    curriculum: BTreeMap<String, Vec<u64>>,
 }
 
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
@@ -245,6 +249,7 @@ impl Registry {
             manifest: snap.manifest.clone(),
             signature: hex::encode(&snap.signature),
             key_id: snap.key_id.clone(),
+            curriculum: snap.curriculum.iter().map(|(k, v)| (k.clone(), v.steps.clone())).collect(),
         });
         self.index.tags.insert("latest".into(), version);
         for t in &snap.tags {
@@ -386,6 +391,11 @@ impl Registry {
             tags: self.tags_of(version),
             signature,
             key_id: e.key_id.clone(),
+            curriculum: e
+                .curriculum
+                .iter()
+                .map(|(k, v)| (k.clone(), gallop_proto::pb::LevelCounts { steps: v.clone() }))
+                .collect(),
         })
     }
 }
@@ -393,6 +403,29 @@ impl Registry {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_snapshot_keeps_its_curriculum_across_a_reopen() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut r = Registry::open(dir.path()).unwrap();
+        let levels = |v: &[u64]| gallop_proto::pb::LevelCounts { steps: v.to_vec() };
+        let snap = PolicySnapshot {
+            onnx: b"teacher".to_vec(),
+            curriculum: [("gap".to_string(), levels(&[0, 3, 9])), ("rough".into(), levels(&[1]))]
+                .into(),
+            ..Default::default()
+        };
+        let v = r.publish(&snap).unwrap().version;
+        let plain = r.publish(&PolicySnapshot { onnx: b"flat".to_vec(), ..Default::default() });
+        drop(r);
+        let r = Registry::open(dir.path()).unwrap();
+        assert_eq!(r.get(v).unwrap().curriculum, snap.curriculum);
+        assert!(r.get(plain.unwrap().version).unwrap().curriculum.is_empty());
+        // It lives in the index beside the version (an older index without it opens too:
+        // the field defaults to empty).
+        let index = std::fs::read_to_string(dir.path().join("index.json")).unwrap();
+        assert!(index.contains("curriculum"));
+    }
 
     #[test]
     fn publish_tag_and_reopen() {

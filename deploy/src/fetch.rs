@@ -49,6 +49,12 @@ pub fn check_manifest(m: &Manifest) -> Result<(), String> {
             m.history_len
         ));
     }
+    if m.scan_dim > 0 {
+        return Err(format!(
+            "manifest scan_dim {}: a teacher reads the simulator's privileged terrain scan, which no robot has (deploy its distilled student)",
+            m.scan_dim
+        ));
+    }
     Ok(())
 }
 

@@ -1,7 +1,8 @@
 //! Runs a policy snapshot with tract.
 //!
 //! A snapshot is one ONNX file whose inputs are the policy observation `[B, obs_dim]`, for a
-//! vision policy the depth image `[B, H, W]` (the manifest's `depth_shape`), and the
+//! vision policy the depth image `[B, H, W]` (the manifest's `depth_shape`), for a teacher
+//! the privileged terrain scan `[B, scan_dim]` (the manifest's `scan_dim`), and the
 //! recurrent state `[B, state_dim]` (state_dim may be 0), and whose outputs are the action
 //! means `[B, 12]`, the new recurrent state, optionally more (PS-Net's v_hat), and last the
 //! per-joint log-std `[12]`. The robot contract (a [`Manifest`]) sits in the ONNX
@@ -53,6 +54,21 @@ fn onnx_err(e: TractError) -> PolicyError {
     PolicyError::Onnx(format!("{e:#}"))
 }
 
+/// What one call of a policy reads, per robot of the batch: `obs` `[B, obs_dim]`, `depth`
+/// `[B, H, W]` (vision policies; else empty), `scan` `[B, scan_dim]` (teachers; else empty)
+/// and `state` `[B, state_dim]`.
+#[derive(Debug, Clone, Copy)]
+pub struct Inputs<'a> {
+    /// The policy observation.
+    pub obs: &'a [f32],
+    /// The depth images.
+    pub depth: &'a [f32],
+    /// The privileged terrain scans.
+    pub scan: &'a [f32],
+    /// The recurrent states.
+    pub state: &'a [f32],
+}
+
 /// A loaded policy for a fixed batch size. Cloning shares the optimised plan.
 #[derive(Clone)]
 pub struct Policy {
@@ -62,6 +78,7 @@ pub struct Policy {
     state_dim: usize,
     /// `H x W` of the depth input (0: no depth input).
     depth_len: usize,
+    scan_len: usize,
     /// The manifest read from the metadata.
     pub manifest: Manifest,
     /// Index of the `z_c` output, if the graph has one.
@@ -127,6 +144,10 @@ impl Policy {
             }
             facts.push(f32::fact([batch, depth[0], depth[1]]));
         }
+        let scan_len = manifest.scan_dim as usize;
+        if scan_len > 0 {
+            facts.push(f32::fact([batch, scan_len]));
+        }
         facts.push(f32::fact([batch, state_dim]));
         let mut model = tract_onnx::onnx().model_for_proto_model(&proto).map_err(err)?;
         for (i, f) in facts.into_iter().enumerate() {
@@ -158,7 +179,16 @@ impl Policy {
             }
         }
         let model = model.into_runnable().map_err(err)?;
-        Ok(Self { plan: model, batch, obs_dim, state_dim, depth_len, manifest, z_c_output })
+        Ok(Self {
+            plan: model,
+            batch,
+            obs_dim,
+            state_dim,
+            depth_len,
+            scan_len,
+            manifest,
+            z_c_output,
+        })
     }
 
     /// Verifies `sha256` against `onnx`, then loads it.
@@ -191,6 +221,11 @@ impl Policy {
         self.depth_len
     }
 
+    /// Privileged terrain-scan values per robot the policy takes (0: not a teacher).
+    pub fn scan_len(&self) -> usize {
+        self.scan_len
+    }
+
     /// Runs a proprioceptive policy on `obs` (`[B, obs_dim]`) and `state` (`[B, state_dim]`).
     pub fn run(&self, obs: &[f32], state: &[f32]) -> Result<PolicyOutput, PolicyError> {
         self.run_with_depth(obs, &[], state)
@@ -204,7 +239,12 @@ impl Policy {
         depth: &[f32],
         state: &[f32],
     ) -> Result<PolicyOutput, PolicyError> {
-        let out = self.plan.run(self.inputs(obs, depth, state)?).map_err(onnx_err)?;
+        self.run_inputs(&Inputs { obs, depth, scan: &[], state })
+    }
+
+    /// Runs the policy on every input it may take (those it does not take are ignored).
+    pub fn run_inputs(&self, inputs: &Inputs) -> Result<PolicyOutput, PolicyError> {
+        let out = self.plan.run(self.inputs(inputs)?).map_err(onnx_err)?;
         let take = |i: usize| -> Result<Vec<f32>, PolicyError> {
             Ok(out[i].to_plain_array_view::<f32>().map_err(onnx_err)?.iter().copied().collect())
         };
@@ -238,7 +278,7 @@ impl Policy {
         let mut st = TypedSimpleState::new(&self.plan).map_err(onnx_err)?;
         let mut by_node = std::collections::BTreeMap::<(String, String), f64>::new();
         for _ in 0..iters {
-            let inputs = self.inputs(obs, depth, state)?;
+            let inputs = self.inputs(&Inputs { obs, depth, scan: &[], state })?;
             st.run_plan_with_eval(inputs, |ctx, op_state, node, input| {
                 let t0 = std::time::Instant::now();
                 let r = tract_onnx::tract_core::plan::eval(ctx, op_state, node, input);
@@ -254,12 +294,8 @@ impl Policy {
         Ok(v)
     }
 
-    fn inputs(
-        &self,
-        obs: &[f32],
-        depth: &[f32],
-        state: &[f32],
-    ) -> Result<TVec<TValue>, PolicyError> {
+    fn inputs(&self, inputs: &Inputs) -> Result<TVec<TValue>, PolicyError> {
+        let Inputs { obs, depth, scan, state } = *inputs;
         if obs.len() != self.batch * self.obs_dim {
             return Err(PolicyError::Input {
                 name: "obs",
@@ -293,6 +329,25 @@ impl Policy {
                 Tensor::from(
                     tract_ndarray::Array3::from_shape_vec((self.batch, h, w), depth.to_vec())
                         .expect("checked"),
+                )
+                .into(),
+            );
+        }
+        if self.scan_len > 0 {
+            if scan.len() != self.batch * self.scan_len {
+                return Err(PolicyError::Input {
+                    name: "scan",
+                    got: scan.len(),
+                    want: self.batch * self.scan_len,
+                });
+            }
+            inputs.push(
+                Tensor::from(
+                    tract_ndarray::Array2::from_shape_vec(
+                        (self.batch, self.scan_len),
+                        scan.to_vec(),
+                    )
+                    .expect("checked"),
                 )
                 .into(),
             );

@@ -63,7 +63,7 @@ impl Agent {
     /// One update; PS-Net also returns its auxiliary terms and diagnostics.
     pub fn update(&mut self, batch: &Batch) -> Result<(LossStats, Option<PsNetStats>), String> {
         match self {
-            Agent::Mlp(p) => Ok((p.update(batch), None)),
+            Agent::Mlp(p) => Ok((p.update(batch)?, None)),
             Agent::PsNet(p) => {
                 let st = p.update(batch)?;
                 Ok((st.ppo.clone(), Some(st)))

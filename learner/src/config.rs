@@ -148,6 +148,10 @@ pub struct LearnerConfig {
     /// how many (its `history_len`), and actors and the deploy agent feed it that many.
     /// PS-Net reads the whole history. Default 10.
     pub history_frames: usize,
+    /// Values per robot of the privileged terrain scan (`[env.scan]`, which must make as
+    /// many) that the MLP actor and critic read beside the history: a teacher. The snapshot
+    /// takes them as its `scan` input. 0: none. Default 0.
+    pub scan_dim: usize,
     /// `[learner.psnet]`: PS-Net sizes (network = "psnet").
     pub psnet: PsNetConfig,
     /// `[learner.losses]`: weights of the reconstruction and contrastive terms.
@@ -182,6 +186,7 @@ impl Default for LearnerConfig {
             network: Network::Mlp,
             device: LearnerDevice::Cpu,
             history_frames: gallop_proto::obs_spec::HISTORY_LEN,
+            scan_dim: 0,
             psnet: PsNetConfig::default(),
             losses: LossWeights::default(),
         }
@@ -193,6 +198,9 @@ impl LearnerConfig {
     pub fn validate(&self) -> Result<(), String> {
         if self.network == Network::Psnet {
             self.psnet.validate()?;
+            if self.scan_dim > 0 {
+                return Err("learner.scan_dim: the terrain scan is an MLP teacher's input; PS-Net reads the cube map".into());
+            }
         }
         let frames = gallop_proto::obs_spec::HISTORY_LEN;
         if self.history_frames == 0 || self.history_frames > frames {

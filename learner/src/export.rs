@@ -219,19 +219,26 @@ impl Graph {
 }
 
 /// Serialises the deployable policy: normaliser + actor MLP + log-std, with `manifest`
-/// (its `history_len` set to the frames the actor reads).
+/// (its `history_len` set to the frames the actor reads). A teacher (`manifest.scan_dim`
+/// > 0) takes its terrain scan as a second input, joined after the observation.
 pub fn export_onnx(
     model: &ActorCritic,
     obs_norm: Option<&Normalizer>,
     manifest: &Manifest,
 ) -> Vec<u8> {
-    let obs_dim = model.actor.layers[0].weight.val().dims()[0];
+    let input_dim = model.actor.layers[0].weight.val().dims()[0];
+    let scan_dim = manifest.scan_dim as usize;
+    let obs_dim = input_dim - scan_dim;
     let manifest = &Manifest {
         history_len: (obs_dim / gallop_proto::obs_spec::FRAME_DIM) as u32,
         ..manifest.clone()
     };
     let mut g = Graph::new();
     let mut x = names::OBS.to_string();
+    if scan_dim > 0 {
+        x = g.op("Concat", &[&x, gallop_proto::obs_spec::SCAN_INPUT], vec![int("axis", 1)]);
+    }
+    let obs_dim = input_dim;
     if let Some(n) = obs_norm {
         let mean: Vec<f32> = n.mean.iter().map(|&m| m as f32).collect();
         let mean = g.constant("obs_mean", &[obs_dim], &mean);
@@ -247,10 +254,11 @@ pub fn export_onnx(
     g.op_to("Identity", &[&ls], names::LOG_STD);
     g.op_to("Identity", &[names::STATE_IN], names::STATE_OUT);
     let state_dim = manifest.recurrent_state_shape.iter().product::<u32>() as usize;
-    let inputs = vec![
-        value_info(names::OBS, &[None, Some(obs_dim)]),
-        value_info(names::STATE_IN, &[None, Some(state_dim)]),
-    ];
+    let mut inputs = vec![value_info(names::OBS, &[None, Some(input_dim - scan_dim)])];
+    if scan_dim > 0 {
+        inputs.push(value_info(gallop_proto::obs_spec::SCAN_INPUT, &[None, Some(scan_dim)]));
+    }
+    inputs.push(value_info(names::STATE_IN, &[None, Some(state_dim)]));
     let outputs = vec![
         value_info(names::ACTIONS, &[None, Some(na)]),
         value_info(names::STATE_OUT, &[None, Some(state_dim)]),

@@ -227,43 +227,55 @@ impl Ppo {
     /// A fresh learner.
     pub fn new(cfg: LearnerConfig, device: Device) -> Self {
         device.seed(cfg.seed);
-        let obs_dim = cfg.history_frames * FRAME_DIM;
-        let model = ActorCritic::new(obs_dim, PRIVILEGED_OBS_DIM, NUM_JOINTS, &cfg, &device);
+        let (actor_dim, critic_dim) =
+            (cfg.history_frames * FRAME_DIM + cfg.scan_dim, PRIVILEGED_OBS_DIM + cfg.scan_dim);
+        let model = ActorCritic::new(actor_dim, critic_dim, NUM_JOINTS, &cfg, &device);
         Self {
             model,
             adam: Adam::default(),
             lr: cfg.learning_rate,
             rng: SplitMix64::new(cfg.seed),
-            obs_norm: Normalizer::new(obs_dim),
-            priv_norm: Normalizer::new(PRIVILEGED_OBS_DIM),
+            obs_norm: Normalizer::new(actor_dim),
+            priv_norm: Normalizer::new(critic_dim),
             iteration: 0,
             device,
             cfg,
         }
     }
 
-    /// Values per row of the actor's input: the newest `history_frames` frames.
+    /// Values per row of the actor's observation: the newest `history_frames` frames.
     pub fn obs_dim(&self) -> usize {
         self.cfg.history_frames * FRAME_DIM
     }
 
-    /// The actor's input of each row of `obs` (whole histories, `POLICY_OBS_DIM` each):
-    /// `obs` itself when the actor reads the whole history.
-    fn actor_input<'a>(&self, obs: &'a [f32]) -> Cow<'a, [f32]> {
-        if self.obs_dim() == POLICY_OBS_DIM {
+    /// Values per row of the actor's input: the observation, then a teacher's terrain scan.
+    pub fn actor_dim(&self) -> usize {
+        self.obs_dim() + self.cfg.scan_dim
+    }
+
+    /// Values per row of the critic's input: s_t = [o_t, v_t], then a teacher's terrain scan.
+    pub fn critic_dim(&self) -> usize {
+        PRIVILEGED_OBS_DIM + self.cfg.scan_dim
+    }
+
+    /// The actor's input of each row of `obs` (whole histories, `POLICY_OBS_DIM` each) with
+    /// its `scan` row after it: `obs` itself when the actor reads the whole history and no
+    /// scan.
+    fn actor_input<'a>(&self, obs: &'a [f32], scan: &[f32]) -> Cow<'a, [f32]> {
+        if self.obs_dim() == POLICY_OBS_DIM && self.cfg.scan_dim == 0 {
             return Cow::Borrowed(obs);
         }
         let mut out = Vec::with_capacity(obs.len() / POLICY_OBS_DIM * self.obs_dim());
         extend_newest_frames(&mut out, obs, self.obs_dim());
-        Cow::Owned(out)
+        Cow::Owned(with_scan(&out, self.obs_dim(), scan, self.cfg.scan_dim))
     }
 
     /// Forward without gradients, in chunks: (means `[B, 12]`, values `[B]`).
     fn evaluate(&self, obs: &[f32], privileged: &[f32]) -> (Vec<f32>, Vec<f32>) {
-        let od = self.obs_dim();
+        let (od, pd) = (self.actor_dim(), self.critic_dim());
         let m = self.model.valid();
         let device = m.log_std.val().device();
-        let b = privileged.len() / PRIVILEGED_OBS_DIM;
+        let b = privileged.len() / pd;
         let (mut mu, mut v) = (Vec::new(), Vec::new());
         for s in (0..b).step_by(4096) {
             let e = (s + 4096).min(b);
@@ -271,25 +283,34 @@ impl Ppo {
                 mu.extend(host(m.act(tensor2(obs[s * od..e * od].to_vec(), e - s, od, &device))));
             }
             v.extend(host(m.value(tensor2(
-                privileged[s * PRIVILEGED_OBS_DIM..e * PRIVILEGED_OBS_DIM].to_vec(),
+                privileged[s * pd..e * pd].to_vec(),
                 e - s,
-                PRIVILEGED_OBS_DIM,
+                pd,
                 &device,
             ))));
         }
         (mu, v)
     }
 
-    /// One PPO update on `batch`; then the normalisers absorb the batch.
-    pub fn update(&mut self, batch: &Batch) -> LossStats {
+    /// One PPO update on `batch`; then the normalisers absorb the batch. An error when the
+    /// batch's terrain scan is not the size the learner reads.
+    pub fn update(&mut self, batch: &Batch) -> Result<LossStats, String> {
         let cfg = self.cfg.clone();
         let n = batch.len();
         // Inputs, normalised with the statistics the behaviour policy used.
-        let od = self.obs_dim();
-        let raw_obs = self.actor_input(&batch.obs);
+        if batch.scan_dim != cfg.scan_dim {
+            return Err(format!(
+                "the chunks carry a {}-value terrain scan, learner.scan_dim is {}",
+                batch.scan_dim, cfg.scan_dim
+            ));
+        }
+        let (od, pd) = (self.actor_dim(), self.critic_dim());
+        let raw_obs = self.actor_input(&batch.obs, &batch.scan);
         let mut obs = raw_obs.to_vec();
-        let mut prv = batch.privileged.clone();
-        let mut last_prv = batch.last_privileged.clone();
+        let raw_prv = with_scan(&batch.privileged, PRIVILEGED_OBS_DIM, &batch.scan, cfg.scan_dim);
+        let mut prv = raw_prv.clone();
+        let mut last_prv =
+            with_scan(&batch.last_privileged, PRIVILEGED_OBS_DIM, &batch.last_scan, cfg.scan_dim);
         if cfg.normalize_observations {
             self.obs_norm.apply(&mut obs);
             self.priv_norm.apply(&mut prv);
@@ -327,7 +348,7 @@ impl Ppo {
                 let b = mb.len();
                 let d = &self.device;
                 let obs_t = tensor2(gather(&obs, od, mb), b, od, d);
-                let prv_t = tensor2(gather(&prv, PRIVILEGED_OBS_DIM, mb), b, PRIVILEGED_OBS_DIM, d);
+                let prv_t = tensor2(gather(&prv, pd, mb), b, pd, d);
                 let act_t = tensor2(gather(&batch.actions, NUM_JOINTS, mb), b, NUM_JOINTS, d);
                 let old = OldPolicy {
                     logp: tensor1(gather(&old_logp, 1, mb), d),
@@ -387,11 +408,26 @@ impl Ppo {
             host(self.model.log_std()).iter().map(|l| l.exp()).sum::<f32>() / NUM_JOINTS as f32;
         if cfg.normalize_observations {
             self.obs_norm.update(&raw_obs);
-            self.priv_norm.update(&batch.privileged);
+            self.priv_norm.update(&raw_prv);
         }
         self.iteration += 1;
-        st
+        Ok(st)
     }
+}
+
+/// Rows of `a` (`da` values each) with the matching rows of `b` (`db` each) after them; `a`
+/// itself when `db` is 0.
+pub fn with_scan(a: &[f32], da: usize, b: &[f32], db: usize) -> Vec<f32> {
+    if db == 0 {
+        return a.to_vec();
+    }
+    let rows = a.len() / da;
+    let mut out = Vec::with_capacity(rows * (da + db));
+    for r in 0..rows {
+        out.extend_from_slice(&a[r * da..(r + 1) * da]);
+        out.extend_from_slice(&b[r * db..(r + 1) * db]);
+    }
+    out
 }
 
 /// Mean over rows of KL(N(μ_old, σ_old) || N(μ, σ)), summed over the 12 joints.

@@ -12,7 +12,7 @@ use gallop_proto::MAX_MESSAGE_BYTES;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
 use gallop_proto::pb::{Manifest, PolicySnapshot, PullRequest, StatsRequest, TrajectoryChunk};
 use serde::Serialize;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -192,8 +192,30 @@ fn write_snapshot(
     Ok(())
 }
 
-fn save_checkpoint(run_dir: &Path, agent: &Agent, total_steps: u64) -> Result<(), RunnerError> {
-    let runner = serde_json::json!({ "total_steps": total_steps });
+/// What the runner keeps besides the agent, in the checkpoint: samples so far, and where the
+/// robots were on the curriculum (per terrain type, robot-steps per level of the last
+/// batch), which every snapshot hands to the actors so a resumed run goes on at those levels.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RunnerState {
+    /// Environment samples trained on.
+    pub total_steps: u64,
+    /// Per terrain type, robot-steps per level.
+    #[serde(default)]
+    pub curriculum: BTreeMap<String, Vec<u64>>,
+}
+
+impl RunnerState {
+    /// The curriculum as a snapshot carries it.
+    fn snapshot_curriculum(&self) -> HashMap<String, gallop_proto::pb::LevelCounts> {
+        self.curriculum
+            .iter()
+            .map(|(k, v)| (k.clone(), gallop_proto::pb::LevelCounts { steps: v.clone() }))
+            .collect()
+    }
+}
+
+fn save_checkpoint(run_dir: &Path, agent: &Agent, state: &RunnerState) -> Result<(), RunnerError> {
+    let runner = serde_json::to_value(state).expect("the runner state serialises");
     let bytes = checkpoint::to_bytes(agent, runner);
     // `latest.bin` first: a crash between the two writes then resumes from the newer state,
     // and no numbered checkpoint is ever newer than the one a restart resumes from (so a
@@ -220,19 +242,21 @@ pub fn run(
     prepare_run_dir(&settings.run_dir)?;
     let device = crate::device::open(settings.learner.device).map_err(RunnerError::Config)?;
     tracing::info!("learner: device {}", settings.learner.device);
-    let (mut ppo, mut total_steps) = match &settings.resume {
+    let (mut ppo, mut state) = match &settings.resume {
         Some(path) => {
             let (ppo, runner) = checkpoint::load(path, device)?;
-            let steps = runner.get("total_steps").and_then(|v| v.as_u64()).unwrap_or(0);
+            // Checkpoints before the curriculum was kept hold only total_steps.
+            let state: RunnerState = serde_json::from_value(runner).unwrap_or_default();
             tracing::info!(
-                "learner: resumed {} at iteration {} (lr {:.2e})",
+                "learner: resumed {} at iteration {} (lr {:.2e}, {} terrain types' levels)",
                 path.display(),
                 ppo.iteration(),
-                ppo.lr()
+                ppo.lr(),
+                state.curriculum.len()
             );
-            (ppo, steps)
+            (ppo, state)
         }
-        None => (Agent::new(settings.learner.clone(), device), 0),
+        None => (Agent::new(settings.learner.clone(), device), RunnerState::default()),
     };
     // The lazy channel spawns its connection task on `rt`.
     let channel = {
@@ -242,35 +266,37 @@ pub fn run(
     let client = TrajectoriesClient::new(channel)
         .max_decoding_message_size(MAX_MESSAGE_BYTES)
         .max_encoding_message_size(MAX_MESSAGE_BYTES);
-    let publish = |ppo: &Agent| -> Result<Option<(u64, Vec<u8>)>, RunnerError> {
-        let onnx = ppo.export(&settings.manifest);
-        write_snapshot(
-            &settings.run_dir,
-            ppo.iteration(),
-            &onnx,
-            keep_snapshot(ppo, settings.iterations),
-        )?;
-        let mut snap = PolicySnapshot {
-            version: 0,
-            sha256: gallop_proto::snapshot::sha256_hex(&onnx),
-            onnx: onnx.clone(),
-            manifest: Some(settings.manifest.clone()),
-            iteration: ppo.iteration(),
-            ..Default::default()
+    let publish =
+        |ppo: &Agent, state: &RunnerState| -> Result<Option<(u64, Vec<u8>)>, RunnerError> {
+            let onnx = ppo.export(&settings.manifest);
+            write_snapshot(
+                &settings.run_dir,
+                ppo.iteration(),
+                &onnx,
+                keep_snapshot(ppo, settings.iterations),
+            )?;
+            let mut snap = PolicySnapshot {
+                version: 0,
+                sha256: gallop_proto::snapshot::sha256_hex(&onnx),
+                onnx: onnx.clone(),
+                manifest: Some(settings.manifest.clone()),
+                iteration: ppo.iteration(),
+                curriculum: state.snapshot_curriculum(),
+                ..Default::default()
+            };
+            if let Some(key) = &settings.signer {
+                key.sign(&mut snap);
+            }
+            // A retried publish whose first try did land returns that version (the registry
+            // treats the same bytes at the same iteration as one snapshot).
+            let info = rt.block_on(retrying("publish", &stop, || {
+                let (mut c, snap) = (client.clone(), snap.clone());
+                async move { c.publish(snap).await }
+            }))?;
+            Ok(info.map(|i| (i.into_inner().version, onnx)))
         };
-        if let Some(key) = &settings.signer {
-            key.sign(&mut snap);
-        }
-        // A retried publish whose first try did land returns that version (the registry
-        // treats the same bytes at the same iteration as one snapshot).
-        let info = rt.block_on(retrying("publish", &stop, || {
-            let (mut c, snap) = (client.clone(), snap.clone());
-            async move { c.publish(snap).await }
-        }))?;
-        Ok(info.map(|i| (i.into_inner().version, onnx)))
-    };
-    let Some((mut version, _)) = publish(&ppo)? else {
-        return finish(&settings.run_dir, ppo, total_steps);
+    let Some((mut version, _)) = publish(&ppo, &state)? else {
+        return finish(&settings.run_dir, ppo, &state);
     };
     let metrics_path = settings.run_dir.join("metrics.jsonl");
     // Every iteration once in the run folder: a resumed run redoes those past its checkpoint,
@@ -302,10 +328,13 @@ pub fn run(
         let turn = settings.busy.as_deref().map(Turn::take);
         let (loss, psnet) = ppo.update(&batch).map_err(RunnerError::Config)?;
         let learn_s = t1.elapsed().as_secs_f64();
-        total_steps += batch.len() as u64;
+        state.total_steps += batch.len() as u64;
+        if !batch.stats.level_counts.is_empty() {
+            state.curriculum = batch.stats.level_counts.clone();
+        }
         // Stopped while publishing: the iteration is still logged and checkpointed (by
         // `finish`), and the resumed learner publishes these weights first.
-        let published = publish(&ppo)?.map(|(v, _)| v);
+        let published = publish(&ppo, &state)?.map(|(v, _)| v);
         drop(turn);
         let st = &batch.stats;
         let per_step = |x: f64| x / (st.steps.max(1) as f64);
@@ -318,7 +347,7 @@ pub fn run(
             .unwrap_or_default();
         let log = IterationLog {
             iteration: ppo.iteration(),
-            total_steps,
+            total_steps: state.total_steps,
             batch_steps: batch.len() as u64,
             steps_per_s: batch.len() as f64 / t0.elapsed().as_secs_f64(),
             collect_s: (t1 - t0).as_secs_f64(),
@@ -358,7 +387,7 @@ pub fn run(
         tb.scalars(log.iteration, &serde_json::to_value(&log).expect("log serialises"))
             .map_err(tb_io)?;
         if keep_snapshot(&ppo, settings.iterations) {
-            save_checkpoint(&settings.run_dir, &ppo, total_steps)?;
+            save_checkpoint(&settings.run_dir, &ppo, &state)?;
         }
         progress(&log);
         match published {
@@ -366,12 +395,12 @@ pub fn run(
             None => break,
         }
     }
-    finish(&settings.run_dir, ppo, total_steps)
+    finish(&settings.run_dir, ppo, &state)
 }
 
 /// The last checkpoint of a run that ends (iterations done, or stopped).
-fn finish(run_dir: &Path, ppo: Agent, total_steps: u64) -> Result<Agent, RunnerError> {
-    save_checkpoint(run_dir, &ppo, total_steps)?;
+fn finish(run_dir: &Path, ppo: Agent, state: &RunnerState) -> Result<Agent, RunnerError> {
+    save_checkpoint(run_dir, &ppo, state)?;
     Ok(ppo)
 }
 

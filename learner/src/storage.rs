@@ -60,6 +60,8 @@ pub struct BatchStats {
     pub levels: BTreeMap<String, (f64, u64)>,
     /// Curriculum moves.
     pub curriculum: BTreeMap<String, u32>,
+    /// Per terrain type: robot-steps at each level (where the robots are).
+    pub level_counts: BTreeMap<String, Vec<u64>>,
 }
 
 /// One PPO batch.
@@ -95,6 +97,13 @@ pub struct Batch {
     pub stats: BatchStats,
     /// Exteroception, when the actors render sensors.
     pub sensors: Option<SensorBatch>,
+    /// Values per transition of the teacher's privileged terrain scan (0: the chunks carry
+    /// none).
+    pub scan_dim: usize,
+    /// `[T*n, scan_dim]` the terrain scan each policy input was read with.
+    pub scan: Vec<f32>,
+    /// `[n, scan_dim]` the terrain scan after the last step.
+    pub last_scan: Vec<f32>,
 }
 
 /// A batch's sensor frames: the chunks' frame pools concatenated, and for every transition
@@ -237,7 +246,18 @@ impl Batch {
                 .unwrap_or(0),
             stats: BatchStats { versions: (u64::MAX, 0), ..Default::default() },
             sensors: first.depth_frames.is_some().then(SensorBatch::default),
+            scan_dim: 0,
+            scan: Vec::new(),
+            last_scan: Vec::new(),
         };
+        if first.terrain_scan.is_some() {
+            b.scan_dim = gallop_proto::codec::shape_of(first.terrain_scan.as_ref())
+                .get(2)
+                .copied()
+                .unwrap_or(0);
+            b.scan = vec![0.0; t * n * b.scan_dim];
+            b.last_scan = vec![0.0; n * b.scan_dim];
+        }
         let mut e0 = 0;
         for (index, c) in chunks.iter().enumerate() {
             let ct = c.num_steps as usize;
@@ -303,6 +323,23 @@ impl Batch {
                     });
                 }
             }
+            if c.terrain_scan.is_some() != (b.scan_dim > 0) {
+                return Err(StorageError::Field {
+                    index,
+                    field: "terrain_scan",
+                    reason: "some chunks carry a terrain scan and some do not".into(),
+                });
+            }
+            if b.scan_dim > 0 {
+                let d = b.scan_dim;
+                let scan = decode_f32(c.terrain_scan.as_ref(), &[t + 1, cn, d])
+                    .map_err(fe("terrain_scan"))?;
+                for s in 0..t {
+                    let (src, dst) = (s * cn * d, (s * n + e0) * d);
+                    b.scan[dst..dst + cn * d].copy_from_slice(&scan[src..src + cn * d]);
+                }
+                b.last_scan[e0 * d..(e0 + cn) * d].copy_from_slice(&scan[t * cn * d..]);
+            }
             e0 += cn;
             if let Some(ep) = &c.episodes {
                 let st = &mut b.stats;
@@ -326,6 +363,15 @@ impl Batch {
                 }
                 for (k, v) in &ep.curriculum {
                     *st.curriculum.entry(k.clone()).or_default() += v;
+                }
+                for (k, v) in &ep.level_counts {
+                    let e = st.level_counts.entry(k.clone()).or_default();
+                    if e.len() < v.steps.len() {
+                        e.resize(v.steps.len(), 0);
+                    }
+                    for (a, b) in e.iter_mut().zip(&v.steps) {
+                        *a += b;
+                    }
                 }
             }
             b.stats.versions = (

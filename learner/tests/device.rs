@@ -22,7 +22,7 @@ fn drift(start: &[Vec<f32>], a: &[Vec<f32>], b: &[Vec<f32>]) -> (f32, f32) {
 #[test]
 fn an_update_on_burns_own_ops_equals_the_fused_update() {
     let mut warm = Ppo::new(common::small_config(), default_device());
-    warm.update(&common::synthetic_batch(8, 4, 1));
+    warm.update(&common::synthetic_batch(8, 4, 1)).unwrap();
     let bytes = checkpoint::to_bytes(&Agent::Mlp(warm), serde_json::Value::Null);
     let load = || match checkpoint::from_bytes(&bytes, device::open(LearnerDevice::Cpu).unwrap())
         .unwrap()
@@ -34,8 +34,8 @@ fn an_update_on_burns_own_ops_equals_the_fused_update() {
     let (mut fused, mut plain) = (load(), load());
     let start = read_params(&fused.model).values;
     let batch = common::synthetic_batch(8, 4, 2);
-    let a = fused.update(&batch);
-    let b = reference_ops(|| plain.update(&batch));
+    let a = fused.update(&batch).unwrap();
+    let b = reference_ops(|| plain.update(&batch)).unwrap();
     let close = |x: f32, y: f32| (x - y).abs() <= 1e-3 * (1e-3 + x.abs());
     for (name, x, y) in [
         ("surrogate", a.surrogate, b.surrogate),

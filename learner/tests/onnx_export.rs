@@ -14,8 +14,8 @@ fn tract_matches_learner_forward() {
     let mut ppo = Ppo::new(common::small_config(), default_device());
     // Train a little so weights, log-std and the normaliser are not at their initial values.
     let batch = common::synthetic_batch(8, 6, 1);
-    ppo.update(&batch);
-    ppo.update(&common::synthetic_batch(8, 6, 2));
+    ppo.update(&batch).unwrap();
+    ppo.update(&common::synthetic_batch(8, 6, 2)).unwrap();
     let m = lite3_manifest();
     let onnx = export_onnx(&ppo.model, Some(&ppo.obs_norm), &m);
     let rows = 5;
@@ -105,7 +105,7 @@ fn a_short_history_actor_exports_the_frames_it_reads() {
     let mut ppo = Ppo::new(cfg, default_device());
     assert_eq!(ppo.obs_dim(), 3 * FRAME_DIM);
     let batch = common::synthetic_batch(8, 6, 1);
-    let stats = ppo.update(&batch);
+    let stats = ppo.update(&batch).unwrap();
     assert!(stats.kl.is_finite() && stats.kl > 0.0, "the update moved the policy: {stats:?}");
     assert_eq!(ppo.obs_norm.mean.len(), 3 * FRAME_DIM, "the normaliser sees what the actor reads");
     let onnx = export_onnx(&ppo.model, Some(&ppo.obs_norm), &lite3_manifest());
@@ -123,4 +123,49 @@ fn a_short_history_actor_exports_the_frames_it_reads() {
     assert!(max <= 1e-4, "max abs diff {max}");
     // Whole histories are not what it takes.
     assert!(policy.run(&full, &[]).is_err());
+}
+
+/// A teacher (`scan_dim` > 0): its actor reads the history and the terrain scan, its critic
+/// s_t and the scan; the snapshot takes the scan as a second input `scan [B, scan_dim]`, and
+/// tract runs it like the learner does on the joined rows. The deploy agent refuses it.
+#[test]
+fn a_teacher_exports_its_scan_input() {
+    let scan_dim = 7;
+    let cfg = gallop_learner::config::LearnerConfig { scan_dim, ..common::small_config() };
+    let mut ppo = Ppo::new(cfg, default_device());
+    assert_eq!((ppo.actor_dim(), ppo.critic_dim()), (POLICY_OBS_DIM + 7, 48 + 7));
+    let with_scan = |mut b: gallop_learner::storage::Batch, salt: usize| {
+        b.scan_dim = scan_dim;
+        b.scan = (0..b.len() * scan_dim).map(|i| ((i + salt) as f32 * 0.13).sin()).collect();
+        b.last_scan = vec![0.5; b.n * scan_dim];
+        b
+    };
+    // Chunks without a scan are refused, naming the sizes.
+    let e = ppo.update(&common::synthetic_batch(8, 6, 1)).unwrap_err();
+    assert!(e.contains("0-value terrain scan") && e.contains("scan_dim is 7"), "{e}");
+    let stats = ppo.update(&with_scan(common::synthetic_batch(8, 6, 1), 0)).unwrap();
+    assert!(stats.kl.is_finite() && stats.kl > 0.0, "{stats:?}");
+    assert_eq!(ppo.obs_norm.mean.len(), POLICY_OBS_DIM + 7);
+    let m = gallop_proto::pb::Manifest { scan_dim: scan_dim as u32, ..lite3_manifest() };
+    let onnx = export_onnx(&ppo.model, Some(&ppo.obs_norm), &m);
+    let rows = 3;
+    let policy = Policy::load(&onnx, rows).expect("tract loads the teacher");
+    assert_eq!((policy.obs_dim(), policy.scan_len()), (POLICY_OBS_DIM, 7));
+    let b = with_scan(common::synthetic_batch(1, rows, 9), 3);
+    let out = policy
+        .run_inputs(&gallop_deploy::policy::Inputs {
+            obs: &b.obs,
+            depth: &[],
+            scan: &b.scan,
+            state: &[],
+        })
+        .unwrap();
+    let joined = gallop_learner::ppo::with_scan(&b.obs, POLICY_OBS_DIM, &b.scan, scan_dim);
+    let want = reference_forward(&ppo.model, Some(&ppo.obs_norm), &joined);
+    let max = out.actions.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(max <= 1e-4, "max abs diff {max}");
+    // Without its scan it does not run; the deploy agent does not take it.
+    assert!(policy.run(&b.obs, &[]).unwrap_err().to_string().contains("scan"));
+    let e = gallop_deploy::fetch::check_manifest(&policy.manifest).unwrap_err();
+    assert!(e.contains("scan_dim"), "{e}");
 }

@@ -9,7 +9,7 @@ use gallop_learner::ppo::{Ppo, default_device};
 fn resume_gives_the_same_next_update() {
     let mut a = Ppo::new(common::small_config(), default_device());
     for k in 0..3 {
-        a.update(&common::synthetic_batch(8, 4, k));
+        a.update(&common::synthetic_batch(8, 4, k)).unwrap();
     }
     let a = Agent::Mlp(a);
     let bytes = checkpoint::to_bytes(&a, serde_json::json!({"total_steps": 96}));
@@ -21,8 +21,8 @@ fn resume_gives_the_same_next_update() {
     assert_eq!(b.lr, a.lr, "the adaptive learning rate is restored");
     assert_eq!(read_params(&b.model), read_params(&a.model));
     let next = common::synthetic_batch(8, 4, 99);
-    let sa = a.update(&next);
-    let sb = b.update(&next);
+    let sa = a.update(&next).unwrap();
+    let sb = b.update(&next).unwrap();
     assert_eq!(b.iteration, 4);
     // burn's CPU kernels may reorder float reductions between runs, so "the same" means
     // equal up to float rounding (a wrong restore shows up as differences of order 1e-2).
@@ -70,10 +70,10 @@ fn ppo_improves_a_fixed_batch_objective() {
     // On a fixed batch, repeated updates reduce the value loss (the critic fits returns).
     let mut p = Ppo::new(common::small_config(), default_device());
     let batch = common::synthetic_batch(16, 8, 4);
-    let first = p.update(&batch);
+    let first = p.update(&batch).unwrap();
     let mut last = first.clone();
     for _ in 0..20 {
-        last = p.update(&batch);
+        last = p.update(&batch).unwrap();
     }
     assert!(last.value < first.value, "value loss {} -> {}", first.value, last.value);
     assert!(first.surrogate.is_finite() && last.kl.is_finite());

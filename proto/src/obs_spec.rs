@@ -24,6 +24,9 @@ pub fn extend_newest_frames(out: &mut Vec<f32>, obs: &[f32], dim: usize) {
     }
 }
 
+/// The ONNX input name of a teacher's privileged terrain scan (manifest `scan_dim` values).
+pub const SCAN_INPUT: &str = "scan";
+
 /// Size of the privileged observation s_t = [o_t, v_t].
 pub const PRIVILEGED_OBS_DIM: usize = FRAME_DIM + 3;
 

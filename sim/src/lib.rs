@@ -6,6 +6,7 @@
 //! - [`sim`]: the rapier world (N robots, PD joint torques, terrain boxes).
 //! - [`reward`]: PIE's reward terms, one function each.
 //! - [`terrain`]: the curriculum tile grid, built from boxes.
+//! - [`scan`]: the teacher's privileged terrain scan (heights, clearance, foot grids).
 //! - [`sensors`]: ray-cast depth camera (noise, latency, variants), cube map, foot depth.
 //! - [`env`]: the vectorised task (commands, rewards, terminations, resets, observations,
 //!   curriculum, domain randomisation); observations come from `gallop_proto::obs`.
@@ -16,6 +17,7 @@ pub mod env;
 pub mod render;
 pub mod reward;
 pub mod robot;
+pub mod scan;
 pub mod sensors;
 pub mod sim;
 pub mod terrain;

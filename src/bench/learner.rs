@@ -206,11 +206,14 @@ fn gallop_ppo_update(d: &Device, cfg: &LearnerConfig, t: usize, n: usize, repeat
         state_dim: 0,
         stats: Default::default(),
         sensors: None,
+        scan_dim: 0,
+        scan: Vec::new(),
+        last_scan: Vec::new(),
     };
     let times: Vec<f64> = (0..=repeats)
         .map(|_| {
             let t0 = Instant::now();
-            ppo.update(&batch);
+            ppo.update(&batch).expect("the bench's batch fits its learner");
             t0.elapsed().as_secs_f64()
         })
         .skip(1)

@@ -239,9 +239,19 @@ fn robots_at(n: usize, levels: usize, l: usize) -> usize {
     n * (l + 1) / levels - n * l / levels
 }
 
+/// What a policy reads besides proprioception, so its rows render it.
+#[derive(Debug, Clone, Copy, Default)]
+struct Reads {
+    /// The depth camera (vision policies).
+    depth: bool,
+    /// The privileged terrain scan (teachers): the config's `[env.scan]` grid.
+    scan: bool,
+}
+
 /// The env settings of one (row, level): one column of the row's terrain with the row's
 /// range, its command, its camera variant, the time limit, no pushes.
-fn row_env(cfg: &GallopConfig, row: &Row, n: usize, vision: bool) -> gallop_sim::env::EnvConfig {
+fn row_env(cfg: &GallopConfig, row: &Row, n: usize, reads: Reads) -> gallop_sim::env::EnvConfig {
+    let vision = reads.depth;
     let tc = &cfg.table;
     let mut e = cfg.env.clone();
     e.num_envs = n;
@@ -261,6 +271,7 @@ fn row_env(cfg: &GallopConfig, row: &Row, n: usize, vision: bool) -> gallop_sim:
     e.skills.jump_speed = [tc.jump_speed; 2];
     e.domain_rand.push_interval_s = 0.0;
     e.sensors.enabled = e.sensors.enabled || vision;
+    e.scan.enabled = e.scan.enabled || reads.scan;
     let d = &mut e.sensors.depth;
     d.blind_prob = if row.variant == Variant::Blind { 1.0 } else { 0.0 };
     d.z_offset_prob = if row.variant == Variant::Offset { 1.0 } else { 0.0 };
@@ -280,7 +291,8 @@ fn run_unit(
 ) -> Result<Cell> {
     let tc = &cfg.table;
     let policy = Policy::load(onnx, n)?;
-    let env_cfg = row_env(cfg, row, n, policy.depth_len() > 0);
+    let reads = Reads { depth: policy.depth_len() > 0, scan: policy.scan_len() > 0 };
+    let env_cfg = row_env(cfg, row, n, reads);
     env_cfg.validate().map_err(anyhow::Error::msg)?;
     let scene = Scene { model, sim: &cfg.sim, env: &env_cfg, seed };
     let mut ev = Evaluator::new(scene, policy, false, |env| {
@@ -578,7 +590,7 @@ mod tests {
     fn in_the_env_past_the_goal_succeeds_and_upside_down_fails() {
         let cfg = GallopConfig::default();
         let row = &rows(&cfg.table)[2];
-        let env_cfg = row_env(&cfg, row, 2, false);
+        let env_cfg = row_env(&cfg, row, 2, Reads::default());
         let mut env = gallop_sim::env::VecEnv::new(
             &gallop_sim::robot::RobotModel::lite3(),
             &cfg.sim,

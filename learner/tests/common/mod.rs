@@ -41,6 +41,9 @@ pub fn synthetic_batch(t: usize, n: usize, salt: u32) -> Batch {
         state0: Vec::new(),
         state_dim: 0,
         sensors: None,
+        scan_dim: 0,
+        scan: Vec::new(),
+        last_scan: Vec::new(),
     };
     // Behaviour log-probs of a unit Gaussian at zero mean (close to a fresh policy).
     for i in 0..len {

@@ -1,6 +1,7 @@
 //! `[env]`: the task's settings (commands, episode, rewards, skills, domain randomisation,
 //! terrain and sensors), every field with its default.
 use crate::reward::RewardWeights;
+use crate::scan::ScanConfig;
 use crate::sensors::SensorConfig;
 use crate::terrain::TerrainConfig;
 use gallop_proto::obs_spec::NUM_JOINTS;
@@ -40,8 +41,13 @@ pub struct EnvConfig {
     pub standing_fraction: f32,
     /// Horizontal commands below this speed are zeroed (legged_gym). Default 0.2.
     pub min_lin_cmd: f32,
-    /// Terminate when |g_x| or |g_y| in the body frame exceeds this. Default 0.7.
+    /// Terminate when |g_x| or |g_y| in the body frame exceeds this. Default 0.7 (~44 deg;
+    /// a climber rears up further: Extreme Parkour ends past ~1.5 rad, 0.997).
     pub max_tilt_gravity: f32,
+    /// End the episode when the base touches the terrain; false leaves it to the
+    /// `collision` penalty (Extreme Parkour's rule, so a robot may bump a platform's edge
+    /// and climb on). Default true.
+    pub base_contact_ends: bool,
     /// Clip the summed reward at zero. Default true.
     pub only_positive_rewards: bool,
     /// Reward weights.
@@ -54,6 +60,8 @@ pub struct EnvConfig {
     pub domain_rand: DomainRandConfig,
     /// Exteroception (off: proprioception only).
     pub sensors: SensorConfig,
+    /// The privileged terrain scan of teacher policies (off: none).
+    pub scan: ScanConfig,
 }
 
 /// `[env.skills]`: what a robot on each kind of tile is asked to do.
@@ -157,12 +165,14 @@ impl Default for EnvConfig {
             standing_fraction: 0.1,
             min_lin_cmd: 0.2,
             max_tilt_gravity: 0.7,
+            base_contact_ends: true,
             only_positive_rewards: true,
             rewards: RewardWeights::default(),
             terrain: TerrainConfig::default(),
             skills: SkillConfig::default(),
             domain_rand: DomainRandConfig::default(),
             sensors: SensorConfig::default(),
+            scan: ScanConfig::default(),
         }
     }
 }
@@ -184,6 +194,7 @@ impl EnvConfig {
         }
         self.terrain.validate().map_err(|e| format!("env.{e}"))?;
         self.sensors.validate().map_err(|e| format!("env.{e}"))?;
+        self.scan.validate()?;
         for d in &self.skills.traverse_directions {
             if !DIRECTIONS.contains(&d.as_str()) {
                 return Err(format!(

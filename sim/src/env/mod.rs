@@ -16,6 +16,7 @@
 //! latency and noise), the cube map and the foot depth into [`StepOut`].
 use crate::reward::{self, TERM_NAMES};
 use crate::robot::RobotModel;
+use crate::scan::{self as terrain_scan, ScanIndex, ScanPose};
 use crate::sensors::{self, CameraRig, RayScene, SensorConfig, TerrainRays};
 use crate::sim::{SimConfig, World};
 use crate::terrain::{Feature, Terrain, TerrainKind};
@@ -73,6 +74,8 @@ struct EnvSlot {
     prev_target: [f32; NUM_JOINTS],
     push_timer: u32,
     sensors: Option<SensorSlot>,
+    /// Scan on: the robot's current terrain scan (`env.scan.len()` values).
+    scan: Vec<f32>,
     /// Per foot: time in the air and on the ground (the air-time and gait terms).
     feet: reward::FeetClock,
     /// The last step's reward terms ([`TERM_NAMES`] order) and, if it ended the episode,
@@ -112,6 +115,8 @@ pub struct VecEnv {
     terrain: Option<Terrain>,
     /// The `terrain_bvh` ray backend's scene (sensors on).
     rays: Option<TerrainRays>,
+    /// The terrain's boxes by place (terrain or scan on).
+    scan_index: Option<ScanIndex>,
     frame_seq: u64,
     refresh_steps: u32,
     /// Where this env's time went since it was built.
@@ -168,6 +173,7 @@ impl VecEnv {
                     cube_id: 0,
                     foot: vec![0.0; cfg.sensors.foot.len()],
                 }),
+                scan: vec![0.0; cfg.scan.len()],
             })
             .collect();
         let refresh_steps =
@@ -176,6 +182,12 @@ impl VecEnv {
             Some(t) => TerrainRays::from_terrain(t),
             None => TerrainRays::new([], 0.0),
         });
+        // The terrain's boxes by place: the scan reads them, and on a terrain grid the base
+        // height is measured from the surface under the feet.
+        let scan_index = match &terrain {
+            Some(t) => Some(ScanIndex::from_terrain(t)),
+            None => cfg.scan.enabled.then(ScanIndex::flat),
+        };
         let mut env = Self {
             world,
             cfg: cfg.clone(),
@@ -188,6 +200,7 @@ impl VecEnv {
             control_dt,
             terrain,
             rays,
+            scan_index,
             frame_seq: 0,
             refresh_steps,
             times: EnvTimes::default(),
@@ -236,12 +249,43 @@ impl VecEnv {
         if self.slots[r].sensors.is_some() {
             self.sense(r, true);
         }
+        self.scan(r);
     }
 
     /// Puts robot `r` on level `level` of its column (tests and evaluation); applies at its
     /// next reset.
     pub fn set_level(&mut self, r: usize, level: usize) {
         self.slots[r].level = level;
+    }
+
+    /// Puts every robot on a level drawn from where a run's robots were (per terrain type,
+    /// robot-steps per level: the learner's last batch, handed on with each snapshot), and
+    /// starts it there, its time-out spread as at the start. Types the counts do not name
+    /// keep their levels. A resumed run or a restarted actor goes on with its curriculum.
+    pub fn start_levels(&mut self, counts: &std::collections::BTreeMap<String, Vec<u64>>) {
+        let Some(t) = &self.terrain else { return };
+        let kinds: Vec<TerrainKind> = (0..t.columns()).map(|c| t.cfg.types[c]).collect();
+        let levels = t.cfg.num_levels;
+        for r in 0..self.num_envs() {
+            let Some(c) = counts.get(kinds[self.slots[r].column].as_str()) else { continue };
+            let c = &c[..c.len().min(levels)];
+            let total: u64 = c.iter().sum();
+            if total == 0 {
+                continue;
+            }
+            let mut pick = self.rng.random_range(0..total);
+            let level = c
+                .iter()
+                .position(|&k| {
+                    let here = pick < k;
+                    pick = pick.saturating_sub(k);
+                    here
+                })
+                .unwrap_or(0);
+            self.slots[r].level = level;
+            self.reset(r);
+            self.slots[r].step = self.rng.random_range(0..self.max_steps.max(1));
+        }
     }
 
     /// Starts a new episode for robot `r` now (evaluation: after [`VecEnv::set_level`], and
@@ -435,6 +479,41 @@ impl VecEnv {
             ss.camera = CameraRig::sample(&c.sensors.depth, c.domain_rand.enabled, &mut self.rng);
             self.sense(r, true);
         }
+        self.scan(r);
+    }
+
+    /// Reads robot `r`'s privileged terrain scan (scan on), timed with the sensors.
+    fn scan(&mut self, r: usize) {
+        let Some(index) = self.scan_index.as_ref().filter(|_| self.cfg.scan.enabled) else {
+            return;
+        };
+        let t0 = Instant::now();
+        let base = self.world.base_pose(r);
+        let fwd = base.rotation * Vector::X;
+        let pose = ScanPose {
+            base: base.translation.into(),
+            yaw: fwd.y.atan2(fwd.x),
+            feet: self.world.feet_positions(r).map(Into::into),
+        };
+        terrain_scan::scan(index, &pose, &self.cfg.scan, &mut self.rng, &mut self.slots[r].scan);
+        self.times.sensing_s += t0.elapsed().as_secs_f64();
+    }
+
+    /// Robot `r`'s base height: above the mean surface under its feet on a terrain grid
+    /// (legged_gym's measure, so standing on a platform is standing tall), else above the
+    /// ground plane.
+    fn base_height(&self, r: usize, base_z: f32) -> f32 {
+        let (Some(index), Some(_)) = (&self.scan_index, &self.terrain) else {
+            return base_z - self.slots[r].start.z + self.cfg.init_height;
+        };
+        let feet = self.world.feet_positions(r);
+        let under: f32 = feet.iter().map(|f| index.surface(f.x, f.y, f.z).top).sum();
+        base_z - under / 4.0
+    }
+
+    /// Robot `r`'s current terrain scan (`env.scan.len()` values; empty with the scan off).
+    pub fn terrain_scan(&self, r: usize) -> &[f32] {
+        &self.slots[r].scan
     }
 
     /// Renders robot `r`'s sensors: at a refresh tick (every `refresh_steps`, staggered by
@@ -510,6 +589,7 @@ impl VecEnv {
             out.cube_ids.push(ss.cube_id);
             out.foot.extend_from_slice(&ss.foot);
         }
+        out.scan.extend_from_slice(&s.scan);
     }
 
     /// Returns and clears the log since the last call.

@@ -26,6 +26,8 @@ pub struct StepOut {
     pub cube_ids: Vec<u64>,
     /// Sensors on: `[N, 4 g^2]` the privileged foot depth.
     pub foot: Vec<f32>,
+    /// Scan on: `[N, env.scan.len()]` the privileged terrain scan (`crate::scan`).
+    pub scan: Vec<f32>,
 }
 
 /// Running sums since the last [`VecEnv::take_log`].
@@ -51,6 +53,8 @@ pub struct EnvLog {
     pub level_steps: BTreeMap<String, u64>,
     /// Curriculum moves: `promoted`, `demoted`, and per type `<type>.promoted`, ...
     pub curriculum: BTreeMap<String, u32>,
+    /// Per terrain type: robot-steps at each level (index = level).
+    pub level_counts: BTreeMap<String, Vec<u64>>,
 }
 
 /// Adds `v` to `map[key]`, allocating the key only the first time it is seen: the env's

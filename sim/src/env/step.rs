@@ -152,8 +152,8 @@ impl VecEnv {
         } else {
             0.0
         };
+        let height = self.base_height(r, st.pos.z);
         let s = &self.slots[r];
-        let height = st.pos.z - s.start.z + self.cfg.init_height;
         let inputs = RewardInputs {
             command: s.command,
             lin_vel_b: [v.x, v.y, v.z],
@@ -186,6 +186,14 @@ impl VecEnv {
             let kind = t.cfg.types[s.column].as_str();
             add(&mut self.log.level_sums, kind, s.level as f64);
             add(&mut self.log.level_steps, kind, 1);
+            let counts = match self.log.level_counts.get_mut(kind) {
+                Some(c) => c,
+                None => self.log.level_counts.entry(kind.to_string()).or_default(),
+            };
+            if counts.len() <= s.level {
+                counts.resize(s.level + 1, 0);
+            }
+            counts[s.level] += 1;
         }
         self.log.steps += 1;
         (total, base_contact)
@@ -216,7 +224,7 @@ impl VecEnv {
         let time_out = self.slots[r].step >= self.max_steps;
         if bad_orientation {
             Some(TERMINATIONS[0])
-        } else if base_contact {
+        } else if base_contact && self.cfg.base_contact_ends {
             Some(TERMINATIONS[1])
         } else if time_out {
             Some(TERMINATIONS[2])
@@ -260,6 +268,7 @@ impl VecEnv {
                 (self.cfg.skills.heading_gain * err).clamp(lo.min(hi), hi.max(lo));
         }
         self.sense(r, false);
+        self.scan(r);
         let w = body.ang_vel;
         let p = Proprio { ang_vel_b: [w.x, w.y, w.z], gravity_b: body.gravity, q: st.q, dq: st.dq };
         let slot = &mut self.slots[r];

@@ -239,3 +239,64 @@ fn ray_backends_agree_on_the_grid() {
     assert!(hits > 5_000, "the bundles hit things: {hits}");
     assert!(worst < 1e-4, "a bundle's times differ from the single rays' by {worst}");
 }
+
+#[test]
+fn robots_start_on_the_levels_a_run_left_them_at() {
+    let mut e = terrain_env(&["stairs_up", "gap"], 40, false);
+    // Where a run's robots were: stairs all on level 4, gaps split between 1 and 3; the step
+    // logs the same counts back.
+    let counts = std::collections::BTreeMap::from([
+        ("stairs_up".to_string(), vec![0, 0, 0, 0, 50]),
+        ("gap".to_string(), vec![0, 10, 0, 10]),
+    ]);
+    e.start_levels(&counts);
+    let (mut stairs, mut gap) = (Vec::new(), Vec::new());
+    for r in 0..40 {
+        let (column, level) = e.tile_of(r);
+        if column == 0 { stairs.push(level) } else { gap.push(level) }
+    }
+    assert!(stairs.iter().all(|&l| l == 4), "{stairs:?}");
+    assert!(gap.iter().all(|&l| l == 1 || l == 3), "{gap:?}");
+    assert!(gap.contains(&1) && gap.contains(&3), "{gap:?}");
+    e.step(&[0.0; 40 * 12]);
+    let log = e.take_log();
+    assert_eq!(log.level_counts["stairs_up"], vec![0, 0, 0, 0, 20]);
+    assert_eq!(log.level_counts["gap"].iter().sum::<u64>(), 20);
+    // A robot placed from the counts is where its spawn is, and every robot still
+    // times out at a different step.
+    let (_, level) = e.tile_of(0);
+    let spawn = e.terrain().unwrap().tile(level, 0).spawn(&e.cfg.terrain);
+    assert!((e.world.base_pose(0).translation.x - spawn[0]).abs() < 0.5);
+    let steps: std::collections::BTreeSet<u32> = e.slots.iter().map(|s| s.step).collect();
+    assert!(steps.len() > 10, "time-outs spread: {steps:?}");
+}
+
+#[test]
+fn the_terrain_scan_comes_with_every_step() {
+    let mut cfg = EnvConfig { num_envs: 3, ..Default::default() };
+    cfg.terrain = TerrainConfig {
+        enabled: true,
+        types: vec![TerrainKind::Platform],
+        num_levels: 2,
+        start_level_max: 1,
+        ..Default::default()
+    };
+    cfg.scan.enabled = true;
+    let d = cfg.scan.len();
+    let mut e = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 3);
+    assert_eq!(e.observe().scan.len(), 3 * d);
+    for _ in 0..5 {
+        let s = e.step(&[0.0; 36]);
+        assert_eq!(s.scan.len(), 3 * d);
+        assert!(s.scan.iter().all(|v| v.is_finite()));
+    }
+    // Standing at the spawn, the base is ~0.3 m over the floor, and nothing overhead.
+    let s = e.terrain_scan(0);
+    let g = cfg.scan.grid_len();
+    let here = (cfg.scan.points[0] / 2) * cfg.scan.points[1] + cfg.scan.points[1] / 2;
+    assert!((-0.4..-0.2).contains(&s[here]), "{}", s[here]);
+    assert!(s[g + here] > 0.9);
+    // Off: no values, no cost.
+    let plain = terrain_env(&["platform"], 2, false);
+    assert!(plain.observe().scan.is_empty());
+}
