@@ -273,6 +273,14 @@ pub struct TableConfig {
     /// The skills (rows, by the paper's names, e.g. "Crawl") to run; empty runs every row.
     /// `eval --table --skill NAME` sets it. Default empty.
     pub skills: Vec<String>,
+    /// A robot has fallen when |g_x| or |g_y| in its body frame passes this (on its side or
+    /// flipped), whatever its training config ended episodes on. Default 0.99 (~1.5 rad).
+    pub max_tilt_gravity: f32,
+    /// The base touching the terrain is a fall. Default true.
+    pub base_contact_ends: bool,
+    /// The robots' dynamics in the harness (`[table.domain_rand]`, the same keys as
+    /// `[env.domain_rand]`): nominal by default; pushes are never applied.
+    pub domain_rand: gallop_sim::env::DomainRandConfig,
 }
 
 impl Default for TableConfig {
@@ -289,6 +297,9 @@ impl Default for TableConfig {
             camera_offset_max: 0.2,
             camera_offset_terrain: gallop_sim::terrain::TerrainKind::StairsUp,
             skills: Vec::new(),
+            max_tilt_gravity: 0.99,
+            base_contact_ends: true,
+            domain_rand: gallop_sim::env::DomainRandConfig::default(),
         }
     }
 }

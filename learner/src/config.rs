@@ -152,6 +152,13 @@ pub struct LearnerConfig {
     /// many) that the MLP actor and critic read beside the history: a teacher. The snapshot
     /// takes them as its `scan` input. 0: none. Default 0.
     pub scan_dim: usize,
+    /// Weight of the mirror loss (the Lite3 is left-right symmetric: π(mirror(s)) is asked
+    /// to be mirror(π(s)), rsl_rl's `mirror_loss_coeff`); 0 turns it off. It costs one more
+    /// actor pass over `symmetry_fraction` of each minibatch, and counts no extra samples.
+    /// MLP only. Default 0.
+    pub symmetry_coef: f32,
+    /// Fraction of each minibatch the mirror loss is taken on. Default 0.25.
+    pub symmetry_fraction: f32,
     /// `[learner.psnet]`: PS-Net sizes (network = "psnet").
     pub psnet: PsNetConfig,
     /// `[learner.losses]`: weights of the reconstruction and contrastive terms.
@@ -187,6 +194,8 @@ impl Default for LearnerConfig {
             device: LearnerDevice::Cpu,
             history_frames: gallop_proto::obs_spec::HISTORY_LEN,
             scan_dim: 0,
+            symmetry_coef: 0.0,
+            symmetry_fraction: 0.25,
             psnet: PsNetConfig::default(),
             losses: LossWeights::default(),
         }
@@ -198,9 +207,18 @@ impl LearnerConfig {
     pub fn validate(&self) -> Result<(), String> {
         if self.network == Network::Psnet {
             self.psnet.validate()?;
+            if self.symmetry_coef > 0.0 {
+                return Err("learner.symmetry_coef: the mirror loss is the MLP learner's".into());
+            }
             if self.scan_dim > 0 {
                 return Err("learner.scan_dim: the terrain scan is an MLP teacher's input; PS-Net reads the cube map".into());
             }
+        }
+        if !(self.symmetry_coef >= 0.0
+            && self.symmetry_fraction > 0.0
+            && self.symmetry_fraction <= 1.0)
+        {
+            return Err("learner.symmetry_coef must be >= 0 and symmetry_fraction in (0, 1]".into());
         }
         let frames = gallop_proto::obs_spec::HISTORY_LEN;
         if self.history_frames == 0 || self.history_frames > frames {

@@ -13,6 +13,7 @@ use crate::storage::{self, Batch};
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor, TensorData};
+use gallop_proto::mirror::Mirror;
 use gallop_proto::obs_spec::{
     FRAME_DIM, NUM_JOINTS, POLICY_OBS_DIM, PRIVILEGED_OBS_DIM, extend_newest_frames,
 };
@@ -176,6 +177,8 @@ pub struct LossStats {
     pub action_std: f32,
     /// Mean return target.
     pub mean_return: f32,
+    /// Mirror loss: mean squared gap between π(mirror(s)) and mirror(π(s)) (0 when off).
+    pub symmetry: f32,
 }
 
 /// Learner state: network, optimiser, schedule, normalisers, RNG.
@@ -199,6 +202,22 @@ pub struct Ppo {
     pub iteration: u64,
     /// The autodiff device.
     pub device: Device,
+    /// The left-right mirror of the actor's input rows, for the mirror loss
+    /// (`learner.symmetry_coef`); set by the runner ([`actor_mirror`]), not checkpointed.
+    pub mirror: Option<Mirror>,
+}
+
+/// The left-right mirror of the MLP actor's input: its history frames, then the terrain
+/// scan's mirror (`scan`, which a teacher must have).
+pub fn actor_mirror(cfg: &LearnerConfig, scan: Option<&Mirror>) -> Result<Mirror, String> {
+    let history = Mirror::history(cfg.history_frames);
+    match (cfg.scan_dim, scan) {
+        (0, _) => Ok(history),
+        (d, Some(m)) if m.len() == d => Ok(Mirror::concat(&[history, m.clone()])),
+        (d, _) => Err(format!(
+            "learner.symmetry_coef: the {d}-value terrain scan has no left-right mirror (env.scan.y must be [-a, a])"
+        )),
+    }
 }
 
 pub(crate) fn tensor2(v: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
@@ -240,6 +259,7 @@ impl Ppo {
             iteration: 0,
             device,
             cfg,
+            mirror: None,
         }
     }
 
@@ -317,6 +337,19 @@ impl Ppo {
             self.priv_norm.apply(&mut last_prv);
         }
         // Pre-update policy and values (the "old" side of ratio, KL and value clip).
+        // The mirror loss's inputs: every row mirrored, then normalised like the rows.
+        let mirrored = match (&self.mirror, cfg.symmetry_coef > 0.0) {
+            (Some(m), true) => {
+                let mut x = m.apply(&raw_obs);
+                if cfg.normalize_observations {
+                    self.obs_norm.apply(&mut x);
+                }
+                Some(x)
+            }
+            (None, true) => return Err("learner.symmetry_coef > 0 but no mirror was set".into()),
+            _ => None,
+        };
+        let action_mirror = Mirror::joints();
         let (old_mu, values) = self.evaluate(&obs, &prv);
         let (_, last_values) = self.evaluate(&[], &last_prv);
         let old_log_std = host(self.model.log_std());
@@ -363,17 +396,29 @@ impl Ppo {
                 let log_std = self.model.log_std();
 
                 // Adaptive learning rate from the analytic KL(old || new).
+                let mu_host = host(mu.clone().detach());
                 let kl = gaussian_kl(
                     &gather(&old_mu, NUM_JOINTS, mb),
                     &old_log_std,
-                    &host(mu.clone().detach()),
+                    &mu_host,
                     &host(log_std.clone().detach()),
                 );
                 self.lr = adapt_lr(self.lr, kl, &cfg);
                 st.learning_rate_max = st.learning_rate_max.max(self.lr);
 
                 let terms = ppo_terms(mu, log_std, act_t, old, adv_t, value, old_v, ret_t, &cfg);
-                let loss = terms.loss(&cfg);
+                let mut loss = terms.loss(&cfg);
+                // The mirror loss on the first `symmetry_fraction` of the (shuffled)
+                // minibatch: π(mirror(s)) pulled toward mirror(π(s)), the target held fixed.
+                if let Some(m) = &mirrored {
+                    let k = ((b as f32 * cfg.symmetry_fraction).ceil() as usize).clamp(1, b);
+                    let mu_m = self.model.act(tensor2(gather(m, od, &mb[..k]), k, od, d));
+                    let target =
+                        tensor2(action_mirror.apply(&mu_host[..k * NUM_JOINTS]), k, NUM_JOINTS, d);
+                    let sym = (mu_m - target).powi_scalar(2).mean();
+                    st.symmetry += sym.clone().into_scalar::<f32>();
+                    loss = loss + sym * cfg.symmetry_coef;
+                }
                 let (surr, value_loss, entropy, ratio) =
                     (terms.surrogate, terms.value, terms.entropy, terms.ratio);
 
@@ -403,6 +448,7 @@ impl Ppo {
         st.kl /= c;
         st.clip_fraction /= c;
         st.grad_norm /= c;
+        st.symmetry /= c;
         st.learning_rate = self.lr;
         st.action_std =
             host(self.model.log_std()).iter().map(|l| l.exp()).sum::<f32>() / NUM_JOINTS as f32;

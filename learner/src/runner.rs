@@ -142,6 +142,9 @@ pub struct RunnerSettings {
     /// Set while the update runs and publishes (single-node `run.take_turns`: the actors in
     /// this process pause on it). None: nothing to tell.
     pub busy: Option<Arc<AtomicBool>>,
+    /// The left-right mirror of the actors' terrain scan rows (`env.scan`; None: no scan,
+    /// or one without a mirror), for the mirror loss.
+    pub scan_mirror: Option<gallop_proto::mirror::Mirror>,
 }
 
 /// The learner's turn on the cores: the flag is set while this lives, cleared when it drops
@@ -258,6 +261,16 @@ pub fn run(
         }
         None => (Agent::new(settings.learner.clone(), device), RunnerState::default()),
     };
+    // The mirror loss's map (the learner's own config decides: a resumed run's, its
+    // checkpoint's).
+    if let Agent::Mlp(p) = &mut ppo
+        && p.cfg.symmetry_coef > 0.0
+    {
+        p.mirror = Some(
+            crate::ppo::actor_mirror(&p.cfg, settings.scan_mirror.as_ref())
+                .map_err(RunnerError::Config)?,
+        );
+    }
     // The lazy channel spawns its connection task on `rt`.
     let channel = {
         let _in_rt = rt.enter();

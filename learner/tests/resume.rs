@@ -78,3 +78,38 @@ fn ppo_improves_a_fixed_batch_objective() {
     assert!(last.value < first.value, "value loss {} -> {}", first.value, last.value);
     assert!(first.surrogate.is_finite() && last.kl.is_finite());
 }
+
+/// The mirror loss: with it on, updates keep π(mirror(s)) near mirror(π(s)) (logged as
+/// `symmetry`); without it the same updates do not, and the loss reads 0. A teacher's scan
+/// with no mirror is an error naming the key.
+#[test]
+fn the_mirror_loss_makes_the_policy_symmetric() {
+    use gallop_learner::config::LearnerConfig;
+    use gallop_learner::export::reference_forward;
+    use gallop_learner::ppo::actor_mirror;
+    use gallop_proto::mirror::Mirror;
+    let cfg =
+        LearnerConfig { symmetry_coef: 1.0, symmetry_fraction: 0.5, ..common::small_config() };
+    let batch = common::synthetic_batch(16, 8, 4);
+    let mut sym = Ppo::new(cfg.clone(), default_device());
+    assert!(sym.update(&batch).unwrap_err().contains("no mirror"));
+    sym.mirror = Some(actor_mirror(&cfg, None).unwrap());
+    let mut plain = Ppo::new(common::small_config(), default_device());
+    for _ in 0..30 {
+        assert!(sym.update(&batch).unwrap().symmetry > 0.0);
+        assert_eq!(plain.update(&batch).unwrap().symmetry, 0.0);
+    }
+    // How far each policy is from symmetric on held-out observations.
+    let probe = common::synthetic_batch(1, 64, 77).obs;
+    let (m, a) = (Mirror::history(10), Mirror::joints());
+    let asymmetry = |p: &Ppo| {
+        let mu = reference_forward(&p.model, Some(&p.obs_norm), &probe);
+        let mu_m = reference_forward(&p.model, Some(&p.obs_norm), &m.apply(&probe));
+        let want = a.apply(&mu);
+        mu_m.iter().zip(&want).map(|(x, y)| (x - y).powi(2)).sum::<f32>() / want.len() as f32
+    };
+    let (s, u) = (asymmetry(&sym), asymmetry(&plain));
+    assert!(s < 0.5 * u, "asymmetry with the mirror loss {s}, without {u}");
+    let teacher = LearnerConfig { scan_dim: 10, ..cfg };
+    assert!(actor_mirror(&teacher, None).unwrap_err().contains("env.scan.y"));
+}

@@ -8,6 +8,7 @@
 //! - [`code`]: error codes mapped once onto `tonic::Code`.
 //! - [`client`]: the broker channel every client uses (keep-alive, lazy reconnect, backoff).
 //! - [`action`]: the Gaussian action density actors and learner share.
+//! - [`mirror`]: the Lite3's left-right mirror of observations and actions (the symmetry loss).
 //! - [`security`]: `[security]` (tokens per role, TLS files, trusted keys) and the access
 //!   rule of every method.
 //! - [`signing`]: ed25519 snapshot signatures (the learner signs, actors and deploy verify).
@@ -28,6 +29,7 @@ pub mod client;
 pub mod code;
 pub mod codec;
 pub mod durable;
+pub mod mirror;
 pub mod obs;
 pub mod obs_spec;
 pub mod security;

@@ -97,6 +97,35 @@ impl ScanConfig {
         [at(self.x, self.points[0], i), at(self.y, self.points[1], j)]
     }
 
+    /// The left-right mirror of a scan row (`len()` values): the grid's columns reversed
+    /// across the body's x axis, the left and right feet's grids swapped and reversed. None
+    /// when the grid is not symmetric about the x axis (`y = [-a, a]`).
+    pub fn mirror(&self) -> Option<gallop_proto::mirror::Mirror> {
+        if (self.y[0] + self.y[1]).abs() > 1e-6 {
+            return None;
+        }
+        let (nx, ny, fg) = (self.points[0], self.points[1], self.foot_grid);
+        let g = nx * ny;
+        let mut index = Vec::with_capacity(self.len());
+        for channel in 0..2 {
+            for i in 0..nx {
+                for j in 0..ny {
+                    index.push(channel * g + i * ny + (ny - 1 - j));
+                }
+            }
+        }
+        for foot in 0..4 {
+            for a in 0..fg {
+                for b in 0..fg {
+                    // Legs FL, FR, HL, HR: the other side's foot, its grid's dy reversed.
+                    index.push(2 * g + (foot ^ 1) * fg * fg + a * fg + (fg - 1 - b));
+                }
+            }
+        }
+        let sign = vec![1.0; index.len()];
+        Some(gallop_proto::mirror::Mirror { index, sign })
+    }
+
     /// Checks sizes; errors name the key.
     pub fn validate(&self) -> Result<(), String> {
         if !self.enabled {
@@ -414,6 +443,34 @@ mod tests {
         let (x, y) = (tile.origin[0] + t.cfg.obstacle_start + 0.5, tile.origin[1] + 2.0);
         assert!((index.surface(x, y, top).top - top).abs() < 1e-5);
         assert!(index.surface(x, y, 0.0).top.abs() < 1e-5);
+    }
+
+    #[test]
+    fn the_scan_of_a_mirrored_world_is_the_mirrored_scan() {
+        // A block on the robot's left front and one under its left hind foot; the mirrored
+        // world has them on the right. The mirror map turns one scan into the other.
+        let floor = TerrainBox::span([-5.0, 5.0], [-5.0, 5.0], [-1.0, 0.0]);
+        let world = |side: f32| {
+            let ys = |lo: f32, hi: f32| if side > 0.0 { [lo, hi] } else { [-hi, -lo] };
+            let a = TerrainBox::span([0.33, 0.57], ys(0.13, 0.37), [0.0, 0.15]);
+            let b = TerrainBox::span([-0.31, -0.14], ys(0.04, 0.17), [0.0, 0.05]);
+            ScanIndex::from_boxes(vec![floor, a, b], -1.0)
+        };
+        let cfg = exact();
+        let m = cfg.mirror().expect("the default grid is symmetric");
+        assert_eq!(m.len(), cfg.len());
+        let pose = standing_at(0.0, 0.0, 0.0);
+        let (mut left, mut right) = (vec![0.0; cfg.len()], vec![0.0; cfg.len()]);
+        let mut rng = StdRng::seed_from_u64(1);
+        scan(&world(1.0), &pose, &cfg, &mut rng, &mut left);
+        scan(&world(-1.0), &pose, &cfg, &mut rng, &mut right);
+        assert_ne!(left, right);
+        let mirrored = m.apply(&left);
+        let worst = mirrored.iter().zip(&right).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+        assert!(worst < 1e-5, "{worst}");
+        assert_eq!(m.apply(&mirrored), left, "its own inverse");
+        let lopsided = ScanConfig { y: [-0.5, 0.3], ..exact() };
+        assert!(lopsided.mirror().is_none());
     }
 
     #[test]

@@ -248,29 +248,47 @@ struct Reads {
     scan: bool,
 }
 
-/// The env settings of one (row, level): one column of the row's terrain with the row's
-/// range, its command, its camera variant, the time limit, no pushes.
+/// The env settings of one (row, level): the harness's own rules, the same for every
+/// policy whatever config it was trained with (the terrain of the row's type over the row's
+/// range on the default tile layout, its command, its camera variant, the time limit, the
+/// terminations and dynamics of `[table]`, no pushes), with only the policy's robot and
+/// hardware taken from `cfg` (pose, action scaling, spawn height, sensors, scan).
 fn row_env(cfg: &GallopConfig, row: &Row, n: usize, reads: Reads) -> gallop_sim::env::EnvConfig {
-    let vision = reads.depth;
     let tc = &cfg.table;
-    let mut e = cfg.env.clone();
-    e.num_envs = n;
-    e.episode_length_s = tc.time_limit_s;
-    let t = &mut e.terrain;
-    t.enabled = true;
-    t.types = vec![row.terrain];
-    t.num_levels = tc.levels;
-    t.max_difficulty = 1.0;
-    t.start_level_max = 0;
-    t.platform_height = tc.platform_height;
-    t.gap_width = tc.gap_width;
-    t.step_height = tc.step_height;
-    t.overhang_clearance = tc.overhang_clearance;
+    let own = &cfg.env;
+    let mut e = gallop_sim::env::EnvConfig {
+        num_envs: n,
+        episode_length_s: tc.time_limit_s,
+        default_leg_pose: own.default_leg_pose,
+        action_scale: own.action_scale,
+        action_clip: own.action_clip,
+        init_height: own.init_height,
+        sensors: own.sensors.clone(),
+        scan: own.scan.clone(),
+        max_tilt_gravity: tc.max_tilt_gravity,
+        base_contact_ends: tc.base_contact_ends,
+        domain_rand: gallop_sim::env::DomainRandConfig {
+            push_interval_s: 0.0,
+            ..tc.domain_rand.clone()
+        },
+        terrain: TerrainConfig {
+            enabled: true,
+            types: vec![row.terrain],
+            num_levels: tc.levels,
+            max_difficulty: 1.0,
+            start_level_max: 0,
+            platform_height: tc.platform_height,
+            gap_width: tc.gap_width,
+            step_height: tc.step_height,
+            overhang_clearance: tc.overhang_clearance,
+            ..TerrainConfig::default()
+        },
+        ..gallop_sim::env::EnvConfig::default()
+    };
     e.skills.traverse_directions = row.dirs.iter().map(|s| s.to_string()).collect();
     e.skills.traverse_speed = [tc.traverse_speed; 2];
     e.skills.jump_speed = [tc.jump_speed; 2];
-    e.domain_rand.push_interval_s = 0.0;
-    e.sensors.enabled = e.sensors.enabled || vision;
+    e.sensors.enabled = e.sensors.enabled || reads.depth;
     e.scan.enabled = e.scan.enabled || reads.scan;
     let d = &mut e.sensors.depth;
     d.blind_prob = if row.variant == Variant::Blind { 1.0 } else { 0.0 };
@@ -582,6 +600,32 @@ mod tests {
         ];
         assert_eq!(column_name(&all[0], &all), "a/snapshots/latest");
         assert_eq!(column_name(&all[2], &all), "stairs");
+    }
+
+    /// The harness's rules do not come from the policy's config: a teacher's config (rearing
+    /// allowed, no base-contact end, randomised dynamics, its own tiles) and the flat
+    /// preset's give the same row env but for the robot's hardware (the scan).
+    #[test]
+    fn the_rules_are_the_same_whatever_config_the_table_is_given() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let load = |f: &str| GallopConfig::load(Some(&root.join("configs/train").join(f))).unwrap();
+        let (flat, teacher) = (load("flat.toml"), load("teacher.toml"));
+        assert_ne!(flat.env.max_tilt_gravity, teacher.env.max_tilt_gravity);
+        let mut odd = teacher.clone();
+        odd.env.base_contact_ends = false;
+        odd.env.domain_rand.enabled = true;
+        odd.env.terrain.tile_length = 12.0;
+        odd.env.terrain.num_steps = 7;
+        odd.env.episode_length_s = 3.0;
+        for row in &rows(&flat.table) {
+            let a = row_env(&flat, row, 4, Reads::default());
+            let mut b = row_env(&odd, row, 4, Reads::default());
+            assert!(b.scan.enabled, "the teacher's hardware comes along");
+            b.scan = a.scan.clone();
+            assert_eq!(a, b, "row {}", row.skill);
+            assert_eq!((a.max_tilt_gravity, a.base_contact_ends), (0.99, true));
+            assert!(!a.domain_rand.enabled && a.domain_rand.push_interval_s == 0.0);
+        }
     }
 
     /// The real env: a robot placed past the obstacle succeeds after a step; one placed

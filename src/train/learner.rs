@@ -56,6 +56,7 @@ pub fn spawn_learner(task: LearnerTask) -> Result<tokio::task::JoinHandle<Result
         config_toml: cfg.to_toml(),
         signer: signer(&cfg)?,
         busy,
+        scan_mirror: cfg.env.scan.enabled.then(|| cfg.env.scan.mirror()).flatten(),
     };
     let handle = tokio::runtime::Handle::current();
     Ok(tokio::task::spawn_blocking(move || {

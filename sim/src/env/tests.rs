@@ -300,3 +300,45 @@ fn the_terrain_scan_comes_with_every_step() {
     let plain = terrain_env(&["platform"], 2, false);
     assert!(plain.observe().scan.is_empty());
 }
+
+#[test]
+fn a_mirrored_robot_observes_the_mirrored_frame() {
+    use gallop_proto::mirror::Mirror;
+    let mut e = env(2);
+    let q0 = e.default_q;
+    let mut q = q0;
+    for (j, v) in q.iter_mut().enumerate() {
+        *v += [0.12, -0.2, 0.15, -0.05, 0.1, -0.1, 0.08, 0.05, 0.2, -0.1, -0.15, 0.05][j];
+    }
+    let m = Mirror::joints();
+    let mq: [f32; 12] =
+        std::array::from_fn(|j| q0[j] + m.sign[j] * (q[m.index[j]] - q0[m.index[j]]));
+    let (roll, yaw) = (0.1f32, 0.3f32);
+    let rot = |r: f32, y: f32| Rotation::from_rotation_z(y) * Rotation::from_rotation_x(r);
+    let p0 = e.world.robots[0].origin + Vector::new(0.0, 0.0, 0.4);
+    let p1 = e.world.robots[1].origin + Vector::new(0.0, 0.0, 0.4);
+    e.place(0, p0, rot(roll, yaw), &q);
+    e.place(1, p1, rot(-roll, -yaw), &mq);
+    e.set_command(0, [0.5, 0.3, 0.4]);
+    e.set_command(1, [0.5, -0.3, -0.4]);
+    let a: Vec<f32> = (0..12).map(|j| ((j * 7 % 5) as f32 - 2.0) * 0.3).collect();
+    let mut both = a.clone();
+    both.extend(m.apply(&a));
+    let out = e.step(&both);
+    let frame =
+        |r: usize| out.obs[(r + 1) * POLICY_OBS_DIM - 45..(r + 1) * POLICY_OBS_DIM].to_vec();
+    // The contact solver visits the two robots' contacts in different orders, so the two
+    // physics steps agree to a few thousandths, not exactly; a wrong sign or a wrong leg
+    // would be off by tenths (as the identity is).
+    let worst = |m: &Mirror| {
+        let mirrored = m.apply(&frame(0));
+        mirrored.iter().zip(frame(1)).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
+    };
+    assert!(worst(&Mirror::frame()) < 1e-2, "{}", worst(&Mirror::frame()));
+    assert!(worst(&Mirror::identity(45)) > 0.1);
+    let v = |r: usize| {
+        out.privileged[(r + 1) * PRIVILEGED_OBS_DIM - 3..(r + 1) * PRIVILEGED_OBS_DIM].to_vec()
+    };
+    let mv = Mirror::privileged().apply(&out.privileged[..PRIVILEGED_OBS_DIM]);
+    assert!(mv[45..].iter().zip(v(1)).all(|(x, y)| (x - y).abs() < 1e-2), "{mv:?} {:?}", v(1));
+}
