@@ -79,6 +79,23 @@ fn sensor_pools_are_validated() {
     assert_eq!(field(&c), "cube_frames", "five faces");
 }
 
+#[test]
+fn a_terrain_scan_is_validated() {
+    use gallop_broker::ingest::validate;
+    let (t, n, d) = (3, 2, 5);
+    let mut ok = chunk(t, n);
+    ok.terrain_scan = Some(f32_tensor(&vec![-0.3; (t + 1) * n * d], &[t + 1, n, d]));
+    validate(&ok, 1 << 20, None).unwrap();
+    let mut c = ok.clone();
+    c.terrain_scan = Some(f32_tensor(&vec![-0.3; t * n * d], &[t, n, d]));
+    assert_eq!(validate(&c, 1 << 20, None).unwrap_err().field, "terrain_scan", "T + 1 rows");
+    let mut bad = vec![0.0; (t + 1) * n * d];
+    bad[3] = f32::INFINITY;
+    c.terrain_scan = Some(f32_tensor(&bad, &[t + 1, n, d]));
+    let e = validate(&c, 1 << 20, None).unwrap_err();
+    assert_eq!((e.field, e.kind()), ("terrain_scan", "non_finite"));
+}
+
 async fn start() -> (String, tokio::sync::oneshot::Sender<()>, tempfile::TempDir) {
     let dir = tempfile::tempdir().unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();

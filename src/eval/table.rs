@@ -425,13 +425,20 @@ pub struct Unit {
     pub level: usize,
 }
 
-/// The snapshots to compare, each loaded once to check it is one.
+/// The snapshots to compare, each loaded once to check it is one. A teacher's column says
+/// that it reads the simulator's terrain (`NAME (privileged terrain)`), so it is never
+/// mistaken for a policy that sees only what a robot can.
 pub fn load_policies(paths: &[PathBuf]) -> Result<Vec<Column>> {
     let mut out = Vec::new();
     for p in paths {
         let bytes = std::fs::read(p).with_context(|| format!("read {}", p.display()))?;
-        Policy::load(&bytes, 1).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
-        out.push(Column::new(column_name(p, paths), bytes));
+        let policy =
+            Policy::load(&bytes, 1).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+        let mut name = column_name(p, paths);
+        if policy.scan_len() > 0 {
+            name.push_str(" (privileged terrain)");
+        }
+        out.push(Column::new(name, bytes));
     }
     Ok(out)
 }

@@ -68,6 +68,27 @@ fn a_teacher_trains_on_the_terrain_scan_and_is_evaluated() {
         .output()
         .unwrap();
     assert!(eval.status.success(), "eval failed: {}", String::from_utf8_lossy(&eval.stderr));
+    // Table I's stairs rows: the harness computes the scan for it, and the column says what
+    // it reads.
+    let short = dir.path().join("short.toml");
+    std::fs::write(
+        &short,
+        format!(
+            "extends = \"{}\"\n[table]\nlevels = 2\ntime_limit_s = 1.0\n",
+            cfg.display()
+        ),
+    )
+    .unwrap();
+    let table = gallop()
+        .args(["eval", "--table", "--robots", "2", "--skill", "Stairs Traversal", "--config"])
+        .arg(&short)
+        .arg("--policy")
+        .arg(&snap)
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&table.stdout);
+    assert!(table.status.success(), "table: {}", String::from_utf8_lossy(&table.stderr));
+    assert!(text.contains("(privileged terrain)") && text.contains("Stairs"), "{text}");
     // On a config without the scan, eval says what is missing.
     let flat = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/test/tiny.toml");
     let bad = gallop()
