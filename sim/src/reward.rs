@@ -35,6 +35,9 @@ pub struct RewardInputs<'a> {
     pub feet_gait: f32,
     /// Height of the base above the ground at its episode's start point.
     pub base_height: f32,
+    /// Σ over the feet of (h - target)^2 x tanh(2 |v_xy|): h the foot's height over the
+    /// surface under it, v its horizontal speed (0 when the term is off: the env skips it).
+    pub feet_clearance: f32,
 }
 
 /// `[env.rewards]`: the weight of each term (0 disables it).
@@ -85,6 +88,13 @@ pub struct RewardWeights {
     pub feet_gait_std: f32,
     /// A timing error counts up to this many seconds. Default 0.2.
     pub feet_gait_max_err: f32,
+    /// Σ_feet (h - `feet_clearance_target`)^2 tanh(2 |v_xy|), h the foot's height over the
+    /// terrain under it and v its horizontal speed: a moving foot is asked to swing that
+    /// high (Isaac Lab's foot-clearance term, as a penalty; the cure for feet that clip a
+    /// 0.05 m riser). Not a PIE term. Default 0.
+    pub feet_clearance: f32,
+    /// The swing height `feet_clearance` asks for (m). Default 0.08.
+    pub feet_clearance_target: f32,
 }
 
 impl Default for RewardWeights {
@@ -107,12 +117,14 @@ impl Default for RewardWeights {
             feet_gait: 0.0,
             feet_gait_std: 0.1,
             feet_gait_max_err: 0.2,
+            feet_clearance: 0.0,
+            feet_clearance_target: 0.08,
         }
     }
 }
 
 /// Term names, in the order [`terms`] returns them.
-pub const TERM_NAMES: [&str; 13] = [
+pub const TERM_NAMES: [&str; 14] = [
     "tracking_lin_vel",
     "tracking_ang_vel",
     "lin_vel_z",
@@ -126,6 +138,7 @@ pub const TERM_NAMES: [&str; 13] = [
     "feet_air_time",
     "base_height",
     "feet_gait",
+    "feet_clearance",
 ];
 
 /// The tracking error's sharpness: exp(-err^2 / σ) with σ = 0.25.
@@ -252,13 +265,19 @@ pub fn feet_gait(i: &RewardInputs) -> f32 {
     if moving(i) { i.feet_gait } else { 0.0 }
 }
 
+/// [`RewardInputs::feet_clearance`] from each foot's height over the surface under it and
+/// its horizontal velocity.
+pub fn feet_clearance(heights: [f32; 4], vel_xy: [[f32; 2]; 4], target: f32) -> f32 {
+    (0..4).map(|k| sq(heights[k] - target) * (2.0 * vel_xy[k][0].hypot(vel_xy[k][1])).tanh()).sum()
+}
+
 /// Squared distance of the base from its target height.
 pub fn base_height(i: &RewardInputs, target: f32) -> f32 {
     sq(i.base_height - target)
 }
 
 /// Every term, already multiplied by its weight and `dt`, in [`TERM_NAMES`] order.
-pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 13] {
+pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 14] {
     [
         w.tracking_lin_vel * tracking_lin_vel(i),
         w.tracking_ang_vel * tracking_ang_vel(i),
@@ -273,6 +292,7 @@ pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 13] {
         w.feet_air_time * feet_air_time(i),
         w.base_height * base_height(i, w.base_height_target),
         w.feet_gait * feet_gait(i),
+        w.feet_clearance * i.feet_clearance,
     ]
     .map(|t| t * dt)
 }
@@ -280,6 +300,20 @@ pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 13] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_moving_foot_is_asked_to_swing_at_the_target_height() {
+        let still = [[0.0; 2]; 4];
+        let fast = [[1.0, 0.0]; 4];
+        // Standing still costs nothing, wherever the feet are.
+        assert_eq!(feet_clearance([0.0; 4], still, 0.08), 0.0);
+        // Moving feet at the target height cost nothing; shuffling on the ground does.
+        assert!(feet_clearance([0.08; 4], fast, 0.08).abs() < 1e-9);
+        let shuffle = feet_clearance([0.0; 4], fast, 0.08);
+        assert!((shuffle - 4.0 * 0.0064 * 2.0f32.tanh()).abs() < 1e-6, "{shuffle}");
+        // A foot over a riser's edge is low over that surface: it costs like a shuffle.
+        assert!(feet_clearance([0.01, 0.08, 0.08, 0.08], fast, 0.08) > 0.0);
+    }
 
     /// A robot standing level at the target height, every joint still, no command.
     fn at_rest(z: &[f32; 12]) -> RewardInputs<'_> {
@@ -296,6 +330,7 @@ mod tests {
             feet_air_time: 0.0,
             feet_gait: 0.0,
             base_height: 0.32,
+            feet_clearance: 0.0,
         }
     }
 

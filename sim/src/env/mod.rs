@@ -78,6 +78,8 @@ struct EnvSlot {
     scan: Vec<f32>,
     /// Per foot: time in the air and on the ground (the air-time and gait terms).
     feet: reward::FeetClock,
+    /// The feet's positions after the last step (their velocities for `feet_clearance`).
+    feet_prev: [Vector; 4],
     /// The last step's reward terms ([`TERM_NAMES`] order) and, if it ended the episode,
     /// the cause (recordings read them).
     terms: [f32; TERM_NAMES.len()],
@@ -164,6 +166,7 @@ impl VecEnv {
                 dynamics: nominal,
                 prev_target: default_q,
                 feet: reward::FeetClock::standing(),
+                feet_prev: [Vector::ZERO; 4],
                 terms: [0.0; TERM_NAMES.len()],
                 ended: None,
                 push_timer: 0,
@@ -474,6 +477,8 @@ impl VecEnv {
         s.dq_prev = p.dq;
         s.feet = reward::FeetClock::standing();
         let f = s.obs.frame(&p, s.command, &s.actions[0]);
+        self.slots[r].feet_prev = self.world.feet_positions(r);
+        let s = &mut self.slots[r];
         s.obs.reset(&f);
         if let Some(ss) = &mut self.slots[r].sensors {
             ss.camera = CameraRig::sample(&c.sensors.depth, c.domain_rand.enabled, &mut self.rng);
@@ -509,6 +514,25 @@ impl VecEnv {
         let feet = self.world.feet_positions(r);
         let under: f32 = feet.iter().map(|f| index.surface(f.x, f.y, f.z).top).sum();
         base_z - under / 4.0
+    }
+
+    /// [`reward::RewardInputs::feet_clearance`] of robot `r` after a step (0 with the term
+    /// off, and nothing computed), and the feet's positions kept for the next.
+    fn feet_clearance(&mut self, r: usize) -> f32 {
+        let w = &self.cfg.rewards;
+        if w.feet_clearance == 0.0 {
+            return 0.0;
+        }
+        let feet = self.world.feet_positions(r);
+        let prev = std::mem::replace(&mut self.slots[r].feet_prev, feet);
+        let dt = self.control_dt;
+        let heights = feet.map(|f| match &self.scan_index {
+            Some(index) => f.z - index.surface(f.x, f.y, f.z).top,
+            None => f.z,
+        });
+        let vel: [[f32; 2]; 4] =
+            std::array::from_fn(|k| [(feet[k].x - prev[k].x) / dt, (feet[k].y - prev[k].y) / dt]);
+        reward::feet_clearance(heights, vel, w.feet_clearance_target)
     }
 
     /// Robot `r`'s current terrain scan (`env.scan.len()` values; empty with the scan off).

@@ -125,6 +125,7 @@ impl VecEnv {
     /// `only_positive_rewards`) and whether its base touches the terrain. Advances its feet
     /// clock, keeps its terms, and adds them and the tracking errors to the log.
     fn compute_reward(&mut self, r: usize, st: &RobotState, body: &BodyFrame) -> (f32, bool) {
+        let clearance = self.feet_clearance(r);
         let weights = &self.cfg.rewards;
         let (v, w, g) = (body.lin_vel, body.ang_vel, body.gravity);
         let s = &self.slots[r];
@@ -167,6 +168,7 @@ impl VecEnv {
             feet_air_time: air,
             feet_gait: gait,
             base_height: height,
+            feet_clearance: clearance,
         };
         let terms = reward::terms(&inputs, weights, self.control_dt);
         let mut total: f32 = terms.iter().sum();

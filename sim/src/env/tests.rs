@@ -342,3 +342,18 @@ fn a_mirrored_robot_observes_the_mirrored_frame() {
     let mv = Mirror::privileged().apply(&out.privileged[..PRIVILEGED_OBS_DIM]);
     assert!(mv[45..].iter().zip(v(1)).all(|(x, y)| (x - y).abs() < 1e-2), "{mv:?} {:?}", v(1));
 }
+
+#[test]
+fn feet_clearance_costs_moving_feet_and_nothing_when_off() {
+    let mut cfg = EnvConfig { num_envs: 2, ..Default::default() };
+    cfg.rewards.feet_clearance = -1.0;
+    let mut on = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 7);
+    let mut off = env(2);
+    for k in 0..40 {
+        let a: Vec<f32> = (0..24).map(|j| if (k / 5 + j) % 2 == 0 { 1.5 } else { -1.5 }).collect();
+        on.step(&a);
+        off.step(&a);
+    }
+    assert!(on.take_log().reward_terms["feet_clearance"] < 0.0);
+    assert_eq!(off.take_log().reward_terms["feet_clearance"], 0.0);
+}
