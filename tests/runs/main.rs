@@ -7,6 +7,7 @@ mod common;
 
 mod ablations;
 mod import;
+mod models;
 mod record;
 mod sensor_chunks;
 mod single_node;
