@@ -67,7 +67,7 @@ printf 'root:x:0:\ngallop:x:%s:\n' "$uid" > "$ctx/rootfs/etc/group"
 cat > "$ctx/Dockerfile" <<DOCKERFILE
 FROM scratch
 # Binary, libraries and configs belong to root (read-only to the process); only the data
-# folders (named volumes start as copies of them), /secrets (compose's `secrets` volume, which
+# folders (named volumes start as copies of them), /secrets (compose's "secrets" volume, which
 # the cluster fills on its first start) and /tmp belong to the user.
 COPY rootfs/ /
 COPY --chown=$uid:$uid data/ /data/
