@@ -73,10 +73,7 @@ fn a_teacher_trains_on_the_terrain_scan_and_is_evaluated() {
     let short = dir.path().join("short.toml");
     std::fs::write(
         &short,
-        format!(
-            "extends = \"{}\"\n[table]\nlevels = 2\ntime_limit_s = 1.0\n",
-            cfg.display()
-        ),
+        format!("extends = \"{}\"\n[table]\nlevels = 2\ntime_limit_s = 1.0\n", cfg.display()),
     )
     .unwrap();
     let table = gallop()
