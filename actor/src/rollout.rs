@@ -133,8 +133,7 @@ impl Rollout {
         &mut self,
         curriculum: &std::collections::HashMap<String, gallop_proto::pb::LevelCounts>,
     ) {
-        let counts = curriculum.iter().map(|(k, v)| (k.clone(), v.steps.clone())).collect();
-        self.env.start_levels(&counts);
+        self.env.start_levels(&gallop_proto::curriculum::from_wire(curriculum));
         self.state.fill(0.0);
         self.last = self.env.observe();
     }
@@ -359,11 +358,7 @@ fn episode_stats(log: EnvLog) -> EpisodeStats {
         steps: log.steps,
         level_sums: log.level_sums.into_iter().collect(),
         level_steps: log.level_steps.into_iter().collect(),
-        level_counts: log
-            .level_counts
-            .into_iter()
-            .map(|(k, steps)| (k, gallop_proto::pb::LevelCounts { steps }))
-            .collect(),
+        level_counts: gallop_proto::curriculum::to_wire(&log.level_counts),
         curriculum: log.curriculum.into_iter().collect(),
     }
 }

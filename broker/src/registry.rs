@@ -249,7 +249,7 @@ impl Registry {
             manifest: snap.manifest.clone(),
             signature: hex::encode(&snap.signature),
             key_id: snap.key_id.clone(),
-            curriculum: snap.curriculum.iter().map(|(k, v)| (k.clone(), v.steps.clone())).collect(),
+            curriculum: gallop_proto::curriculum::from_wire(&snap.curriculum),
         });
         self.index.tags.insert("latest".into(), version);
         for t in &snap.tags {
@@ -391,11 +391,7 @@ impl Registry {
             tags: self.tags_of(version),
             signature,
             key_id: e.key_id.clone(),
-            curriculum: e
-                .curriculum
-                .iter()
-                .map(|(k, v)| (k.clone(), gallop_proto::pb::LevelCounts { steps: v.clone() }))
-                .collect(),
+            curriculum: gallop_proto::curriculum::to_wire(&e.curriculum),
         })
     }
 }

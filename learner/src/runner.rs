@@ -12,7 +12,7 @@ use gallop_proto::MAX_MESSAGE_BYTES;
 use gallop_proto::pb::trajectories_client::TrajectoriesClient;
 use gallop_proto::pb::{Manifest, PolicySnapshot, PullRequest, StatsRequest, TrajectoryChunk};
 use serde::Serialize;
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -207,16 +207,6 @@ pub struct RunnerState {
     pub curriculum: BTreeMap<String, Vec<u64>>,
 }
 
-impl RunnerState {
-    /// The curriculum as a snapshot carries it.
-    fn snapshot_curriculum(&self) -> HashMap<String, gallop_proto::pb::LevelCounts> {
-        self.curriculum
-            .iter()
-            .map(|(k, v)| (k.clone(), gallop_proto::pb::LevelCounts { steps: v.clone() }))
-            .collect()
-    }
-}
-
 fn save_checkpoint(run_dir: &Path, agent: &Agent, state: &RunnerState) -> Result<(), RunnerError> {
     let runner = serde_json::to_value(state).expect("the runner state serialises");
     let bytes = checkpoint::to_bytes(agent, runner);
@@ -294,7 +284,7 @@ pub fn run(
                 onnx: onnx.clone(),
                 manifest: Some(settings.manifest.clone()),
                 iteration: ppo.iteration(),
-                curriculum: state.snapshot_curriculum(),
+                curriculum: gallop_proto::curriculum::to_wire(&state.curriculum),
                 ..Default::default()
             };
             if let Some(key) = &settings.signer {

@@ -5,6 +5,7 @@
 //! - [`obs_spec`]: the robot-independent observation layout (o_t fields, history length).
 //! - [`obs`]: the only observation builder (robot state -> o_t -> the policy input): the
 //!   simulation and the deploy agent both call it, so the robot sees what training saw.
+//! - [`curriculum`]: robot-steps per curriculum level, on the wire and as a plain map.
 //! - [`code`]: error codes mapped once onto `tonic::Code`.
 //! - [`client`]: the broker channel every client uses (keep-alive, lazy reconnect, backoff).
 //! - [`action`]: the Gaussian action density actors and learner share.
@@ -28,6 +29,7 @@ pub mod action;
 pub mod client;
 pub mod code;
 pub mod codec;
+pub mod curriculum;
 pub mod durable;
 pub mod mirror;
 pub mod obs;

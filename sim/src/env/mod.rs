@@ -504,32 +504,41 @@ impl VecEnv {
         self.times.sensing_s += t0.elapsed().as_secs_f64();
     }
 
+    /// Robot `r`'s feet and the height of the surface under each (the ground plane's 0
+    /// without a terrain grid), read once per step for the terms that need them: the base
+    /// height on a terrain grid and `feet_clearance`. None when neither does.
+    fn feet_and_ground(&self, r: usize) -> Option<([Vector; 4], [f32; 4])> {
+        if self.terrain.is_none() && self.cfg.rewards.feet_clearance == 0.0 {
+            return None;
+        }
+        let feet = self.world.feet_positions(r);
+        let ground = feet.map(|f| match &self.scan_index {
+            Some(index) => index.surface(f.x, f.y, f.z).top,
+            None => 0.0,
+        });
+        Some((feet, ground))
+    }
+
     /// Robot `r`'s base height: above the mean surface under its feet on a terrain grid
     /// (legged_gym's measure, so standing on a platform is standing tall), else above the
     /// ground plane.
-    fn base_height(&self, r: usize, base_z: f32) -> f32 {
-        let (Some(index), Some(_)) = (&self.scan_index, &self.terrain) else {
-            return base_z - self.slots[r].start.z + self.cfg.init_height;
-        };
-        let feet = self.world.feet_positions(r);
-        let under: f32 = feet.iter().map(|f| index.surface(f.x, f.y, f.z).top).sum();
-        base_z - under / 4.0
+    fn base_height(&self, r: usize, base_z: f32, feet: Option<&([Vector; 4], [f32; 4])>) -> f32 {
+        match (&self.terrain, feet) {
+            (Some(_), Some((_, ground))) => base_z - ground.iter().sum::<f32>() / 4.0,
+            _ => base_z - self.slots[r].start.z + self.cfg.init_height,
+        }
     }
 
     /// [`reward::RewardInputs::feet_clearance`] of robot `r` after a step (0 with the term
-    /// off, and nothing computed), and the feet's positions kept for the next.
-    fn feet_clearance(&mut self, r: usize) -> f32 {
+    /// off), and the feet's positions kept for the next.
+    fn feet_clearance(&mut self, r: usize, feet: Option<&([Vector; 4], [f32; 4])>) -> f32 {
         let w = &self.cfg.rewards;
-        if w.feet_clearance == 0.0 {
+        let Some((feet, ground)) = feet.filter(|_| w.feet_clearance != 0.0) else {
             return 0.0;
-        }
-        let feet = self.world.feet_positions(r);
-        let prev = std::mem::replace(&mut self.slots[r].feet_prev, feet);
+        };
+        let prev = std::mem::replace(&mut self.slots[r].feet_prev, *feet);
         let dt = self.control_dt;
-        let heights = feet.map(|f| match &self.scan_index {
-            Some(index) => f.z - index.surface(f.x, f.y, f.z).top,
-            None => f.z,
-        });
+        let heights: [f32; 4] = std::array::from_fn(|k| feet[k].z - ground[k]);
         let vel: [[f32; 2]; 4] =
             std::array::from_fn(|k| [(feet[k].x - prev[k].x) / dt, (feet[k].y - prev[k].y) / dt]);
         reward::feet_clearance(heights, vel, w.feet_clearance_target)

@@ -125,7 +125,8 @@ impl VecEnv {
     /// `only_positive_rewards`) and whether its base touches the terrain. Advances its feet
     /// clock, keeps its terms, and adds them and the tracking errors to the log.
     fn compute_reward(&mut self, r: usize, st: &RobotState, body: &BodyFrame) -> (f32, bool) {
-        let clearance = self.feet_clearance(r);
+        let feet = self.feet_and_ground(r);
+        let clearance = self.feet_clearance(r, feet.as_ref());
         let weights = &self.cfg.rewards;
         let (v, w, g) = (body.lin_vel, body.ang_vel, body.gravity);
         let s = &self.slots[r];
@@ -153,7 +154,7 @@ impl VecEnv {
         } else {
             0.0
         };
-        let height = self.base_height(r, st.pos.z);
+        let height = self.base_height(r, st.pos.z, feet.as_ref());
         let s = &self.slots[r];
         let inputs = RewardInputs {
             command: s.command,
