@@ -38,7 +38,15 @@ pub struct RewardInputs<'a> {
     /// Σ over the feet of (h - target)^2 x tanh(2 |v_xy|): h the foot's height over the
     /// surface under it, v its horizontal speed (0 when the term is off: the env skips it).
     pub feet_clearance: f32,
+    /// Feet pushing into a wall: those with a contact (one terrain collider's force) more
+    /// than [`STUMBLE_RATIO`] times as horizontal as vertical, a toe caught on a riser
+    /// ([`stumbles`]).
+    pub feet_stumble: f32,
 }
+
+/// A contact is a stumble when its force's horizontal part exceeds this many times its
+/// vertical part (legged_gym's `_reward_stumble` ratio).
+pub const STUMBLE_RATIO: f32 = 5.0;
 
 /// `[env.rewards]`: the weight of each term (0 disables it).
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -95,6 +103,10 @@ pub struct RewardWeights {
     pub feet_clearance: f32,
     /// The swing height `feet_clearance` asks for (m). Default 0.08.
     pub feet_clearance_target: f32,
+    /// Count of feet pushing into a vertical face ([`RewardInputs::feet_stumble`];
+    /// legged_gym's `stumble`, Extreme Parkour weighs it -1): the robot that shuffles a
+    /// foot against a riser instead of lifting it over pays. Not a PIE term. Default 0.
+    pub feet_stumble: f32,
 }
 
 impl Default for RewardWeights {
@@ -119,12 +131,59 @@ impl Default for RewardWeights {
             feet_gait_max_err: 0.2,
             feet_clearance: 0.0,
             feet_clearance_target: 0.08,
+            feet_stumble: 0.0,
         }
     }
 }
 
+/// `[env.skills.jump_rewards]`: weights that replace `[env.rewards]`'s on the jump tiles
+/// (platform, gap, mixed), for the terms a jump breaks: its four-foot take-off is no trot,
+/// its climb moves the base up and pitches it. A term not given keeps `[env.rewards]`'s
+/// weight. Default: none replaced.
+#[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct JumpRewards {
+    /// Replaces `lin_vel_z`.
+    pub lin_vel_z: Option<f32>,
+    /// Replaces `ang_vel_xy`.
+    pub ang_vel_xy: Option<f32>,
+    /// Replaces `orientation`.
+    pub orientation: Option<f32>,
+    /// Replaces `feet_gait`.
+    pub feet_gait: Option<f32>,
+    /// Replaces `feet_air_time`.
+    pub feet_air_time: Option<f32>,
+    /// Replaces `base_height`.
+    pub base_height: Option<f32>,
+    /// Replaces `feet_clearance`.
+    pub feet_clearance: Option<f32>,
+    /// Replaces `feet_stumble`.
+    pub feet_stumble: Option<f32>,
+}
+
+impl JumpRewards {
+    /// `base` with the given weights replaced.
+    pub fn apply(&self, base: &RewardWeights) -> RewardWeights {
+        let mut w = base.clone();
+        let pick = |o: Option<f32>, v: &mut f32| {
+            if let Some(x) = o {
+                *v = x;
+            }
+        };
+        pick(self.lin_vel_z, &mut w.lin_vel_z);
+        pick(self.ang_vel_xy, &mut w.ang_vel_xy);
+        pick(self.orientation, &mut w.orientation);
+        pick(self.feet_gait, &mut w.feet_gait);
+        pick(self.feet_air_time, &mut w.feet_air_time);
+        pick(self.base_height, &mut w.base_height);
+        pick(self.feet_clearance, &mut w.feet_clearance);
+        pick(self.feet_stumble, &mut w.feet_stumble);
+        w
+    }
+}
+
 /// Term names, in the order [`terms`] returns them.
-pub const TERM_NAMES: [&str; 14] = [
+pub const TERM_NAMES: [&str; 15] = [
     "tracking_lin_vel",
     "tracking_ang_vel",
     "lin_vel_z",
@@ -139,6 +198,7 @@ pub const TERM_NAMES: [&str; 14] = [
     "base_height",
     "feet_gait",
     "feet_clearance",
+    "feet_stumble",
 ];
 
 /// The tracking error's sharpness: exp(-err^2 / σ) with σ = 0.25.
@@ -271,13 +331,22 @@ pub fn feet_clearance(heights: [f32; 4], vel_xy: [[f32; 2]; 4], target: f32) -> 
     (0..4).map(|k| sq(heights[k] - target) * (2.0 * vel_xy[k][0].hypot(vel_xy[k][1])).tanh()).sum()
 }
 
+/// Whether a foot's contact force `f` (N, world frame) pushes into a wall rather than onto a
+/// floor: more than [`STUMBLE_RATIO`] times as horizontal as vertical, and above 1 N. Per
+/// terrain collider, not summed over the foot (legged_gym sums): a foot loaded on the floor
+/// while its toe presses into the riser in front of it stumbles too.
+pub fn stumbles(f: [f32; 3]) -> bool {
+    let side = f[0].hypot(f[1]);
+    side > 1.0 && side > STUMBLE_RATIO * f[2].abs()
+}
+
 /// Squared distance of the base from its target height.
 pub fn base_height(i: &RewardInputs, target: f32) -> f32 {
     sq(i.base_height - target)
 }
 
 /// Every term, already multiplied by its weight and `dt`, in [`TERM_NAMES`] order.
-pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 14] {
+pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; TERM_NAMES.len()] {
     [
         w.tracking_lin_vel * tracking_lin_vel(i),
         w.tracking_ang_vel * tracking_ang_vel(i),
@@ -293,6 +362,7 @@ pub fn terms(i: &RewardInputs, w: &RewardWeights, dt: f32) -> [f32; 14] {
         w.base_height * base_height(i, w.base_height_target),
         w.feet_gait * feet_gait(i),
         w.feet_clearance * i.feet_clearance,
+        w.feet_stumble * i.feet_stumble,
     ]
     .map(|t| t * dt)
 }
@@ -315,6 +385,24 @@ mod tests {
         assert!(feet_clearance([0.01, 0.08, 0.08, 0.08], fast, 0.08) > 0.0);
     }
 
+    #[test]
+    fn a_foot_pushing_into_a_wall_stumbles_and_one_standing_does_not() {
+        assert!(!stumbles([0.0, 0.0, 40.0]), "standing");
+        assert!(!stumbles([3.0, 2.0, 40.0]), "leaning");
+        assert!(!stumbles([0.5, 0.0, 0.0]), "grazing");
+        assert!(stumbles([25.0, 0.0, 2.0]) && stumbles([-3.0, 25.0, -1.0]), "into a riser");
+    }
+
+    #[test]
+    fn jump_rewards_replace_only_the_weights_they_give() {
+        let base = RewardWeights { feet_gait: 0.5, orientation: -1.0, ..Default::default() };
+        let jump = JumpRewards { feet_gait: Some(0.0), ..Default::default() };
+        let w = jump.apply(&base);
+        assert_eq!(w.feet_gait, 0.0);
+        assert_eq!(RewardWeights { feet_gait: 0.5, ..w }, base);
+        assert_eq!(JumpRewards::default().apply(&base), base);
+    }
+
     /// A robot standing level at the target height, every joint still, no command.
     fn at_rest(z: &[f32; 12]) -> RewardInputs<'_> {
         RewardInputs {
@@ -331,6 +419,7 @@ mod tests {
             feet_gait: 0.0,
             base_height: 0.32,
             feet_clearance: 0.0,
+            feet_stumble: 0.0,
         }
     }
 

@@ -1,6 +1,6 @@
 //! `[env]`: the task's settings (commands, episode, rewards, skills, domain randomisation,
 //! terrain and sensors), every field with its default.
-use crate::reward::RewardWeights;
+use crate::reward::{JumpRewards, RewardWeights};
 use crate::scan::ScanConfig;
 use crate::sensors::SensorConfig;
 use crate::terrain::TerrainConfig;
@@ -75,6 +75,8 @@ pub struct SkillConfig {
     /// Command directions (body frame) for stairs and crawl; the robot is turned so the
     /// direction points across the obstacle. Default forward, backward, left, right.
     pub traverse_directions: Vec<String>,
+    /// Reward weights that replace `[env.rewards]`'s on the jump tiles (none by default).
+    pub jump_rewards: JumpRewards,
     /// Heading hold on skill tiles: yaw-rate command = gain x heading error, clipped to
     /// `ang_vel_z` (legged_gym's heading command). Default 0.5.
     pub heading_gain: f32,
@@ -86,6 +88,7 @@ impl Default for SkillConfig {
             jump_speed: [0.6, 1.0],
             traverse_speed: [0.3, 0.8],
             traverse_directions: DIRECTIONS.iter().map(|s| s.to_string()).collect(),
+            jump_rewards: JumpRewards::default(),
             heading_gain: 0.5,
         }
     }

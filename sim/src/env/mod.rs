@@ -14,7 +14,7 @@
 //! judged by whether it crossed the obstacle). `[env.domain_rand]` draws PIE's dynamics
 //! randomisation per episode; `[env.sensors]` renders the front depth camera (10 Hz, with
 //! latency and noise), the cube map and the foot depth into [`StepOut`].
-use crate::reward::{self, TERM_NAMES};
+use crate::reward::{self, RewardWeights, TERM_NAMES};
 use crate::robot::RobotModel;
 use crate::scan::{self as terrain_scan, ScanIndex, ScanPose};
 use crate::sensors::{self, CameraRig, RayScene, SensorConfig, TerrainRays};
@@ -80,6 +80,8 @@ struct EnvSlot {
     feet: reward::FeetClock,
     /// The feet's positions after the last step (their velocities for `feet_clearance`).
     feet_prev: [Vector; 4],
+    /// The episode is on a jump tile (platform, gap, mixed): `jump_weights` apply.
+    jump_tile: bool,
     /// The last step's reward terms ([`TERM_NAMES`] order) and, if it ended the episode,
     /// the cause (recordings read them).
     terms: [f32; TERM_NAMES.len()],
@@ -119,6 +121,8 @@ pub struct VecEnv {
     rays: Option<TerrainRays>,
     /// The terrain's boxes by place (terrain or scan on).
     scan_index: Option<ScanIndex>,
+    /// The reward weights on jump tiles (`[env.rewards]` with `[env.skills.jump_rewards]`).
+    jump_weights: RewardWeights,
     frame_seq: u64,
     refresh_steps: u32,
     /// Where this env's time went since it was built.
@@ -168,6 +172,7 @@ impl VecEnv {
                 feet: reward::FeetClock::standing(),
                 feet_prev: [Vector::ZERO; 4],
                 terms: [0.0; TERM_NAMES.len()],
+                jump_tile: false,
                 ended: None,
                 push_timer: 0,
                 sensors: cfg.sensors.enabled.then(|| SensorSlot {
@@ -204,6 +209,7 @@ impl VecEnv {
             terrain,
             rays,
             scan_index,
+            jump_weights: cfg.skills.jump_rewards.apply(&cfg.rewards),
             frame_seq: 0,
             refresh_steps,
             times: EnvTimes::default(),
@@ -476,6 +482,12 @@ impl VecEnv {
         s.cmd_timer = 0;
         s.dq_prev = p.dq;
         s.feet = reward::FeetClock::standing();
+        s.jump_tile = self.terrain.as_ref().is_some_and(|t| {
+            matches!(
+                t.tile(s.level, s.column).kind,
+                TerrainKind::Platform | TerrainKind::Gap | TerrainKind::Mixed
+            )
+        });
         let f = s.obs.frame(&p, s.command, &s.actions[0]);
         self.slots[r].feet_prev = self.world.feet_positions(r);
         let s = &mut self.slots[r];
@@ -508,7 +520,7 @@ impl VecEnv {
     /// without a terrain grid), read once per step for the terms that need them: the base
     /// height on a terrain grid and `feet_clearance`. None when neither does.
     fn feet_and_ground(&self, r: usize) -> Option<([Vector; 4], [f32; 4])> {
-        if self.terrain.is_none() && self.cfg.rewards.feet_clearance == 0.0 {
+        if self.terrain.is_none() && self.weights(r).feet_clearance == 0.0 {
             return None;
         }
         let feet = self.world.feet_positions(r);
@@ -532,7 +544,7 @@ impl VecEnv {
     /// [`reward::RewardInputs::feet_clearance`] of robot `r` after a step (0 with the term
     /// off), and the feet's positions kept for the next.
     fn feet_clearance(&mut self, r: usize, feet: Option<&([Vector; 4], [f32; 4])>) -> f32 {
-        let w = &self.cfg.rewards;
+        let w = if self.slots[r].jump_tile { &self.jump_weights } else { &self.cfg.rewards };
         let Some((feet, ground)) = feet.filter(|_| w.feet_clearance != 0.0) else {
             return 0.0;
         };
@@ -542,6 +554,22 @@ impl VecEnv {
         let vel: [[f32; 2]; 4] =
             std::array::from_fn(|k| [(feet[k].x - prev[k].x) / dt, (feet[k].y - prev[k].y) / dt]);
         reward::feet_clearance(heights, vel, w.feet_clearance_target)
+    }
+
+    /// The reward weights of robot `r`'s episode: `[env.rewards]`, or on a jump tile those
+    /// with `[env.skills.jump_rewards]` in place.
+    fn weights(&self, r: usize) -> &RewardWeights {
+        if self.slots[r].jump_tile { &self.jump_weights } else { &self.cfg.rewards }
+    }
+
+    /// [`reward::RewardInputs::feet_stumble`] of robot `r` after a step (0 with the term off).
+    fn feet_stumble(&self, r: usize) -> f32 {
+        if self.weights(r).feet_stumble == 0.0 {
+            return 0.0;
+        }
+        let feet = &self.world.robots[r].feet;
+        let stumbles = |&f| self.world.contact_forces(f).any(|v| reward::stumbles(v.into()));
+        feet.iter().filter(|f| stumbles(f)).count() as f32
     }
 
     /// Robot `r`'s current terrain scan (`env.scan.len()` values; empty with the scan off).

@@ -127,7 +127,8 @@ impl VecEnv {
     fn compute_reward(&mut self, r: usize, st: &RobotState, body: &BodyFrame) -> (f32, bool) {
         let feet = self.feet_and_ground(r);
         let clearance = self.feet_clearance(r, feet.as_ref());
-        let weights = &self.cfg.rewards;
+        let stumble = self.feet_stumble(r);
+        let weights = if self.slots[r].jump_tile { &self.jump_weights } else { &self.cfg.rewards };
         let (v, w, g) = (body.lin_vel, body.ang_vel, body.gravity);
         let s = &self.slots[r];
         let acc: [f32; NUM_JOINTS] =
@@ -170,6 +171,7 @@ impl VecEnv {
             feet_gait: gait,
             base_height: height,
             feet_clearance: clearance,
+            feet_stumble: stumble,
         };
         let terms = reward::terms(&inputs, weights, self.control_dt);
         let mut total: f32 = terms.iter().sum();

@@ -357,3 +357,51 @@ fn feet_clearance_costs_moving_feet_and_nothing_when_off() {
     assert!(on.take_log().reward_terms["feet_clearance"] < 0.0);
     assert_eq!(off.take_log().reward_terms["feet_clearance"], 0.0);
 }
+
+#[test]
+fn a_foot_pressed_into_a_wall_stumbles_and_standing_feet_do_not() {
+    let mut cfg = EnvConfig { num_envs: 1, ..Default::default() };
+    cfg.rewards.feet_stumble = -1.0;
+    let mut e = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 7);
+    let hold = [0.0; 12];
+    for _ in 0..50 {
+        e.step(&hold);
+    }
+    e.take_log();
+    for _ in 0..10 {
+        e.step(&hold);
+    }
+    assert_eq!(e.take_log().reward_terms["feet_stumble"], 0.0, "standing feet push down");
+    // A wall whose face cuts 5 mm into the front-left foot: the contact pushes it back.
+    let f = e.world.feet_positions(0)[0];
+    let face = f.x + 0.022 - 0.005;
+    e.world.add_box([face + 0.1, f.y, 0.1], [0.1, 0.05, 0.1]);
+    e.world.refresh_queries();
+    e.step(&hold);
+    let log = e.take_log();
+    assert!(log.reward_terms["feet_stumble"] < 0.0, "{:?}", log.reward_terms);
+}
+
+#[test]
+fn jump_tiles_take_the_jump_reward_weights() {
+    let mut cfg = EnvConfig { num_envs: 8, ..Default::default() };
+    cfg.terrain = TerrainConfig {
+        enabled: true,
+        types: ["platform", "stairs_up"].iter().map(|s| s.parse().unwrap()).collect(),
+        num_levels: 3,
+        ..Default::default()
+    };
+    cfg.rewards.feet_gait = 0.5;
+    cfg.skills.jump_rewards.feet_gait = Some(0.0);
+    let mut e = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 3);
+    e.step(&[0.0; 96]);
+    let gait = TERM_NAMES.iter().position(|t| *t == "feet_gait").unwrap();
+    for r in 0..8 {
+        let kind = e.cfg.terrain.types[e.slots[r].column];
+        let term = e.slots[r].terms[gait];
+        match kind {
+            TerrainKind::Platform => assert_eq!(term, 0.0, "robot {r} on a platform"),
+            _ => assert!(term > 0.0, "robot {r} on {kind}: the trot term pays"),
+        }
+    }
+}

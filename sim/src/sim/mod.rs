@@ -583,6 +583,20 @@ impl World {
         self.physics.narrow_phase.contact_pairs_with(c).any(|p| p.has_any_active_contact())
     }
 
+    /// The contact force of each terrain collider touching robot collider `c` over the last
+    /// physics substep (world frame, N, on `c`; the normal impulses, friction left out).
+    pub fn contact_forces(&self, c: ColliderHandle) -> impl Iterator<Item = Vector> + '_ {
+        let dt = self.cfg.dt;
+        self.physics
+            .narrow_phase
+            .contact_pairs_with(c)
+            .filter(|p| p.has_any_active_contact())
+            // The impulse pushes collider2 away from collider1.
+            .map(
+                move |p| if p.collider1 == c { -p.total_impulse() } else { p.total_impulse() } / dt,
+            )
+    }
+
     /// Adds a terrain grid: its boxes, and the ground half-space moved `pit_depth` below the
     /// floor (what a robot falls into at a gap).
     pub fn add_terrain(&mut self, t: &crate::terrain::Terrain) {

@@ -129,6 +129,12 @@ fn standing_robot_holds_pose_and_reads_joints() {
     for f in w.robots[0].feet {
         assert!(w.touches_ground(f));
     }
+    // The feet carry the robot: their contact forces add up to its weight, pointing up.
+    let total: Vector = w.robots[0].feet.iter().flat_map(|&f| w.contact_forces(f)).sum();
+    let weight = model.total_mass() * 9.81;
+    assert!((total.z - weight).abs() < 0.15 * weight, "feet carry {total:?}, weight {weight}");
+    assert!(total.x.hypot(total.y) < 0.1 * weight, "{total:?}");
+    assert_eq!(w.contact_forces(w.robots[0].torso[0]).count(), 0);
 }
 
 /// The vendored rapier skips a pair of the ground half-space and a collider far above it
