@@ -75,6 +75,10 @@ pub struct SkillConfig {
     /// Command directions (body frame) for stairs and crawl; the robot is turned so the
     /// direction points across the obstacle. Default forward, backward, left, right.
     pub traverse_directions: Vec<String>,
+    /// The approach to an obstacle is `terrain.spawn_x` ± this (m), drawn per episode, so a
+    /// policy cannot time a jump open-loop from a fixed run-up. The table keeps the fixed
+    /// approach. Default 0.
+    pub approach_jitter: f32,
     /// Reward weights that replace `[env.rewards]`'s on the jump tiles (none by default).
     pub jump_rewards: JumpRewards,
     /// Heading hold on skill tiles: yaw-rate command = gain x heading error, clipped to
@@ -88,6 +92,7 @@ impl Default for SkillConfig {
             jump_speed: [0.6, 1.0],
             traverse_speed: [0.3, 0.8],
             traverse_directions: DIRECTIONS.iter().map(|s| s.to_string()).collect(),
+            approach_jitter: 0.0,
             jump_rewards: JumpRewards::default(),
             heading_gain: 0.5,
         }
@@ -208,6 +213,20 @@ impl EnvConfig {
         }
         if self.skills.traverse_directions.is_empty() {
             return Err("env.skills.traverse_directions must not be empty".into());
+        }
+        let (j, t) = (self.skills.approach_jitter, &self.terrain);
+        if !(j >= 0.0) {
+            return Err(format!("env.skills.approach_jitter must be >= 0, got {j}"));
+        }
+        // The robot (~0.3 m from its base to either end) starts on the tile and off the obstacle.
+        if t.enabled && (t.spawn_x - j < 0.3 || t.spawn_x + j > t.obstacle_start - 0.4) {
+            return Err(format!(
+                "env.skills.approach_jitter {j}: the spawn range [{}, {}] must stay within \
+                 [0.3, terrain.obstacle_start - 0.4 = {}] m",
+                t.spawn_x - j,
+                t.spawn_x + j,
+                t.obstacle_start - 0.4
+            ));
         }
         Ok(())
     }

@@ -348,12 +348,16 @@ impl VecEnv {
         let tc = &self.cfg.terrain;
         let tile = t.tile(self.slots[r].level, self.slots[r].column);
         let [x, y, z] = tile.spawn(tc);
-        let dy = self.rng.random_range(-1.0..=1.0) * (tc.tile_width / 2.0 - 0.5).max(0.0);
-        let pos = Vector::new(x, y + dy, z + self.cfg.init_height);
         let sk = self.cfg.skills.clone();
         let u = |rng: &mut StdRng, r: [f32; 2]| {
             if r[1] > r[0] { rng.random_range(r[0]..r[1]) } else { r[0] }
         };
+        let dy = self.rng.random_range(-1.0..=1.0) * (tc.tile_width / 2.0 - 0.5).max(0.0);
+        let dx = match tile.kind {
+            TerrainKind::Flat | TerrainKind::Rough => 0.0,
+            _ => u(&mut self.rng, [-sk.approach_jitter, sk.approach_jitter]),
+        };
+        let pos = Vector::new(x + dx, y + dy, z + self.cfg.init_height);
         match tile.kind {
             TerrainKind::Flat | TerrainKind::Rough => {
                 let cmd = self.sample_command();
@@ -424,7 +428,8 @@ impl VecEnv {
             _ => {
                 let local_x = pos.x - tile.origin[0];
                 let promote = local_x >= tile.goal_x;
-                let halfway = tc.spawn_x + 0.5 * (tile.goal_x - tc.spawn_x);
+                let spawn_x = s.start.x - tile.origin[0];
+                let halfway = spawn_x + 0.5 * (tile.goal_x - spawn_x);
                 (promote, !promote && (fell || local_x < halfway))
             }
         };

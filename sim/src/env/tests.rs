@@ -405,3 +405,32 @@ fn jump_tiles_take_the_jump_reward_weights() {
         }
     }
 }
+
+#[test]
+fn the_approach_to_an_obstacle_varies_within_its_jitter() {
+    let mut cfg = EnvConfig { num_envs: 4, ..Default::default() };
+    cfg.terrain = TerrainConfig {
+        enabled: true,
+        types: ["gap", "stairs_up"].iter().map(|s| s.parse().unwrap()).collect(),
+        num_levels: 2,
+        ..Default::default()
+    };
+    cfg.skills.approach_jitter = 0.4;
+    cfg.validate().unwrap();
+    let mut e = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 5);
+    let spawn = cfg.terrain.spawn_x;
+    let (mut lo, mut hi) = (f32::MAX, f32::MIN);
+    for _ in 0..20 {
+        for r in 0..4 {
+            e.reset(r);
+            let (column, level) = e.tile_of(r);
+            let x = e.slots[r].start.x - e.terrain().unwrap().tile(level, column).origin[0];
+            assert!((x - spawn).abs() <= 0.4 + 1e-4, "start {x}");
+            (lo, hi) = (lo.min(x), hi.max(x));
+        }
+    }
+    assert!(hi - lo > 0.5, "approach from {lo} to {hi}");
+    cfg.skills.approach_jitter = 0.7;
+    let err = cfg.validate().unwrap_err();
+    assert!(err.contains("env.skills.approach_jitter"), "{err}");
+}
