@@ -33,7 +33,8 @@ pub struct RewardInputs<'a> {
     /// [`FeetClock::trot`] of this step: how much the feet move as a trot (1: diagonal pairs
     /// lift and land together, alternating; near 0 standing or out of phase).
     pub feet_gait: f32,
-    /// Height of the base above the ground at its episode's start point.
+    /// Height of the base above the ground under its feet (terrain; [`height_over_ground`]),
+    /// else above the ground at its episode's start point.
     pub base_height: f32,
     /// Σ over the feet of (h - target)^2 x tanh(2 |v_xy|): h the foot's height over the
     /// surface under it, v its horizontal speed (0 when the term is off: the env skips it).
@@ -43,6 +44,13 @@ pub struct RewardInputs<'a> {
     /// ([`stumbles`]).
     pub feet_stumble: f32,
 }
+
+/// How far below a foot the surface under it still counts as that foot's ground (m).
+/// Deeper, the foot is over a gap (whose floor is the pit's, `terrain.pit_depth` down) or off
+/// a ledge, and the terms measured from the ground under the feet leave it out: feet clearance
+/// does not ask a foot over a gap to come down to the pit, and base height is measured from
+/// the feet that have ground in reach (with none, the base is not charged).
+pub const GROUND_REACH: f32 = 0.5;
 
 /// A contact is a stumble when its force's horizontal part exceeds this many times its
 /// vertical part (legged_gym's `_reward_stumble` ratio).
@@ -326,9 +334,22 @@ pub fn feet_gait(i: &RewardInputs) -> f32 {
 }
 
 /// [`RewardInputs::feet_clearance`] from each foot's height over the surface under it and
-/// its horizontal velocity.
+/// its horizontal velocity; a foot higher than [`GROUND_REACH`] over it is not counted.
 pub fn feet_clearance(heights: [f32; 4], vel_xy: [[f32; 2]; 4], target: f32) -> f32 {
-    (0..4).map(|k| sq(heights[k] - target) * (2.0 * vel_xy[k][0].hypot(vel_xy[k][1])).tanh()).sum()
+    (0..4)
+        .filter(|&k| heights[k] <= GROUND_REACH)
+        .map(|k| sq(heights[k] - target) * (2.0 * vel_xy[k][0].hypot(vel_xy[k][1])).tanh())
+        .sum()
+}
+
+/// The base's height `base_z` over the mean ground of the feet at heights `feet_z` whose
+/// ground (`ground`, the surface under each) is within [`GROUND_REACH`]; `None` when no foot
+/// has ground in reach (all over a gap).
+pub fn height_over_ground(base_z: f32, feet_z: [f32; 4], ground: [f32; 4]) -> Option<f32> {
+    let (sum, n) = (0..4)
+        .filter(|&k| feet_z[k] - ground[k] <= GROUND_REACH)
+        .fold((0.0, 0), |(s, n), k| (s + ground[k], n + 1));
+    (n > 0).then(|| base_z - sum / n as f32)
 }
 
 /// Whether a foot's contact force `f` (N, world frame) pushes into a wall rather than onto a
@@ -383,6 +404,22 @@ mod tests {
         assert!((shuffle - 4.0 * 0.0064 * 2.0f32.tanh()).abs() < 1e-6, "{shuffle}");
         // A foot over a riser's edge is low over that surface: it costs like a shuffle.
         assert!(feet_clearance([0.01, 0.08, 0.08, 0.08], fast, 0.08) > 0.0);
+        // A foot over a gap is far above the pit's floor: it is left out, not sent down.
+        assert!(feet_clearance([1.2, 0.08, 0.08, 0.08], fast, 0.08).abs() < 1e-9);
+    }
+
+    #[test]
+    fn base_height_counts_only_the_feet_with_ground_in_reach() {
+        let on_floor = height_over_ground(0.32, [0.02; 4], [0.0; 4]);
+        assert!((on_floor.unwrap() - 0.32).abs() < 1e-6);
+        // Front feet on a 0.3 m platform, hind feet on the floor: measured from their mean.
+        let climbing = height_over_ground(0.45, [0.32, 0.32, 0.02, 0.02], [0.3, 0.3, 0.0, 0.0]);
+        assert!((climbing.unwrap() - 0.30).abs() < 1e-6);
+        // Front feet over a gap (the pit's floor 1.2 m down): the hind feet's ground counts.
+        let front_over = height_over_ground(0.32, [0.05, 0.05, 0.02, 0.02], [-1.2, -1.2, 0.0, 0.0]);
+        assert!((front_over.unwrap() - 0.32).abs() < 1e-6);
+        // In the air over the gap: no ground in reach, no height to charge.
+        assert_eq!(height_over_ground(0.4, [0.1; 4], [-1.2; 4]), None);
     }
 
     #[test]

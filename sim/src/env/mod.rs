@@ -537,12 +537,20 @@ impl VecEnv {
     }
 
     /// Robot `r`'s base height: above the mean surface under its feet on a terrain grid
-    /// (legged_gym's measure, so standing on a platform is standing tall), else above the
+    /// (legged_gym's measure, so standing on a platform is standing tall; feet over a gap
+    /// left out, `None` when all are: [`reward::height_over_ground`]), else above the
     /// ground plane.
-    fn base_height(&self, r: usize, base_z: f32, feet: Option<&([Vector; 4], [f32; 4])>) -> f32 {
+    fn base_height(
+        &self,
+        r: usize,
+        base_z: f32,
+        feet: Option<&([Vector; 4], [f32; 4])>,
+    ) -> Option<f32> {
         match (&self.terrain, feet) {
-            (Some(_), Some((_, ground))) => base_z - ground.iter().sum::<f32>() / 4.0,
-            _ => base_z - self.slots[r].start.z + self.cfg.init_height,
+            (Some(_), Some((feet, ground))) => {
+                reward::height_over_ground(base_z, feet.map(|f| f.z), *ground)
+            }
+            _ => Some(base_z - self.slots[r].start.z + self.cfg.init_height),
         }
     }
 

@@ -169,7 +169,8 @@ impl VecEnv {
             collisions,
             feet_air_time: air,
             feet_gait: gait,
-            base_height: height,
+            // With no ground in reach (over a gap) the base is not charged.
+            base_height: height.unwrap_or(weights.base_height_target),
             feet_clearance: clearance,
             feet_stumble: stumble,
         };
@@ -186,7 +187,9 @@ impl VecEnv {
         add(&mut self.log.sums, "ang_vel_error", (s.command[2] - w.z).abs() as f64);
         self.slots[r].terms = terms;
         let s = &self.slots[r];
-        add(&mut self.log.sums, "base_height", height as f64);
+        if let Some(h) = height {
+            add(&mut self.log.sums, "base_height", h as f64);
+        }
         if let Some(t) = &self.terrain {
             let kind = t.cfg.types[s.column].as_str();
             add(&mut self.log.level_sums, kind, s.level as f64);
