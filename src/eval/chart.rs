@@ -147,7 +147,7 @@ pub fn bar_chart(path: &Path, rep: &Report) -> std::io::Result<()> {
         let values: Vec<Option<f64>> = row
             .results
             .iter()
-            .map(|x| Some(x.success))
+            .map(|x| (x.robots > 0).then_some(x.success))
             .chain(rep.reference.as_ref().map(|_| row.reference))
             .collect();
         for (bi, v) in values.iter().enumerate() {

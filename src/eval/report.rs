@@ -222,7 +222,9 @@ pub fn render(rep: &Report) -> String {
         for r in &rep.rows {
             s.push_str(&format!("{:<26}{:<17}", r.skill, r.direction));
             for x in &r.results {
-                s.push_str(&format!(" {:>w$}", f(x)));
+                // No robot ran: the row does not apply to this policy (a teacher's camera rows).
+                let cell = if x.robots == 0 { "n/a".into() } else { f(x) };
+                s.push_str(&format!(" {cell:>w$}"));
             }
             if rep.reference.is_some() {
                 let v = if bi == 0 {
@@ -246,6 +248,11 @@ pub fn csv(rep: &Report) -> String {
     for r in &rep.rows {
         for (x, (name, _)) in r.results.iter().zip(&rep.policies) {
             let collapse = x.collapse.map(|c| format!("{c:.4}")).unwrap_or_default();
+            if x.robots == 0 {
+                // n/a: the row does not apply to this policy.
+                s.push_str(&format!("{},{},{},{name},0,,,,,,,\n", r.skill, r.direction, r.terrain));
+                continue;
+            }
             s.push_str(&format!(
                 "{},{},{},{},{},{:.4},{:.4},{:.4},{},{},{},{collapse}\n",
                 r.skill,
@@ -289,6 +296,27 @@ mod tests {
         let sum = summarise(&[cell(0, 10), cell(1, 6), cell(2, 2), cell(3, 0)]);
         assert_eq!(sum.robots, 40);
         assert!((sum.success - 0.45).abs() < 1e-12 && (sum.harder_half - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_row_no_robot_ran_reads_n_a() {
+        let tc = TableConfig { skills: vec!["Blind Crawl".into()], ..TableConfig::default() };
+        let ran = Cell { robots: 10, successes: 7, ..Default::default() };
+        let run = TableRun {
+            policies: vec!["vision".into(), "teacher".into()],
+            digests: vec!["a".into(), "b".into()],
+            robots: 10,
+            seed: 1,
+            table: tc.clone(),
+            shard: None,
+            cells: vec![vec![vec![Some(ran); 1], vec![None; 1]]],
+        };
+        let rep = report(&run, None);
+        let text = render(&rep);
+        let line = text.lines().find(|l| l.starts_with("Blind Crawl")).unwrap();
+        assert!(line.contains("70.0%") && line.trim_end().ends_with("n/a"), "{line}");
+        let csv = csv(&rep);
+        assert!(csv.lines().any(|l| l.ends_with("teacher,0,,,,,,,")), "{csv}");
     }
 
     #[test]

@@ -404,13 +404,22 @@ pub struct Column {
     pub onnx: Vec<u8>,
     /// Its sha256, kept with the run so a merge can check its shards ran the same policies.
     pub sha256: String,
+    /// It reads the simulator's terrain scan (a teacher): the camera rows (Blind Crawl,
+    /// Camera-offset Traversal) test what a camera's loss or offset does, which a policy that
+    /// never looks through it cannot show, so they are n/a for it and not run.
+    pub privileged: bool,
 }
 
 impl Column {
-    /// A column of `onnx` named `name`.
+    /// A column of `onnx` named `name` (not privileged; [`load_policies`] sets that).
     pub fn new(name: String, onnx: Vec<u8>) -> Self {
         let sha256 = gallop_proto::snapshot::sha256_hex(&onnx);
-        Self { name, onnx, sha256 }
+        Self { name, onnx, sha256, privileged: false }
+    }
+
+    /// Whether `row` applies to this policy (else its cells stay empty: n/a).
+    pub fn runs(&self, row: &Row) -> bool {
+        !(self.privileged && row.variant != Variant::Nominal)
     }
 }
 
@@ -435,18 +444,20 @@ pub fn load_policies(paths: &[PathBuf]) -> Result<Vec<Column>> {
         let policy =
             Policy::load(&bytes, 1).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
         let mut name = column_name(p, paths);
-        if policy.scan_len() > 0 {
+        let privileged = policy.scan_len() > 0;
+        if privileged {
             name.push_str(" (privileged terrain)");
         }
-        out.push(Column::new(name, bytes));
+        out.push(Column { privileged, ..Column::new(name, bytes) });
     }
     Ok(out)
 }
 
-/// The units a run (or shard) does, in order.
+/// The units a run (or shard) does, in order: every (row, level) with robots, for each
+/// policy the row applies to ([`Column::runs`]).
 pub fn plan(
     tc: &TableConfig,
-    policies: usize,
+    policies: &[Column],
     robots: usize,
     shard: Option<(usize, usize)>,
 ) -> Vec<Unit> {
@@ -458,7 +469,13 @@ pub fn plan(
             {
                 continue;
             }
-            units.extend((0..policies).map(|policy| Unit { row: ri, policy, level: l }));
+            units.extend(
+                (0..policies.len()).filter(|&p| policies[p].runs(row)).map(|policy| Unit {
+                    row: ri,
+                    policy,
+                    level: l,
+                }),
+            );
         }
     }
     units
@@ -480,7 +497,7 @@ pub fn run(
         ensure!(n > 0 && k < n, "--shard K/N needs 0 <= K < N (got {k}/{n})");
     }
     let rows = rows(tc);
-    let units = plan(tc, policies.len(), robots, shard);
+    let units = plan(tc, policies, robots, shard);
     let model = gallop_sim::robot::load_model(&cfg.sim.urdf)?;
     let results: Mutex<Vec<Option<Result<Cell>>>> =
         Mutex::new((0..units.len()).map(|_| None).collect());
@@ -712,7 +729,8 @@ mod tests {
             [("Crawl", "forward"), ("Crawl", "lateral"), ("Crawl", "backward")],
             "Blind Crawl is its own skill"
         );
-        assert_eq!(plan(&tc, 2, 100, None).len(), 3 * 10 * 2);
+        let two = [Column::new("a".into(), vec![]), Column::new("b".into(), vec![])];
+        assert_eq!(plan(&tc, &two, 100, None).len(), 3 * 10 * 2);
         assert_eq!(rows(&TableConfig::default()).len(), 10);
         tc.skills = vec!["Crawling".into()];
         let e = tc.validate().unwrap_err();
@@ -720,6 +738,26 @@ mod tests {
             e.contains("table.skills") && e.contains("\"Crawling\"") && e.contains("Blind Crawl"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn a_teacher_runs_every_row_but_the_camera_ones() {
+        let tc = TableConfig::default();
+        let vision = Column::new("vision".into(), vec![]);
+        let teacher = Column { privileged: true, ..Column::new("teacher".into(), vec![]) };
+        let units = plan(&tc, &[vision, teacher], 100, None);
+        let rows = rows(&tc);
+        let of = |p: usize| -> Vec<&str> {
+            let mut names: Vec<&str> =
+                units.iter().filter(|u| u.policy == p).map(|u| rows[u.row].skill).collect();
+            names.dedup();
+            names
+        };
+        assert_eq!(units.iter().filter(|u| u.policy == 0).count(), 10 * 10);
+        assert_eq!(units.iter().filter(|u| u.policy == 1).count(), 8 * 10);
+        assert!(of(0).contains(&"Blind Crawl") && of(0).contains(&"Camera-offset Traversal"));
+        assert!(!of(1).contains(&"Blind Crawl") && !of(1).contains(&"Camera-offset Traversal"));
+        assert!(of(1).contains(&"Crawl") && of(1).contains(&"High Jump"));
     }
 
     #[test]

@@ -87,7 +87,7 @@ pub fn run(config: &ConfigArgs, policies: &[PathBuf], seed: u64, opt: &TableArgs
             "--shard writes a shard file: give --out FILE"
         );
         let loaded = table::load_policies(policies)?;
-        let units = table::plan(&cfg.table, loaded.len(), opt.robots, shard).len();
+        let units = table::plan(&cfg.table, &loaded, opt.robots, shard).len();
         let bar = std::sync::Mutex::new(crate::progress::Progress::new(
             "gallop eval --table",
             "units",
