@@ -46,6 +46,10 @@ pub struct ScanConfig {
     pub foot_spacing: f32,
     /// Foot values (foot height above the surface) are clipped to ±this (m). Default 0.5.
     pub foot_range: f32,
+    /// Append the base's linear velocity in the body frame (3 values, m/s, as the critic's
+    /// v_t reads it, no noise): legged_gym's teacher reads it, and with it one frame of
+    /// proprioception carries the motion that otherwise takes a history. Default false.
+    pub base_velocity: bool,
 }
 
 impl Default for ScanConfig {
@@ -62,6 +66,7 @@ impl Default for ScanConfig {
             foot_grid: 3,
             foot_spacing: 0.08,
             foot_range: 0.5,
+            base_velocity: false,
         }
     }
 }
@@ -72,12 +77,13 @@ impl ScanConfig {
         self.points[0] * self.points[1]
     }
 
-    /// Values per robot: heights, clearances, then four foot grids (0 when off).
+    /// Values per robot: heights, clearances, four foot grids, then the base velocity if
+    /// asked for (0 when off).
     pub fn len(&self) -> usize {
         if !self.enabled {
             return 0;
         }
-        2 * self.grid_len() + 4 * self.foot_grid * self.foot_grid
+        2 * self.grid_len() + 4 * self.foot_grid * self.foot_grid + 3 * self.base_velocity as usize
     }
 
     /// Whether the scan is off (no values).
@@ -98,7 +104,8 @@ impl ScanConfig {
     }
 
     /// The left-right mirror of a scan row (`len()` values): the grid's columns reversed
-    /// across the body's x axis, the left and right feet's grids swapped and reversed. None
+    /// across the body's x axis, the left and right feet's grids swapped and reversed, the
+    /// base velocity's y negated. None
     /// when the grid is not symmetric about the x axis (`y = [-a, a]`).
     pub fn mirror(&self) -> Option<gallop_proto::mirror::Mirror> {
         if (self.y[0] + self.y[1]).abs() > 1e-6 {
@@ -122,7 +129,12 @@ impl ScanConfig {
                 }
             }
         }
-        let sign = vec![1.0; index.len()];
+        let mut sign = vec![1.0; index.len()];
+        if self.base_velocity {
+            let v = index.len();
+            index.extend([v, v + 1, v + 2]);
+            sign.extend([1.0, -1.0, 1.0]);
+        }
         Some(gallop_proto::mirror::Mirror { index, sign })
     }
 
@@ -288,11 +300,13 @@ pub struct ScanPose {
     pub yaw: f32,
     /// Foot centres, legs FL, FR, HL, HR.
     pub feet: [[f32; 3]; 4],
+    /// Base linear velocity in the body frame (read with `base_velocity` on).
+    pub lin_vel_b: [f32; 3],
 }
 
 /// Writes one robot's scan into `out` (`cfg.len()` values: heights relative to the base,
 /// clipped; clearances, capped; then per foot its grid of foot heights above the surface,
-/// clipped), with `cfg`'s noise and jitter drawn from `rng` (none when both are 0).
+/// clipped; then the base velocity if on), with `cfg`'s noise and jitter drawn from `rng` (none when both are 0).
 pub fn scan<R: Rng>(
     index: &ScanIndex,
     pose: &ScanPose,
@@ -342,6 +356,9 @@ pub fn scan<R: Rng>(
             }
         }
     }
+    if cfg.base_velocity {
+        out[k..k + 3].copy_from_slice(&pose.lin_vel_b);
+    }
 }
 
 #[cfg(test)]
@@ -360,6 +377,7 @@ mod tests {
             base: [x, y, floor + 0.3],
             yaw: 0.0,
             feet: [foot(0.2, 0.1), foot(0.2, -0.1), foot(-0.2, 0.1), foot(-0.2, -0.1)],
+            lin_vel_b: [0.0; 3],
         }
     }
 
@@ -448,7 +466,8 @@ mod tests {
     #[test]
     fn the_scan_of_a_mirrored_world_is_the_mirrored_scan() {
         // A block on the robot's left front and one under its left hind foot; the mirrored
-        // world has them on the right. The mirror map turns one scan into the other.
+        // world has them on the right, and the robot moving forward-left moves forward-right
+        // in it. The mirror map turns one scan into the other.
         let floor = TerrainBox::span([-5.0, 5.0], [-5.0, 5.0], [-1.0, 0.0]);
         let world = |side: f32| {
             let ys = |lo: f32, hi: f32| if side > 0.0 { [lo, hi] } else { [-hi, -lo] };
@@ -456,14 +475,17 @@ mod tests {
             let b = TerrainBox::span([-0.31, -0.14], ys(0.04, 0.17), [0.0, 0.05]);
             ScanIndex::from_boxes(vec![floor, a, b], -1.0)
         };
-        let cfg = exact();
+        let cfg = ScanConfig { base_velocity: true, ..exact() };
         let m = cfg.mirror().expect("the default grid is symmetric");
         assert_eq!(m.len(), cfg.len());
-        let pose = standing_at(0.0, 0.0, 0.0);
+        assert_eq!(cfg.len(), exact().len() + 3);
+        let pose = ScanPose { lin_vel_b: [0.4, 0.2, -0.1], ..standing_at(0.0, 0.0, 0.0) };
+        let seen = ScanPose { lin_vel_b: [0.4, -0.2, -0.1], ..pose };
         let (mut left, mut right) = (vec![0.0; cfg.len()], vec![0.0; cfg.len()]);
         let mut rng = StdRng::seed_from_u64(1);
         scan(&world(1.0), &pose, &cfg, &mut rng, &mut left);
-        scan(&world(-1.0), &pose, &cfg, &mut rng, &mut right);
+        scan(&world(-1.0), &seen, &cfg, &mut rng, &mut right);
+        assert_eq!(left[cfg.len() - 3..], [0.4, 0.2, -0.1], "the base velocity comes last");
         assert_ne!(left, right);
         let mirrored = m.apply(&left);
         let worst = mirrored.iter().zip(&right).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);

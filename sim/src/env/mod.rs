@@ -512,10 +512,16 @@ impl VecEnv {
         let t0 = Instant::now();
         let base = self.world.base_pose(r);
         let fwd = base.rotation * Vector::X;
+        let lin_vel_b = if self.cfg.scan.base_velocity {
+            self.world.base_lin_vel_body(r).into()
+        } else {
+            [0.0; 3]
+        };
         let pose = ScanPose {
             base: base.translation.into(),
             yaw: fwd.y.atan2(fwd.x),
             feet: self.world.feet_positions(r).map(Into::into),
+            lin_vel_b,
         };
         terrain_scan::scan(index, &pose, &self.cfg.scan, &mut self.rng, &mut self.slots[r].scan);
         self.times.sensing_s += t0.elapsed().as_secs_f64();

@@ -296,6 +296,21 @@ fn the_terrain_scan_comes_with_every_step() {
     let here = (cfg.scan.points[0] / 2) * cfg.scan.points[1] + cfg.scan.points[1] / 2;
     assert!((-0.4..-0.2).contains(&s[here]), "{}", s[here]);
     assert!(s[g + here] > 0.9);
+    // With the base velocity, the scan ends with the v_t the critic reads.
+    cfg.scan.base_velocity = true;
+    let d = cfg.scan.len();
+    let mut e = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 3);
+    let mut moved = false;
+    for _ in 0..20 {
+        let s = e.step(&[0.3; 36]);
+        for r in 0..3 {
+            let v = &s.scan[(r + 1) * d - 3..(r + 1) * d];
+            let p = &s.privileged[(r + 1) * PRIVILEGED_OBS_DIM - 3..(r + 1) * PRIVILEGED_OBS_DIM];
+            assert_eq!(v, p, "robot {r}");
+            moved |= v.iter().any(|x| x.abs() > 1e-3);
+        }
+    }
+    assert!(moved, "the robots moved: the values are not all zero");
     // Off: no values, no cost.
     let plain = terrain_env(&["platform"], 2, false);
     assert!(plain.observe().scan.is_empty());
