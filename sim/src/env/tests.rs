@@ -38,15 +38,19 @@ fn wild_actions_terminate_and_reset() {
     assert!(e.take_log().episodes as usize == ended);
 }
 
-fn terrain_env(types: &[&str], n: usize, sensors: bool) -> VecEnv {
-    let mut cfg = EnvConfig { num_envs: n, ..Default::default() };
-    cfg.terrain = TerrainConfig {
+/// A terrain grid of `types` (by name) with `levels` levels.
+fn grid(types: &[&str], levels: usize) -> TerrainConfig {
+    TerrainConfig {
         enabled: true,
         types: types.iter().map(|s| s.parse().unwrap()).collect(),
-        num_levels: 5,
-        start_level_max: 2,
+        num_levels: levels,
         ..Default::default()
-    };
+    }
+}
+
+fn terrain_env(types: &[&str], n: usize, sensors: bool) -> VecEnv {
+    let mut cfg = EnvConfig { num_envs: n, ..Default::default() };
+    cfg.terrain = TerrainConfig { start_level_max: 2, ..grid(types, 5) };
     cfg.sensors.enabled = sensors;
     VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 11)
 }
@@ -400,12 +404,7 @@ fn a_foot_pressed_into_a_wall_stumbles_and_standing_feet_do_not() {
 #[test]
 fn jump_tiles_take_the_jump_reward_weights() {
     let mut cfg = EnvConfig { num_envs: 8, ..Default::default() };
-    cfg.terrain = TerrainConfig {
-        enabled: true,
-        types: ["platform", "stairs_up"].iter().map(|s| s.parse().unwrap()).collect(),
-        num_levels: 3,
-        ..Default::default()
-    };
+    cfg.terrain = grid(&["platform", "stairs_up"], 3);
     cfg.rewards.feet_gait = 0.5;
     cfg.skills.jump_rewards.feet_gait = Some(0.0);
     let mut e = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 3);
@@ -424,12 +423,7 @@ fn jump_tiles_take_the_jump_reward_weights() {
 #[test]
 fn the_approach_to_an_obstacle_varies_within_its_jitter() {
     let mut cfg = EnvConfig { num_envs: 4, ..Default::default() };
-    cfg.terrain = TerrainConfig {
-        enabled: true,
-        types: ["gap", "stairs_up"].iter().map(|s| s.parse().unwrap()).collect(),
-        num_levels: 2,
-        ..Default::default()
-    };
+    cfg.terrain = grid(&["gap", "stairs_up"], 2);
     cfg.skills.approach_jitter = 0.4;
     cfg.validate().unwrap();
     let mut e = VecEnv::new(&RobotModel::lite3(), &SimConfig::default(), &cfg, 5);
