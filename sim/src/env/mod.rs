@@ -563,7 +563,7 @@ impl VecEnv {
     /// [`reward::RewardInputs::feet_clearance`] of robot `r` after a step (0 with the term
     /// off), and the feet's positions kept for the next.
     fn feet_clearance(&mut self, r: usize, feet: Option<&([Vector; 4], [f32; 4])>) -> f32 {
-        let w = if self.slots[r].jump_tile { &self.jump_weights } else { &self.cfg.rewards };
+        let w = pick_weights(&self.cfg.rewards, &self.jump_weights, self.slots[r].jump_tile);
         let Some((feet, ground)) = feet.filter(|_| w.feet_clearance != 0.0) else {
             return 0.0;
         };
@@ -578,7 +578,7 @@ impl VecEnv {
     /// The reward weights of robot `r`'s episode: `[env.rewards]`, or on a jump tile those
     /// with `[env.skills.jump_rewards]` in place.
     fn weights(&self, r: usize) -> &RewardWeights {
-        if self.slots[r].jump_tile { &self.jump_weights } else { &self.cfg.rewards }
+        pick_weights(&self.cfg.rewards, &self.jump_weights, self.slots[r].jump_tile)
     }
 
     /// [`reward::RewardInputs::feet_stumble`] of robot `r` after a step (0 with the term off).
@@ -706,3 +706,13 @@ impl VecEnv {
 
 #[cfg(test)]
 mod tests;
+
+/// The weights of an episode: `base` (`[env.rewards]`), or `jump` on a jump tile. A free
+/// function over the two fields, so callers that go on to borrow a slot mutably can use it.
+pub(super) fn pick_weights<'a>(
+    base: &'a RewardWeights,
+    jump: &'a RewardWeights,
+    on_jump_tile: bool,
+) -> &'a RewardWeights {
+    if on_jump_tile { jump } else { base }
+}

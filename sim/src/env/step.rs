@@ -4,7 +4,7 @@
 //! termination, and its reset or its next command, sensors and observation. Each robot is
 //! taken to the end of its step before the next, so the random draws keep their order.
 use super::output::add;
-use super::{StepOut, TERMINATIONS, VecEnv, wrap_angle};
+use super::{StepOut, TERMINATIONS, VecEnv, pick_weights, wrap_angle};
 use crate::reward::{self, RewardInputs, TERM_NAMES};
 use crate::sim::RobotState;
 use gallop_proto::obs::{Proprio, gravity_in_body};
@@ -128,7 +128,7 @@ impl VecEnv {
         let feet = self.feet_and_ground(r);
         let clearance = self.feet_clearance(r, feet.as_ref());
         let stumble = self.feet_stumble(r);
-        let weights = if self.slots[r].jump_tile { &self.jump_weights } else { &self.cfg.rewards };
+        let weights = pick_weights(&self.cfg.rewards, &self.jump_weights, self.slots[r].jump_tile);
         let (v, w, g) = (body.lin_vel, body.ang_vel, body.gravity);
         let s = &self.slots[r];
         let acc: [f32; NUM_JOINTS] =
